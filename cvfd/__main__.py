@@ -1,0 +1,5 @@
+import sys
+
+from cvfd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,307 @@
+"""The ``cvfd`` command line.
+
+Every command reads and writes the documented files (MCAP demonstrations, JSON task
+instances and plans); a typed error prints one line saying what went wrong and exits
+with status 3, bad usage exits with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cvfd import __version__
+from cvfd.errors import CvfdError
+
+EXIT_ERROR = 3
+
+
+def _config(args):
+    from cvfd.config import load_config
+
+    return load_config(args.config)
+
+
+def _print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+
+
+# --- demo --------------------------------------------------------------------------
+def cmd_demo_import(args) -> int:
+    from cvfd.skill.demo_io import write_demonstration
+    from cvfd.skill.demonstration import TaskInstance, TaskKind
+    from cvfd.skill.importers import import_joint_csv, import_pose_csv, read_task_instance_json
+
+    task = read_task_instance_json(args.objects) if args.objects else TaskInstance({})
+    kind = TaskKind(args.kind)
+    meta = {"imported_from": str(args.joints or args.poses)}
+    if args.joints:
+        from cvfd.planning.robot_model import PandaModel
+
+        demo = import_joint_csv(args.joints, PandaModel(), task, kind, meta)
+    else:
+        demo = import_pose_csv(args.poses, task, kind, meta)
+    out = write_demonstration(demo, args.output)
+    print(f"wrote {out}: {demo.n_samples} samples over {demo.duration:.2f} s, "
+          f"{'joints' if demo.q is not None else 'poses only'}, objects {task.names or 'none'}")
+    return 0
+
+
+def _segmentation_json(demo, skill) -> dict:
+    seg = skill.segmentation
+    return {
+        "n_samples": demo.n_samples,
+        "key_poses": [
+            {"index": i, "t_s": float(demo.t[i]), "pose": _pose(T)} for i, T in zip(seg.indices, seg.poses)
+        ],
+        "segments": [
+            {"from_index": i, "to_index": j, "screw": sc.to_json()}
+            for i, j, sc in zip(seg.indices[:-1], seg.indices[1:], seg.screws())
+        ],
+        "gripper_events": [e.to_json() for e in skill.events],
+        "phases": [
+            {"object": p.object_name, "roi_radius_m": p.radius_m, "key_pose_indices": [k.sample_index for k in p.key_poses]}
+            for p in skill.phases
+        ],
+    }
+
+
+def _pose(T) -> dict:
+    from cvfd.screw.se3 import pose_to_xyz_quat
+
+    v = pose_to_xyz_quat(T)
+    return {"position": v[:3].tolist(), "quaternion": v[3:].tolist()}
+
+
+def _learn(args, demo, need_objects: bool):
+    from cvfd.skill.segmentation import segment_poses
+    from cvfd.skill.skill import Skill, learn_skill
+    from cvfd.skill.gripper_events import detect_gripper_events
+
+    cfg = _config(args)
+    if demo.task.objects or need_objects:
+        return learn_skill(demo, cfg.skill)
+    # No task objects: segmentation only (a tracker recording, say).
+    events = detect_gripper_events(demo.gripper_width, cfg.skill.gripper) if demo.gripper_width is not None else []
+    seg = segment_poses(demo.T_w_tcp, cfg.skill.segmentation, forced=[e.index for e in events])
+    return Skill(kind=demo.kind, phases=(), segmentation=seg, events=tuple(events))
+
+
+def cmd_demo_segment(args) -> int:
+    from cvfd.skill.demo_io import read_demonstration
+
+    demo = read_demonstration(args.demo)
+    skill = _learn(args, demo, need_objects=False)
+    doc = _segmentation_json(demo, skill)
+    if args.json:
+        _print_json(doc)
+        return 0
+    print(f"{args.demo}: {demo.n_samples} samples, {demo.duration:.2f} s -> {len(doc['key_poses'])} key poses")
+    for s in doc["segments"]:
+        sc = s["screw"]
+        pitch = "inf" if sc["pitch_m_per_rad"] is None else f"{sc['pitch_m_per_rad']:.4f}"
+        print(f"  samples {s['from_index']:5d} -> {s['to_index']:5d}: {sc['kind']:<11} "
+              f"angle {np.degrees(sc['angle_rad']):6.1f} deg, along axis {sc['translation_m'] * 1e3:7.1f} mm, "
+              f"pitch {pitch} m/rad")
+    for e in doc["gripper_events"]:
+        print(f"  {e['action']} at sample {e['index']} (width {e['width_m'] * 1e3:.1f} mm)")
+    for p in doc["phases"]:
+        print(f"  phase {p['object']}: key poses at samples {p['key_pose_indices']}")
+    return 0
+
+
+def cmd_demo_transfer(args) -> int:
+    from cvfd.skill.demo_io import read_demonstration
+    from cvfd.skill.importers import read_task_instance_json
+    from cvfd.skill.skill import transfer
+
+    demo = read_demonstration(args.demo)
+    plan = transfer(_learn(args, demo, need_objects=True), read_task_instance_json(args.objects))
+    doc = plan.to_json()
+    if args.json:
+        _print_json(doc)
+        return 0
+    print(f"transferred plan: {len(plan.waypoints)} key poses")
+    for w in doc["waypoints"]:
+        p = np.round(w["pose"]["position"], 4).tolist()
+        act = f"  then {w['action']}" if w["action"] else ""
+        print(f"  {w['object']:<8} sample {w['sample_index']:5d}  position {p} m{act}")
+    return 0
+
+
+def cmd_demo_plot(args) -> int:
+    from cvfd.plots import plot_demonstration
+    from cvfd.skill.demo_io import read_demonstration
+
+    demo = read_demonstration(args.demo)
+    out = plot_demonstration(demo, _learn(args, demo, need_objects=False), args.output)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_demo_simulate(args) -> int:
+    from cvfd.skill.demo_io import write_demonstration
+    from sim_backend.farmer import Farmer
+
+    farmer = Farmer(seed=args.seed)
+    L = farmer.layout
+    slot = L.slot_pose(args.slot_y, args.slot_z)
+    demo = farmer.transplant(L.pod_pose(), slot) if args.task == "transplant" else farmer.harvest(slot, L.tray_pose())
+    out = write_demonstration(demo, args.output)
+    print(f"wrote {out}: simulated {args.task} demonstration, {demo.n_samples} samples over {demo.duration:.1f} s")
+    return 0
+
+
+# --- plan ----------------------------------------------------------------------------
+def _parse_q(text: str | None) -> np.ndarray:
+    from cvfd.errors import DataError
+    from cvfd.planning.robot_model import Q_READY
+
+    if text is None:
+        return Q_READY.copy()
+    try:
+        q = np.array([float(v) for v in text.split(",")])
+    except ValueError as e:
+        raise DataError(f"--q-start: expected 7 comma-separated angles in rad, got {text!r}") from e
+    if q.shape != (7,) or not np.all(np.isfinite(q)):
+        raise DataError(f"--q-start: expected 7 finite angles in rad, got {text!r}")
+    return q
+
+
+def cmd_plan(args) -> int:
+    from cvfd.planning.planner import plan_motion
+    from cvfd.planning.robot_model import PandaModel
+    from cvfd.skill.demo_io import read_demonstration
+    from cvfd.skill.importers import read_task_instance_json
+    from cvfd.skill.skill import transfer
+
+    cfg = _config(args)
+    demo = read_demonstration(args.demo)
+    task_plan = transfer(_learn(args, demo, need_objects=True), read_task_instance_json(args.objects))
+    model = PandaModel()
+    motion = plan_motion(model, _parse_q(args.q_start), task_plan, cfg.planning, cfg.time_scaling,
+                         check_path_deviation=True)
+    summary = motion.summary()
+    if args.csv:
+        times, q, dq, _ = motion.trajectory.sample_uniform()
+        rows = np.column_stack([times, q, dq])
+        header = "t," + ",".join(f"q{j}" for j in range(1, 8)) + "," + ",".join(f"dq{j}" for j in range(1, 8))
+        np.savetxt(args.csv, rows, delimiter=",", header=header, comments="", fmt="%.9g")
+        summary["csv"] = str(args.csv)
+    if args.json:
+        _print_json({"plan": task_plan.to_json(), "motion": summary})
+        return 0
+    print(f"planned {summary['segments']} segments ({summary['constrained_segments']} keep demonstrated screws), "
+          f"{summary['waypoints']} joint waypoints in {summary['planning_time_s'] * 1e3:.1f} ms")
+    print(f"trajectory: {summary['duration_s']:.2f} s (demonstration {demo.duration:.2f} s)")
+    print(f"check at 1 kHz: {summary['check']}")
+    for a in summary["gripper_actions"]:
+        print(f"  after segment {a['after_segment']}: {a['action']} (width {a['width_m'] * 1e3:.1f} mm)")
+    return 0
+
+
+# --- sim & bench -------------------------------------------------------------------------
+def cmd_sim(args) -> int:
+    from cvfd.sim_run import run_sim
+
+    return run_sim(out_dir=Path(args.out), n_slots=args.slots, seed=args.seed, config=_config(args))
+
+
+def cmd_bench(args) -> int:
+    from cvfd.bench import run_skill_bench
+
+    return run_skill_bench(seed=args.seed, json_out=args.json, config=_config(args))
+
+
+# --- parser ------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cvfd",
+        description=(
+            "Workstation daemon of a containerized vertical farm. A farmer shows a task once by "
+            "guiding the Panda by hand; cvfd segments that demonstration into constant screw motions, "
+            "ties them to the task objects (pod, slot, tray) and replays them for every other slot "
+            "with ScLERP and the Jacobian pseudo-inverse, time-scaled within the robot's limits."
+        ),
+        epilog="Files: demonstrations are MCAP (open them in Foxglove); task instances and plans are JSON "
+        "(see README). Units: m, rad, s.",
+    )
+    p.add_argument("--version", action="version", version=f"cvfd {__version__}")
+    p.add_argument("--config", type=Path, default=None, help="configuration TOML (default: config/cvfd.toml)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("sim", help="run the pipeline on the simulated workstation (the main job)",
+                       description="The simulated farmer demonstrates a transplant and a harvest once; cvfd "
+                       "learns each and plans it for other slots of the panel. Prints a summary, writes the "
+                       "demonstrations (MCAP), plans (JSON) and plots (PNG) into --out.")
+    s.add_argument("--out", default="out/sim", help="output folder (default: out/sim)")
+    s.add_argument("--slots", type=int, default=5, help="number of other slots to plan for (default: 5)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_sim)
+
+    d = sub.add_parser("demo", help="import, inspect, segment, transfer and plot demonstrations")
+    dsub = d.add_subparsers(dest="demo_command", required=True, metavar="ACTION")
+    di = dsub.add_parser("import", help="make a demonstration file from CSV",
+                         description="CSV of joints: t,q1..q7[,width] (s, rad, m). CSV of poses: "
+                         "t,x,y,z,qx,qy,qz,qw (s, m, unit quaternion), e.g. from a motion tracker.")
+    src = di.add_mutually_exclusive_group(required=True)
+    src.add_argument("--joints", type=Path, help="CSV of joint samples")
+    src.add_argument("--poses", type=Path, help="CSV of TCP poses")
+    di.add_argument("--objects", type=Path, help="task instance JSON: the object poses it was shown on")
+    di.add_argument("--kind", default="other", choices=["transplant", "harvest", "other"])
+    di.add_argument("-o", "--output", type=Path, required=True, help="demonstration file to write (.mcap)")
+    di.set_defaults(func=cmd_demo_import)
+    ds = dsub.add_parser("segment", help="key poses and the constant screw of each segment")
+    ds.add_argument("demo", type=Path)
+    ds.add_argument("--json", action="store_true", help="machine-readable output (see README)")
+    ds.set_defaults(func=cmd_demo_segment)
+    dt = dsub.add_parser("transfer", help="key poses placed on a new task instance")
+    dt.add_argument("demo", type=Path)
+    dt.add_argument("--objects", type=Path, required=True, help="task instance JSON of the new instance")
+    dt.add_argument("--json", action="store_true")
+    dt.set_defaults(func=cmd_demo_transfer)
+    dp = dsub.add_parser("plot", help="3-D picture of the demonstration, its segments and ROIs")
+    dp.add_argument("demo", type=Path)
+    dp.add_argument("-o", "--output", type=Path, required=True, help="PNG to write")
+    dp.set_defaults(func=cmd_demo_plot)
+    dm = dsub.add_parser("simulate", help="a demonstration by the simulated farmer")
+    dm.add_argument("--task", choices=["transplant", "harvest"], default="transplant")
+    dm.add_argument("--slot-y", type=float, default=0.0, help="lateral position of the slot (m)")
+    dm.add_argument("--slot-z", type=float, default=0.35, help="height of the slot (m)")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.add_argument("-o", "--output", type=Path, required=True)
+    dm.set_defaults(func=cmd_demo_simulate)
+
+    pl = sub.add_parser("plan", help="joint trajectory for a new task instance, checked at 1 kHz",
+                        description="Transfer the demonstration to the new object poses, follow each screw "
+                        "with ScLERP-RMRC, time-scale with ruckig and check every limit at 1 kHz.")
+    pl.add_argument("demo", type=Path)
+    pl.add_argument("--objects", type=Path, required=True, help="task instance JSON of the new instance")
+    pl.add_argument("--q-start", help="start joint angles, 7 comma-separated values in rad (default: ready pose)")
+    pl.add_argument("--csv", type=Path, help="write the 1 kHz trajectory (t, q1..q7, dq1..dq7)")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=cmd_plan)
+
+    b = sub.add_parser("bench", help="measure segmentation and planning speed, trajectory durations")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", type=Path, help="also write the figures as JSON")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except CvfdError as e:
+        print(f"cvfd: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

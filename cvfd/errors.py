@@ -1,0 +1,57 @@
+"""Typed errors of cvfd.
+
+Every error a user can cause (a file, a command, a configuration, an object pose)
+is one of these, with a message that says what was wrong and what to do about it.
+Code that catches them can decide by type: a :class:`DataError` never moved the
+robot; a :class:`PlanningError` means no motion was produced at all.
+"""
+
+from __future__ import annotations
+
+
+class CvfdError(Exception):
+    """Base class of every error cvfd raises on purpose."""
+
+
+class ConfigError(CvfdError):
+    """A configuration file or option is missing, malformed or out of range."""
+
+
+class DataError(CvfdError):
+    """Input data (a pose, an array, a file's content) is malformed."""
+
+
+class DemonstrationError(DataError):
+    """A demonstration file or its content cannot be used."""
+
+
+class TransferError(CvfdError):
+    """A demonstration cannot be transferred to the given task instance."""
+
+
+class PlanningError(CvfdError):
+    """No motion could be planned; nothing partial is returned."""
+
+
+class UnreachablePoseError(PlanningError):
+    """The arm cannot reach a key pose (out of workspace or joint limits)."""
+
+
+class JointLimitError(PlanningError):
+    """The path runs into a joint limit before reaching its goal."""
+
+
+class TrajectoryLimitError(PlanningError):
+    """A time-scaled trajectory breaks a velocity, acceleration or jerk limit."""
+
+
+class PerceptionError(CvfdError):
+    """An image does not support a trustworthy estimate."""
+
+
+class RobotFault(CvfdError):
+    """The robot reported a fault (reflex, communication, user stop)."""
+
+
+class GripperError(CvfdError):
+    """The gripper failed a command or lost its object."""

@@ -1,0 +1,105 @@
+"""From a transferred task plan to a checked, time-scaled joint trajectory.
+
+The arm starts wherever it is (``q_start``); it goes to the first key pose of each
+object's phase directly (free space, one ScLERP screw), then follows the demonstrated
+screws between the phase's key poses. Every segment keeps its screw (ScLERP-RMRC),
+is time-scaled along its own path (ruckig), and the whole trajectory is checked at
+1 kHz against the Panda's limits before anyone may execute it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from cvfd.errors import PlanningError
+from cvfd.planning.check import TrajectoryReport, check_trajectory
+from cvfd.planning.path import JointPath
+from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
+from cvfd.planning.timescale import TimeScalingConfig, Trajectory, time_scale
+from cvfd.skill.gripper_events import GripperAction
+from cvfd.skill.skill import TaskPlan
+
+
+@dataclass(frozen=True)
+class PlannedStep:
+    """One motion, then optionally a gripper action once the arm is at rest.
+
+    ``constrained``: the motion is a demonstrated screw (inside an object's ROI);
+    otherwise it is the direct free-space move to the next object's phase."""
+
+    path: JointPath
+    constrained: bool
+    object_name: str
+    action: GripperAction | None = None
+    gripper_width_m: float | None = None
+
+
+@dataclass(frozen=True)
+class MotionPlan:
+    steps: tuple[PlannedStep, ...]
+    trajectory: Trajectory
+    report: TrajectoryReport
+    planning_time_s: float
+
+    @property
+    def q_end(self) -> np.ndarray:
+        return self.steps[-1].path.q[-1]
+
+    def summary(self) -> dict:
+        return {
+            "segments": len(self.steps),
+            "constrained_segments": sum(s.constrained for s in self.steps),
+            "waypoints": int(sum(len(s.path.s) for s in self.steps)),
+            "duration_s": float(self.trajectory.duration),
+            "planning_time_s": float(self.planning_time_s),
+            "gripper_actions": [
+                {"after_segment": i, "action": s.action.value, "width_m": s.gripper_width_m}
+                for i, s in enumerate(self.steps)
+                if s.action is not None
+            ],
+            "check": self.report.summary(),
+        }
+
+
+def plan_motion(
+    model: PandaModel,
+    q_start: np.ndarray,
+    plan: TaskPlan,
+    rmrc: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    check_path_deviation: bool = False,
+) -> MotionPlan:
+    """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad.
+
+    The limits check at 1 kHz always runs (a failed one raises); the check of the
+    TCP's deviation from the screws costs one forward kinematics per millisecond of
+    motion and runs only if ``check_path_deviation``.
+
+    Raises
+    ------
+    PlanningError (or a subclass)
+        A key pose is unreachable, a joint limit blocks a screw, or the trajectory
+        breaks a limit. Nothing partial is returned.
+    """
+    t0 = time.perf_counter()
+    if not plan.waypoints:
+        raise PlanningError("the task plan has no waypoints")
+    follower = ScrewFollower(model, rmrc)
+    q = np.asarray(q_start, dtype=float)
+    T_from = model.fk(q)
+    steps = []
+    for n, wp in enumerate(plan.waypoints):
+        kind = "screw" if not wp.enters_phase else "free"
+        label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
+        path = follower.follow(q, T_from, wp.T_w_tcp, label=label)
+        steps.append(PlannedStep(path, not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
+        q, T_from = path.q[-1], wp.T_w_tcp
+    trajectory = time_scale([s.path for s in steps], model.limits, time_scaling)
+    planning_time = time.perf_counter() - t0
+    report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
+    report.raise_if_violated()
+    return MotionPlan(tuple(steps), trajectory, report, planning_time)

@@ -1,0 +1,168 @@
+"""ScLERP with the Jacobian pseudo-inverse (Sarker, Sinha & Chakraborty, IROS 2020).
+
+From the current joint angles, each segment follows its constant screw to the next key
+pose: the screw is sampled at steps of at most ``max_step_m`` / ``max_step_rad``, and at
+each sample ``g(s) = g_i exp(s log(g_i^-1 g_f))`` the joint angles are corrected by
+damped least-squares steps on the body error ``log6(T_w_tcp(q)^-1 g(s))`` until the TCP
+is on the screw within ``tolerance_m`` / ``tolerance_rad``. The first correction at each
+sample is exactly the authors' resolved-motion-rate step (the pseudo-inverse applied
+to the screw increment); the following ones remove the drift that the pure rate scheme
+accumulates, so the TCP stays on the screw all along, not only at the end.
+
+Redundancy: the Panda has 7 joints for 6 constraints; the null space pushes joints
+that come within ``limit_zone`` of a limit back towards the middle of their range.
+Damping grows near singularities (small manipulability), keeping steps bounded.
+
+A pose that cannot be reached, or a joint limit in the way, raises a typed
+:class:`~cvfd.errors.PlanningError`: no partial path is ever returned.
+
+The minimal loop, for a single target (cf. pinocchio's IK example)::
+
+    for _ in range(max_iterations):
+        T, J = model.fk_jacobian(q)
+        err = pin.log6(T.inverse() * T_goal).vector      # body error [v, w]
+        if converged(err): break
+        q = q + J.T @ solve(J @ J.T + damping**2 * I, err)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.errors import JointLimitError, PlanningError, UnreachablePoseError
+from cvfd.planning.path import JointPath
+from cvfd.planning.robot_model import PandaModel
+
+
+@dataclass(frozen=True)
+class RmrcConfig:
+    """Options of the ScLERP-RMRC planner (SI units).
+
+    Attributes
+    ----------
+    max_step_m, max_step_rad : float
+        Largest TCP translation (m) and rotation (rad) between two waypoints.
+    tolerance_m, tolerance_rad : float
+        How close to the screw every waypoint must be (0.1 mm and 0.06 degrees by
+        default: insertion of a 15 mm pod into a 30 mm slot needs sub-millimetre).
+    max_corrections : int
+        Damped least-squares corrections per waypoint before giving up.
+    damping : float
+        Base damping of the least squares (m-equivalent; small).
+    singular_manipulability : float
+        Manipulability ``sqrt(det(J J^T))`` below which damping rises.
+    limit_margin_rad : float
+        Waypoints keep this far from every joint limit.
+    limit_zone : float
+        Fraction of a joint's range near each limit where the null space pushes back.
+    null_space_gain : float
+        Gain of that push (rad per correction at the limit).
+    """
+
+    max_step_m: float = 0.01
+    max_step_rad: float = 0.05
+    tolerance_m: float = 1e-4
+    tolerance_rad: float = 1e-3
+    max_corrections: int = 25
+    damping: float = 1e-4
+    singular_manipulability: float = 0.01
+    limit_margin_rad: float = 0.01
+    limit_zone: float = 0.1
+    null_space_gain: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("max_step_m", "max_step_rad", "tolerance_m", "tolerance_rad"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"RmrcConfig.{name} must be > 0")
+        if self.max_corrections < 1:
+            raise ValueError("RmrcConfig.max_corrections must be >= 1")
+
+
+class ScrewFollower:
+    """Plans joint paths that keep the TCP on constant screws."""
+
+    def __init__(self, model: PandaModel, config: RmrcConfig = RmrcConfig()):
+        self.model = model
+        self.config = config
+        lim = model.limits
+        self._lo = lim.q_min + config.limit_margin_rad
+        self._hi = lim.q_max - config.limit_margin_rad
+        self._mid = 0.5 * (lim.q_min + lim.q_max)
+        self._zone = config.limit_zone * (lim.q_max - lim.q_min)
+
+    def _null_space_push(self, q: np.ndarray) -> np.ndarray:
+        """Joint displacement away from limits that q is within the zone of (rad)."""
+        lim = self.model.limits
+        below = np.clip((lim.q_min + self._zone - q) / self._zone, 0.0, 1.0)
+        above = np.clip((q - (lim.q_max - self._zone)) / self._zone, 0.0, 1.0)
+        return self.config.null_space_gain * (below - above)
+
+    def _correct(self, q: np.ndarray, T_goal: pin.SE3) -> tuple[np.ndarray, float, float, bool]:
+        """Damped least-squares corrections of q towards T_goal.
+
+        Returns (q, position error m, rotation error rad, clamped by a joint limit)."""
+        cfg = self.config
+        clamped = False
+        for _ in range(cfg.max_corrections):
+            T, J = self.model.fk_jacobian(q)
+            err = pin.log6(T.inverse() * T_goal).vector
+            e_pos, e_rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+            if e_pos <= cfg.tolerance_m and e_rot <= cfg.tolerance_rad:
+                return q, e_pos, e_rot, clamped
+            JJt = J @ J.T
+            manip = math.sqrt(max(np.linalg.det(JJt), 0.0))
+            lam = cfg.damping + max(0.0, 1.0 - manip / cfg.singular_manipulability) * 0.05
+            A = JJt + lam * lam * np.eye(6)
+            dq = J.T @ np.linalg.solve(A, err)
+            push = self._null_space_push(q)
+            if np.any(push):
+                J_pinv = J.T @ np.linalg.solve(A, np.eye(6))
+                dq += push - J_pinv @ (J @ push)
+            q_next = q + dq
+            q_clip = np.clip(q_next, self._lo, self._hi)
+            clamped = clamped or bool(np.any(q_clip != q_next))
+            q = q_clip
+        T = self.model.fk(q)
+        err = pin.log6(T.inverse() * T_goal).vector
+        return q, float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:])), clamped
+
+    def follow(self, q_start: np.ndarray, T_w_start: pin.SE3, T_w_end: pin.SE3, label: str = "") -> JointPath:
+        """Joint path from ``q_start`` along the screw ``T_w_start -> T_w_end``.
+
+        ``q_start`` (7,) rad should put the TCP at ``T_w_start``; it is corrected onto it
+        first (within the tolerance) if it does not.
+
+        Raises
+        ------
+        UnreachablePoseError
+            The TCP cannot follow the screw (out of reach, singular).
+        JointLimitError
+            A joint limit blocks the screw.
+        """
+        cfg = self.config
+        q = np.asarray(q_start, dtype=float).copy()
+        if q.shape != (self.model.nq,) or not np.all(np.isfinite(q)):
+            raise PlanningError(f"start joint angles must be {self.model.nq} finite numbers")
+        if not self.model.limits.within_position(q):
+            raise JointLimitError(f"{label or 'segment'}: start configuration is outside the joint limits")
+        xi = pin.log6(T_w_start.inverse() * T_w_end).vector
+        dist, angle = float(np.linalg.norm(xi[:3])), float(np.linalg.norm(xi[3:]))
+        n = max(1, math.ceil(max(dist / cfg.max_step_m, angle / cfg.max_step_rad)))
+        s_values = np.linspace(0.0, 1.0, n + 1)
+        qs = np.empty((n + 1, self.model.nq))
+        for k, s in enumerate(s_values):
+            T_goal = T_w_start * pin.exp6(s * xi)
+            q, e_pos, e_rot, clamped = self._correct(q, T_goal)
+            if e_pos > cfg.tolerance_m or e_rot > cfg.tolerance_rad:
+                where = f"{label or 'segment'} at s = {s:.3f} (TCP {np.round(T_goal.translation, 3).tolist()} m)"
+                detail = f"off the screw by {e_pos * 1e3:.2f} mm / {np.degrees(e_rot):.2f} deg"
+                at_limit = np.flatnonzero((q <= self._lo + 1e-9) | (q >= self._hi - 1e-9)) + 1
+                if clamped and at_limit.size:
+                    raise JointLimitError(f"{where}: joint(s) {at_limit.tolist()} at their limit, {detail}")
+                raise UnreachablePoseError(f"{where}: the arm cannot follow the screw, {detail}")
+            qs[k] = q
+        return JointPath(s=s_values, q=qs, T_w_start=T_w_start, T_w_end=T_w_end, label=label)

@@ -1,0 +1,650 @@
+"""Time scaling of geometric joint paths along their path parameter (ruckig, 1 DoF).
+
+The geometric path is the point: the TCP must stay on each segment's screw, so the
+joints are never interpolated in time on their own. Each :class:`JointPath` becomes a
+C2 joint curve ``q(s)`` (a cubic spline through its waypoints, ``s`` being the ScLERP
+parameter itself) and only the *time law* ``s(t)`` is planned, by ruckig, as a 1-DoF
+state-to-state trajectory ``s: 0 -> 1`` from rest to rest (community edition, offline,
+no intermediate waypoints). Then, by the chain rule,
+
+    dq/dt    = q' s_d
+    d2q/dt2  = q' s_dd + q'' s_d^2
+    d3q/dt3  = q' s_ddd + 3 q'' s_d s_dd + q''' s_d^3
+
+with ``'`` the derivative along ``s`` and ``s_d, s_dd, s_ddd`` the time derivatives of
+``s``. Limits on ``s_d, s_dd, s_ddd`` (:class:`PathRateLimits`) are derived from the
+joint limits with these formulas and the exact maxima of ``|q'|, |q''|, |q'''|`` over
+the segment (:func:`path_rate_limits`); see the module's functions for the details.
+
+Segments run back to back, each from rest to rest; durations are whole multiples of
+the control period (ruckig's discrete duration), so a 1 kHz command stream lands on
+every segment's end point exactly.
+
+Typical use::
+
+    traj = time_scale(paths, PANDA_LIMITS, TimeScalingConfig(speed_factor=0.5))
+    times, q, dq, ddq = traj.sample_uniform()           # (K,), (K, 7) x 3
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from ruckig import DurationDiscretization, InputParameter, Result, Ruckig
+from ruckig import Trajectory as RuckigTrajectory
+from scipy.interpolate import CubicSpline
+
+from cvfd.errors import PlanningError, TrajectoryLimitError
+from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
+from cvfd.planning.path import JointPath
+
+#: Largest path rates ever planned (1/s, 1/s^2, 1/s^3). A segment whose joints barely
+#: move would otherwise get near-infinite rates from the chain rule, which ruckig's
+#: floating-point arithmetic does not like; with these caps such a segment lasts a few
+#: milliseconds, which is immaterial.
+_PATH_RATE_CAP = (1.0e3, 1.0e6, 1.0e9)
+#: Numerical zero for derivative maxima along ``s`` (rad per unit of s).
+_DERIVATIVE_EPS = 1e-12
+#: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
+#: made-up end derivatives.
+_SPLINE_BC = "not-a-knot"
+#: ruckig results that mean "a trajectory was calculated".
+_RUCKIG_OK = (Result.Working, Result.Finished)
+
+
+@dataclass(frozen=True)
+class TimeScalingConfig:
+    """Options of :func:`time_scale`.
+
+    Attributes
+    ----------
+    speed_factor : float, in (0, 1], default 1.0
+        Fraction of the robot's dynamic limits the trajectory may use: velocity,
+        acceleration and jerk limits all become ``v * f``, ``a * f``, ``j * f``
+        (the positions are untouched). The duration grows by somewhat less than
+        ``1 / f`` where acceleration or jerk, not velocity, dominates.
+    safety_margin : float, in (0, 1], default 0.95
+        Fraction of the (speed-scaled) limits the profile plans to reach, so that the
+        finite-difference check at 1 kHz passes despite sampling and rounding. The
+        trajectory is *verified* against the speed-scaled limits without the margin.
+    control_period_s : float, default :data:`CONTROL_PERIOD_S` (0.001 s)
+        Period of the command stream: segment durations are rounded up to whole
+        multiples of it (ruckig's discrete durations) and the verification samples at
+        ``1 / control_period_s``.
+    tighten : bool, default True
+        After the conservative chain-rule bound, measure the peaks the segment's command
+        stream actually reaches (finite differences at the control rate, as verified)
+        and compress its time law uniformly in time (``s_d k``, ``s_dd k^2``,
+        ``s_ddd k^3``) until the tightest joint quantity meets the margin.
+    tighten_passes : int, default 4
+        At most this many measurements per segment (the finite differences do not
+        scale exactly like ``k, k^2, k^3``, so a compression may miss the margin either
+        way); the fastest measured rates within the margin are kept, and the passes
+        stop once they are within ``tighten_tolerance`` of it.
+    tighten_tolerance : float, default 0.01
+        Relative distance to the margin at which tightening stops.
+    max_retries : int, default 4
+        How often a segment that fails the 1 kHz verification is slowed and re-planned
+        before :class:`TrajectoryLimitError` is raised.
+    retry_time_factor : float, in (0, 1), default 0.9
+        Uniform time compression factor of one retry (at most; a retry slows the
+        segment by more when its measured excess asks for it).
+    still_tolerance_rad : float, default 1e-9
+        A path whose joints all stay within this of their first waypoint (rad) is
+        "no motion": a zero-duration segment.
+    join_tolerance_rad : float, default 1e-6
+        Largest joint jump allowed between the end of one path and the start of the
+        next (rad); the segments are executed back to back.
+    bound_grid : int, default 24
+        Candidate values per axis when splitting the joint limits between the terms of
+        the chain rule (see :func:`path_rate_limits`).
+    """
+
+    speed_factor: float = 1.0
+    safety_margin: float = 0.95
+    control_period_s: float = CONTROL_PERIOD_S
+    tighten: bool = True
+    tighten_passes: int = 4
+    tighten_tolerance: float = 0.01
+    max_retries: int = 4
+    retry_time_factor: float = 0.9
+    still_tolerance_rad: float = 1e-9
+    join_tolerance_rad: float = 1e-6
+    bound_grid: int = 24
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, what: str) -> None:
+            if not ok:
+                raise ValueError(f"time scaling: {what}")
+
+        need(0.0 < self.speed_factor <= 1.0, f"speed_factor must be in (0, 1], got {self.speed_factor}")
+        need(0.0 < self.safety_margin <= 1.0, f"safety_margin must be in (0, 1], got {self.safety_margin}")
+        need(self.control_period_s > 0.0, f"control_period_s must be > 0, got {self.control_period_s}")
+        need(self.tighten_passes >= 1, f"tighten_passes must be >= 1, got {self.tighten_passes}")
+        need(0.0 < self.tighten_tolerance < 1.0, f"tighten_tolerance must be in (0, 1), got {self.tighten_tolerance}")
+        need(self.max_retries >= 0, f"max_retries must be >= 0, got {self.max_retries}")
+        need(0.0 < self.retry_time_factor < 1.0, f"retry_time_factor must be in (0, 1), got {self.retry_time_factor}")
+        need(self.still_tolerance_rad >= 0.0, f"still_tolerance_rad must be >= 0, got {self.still_tolerance_rad}")
+        need(self.join_tolerance_rad >= 0.0, f"join_tolerance_rad must be >= 0, got {self.join_tolerance_rad}")
+        need(self.bound_grid >= 2, f"bound_grid must be >= 2, got {self.bound_grid}")
+
+
+# --------------------------------------------------------------------------- path rates
+
+
+@dataclass(frozen=True)
+class PathRateLimits:
+    """Limits of the time law ``s(t)``: ``|s_d| <= velocity`` (1/s), ``|s_dd| <=
+    acceleration`` (1/s^2), ``|s_ddd| <= jerk`` (1/s^3)."""
+
+    velocity: float
+    acceleration: float
+    jerk: float
+
+    def compressed(self, k: float) -> "PathRateLimits":
+        """The limits of the time law ``s(k t)``: ``k < 1`` is slower, ``k > 1`` faster.
+
+        A rest-to-rest time-optimal profile under ``(k v, k^2 a, k^3 j)`` is exactly the
+        original one run ``k`` times faster, and every joint velocity, acceleration and
+        jerk scales by ``k``, ``k^2``, ``k^3``.
+        """
+        return PathRateLimits(self.velocity * k, self.acceleration * k**2, self.jerk * k**3)
+
+    def capped(self) -> "PathRateLimits":
+        v, a, j = _PATH_RATE_CAP
+        return PathRateLimits(min(self.velocity, v), min(self.acceleration, a), min(self.jerk, j))
+
+
+@dataclass(frozen=True)
+class PathDerivativeBounds:
+    """Exact maxima over a segment of ``|q'|`` (rad), ``|q''|`` (rad), ``|q'''|`` (rad)
+    per joint, shape (n,) each; ``'`` is the derivative along ``s``."""
+
+    d1: np.ndarray
+    d2: np.ndarray
+    d3: np.ndarray
+
+
+def joint_spline(path: JointPath) -> CubicSpline:
+    """C2 curve ``q(s)`` through the path's waypoints: ``s`` (M,) -> ``q`` (M, n)."""
+    return CubicSpline(path.s, path.q, axis=0, bc_type=_SPLINE_BC)
+
+
+def derivative_bounds(spline: CubicSpline) -> PathDerivativeBounds:
+    """Exact maxima of ``|q'|``, ``|q''|``, ``|q'''|`` of a cubic spline, per joint.
+
+    On each interval ``q = c0 h^3 + c1 h^2 + c2 h + c3`` (``h`` from the knot):
+    ``q'''`` is constant, ``q''`` is linear (extremes at the knots), ``q'`` is a
+    parabola (extremes at the knots or at its vertex ``h = -c1 / (3 c0)``).
+    """
+    c0, c1, c2 = spline.c[0], spline.c[1], spline.c[2]  # (M-1, n) each
+    h = np.diff(spline.x)[:, None]  # (M-1, 1)
+    d1_ends = np.maximum(np.abs(c2), np.abs(3.0 * c0 * h**2 + 2.0 * c1 * h + c2))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        h_vertex = -c1 / (3.0 * c0)
+        inside = (c0 != 0.0) & (h_vertex > 0.0) & (h_vertex < h)
+        d1_vertex = np.where(inside, np.abs(c2 - c1**2 / (3.0 * c0)), 0.0)
+    d1 = np.maximum(d1_ends, d1_vertex).max(axis=0)
+    d2 = np.maximum(np.abs(2.0 * c1), np.abs(6.0 * c0 * h + 2.0 * c1)).max(axis=0)
+    d3 = np.abs(6.0 * c0).max(axis=0)
+    return PathDerivativeBounds(d1, d2, d3)
+
+
+def rest_to_rest_duration(v: np.ndarray, a: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Duration (s) of the time-optimal jerk-limited 1-DoF motion over a distance of 1
+    from rest to rest, under velocity ``v``, acceleration ``a``, jerk ``j`` (arrays
+    broadcast together; all > 0). The classical 7-phase profile in closed form (what
+    ruckig computes, without its discretisation), used to compare candidates fast."""
+    v, a, j = np.broadcast_arrays(np.asarray(v, float), np.asarray(a, float), np.asarray(j, float))
+
+    def time_to_speed(w: np.ndarray) -> np.ndarray:
+        # From rest to speed w: with a constant-acceleration phase if w >= a^2 / j.
+        return np.where(w * j >= a * a, w / a + a / j, 2.0 * np.sqrt(w / j))
+
+    t_v = time_to_speed(v)
+    cruises = v * t_v <= 1.0  # speeding up and slowing down cover v * t_v
+    t_cruise = t_v + 1.0 / v
+    # Peak speed w < v where the motion never cruises: w * time_to_speed(w) = 1.
+    w_acc = 0.5 * a * (-a / j + np.sqrt((a / j) ** 2 + 4.0 / a))
+    w = np.where(w_acc * j >= a * a, w_acc, (0.5 * np.sqrt(j)) ** (2.0 / 3.0))
+    return np.where(cruises, t_cruise, 2.0 * time_to_speed(w))
+
+
+def path_rate_limits(
+    bounds: PathDerivativeBounds, dq_max: np.ndarray, ddq_max: np.ndarray, dddq_max: np.ndarray, grid: int
+) -> PathRateLimits:
+    """Largest path rates ``(V, A, J)`` that keep every joint within its limits.
+
+    With ``d1, d2, d3`` the maxima of ``|q'|, |q''|, |q'''|`` over the segment, the
+    chain rule bounds every joint ``i`` everywhere by::
+
+        d1_i V                          <= dq_max_i
+        d1_i A + d2_i V^2               <= ddq_max_i
+        d1_i J + 3 d2_i V A + d3_i V^3  <= dddq_max_i
+
+    (conservative: the maxima need not coincide). Velocity eats into the acceleration
+    budget and both into the jerk budget, so the split matters; the candidates are a
+    ``grid`` x ``grid`` set of ``V`` (fractions of its largest feasible value) and
+    ``A`` (fractions of the largest one left by that ``V``), ``J`` the largest one left
+    by both, and the one with the shortest rest-to-rest duration wins. Joints that do
+    not move (``d1 = 0``) bound nothing.
+    """
+    moving = bounds.d1 > _DERIVATIVE_EPS
+    if not np.any(moving):
+        return PathRateLimits(*_PATH_RATE_CAP)
+    d1, d2, d3 = bounds.d1[moving], bounds.d2[moving], bounds.d3[moving]
+    vl, al, jl = dq_max[moving], ddq_max[moving], dddq_max[moving]
+    with np.errstate(divide="ignore"):
+        v_top = min(
+            np.min(vl / d1),
+            np.min(np.sqrt(al / d2)),  # beyond it q'' V^2 alone breaks the acceleration limit
+            np.min(np.cbrt(jl / d3)),  # beyond it q''' V^3 alone breaks the jerk limit
+            _PATH_RATE_CAP[0],
+        )
+    fractions = np.arange(1, grid + 1) / (grid + 1)  # open interval: 0 and 1 leave no budget
+    V = v_top * np.r_[fractions, 1.0][:, None, None]  # (G+1, 1, 1); V = v_top is fine if A, J > 0
+    A_top = np.minimum(np.min((al - d2 * V**2) / d1, axis=-1, keepdims=True), _PATH_RATE_CAP[1])  # (G+1, 1, 1)
+    A = A_top * np.r_[fractions, 1.0][None, :, None]  # (G+1, G+1, 1)
+    J = np.minimum(np.min((jl - 3.0 * d2 * V * A - d3 * V**3) / d1, axis=-1), _PATH_RATE_CAP[2])  # (G+1, G+1)
+    V, A = np.broadcast_to(V[..., 0], J.shape), A[..., 0]
+    feasible = (A > 0.0) & (J > 0.0)
+    if not np.any(feasible):
+        raise PlanningError("time scaling: no path rates satisfy the joint limits (path too curved?)")
+    T = np.full(J.shape, np.inf)
+    T[feasible] = rest_to_rest_duration(V[feasible], A[feasible], J[feasible])
+    best = np.unravel_index(np.argmin(T), T.shape)
+    return PathRateLimits(float(V[best]), float(A[best]), float(J[best]))
+
+
+# --------------------------------------------------------------------------- time law
+
+
+@dataclass(frozen=True)
+class TimeLaw:
+    """``s(tau)`` of one segment, piecewise constant jerk, from rest at ``s = 0`` to rest
+    at ``s = 1``; ``tau`` (s) is the time since the segment started.
+
+    Attributes
+    ----------
+    duration : float
+        Seconds; 0 for a segment without motion.
+    phase_start : ndarray (P,)
+        Start time of each constant-jerk phase (s), increasing, first 0.
+    s0, sd0, sdd0 : ndarray (P,)
+        ``s`` (1), ``s_d`` (1/s), ``s_dd`` (1/s^2) at each phase start.
+    jerk : ndarray (P,)
+        ``s_ddd`` (1/s^3) during each phase.
+    """
+
+    duration: float
+    phase_start: np.ndarray
+    s0: np.ndarray
+    sd0: np.ndarray
+    sdd0: np.ndarray
+    jerk: np.ndarray
+
+    @staticmethod
+    def still() -> "TimeLaw":
+        """The law of a segment without motion: it is over (``s = 1``) at once."""
+        one = np.ones(1)
+        zero = np.zeros(1)
+        return TimeLaw(0.0, zero, one, zero, zero, zero)
+
+    @staticmethod
+    def from_ruckig(trajectory: RuckigTrajectory) -> "TimeLaw":
+        """Phases of ruckig's 1-DoF profile (its brake phases first, if any)."""
+        profile = trajectory.profiles[0][0]
+        durations, j, a, v, p = [], [], [], [], []
+        brake = profile.brake
+        if brake.duration > 0.0:  # never at a rest start; kept for a general profile
+            nb = int(np.count_nonzero(np.asarray(brake.t) > 0.0))
+            durations += list(brake.t)[:nb]
+            j += list(brake.j)[:nb]
+            a += list(brake.a)[:nb]
+            v += list(brake.v)[:nb]
+            p += list(brake.p)[:nb]
+        durations += list(profile.t)
+        j += list(profile.j)
+        a += list(profile.a)[:-1]
+        v += list(profile.v)[:-1]
+        p += list(profile.p)[:-1]
+        starts = np.r_[0.0, np.cumsum(durations)[:-1]]
+        return TimeLaw(float(trajectory.duration), starts, np.array(p), np.array(v), np.array(a), np.array(j))
+
+    def evaluate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``s, s_d, s_dd, s_ddd`` at times ``tau`` (K,), each (K,). Before the start the
+        segment is at rest at ``s = 0``; from ``duration`` on, at rest at ``s = 1``."""
+        tau = np.asarray(tau, dtype=float)
+        k = np.clip(np.searchsorted(self.phase_start, tau, side="right") - 1, 0, len(self.phase_start) - 1)
+        h = tau - self.phase_start[k]
+        jk, ak, vk = self.jerk[k], self.sdd0[k], self.sd0[k]
+        s = self.s0[k] + h * (vk + h * (ak / 2.0 + h * jk / 6.0))
+        sd = vk + h * (ak + h * jk / 2.0)
+        sdd = ak + h * jk
+        sddd = jk.copy()
+        before, after = tau <= 0.0, tau >= self.duration
+        for arr, start_value, end_value in ((s, 0.0, 1.0), (sd, 0.0, 0.0), (sdd, 0.0, 0.0), (sddd, 0.0, 0.0)):
+            arr[before] = start_value
+            arr[after] = end_value
+        return np.clip(s, 0.0, 1.0), sd, sdd, sddd
+
+
+class _TimeLawPlanner:
+    """One ruckig instance for the 1-DoF laws ``s: 0 -> 1`` from rest to rest."""
+
+    def __init__(self, control_period_s: float):
+        self._otg = Ruckig(1, control_period_s)
+        self._inp = InputParameter(1)
+        self._inp.current_position = [0.0]
+        self._inp.current_velocity = [0.0]
+        self._inp.current_acceleration = [0.0]
+        self._inp.target_position = [1.0]
+        self._inp.target_velocity = [0.0]
+        self._inp.target_acceleration = [0.0]
+        self._out = RuckigTrajectory(1)
+
+    def plan(self, rates: PathRateLimits, discrete: bool) -> TimeLaw:
+        """Time-optimal law under ``rates``; with ``discrete`` its duration is a whole
+        number of control periods (ruckig slows the profile a little to get there)."""
+        self._inp.max_velocity = [rates.velocity]
+        self._inp.max_acceleration = [rates.acceleration]
+        self._inp.max_jerk = [rates.jerk]
+        self._inp.duration_discretization = (
+            DurationDiscretization.Discrete if discrete else DurationDiscretization.Continuous
+        )
+        result = self._otg.calculate(self._inp, self._out)
+        if result not in _RUCKIG_OK:
+            raise PlanningError(f"time scaling: ruckig failed ({result}) for path rates {rates}")
+        return TimeLaw.from_ruckig(self._out)
+
+
+# --------------------------------------------------------------------------- trajectory
+
+
+@dataclass(frozen=True)
+class TimedSegment:
+    """One path with its time law, placed on the trajectory's clock.
+
+    Attributes
+    ----------
+    start_time, duration : float
+        Seconds; the segment covers ``[start_time, start_time + duration]``.
+    path : JointPath
+        The geometric path it follows.
+    spline : CubicSpline
+        ``q(s)``: the C2 joint curve through the path's waypoints.
+    time_law : TimeLaw
+        ``s(tau)``, ``tau = t - start_time``.
+    rates : PathRateLimits
+        The limits the time law was planned under.
+    """
+
+    start_time: float
+    duration: float
+    path: JointPath
+    spline: CubicSpline = field(repr=False)
+    time_law: TimeLaw = field(repr=False)
+    rates: PathRateLimits
+
+    @property
+    def label(self) -> str:
+        return self.path.label
+
+    @property
+    def end_time(self) -> float:
+        return self.start_time + self.duration
+
+
+class Trajectory:
+    """Time-scaled joint trajectory: segments back to back, each from rest to rest.
+
+    Times ``t`` are seconds from the start of the first segment; joint arrays are
+    (7,) for one time and (K, 7) for K times, joint order 1..7, rad, rad/s, rad/s^2.
+    Before 0 the trajectory rests at its start, after :attr:`duration` at its end.
+    """
+
+    def __init__(self, segments: Sequence[TimedSegment]):
+        if not segments:
+            raise PlanningError("a trajectory needs at least one segment")
+        self.segments: list[TimedSegment] = list(segments)
+        self.segment_start_times = np.array([seg.start_time for seg in self.segments])
+        self.duration: float = self.segments[-1].end_time
+
+    def __repr__(self) -> str:
+        return f"Trajectory({len(self.segments)} segments, {self.duration:.3f} s)"
+
+    def locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment index (K,) and time within it ``tau`` (K,) for times (K,).
+
+        A time on a join belongs to the segment that starts there (both are at rest at
+        the same joint angles); zero-duration segments own no time unless last.
+        """
+        times = np.asarray(times, dtype=float)
+        idx = np.searchsorted(self.segment_start_times, times, side="right") - 1
+        idx = np.clip(idx, 0, len(self.segments) - 1)
+        return idx, times - self.segment_start_times[idx]
+
+    def sample_s(self, t: float) -> tuple[int, float]:
+        """(segment index, path parameter ``s`` in [0, 1]) at time ``t``."""
+        idx, s = self.sample_s_many(np.array([t], dtype=float))
+        return int(idx[0]), float(s[0])
+
+    def sample_s_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised :meth:`sample_s`: segment indices (K,) and ``s`` (K,)."""
+        idx, tau = self.locate(times)
+        s = np.empty(len(idx))
+        for i in np.unique(idx):
+            mask = idx == i
+            s[mask] = self.segments[i].time_law.evaluate(tau[mask])[0]
+        return idx, s
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Joint angles, velocities, accelerations at time ``t``, (7,) each."""
+        q, dq, ddq = self.sample_many(np.array([t], dtype=float))
+        return q[0], dq[0], ddq[0]
+
+    def sample_many(self, times: np.ndarray, order: int = 2) -> tuple[np.ndarray, ...]:
+        """Joint derivatives 0..``order`` (at most 3: jerk) at times (K,), each (K, 7)."""
+        idx, tau = self.locate(times)
+        n = self.segments[0].path.q.shape[1]
+        out = tuple(np.empty((len(idx), n)) for _ in range(order + 1))
+        for i in np.unique(idx):
+            mask = idx == i
+            seg = self.segments[i]
+            for k, value in enumerate(_joint_derivatives(seg.spline, *seg.time_law.evaluate(tau[mask]), order)):
+                out[k][mask] = value
+        return out
+
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        """Joint angles (K, 7) at times (K,)."""
+        return self.sample_many(times, order=0)[0]
+
+    def uniform_times(self, dt: float = CONTROL_PERIOD_S) -> np.ndarray:
+        """``0, dt, 2 dt, ...`` up to and including the end (the last clipped to
+        :attr:`duration` if the duration is not a whole number of ``dt``), (K,)."""
+        n = math.ceil(self.duration / dt - _TIME_ROUNDING)
+        return np.minimum(np.arange(n + 1) * dt, self.duration)
+
+    def sample_uniform(
+        self, dt: float = CONTROL_PERIOD_S
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The command stream of a controller at period ``dt``: times (K,), joint
+        angles, velocities, accelerations (K, 7) each."""
+        times = self.uniform_times(dt)
+        q, dq, ddq = self.sample_many(times)
+        return times, q, dq, ddq
+
+
+#: Relative slack when counting whole control periods in a duration (float rounding).
+_TIME_ROUNDING = 1e-9
+
+
+def _joint_derivatives(
+    spline: CubicSpline, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray, sddd: np.ndarray, order: int
+) -> list[np.ndarray]:
+    """The chain rule: q, dq, ddq, dddq (K, n) from q(s) and s(t)'s derivatives (K,)."""
+    out = [spline(s)]
+    if order >= 1:
+        d1 = spline(s, 1)
+        out.append(d1 * sd[:, None])
+    if order >= 2:
+        d2 = spline(s, 2)
+        out.append(d1 * sdd[:, None] + d2 * (sd**2)[:, None])
+    if order >= 3:
+        d3 = spline(s, 3)
+        out.append(d1 * sddd[:, None] + 3.0 * d2 * (sd * sdd)[:, None] + d3 * (sd**3)[:, None])
+    return out
+
+
+# --------------------------------------------------------------------------- time_scale
+
+
+@dataclass(frozen=True)
+class _SegmentPlan:
+    """What a segment needs before it is placed on the clock."""
+
+    path: JointPath
+    spline: CubicSpline
+    rates: PathRateLimits
+    still: bool
+
+
+def _check_paths(paths: Sequence[JointPath], limits: JointLimits, config: TimeScalingConfig) -> None:
+    if len(paths) == 0:
+        raise PlanningError("time scaling: no paths given")
+    n = len(limits.dq_max)
+    for i, path in enumerate(paths):
+        if path.q.shape[1] != n:
+            raise PlanningError(f"time scaling: segment {i} has {path.q.shape[1]} joints, the limits {n}")
+    for i in range(len(paths) - 1):
+        jump = np.abs(paths[i + 1].q[0] - paths[i].q[-1])
+        if np.max(jump) > config.join_tolerance_rad:
+            joint = int(np.argmax(jump))
+            raise PlanningError(
+                f"time scaling: segment {i + 1} {paths[i + 1].label!r} does not start where segment {i} "
+                f"{paths[i].label!r} ends (joint {joint + 1} jumps {jump[joint]:.3g} rad)"
+            )
+
+
+def _compression(ratios: np.ndarray) -> float:
+    """Uniform time compression ``k`` that brings peak ratios ``(r_v, r_a, r_j)`` to 1:
+    ``min(1 / r_v, r_a^-1/2, r_j^-1/3)`` (inf when nothing moves)."""
+    r_v, r_a, r_j = np.maximum(ratios, np.finfo(float).tiny)
+    return float(min(1.0 / r_v, r_a**-0.5, r_j ** (-1.0 / 3.0)))
+
+
+def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarray:
+    """The segment's own position commands every ``dt`` from its start to its end (K, n)."""
+    n = round(law.duration / dt)
+    return spline(law.evaluate(np.minimum(np.arange(n + 1) * dt, law.duration))[0])
+
+
+def _tightened(
+    spline: CubicSpline, rates: PathRateLimits, target: JointLimits, planner: _TimeLawPlanner, config: TimeScalingConfig
+) -> PathRateLimits:
+    """Compress ``rates`` until the segment's command stream meets ``target``."""
+    from cvfd.planning.check import peak_ratios  # check.py imports this module
+
+    rate_hz = 1.0 / config.control_period_s
+    best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
+    for _ in range(config.tighten_passes):
+        law = planner.plan(rates, discrete=True)
+        k = _compression(peak_ratios(_segment_commands(spline, law, config.control_period_s), target, rate_hz))
+        if not np.isfinite(k):
+            break
+        if k >= 1.0:  # measured within the target: the fastest such rates so far
+            best = rates
+            if k - 1.0 <= config.tighten_tolerance:
+                break
+        # Finite differences scale only roughly like k, k^2, k^3: measure again.
+        rates = rates.compressed(k).capped()
+    return best
+
+
+def _plan_segment(
+    path: JointPath, target: JointLimits, planner: _TimeLawPlanner, config: TimeScalingConfig
+) -> _SegmentPlan:
+    spline = joint_spline(path)
+    if np.max(np.abs(path.q - path.q[0])) <= config.still_tolerance_rad:
+        return _SegmentPlan(path, spline, PathRateLimits(*_PATH_RATE_CAP), still=True)
+    bounds = derivative_bounds(spline)
+    rates = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
+    if config.tighten:
+        rates = _tightened(spline, rates, target, planner, config)
+    return _SegmentPlan(path, spline, rates, still=False)
+
+
+def _assemble(plans: Sequence[_SegmentPlan], planner: _TimeLawPlanner, config: TimeScalingConfig) -> Trajectory:
+    segments = []
+    steps = 0  # whole control periods so far: start times carry no rounding drift
+    for plan in plans:
+        law = TimeLaw.still() if plan.still else planner.plan(plan.rates, discrete=True)
+        n = round(law.duration / config.control_period_s)
+        law = replace(law, duration=n * config.control_period_s)
+        segments.append(
+            TimedSegment(steps * config.control_period_s, law.duration, plan.path, plan.spline, law, plan.rates)
+        )
+        steps += n
+    return Trajectory(segments)
+
+
+def time_scale(
+    paths: Sequence[JointPath],
+    limits: JointLimits = PANDA_LIMITS,
+    config: TimeScalingConfig = TimeScalingConfig(),
+) -> Trajectory:
+    """Time-scale consecutive joint paths without leaving them.
+
+    Parameters
+    ----------
+    paths : sequence of JointPath
+        Consecutive segments; each starts where the previous one ends (within
+        ``config.join_tolerance_rad``).
+    limits : JointLimits
+        The robot's limits; the dynamic ones are scaled by ``config.speed_factor``.
+    config : TimeScalingConfig
+
+    Returns
+    -------
+    Trajectory
+        Verified at ``1 / config.control_period_s`` (finite differences of the
+        position commands) against the speed-scaled limits.
+
+    Raises
+    ------
+    TrajectoryLimitError
+        If a segment still breaks a limit after ``config.max_retries`` slow-downs, or
+        its path leaves the joint position range (time scaling cannot fix that).
+    PlanningError
+        For paths that do not join, or joint counts that do not match the limits.
+    """
+    from cvfd.planning.check import check_trajectory  # check.py imports this module
+
+    _check_paths(paths, limits, config)
+    f = config.speed_factor
+    allowed = limits.scaled(f, f, f)
+    m = config.safety_margin
+    target = allowed.scaled(m, m, m)
+    planner = _TimeLawPlanner(config.control_period_s)
+    plans = [_plan_segment(p, target, planner, config) for p in paths]
+    rate_hz = 1.0 / config.control_period_s
+    for attempt in range(config.max_retries + 1):
+        traj = _assemble(plans, planner, config)
+        report = check_trajectory(traj, allowed, rate_hz=rate_hz)
+        if not report.position_limit_ok:
+            raise TrajectoryLimitError(f"time scaling: the path leaves the joint range: {report.worst}")
+        ratios = report.segment_ratios  # (N, 3): velocity, acceleration, jerk
+        bad = np.flatnonzero(np.any(ratios > 1.0, axis=1))
+        if len(bad) == 0:
+            return traj
+        if attempt == config.max_retries:
+            break
+        for i in bad:
+            k = config.retry_time_factor * min(1.0, _compression(ratios[i]))
+            plans[i] = replace(plans[i], rates=plans[i].rates.compressed(k))
+    raise TrajectoryLimitError(
+        f"time scaling: still over the limits after {config.max_retries} slow-downs: {report.worst}"
+    )

@@ -1,0 +1,215 @@
+"""The simulated farmer: kinesthetic demonstrations of transplanting and harvesting.
+
+A person guiding the Panda by hand moves in smooth strokes at a human pace, curves
+through free space, slows down and pauses at the pod and at the slot, and trembles a
+little. The farmer here does the same, in joint space, at the robot's recording rate:
+
+- strokes between task waypoints, each with a minimum-jerk time law; free-space strokes
+  bulge upwards through a via point (people do not move on straight screws);
+- pauses at the waypoints, longer where the gripper closes or opens;
+- tremble: band-limited noise on the joints (about a millimetre at the TCP);
+- the gripper width signal: open, closing on the pod (or stem), opening at release.
+
+The workcell geometry is a :class:`Layout`: a panel plane facing the robot whose slot
+axes point into the tube, tilted down by ``slot_angle_rad``; a sapling tray with pods; a
+collection tray. Object frames: ``pod`` at the top of the pod, z up; ``slot`` at the
+centre of the slot's mouth, z along the slot axis into the tube; ``tray`` at the centre
+of the collection tray's opening, z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
+from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
+
+
+def _rot_x(a: float) -> np.ndarray:
+    return pin.utils.rotate("x", a)
+
+
+def _translate(x: float, y: float, z: float) -> pin.SE3:
+    return pin.SE3(np.eye(3), np.array([x, y, z]))
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Geometry of the simulated workcell (m, rad), robot base frame (x forward, z up)."""
+
+    panel_x_m: float = 0.55
+    slot_angle_rad: float = np.radians(45.0)
+    pod_tray_position_m: tuple[float, float, float] = (0.40, -0.35, 0.10)
+    collection_tray_position_m: tuple[float, float, float] = (0.40, 0.38, 0.10)
+    open_width_m: float = 0.08
+    pod_width_m: float = 0.015
+    stem_width_m: float = 0.008
+    approach_height_m: float = 0.10
+    pre_insertion_m: float = 0.08
+    insertion_depth_m: float = 0.02
+
+    def slot_pose(self, y_m: float, z_m: float, yaw_rad: float = 0.0) -> pin.SE3:
+        """``T_w_slot`` of a slot of the panel at lateral ``y_m`` and height ``z_m``."""
+        a = self.slot_angle_rad
+        z_axis = np.array([np.cos(a), 0.0, -np.sin(a)])  # into the tube, away from the robot
+        x_axis = np.array([0.0, 1.0, 0.0])
+        R = np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis])
+        yaw = pin.utils.rotate("z", yaw_rad)
+        return pin.SE3(yaw @ R, np.array([self.panel_x_m, y_m, z_m]))
+
+    def pod_pose(self, dx_m: float = 0.0, dy_m: float = 0.0) -> pin.SE3:
+        """``T_w_pod`` of a pod in the sapling tray, offset in the tray's grid."""
+        x, y, z = self.pod_tray_position_m
+        return pin.SE3(np.eye(3), np.array([x + dx_m, y + dy_m, z]))
+
+    def tray_pose(self) -> pin.SE3:
+        return pin.SE3(np.eye(3), np.array(self.collection_tray_position_m))
+
+    # TCP poses relative to the objects -------------------------------------------------
+    def T_pod_tcp_grasp(self) -> pin.SE3:
+        # Hand pointing down onto the pod's top.
+        return pin.SE3(_rot_x(np.pi), np.zeros(3))
+
+    def T_slot_tcp(self, along_axis_m: float) -> pin.SE3:
+        # Hand approach axis along the slot axis; positive = inside the tube.
+        return _translate(0.0, 0.0, along_axis_m)
+
+
+@dataclass(frozen=True)
+class FarmerStyle:
+    """How the farmer moves: speeds (m/s, rad/s), pauses (s), tremble (rad), rate (Hz)."""
+
+    speed_m_s: float = 0.15
+    angular_speed_rad_s: float = 0.8
+    pause_s: float = 0.4
+    gripper_pause_s: float = 1.0
+    gripper_motion_s: float = 0.6
+    tremble_rad: float = 0.0012
+    tremble_hz: float = 4.0
+    bulge_m: float = 0.06
+    rate_hz: float = 100.0
+
+
+def _minimum_jerk(u: np.ndarray) -> np.ndarray:
+    return 10 * u**3 - 15 * u**4 + 6 * u**5
+
+
+class Farmer:
+    """Gives demonstrations on the kinematic Panda model."""
+
+    def __init__(self, model: PandaModel | None = None, layout: Layout = Layout(), style: FarmerStyle = FarmerStyle(),
+                 seed: int = 0):
+        self.model = model or PandaModel()
+        self.layout = layout
+        self.style = style
+        self.rng = np.random.default_rng(seed)
+        self._follower = ScrewFollower(self.model, RmrcConfig(max_step_m=0.005, max_step_rad=0.02))
+
+    # ---------------------------------------------------------------------------------
+    def transplant(self, T_w_pod: pin.SE3, T_w_slot: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
+        """Pick the pod from the sapling tray, insert it into the slot, let go, retract."""
+        L = self.layout
+        above_pod = T_w_pod * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
+        grasp = T_w_pod * L.T_pod_tcp_grasp()
+        pre = T_w_slot * L.T_slot_tcp(-L.pre_insertion_m)
+        inserted = T_w_slot * L.T_slot_tcp(L.insertion_depth_m)
+        strokes = [
+            ("free", above_pod, None),
+            ("straight", grasp, ("close", L.pod_width_m)),
+            ("straight", above_pod, None),
+            ("free", pre, None),
+            ("straight", inserted, ("open", L.open_width_m)),
+            ("straight", pre, None),
+        ]
+        task = TaskInstance({"pod": T_w_pod, "slot": T_w_slot})
+        return self._demonstrate(q_start, strokes, task, TaskKind.TRANSPLANT)
+
+    def harvest(self, T_w_slot: pin.SE3, T_w_tray: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
+        """Grip the plant's stem at the slot, pull it out along the axis, drop it in the tray."""
+        L = self.layout
+        pre = T_w_slot * L.T_slot_tcp(-L.pre_insertion_m)
+        at_stem = T_w_slot * L.T_slot_tcp(0.0)
+        above_tray = T_w_tray * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
+        strokes = [
+            ("free", pre, None),
+            ("straight", at_stem, ("close", L.stem_width_m)),
+            ("straight", pre, None),
+            ("free", above_tray, ("open", L.open_width_m)),
+        ]
+        task = TaskInstance({"slot": T_w_slot, "tray": T_w_tray})
+        return self._demonstrate(q_start, strokes, task, TaskKind.HARVEST)
+
+    # ---------------------------------------------------------------------------------
+    def _stroke_joints(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, kind: str) -> np.ndarray:
+        """Joint samples (M, 7) of one stroke, geometric (no timing yet)."""
+        if kind == "straight":
+            return self._follower.follow(q, T_from, T_to).q
+        mid = pin.SE3.Interpolate(T_from, T_to, 0.5)
+        via = pin.SE3(mid.rotation, mid.translation + np.array([0.0, 0.0, self.style.bulge_m]))
+        first = self._follower.follow(q, T_from, via).q
+        second = self._follower.follow(first[-1], via, T_to).q
+        return np.vstack([first, second[1:]])
+
+    def _timed(self, q_path: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, dt: float) -> np.ndarray:
+        st = self.style
+        d = float(np.linalg.norm(T_to.translation - T_from.translation))
+        a = float(np.linalg.norm(pin.log3(T_from.rotation.T @ T_to.rotation)))
+        speed = self.rng.uniform(0.8, 1.2)
+        duration = max(d / (st.speed_m_s * speed), a / (st.angular_speed_rad_s * speed), 0.3) * 1.875
+        n = max(2, int(round(duration / dt)))
+        u = _minimum_jerk(np.linspace(0.0, 1.0, n))
+        s_path = np.linspace(0.0, 1.0, len(q_path))
+        return np.column_stack([np.interp(u, s_path, q_path[:, j]) for j in range(q_path.shape[1])])
+
+    def _tremble(self, n: int, dt: float) -> np.ndarray:
+        """Band-limited joint noise (n, 7), rad: white noise through a first-order low-pass."""
+        st = self.style
+        alpha = 1.0 - np.exp(-2 * np.pi * st.tremble_hz * dt)
+        white = self.rng.normal(0.0, 1.0, (n, 7))
+        out = np.zeros_like(white)
+        for k in range(1, n):
+            out[k] = out[k - 1] + alpha * (white[k] - out[k - 1])
+        scale = np.std(out) if np.std(out) > 0 else 1.0
+        return out / scale * st.tremble_rad
+
+    def _demonstrate(self, q_start, strokes, task: TaskInstance, kind: TaskKind) -> Demonstration:
+        st, L = self.style, self.layout
+        dt = 1.0 / st.rate_hz
+        q = np.asarray(q_start, dtype=float)
+        T = self.model.fk(q)
+        width = L.open_width_m
+        q_rows, w_rows = [q[None, :]], [np.array([width])]
+        for kind_of_stroke, T_to, gripper in strokes:
+            q_path = self._stroke_joints(q, T, T_to, kind_of_stroke)
+            qs = self._timed(q_path, T, T_to, dt)
+            q_rows.append(qs)
+            w_rows.append(np.full(len(qs), width))
+            q, T = qs[-1], T_to
+            pause = st.pause_s * self.rng.uniform(0.5, 1.5)
+            if gripper is not None:
+                _, target = gripper
+                n_move = int(round(st.gripper_motion_s / dt))
+                n_rest = int(round(st.gripper_pause_s * self.rng.uniform(0.7, 1.3) / dt))
+                ramp = width + (target - width) * _minimum_jerk(np.linspace(0, 1, n_move))
+                w_rows.append(np.concatenate([np.full(n_rest // 2, width), ramp, np.full(n_rest - n_rest // 2, target)]))
+                q_rows.append(np.repeat(q[None, :], len(w_rows[-1]), axis=0))
+                width = target
+            else:
+                n_rest = int(round(pause / dt))
+                q_rows.append(np.repeat(q[None, :], n_rest, axis=0))
+                w_rows.append(np.full(n_rest, width))
+        q_all = np.vstack(q_rows)
+        w_all = np.concatenate(w_rows)
+        q_all = q_all + self._tremble(len(q_all), dt)
+        lim = self.model.limits
+        q_all = np.clip(q_all, lim.q_min, lim.q_max)
+        t = np.arange(len(q_all)) * dt
+        poses = [self.model.fk(qk) for qk in q_all]
+        return Demonstration(
+            t=t, T_w_tcp=poses, task=task, kind=kind, q=q_all, gripper_width=w_all,
+            metadata={"source": "sim_backend.farmer", "style": st.__class__.__name__},
+        )

@@ -140,14 +140,15 @@ def _padded_differences(q: np.ndarray, rate_hz: float) -> list[np.ndarray]:
     """Velocity, acceleration, jerk of the commands ``q`` (K, n) with the robot at rest
     before and after (:data:`_REST_PADDING` copies of the end rows), each joint-major
     (n, K + 2 P - 1 - i) for i = 0, 1, 2: reductions over time run on contiguous rows."""
-    qT = np.ascontiguousarray(q.T)
-    padded = np.concatenate(
-        [np.repeat(qT[:, :1], _REST_PADDING, axis=1), qT, np.repeat(qT[:, -1:], _REST_PADDING, axis=1)], axis=1
-    )
+    K, n = q.shape
+    padded = np.empty((n, K + 2 * _REST_PADDING))
+    padded[:, :_REST_PADDING] = q[:1].T
+    padded[:, _REST_PADDING : _REST_PADDING + K] = q.T
+    padded[:, _REST_PADDING + K :] = q[-1:].T
     out = []
     d = padded
     for _ in QUANTITIES:
-        d = np.diff(d, axis=1) * rate_hz
+        d = (d[:, 1:] - d[:, :-1]) * rate_hz  # slicing: np.diff's overhead shows at this size
         out.append(d)
     return out
 

@@ -98,7 +98,13 @@ class TimeScalingConfig:
     join_tolerance_rad : float, default 1e-6
         Largest joint jump allowed between the end of one path and the start of the
         next (rad); the segments are executed back to back.
-    bound_grid : int, default 24
+    join_dwell_periods : int, default 2
+        Control periods the robot holds still between two segments (2 ms by default).
+        Two periods keep every finite-difference stencil (velocity 2 commands, jerk 4)
+        from spanning the motions of both segments, so each segment meets the limits in
+        the stream exactly as it was measured alone; with 0 the segments touch and a
+        jerk peak across a join is left to the verification and its retries.
+    bound_grid : int, default 12
         Candidate values per axis when splitting the joint limits between the terms of
         the chain rule (see :func:`path_rate_limits`).
     """
@@ -113,7 +119,8 @@ class TimeScalingConfig:
     retry_time_factor: float = 0.9
     still_tolerance_rad: float = 1e-9
     join_tolerance_rad: float = 1e-6
-    bound_grid: int = 24
+    join_dwell_periods: int = 2
+    bound_grid: int = 12
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -129,6 +136,7 @@ class TimeScalingConfig:
         need(0.0 < self.retry_time_factor < 1.0, f"retry_time_factor must be in (0, 1), got {self.retry_time_factor}")
         need(self.still_tolerance_rad >= 0.0, f"still_tolerance_rad must be >= 0, got {self.still_tolerance_rad}")
         need(self.join_tolerance_rad >= 0.0, f"join_tolerance_rad must be >= 0, got {self.join_tolerance_rad}")
+        need(self.join_dwell_periods >= 0, f"join_dwell_periods must be >= 0, got {self.join_dwell_periods}")
         need(self.bound_grid >= 2, f"bound_grid must be >= 2, got {self.bound_grid}")
 
 
@@ -314,6 +322,15 @@ class TimeLaw:
         starts = np.r_[0.0, np.cumsum(durations)[:-1]]
         return TimeLaw(float(trajectory.duration), starts, np.array(p), np.array(v), np.array(a), np.array(j))
 
+    def positions(self, tau: np.ndarray) -> np.ndarray:
+        """``s`` alone at times ``tau`` (K,), (K,): the cheap path for command streams."""
+        tau = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration)
+        k = np.searchsorted(self.phase_start, tau, side="right") - 1
+        h = tau - self.phase_start[k]
+        s = self.s0[k] + h * (self.sd0[k] + h * (self.sdd0[k] / 2.0 + h * self.jerk[k] / 6.0))
+        s[tau >= self.duration] = 1.0
+        return np.clip(s, 0.0, 1.0)
+
     def evaluate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``s, s_d, s_dd, s_ddd`` at times ``tau`` (K,), each (K,). Before the start the
         segment is at rest at ``s = 0``; from ``duration`` on, at rest at ``s = 1``."""
@@ -399,7 +416,9 @@ class TimedSegment:
 
 
 class Trajectory:
-    """Time-scaled joint trajectory: segments back to back, each from rest to rest.
+    """Time-scaled joint trajectory: segments back to back, each from rest to rest
+    (possibly a few control periods of rest apart, see
+    :attr:`TimeScalingConfig.join_dwell_periods`).
 
     Times ``t`` are seconds from the start of the first segment; joint arrays are
     (7,) for one time and (K, 7) for K times, joint order 1..7, rad, rad/s, rad/s^2.
@@ -420,7 +439,8 @@ class Trajectory:
         """Segment index (K,) and time within it ``tau`` (K,) for times (K,).
 
         A time on a join belongs to the segment that starts there (both are at rest at
-        the same joint angles); zero-duration segments own no time unless last.
+        the same joint angles), a time in a rest between segments to the one before;
+        zero-duration segments own no time unless last.
         """
         times = np.asarray(times, dtype=float)
         idx = np.searchsorted(self.segment_start_times, times, side="right") - 1
@@ -438,7 +458,7 @@ class Trajectory:
         s = np.empty(len(idx))
         for i in np.unique(idx):
             mask = idx == i
-            s[mask] = self.segments[i].time_law.evaluate(tau[mask])[0]
+            s[mask] = self.segments[i].time_law.positions(tau[mask])
         return idx, s
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -460,7 +480,12 @@ class Trajectory:
 
     def positions(self, times: np.ndarray) -> np.ndarray:
         """Joint angles (K, 7) at times (K,)."""
-        return self.sample_many(times, order=0)[0]
+        idx, s = self.sample_s_many(times)
+        q = np.empty((len(idx), self.segments[0].path.q.shape[1]))
+        for i in np.unique(idx):
+            mask = idx == i
+            q[mask] = self.segments[i].spline(s[mask])
+        return q
 
     def uniform_times(self, dt: float = CONTROL_PERIOD_S) -> np.ndarray:
         """``0, dt, 2 dt, ...`` up to and including the end (the last clipped to
@@ -529,17 +554,29 @@ def _check_paths(paths: Sequence[JointPath], limits: JointLimits, config: TimeSc
             )
 
 
-def _compression(ratios: np.ndarray) -> float:
-    """Uniform time compression ``k`` that brings peak ratios ``(r_v, r_a, r_j)`` to 1:
-    ``min(1 / r_v, r_a^-1/2, r_j^-1/3)`` (inf when nothing moves)."""
-    r_v, r_a, r_j = np.maximum(ratios, np.finfo(float).tiny)
-    return float(min(1.0 / r_v, r_a**-0.5, r_j ** (-1.0 / 3.0)))
+#: How joint velocity, acceleration and jerk grow with a uniform time compression k:
+#: exactly k, k^2, k^3 for the continuous trajectory.
+_TIME_SCALING_EXPONENTS = np.array([1.0, 2.0, 3.0])
+#: Range of the exponents re-estimated from the command stream, whose jerk (a third
+#: difference over 3 ms) grows more slowly than k^3 when jerk phases last only a few
+#: control periods.
+_EXPONENT_RANGE = (0.5, 3.0)
+#: Smallest |log k| from which an exponent is re-estimated (below it, noise).
+_EXPONENT_MIN_LOG_STEP = 1e-3
+
+
+def _compression(ratios: np.ndarray, exponents: np.ndarray = _TIME_SCALING_EXPONENTS) -> float:
+    """Uniform time compression ``k`` that brings peak ratios ``(r_v, r_a, r_j)`` to 1
+    when they grow like ``k ** exponents``: ``min_i r_i ** (-1 / e_i)`` (inf when
+    nothing moves)."""
+    r = np.maximum(ratios, np.finfo(float).tiny)
+    return float(np.min(r ** (-1.0 / exponents)))
 
 
 def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarray:
     """The segment's own position commands every ``dt`` from its start to its end (K, n)."""
     n = round(law.duration / dt)
-    return spline(law.evaluate(np.minimum(np.arange(n + 1) * dt, law.duration))[0])
+    return spline(law.positions(np.arange(n + 1) * dt))
 
 
 def _tightened(
@@ -550,17 +587,25 @@ def _tightened(
 
     rate_hz = 1.0 / config.control_period_s
     best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
+    exponents = _TIME_SCALING_EXPONENTS.copy()
+    previous: tuple[np.ndarray, float] | None = None  # (ratios, k applied after them)
     for _ in range(config.tighten_passes):
         law = planner.plan(rates, discrete=True)
-        k = _compression(peak_ratios(_segment_commands(spline, law, config.control_period_s), target, rate_hz))
+        ratios = peak_ratios(_segment_commands(spline, law, config.control_period_s), target, rate_hz)
+        if previous is not None and abs(math.log(previous[1])) > _EXPONENT_MIN_LOG_STEP:
+            # Secant step in log space: how each ratio actually grew with the last k.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                measured = np.log(ratios / previous[0]) / math.log(previous[1])
+            exponents = np.where(np.isfinite(measured), np.clip(measured, *_EXPONENT_RANGE), exponents)
+        k = _compression(ratios, exponents)
         if not np.isfinite(k):
             break
-        if k >= 1.0:  # measured within the target: the fastest such rates so far
+        if np.all(ratios <= 1.0):  # measured within the target: the fastest such rates so far
             best = rates
             if k - 1.0 <= config.tighten_tolerance:
                 break
-        # Finite differences scale only roughly like k, k^2, k^3: measure again.
         rates = rates.compressed(k).capped()
+        previous = (ratios, k)
     return best
 
 
@@ -580,7 +625,7 @@ def _plan_segment(
 def _assemble(plans: Sequence[_SegmentPlan], planner: _TimeLawPlanner, config: TimeScalingConfig) -> Trajectory:
     segments = []
     steps = 0  # whole control periods so far: start times carry no rounding drift
-    for plan in plans:
+    for i, plan in enumerate(plans):
         law = TimeLaw.still() if plan.still else planner.plan(plan.rates, discrete=True)
         n = round(law.duration / config.control_period_s)
         law = replace(law, duration=n * config.control_period_s)
@@ -588,6 +633,8 @@ def _assemble(plans: Sequence[_SegmentPlan], planner: _TimeLawPlanner, config: T
             TimedSegment(steps * config.control_period_s, law.duration, plan.path, plan.spline, law, plan.rates)
         )
         steps += n
+        if not plan.still and i < len(plans) - 1:
+            steps += config.join_dwell_periods
     return Trajectory(segments)
 
 

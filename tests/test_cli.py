@@ -1,0 +1,79 @@
+"""The command line, end to end, in-process (cvfd.cli.main) on files in a temp folder."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cvfd.cli import EXIT_ERROR, main
+from cvfd.skill.demonstration import TaskInstance
+from cvfd.skill.importers import write_task_instance_json
+from sim_backend.farmer import Farmer
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory, panda):
+    d = tmp_path_factory.mktemp("cli")
+    farmer = Farmer(panda, seed=2)
+    L = farmer.layout
+    demo = farmer.transplant(L.pod_pose(), L.slot_pose(0.0, 0.32))
+    rows = np.column_stack([demo.t, demo.q, demo.gripper_width])
+    np.savetxt(d / "joints.csv", rows, delimiter=",", header="t,q1,q2,q3,q4,q5,q6,q7,width", comments="")
+    write_task_instance_json(demo.task, d / "objects.json")
+    write_task_instance_json(TaskInstance({"pod": L.pod_pose(0.04, 0.0), "slot": L.slot_pose(0.1, 0.39)}), d / "new.json")
+    return d
+
+
+def test_import_segment_transfer_plan_plot(files, capsys):
+    d = files
+    assert main(["demo", "import", "--joints", str(d / "joints.csv"), "--objects", str(d / "objects.json"),
+                 "--kind", "transplant", "-o", str(d / "demo.mcap")]) == 0
+    assert (d / "demo.mcap").is_file()
+    capsys.readouterr()
+    assert main(["demo", "segment", str(d / "demo.mcap"), "--json"]) == 0
+    seg = json.loads(capsys.readouterr().out)
+    assert seg["key_poses"][0]["index"] == 0 and len(seg["segments"]) == len(seg["key_poses"]) - 1
+    assert [e["action"] for e in seg["gripper_events"]] == ["grasp", "release"]
+    assert [p["object"] for p in seg["phases"]] == ["pod", "slot"]
+    assert main(["demo", "transfer", str(d / "demo.mcap"), "--objects", str(d / "new.json"), "--json"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert {w["object"] for w in plan["waypoints"]} == {"pod", "slot"}
+    assert main(["plan", str(d / "demo.mcap"), "--objects", str(d / "new.json"), "--json", "--csv", str(d / "traj.csv")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["motion"]["duration_s"] > 0 and "ok" in out["motion"]["check"]
+    traj = np.loadtxt(d / "traj.csv", delimiter=",", skiprows=1)
+    assert traj.shape[1] == 15 and np.allclose(np.diff(traj[:, 0]), 0.001, atol=1e-9)
+    assert main(["demo", "plot", str(d / "demo.mcap"), "-o", str(d / "demo.png")]) == 0
+    assert (d / "demo.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_pose_only_import_without_objects_segments(files, shared_data, capsys):
+    out = files / "tracker.mcap"
+    src = shared_data / "recorded-motions" / "Trial1_translation.csv"
+    assert main(["demo", "import", "--poses", str(src), "-o", str(out)]) == 0
+    assert main(["demo", "segment", str(out)]) == 0
+    assert "key poses" in capsys.readouterr().out
+    # without objects nothing can be transferred: a typed error, exit status 3
+    assert main(["demo", "transfer", str(out), "--objects", str(files / "new.json")]) == EXIT_ERROR
+    assert "no task objects" in capsys.readouterr().err
+
+
+def test_bad_files_give_one_line_errors(files, capsys):
+    bad = files / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    assert main(["demo", "segment", str(bad)]) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert "bad.mcap" in err and err.startswith("cvfd: error:") and "Traceback" not in err
+    assert main(["plan", str(files / "missing.mcap"), "--objects", str(files / "new.json")]) == EXIT_ERROR
+    assert "missing.mcap" in capsys.readouterr().err
+    assert main(["plan", str(files / "demo.mcap"), "--objects", str(files / "new.json"), "--q-start", "1,2"]) == EXIT_ERROR
+    assert "--q-start" in capsys.readouterr().err
+
+
+def test_help_explains_itself(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for word in ("sim", "demo", "plan", "bench", "demonstration"):
+        assert word in text

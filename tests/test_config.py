@@ -1,0 +1,36 @@
+import pytest
+
+from cvfd.config import DEFAULT_CONFIG_PATH, load_config
+from cvfd.errors import ConfigError
+
+
+def test_shipped_default_config_loads():
+    cfg = load_config(DEFAULT_CONFIG_PATH)
+    assert cfg.skill.segmentation.position_tolerance_m == 0.015
+    assert cfg.skill.roi.radius_m == 0.30
+    assert 0 < cfg.time_scaling.speed_factor <= 1
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[segmentation]\nposition_tolerance_m = 'big'\n", "position_tolerance_m"),
+        ("[segmentation]\nboundary = 'middle'\n", "boundary"),
+        ("[roi]\nradius = 0.3\n", "unknown option"),
+        ("[planing]\n", "unknown section"),
+        ("[roi]\nradius_m = -1.0\n", "must be > 0"),
+        ("[time_scaling]\nspeed_factor = 2.0\n", "speed_factor"),
+        ("[roi\n", "not valid TOML"),
+    ],
+)
+def test_bad_config_is_a_config_error_naming_the_key(tmp_path, text, message):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=message) as e:
+        load_config(f)
+    assert str(f) in str(e.value)
+
+
+def test_missing_config_file(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.toml")

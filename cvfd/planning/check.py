@@ -9,7 +9,12 @@ the joins of back-to-back segments (at rest, same angles) produce no spikes.
 
 With a robot model, the check also measures how far the TCP leaves the planned
 screws: for each sample, ``model.fk(q(t))`` against the segment's
-``T_w_planned(s(t))``, in position (m) and rotation angle (rad).
+``T_w_planned(s(t))``, in position (m) and rotation angle (rad). The deviation is
+reported, not judged (:attr:`TrajectoryReport.ok` is about the limits): what is close
+enough depends on the task, so the caller decides.
+
+:func:`check_command_stream` checks any stream of position commands (a recording, a
+hand-made stream); :func:`check_trajectory` a :class:`~cvfd.planning.timescale.Trajectory`.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pinocchio as pin
+from scipy.spatial.transform import Rotation
 
 from cvfd.errors import TrajectoryLimitError
 from cvfd.planning.limits import CONTROL_PERIOD_S, JointLimits
@@ -136,10 +141,11 @@ def finite_differences(q: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.nd
     return dq, ddq, dddq
 
 
-def _padded_differences(q: np.ndarray, rate_hz: float) -> list[np.ndarray]:
+def _padded_differences(q: np.ndarray, rate_hz: float | None) -> list[np.ndarray]:
     """Velocity, acceleration, jerk of the commands ``q`` (K, n) with the robot at rest
     before and after (:data:`_REST_PADDING` copies of the end rows), each joint-major
-    (n, K + 2 P - 1 - i) for i = 0, 1, 2: reductions over time run on contiguous rows."""
+    (n, K + 2 P - 1 - i) for i = 0, 1, 2: reductions over time run on contiguous rows.
+    With ``rate_hz`` None: the bare differences (rad per period^i), unscaled."""
     K, n = q.shape
     padded = np.empty((n, K + 2 * _REST_PADDING))
     padded[:, :_REST_PADDING] = q[:1].T
@@ -148,8 +154,21 @@ def _padded_differences(q: np.ndarray, rate_hz: float) -> list[np.ndarray]:
     out = []
     d = padded
     for _ in QUANTITIES:
-        d = (d[:, 1:] - d[:, :-1]) * rate_hz  # slicing: np.diff's overhead shows at this size
+        d = np.subtract(d[:, 1:], d[:, :-1])  # slicing: np.diff's overhead shows at this size
         out.append(d)
+    if rate_hz is not None:
+        for i, d in enumerate(out):
+            d *= rate_hz ** (i + 1)
+    return out
+
+
+def _normalised_differences(q: np.ndarray, limits: JointLimits, rate_hz: float) -> list[np.ndarray]:
+    """``|finite difference| / limit`` of velocity, acceleration, jerk, joint-major
+    (n, K') each (see :func:`_padded_differences`); scaled in place, one pass each."""
+    out = _padded_differences(q, None)
+    for i, (d, cap) in enumerate(zip(out, _caps(limits))):
+        np.abs(d, out=d)
+        d *= (rate_hz ** (i + 1) / cap)[:, None]
     return out
 
 
@@ -160,8 +179,8 @@ def _caps(limits: JointLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def peak_ratios(q: np.ndarray, limits: JointLimits, rate_hz: float = DEFAULT_RATE_HZ) -> np.ndarray:
     """Largest velocity, acceleration and jerk ratio to ``limits`` (3,) of the position
     commands ``q`` (K, n) at ``rate_hz``, robot at rest before and after."""
-    diffs = _padded_differences(np.atleast_2d(np.asarray(q, dtype=float)), rate_hz)
-    return np.array([np.max(np.abs(d).max(axis=1) / cap) for d, cap in zip(diffs, _caps(limits))])
+    normalised = _normalised_differences(np.atleast_2d(np.asarray(q, dtype=float)), limits, rate_hz)
+    return np.array([r.max() for r in normalised])
 
 
 def _stencil_centres(times: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -198,10 +217,12 @@ def check_command_stream(
 
 
 def _stream_report(q, times, limits, rate_hz, where) -> tuple[TrajectoryReport, list[np.ndarray]]:
-    """The report of a command stream and its joint-major finite differences."""
-    diffs = _padded_differences(q, rate_hz)
-    peaks = [np.abs(d).max(axis=1) for d in diffs]
-    ratios = [float(np.max(p / c)) for p, c in zip(peaks, _caps(limits))]
+    """The report of a command stream and its joint-major finite differences divided
+    by their limits (``|d| / limit``, (n, K') each: computed once, used thrice)."""
+    normalised = _normalised_differences(q, limits, rate_hz)
+    joint_ratios = [r.max(axis=1) for r in normalised]
+    peaks = [r * cap for r, cap in zip(joint_ratios, _caps(limits))]
+    ratios = [float(r.max()) for r in joint_ratios]
     margin = float(min(np.min(q.min(axis=0) - limits.q_min), np.min(limits.q_max - q.max(axis=0))))
     report = TrajectoryReport(
         rate_hz=rate_hz,
@@ -216,13 +237,14 @@ def _stream_report(q, times, limits, rate_hz, where) -> tuple[TrajectoryReport, 
         position_limit_ok=margin >= 0.0,
         min_position_margin_rad=margin,
     )
-    report.worst = _worst_offender(q, times, diffs, limits, rate_hz, report, where)
-    return report, diffs
+    report.worst = _worst_offender(q, times, normalised, limits, rate_hz, report, where)
+    return report, normalised
 
 
-def _worst_offender(q, times, diffs, limits, rate_hz, report, where) -> str:
+def _worst_offender(q, times, normalised, limits, rate_hz, report, where) -> str:
     """Text for the worst offender: a position outside its range first, else the
-    largest ratio. ``where(t)`` names the segment at time ``t``."""
+    largest ratio (``normalised``: the ``|d| / limit`` arrays, (n, K') each).
+    ``where(t)`` names the segment at time ``t``."""
     if not report.position_limit_ok:
         outside = np.maximum(limits.q_min - q, q - limits.q_max)  # > 0 outside
         k, j = np.unravel_index(np.argmax(outside), outside.shape)
@@ -234,11 +256,11 @@ def _worst_offender(q, times, diffs, limits, rate_hz, report, where) -> str:
         )
     ratios = [report.max_velocity_ratio, report.max_acceleration_ratio, report.max_jerk_ratio]
     which = int(np.argmax(ratios))
-    d = diffs[which]  # (n, K')
+    r = normalised[which]  # (n, K')
     cap = _caps(limits)[which]
-    j, k = np.unravel_index(np.argmax(np.abs(d) / cap[:, None]), d.shape)
+    j, k = np.unravel_index(np.argmax(r), r.shape)
     t = float(_stencil_centres(times, rate_hz)[which][k])
-    return _describe(QUANTITIES[which], int(j), float(d[j, k]), float(cap[j]), t, where(t))
+    return _describe(QUANTITIES[which], int(j), float(r[j, k] * cap[j]), float(cap[j]), t, where(t))
 
 
 def _per_segment_max(values: np.ndarray, centres: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -274,7 +296,8 @@ def check_trajectory(
         The limits to hold (the robot's, or speed-scaled ones).
     model : PandaModel, optional
         If given, the TCP deviation from the planned screws is measured as well
-        (one forward kinematics per measured sample, about 2-3 us each).
+        (one forward kinematics per measured sample: about 4 us a sample, 40 ms for
+        a 10 s trajectory at 1 kHz; see ``deviation_stride``).
     rate_hz : float
         Command rate (Hz), 1 kHz for the Panda.
     deviation_stride : int
@@ -294,13 +317,10 @@ def check_trajectory(
         i = int(traj.locate(np.array([t]))[0][0])
         return f" in segment {i} {traj.segments[i].label!r}"
 
-    report, diffs = _stream_report(q, times, limits, rate_hz, where)
+    report, normalised = _stream_report(q, times, limits, rate_hz, where)
     centres = _stencil_centres(times, rate_hz)
     report.segment_ratios = np.stack(
-        [
-            _per_segment_max((np.abs(d) / cap[:, None]).max(axis=0), tc, traj.segment_start_times)
-            for d, cap, tc in zip(diffs, _caps(limits), centres)
-        ],
+        [_per_segment_max(r.max(axis=0), tc, traj.segment_start_times) for r, tc in zip(normalised, centres)],
         axis=1,
     )
     if model is not None:
@@ -323,11 +343,12 @@ def path_deviation(
         q = traj.positions(times)
     idx, s = traj.sample_s_many(times)
     p_fk = np.empty((len(times), 3))
-    quat_fk = np.empty((len(times), 4))
+    R_fk = np.empty((len(times), 3, 3))
     for k, qk in enumerate(q):
         T = model.fk(qk)
         p_fk[k] = T.translation
-        quat_fk[k] = pin.Quaternion(T.rotation).coeffs()  # [qx, qy, qz, qw]
+        R_fk[k] = T.rotation
+    quat_fk = Rotation.from_matrix(R_fk).as_quat()  # [qx, qy, qz, qw], one call for all
     p_plan = np.empty_like(p_fk)
     quat_plan = np.empty_like(quat_fk)
     for i in np.unique(idx):

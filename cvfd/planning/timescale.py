@@ -15,10 +15,23 @@ with ``'`` the derivative along ``s`` and ``s_d, s_dd, s_ddd`` the time derivati
 ``s``. Limits on ``s_d, s_dd, s_ddd`` (:class:`PathRateLimits`) are derived from the
 joint limits with these formulas and the exact maxima of ``|q'|, |q''|, |q'''|`` over
 the segment (:func:`path_rate_limits`); see the module's functions for the details.
+That bound holds in continuous time, everywhere. With ``config.tighten`` (default) each
+segment's time law is then compressed uniformly in time until its 1 kHz command stream
+(finite differences, what libfranka checks and what :mod:`cvfd.planning.check`
+verifies) reaches the safety margin; the commands then meet the limits, while the
+continuous-time jerk inside jerk phases shorter than a few control periods may exceed
+the jerk limit (up to about 1.3x seen at speed factor 1): that spike lasts less than
+the controller can see. ``tighten=False`` keeps the continuous-time guarantee, about
+5-10 % slower.
 
-Segments run back to back, each from rest to rest; durations are whole multiples of
-the control period (ruckig's discrete duration), so a 1 kHz command stream lands on
-every segment's end point exactly.
+Segments run back to back, each from rest to rest (with a rest of
+``config.join_dwell_periods`` control periods between them); durations are whole
+multiples of the control period (the time-optimal law slowed uniformly to the next
+one), so a 1 kHz command stream lands on every segment's end point exactly.
+
+Limitations: one set of path rates per segment, from the worst ``q', q'', q'''`` on
+it, so where the joint motion per unit of ``s`` varies along a segment the time law is
+slower than a time-optimal path parameterisation would be; every join is a stop.
 
 Typical use::
 
@@ -33,11 +46,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from ruckig import DurationDiscretization, InputParameter, Result, Ruckig
+from ruckig import InputParameter, Result, Ruckig, RuckigError
 from ruckig import Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
 from cvfd.errors import PlanningError, TrajectoryLimitError
+from cvfd.planning.check import check_trajectory, peak_ratios  # check.py needs this module for typing only
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
 
@@ -51,6 +65,8 @@ _DERIVATIVE_EPS = 1e-12
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
 #: made-up end derivatives.
 _SPLINE_BC = "not-a-knot"
+#: Relative slack when counting whole control periods in a duration (float rounding).
+_TIME_ROUNDING = 1e-9
 #: ruckig results that mean "a trajectory was calculated".
 _RUCKIG_OK = (Result.Working, Result.Finished)
 
@@ -72,7 +88,7 @@ class TimeScalingConfig:
         trajectory is *verified* against the speed-scaled limits without the margin.
     control_period_s : float, default :data:`CONTROL_PERIOD_S` (0.001 s)
         Period of the command stream: segment durations are rounded up to whole
-        multiples of it (ruckig's discrete durations) and the verification samples at
+        multiples of it and the verification samples at
         ``1 / control_period_s``.
     tighten : bool, default True
         After the conservative chain-rule bound, measure the peaks the segment's command
@@ -322,6 +338,13 @@ class TimeLaw:
         starts = np.r_[0.0, np.cumsum(durations)[:-1]]
         return TimeLaw(float(trajectory.duration), starts, np.array(p), np.array(v), np.array(a), np.array(j))
 
+    def slowed(self, c: float, duration: float) -> "TimeLaw":
+        """The law ``s(c tau)`` (``c`` in (0, 1]), which lasts ``duration`` (= the old
+        duration / c, given to keep it a whole number of control periods exactly)."""
+        return TimeLaw(
+            duration, self.phase_start / c, self.s0.copy(), self.sd0 * c, self.sdd0 * c**2, self.jerk * c**3
+        )
+
     def positions(self, tau: np.ndarray) -> np.ndarray:
         """``s`` alone at times ``tau`` (K,), (K,): the cheap path for command streams."""
         tau = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration)
@@ -353,7 +376,8 @@ class _TimeLawPlanner:
     """One ruckig instance for the 1-DoF laws ``s: 0 -> 1`` from rest to rest."""
 
     def __init__(self, control_period_s: float):
-        self._otg = Ruckig(1, control_period_s)
+        self._period = control_period_s
+        self._otg = Ruckig(1)  # offline: no control cycle needed
         self._inp = InputParameter(1)
         self._inp.current_position = [0.0]
         self._inp.current_velocity = [0.0]
@@ -363,19 +387,26 @@ class _TimeLawPlanner:
         self._inp.target_acceleration = [0.0]
         self._out = RuckigTrajectory(1)
 
-    def plan(self, rates: PathRateLimits, discrete: bool) -> TimeLaw:
-        """Time-optimal law under ``rates``; with ``discrete`` its duration is a whole
-        number of control periods (ruckig slows the profile a little to get there)."""
+    def plan(self, rates: PathRateLimits) -> TimeLaw:
+        """Time-optimal law under ``rates``, then slowed uniformly to the next whole
+        number of control periods (at least one).
+
+        Uniform slowing ``s(c tau)``, ``c <= 1``, lowers every derivative, so the
+        rates still hold. (ruckig's own discrete durations re-solve the profile for
+        the rounded time, which fails numerically for very short, stiff laws.)
+        """
         self._inp.max_velocity = [rates.velocity]
         self._inp.max_acceleration = [rates.acceleration]
         self._inp.max_jerk = [rates.jerk]
-        self._inp.duration_discretization = (
-            DurationDiscretization.Discrete if discrete else DurationDiscretization.Continuous
-        )
-        result = self._otg.calculate(self._inp, self._out)
+        try:
+            result = self._otg.calculate(self._inp, self._out)
+        except RuckigError as e:
+            raise PlanningError(f"time scaling: ruckig failed for path rates {rates}: {e}") from e
         if result not in _RUCKIG_OK:
             raise PlanningError(f"time scaling: ruckig failed ({result}) for path rates {rates}")
-        return TimeLaw.from_ruckig(self._out)
+        law = TimeLaw.from_ruckig(self._out)
+        periods = max(1, math.ceil(law.duration / self._period - _TIME_ROUNDING))
+        return law.slowed(law.duration / (periods * self._period), periods * self._period)
 
 
 # --------------------------------------------------------------------------- trajectory
@@ -447,6 +478,16 @@ class Trajectory:
         idx = np.clip(idx, 0, len(self.segments) - 1)
         return idx, times - self.segment_start_times[idx]
 
+    def _groups(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[tuple[int, slice | np.ndarray]]]:
+        """:meth:`locate` plus, per segment that owns some of the times, which ones:
+        a slice when the times are sorted (command streams), else a mask."""
+        idx, tau = self.locate(times)
+        if len(idx) > 1 and np.all(idx[1:] >= idx[:-1]):
+            cuts = np.flatnonzero(np.diff(idx)) + 1
+            bounds = np.r_[0, cuts, len(idx)]
+            return idx, tau, [(int(idx[a]), slice(a, b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        return idx, tau, [(int(i), idx == i) for i in np.unique(idx)]
+
     def sample_s(self, t: float) -> tuple[int, float]:
         """(segment index, path parameter ``s`` in [0, 1]) at time ``t``."""
         idx, s = self.sample_s_many(np.array([t], dtype=float))
@@ -454,11 +495,10 @@ class Trajectory:
 
     def sample_s_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised :meth:`sample_s`: segment indices (K,) and ``s`` (K,)."""
-        idx, tau = self.locate(times)
+        idx, tau, groups = self._groups(times)
         s = np.empty(len(idx))
-        for i in np.unique(idx):
-            mask = idx == i
-            s[mask] = self.segments[i].time_law.positions(tau[mask])
+        for i, which in groups:
+            s[which] = self.segments[i].time_law.positions(tau[which])
         return idx, s
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -468,23 +508,22 @@ class Trajectory:
 
     def sample_many(self, times: np.ndarray, order: int = 2) -> tuple[np.ndarray, ...]:
         """Joint derivatives 0..``order`` (at most 3: jerk) at times (K,), each (K, 7)."""
-        idx, tau = self.locate(times)
+        idx, tau, groups = self._groups(times)
         n = self.segments[0].path.q.shape[1]
         out = tuple(np.empty((len(idx), n)) for _ in range(order + 1))
-        for i in np.unique(idx):
-            mask = idx == i
+        for i, which in groups:
             seg = self.segments[i]
-            for k, value in enumerate(_joint_derivatives(seg.spline, *seg.time_law.evaluate(tau[mask]), order)):
-                out[k][mask] = value
+            for k, value in enumerate(_joint_derivatives(seg.spline, *seg.time_law.evaluate(tau[which]), order)):
+                out[k][which] = value
         return out
 
     def positions(self, times: np.ndarray) -> np.ndarray:
         """Joint angles (K, 7) at times (K,)."""
-        idx, s = self.sample_s_many(times)
+        idx, tau, groups = self._groups(times)
         q = np.empty((len(idx), self.segments[0].path.q.shape[1]))
-        for i in np.unique(idx):
-            mask = idx == i
-            q[mask] = self.segments[i].spline(s[mask])
+        for i, which in groups:
+            seg = self.segments[i]
+            q[which] = seg.spline(seg.time_law.positions(tau[which]))
         return q
 
     def uniform_times(self, dt: float = CONTROL_PERIOD_S) -> np.ndarray:
@@ -502,9 +541,6 @@ class Trajectory:
         q, dq, ddq = self.sample_many(times)
         return times, q, dq, ddq
 
-
-#: Relative slack when counting whole control periods in a duration (float rounding).
-_TIME_ROUNDING = 1e-9
 
 
 def _joint_derivatives(
@@ -583,14 +619,12 @@ def _tightened(
     spline: CubicSpline, rates: PathRateLimits, target: JointLimits, planner: _TimeLawPlanner, config: TimeScalingConfig
 ) -> PathRateLimits:
     """Compress ``rates`` until the segment's command stream meets ``target``."""
-    from cvfd.planning.check import peak_ratios  # check.py imports this module
-
     rate_hz = 1.0 / config.control_period_s
     best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
     exponents = _TIME_SCALING_EXPONENTS.copy()
     previous: tuple[np.ndarray, float] | None = None  # (ratios, k applied after them)
     for _ in range(config.tighten_passes):
-        law = planner.plan(rates, discrete=True)
+        law = planner.plan(rates)
         ratios = peak_ratios(_segment_commands(spline, law, config.control_period_s), target, rate_hz)
         if previous is not None and abs(math.log(previous[1])) > _EXPONENT_MIN_LOG_STEP:
             # Secant step in log space: how each ratio actually grew with the last k.
@@ -626,7 +660,7 @@ def _assemble(plans: Sequence[_SegmentPlan], planner: _TimeLawPlanner, config: T
     segments = []
     steps = 0  # whole control periods so far: start times carry no rounding drift
     for i, plan in enumerate(plans):
-        law = TimeLaw.still() if plan.still else planner.plan(plan.rates, discrete=True)
+        law = TimeLaw.still() if plan.still else planner.plan(plan.rates)
         n = round(law.duration / config.control_period_s)
         law = replace(law, duration=n * config.control_period_s)
         segments.append(
@@ -668,8 +702,6 @@ def time_scale(
     PlanningError
         For paths that do not join, or joint counts that do not match the limits.
     """
-    from cvfd.planning.check import check_trajectory  # check.py imports this module
-
     _check_paths(paths, limits, config)
     f = config.speed_factor
     allowed = limits.scaled(f, f, f)

@@ -16,6 +16,7 @@ import numpy as np
 
 from cvfd import __version__
 from cvfd.errors import CvfdError
+from cvfd.screw.se3 import pose_to_json
 
 EXIT_ERROR = 3
 
@@ -57,7 +58,7 @@ def _segmentation_json(demo, skill) -> dict:
     return {
         "n_samples": demo.n_samples,
         "key_poses": [
-            {"index": i, "t_s": float(demo.t[i]), "pose": _pose(T)} for i, T in zip(seg.indices, seg.poses)
+            {"index": i, "t_s": float(demo.t[i]), "pose": pose_to_json(T)} for i, T in zip(seg.indices, seg.poses)
         ],
         "segments": [
             {"from_index": i, "to_index": j, "screw": sc.to_json()}
@@ -69,13 +70,6 @@ def _segmentation_json(demo, skill) -> dict:
             for p in skill.phases
         ],
     }
-
-
-def _pose(T) -> dict:
-    from cvfd.screw.se3 import pose_to_xyz_quat
-
-    v = pose_to_xyz_quat(T)
-    return {"position": v[:3].tolist(), "quaternion": v[3:].tolist()}
 
 
 def _learn(args, demo, need_objects: bool):

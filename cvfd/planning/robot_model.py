@@ -21,11 +21,10 @@ import pinocchio as pin
 
 from cvfd.errors import ConfigError
 from cvfd.planning.limits import PANDA_LIMITS, JointLimits
+from cvfd.skill.demonstration import ARM_JOINTS, TCP_FRAME
 
 _ERD = "example-robot-data"
 _PANDA_DIR = "cmeel.prefix/share/example-robot-data/robots/panda_description"
-TCP_FRAME = "panda_hand_tcp"
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 
 #: Franka's "ready" configuration: elbow up, hand pointing down (rad).

@@ -17,6 +17,7 @@ from cvfd.screw.sclerp import sclerp, sclerp_path
 from cvfd.screw.se3 import (
     pose_from_matrix,
     pose_from_xyz_quat,
+    pose_to_json,
     pose_to_xyz_quat,
     poses_from_xyz_quat,
     poses_to_xyz_quat,
@@ -29,6 +30,7 @@ __all__ = [
     "chordal_to_angle",
     "pose_from_matrix",
     "pose_from_xyz_quat",
+    "pose_to_json",
     "pose_to_xyz_quat",
     "poses_from_xyz_quat",
     "poses_to_xyz_quat",

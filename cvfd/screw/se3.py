@@ -91,3 +91,10 @@ def poses_to_xyz_quat(poses: Sequence[pin.SE3]) -> np.ndarray:
         if np.dot(out[i, 3:], out[i - 1, 3:]) < 0.0:
             out[i, 3:] = -out[i, 3:]
     return out
+
+
+def pose_to_json(T: pin.SE3) -> dict[str, list[float]]:
+    """``{"position": [x, y, z], "quaternion": [qx, qy, qz, qw]}`` (m; ``qw >= 0``): the
+    pose as it appears in cvfd's JSON files and messages."""
+    v = pose_to_xyz_quat(T)
+    return {"position": v[:3].tolist(), "quaternion": v[3:].tolist()}

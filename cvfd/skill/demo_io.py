@@ -46,9 +46,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
 from cvfd.errors import DataError, DemonstrationError
-from cvfd.planning.robot_model import ARM_JOINTS, TCP_FRAME
 from cvfd.screw.se3 import pose_from_xyz_quat, pose_to_xyz_quat
-from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
+from cvfd.skill.demonstration import ARM_JOINTS, TCP_FRAME, Demonstration, TaskInstance, TaskKind
 
 #: Version of this layout; written to and checked in the metadata record.
 FORMAT_VERSION = "1"

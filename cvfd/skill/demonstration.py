@@ -13,13 +13,29 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import DemonstrationError
 from cvfd.screw.batch import poses_to_arrays
+
+
+#: Joint names of the arm, in the order of ``Demonstration.q``'s columns.
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+#: The frame whose poses a demonstration records: between the fingertips, where the
+#: pod or stem is held (see :mod:`cvfd.skill.segmentation` for why this point).
+TCP_FRAME = "panda_hand_tcp"
+
+
+class ArmKinematics(Protocol):
+    """What the skill layer needs of a robot model (``cvfd.planning.PandaModel`` is one):
+    forward kinematics to :data:`TCP_FRAME` and the joint position limits."""
+
+    limits: Any  # has q_min and q_max, arrays (7,) in rad
+
+    def fk(self, q: np.ndarray) -> pin.SE3: ...
 
 
 class TaskKind(str, enum.Enum):

@@ -27,10 +27,9 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import DataError, DemonstrationError
-from cvfd.planning.robot_model import ARM_JOINTS, PandaModel
-from cvfd.screw.se3 import pose_from_matrix, pose_from_xyz_quat, pose_to_xyz_quat
+from cvfd.screw.se3 import pose_from_matrix, pose_from_xyz_quat, pose_to_json
 from cvfd.skill.demo_io import atomic_write
-from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
+from cvfd.skill.demonstration import ARM_JOINTS, ArmKinematics, Demonstration, TaskInstance, TaskKind
 
 JOINT_COLUMNS = ("t", "q1", "q2", "q3", "q4", "q5", "q6", "q7")
 JOINT_WIDTH_COLUMNS = JOINT_COLUMNS + ("width",)
@@ -152,7 +151,7 @@ def _check_samples(table: _Table) -> np.ndarray:
     return t
 
 
-def _check_joint_limits(table: _Table, model: PandaModel) -> np.ndarray:
+def _check_joint_limits(table: _Table, model: ArmKinematics) -> np.ndarray:
     q = table.values[:, Q_SLICE]
     lo, hi = np.asarray(model.limits.q_min), np.asarray(model.limits.q_max)
     outside = (q < lo) | (q > hi)
@@ -188,7 +187,7 @@ def _demonstration(path: Path, **fields: Any) -> Demonstration:
 
 def import_joint_csv(
     path: str | os.PathLike,
-    model: PandaModel,
+    model: ArmKinematics,
     task: TaskInstance,
     kind: TaskKind = TaskKind.OTHER,
     metadata: dict[str, Any] | None = None,
@@ -303,15 +302,10 @@ def read_task_instance_json(path: str | os.PathLike) -> TaskInstance:
         raise DemonstrationError(f"{path}: {e}") from e
 
 
-def _object_json(T: pin.SE3) -> dict[str, list[float]]:
-    v = pose_to_xyz_quat(T)
-    return {"position": v[:3].tolist(), "quaternion": v[3:].tolist()}
-
-
 def write_task_instance_json(task: TaskInstance, path: str | os.PathLike) -> Path:
     """Write ``task`` in the format :func:`read_task_instance_json` reads (quaternions
     with ``qw >= 0``); atomic (temporary file + rename). Returns the path."""
     # One object per line: compact, yet readable and diffable by a person.
-    lines = [f"{INDENT * 2}{json.dumps(name)}: {json.dumps(_object_json(T))}" for name, T in task.objects.items()]
+    lines = [f"{INDENT * 2}{json.dumps(name)}: {json.dumps(pose_to_json(T))}" for name, T in task.objects.items()]
     text = "{\n" + f'{INDENT}"objects": {{\n' + ",\n".join(lines) + f"\n{INDENT}}}\n}}\n"
     return atomic_write(path, lambda stream: stream.write(text.encode("utf-8")))

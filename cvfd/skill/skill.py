@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import TransferError
-from cvfd.screw.se3 import pose_to_xyz_quat
+from cvfd.screw.se3 import pose_to_json
 from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
 from cvfd.skill.gripper_events import GripperAction, GripperEvent, GripperEventConfig, detect_gripper_events
 from cvfd.skill.roi import RoiConfig, assign_phases, roi_radii
@@ -91,18 +91,13 @@ class TaskPlan:
                     "object": w.object_name,
                     "sample_index": w.sample_index,
                     "enters_phase": w.enters_phase,
-                    "pose": _pose_json(w.T_w_tcp),
+                    "pose": pose_to_json(w.T_w_tcp),
                     "action": None if w.action is None else w.action.value,
                     "gripper_width_m": w.gripper_width_m,
                 }
                 for w in self.waypoints
             ],
         }
-
-
-def _pose_json(T: pin.SE3) -> dict:
-    v = pose_to_xyz_quat(T)
-    return {"position": v[:3].tolist(), "quaternion": v[3:].tolist()}
 
 
 def learn_skill(demo: Demonstration, config: SkillConfig = SkillConfig()) -> Skill:

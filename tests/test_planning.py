@@ -112,3 +112,10 @@ def test_harvest_transfers_and_plans(panda):
     motion = plan_motion(panda, Q_READY, plan)
     acts = [(s.object_name, s.action.value) for s in motion.steps if s.action is not None]
     assert acts == [("slot", "grasp"), ("tray", "release")]
+
+
+def test_collision_model_sees_self_collision(panda):
+    assert not panda.self_collision(Q_READY)
+    folded = Q_READY.copy()
+    folded[1], folded[3] = 1.7, -3.0  # shoulder forward, elbow fully bent: hand into the arm
+    assert panda.self_collision(folded)

@@ -50,7 +50,30 @@ class PerceptionError(CvfdError):
 
 
 class RobotFault(CvfdError):
-    """The robot reported a fault (reflex, communication, user stop)."""
+    """The robot reported a fault (reflex, communication, user stop).
+
+    ``kind`` is one of :class:`cvfd.hal.types.FaultKind`'s values, so that callers can
+    decide by kind; the message says what happened in words."""
+
+    def __init__(self, message: str, kind: str = "unknown"):
+        super().__init__(message)
+        self.kind = kind
+
+
+class ReflexError(RobotFault):
+    """The robot stopped itself: a limit or discontinuity reflex, or a collision."""
+
+
+class CommunicationError(RobotFault):
+    """The connection to the robot (or camera) broke or missed its deadlines."""
+
+
+class UserStopError(RobotFault):
+    """The user stop (or an external e-stop) is engaged."""
+
+
+class CameraError(CvfdError):
+    """The camera gave no frame (timeout, disconnected) or an unusable one."""
 
 
 class GripperError(CvfdError):

@@ -81,6 +81,14 @@ class PandaModel:
         pin.framesForwardKinematics(self.model, self.data, q)
         return pin.SE3(self.data.oMf[self.tcp_id])  # copy: oMf is overwritten by the next call
 
+    def fk_frame(self, q: np.ndarray, frame: str) -> pin.SE3:
+        """``T_base_frame`` of any frame of the model (``panda_hand``, ``panda_link8``...)."""
+        fid = self.model.getFrameId(frame)
+        if fid >= self.model.nframes:
+            raise ConfigError(f"the Panda model has no frame {frame!r}")
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return pin.SE3(self.data.oMf[fid])
+
     def fk_jacobian(self, q: np.ndarray) -> tuple[pin.SE3, np.ndarray]:
         """``T_base_tcp`` and the (6, 7) body Jacobian of the TCP (LOCAL frame)."""
         # computeJointJacobians also runs forward kinematics (computeFrameJacobian does

@@ -10,18 +10,18 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cvfd.errors import ConfigError, CvfdError
+from cvfd.errors import ConfigError
 from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.gripper_events import GripperEventConfig
 from cvfd.skill.roi import RoiConfig
 from cvfd.skill.segmentation import SegmentationConfig
 from cvfd.skill.skill import SkillConfig
+from cvfd.typed_config import build_section
 
 
 @dataclass(frozen=True)
@@ -42,43 +42,6 @@ _SECTIONS: dict[str, tuple[tuple[str, ...], type]] = {
 
 #: The documented default configuration shipped with the sources.
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "cvfd.toml"
-
-
-def _check_type(value: Any, annotation: Any) -> bool:
-    origin = typing.get_origin(annotation)
-    if origin is typing.Literal:
-        return value in typing.get_args(annotation)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        return any(_check_type(value, a) for a in typing.get_args(annotation))
-    if annotation is type(None):
-        return value is None
-    if annotation is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if annotation is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if annotation is bool:
-        return isinstance(value, bool)
-    if annotation is str:
-        return isinstance(value, str)
-    return True
-
-
-def build_section(cls: type, table: dict, where: str) -> Any:
-    """Instance of dataclass ``cls`` from a TOML table, with checked keys and types."""
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: expected a table of options")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(table) - fields)
-    if unknown:
-        raise ConfigError(f"{where}: unknown option(s) {unknown}; known: {sorted(fields)}")
-    for key, value in table.items():
-        if not _check_type(value, hints[key]):
-            raise ConfigError(f"{where}.{key}: {value!r} is not a valid {hints[key]}")
-    try:
-        return cls(**table)
-    except (CvfdError, ValueError, TypeError) as e:
-        raise ConfigError(f"{where}: {e}") from e
 
 
 def load_config(path: str | Path | None = None) -> CvfdConfig:

@@ -1,0 +1,53 @@
+"""Typed option objects from TOML tables: checked keys, types and ranges.
+
+A small module with no dependencies inside cvfd, so that every layer can read its
+own section (the panel spec, the pipeline options) without importing the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from typing import Any
+
+from cvfd.errors import ConfigError, CvfdError
+
+
+def _check_type(value: Any, annotation: Any) -> bool:
+    origin = typing.get_origin(annotation)
+    if origin is typing.Literal:
+        return value in typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_check_type(value, a) for a in typing.get_args(annotation))
+    if annotation is type(None):
+        return value is None
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is str:
+        return isinstance(value, str)
+    return True
+
+
+def build_section(cls: type, table: dict, where: str) -> Any:
+    """Instance of dataclass ``cls`` from a TOML table, with checked keys and types."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table of options")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - fields)
+    if unknown:
+        raise ConfigError(f"{where}: unknown option(s) {unknown}; known: {sorted(fields)}")
+    for key, value in table.items():
+        if not _check_type(value, hints[key]):
+            raise ConfigError(f"{where}.{key}: {value!r} is not a valid {hints[key]}")
+    try:
+        return cls(**table)
+    except (CvfdError, ValueError, TypeError) as e:
+        raise ConfigError(f"{where}: {e}") from e
+
+

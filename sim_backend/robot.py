@@ -1,0 +1,882 @@
+"""The simulated Panda: 1 kHz command streams, libfranka-like reflexes, collisions.
+
+:class:`SimRobot` implements :class:`cvfd.hal.protocols.Robot` on simulated time
+(:class:`~sim_backend.clock.SimClock`), kinematically: commands are followed exactly
+(ideal tracking), and what the real robot would refuse or stop on is refused or
+stopped here, with the error kinds cvfd meets on the real robot.
+
+Reflexes of :meth:`SimRobot.execute`, checked in this order before anything moves:
+
+- mode not IDLE: ``NOT_READY`` (user stop engaged: :class:`UserStopError`; no
+  connection: :class:`CommunicationError`); nothing moves;
+- first command further than ``start_tolerance_rad`` (1e-3 rad) from the arm on any
+  joint: ``START_MISMATCH``; nothing moves. Within the tolerance the arm is taken to
+  be at the first command (the difference is sensor-noise level), so the stream's
+  own finite differences are what is judged, as in :mod:`cvfd.planning.check`;
+- the stream's 1 kHz finite differences, robot at rest before and after (libfranka
+  differences its position commands the same way): position outside
+  ``[q_min, q_max]`` (``JOINT_POSITION_LIMIT``), velocity above ``dq_max``
+  (``JOINT_VELOCITY_LIMIT``), acceleration above ``ddq_max``
+  (``JOINT_ACCELERATION_DISCONTINUITY``), jerk above ``dddq_max``
+  (``JOINT_JERK_DISCONTINUITY``), with PANDA_LIMITS. Only values above the limit are
+  rejected (relative slack 1e-6 for float rounding; no safety margin). The arm
+  follows the stream up to the command before the first offending one and stops
+  there, like the real controller that meets the bad command in its 1 kHz loop;
+  when two quantities break at the same command, position is reported before
+  velocity, acceleration and jerk. An abrupt end (the stream does not come to rest)
+  breaks at the end padding: the arm is at the last command, the fault reported.
+
+Collision reflex: the arm's links 1-7, the hand and the finger boxes (the URDF's
+collision geometry, fingers at the width the gripper set) are tested with coal
+against :meth:`World.collision_objects` (which leaves out what the gripper holds, so
+the fingers never collide with their own object). ``panda_link0`` is not tested: the
+base is bolted to the workcell and cannot move into anything. Rate: a check at the
+start, then at most every ``collision_check_period_s`` (2 ms) and earlier whenever
+the arm may have moved ``max_motion_per_check_m`` (1 mm) since the last check. That
+motion is bounded from the joint increments, ``sum_i |dq_i| R_i`` with ``R_i`` the
+reach of everything distal to joint i (links, hand, fingers, held objects; triangle
+inequality along the chain, a config-independent bound), so no part of the arm moves
+more than 1 mm between two checks and nothing thicker than that (the robot part and
+the obstacle together, along the motion) can be passed through unseen. A single
+1 ms step that may move more is checked at interpolated configurations within the
+step. On contact the arm stops at the last configuration checked free (within 1 mm
+of the contact), mode REFLEX, and the fault names the robot link and the world
+object. Broad phase: axis-aligned boxes (robot geometry boxes placed per check,
+world boxes cached until the world changes) in numpy; narrow phase: ``coal.collide``
+on the overlapping pairs only.
+
+Objects attached to the hand (the gripper's grasp) move with it: their ``T_base_obj``
+is set to ``T_base_hand * T_hand_obj`` at every check and at the end. Their contacts
+with the world are logged (not a reflex: the judge needs them, e.g. the pod touching
+the collar). Every execution and every guiding stroke leaves an
+:class:`ExecutionRecord` in :attr:`SimRobot.executions`: the configurations passed,
+robot contacts, held-object contacts, the outcome.
+
+Not modelled: dynamics, tracking error, torque limits, self-collision (the planner
+checks it), the Cartesian limits, collisions while the gripper's fingers move.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from cvfd.errors import CommunicationError, DataError, ReflexError, RobotFault, UserStopError
+from cvfd.hal.types import (
+    CONTROL_PERIOD_S,
+    ExecutionResult,
+    FaultKind,
+    GuidingRecording,
+    JointState,
+    JointTrajectory,
+    RobotMode,
+)
+from cvfd.planning.limits import PANDA_LIMITS, JointLimits
+from cvfd.planning.robot_model import FINGER_JOINTS, Q_READY, panda_description_files
+from cvfd.skill.demonstration import TCP_FRAME
+from sim_backend.clock import SimClock
+from sim_backend.faults import FaultInjection, FaultInjector
+from sim_backend.world import World
+
+#: Joints of the arm (the model's first 7 configuration entries).
+ARM_DOF = 7
+#: The frame the gripper, the camera and held objects are placed in.
+HAND_FRAME = "panda_hand"
+#: Franka Hand: largest opening (m), i.e. 4 cm per finger.
+MAX_FINGER_WIDTH_M = 0.08
+#: Links whose geometry is never tested against the world (the base is bolted down).
+STATIC_LINKS = ("panda_link0",)
+#: Rest samples before and after a stream: a jerk stencil reaches three samples back.
+_REST_PADDING = 3
+#: Quantities of the finite-difference checks, in reporting priority, with the kind.
+_DIFFERENCE_KINDS = (
+    ("velocity", FaultKind.JOINT_VELOCITY_LIMIT, "rad/s"),
+    ("acceleration", FaultKind.JOINT_ACCELERATION_DISCONTINUITY, "rad/s^2"),
+    ("jerk", FaultKind.JOINT_JERK_DISCONTINUITY, "rad/s^3"),
+)
+#: What an attached object is attached to (``WorldObject.attached_to``).
+ATTACHED_TO_HAND = "hand"
+
+
+@dataclass(frozen=True)
+class SimRobotConfig:
+    """Options of :class:`SimRobot` (SI units).
+
+    Attributes
+    ----------
+    limits : JointLimits
+        Position, velocity, acceleration and jerk limits the reflexes hold.
+    limit_slack : float
+        Relative slack on the dynamic limits for float rounding (not a margin).
+    position_slack_rad : float
+        Absolute slack on the position limits (rad), for float rounding.
+    start_tolerance_rad : float
+        Largest difference between the first command and the arm (any joint).
+    collision_check_period_s : float
+        Longest time between two collision checks while moving.
+    max_motion_per_check_m : float
+        Largest motion of any point of the arm (or of a held object) between two
+        collision checks; also how far before a contact the arm can stop.
+    """
+
+    limits: JointLimits = field(default_factory=lambda: PANDA_LIMITS)
+    limit_slack: float = 1e-6
+    position_slack_rad: float = 1e-9
+    start_tolerance_rad: float = 1e-3
+    collision_check_period_s: float = 0.002
+    max_motion_per_check_m: float = 0.001
+
+    def __post_init__(self) -> None:
+        if self.collision_check_period_s < CONTROL_PERIOD_S:
+            raise ValueError("collision_check_period_s must be at least one control period (1 ms)")
+        if not self.max_motion_per_check_m > 0.0:
+            raise ValueError("max_motion_per_check_m must be > 0")
+        if not self.start_tolerance_rad >= 0.0:
+            raise ValueError("start_tolerance_rad must be >= 0")
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A robot part touching a world object at ``t_s`` (simulated time, s)."""
+
+    t_s: float
+    robot_part: str
+    world_object: str
+
+
+@dataclass(frozen=True)
+class HeldContact:
+    """An object held by the gripper touching a world object at ``t_s`` (s)."""
+
+    t_s: float
+    held_object: str
+    world_object: str
+
+
+@dataclass
+class ExecutionRecord:
+    """What one execution (or guiding stroke) did, for the judge.
+
+    ``kind``: ``"execute"`` or ``"guide"``; ``t_start_s``, ``t_end_s``: simulated time;
+    ``q`` (n, 7): the configurations the arm went through at 1 kHz, from its start to
+    where it stopped (for an execution a view of the command stream, no copy);
+    ``contacts``: robot parts touching the world (a collision reflex);
+    ``held_contacts``: held objects touching the world, at every collision check;
+    ``completed`` and ``fault``: the outcome.
+    """
+
+    kind: str
+    t_start_s: float
+    t_end_s: float
+    q: np.ndarray
+    contacts: list[Contact]
+    held_contacts: list[HeldContact]
+    completed: bool
+    fault: RobotFault | None
+
+
+@dataclass(frozen=True)
+class _LimitViolation:
+    """The first command ``index`` at which a stream breaks a limit (``index`` may be
+    past the stream's end: the stop after it is abrupt)."""
+
+    index: int
+    kind: FaultKind
+    message: str
+
+
+@dataclass
+class _FollowOutcome:
+    """Where :meth:`SimRobot._follow` left the arm: index ``at`` of the stream,
+    the contacts that stopped it (empty: none), whether stop() or a user stop
+    interrupted it, the held-object contacts seen."""
+
+    at: int
+    contacts: list[Contact]
+    interrupted: bool
+    held_contacts: list[HeldContact]
+
+
+# ----------------------------------------------------------------------------- limits
+
+
+def first_limit_violation(
+    q: np.ndarray, limits: JointLimits, rate_hz: float, slack: float = 1e-6, position_slack_rad: float = 1e-9
+) -> _LimitViolation | None:
+    """The first command of the stream ``q`` (K, 7) rad that breaks a limit, or None.
+
+    The stream is padded with the robot at rest at ``q[0]`` before and at ``q[-1]``
+    after; velocity, acceleration and jerk are backward differences at ``rate_hz``
+    (as in :func:`cvfd.planning.check.finite_differences`). A difference belongs to
+    the newest command of its stencil: that is the command the controller refuses.
+    """
+    K = len(q)
+    dt = 1.0 / rate_hz
+    P = np.concatenate([np.repeat(q[:1], _REST_PADDING, axis=0), q, np.repeat(q[-1:], _REST_PADDING, axis=0)])
+    candidates: list[tuple[int, int, _LimitViolation]] = []  # (command, priority, violation)
+
+    outside = np.maximum(limits.q_min - position_slack_rad - q, q - limits.q_max - position_slack_rad)  # > 0: out
+    bad = np.flatnonzero((outside > 0.0).any(axis=1))
+    if len(bad):
+        k = int(bad[0])
+        j = int(np.argmax(outside[k]))
+        limit = limits.q_min[j] if q[k, j] < limits.q_min[j] else limits.q_max[j]
+        candidates.append((k, 0, _LimitViolation(
+            k, FaultKind.JOINT_POSITION_LIMIT,
+            f"joint {j + 1} commanded to {q[k, j]:.4f} rad, beyond its limit {limit:.4f} rad, "
+            f"at command {k} (t = {k * dt:.3f} s of the trajectory)")))
+
+    d = P
+    caps = (limits.dq_max, limits.ddq_max, limits.dddq_max)
+    for order, ((name, kind, unit), cap) in enumerate(zip(_DIFFERENCE_KINDS, caps), start=1):
+        d = np.diff(d, axis=0)  # order-th difference, unscaled: (K + 2P - order, 7)
+        ratio = np.abs(d) * (rate_hz**order / cap)
+        bad = np.flatnonzero((ratio > 1.0 + slack).any(axis=1))
+        if not len(bad):
+            continue
+        i = int(bad[0])
+        # d[i] has P[i + order] as its newest sample, which is command i + order - P.
+        k = i + order - _REST_PADDING
+        j = int(np.argmax(ratio[i]))
+        value = d[i, j] * rate_hz**order
+        where = f"at command {k} (t = {k * dt:.3f} s of the trajectory)" if k < K else "when the stream ends (it does not come to rest)"
+        candidates.append((k, order, _LimitViolation(
+            k, kind,
+            f"joint {j + 1} {name} {value:.4g} {unit} above its limit {cap[j]:.4g} {unit} "
+            f"({abs(value) / cap[j]:.2f} x) {where}")))
+    if not candidates:
+        return None
+    return min(candidates, key=lambda c: (c[0], c[1]))[2]
+
+
+# -------------------------------------------------------------------------- geometry
+
+
+def _obb_to_aabb(T: np.ndarray, centre: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box (lo, hi), each (..., 3), of local boxes ``centre``/``half``
+    (..., 3) placed by homogeneous transforms ``T`` (..., 4, 4)."""
+    R = T[..., :3, :3]
+    c = np.einsum("...ij,...j->...i", R, centre) + T[..., :3, 3]
+    h = np.einsum("...ij,...j->...i", np.abs(R), half)
+    return c - h, c + h
+
+
+def _local_box(geometry) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half extents (3,) of a coal geometry's box in its own frame."""
+    geometry.computeLocalAABB()
+    lo = np.array(geometry.aabb_local.min_, dtype=float)
+    hi = np.array(geometry.aabb_local.max_, dtype=float)
+    return (lo + hi) / 2.0, (hi - lo) / 2.0
+
+
+def _box_corners(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    return centre + signs * half  # (8, 3)
+
+
+def _coal_transform(T: np.ndarray) -> coal.Transform3s:
+    return coal.Transform3s(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
+
+
+class _WorldSnapshot:
+    """The world's collision objects with their base-frame boxes, valid for one
+    ``World.version`` (rebuilt when something else moved)."""
+
+    def __init__(self, world: World, box_cache: dict[str, tuple[object, np.ndarray, np.ndarray]]):
+        self.names: list[str] = []
+        self.geometries: list[object] = []
+        self.transforms: list[coal.Transform3s] = []
+        lo, hi = [], []
+        for name, geometry, T_base_obj in world.collision_objects():
+            cached = box_cache.get(name)
+            if cached is None or cached[0] is not geometry:
+                cached = (geometry, *_local_box(geometry))
+                box_cache[name] = cached
+            T = T_base_obj.homogeneous
+            a, b = _obb_to_aabb(T, cached[1], cached[2])
+            self.names.append(name)
+            self.geometries.append(geometry)
+            self.transforms.append(_coal_transform(T))
+            lo.append(a)
+            hi.append(b)
+        self.lo = np.array(lo).reshape(-1, 3)
+        self.hi = np.array(hi).reshape(-1, 3)
+
+    def overlapping(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Indices (M, 2) of (query box, world object) pairs whose boxes overlap;
+        ``lo``, ``hi`` (Q, 3) the query boxes."""
+        if not len(self.names) or not len(lo):
+            return np.zeros((0, 2), dtype=int)
+        # Coarse pass on the union of the query boxes: most of the world is far away.
+        near = np.flatnonzero(np.all((self.lo <= hi.max(axis=0)) & (self.hi >= lo.min(axis=0)), axis=1))
+        if not len(near):
+            return np.zeros((0, 2), dtype=int)
+        hit = np.all((lo[:, None, :] <= self.hi[near][None]) & (hi[:, None, :] >= self.lo[near][None]), axis=2)
+        pairs = np.argwhere(hit)
+        pairs[:, 1] = near[pairs[:, 1]]
+        return pairs
+
+
+class _ArmGeometry:
+    """The collision geometry of links 1-7, hand and fingers, on the full model."""
+
+    def __init__(self, model: pin.Model, geom_model: pin.GeometryModel):
+        keep = [
+            g for g in geom_model.geometryObjects if model.frames[g.parentFrame].name not in STATIC_LINKS
+        ]
+        self.link_names = [model.frames[g.parentFrame].name for g in keep]
+        self.geometries = [g.geometry for g in keep]
+        self.joint_ids = sorted({int(g.parentJoint) for g in keep})  # joints whose placement is read
+        slot = {j: i for i, j in enumerate(self.joint_ids)}
+        self.joint_slot = np.array([slot[int(g.parentJoint)] for g in keep])
+        self.T_joint_geom = np.array([g.placement.homogeneous for g in keep])  # (G, 4, 4)
+        boxes = [_local_box(g.geometry) for g in keep]
+        self.centre = np.array([b[0] for b in boxes])
+        self.half = np.array([b[1] for b in boxes])
+        # Radius of each geometry around its joint's origin (placement included).
+        self.radius = np.array([
+            np.linalg.norm(_box_corners(c, h) @ T[:3, :3].T + T[:3, 3], axis=1).max()
+            for c, h, T in zip(self.centre, self.half, self.T_joint_geom)
+        ])
+        self.parent_joint = np.array([int(g.parentJoint) for g in keep])
+
+
+# ----------------------------------------------------------------------------- robot
+
+
+class SimRobot:
+    """The Panda in simulation (implements :class:`cvfd.hal.protocols.Robot`).
+
+    Parameters
+    ----------
+    world : World, optional
+        What the arm can collide with (an empty world if omitted).
+    clock : SimClock, optional
+        Shared simulated time (a new clock at 0 s if omitted).
+    faults : FaultInjection or FaultInjector, optional
+        Injected faults (none by default); the gripper shares the injector.
+    config : SimRobotConfig
+    q_start : ndarray (7,), optional
+        Initial joint angles (rad), Franka's ready pose by default.
+    """
+
+    def __init__(
+        self,
+        world: World | None = None,
+        clock: SimClock | None = None,
+        faults: FaultInjection | FaultInjector | None = None,
+        config: SimRobotConfig = SimRobotConfig(),
+        q_start: np.ndarray | None = None,
+    ):
+        self.world = world if world is not None else World()
+        self.clock = clock if clock is not None else SimClock()
+        self.faults = faults if isinstance(faults, FaultInjector) else FaultInjector(faults)
+        self.config = config
+        self.executions: list[ExecutionRecord] = []
+
+        urdf, _, share = panda_description_files()
+        self._model = pin.buildModelFromUrdf(str(urdf))
+        self._data = self._model.createData()
+        geom = pin.buildGeomFromUrdf(self._model, str(urdf), pin.COLLISION, package_dirs=[str(share)])
+        self._arm = _ArmGeometry(self._model, geom)
+        self._finger_idx_q = [self._model.joints[self._model.getJointId(n)].idx_q for n in FINGER_JOINTS]
+        self._hand_joint, self._T_joint_hand = self._frame_on_joint(HAND_FRAME)
+        _, self._T_joint_tcp = self._frame_on_joint(TCP_FRAME)
+        self._T_hand_tcp = np.linalg.solve(self._T_joint_hand, self._T_joint_tcp)
+        self._reach_base = self._reach_radii()
+
+        self._q_full = pin.neutral(self._model)
+        self._finger_width_m = MAX_FINGER_WIDTH_M
+        self._q = np.array(Q_READY if q_start is None else q_start, dtype=float)
+        self._check_q(self._q, "q_start")
+        self._dq = np.zeros(ARM_DOF)
+        self._mode = RobotMode.IDLE
+        self._user_stop_engaged = False
+        self._interrupt = threading.Event()  # set by stop() / set_user_stop(True) from any thread
+        self._attached: dict[str, np.ndarray] = {}  # name -> T_hand_obj (4, 4)
+        self._gripper_mounted = False
+        self._recording: tuple[float, list[np.ndarray], list[np.ndarray]] | None = None
+
+        self._box_cache: dict[str, tuple[object, np.ndarray, np.ndarray]] = {}
+        self._snapshot: _WorldSnapshot | None = None
+        self._snapshot_version = -1
+        self._req = coal.CollisionRequest()
+        self._res = coal.CollisionResult()
+
+    # ------------------------------------------------------------------ protocol
+
+    @property
+    def mode(self) -> RobotMode:
+        return self._mode
+
+    def state(self) -> JointState:
+        """Joint state now; raises :class:`CommunicationError` while the link is down."""
+        if self._mode is RobotMode.OFFLINE:
+            raise CommunicationError(
+                "no connection to the robot: its state is unknown. Check the network cable and "
+                "the robot's controller, then call recover().", kind=FaultKind.COMMUNICATION.value)
+        return JointState(t_s=self.clock.now_s, q=self._q.copy(), dq=self._dq.copy(), mode=self._mode)
+
+    def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
+        """Run a 1 kHz command stream to its end or to the first reflex (module doc)."""
+        if not isinstance(trajectory, JointTrajectory):
+            raise DataError(f"execute() takes a JointTrajectory, got {type(trajectory).__name__}")
+        if abs(trajectory.period_s - CONTROL_PERIOD_S) > 1e-12:
+            raise DataError(
+                f"the Panda takes commands every {CONTROL_PERIOD_S * 1e3:g} ms; this trajectory is sampled every "
+                f"{trajectory.period_s * 1e3:g} ms. Resample it with JointTrajectory.from_trajectory().")
+        t0 = self.clock.now_s
+        refusal = self._refusal(trajectory)
+        if refusal is not None:
+            return self._finish("execute", t0, self._q[None].copy(), _FollowOutcome(0, [], False, []), False, refusal)
+
+        q_cmd = trajectory.q
+        K = len(q_cmd)
+        rate_hz = 1.0 / CONTROL_PERIOD_S
+        cfg = self.config
+        violation = first_limit_violation(q_cmd, cfg.limits, rate_hz, cfg.limit_slack, cfg.position_slack_rad)
+        injected = self.faults.execution_fault(t0, (K - 1) * CONTROL_PERIOD_S)
+
+        # Candidate ends: (number of commands executed, what ends it). Earliest wins;
+        # at a tie the robot's own limit check comes first (it acts on the command).
+        ends: list[tuple[int, int, object]] = [(K, 2, None)]
+        if violation is not None:
+            ends.append((max(1, min(violation.index, K)), 0, violation))
+        if injected is not None:
+            ends.append((min(K, int(math.floor(injected.after_s / CONTROL_PERIOD_S + 1e-9)) + 1), 1, injected))
+        n_run, _, cause = min(ends, key=lambda e: (e[0], e[1]))
+
+        self._q = q_cmd[0].copy()
+        self._mode = RobotMode.MOVING
+        self._interrupt.clear()
+        outcome = self._follow(q_cmd[:n_run], t0)
+        at = outcome.at
+
+        fault: RobotFault | None = None
+        if outcome.contacts:
+            c = outcome.contacts[0]
+            others = f" (and {len(outcome.contacts) - 1} more contacts)" if len(outcome.contacts) > 1 else ""
+            fault = ReflexError(
+                f"collision reflex: {c.robot_part} touched {c.world_object!r}{others} at t = {c.t_s:.3f} s, "
+                f"{c.t_s - t0:.3f} s into the trajectory; the arm stopped there. Call recover() and move it away "
+                "from the obstacle; check the object poses the plan used.", kind=FaultKind.COLLISION.value)
+            self._mode = RobotMode.REFLEX
+        elif outcome.interrupted:
+            fault = self._interrupted_fault()
+        elif cause is violation and violation is not None:
+            fault = ReflexError(
+                f"{violation.kind.value.replace('_', ' ')} reflex: {violation.message}; the arm stopped at the "
+                "last command before it. Nothing beyond was executed: time-scale the path within the robot's "
+                "limits (cvfd.planning.timescale) and call recover().", kind=violation.kind.value)
+            self._mode = RobotMode.REFLEX
+        elif cause is injected and injected is not None:
+            if injected.kind is FaultKind.COMMUNICATION:
+                fault = CommunicationError(
+                    f"{injected.message}: the robot stopped at t = {self.clock.now_s + at * CONTROL_PERIOD_S:.3f} s; "
+                    "call recover() to reconnect.", kind=FaultKind.COMMUNICATION.value)
+                self._mode = RobotMode.OFFLINE
+            else:
+                fault = ReflexError(
+                    f"{injected.message} (fault injection); the arm stopped {at * CONTROL_PERIOD_S:.3f} s into the "
+                    "trajectory. Call recover().", kind=injected.kind.value)
+                self._mode = RobotMode.REFLEX
+        else:
+            self._mode = RobotMode.IDLE
+        completed = fault is None and not outcome.interrupted and at == K - 1
+        self._dq = trajectory.dq[-1].copy() if completed else np.zeros(ARM_DOF)
+        return self._finish("execute", t0, q_cmd[: at + 1], outcome, completed, fault)
+
+    def stop(self) -> None:
+        """Stop any motion at the next collision check (the arm is kinematic: it is
+        at rest at once). An execution stopped this way reports ``completed=False``
+        without a fault."""
+        self._interrupt.set()
+
+    def recover(self) -> None:
+        """REFLEX -> IDLE; USER_STOP -> IDLE once the user stop is released (raises
+        :class:`UserStopError` while it is engaged); OFFLINE -> IDLE after reconnecting
+        (takes ``faults.config.reconnect_s`` of simulated time)."""
+        if self._mode is RobotMode.USER_STOP or self._user_stop_engaged:
+            if self._user_stop_engaged:
+                raise UserStopError(
+                    "the user stop is engaged: release it (turn the button) before recovering.",
+                    kind=FaultKind.USER_STOP.value)
+            self._mode = RobotMode.IDLE
+        elif self._mode is RobotMode.OFFLINE:
+            self.clock.advance(self.faults.config.reconnect_s)
+            self._mode = RobotMode.IDLE
+        elif self._mode is RobotMode.REFLEX:
+            self._mode = RobotMode.IDLE
+        self._dq = np.zeros(ARM_DOF)
+
+    def start_guiding(self) -> None:
+        """Enter guiding mode (from IDLE); the joint stream is recorded from now."""
+        if self._mode is not RobotMode.IDLE:
+            raise self._not_ready("start guiding")
+        self._mode = RobotMode.GUIDING
+        self._recording = (self.clock.now_s, [self._q[None].copy()], [np.array([self._finger_width_m])])
+
+    def stop_guiding(self) -> GuidingRecording:
+        """Leave guiding mode; the 1 kHz joint stream (and gripper width, if a gripper
+        is mounted) since :meth:`start_guiding`."""
+        if self._recording is None:
+            raise self._not_ready("stop guiding (it was not started)")
+        _, qs, ws = self._recording
+        self._recording = None
+        if self._mode is RobotMode.GUIDING:
+            self._mode = RobotMode.IDLE
+        q = np.concatenate(qs)
+        t = np.arange(len(q)) * CONTROL_PERIOD_S
+        width = np.concatenate(ws) if self._gripper_mounted else None
+        return GuidingRecording(t=t, q=q, gripper_width_m=width)
+
+    # ------------------------------------------------------------------ sim-only
+
+    def set_user_stop(self, engaged: bool) -> None:
+        """Press (True) or release (False) the user stop. Pressing stops any motion
+        and puts the robot in USER_STOP; after release, :meth:`recover` clears it."""
+        self._user_stop_engaged = bool(engaged)
+        if engaged:
+            self._interrupt.set()
+            self._mode = RobotMode.USER_STOP
+            self._dq = np.zeros(ARM_DOF)
+
+    def guide(self, q_target: np.ndarray, duration_s: float) -> ExecutionResult:
+        """A person pulls the arm smoothly (minimum-jerk) to ``q_target`` (7,) rad over
+        ``duration_s``, in 1 kHz steps that are recorded. A collision stops the arm at
+        the obstacle (the person cannot push through): ``completed=False`` with a
+        collision fault; the robot stays in guiding mode."""
+        q_target = np.asarray(q_target, dtype=float)
+        self._check_q(q_target, "q_target")
+        n = max(1, int(round(duration_s / CONTROL_PERIOD_S)))
+        tau = np.arange(1, n + 1) / n
+        s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+        return self.guide_along(self._q + s[:, None] * (q_target - self._q))
+
+    def guide_along(self, q_samples: np.ndarray) -> ExecutionResult:
+        """A person moves the arm through ``q_samples`` (N, 7) rad, one per control
+        period after the current configuration (recorded; collisions stop it)."""
+        if self._mode is not RobotMode.GUIDING:
+            raise self._not_ready("be guided (call start_guiding() first)")
+        q_samples = np.atleast_2d(np.asarray(q_samples, dtype=float))
+        if q_samples.ndim != 2 or q_samples.shape[1] != ARM_DOF or not np.all(np.isfinite(q_samples)):
+            raise DataError(f"guide_along() takes finite joint samples (N, 7), got shape {q_samples.shape}")
+        lim = self.config.limits
+        if np.any(q_samples < lim.q_min) or np.any(q_samples > lim.q_max):
+            raise DataError("a person cannot move the arm beyond its joint limits: samples out of range")
+        t0 = self.clock.now_s
+        stream = np.concatenate([self._q[None], q_samples])
+        self._interrupt.clear()
+        outcome = self._follow(stream, t0)
+        passed = stream[1 : outcome.at + 1]
+        self._record(passed)
+        fault = None
+        if outcome.contacts:
+            c = outcome.contacts[0]
+            fault = ReflexError(
+                f"guided into an obstacle: {c.robot_part} touched {c.world_object!r} at t = {c.t_s:.3f} s",
+                kind=FaultKind.COLLISION.value)
+        elif outcome.interrupted:
+            fault = self._interrupted_fault()
+        self._dq = (stream[outcome.at] - stream[outcome.at - 1]) / CONTROL_PERIOD_S if outcome.at > 0 and fault is None else np.zeros(ARM_DOF)
+        completed = fault is None and outcome.at == len(stream) - 1
+        return self._finish("guide", t0, stream[: outcome.at + 1], outcome, completed, fault)
+
+    def hold(self, duration_s: float) -> None:
+        """Let ``duration_s`` pass with the arm still (recorded while guiding)."""
+        self._pass_time(duration_s, self._finger_width_m, self._finger_width_m)
+
+    def teleport(self, q: np.ndarray) -> None:
+        """Put the arm at ``q`` (7,) rad at once (test set-up; no collision check).
+        Held objects come along."""
+        q = np.asarray(q, dtype=float)
+        self._check_q(q, "q")
+        self._q = q.copy()
+        self._dq = np.zeros(ARM_DOF)
+        self._move_attached(self._placements(self._q)[1])
+
+    # -------------------------------------------------------------- hand, gripper
+
+    def T_base_hand(self) -> pin.SE3:
+        """Pose of the ``panda_hand`` frame now."""
+        return pin.SE3(self._placements(self._q)[1])
+
+    def T_base_tcp(self) -> pin.SE3:
+        """Pose of the ``panda_hand_tcp`` frame (between the fingertips) now."""
+        return pin.SE3(self._placements(self._q)[1] @ self._T_hand_tcp)
+
+    @property
+    def finger_width_m(self) -> float:
+        return self._finger_width_m
+
+    def set_finger_width(self, width_m: float) -> None:
+        """Finger opening (m) for the collision geometry: the gripper sets it."""
+        if not 0.0 <= width_m <= MAX_FINGER_WIDTH_M + 1e-9:
+            raise DataError(f"finger width must be in [0, {MAX_FINGER_WIDTH_M}] m, got {width_m}")
+        self._finger_width_m = float(min(width_m, MAX_FINGER_WIDTH_M))
+
+    def mount_gripper(self) -> None:
+        """A gripper is on the flange: guiding recordings carry its width."""
+        self._gripper_mounted = True
+
+    def attach(self, name: str, T_hand_obj: pin.SE3) -> None:
+        """Attach world object ``name`` to the hand at ``T_hand_obj``: it moves with
+        the hand and leaves the collision set (``attached_to = "hand"``)."""
+        obj = self.world.objects[name]
+        obj.attached_to = ATTACHED_TO_HAND
+        self._attached[name] = np.array(T_hand_obj.homogeneous)
+        self.world.move(name, pin.SE3(self._placements(self._q)[1] @ self._attached[name]))
+
+    def detach(self, name: str) -> None:
+        """Let go of ``name``: it stays where it is and collides again."""
+        self._attached.pop(name, None)
+        obj = self.world.objects.get(name)
+        if obj is not None:
+            obj.attached_to = None
+            self.world.move(name, obj.T_base_obj)  # same pose; marks the world changed
+
+    def attached_objects(self) -> dict[str, pin.SE3]:
+        """Attached objects and their ``T_hand_obj``."""
+        return {n: pin.SE3(T) for n, T in self._attached.items()}
+
+    def _pass_time(self, duration_s: float, width_from_m: float, width_to_m: float) -> None:
+        """Let time pass with the arm still (the gripper's fingers moving from
+        ``width_from_m`` to ``width_to_m``); recorded at 1 kHz while guiding."""
+        if duration_s < 0.0:
+            raise DataError(f"a duration must be >= 0 s, got {duration_s}")
+        n = int(round(duration_s / CONTROL_PERIOD_S))
+        if self._mode is RobotMode.GUIDING and self._recording is not None and n > 0:
+            f = np.arange(1, n + 1) / n
+            self._recording[1].append(np.repeat(self._q[None], n, axis=0))
+            self._recording[2].append(width_from_m + f * (width_to_m - width_from_m))
+            self.clock.advance(n * CONTROL_PERIOD_S)
+        else:
+            self.clock.advance(duration_s)
+
+    # ------------------------------------------------------------------ internals
+
+    def _frame_on_joint(self, frame: str) -> tuple[int, np.ndarray]:
+        fid = self._model.getFrameId(frame)
+        f = self._model.frames[fid]
+        return int(f.parentJoint), np.array(f.placement.homogeneous)
+
+    def _reach_radii(self) -> np.ndarray:
+        """``R_i`` (7,) m: how far from arm joint i's origin any robot geometry can be,
+        whatever the configuration (sum of the joint offsets along the chain plus the
+        geometry's radius; finger joints add their full travel)."""
+        model = self._model
+        offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
+        for j in range(model.njoints):
+            if model.names[j] in FINGER_JOINTS:
+                offset[j] += MAX_FINGER_WIDTH_M / 2.0
+        R = np.zeros(ARM_DOF)
+        for g, j in enumerate(self._arm.parent_joint.tolist()):
+            chain = []
+            while j > 0:
+                chain.append(j)
+                j = model.parents[j]
+            # chain: the geometry's joint up to joint 1; distance from arm joint i's
+            # origin: offsets of the joints after i on the way down to the geometry.
+            for i in range(1, ARM_DOF + 1):
+                if i in chain:
+                    below = chain[: chain.index(i)]
+                    R[i - 1] = max(R[i - 1], offset[below].sum() + self._arm.radius[g])
+        return R
+
+    def _reach_with_held(self) -> np.ndarray:
+        """:meth:`_reach_radii` with the held objects' extent around the hand."""
+        R = self._reach_base.copy()
+        if not self._attached:
+            return R
+        model = self._model
+        chain, j = [], self._hand_joint
+        while j > 0:
+            chain.append(j)
+            j = model.parents[j]
+        offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
+        for name, T_hand_obj in self._attached.items():
+            vertices = np.asarray(self.world.objects[name].mesh.vertices)
+            T = self._T_joint_hand @ T_hand_obj
+            radius = float(np.linalg.norm(vertices @ T[:3, :3].T + T[:3, 3], axis=1).max())
+            for i in range(1, ARM_DOF + 1):
+                below = chain[: chain.index(i)]
+                R[i - 1] = max(R[i - 1], offset[below].sum() + radius)
+        return R
+
+    def _check_q(self, q: np.ndarray, what: str) -> None:
+        if q.shape != (ARM_DOF,) or not np.all(np.isfinite(q)):
+            raise DataError(f"{what}: 7 finite joint angles expected, got {q!r}")
+        lim = self.config.limits
+        if np.any(q < lim.q_min - self.config.position_slack_rad) or np.any(q > lim.q_max + self.config.position_slack_rad):
+            raise DataError(f"{what}: joint angles outside the Panda's limits: {np.round(q, 4)}")
+
+    def _placements(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Collision geometry poses (G, 4, 4) and ``T_base_hand`` (4, 4) at ``q``."""
+        qf = self._q_full
+        qf[:ARM_DOF] = q
+        half = self._finger_width_m / 2.0
+        for i in self._finger_idx_q:
+            qf[i] = half
+        pin.forwardKinematics(self._model, self._data, qf)
+        oMi = self._data.oMi
+        T_joint = np.array([oMi[j].homogeneous for j in self._arm.joint_ids])
+        T_geom = T_joint[self._arm.joint_slot] @ self._arm.T_joint_geom
+        T_hand = oMi[self._hand_joint].homogeneous @ self._T_joint_hand
+        return T_geom, T_hand
+
+    def _world_snapshot(self) -> _WorldSnapshot:
+        if self._snapshot is None or self.world.version != self._snapshot_version:
+            self._snapshot = _WorldSnapshot(self.world, self._box_cache)
+            self._snapshot_version = self.world.version
+        return self._snapshot
+
+    def _move_attached(self, T_base_hand: np.ndarray) -> None:
+        """Held objects follow the hand; the snapshot stays valid (they are not in it)."""
+        if not self._attached:
+            return
+        fresh = self.world.version == self._snapshot_version
+        for name, T_hand_obj in self._attached.items():
+            self.world.move(name, pin.SE3(T_base_hand @ T_hand_obj))
+        if fresh:
+            self._snapshot_version = self.world.version
+
+    def _collide(self, snapshot: _WorldSnapshot, geometry, T: np.ndarray, w: int) -> bool:
+        self._res.clear()
+        return coal.collide(geometry, _coal_transform(T), snapshot.geometries[w], snapshot.transforms[w],
+                            self._req, self._res) > 0
+
+    def _check(self, q: np.ndarray, t_s: float, held_log: list[HeldContact]) -> list[Contact]:
+        """Place the arm at ``q``, move held objects along, log their contacts; return
+        the robot's contacts with the world (empty: free)."""
+        T_geom, T_hand = self._placements(q)
+        self._move_attached(T_hand)
+        snapshot = self._world_snapshot()
+        arm = self._arm
+        lo, hi = _obb_to_aabb(T_geom, arm.centre, arm.half)
+        contacts = []
+        for g, w in snapshot.overlapping(lo, hi):
+            if self._collide(snapshot, arm.geometries[g], T_geom[g], w):
+                contact = Contact(t_s, arm.link_names[g], snapshot.names[w])
+                if contact not in contacts:
+                    contacts.append(contact)
+        if self._attached:
+            names = list(self._attached)
+            held = [self.world.objects[n] for n in names]
+            T_objs = np.array([o.T_base_obj.homogeneous for o in held])
+            boxes = [self._held_box(o) for o in held]
+            lo, hi = _obb_to_aabb(T_objs, np.array([b[0] for b in boxes]), np.array([b[1] for b in boxes]))
+            for h, w in snapshot.overlapping(lo, hi):
+                if self._collide(snapshot, held[h].coal_geometry(), T_objs[h], w):
+                    held_log.append(HeldContact(t_s, names[h], snapshot.names[w]))
+        return contacts
+
+    def _held_box(self, obj) -> tuple[np.ndarray, np.ndarray]:
+        geometry = obj.coal_geometry()
+        cached = self._box_cache.get(obj.name)
+        if cached is None or cached[0] is not geometry:
+            cached = (geometry, *_local_box(geometry))
+            self._box_cache[obj.name] = cached
+        return cached[1], cached[2]
+
+    def _follow(self, stream: np.ndarray, t0_s: float) -> _FollowOutcome:
+        """Move the arm through ``stream`` (n, 7), one sample per control period from
+        its first (the arm is there), with the collision checks of the module doc.
+        Leaves the arm (and held objects) where it stopped; does not advance the clock
+        beyond what it returns in ``at`` (the caller's :meth:`_finish` does)."""
+        cfg = self.config
+        dt = CONTROL_PERIOD_S
+        n = len(stream)
+        bound = cfg.max_motion_per_check_m
+        period = max(1, int(round(cfg.collision_check_period_s / dt)))
+        step_motion = np.abs(np.diff(stream, axis=0)) @ self._reach_with_held()  # (n-1,) m, upper bounds
+        cum = np.concatenate([[0.0], np.cumsum(step_motion)])
+        held_log: list[HeldContact] = []
+
+        def stop(at: int, contacts: list[Contact], interrupted: bool = False) -> _FollowOutcome:
+            self._q = stream[at].copy()
+            self._move_attached(self._placements(self._q)[1])
+            return _FollowOutcome(at, contacts, interrupted, held_log)
+
+        contacts = self._check(stream[0], t0_s, held_log)
+        if contacts:
+            return stop(0, contacts)
+        last = 0
+        while last < n - 1:
+            if self._interrupt.is_set():
+                return stop(last, [], True)
+            k = int(np.searchsorted(cum, cum[last] + bound, side="right")) - 1
+            k = min(k, last + period, n - 1)
+            if k > last:
+                configs = stream[k : k + 1]
+            else:  # one step may move more than the bound: check inside it too
+                k = last + 1
+                sub = int(math.ceil(step_motion[last] / bound))
+                f = (np.arange(1, sub + 1) / sub)[:, None]
+                configs = stream[last] + f * (stream[k] - stream[last])
+            t_s = t0_s + k * dt
+            for qc in configs:
+                contacts = self._check(qc, t_s, held_log)
+                if contacts:
+                    return stop(last, contacts)
+            last = k
+        return stop(n - 1, [])
+
+    def _finish(self, kind: str, t0_s: float, q_passed: np.ndarray, outcome: _FollowOutcome,
+                completed: bool, fault: RobotFault | None) -> ExecutionResult:
+        """Advance the clock over what was executed, log it, and report."""
+        executed_s = outcome.at * CONTROL_PERIOD_S
+        if kind == "execute":
+            self.clock.advance(executed_s)
+        # (guide_along's clock advance happens in _record.)
+        self.executions.append(ExecutionRecord(
+            kind=kind, t_start_s=t0_s, t_end_s=self.clock.now_s, q=q_passed, contacts=outcome.contacts,
+            held_contacts=outcome.held_contacts, completed=completed, fault=fault))
+        return ExecutionResult(completed=completed, executed_s=executed_s, q_end=self._q.copy(), fault=fault)
+
+    def _record(self, q_passed: np.ndarray) -> None:
+        """Guiding: append the passed samples (and the finger width) and let their time pass."""
+        if self._recording is not None and len(q_passed):
+            self._recording[1].append(np.array(q_passed))
+            self._recording[2].append(np.full(len(q_passed), self._finger_width_m))
+        self.clock.advance(len(q_passed) * CONTROL_PERIOD_S)
+
+    def _refusal(self, trajectory: JointTrajectory) -> RobotFault | None:
+        """Why the robot would not start this stream at all, or None."""
+        if self._mode is RobotMode.USER_STOP or self._user_stop_engaged:
+            return UserStopError(
+                "the user stop is engaged: nothing moves until it is released and recover() is called.",
+                kind=FaultKind.USER_STOP.value)
+        if self._mode is RobotMode.OFFLINE:
+            return CommunicationError("no connection to the robot: call recover() to reconnect.",
+                                      kind=FaultKind.COMMUNICATION.value)
+        if self._mode is not RobotMode.IDLE:
+            return self._not_ready("execute a trajectory")
+        err = np.abs(trajectory.q[0] - self._q)
+        if err.max() > self.config.start_tolerance_rad:
+            j = int(np.argmax(err))
+            return ReflexError(
+                f"the trajectory starts {err[j]:.4f} rad away from the arm on joint {j + 1} (tolerance "
+                f"{self.config.start_tolerance_rad:g} rad); nothing moved. Plan it from the robot's current "
+                "state().q.", kind=FaultKind.START_MISMATCH.value)
+        return None
+
+    def _not_ready(self, what: str) -> ReflexError:
+        hint = " Call recover() first." if self._mode is RobotMode.REFLEX else ""
+        if self._mode is RobotMode.GUIDING:
+            hint = " Call stop_guiding() first."
+        return ReflexError(f"the robot cannot {what} in mode {self._mode.value!r}.{hint}",
+                           kind=FaultKind.NOT_READY.value)
+
+    def _interrupted_fault(self) -> RobotFault | None:
+        if self._user_stop_engaged:
+            self._mode = RobotMode.USER_STOP
+            return UserStopError("the user stop was pressed: the arm stopped. Release it and call recover().",
+                                 kind=FaultKind.USER_STOP.value)
+        if self._mode is RobotMode.MOVING:
+            self._mode = RobotMode.IDLE
+        return None

@@ -1,0 +1,237 @@
+"""The simulated workcell: one :class:`~sim_backend.world.World` with the table, the
+sapling tray and its pods, the collection tray, an arrived panel, and the plants in its
+slots.
+
+Values that must agree elsewhere (checked by ``tests/test_panel_world.py``):
+
+- :attr:`WorkcellLayout.sapling_tray_position_m` (the centre cell's pod top) equals
+  ``sim_backend.farmer.Layout.pod_tray_position_m``, and the tray's cell pitch is what
+  the farmer's ``Layout.pod_pose(dx, dy)`` offsets must step by;
+- :attr:`WorkcellLayout.collection_tray_position_m` (centre of the tray's opening)
+  equals ``Layout.collection_tray_position_m``;
+- :data:`sim_backend.objects.POD_SEATED_DEPTH_M` equals ``Layout.insertion_depth_m``;
+- the default panel's slot mouths lie near ``Layout.panel_x_m`` (0.55 m); its slot
+  angles vary by tube (45 and 60 deg): pass the true slot pose to the farmer rather
+  than ``Layout.slot_pose``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.errors import DataError
+from cvfd.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec, slot_name
+from sim_backend.objects import (
+    Plant,
+    PlantShape,
+    SaplingTray,
+    T_slot_pod_seated,
+    add_plant,
+    make_collection_tray,
+    make_pod,
+    make_table,
+    regrow_plant,
+)
+from sim_backend.panel_world import (
+    PanelArrival,
+    PanelTruth,
+    add_panel_to_world,
+    arrive,
+    collar_name,
+    remove_panel_from_world,
+)
+from sim_backend.world import World, WorldObject
+
+
+@dataclass(frozen=True)
+class WorkcellLayout:
+    """Where the fixed furniture stands, base frame (m).
+
+    Attributes
+    ----------
+    table_top_z_m : float
+        Height of the table's top (the robot's base stands on it; the conveyor and the
+        panel's floor line are at the same height).
+    table_extents_m : tuple of 3 floats
+        Table size along x, y and its thickness.
+    table_centre_xy_m : tuple of 2 floats
+        Centre of the table's top in x, y.
+    sapling_tray_position_m : tuple of 3 floats
+        Sapling tray frame: its centre cell's pod top (see farmer.Layout).
+    sapling_rows, sapling_cols : int
+        Cells along x and y (odd: a cell at the tray frame).
+    sapling_pitch_x_m, sapling_pitch_y_m : float
+        Cell spacing (m); wider along y, the fingers' closing direction.
+    collection_tray_position_m : tuple of 3 floats
+        Centre of the collection tray's opening (see farmer.Layout).
+    collection_tray_extents_m : tuple of 3 floats
+        Collection tray outer size x, y and depth (its floor rests on the table).
+    """
+
+    table_top_z_m: float = 0.0
+    table_extents_m: tuple[float, float, float] = (1.3, 1.5, 0.04)
+    table_centre_xy_m: tuple[float, float] = (0.30, 0.0)
+    sapling_tray_position_m: tuple[float, float, float] = (0.40, -0.35, 0.10)
+    sapling_rows: int = 7
+    sapling_cols: int = 3
+    sapling_pitch_x_m: float = 0.04
+    sapling_pitch_y_m: float = 0.065
+    collection_tray_position_m: tuple[float, float, float] = (0.40, 0.38, 0.10)
+    collection_tray_extents_m: tuple[float, float, float] = (0.20, 0.24, 0.10)
+
+
+def _translation(p) -> pin.SE3:
+    return pin.SE3(np.eye(3), np.asarray(p, dtype=float))
+
+
+@dataclass
+class Workcell:
+    """The whole simulated cell. Build with :meth:`build`.
+
+    Attributes
+    ----------
+    world : World
+        Every object (the devices and the judge read it).
+    layout : WorkcellLayout
+    panel : PanelTruth
+        The panel now at the workstation: ground truth, sim only.
+    sapling_tray : SaplingTray
+    T_base_collection_tray : pin.SE3
+        Centre of the collection tray's opening, z up.
+    arrival : PanelArrival
+        How panels arrive (stopping error, manufacturing scatter).
+    rng : numpy Generator
+        Draws the arrivals: the first arrival is ``arrive(spec, rng)``'s.
+    plant_rng : numpy Generator
+        Draws the plants' shapes (spawned from ``rng``: planting does not change the
+        arrivals that follow).
+    plants : dict SlotId -> Plant
+        The plants now in the panel's slots.
+    pods_in_slots : dict SlotId -> str
+        Name of the pod seated in each planted slot.
+    """
+
+    world: World
+    layout: WorkcellLayout
+    panel: PanelTruth
+    sapling_tray: SaplingTray
+    T_base_collection_tray: pin.SE3
+    arrival: PanelArrival
+    rng: np.random.Generator
+    plant_rng: np.random.Generator
+    plants: dict[SlotId, Plant] = field(default_factory=dict)
+    pods_in_slots: dict[SlotId, str] = field(default_factory=dict)
+    plant_shape: PlantShape = field(default_factory=PlantShape)
+
+    @classmethod
+    def build(cls, spec: PanelSpec | str | Path | None = None, *, seed: int = 0,
+              rng: np.random.Generator | None = None, arrival: PanelArrival = PanelArrival(),
+              layout: WorkcellLayout = WorkcellLayout()) -> Workcell:
+        """A workcell with a fresh panel arrival of ``spec`` (a spec, a spec file, or
+        None for ``config/panels/default.toml``), drawn from ``rng`` (default:
+        ``np.random.default_rng(seed)``), and a full sapling tray."""
+        if spec is None:
+            spec = DEFAULT_PANEL_PATH
+        if not isinstance(spec, PanelSpec):
+            spec = load_panel_spec(spec)
+        rng = rng if rng is not None else np.random.default_rng(seed)
+        plant_rng = rng.spawn(1)[0]  # does not advance rng's own stream
+        world = World()
+        L = layout
+        table_pose = _translation([L.table_centre_xy_m[0], L.table_centre_xy_m[1], L.table_top_z_m])
+        world.add(make_table(table_pose, L.table_extents_m))
+        tray = SaplingTray(_translation(L.sapling_tray_position_m), rows=L.sapling_rows, cols=L.sapling_cols,
+                           pitch_x_m=L.sapling_pitch_x_m, pitch_y_m=L.sapling_pitch_y_m,
+                           base_height_m=L.sapling_tray_position_m[2] - L.table_top_z_m)
+        tray.add_to_world(world)
+        T_collect = _translation(L.collection_tray_position_m)
+        world.add(make_collection_tray(T_collect, L.collection_tray_extents_m))
+        truth = arrive(spec, rng, arrival)
+        add_panel_to_world(world, truth)
+        return cls(world, layout, truth, tray, T_collect, arrival, rng, plant_rng)
+
+    # The panel ---------------------------------------------------------------------------
+    @property
+    def spec(self) -> PanelSpec:
+        return self.panel.spec
+
+    def slot_ids(self) -> list[SlotId]:
+        return self.spec.slot_ids()
+
+    def slot_pose(self, slot_id: SlotId) -> pin.SE3:
+        """TRUE ``T_base_slot`` of ``slot_id`` (ground truth: sim and judge only)."""
+        return self.panel.T_base_slot(slot_id)
+
+    def new_arrival(self, spec: PanelSpec | None = None) -> PanelTruth:
+        """The panel (with its plants and seated pods) leaves; the next one arrives
+        (``spec``, or the same spec again), with fresh stopping error and scatter."""
+        for sid in list(self.plants):
+            self.remove_plant(sid)
+        for sid in list(self.pods_in_slots):
+            self.world.remove(self.pods_in_slots.pop(sid))
+        remove_panel_from_world(self.world, self.panel)
+        self.panel = arrive(spec or self.spec, self.rng, self.arrival)
+        add_panel_to_world(self.world, self.panel)
+        return self.panel
+
+    # Plants ------------------------------------------------------------------------------
+    def plant(self, slot_id: SlotId, growth: float = 0.0, pod_name: str | None = None) -> Plant:
+        """Put a plant of ``growth`` (0 = sapling, 1 = ready) into ``slot_id``, growing
+        from the pod seated there: ``pod_name`` if a pod was already brought there (by a
+        transplant), else a new seated pod ``tube{i}/slot{j}/pod``. Names:
+        ``tube{i}/slot{j}/stem`` and ``.../foliage``."""
+        T_slot = self.slot_pose(slot_id)
+        if slot_id in self.plants:
+            raise DataError(f"slot {slot_id} already holds a plant")
+        prefix = slot_name(slot_id)
+        if pod_name is None:
+            pod_name = f"{prefix}/pod"
+            self.world.add(make_pod(pod_name, T_slot * T_slot_pod_seated()))
+        elif pod_name not in self.world.objects:
+            raise DataError(f"no pod named {pod_name!r} in the world")
+        self.pods_in_slots[slot_id] = pod_name
+        plant = add_plant(self.world, T_slot, growth, prefix, self.plant_shape, self.plant_rng)
+        self.plants[slot_id] = plant
+        return plant
+
+    def plant_all(self, growth: float = 0.0) -> None:
+        """A plant in every empty slot (harvesting scenarios)."""
+        for sid in self.slot_ids():
+            if sid not in self.plants:
+                self.plant(sid, growth)
+
+    def grow(self, growth: float, slot_ids: list[SlotId] | None = None) -> None:
+        """Set the growth (0..1) of the plants in ``slot_ids`` (default: all)."""
+        for sid in self.plants if slot_ids is None else slot_ids:
+            if sid not in self.plants:
+                raise DataError(f"slot {sid} holds no plant")
+            self.plants[sid] = regrow_plant(self.world, self.plants[sid], growth, self.plant_shape, self.plant_rng)
+
+    def remove_plant(self, slot_id: SlotId) -> Plant:
+        """Take a plant's stem and foliage out of the world (and out of the record);
+        its pod stays (``pods_in_slots``)."""
+        if slot_id not in self.plants:
+            raise DataError(f"slot {slot_id} holds no plant")
+        plant = self.plants.pop(slot_id)
+        self.world.remove(plant.stem_name)
+        self.world.remove(plant.foliage_name)
+        return plant
+
+    # Lookup ------------------------------------------------------------------------------
+    def objects_at_slot(self, slot_id: SlotId) -> list[WorldObject]:
+        """The collar, and the pod, stem and foliage if the slot is planted."""
+        self.spec.tube_of(slot_id)
+        names = [collar_name(slot_id)]
+        if slot_id in self.pods_in_slots:
+            names.append(self.pods_in_slots[slot_id])
+        if slot_id in self.plants:
+            names += [self.plants[slot_id].stem_name, self.plants[slot_id].foliage_name]
+        return [self.world.objects[n] for n in names if n in self.world.objects]
+
+    def objects_by_slot(self) -> dict[SlotId, list[WorldObject]]:
+        """:meth:`objects_at_slot` of every slot."""
+        return {sid: self.objects_at_slot(sid) for sid in self.slot_ids()}

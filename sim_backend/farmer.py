@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from cvfd.hal.types import CONTROL_PERIOD_S, GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
 from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
@@ -50,7 +51,14 @@ class Layout:
     stem_width_m: float = 0.008
     approach_height_m: float = 0.10
     pre_insertion_m: float = 0.08
-    insertion_depth_m: float = 0.02
+    #: TCP along the slot axis at insertion and at the harvest grip (m; negative =
+    #: outside the mouth). The Franka fingertips reach 9.5 mm past the TCP and span
+    #: 45 mm around a 15 mm pod, wider than any bore: they must stay out of the collar.
+    insertion_depth_m: float = -0.013
+    stem_grip_depth_m: float = -0.013
+    #: The TCP sits this far below the pod's top when holding it (the pads cover the
+    #: top 17 mm; the rest of the pod hangs beyond the fingertips into the bore).
+    pod_grip_below_top_m: float = 0.008
 
     def slot_pose(self, y_m: float, z_m: float, yaw_rad: float = 0.0) -> pin.SE3:
         """``T_w_slot`` of a slot of the panel at lateral ``y_m`` and height ``z_m``."""
@@ -71,8 +79,8 @@ class Layout:
 
     # TCP poses relative to the objects -------------------------------------------------
     def T_pod_tcp_grasp(self) -> pin.SE3:
-        # Hand pointing down onto the pod's top.
-        return pin.SE3(_rot_x(np.pi), np.zeros(3))
+        # Hand pointing down onto the pod, TCP a little below its top.
+        return pin.SE3(_rot_x(np.pi), np.array([0.0, 0.0, -self.pod_grip_below_top_m]))
 
     def T_slot_tcp(self, along_axis_m: float) -> pin.SE3:
         # Hand approach axis along the slot axis; positive = inside the tube.
@@ -94,6 +102,17 @@ class FarmerStyle:
     rate_hz: float = 100.0
 
 
+@dataclass(frozen=True)
+class Stroke:
+    """One stroke of the farmer's hand: ``kind`` "free" (curved, through a raised via
+    point) or "straight" (one screw); to TCP pose ``T_to``; then optionally the gripper:
+    ``("close", width_m)`` or ``("open", width_m)``."""
+
+    kind: str
+    T_to: pin.SE3
+    gripper: tuple[str, float] | None = None
+
+
 def _minimum_jerk(u: np.ndarray) -> np.ndarray:
     return 10 * u**3 - 15 * u**4 + 6 * u**5
 
@@ -110,38 +129,66 @@ class Farmer:
         self._follower = ScrewFollower(self.model, RmrcConfig(max_step_m=0.005, max_step_rad=0.02))
 
     # ---------------------------------------------------------------------------------
-    def transplant(self, T_w_pod: pin.SE3, T_w_slot: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
-        """Pick the pod from the sapling tray, insert it into the slot, let go, retract."""
+    def transplant_strokes(self, T_w_pod: pin.SE3, T_w_slot: pin.SE3) -> list[Stroke]:
+        """Pick the pod, carry it, align with the slot axis, insert, let go, retract."""
         L = self.layout
         above_pod = T_w_pod * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
         grasp = T_w_pod * L.T_pod_tcp_grasp()
         pre = T_w_slot * L.T_slot_tcp(-L.pre_insertion_m)
         inserted = T_w_slot * L.T_slot_tcp(L.insertion_depth_m)
-        strokes = [
-            ("free", above_pod, None),
-            ("straight", grasp, ("close", L.pod_width_m)),
-            ("straight", above_pod, None),
-            ("free", pre, None),
-            ("straight", inserted, ("open", L.open_width_m)),
-            ("straight", pre, None),
+        return [
+            Stroke("free", above_pod),
+            Stroke("straight", grasp, ("close", L.pod_width_m)),
+            Stroke("straight", above_pod),
+            Stroke("free", pre),
+            Stroke("straight", inserted, ("open", L.open_width_m)),
+            Stroke("straight", pre),
         ]
-        task = TaskInstance({"pod": T_w_pod, "slot": T_w_slot})
-        return self._demonstrate(q_start, strokes, task, TaskKind.TRANSPLANT)
 
-    def harvest(self, T_w_slot: pin.SE3, T_w_tray: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
-        """Grip the plant's stem at the slot, pull it out along the axis, drop it in the tray."""
+    def harvest_strokes(self, T_w_slot: pin.SE3, T_w_tray: pin.SE3) -> list[Stroke]:
+        """Reach the stem at the slot, grip it, pull out along the axis, drop in the tray."""
         L = self.layout
         pre = T_w_slot * L.T_slot_tcp(-L.pre_insertion_m)
-        at_stem = T_w_slot * L.T_slot_tcp(0.0)
+        at_stem = T_w_slot * L.T_slot_tcp(L.stem_grip_depth_m)
         above_tray = T_w_tray * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
-        strokes = [
-            ("free", pre, None),
-            ("straight", at_stem, ("close", L.stem_width_m)),
-            ("straight", pre, None),
-            ("free", above_tray, ("open", L.open_width_m)),
+        return [
+            Stroke("free", pre),
+            Stroke("straight", at_stem, ("close", L.stem_width_m)),
+            Stroke("straight", pre),
+            Stroke("free", above_tray, ("open", L.open_width_m)),
         ]
+
+    def transplant(self, T_w_pod: pin.SE3, T_w_slot: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
+        """A kinematic transplant demonstration at the farmer's rate (no world, no HAL)."""
+        task = TaskInstance({"pod": T_w_pod, "slot": T_w_slot})
+        return self._kinematic(q_start, self.transplant_strokes(T_w_pod, T_w_slot), task, TaskKind.TRANSPLANT)
+
+    def harvest(self, T_w_slot: pin.SE3, T_w_tray: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
+        """A kinematic harvest demonstration (no world, no HAL)."""
         task = TaskInstance({"slot": T_w_slot, "tray": T_w_tray})
-        return self._demonstrate(q_start, strokes, task, TaskKind.HARVEST)
+        return self._kinematic(q_start, self.harvest_strokes(T_w_slot, T_w_tray), task, TaskKind.HARVEST)
+
+    def guide(self, robot, gripper, strokes: list[Stroke]) -> GuidingRecording:
+        """Teach mode through the HAL: the farmer switches the (simulated) robot into
+        guiding, pulls the arm through the strokes at 1 kHz, presses the hand's buttons
+        to close and open the fingers, and switches guiding off; the robot's own
+        recording is returned, exactly as a real teach session records it."""
+        robot.start_guiding()
+        try:
+            for step in self._script(robot.state().q, strokes, 1.0 / CONTROL_PERIOD_S):
+                if step[0] == "arm":
+                    result = robot.guide_along(step[1])
+                    if not result.completed:
+                        raise RuntimeError(f"the simulated farmer was stopped: {result.fault}")
+                elif step[0] == "rest":
+                    robot.hold(step[1])
+                elif step[1] == "close":
+                    gripper.grasp(step[2], speed_m_s=self.layout.open_width_m / self.style.gripper_motion_s)
+                else:
+                    gripper.move(step[2], speed_m_s=self.layout.open_width_m / self.style.gripper_motion_s)
+        finally:
+            recording = robot.stop_guiding()
+        return recording
 
     # ---------------------------------------------------------------------------------
     def _stroke_joints(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, kind: str) -> np.ndarray:
@@ -176,40 +223,51 @@ class Farmer:
         scale = np.std(out) if np.std(out) > 0 else 1.0
         return out / scale * st.tremble_rad
 
-    def _demonstrate(self, q_start, strokes, task: TaskInstance, kind: TaskKind) -> Demonstration:
+    def _script(self, q_start, strokes: list[Stroke], rate_hz: float) -> list[tuple]:
+        """What the farmer does, in order: ``("arm", q (n, 7) at rate_hz)``,
+        ``("rest", seconds)`` and ``("gripper", "close" | "open", width_m)``. Tremble is
+        in the arm samples."""
+        st = self.style
+        dt = 1.0 / rate_hz
+        q = np.asarray(q_start, dtype=float)
+        T = self.model.fk(q)
+        script = []
+        for stroke in strokes:
+            q_path = self._stroke_joints(q, T, stroke.T_to, stroke.kind)
+            qs = self._timed(q_path, T, stroke.T_to, dt)
+            q, T = qs[-1], stroke.T_to
+            lim = self.model.limits
+            script.append(("arm", np.clip(qs + self._tremble(len(qs), dt), lim.q_min, lim.q_max)))
+            if stroke.gripper is None:
+                script.append(("rest", st.pause_s * self.rng.uniform(0.5, 1.5)))
+                continue
+            rest = st.gripper_pause_s * self.rng.uniform(0.7, 1.3)
+            script += [("rest", rest / 2), ("gripper", *stroke.gripper), ("rest", rest / 2)]
+        return script
+
+    def _kinematic(self, q_start, strokes: list[Stroke], task: TaskInstance, kind: TaskKind) -> Demonstration:
         st, L = self.style, self.layout
         dt = 1.0 / st.rate_hz
         q = np.asarray(q_start, dtype=float)
-        T = self.model.fk(q)
         width = L.open_width_m
         q_rows, w_rows = [q[None, :]], [np.array([width])]
-        for kind_of_stroke, T_to, gripper in strokes:
-            q_path = self._stroke_joints(q, T, T_to, kind_of_stroke)
-            qs = self._timed(q_path, T, T_to, dt)
-            q_rows.append(qs)
-            w_rows.append(np.full(len(qs), width))
-            q, T = qs[-1], T_to
-            pause = st.pause_s * self.rng.uniform(0.5, 1.5)
-            if gripper is not None:
-                _, target = gripper
-                n_move = int(round(st.gripper_motion_s / dt))
-                n_rest = int(round(st.gripper_pause_s * self.rng.uniform(0.7, 1.3) / dt))
-                ramp = width + (target - width) * _minimum_jerk(np.linspace(0, 1, n_move))
-                w_rows.append(np.concatenate([np.full(n_rest // 2, width), ramp, np.full(n_rest - n_rest // 2, target)]))
-                q_rows.append(np.repeat(q[None, :], len(w_rows[-1]), axis=0))
-                width = target
+        for step in self._script(q, strokes, st.rate_hz):
+            if step[0] == "arm":
+                q_rows.append(step[1])
+                w_rows.append(np.full(len(step[1]), width))
+            elif step[0] == "rest":
+                n = int(round(step[1] / dt))
+                q_rows.append(np.repeat(q_rows[-1][-1:], n, axis=0))
+                w_rows.append(np.full(n, width))
             else:
-                n_rest = int(round(pause / dt))
-                q_rows.append(np.repeat(q[None, :], n_rest, axis=0))
-                w_rows.append(np.full(n_rest, width))
+                n = int(round(st.gripper_motion_s / dt))
+                target = step[2]
+                w_rows.append(width + (target - width) * _minimum_jerk(np.linspace(0.0, 1.0, n)))
+                q_rows.append(np.repeat(q_rows[-1][-1:], n, axis=0))
+                width = target
         q_all = np.vstack(q_rows)
-        w_all = np.concatenate(w_rows)
-        q_all = q_all + self._tremble(len(q_all), dt)
-        lim = self.model.limits
-        q_all = np.clip(q_all, lim.q_min, lim.q_max)
         t = np.arange(len(q_all)) * dt
-        poses = [self.model.fk(qk) for qk in q_all]
         return Demonstration(
-            t=t, T_w_tcp=poses, task=task, kind=kind, q=q_all, gripper_width=w_all,
-            metadata={"source": "sim_backend.farmer", "style": st.__class__.__name__},
+            t=t, T_w_tcp=[self.model.fk(qk) for qk in q_all], task=task, kind=kind, q=q_all,
+            gripper_width=np.concatenate(w_rows), metadata={"source": "sim_backend.farmer"},
         )

@@ -9,7 +9,9 @@ so that one object configures a whole run and every device draws from its own
 reproducible stream (adding a camera fault does not change when the robot faults).
 
 Times ``*_at_s`` are absolute simulated times (:class:`~sim_backend.clock.SimClock`):
-the first execution that runs through that instant stops there, once per run.
+the first execution still running at that instant stops there (one that starts
+later stops at once), once per run; an execution that something else stopped first
+leaves the event armed.
 Probabilities ``*_probability`` are per call (per execution, per grasp); the instant
 of a probabilistic fault is drawn uniformly over the execution.
 """
@@ -121,6 +123,7 @@ class InjectedFault:
     after_s: float
     kind: FaultKind
     message: str
+    one_shot: str | None = None  # which one-shot event it spends ("reflex", "comm"), if any
 
 
 class FaultInjector:
@@ -139,40 +142,42 @@ class FaultInjector:
         ``duration_s`` (s), or None. One-shot faults are spent when returned: the
         caller must stop the execution there."""
         cfg = self.config
-        candidates: list[tuple[InjectedFault, str | None]] = []
+        candidates: list[InjectedFault] = []
         t_end_s = t_start_s + duration_s
-        if cfg.reflex_at_s is not None and not self._reflex_at_fired and t_start_s <= cfg.reflex_at_s <= t_end_s:
-            candidates.append(
-                (InjectedFault(cfg.reflex_at_s - t_start_s, cfg.reflex_kind,
-                               f"injected {cfg.reflex_kind.value} reflex at t = {cfg.reflex_at_s:.3f} s"), "reflex")
-            )
-        if cfg.comm_loss_at_s is not None and not self._comm_at_fired and t_start_s <= cfg.comm_loss_at_s <= t_end_s:
-            candidates.append(
-                (InjectedFault(cfg.comm_loss_at_s - t_start_s, FaultKind.COMMUNICATION,
-                               f"injected loss of communication at t = {cfg.comm_loss_at_s:.3f} s"), "comm")
-            )
+        if cfg.reflex_at_s is not None and not self._reflex_at_fired and cfg.reflex_at_s <= t_end_s:
+            candidates.append(InjectedFault(
+                max(0.0, cfg.reflex_at_s - t_start_s), cfg.reflex_kind,
+                f"injected {cfg.reflex_kind.value} reflex at t = {cfg.reflex_at_s:.3f} s", "reflex"))
+        if cfg.comm_loss_at_s is not None and not self._comm_at_fired and cfg.comm_loss_at_s <= t_end_s:
+            candidates.append(InjectedFault(
+                max(0.0, cfg.comm_loss_at_s - t_start_s), FaultKind.COMMUNICATION,
+                f"injected loss of communication at t = {cfg.comm_loss_at_s:.3f} s", "comm"))
         # Draw only for what is configured: a run without probabilistic faults consumes
         # nothing from the generator.
         if cfg.reflex_probability > 0.0 and self._rng_robot.random() < cfg.reflex_probability:
-            after = float(self._rng_robot.uniform(0.0, duration_s))
-            candidates.append(
-                (InjectedFault(after, cfg.reflex_kind,
-                               f"injected {cfg.reflex_kind.value} reflex (p = {cfg.reflex_probability:g} per execution)"), None)
-            )
+            candidates.append(InjectedFault(
+                float(self._rng_robot.uniform(0.0, duration_s)), cfg.reflex_kind,
+                f"injected {cfg.reflex_kind.value} reflex (p = {cfg.reflex_probability:g} per execution)"))
         if cfg.comm_loss_probability > 0.0 and self._rng_robot.random() < cfg.comm_loss_probability:
-            after = float(self._rng_robot.uniform(0.0, duration_s))
-            candidates.append(
-                (InjectedFault(after, FaultKind.COMMUNICATION,
-                               f"injected loss of communication (p = {cfg.comm_loss_probability:g} per execution)"), None)
-            )
+            candidates.append(InjectedFault(
+                float(self._rng_robot.uniform(0.0, duration_s)), FaultKind.COMMUNICATION,
+                f"injected loss of communication (p = {cfg.comm_loss_probability:g} per execution)"))
         if not candidates:
             return None
-        fault, one_shot = min(candidates, key=lambda c: c[0].after_s)
-        if one_shot == "reflex":
-            self._reflex_at_fired = True
-        elif one_shot == "comm":
-            self._comm_at_fired = True
+        fault = min(candidates, key=lambda c: c.after_s)
+        self._spend(fault, True)
         return fault
+
+    def not_reached(self, fault: InjectedFault) -> None:
+        """The execution stopped before ``fault`` (another reflex came first): a
+        one-shot event stays armed for the next execution."""
+        self._spend(fault, False)
+
+    def _spend(self, fault: InjectedFault, spent: bool) -> None:
+        if fault.one_shot == "reflex":
+            self._reflex_at_fired = spent
+        elif fault.one_shot == "comm":
+            self._comm_at_fired = spent
 
     def grasp_finds_nothing(self) -> bool:
         """Whether this grasp call (counted from 0) is made to find nothing."""

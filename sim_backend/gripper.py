@@ -156,7 +156,7 @@ class SimGripper:
         """Calibrate: the fingers close and open fully (releasing what is held)."""
         self._release()
         w0 = self._width_m
-        self.robot._pass_time(w0 / MAX_SPEED_M_S, w0, 0.0)
+        self.robot.pass_time(w0 / MAX_SPEED_M_S, w0, 0.0)
         self._run_fingers(0.0, MAX_FINGER_WIDTH_M, MAX_SPEED_M_S)
 
     # ------------------------------------------------------------------ sim-only
@@ -180,7 +180,7 @@ class SimGripper:
             raise GripperError(f"gripper speed must be in (0, {MAX_SPEED_M_S:g}] m/s, got {speed_m_s}")
 
     def _run_fingers(self, w_from_m: float, w_to_m: float, speed_m_s: float) -> None:
-        self.robot._pass_time(abs(w_to_m - w_from_m) / speed_m_s, w_from_m, w_to_m)
+        self.robot.pass_time(abs(w_to_m - w_from_m) / speed_m_s, w_from_m, w_to_m)
         self._width_m = float(w_to_m)
         self.robot.set_finger_width(self._width_m)
 

@@ -33,24 +33,28 @@ the fingers never collide with their own object). ``panda_link0`` is not tested:
 base is bolted to the workcell and cannot move into anything. Rate: a check at the
 start, then at most every ``collision_check_period_s`` (2 ms) and earlier whenever
 the arm may have moved ``max_motion_per_check_m`` (1 mm) since the last check. That
-motion is bounded from the joint increments, ``sum_i |dq_i| R_i`` with ``R_i`` the
-reach of everything distal to joint i (links, hand, fingers, held objects; triangle
-inequality along the chain, a config-independent bound), so no part of the arm moves
-more than 1 mm between two checks and nothing thicker than that (the robot part and
-the obstacle together, along the motion) can be passed through unseen. A single
-1 ms step that may move more is checked at interpolated configurations within the
-step. On contact the arm stops at the last configuration checked free (within 1 mm
-of the contact), mode REFLEX, and the fault names the robot link and the world
-object. Broad phase: axis-aligned boxes (robot geometry boxes placed per check,
-world boxes cached until the world changes) in numpy; narrow phase: ``coal.collide``
-on the overlapping pairs only.
+motion is bounded from the joint path lengths since the check: a point at distance
+``r_i`` from joint i's axis moves at most ``r_i |dq_i|``, and ``r_i`` (measured at
+every check from the placed geometry boxes, plus the 1 mm the motion itself may add)
+covers the links, hand, fingers and held objects. So no point of the arm (or of what
+it holds) moves more than 1 mm between two checks, and nothing thicker than that (the
+robot part and the obstacle together, along the motion; the thinnest finger box is
+3.8 mm) can be passed through unseen. A 1 ms step that may move more is checked at
+configurations inside the step, 1 mm apart. On contact the arm stops at the last
+configuration checked free (within 1 mm of the contact), mode REFLEX, and the fault
+names the robot link and the world object. Broad phase: axis-aligned boxes (robot
+geometry boxes placed per check, world boxes cached until ``World.version`` changes)
+in numpy; narrow phase: ``coal.collide`` on the overlapping pairs only. Cost: about
+80 us a check on this kind of machine (2 cores), i.e. a slow insertion runs about
+20x faster than real time, a full-speed move about 6x.
 
 Objects attached to the hand (the gripper's grasp) move with it: their ``T_base_obj``
-is set to ``T_base_hand * T_hand_obj`` at every check and at the end. Their contacts
-with the world are logged (not a reflex: the judge needs them, e.g. the pod touching
-the collar). Every execution and every guiding stroke leaves an
-:class:`ExecutionRecord` in :attr:`SimRobot.executions`: the configurations passed,
-robot contacts, held-object contacts, the outcome.
+becomes ``T_base_hand * T_hand_obj`` wherever the arm stops (and they are checked at
+that pose at every collision check on the way). Their contacts with the world are
+logged (not a reflex: the judge needs them, e.g. the pod touching the collar). Every
+execution and every guiding stroke leaves an :class:`ExecutionRecord` in
+:attr:`SimRobot.executions`: the configurations passed, robot contacts, held-object
+contacts, the outcome.
 
 Not modelled: dynamics, tracking error, torque limits, self-collision (the planner
 checks it), the Cartesian limits, collisions while the gripper's fingers move.
@@ -66,7 +70,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from cvfd.errors import CommunicationError, DataError, ReflexError, RobotFault, UserStopError
+from cvfd.errors import CommunicationError, ConfigError, DataError, ReflexError, RobotFault, UserStopError
 from cvfd.hal.types import (
     CONTROL_PERIOD_S,
     ExecutionResult,
@@ -190,6 +194,22 @@ class _LimitViolation:
     message: str
 
 
+@dataclass(frozen=True)
+class _Bodies:
+    """The boxes checked against the world: the arm's G geometries, then H held
+    objects. ``centre``, ``half`` (B, 3) in each body's frame, ``half_diag`` (B,),
+    ``distal`` (7, B): moved by arm joint i; ``T_hand_held`` (H, 4, 4)."""
+
+    geometries: list
+    centre: np.ndarray
+    half: np.ndarray
+    half_diag: np.ndarray
+    distal: np.ndarray
+    held_names: list[str]
+    held_geometries: list
+    T_hand_held: np.ndarray
+
+
 @dataclass
 class _FollowOutcome:
     """Where :meth:`SimRobot._follow` left the arm: index ``at`` of the stream,
@@ -274,11 +294,6 @@ def _local_box(geometry) -> tuple[np.ndarray, np.ndarray]:
     return (lo + hi) / 2.0, (hi - lo) / 2.0
 
 
-def _box_corners(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-    return centre + signs * half  # (8, 3)
-
-
 def _coal_transform(T: np.ndarray) -> coal.Transform3s:
     return coal.Transform3s(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
 
@@ -313,10 +328,10 @@ class _WorldSnapshot:
         if not len(self.names) or not len(lo):
             return np.zeros((0, 2), dtype=int)
         # Coarse pass on the union of the query boxes: most of the world is far away.
-        near = np.flatnonzero(np.all((self.lo <= hi.max(axis=0)) & (self.hi >= lo.min(axis=0)), axis=1))
+        near = ((self.lo <= hi.max(axis=0)) & (self.hi >= lo.min(axis=0))).all(axis=1).nonzero()[0]
         if not len(near):
             return np.zeros((0, 2), dtype=int)
-        hit = np.all((lo[:, None, :] <= self.hi[near][None]) & (hi[:, None, :] >= self.lo[near][None]), axis=2)
+        hit = ((lo[:, None, :] <= self.hi[near][None]) & (hi[:, None, :] >= self.lo[near][None])).all(axis=2)
         pairs = np.argwhere(hit)
         pairs[:, 1] = near[pairs[:, 1]]
         return pairs
@@ -334,16 +349,19 @@ class _ArmGeometry:
         self.joint_ids = sorted({int(g.parentJoint) for g in keep})  # joints whose placement is read
         slot = {j: i for i, j in enumerate(self.joint_ids)}
         self.joint_slot = np.array([slot[int(g.parentJoint)] for g in keep])
+        self.arm_joint_slot = np.array([slot[j] for j in range(1, ARM_DOF + 1)])
+        for j in range(1, ARM_DOF + 1):
+            if model.joints[j].shortname() != "JointModelRZ":
+                raise ConfigError(f"the Panda model's joint {j} does not turn about its z axis")
         self.T_joint_geom = np.array([g.placement.homogeneous for g in keep])  # (G, 4, 4)
         boxes = [_local_box(g.geometry) for g in keep]
-        self.centre = np.array([b[0] for b in boxes])
-        self.half = np.array([b[1] for b in boxes])
-        # Radius of each geometry around its joint's origin (placement included).
-        self.radius = np.array([
-            np.linalg.norm(_box_corners(c, h) @ T[:3, :3].T + T[:3, 3], axis=1).max()
-            for c, h, T in zip(self.centre, self.half, self.T_joint_geom)
-        ])
-        self.parent_joint = np.array([int(g.parentJoint) for g in keep])
+        self.centre = np.array([c for c, _ in boxes])  # (G, 3) in the geometry frames
+        self.half = np.array([h for _, h in boxes])  # (G, 3)
+        self.half_diag = np.linalg.norm(self.half, axis=1)  # (G,)
+        # distal[i, g]: geometry g moves when arm joint i + 1 turns (serial chain; the
+        # finger joints 8, 9 hang off joint 7).
+        parent = np.array([int(g.parentJoint) for g in keep])
+        self.distal = parent[None, :] >= np.arange(1, ARM_DOF + 1)[:, None]  # (7, G)
 
 
 # ----------------------------------------------------------------------------- robot
@@ -387,8 +405,8 @@ class SimRobot:
         self._finger_idx_q = [self._model.joints[self._model.getJointId(n)].idx_q for n in FINGER_JOINTS]
         self._hand_joint, self._T_joint_hand = self._frame_on_joint(HAND_FRAME)
         _, self._T_joint_tcp = self._frame_on_joint(TCP_FRAME)
+        self._hand_slot = self._arm.joint_ids.index(self._hand_joint)
         self._T_hand_tcp = np.linalg.solve(self._T_joint_hand, self._T_joint_tcp)
-        self._reach_base = self._reach_radii()
 
         self._q_full = pin.neutral(self._model)
         self._finger_width_m = MAX_FINGER_WIDTH_M
@@ -400,7 +418,7 @@ class SimRobot:
         self._interrupt = threading.Event()  # set by stop() / set_user_stop(True) from any thread
         self._attached: dict[str, np.ndarray] = {}  # name -> T_hand_obj (4, 4)
         self._gripper_mounted = False
-        self._recording: tuple[float, list[np.ndarray], list[np.ndarray]] | None = None
+        self._recording: tuple[list[np.ndarray], list[np.ndarray]] | None = None  # q and width chunks
 
         self._box_cache: dict[str, tuple[object, np.ndarray, np.ndarray]] = {}
         self._snapshot: _WorldSnapshot | None = None
@@ -458,6 +476,7 @@ class SimRobot:
         at = outcome.at
 
         fault: RobotFault | None = None
+        injected_fired = False
         if outcome.contacts:
             c = outcome.contacts[0]
             others = f" (and {len(outcome.contacts) - 1} more contacts)" if len(outcome.contacts) > 1 else ""
@@ -475,6 +494,7 @@ class SimRobot:
                 "limits (cvfd.planning.timescale) and call recover().", kind=violation.kind.value)
             self._mode = RobotMode.REFLEX
         elif cause is injected and injected is not None:
+            injected_fired = True
             if injected.kind is FaultKind.COMMUNICATION:
                 fault = CommunicationError(
                     f"{injected.message}: the robot stopped at t = {self.clock.now_s + at * CONTROL_PERIOD_S:.3f} s; "
@@ -487,6 +507,8 @@ class SimRobot:
                 self._mode = RobotMode.REFLEX
         else:
             self._mode = RobotMode.IDLE
+        if injected is not None and not injected_fired:
+            self.faults.not_reached(injected)  # stopped before it: a one-shot event stays armed
         completed = fault is None and not outcome.interrupted and at == K - 1
         self._dq = trajectory.dq[-1].copy() if completed else np.zeros(ARM_DOF)
         return self._finish("execute", t0, q_cmd[: at + 1], outcome, completed, fault)
@@ -519,14 +541,14 @@ class SimRobot:
         if self._mode is not RobotMode.IDLE:
             raise self._not_ready("start guiding")
         self._mode = RobotMode.GUIDING
-        self._recording = (self.clock.now_s, [self._q[None].copy()], [np.array([self._finger_width_m])])
+        self._recording = ([self._q[None].copy()], [np.array([self._finger_width_m])])
 
     def stop_guiding(self) -> GuidingRecording:
         """Leave guiding mode; the 1 kHz joint stream (and gripper width, if a gripper
         is mounted) since :meth:`start_guiding`."""
         if self._recording is None:
             raise self._not_ready("stop guiding (it was not started)")
-        _, qs, ws = self._recording
+        qs, ws = self._recording
         self._recording = None
         if self._mode is RobotMode.GUIDING:
             self._mode = RobotMode.IDLE
@@ -567,7 +589,8 @@ class SimRobot:
         if q_samples.ndim != 2 or q_samples.shape[1] != ARM_DOF or not np.all(np.isfinite(q_samples)):
             raise DataError(f"guide_along() takes finite joint samples (N, 7), got shape {q_samples.shape}")
         lim = self.config.limits
-        if np.any(q_samples < lim.q_min) or np.any(q_samples > lim.q_max):
+        slack = self.config.position_slack_rad
+        if np.any(q_samples < lim.q_min - slack) or np.any(q_samples > lim.q_max + slack):
             raise DataError("a person cannot move the arm beyond its joint limits: samples out of range")
         t0 = self.clock.now_s
         stream = np.concatenate([self._q[None], q_samples])
@@ -583,13 +606,14 @@ class SimRobot:
                 kind=FaultKind.COLLISION.value)
         elif outcome.interrupted:
             fault = self._interrupted_fault()
-        self._dq = (stream[outcome.at] - stream[outcome.at - 1]) / CONTROL_PERIOD_S if outcome.at > 0 and fault is None else np.zeros(ARM_DOF)
+        moving = outcome.at > 0 and fault is None
+        self._dq = (stream[outcome.at] - stream[outcome.at - 1]) / CONTROL_PERIOD_S if moving else np.zeros(ARM_DOF)
         completed = fault is None and outcome.at == len(stream) - 1
         return self._finish("guide", t0, stream[: outcome.at + 1], outcome, completed, fault)
 
     def hold(self, duration_s: float) -> None:
         """Let ``duration_s`` pass with the arm still (recorded while guiding)."""
-        self._pass_time(duration_s, self._finger_width_m, self._finger_width_m)
+        self.pass_time(duration_s, self._finger_width_m, self._finger_width_m)
 
     def teleport(self, q: np.ndarray) -> None:
         """Put the arm at ``q`` (7,) rad at once (test set-up; no collision check).
@@ -644,16 +668,17 @@ class SimRobot:
         """Attached objects and their ``T_hand_obj``."""
         return {n: pin.SE3(T) for n, T in self._attached.items()}
 
-    def _pass_time(self, duration_s: float, width_from_m: float, width_to_m: float) -> None:
-        """Let time pass with the arm still (the gripper's fingers moving from
-        ``width_from_m`` to ``width_to_m``); recorded at 1 kHz while guiding."""
+    def pass_time(self, duration_s: float, width_from_m: float, width_to_m: float) -> None:
+        """Let time pass with the arm still while the gripper's fingers move from
+        ``width_from_m`` to ``width_to_m`` (sim-only, for the gripper); recorded at
+        1 kHz while guiding, the width interpolated linearly."""
         if duration_s < 0.0:
             raise DataError(f"a duration must be >= 0 s, got {duration_s}")
         n = int(round(duration_s / CONTROL_PERIOD_S))
         if self._mode is RobotMode.GUIDING and self._recording is not None and n > 0:
             f = np.arange(1, n + 1) / n
-            self._recording[1].append(np.repeat(self._q[None], n, axis=0))
-            self._recording[2].append(width_from_m + f * (width_to_m - width_from_m))
+            self._recording[0].append(np.repeat(self._q[None], n, axis=0))
+            self._recording[1].append(width_from_m + f * (width_to_m - width_from_m))
             self.clock.advance(n * CONTROL_PERIOD_S)
         else:
             self.clock.advance(duration_s)
@@ -665,49 +690,6 @@ class SimRobot:
         f = self._model.frames[fid]
         return int(f.parentJoint), np.array(f.placement.homogeneous)
 
-    def _reach_radii(self) -> np.ndarray:
-        """``R_i`` (7,) m: how far from arm joint i's origin any robot geometry can be,
-        whatever the configuration (sum of the joint offsets along the chain plus the
-        geometry's radius; finger joints add their full travel)."""
-        model = self._model
-        offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
-        for j in range(model.njoints):
-            if model.names[j] in FINGER_JOINTS:
-                offset[j] += MAX_FINGER_WIDTH_M / 2.0
-        R = np.zeros(ARM_DOF)
-        for g, j in enumerate(self._arm.parent_joint.tolist()):
-            chain = []
-            while j > 0:
-                chain.append(j)
-                j = model.parents[j]
-            # chain: the geometry's joint up to joint 1; distance from arm joint i's
-            # origin: offsets of the joints after i on the way down to the geometry.
-            for i in range(1, ARM_DOF + 1):
-                if i in chain:
-                    below = chain[: chain.index(i)]
-                    R[i - 1] = max(R[i - 1], offset[below].sum() + self._arm.radius[g])
-        return R
-
-    def _reach_with_held(self) -> np.ndarray:
-        """:meth:`_reach_radii` with the held objects' extent around the hand."""
-        R = self._reach_base.copy()
-        if not self._attached:
-            return R
-        model = self._model
-        chain, j = [], self._hand_joint
-        while j > 0:
-            chain.append(j)
-            j = model.parents[j]
-        offset = np.array([np.linalg.norm(model.jointPlacements[j].translation) for j in range(model.njoints)])
-        for name, T_hand_obj in self._attached.items():
-            vertices = np.asarray(self.world.objects[name].mesh.vertices)
-            T = self._T_joint_hand @ T_hand_obj
-            radius = float(np.linalg.norm(vertices @ T[:3, :3].T + T[:3, 3], axis=1).max())
-            for i in range(1, ARM_DOF + 1):
-                below = chain[: chain.index(i)]
-                R[i - 1] = max(R[i - 1], offset[below].sum() + radius)
-        return R
-
     def _check_q(self, q: np.ndarray, what: str) -> None:
         if q.shape != (ARM_DOF,) or not np.all(np.isfinite(q)):
             raise DataError(f"{what}: 7 finite joint angles expected, got {q!r}")
@@ -715,8 +697,10 @@ class SimRobot:
         if np.any(q < lim.q_min - self.config.position_slack_rad) or np.any(q > lim.q_max + self.config.position_slack_rad):
             raise DataError(f"{what}: joint angles outside the Panda's limits: {np.round(q, 4)}")
 
-    def _placements(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Collision geometry poses (G, 4, 4) and ``T_base_hand`` (4, 4) at ``q``."""
+    def _placements(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Collision geometry poses (G, 4, 4), ``T_base_hand`` (4, 4) and the poses of
+        the joints the geometry hangs on (J, 4, 4, in ``_ArmGeometry.joint_ids`` order)
+        at ``q``."""
         qf = self._q_full
         qf[:ARM_DOF] = q
         half = self._finger_width_m / 2.0
@@ -726,8 +710,8 @@ class SimRobot:
         oMi = self._data.oMi
         T_joint = np.array([oMi[j].homogeneous for j in self._arm.joint_ids])
         T_geom = T_joint[self._arm.joint_slot] @ self._arm.T_joint_geom
-        T_hand = oMi[self._hand_joint].homogeneous @ self._T_joint_hand
-        return T_geom, T_hand
+        T_hand = T_joint[self._hand_slot] @ self._T_joint_hand
+        return T_geom, T_hand, T_joint
 
     def _world_snapshot(self) -> _WorldSnapshot:
         if self._snapshot is None or self.world.version != self._snapshot_version:
@@ -750,32 +734,63 @@ class SimRobot:
         return coal.collide(geometry, _coal_transform(T), snapshot.geometries[w], snapshot.transforms[w],
                             self._req, self._res) > 0
 
-    def _check(self, q: np.ndarray, t_s: float, held_log: list[HeldContact]) -> list[Contact]:
-        """Place the arm at ``q``, move held objects along, log their contacts; return
-        the robot's contacts with the world (empty: free)."""
-        T_geom, T_hand = self._placements(q)
-        self._move_attached(T_hand)
+    def _bodies(self) -> "_Bodies":
+        """What moves with the arm for the collision checks: the arm's geometry and the
+        held objects (fixed during one stream: the gripper does not act meanwhile)."""
+        arm = self._arm
+        names = list(self._attached)
+        if not names:
+            return _Bodies(arm.geometries, arm.centre, arm.half, arm.half_diag, arm.distal, [], [], np.zeros((0, 4, 4)))
+        held = [self.world.objects[n] for n in names]
+        boxes = [self._held_box(o) for o in held]
+        return _Bodies(
+            geometries=arm.geometries + [o.coal_geometry() for o in held],
+            centre=np.concatenate([arm.centre, np.array([c for c, _ in boxes])]),
+            half=np.concatenate([arm.half, np.array([h for _, h in boxes])]),
+            half_diag=np.concatenate([arm.half_diag, np.linalg.norm([h for _, h in boxes], axis=1)]),
+            distal=np.concatenate([arm.distal, np.ones((ARM_DOF, len(held)), dtype=bool)], axis=1),
+            held_names=names,
+            held_geometries=[o.coal_geometry() for o in held],
+            T_hand_held=np.array([self._attached[n] for n in names]),
+        )
+
+    def _check(self, q: np.ndarray, t_s: float, bodies: "_Bodies",
+               held_log: list[HeldContact]) -> tuple[list[Contact], np.ndarray]:
+        """Test the arm at ``q`` (and what it holds) against the world; log the held
+        objects' contacts.
+
+        Returns the robot's contacts with the world (empty: free) and, for the motion
+        bound of the next interval, ``r`` (7,) m: for each arm joint, an upper bound
+        of the distance from its axis to any point of what it moves."""
+        T_geom, T_hand, T_joint = self._placements(q)
         snapshot = self._world_snapshot()
         arm = self._arm
-        lo, hi = _obb_to_aabb(T_geom, arm.centre, arm.half)
-        contacts = []
-        for g, w in snapshot.overlapping(lo, hi):
-            if self._collide(snapshot, arm.geometries[g], T_geom[g], w):
-                contact = Contact(t_s, arm.link_names[g], snapshot.names[w])
+        G = len(arm.geometries)
+        T_all = np.concatenate([T_geom, T_hand @ bodies.T_hand_held]) if bodies.held_names else T_geom
+        lo, hi = _obb_to_aabb(T_all, bodies.centre, bodies.half)  # (B, 3) each
+
+        contacts: list[Contact] = []
+        for b, w in snapshot.overlapping(lo, hi):
+            if not self._collide(snapshot, bodies.geometries[b], T_all[b], w):
+                continue
+            if b < G:
+                contact = Contact(t_s, arm.link_names[b], snapshot.names[w])
                 if contact not in contacts:
                     contacts.append(contact)
-        if self._attached:
-            names = list(self._attached)
-            held = [self.world.objects[n] for n in names]
-            T_objs = np.array([o.T_base_obj.homogeneous for o in held])
-            boxes = [self._held_box(o) for o in held]
-            lo, hi = _obb_to_aabb(T_objs, np.array([b[0] for b in boxes]), np.array([b[1] for b in boxes]))
-            for h, w in snapshot.overlapping(lo, hi):
-                if self._collide(snapshot, held[h].coal_geometry(), T_objs[h], w):
-                    held_log.append(HeldContact(t_s, names[h], snapshot.names[w]))
-        return contacts
+            else:
+                held_log.append(HeldContact(t_s, bodies.held_names[b - G], snapshot.names[w]))
+
+        # Distances from the joint axes: each box's centre plus its half diagonal
+        # bounds every point of it.
+        axes = T_joint[arm.arm_joint_slot]  # (7, 4, 4): joint i turns about its z axis
+        rel = ((lo + hi) / 2.0)[None] - axes[:, None, :3, 3]  # (7, B, 3)
+        along = np.einsum("jbk,jk->jb", rel, axes[:, :3, 2])
+        off_axis = np.sqrt(np.maximum(np.einsum("jbk,jbk->jb", rel, rel) - along * along, 0.0)) + bodies.half_diag
+        radius = np.where(bodies.distal, off_axis, 0.0).max(axis=1)
+        return contacts, radius
 
     def _held_box(self, obj) -> tuple[np.ndarray, np.ndarray]:
+        """Centre and half extents (3,) of a held object's box in its own frame (cached)."""
         geometry = obj.coal_geometry()
         cached = self._box_cache.get(obj.name)
         if cached is None or cached[0] is not geometry:
@@ -786,43 +801,60 @@ class SimRobot:
     def _follow(self, stream: np.ndarray, t0_s: float) -> _FollowOutcome:
         """Move the arm through ``stream`` (n, 7), one sample per control period from
         its first (the arm is there), with the collision checks of the module doc.
-        Leaves the arm (and held objects) where it stopped; does not advance the clock
-        beyond what it returns in ``at`` (the caller's :meth:`_finish` does)."""
+        Leaves the arm (and held objects) where it stopped; the clock is the caller's.
+
+        Motion bound between two checks: a point at distance ``r_i`` from joint i's
+        axis moves ``r_i |dq_i|`` when joint i turns ``dq_i``; ``r_i`` depends only on
+        the joints after i, and changes by no more than the motion itself, so with the
+        distances ``r`` measured at the last check, ``sum_i |dq_i| (r_i + b) <= b``
+        keeps every point of the arm and of what it holds within ``b`` of where it was
+        (``|dq_i|``: the joint's path length, summed over the commands in between).
+        """
         cfg = self.config
         dt = CONTROL_PERIOD_S
         n = len(stream)
-        bound = cfg.max_motion_per_check_m
+        b = cfg.max_motion_per_check_m
         period = max(1, int(round(cfg.collision_check_period_s / dt)))
-        step_motion = np.abs(np.diff(stream, axis=0)) @ self._reach_with_held()  # (n-1,) m, upper bounds
-        cum = np.concatenate([[0.0], np.cumsum(step_motion)])
+        travel = np.concatenate([np.zeros((1, ARM_DOF)), np.cumsum(np.abs(np.diff(stream, axis=0)), axis=0)])  # (n, 7)
         held_log: list[HeldContact] = []
+        bodies = self._bodies()
 
         def stop(at: int, contacts: list[Contact], interrupted: bool = False) -> _FollowOutcome:
             self._q = stream[at].copy()
             self._move_attached(self._placements(self._q)[1])
             return _FollowOutcome(at, contacts, interrupted, held_log)
 
-        contacts = self._check(stream[0], t0_s, held_log)
+        contacts, radius = self._check(stream[0], t0_s, bodies, held_log)
         if contacts:
             return stop(0, contacts)
         last = 0
         while last < n - 1:
             if self._interrupt.is_set():
                 return stop(last, [], True)
-            k = int(np.searchsorted(cum, cum[last] + bound, side="right")) - 1
-            k = min(k, last + period, n - 1)
-            if k > last:
-                configs = stream[k : k + 1]
-            else:  # one step may move more than the bound: check inside it too
-                k = last + 1
-                sub = int(math.ceil(step_motion[last] / bound))
-                f = (np.arange(1, sub + 1) / sub)[:, None]
-                configs = stream[last] + f * (stream[k] - stream[last])
-            t_s = t0_s + k * dt
-            for qc in configs:
-                contacts = self._check(qc, t_s, held_log)
+            window = travel[last + 1 : min(last + period, n - 1) + 1] - travel[last]  # (<= period, 7)
+            fits = np.flatnonzero(window @ (radius + b) <= b)
+            # The bound grows with k: the fitting commands are the first ones.
+            if len(fits):
+                k = last + 1 + int(fits[-1])
+                contacts, radius = self._check(stream[k], t0_s + k * dt, bodies, held_log)
                 if contacts:
                     return stop(last, contacts)
+                last = k
+                continue
+            # One command moves more than b: check at configurations inside the step,
+            # each at most b further, measured afresh at every check.
+            k = last + 1
+            q_at = stream[last]
+            while True:
+                remaining = stream[k] - q_at
+                need = float(np.abs(remaining) @ (radius + b))
+                f = min(1.0, b / need) if need > 0.0 else 1.0
+                q_at = stream[k].copy() if f >= 1.0 else q_at + f * remaining
+                contacts, radius = self._check(q_at, t0_s + k * dt, bodies, held_log)
+                if contacts:
+                    return stop(last, contacts)
+                if f >= 1.0:
+                    break
             last = k
         return stop(n - 1, [])
 
@@ -841,8 +873,8 @@ class SimRobot:
     def _record(self, q_passed: np.ndarray) -> None:
         """Guiding: append the passed samples (and the finger width) and let their time pass."""
         if self._recording is not None and len(q_passed):
-            self._recording[1].append(np.array(q_passed))
-            self._recording[2].append(np.full(len(q_passed), self._finger_width_m))
+            self._recording[0].append(np.array(q_passed))
+            self._recording[1].append(np.full(len(q_passed), self._finger_width_m))
         self.clock.advance(len(q_passed) * CONTROL_PERIOD_S)
 
     def _refusal(self, trajectory: JointTrajectory) -> RobotFault | None:

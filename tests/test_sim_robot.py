@@ -17,7 +17,7 @@ from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import ScrewFollower
 from cvfd.planning.timescale import TimeScalingConfig, time_scale
 from sim_backend.clock import SimClock
-from sim_backend.faults import FaultInjection, FaultInjector
+from sim_backend.faults import FaultInjection
 from sim_backend.gripper import SimGripper
 from sim_backend.robot import SimRobot, SimRobotConfig, first_limit_violation
 from sim_backend.world import World, WorldObject
@@ -161,6 +161,16 @@ def test_position_limit_and_tolerance():
         ramp[:, 4] += np.arange(10) * DT * PANDA_LIMITS.dq_max[4] * factor
         found = first_limit_violation(ramp, only_velocity, 1.0 / DT)
         assert (found and found.kind) == expected
+
+
+def test_a_stream_that_does_not_come_to_rest_faults_at_its_end():
+    # Joint 1 speeds up within its limits and the stream ends at 0.5 rad/s: stopping
+    # from there in one period is an acceleration discontinuity, after the last command.
+    q = _from_accelerations(np.r_[np.arange(0.0, 10.1, 5.0), np.full(48, 10.0)], joint=0)
+    result = SimRobot().execute(stream(q))
+    assert not result.completed and result.fault.kind == FaultKind.JOINT_ACCELERATION_DISCONTINUITY.value
+    np.testing.assert_allclose(result.q_end, q[-1])
+    assert "does not come to rest" in str(result.fault)
 
 
 def test_start_mismatch_and_not_ready_until_recover(model):
@@ -381,6 +391,11 @@ def test_injected_reflex_at_a_time_and_by_probability(model):
     robot.recover()
     back = planned(model, result.q_end, (0.0, 0.0, 0.02))
     assert robot.execute(back).completed  # one-shot: spent
+
+    # A one-shot time already past when an execution starts fires at once.
+    late = SimRobot(faults=FaultInjection(reflex_at_s=0.0))
+    late.clock.advance(5.0)
+    assert late.execute(traj).executed_s == 0.0 and late.mode is RobotMode.REFLEX
 
     times = []
     for _ in range(2):

@@ -83,8 +83,11 @@ class Layout:
         return pin.SE3(_rot_x(np.pi), np.array([0.0, 0.0, -self.pod_grip_below_top_m]))
 
     def T_slot_tcp(self, along_axis_m: float) -> pin.SE3:
-        # Hand approach axis along the slot axis; positive = inside the tube.
-        return _translate(0.0, 0.0, along_axis_m)
+        # Hand approach axis along the slot axis (positive = inside the tube), fingers
+        # closing horizontally (hand y along the slot's x = the panel's width): the hand's
+        # 20 cm long body then lies along the row of tubes, not across the slots above
+        # and below, which are only 8 cm apart.
+        return pin.SE3(pin.utils.rotate("z", np.pi / 2), np.array([0.0, 0.0, along_axis_m]))
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,10 @@ class FarmerStyle:
     tremble_hz: float = 4.0
     bulge_m: float = 0.06
     rate_hz: float = 100.0
+
+
+#: Fastest finger speed of the Franka Hand (m/s).
+FINGER_MAX_SPEED_M_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -183,9 +190,9 @@ class Farmer:
                 elif step[0] == "rest":
                     robot.hold(step[1])
                 elif step[1] == "close":
-                    gripper.grasp(step[2], speed_m_s=self.layout.open_width_m / self.style.gripper_motion_s)
+                    gripper.grasp(step[2], speed_m_s=self._finger_speed_m_s())
                 else:
-                    gripper.move(step[2], speed_m_s=self.layout.open_width_m / self.style.gripper_motion_s)
+                    gripper.move(step[2], speed_m_s=self._finger_speed_m_s())
         finally:
             recording = robot.stop_guiding()
         return recording
@@ -222,6 +229,10 @@ class Farmer:
             out[k] = out[k - 1] + alpha * (white[k] - out[k - 1])
         scale = np.std(out) if np.std(out) > 0 else 1.0
         return out / scale * st.tremble_rad
+
+    def _finger_speed_m_s(self) -> float:
+        # The Franka Hand moves its fingers at 0.1 m/s at most.
+        return min(FINGER_MAX_SPEED_M_S, self.layout.open_width_m / self.style.gripper_motion_s)
 
     def _script(self, q_start, strokes: list[Stroke], rate_hz: float) -> list[tuple]:
         """What the farmer does, in order: ``("arm", q (n, 7) at rate_hz)``,

@@ -88,6 +88,10 @@ class SimGripper:
         faults: FaultInjector | None = None,
     ):
         self.robot = robot
+        #: Called with the names of the objects just grasped / just let go (the
+        #: workcell's physics listens: a plant moves with its stem, a pod settles).
+        self.grasp_listeners: list = []
+        self.release_listeners: list = []
         self.graspable_kinds = tuple(graspable_kinds)
         self.faults = faults if faults is not None else robot.faults
         self._check_width(width_m)
@@ -185,9 +189,12 @@ class SimGripper:
         self.robot.set_finger_width(self._width_m)
 
     def _release(self) -> None:
-        for name in self._held:
+        released = self._held
+        for name in released:
             self.robot.detach(name)
         self._held = ()
+        for listener in self.release_listeners:
+            listener(released)
 
     def _held_width(self) -> float:
         """Width (m) the held objects keep the fingers apart (0 if none)."""
@@ -219,6 +226,8 @@ class SimGripper:
             T_hand_obj = shift * T_base_hand.inverse() * obj.T_base_obj
             self.robot.attach(obj.name, T_hand_obj)
         self._held = tuple(f[0].name for f in found)
+        for listener in self.grasp_listeners:
+            listener(self._held)
 
 
 def _extent_in_pads(obj: WorldObject, T_hand_obj: np.ndarray, opening_m: float) -> tuple[float, float] | None:

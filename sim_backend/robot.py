@@ -630,6 +630,10 @@ class SimRobot:
         """Pose of the ``panda_hand`` frame now."""
         return pin.SE3(self._placements(self._q)[1])
 
+    def hand_pose_at(self, q: np.ndarray) -> pin.SE3:
+        """Pose of the ``panda_hand`` frame at joint angles ``q`` (7,) (sim-only, judge)."""
+        return pin.SE3(self._placements(np.asarray(q, dtype=float))[1])
+
     def T_base_tcp(self) -> pin.SE3:
         """Pose of the ``panda_hand_tcp`` frame (between the fingertips) now."""
         return pin.SE3(self._placements(self._q)[1] @ self._T_hand_tcp)

@@ -24,6 +24,10 @@ from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.skill import TaskPlan
 
 
+#: Waypoint spacing of joint-space moves (rad).
+JOINT_MOVE_STEP_RAD = 0.05
+
+
 @dataclass(frozen=True)
 class PlannedStep:
     """One motion, then optionally a gripper action once the arm is at rest.
@@ -103,3 +107,21 @@ def plan_motion(
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
     report.raise_if_violated()
     return MotionPlan(tuple(steps), trajectory, report, planning_time)
+
+
+def plan_joint_move(model: PandaModel, q_from: np.ndarray, q_to: np.ndarray,
+                    time_scaling: TimeScalingConfig = TimeScalingConfig(), label: str = "joint move") -> Trajectory:
+    """A straight line in joint space (e.g. back to the ready pose after a task), time
+    scaled like every other segment. It keeps no Cartesian constraint: use it only for
+    moves whose TCP path does not matter, away from the objects."""
+    q_from, q_to = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
+    for name, q in (("start", q_from), ("goal", q_to)):
+        if q.shape != (model.nq,) or not model.limits.within_position(q):
+            raise PlanningError(f"{label}: {name} joint angles are not {model.nq} angles within the joint limits")
+    n = max(2, int(np.ceil(np.abs(q_to - q_from).max() / JOINT_MOVE_STEP_RAD)) + 1)
+    s = np.linspace(0.0, 1.0, n)
+    path = JointPath(s=s, q=q_from + np.outer(s, q_to - q_from), T_w_start=model.fk(q_from), T_w_end=model.fk(q_to),
+                     label=label)
+    trajectory = time_scale([path], model.limits, time_scaling)
+    check_trajectory(trajectory, model.limits).raise_if_violated()
+    return trajectory

@@ -1,0 +1,93 @@
+"""Executing a motion plan on the HAL: arm streams, then gripper actions between them.
+
+The plan's segments run back to back from rest to rest; the arm runs every group of
+segments up to the next gripper action as one 1 kHz command stream, the gripper acts
+while the arm rests. A fault of the arm or a grasp that holds nothing ends the
+execution right there (nothing more moves) and is reported with its typed error; it is
+never reported as success.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cvfd.errors import CvfdError, GripperError
+from cvfd.hal.protocols import Gripper, Robot
+from cvfd.hal.types import CONTROL_PERIOD_S, GraspResult, JointTrajectory
+from cvfd.planning.planner import MotionPlan
+from cvfd.skill.gripper_events import GripperAction
+
+
+@dataclass(frozen=True)
+class GripperSettings:
+    """How cvfd uses the hand: speeds (m/s), grasp force (N), grasp tolerances (m)."""
+
+    grasp_speed_m_s: float = 0.05
+    grasp_force_n: float = 20.0
+    epsilon_inner_m: float = 0.004
+    epsilon_outer_m: float = 0.004
+    open_speed_m_s: float = 0.1
+
+
+@dataclass(frozen=True)
+class ExecutionReport:
+    """``completed``: every segment ran and every grasp held. ``steps_done``: segments
+    finished; ``executed_s``: arm motion time; ``fault``: what stopped it (a
+    RobotFault or GripperError), None if completed; ``grasps``: each grasp's result."""
+
+    completed: bool
+    steps_done: int
+    executed_s: float
+    fault: CvfdError | None = None
+    grasps: tuple[GraspResult, ...] = field(default_factory=tuple)
+
+
+def _groups(motion: MotionPlan) -> list[tuple[int, int]]:
+    """``(first, last)`` step indices of each arm stream: up to and including a step
+    followed by a gripper action."""
+    groups, first = [], 0
+    for k, step in enumerate(motion.steps):
+        if step.action is not None or k == len(motion.steps) - 1:
+            groups.append((first, k))
+            first = k + 1
+    return groups
+
+
+def command_stream(motion: MotionPlan, first: int, last: int, period_s: float = CONTROL_PERIOD_S) -> JointTrajectory:
+    """The 1 kHz commands of steps ``first..last`` of the plan's trajectory."""
+    segs = motion.trajectory.segments
+    t0 = segs[first].start_time
+    t1 = segs[last].start_time + segs[last].duration
+    n = int(round((t1 - t0) / period_s))
+    times = t0 + np.arange(n + 1) * period_s
+    times[-1] = min(times[-1], t1)
+    q, dq = motion.trajectory.sample_many(times, order=1)
+    return JointTrajectory(times=times - t0, q=q, dq=dq, period_s=period_s)
+
+
+def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
+    """Run ``motion`` on ``robot`` and ``gripper`` (blocking)."""
+    executed, grasps = 0.0, []
+    for first, last in _groups(motion):
+        result = robot.execute(command_stream(motion, first, last))
+        executed += result.executed_s
+        if not result.completed:
+            return ExecutionReport(False, first, executed, result.fault, tuple(grasps))
+        step = motion.steps[last]
+        if step.action is GripperAction.GRASP:
+            width = step.gripper_width_m if step.gripper_width_m is not None else 0.0
+            grasp = gripper.grasp(width, settings.grasp_speed_m_s, settings.grasp_force_n,
+                                  settings.epsilon_inner_m, settings.epsilon_outer_m)
+            grasps.append(grasp)
+            if not grasp.held:
+                fault = GripperError(
+                    f"grasp after segment {last} ({step.object_name}) holds nothing: the fingers closed to "
+                    f"{grasp.width_m * 1e3:.1f} mm, expected {width * 1e3:.1f} mm"
+                )
+                return ExecutionReport(False, last + 1, executed, fault, tuple(grasps))
+        elif step.action is GripperAction.RELEASE:
+            width = step.gripper_width_m if step.gripper_width_m is not None else gripper.max_width_m
+            gripper.move(min(width, gripper.max_width_m), settings.open_speed_m_s)
+    return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps))

@@ -1,0 +1,83 @@
+"""A simulated workstation session: the workcell and its devices, wired together.
+
+``SimSession.build`` makes the world (panel arrival, trays, pods), the clock, the
+Panda, the Franka Hand, the D415 on the hand and the cell's physics. The devices are
+the HAL backends cvfd drives; the workcell, physics and judge are ground truth for the
+simulation entry points and the tests only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.panel import PanelSpec, SlotId
+from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
+from cvfd.skill.teach import demonstration_from_recording
+from sim_backend.camera import SimCamera, SimCameraConfig
+from sim_backend.clock import SimClock
+from sim_backend.faults import FaultInjection
+from sim_backend.farmer import Farmer, FarmerStyle
+from sim_backend.gripper import SimGripper
+from sim_backend.physics import CellPhysics
+from sim_backend.robot import SimRobot
+from sim_backend.workcell import Workcell
+
+#: Default hand-eye transform: the D415 on the hand, 6 cm off the hand's axis (along
+#: the hand's x, away from the fingers' closing axis) and 4 cm towards the fingers,
+#: looking along the fingers (camera z = hand z).
+DEFAULT_T_HAND_CAM = pin.SE3(pin.utils.rotate("z", -np.pi / 2), np.array([0.06, 0.0, 0.04]))
+
+
+@dataclass
+class SimSession:
+    workcell: Workcell
+    clock: SimClock
+    robot: SimRobot
+    gripper: SimGripper
+    camera: SimCamera
+    physics: CellPhysics
+    model: PandaModel
+
+    @classmethod
+    def build(cls, spec: PanelSpec | str | Path | None = None, seed: int = 0, faults: FaultInjection | None = None,
+              camera_config: SimCameraConfig = SimCameraConfig(), T_hand_cam: pin.SE3 = DEFAULT_T_HAND_CAM) -> "SimSession":
+        workcell = Workcell.build(spec, seed=seed)
+        clock = SimClock()
+        robot = SimRobot(workcell.world, clock, faults, q_start=Q_READY)
+        gripper = SimGripper(robot)
+        camera = SimCamera(workcell.world, robot.T_base_hand, T_hand_cam, camera_config,
+                           rng=np.random.default_rng(seed + 1), clock=lambda: clock.now_s)
+        physics = CellPhysics(workcell, robot, gripper)
+        return cls(workcell, clock, robot, gripper, camera, physics, PandaModel())
+
+    def pod_pose(self, index: int) -> pin.SE3:
+        name = self.workcell.sapling_tray.pod_name(index)
+        return pin.SE3(self.workcell.world.objects[name].T_base_obj)
+
+    def pod_name(self, index: int) -> str:
+        return self.workcell.sapling_tray.pod_name(index)
+
+    def teach_transplant(self, pod_index: int, slot_id: SlotId, farmer: Farmer | None = None) -> Demonstration:
+        """The simulated farmer transplants pod ``pod_index`` into ``slot_id`` in teach
+        mode; returns the demonstration as cvfd stores it. The task instance attached is
+        the true object poses: standing in for the poses cvfd's perception will give."""
+        farmer = farmer or Farmer(self.model, seed=pod_index)
+        T_pod, T_slot = self.pod_pose(pod_index), self.workcell.slot_pose(slot_id)
+        rec = farmer.guide(self.robot, self.gripper, farmer.transplant_strokes(T_pod, T_slot))
+        task = TaskInstance({"pod": T_pod, "slot": T_slot})
+        return demonstration_from_recording(rec.t, rec.q, rec.gripper_width_m, self.model, task, TaskKind.TRANSPLANT,
+                                            metadata={"source": "sim teach", "slot": list(slot_id)})
+
+    def teach_harvest(self, slot_id: SlotId, farmer: Farmer | None = None) -> Demonstration:
+        """The simulated farmer harvests the plant of ``slot_id`` in teach mode."""
+        farmer = farmer or Farmer(self.model, seed=1)
+        T_slot, T_tray = self.workcell.slot_pose(slot_id), self.workcell.T_base_collection_tray
+        rec = farmer.guide(self.robot, self.gripper, farmer.harvest_strokes(T_slot, T_tray))
+        task = TaskInstance({"slot": T_slot, "tray": T_tray})
+        return demonstration_from_recording(rec.t, rec.q, rec.gripper_width_m, self.model, task, TaskKind.HARVEST,
+                                            metadata={"source": "sim teach", "slot": list(slot_id)})

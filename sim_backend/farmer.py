@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.interpolate import CubicSpline
 
 from cvfd.hal.types import CONTROL_PERIOD_S, GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
@@ -105,6 +106,9 @@ class FarmerStyle:
     rate_hz: float = 100.0
 
 
+#: Sines summed per joint for the tremor, and the fade at each stroke's ends (s).
+TREMOR_COMPONENTS = 3
+TREMOR_FADE_S = 0.3
 #: Fastest finger speed of the Franka Hand (m/s).
 FINGER_MAX_SPEED_M_S = 0.1
 
@@ -209,6 +213,8 @@ class Farmer:
         return np.vstack([first, second[1:]])
 
     def _timed(self, q_path: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, dt: float) -> np.ndarray:
+        """Joint samples (n, 7) at period ``dt`` along ``q_path`` with a minimum-jerk time
+        law at a human pace (peak speed = 1.875 x mean for minimum jerk)."""
         st = self.style
         d = float(np.linalg.norm(T_to.translation - T_from.translation))
         a = float(np.linalg.norm(pin.log3(T_from.rotation.T @ T_to.rotation)))
@@ -216,19 +222,26 @@ class Farmer:
         duration = max(d / (st.speed_m_s * speed), a / (st.angular_speed_rad_s * speed), 0.3) * 1.875
         n = max(2, int(round(duration / dt)))
         u = _minimum_jerk(np.linspace(0.0, 1.0, n))
-        s_path = np.linspace(0.0, 1.0, len(q_path))
-        return np.column_stack([np.interp(u, s_path, q_path[:, j]) for j in range(q_path.shape[1])])
+        if len(q_path) < 3:
+            return q_path[0] + np.outer(u, q_path[-1] - q_path[0])
+        # A C2 curve through the waypoints: a hand moves smoothly, a polyline would put
+        # jerk spikes at its corners.
+        return CubicSpline(np.linspace(0.0, 1.0, len(q_path)), q_path, axis=0)(u)
 
     def _tremble(self, n: int, dt: float) -> np.ndarray:
-        """Band-limited joint noise (n, 7), rad: white noise through a first-order low-pass."""
+        """Physiological tremor (n, 7), rad: a few sines per joint around ``tremble_hz``
+        with random phases, faded in and out over each stroke so that the stream stays
+        smooth where strokes meet (a hand does not jump: its acceleration and jerk stay
+        far below the robot's limits)."""
         st = self.style
-        alpha = 1.0 - np.exp(-2 * np.pi * st.tremble_hz * dt)
-        white = self.rng.normal(0.0, 1.0, (n, 7))
-        out = np.zeros_like(white)
-        for k in range(1, n):
-            out[k] = out[k - 1] + alpha * (white[k] - out[k - 1])
-        scale = np.std(out) if np.std(out) > 0 else 1.0
-        return out / scale * st.tremble_rad
+        t = np.arange(n)[:, None, None] * dt
+        f = st.tremble_hz * self.rng.uniform(0.7, 1.5, (1, 7, TREMOR_COMPONENTS))
+        phase = self.rng.uniform(0.0, 2 * np.pi, (1, 7, TREMOR_COMPONENTS))
+        wave = np.sin(2 * np.pi * f * t + phase).sum(axis=2) * st.tremble_rad / np.sqrt(TREMOR_COMPONENTS / 2)
+        ramp = max(1, int(round(TREMOR_FADE_S / dt)))
+        k = np.arange(n)
+        fade = np.sin(0.5 * np.pi * np.clip(np.minimum(k, n - 1 - k) / ramp, 0.0, 1.0)) ** 2
+        return wave * fade[:, None]
 
     def _finger_speed_m_s(self) -> float:
         # The Franka Hand moves its fingers at 0.1 m/s at most.

@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.panel import SlotId
-from sim_backend.gripper import PAD_HALF_X_M, PAD_THICKNESS_M, PAD_Z_MAX_M, PAD_Z_MIN_M
+from sim_backend.gripper import PAD_HALF_X_M, PAD_Z_MAX_M, PAD_Z_MIN_M
 from sim_backend.physics import CellPhysics
 from sim_backend.robot import ExecutionRecord
 
@@ -38,12 +38,19 @@ class Failure(str, enum.Enum):
     NEIGHBOUR_CAUGHT = "neighbour plant caught between the fingers"
 
 
+#: A leaf pinched beside the stem (m).
+LEAF_THICKNESS_M = 0.002
+#: Every how many 1 kHz samples the stem's pull-out is checked.
+PULL_CHECK_STRIDE = 5
+
+
 @dataclass(frozen=True)
 class JudgeConfig:
     """``max_pull_deviation_m``: how far the stem may leave the slot axis while it is
-    still in the collar (m)."""
+    still in the collar (m): further off, the pod drags along the bore's wall (the bore
+    leaves 11 mm around an 8 mm stem in a 30 mm slot)."""
 
-    max_pull_deviation_m: float = 0.004
+    max_pull_deviation_m: float = 0.006
 
 
 @dataclass(frozen=True)
@@ -81,17 +88,19 @@ def judge_transplant(physics: CellPhysics, slot_id: SlotId, pod: str, records: l
     if world.objects[pod].attached_to is not None:
         failures.append(Failure.POD_STILL_HELD)
     elif physics.seated.get(pod) != slot_id:
-        picked = any(pod in names for _, names in physics.grasped)
+        picked = any(pod in names for _, names, _ in physics.grasped)
         failures.append(Failure.POD_NOT_INSERTED if picked else Failure.POD_NOT_PICKED)
     failures = list(dict.fromkeys(failures))
     return Verdict(not failures, tuple(failures), details)
 
 
-def _caught_neighbours(physics: CellPhysics, T_base_hand: pin.SE3, own_stem: str) -> list[str]:
-    """Foliage of other plants inside the finger gap when the stem was gripped."""
+def _caught_neighbours(physics: CellPhysics, T_base_hand: pin.SE3, own_stem: str, width_m: float) -> list[str]:
+    """Foliage of other plants between the pads (closed to ``width_m``, plus a leaf's
+    thickness) when the stem was gripped: pinched leaves that pull the neighbour along."""
     caught = []
-    lo = np.array([-PAD_HALF_X_M, -PAD_THICKNESS_M, PAD_Z_MIN_M])
-    hi = np.array([PAD_HALF_X_M, PAD_THICKNESS_M, PAD_Z_MAX_M])
+    gap = width_m / 2 + LEAF_THICKNESS_M
+    lo = np.array([-PAD_HALF_X_M, -gap, PAD_Z_MIN_M])
+    hi = np.array([PAD_HALF_X_M, gap, PAD_Z_MAX_M])
     for plant in physics.workcell.plants.values():
         if plant.stem_name == own_stem:
             continue
@@ -106,26 +115,28 @@ def _caught_neighbours(physics: CellPhysics, T_base_hand: pin.SE3, own_stem: str
 
 
 def judge_harvest(physics: CellPhysics, slot_id: SlotId, records: list[ExecutionRecord],
-                  grasp_hand_pose: pin.SE3 | None, config: JudgeConfig = JudgeConfig()) -> Verdict:
-    """Verdict on harvesting the plant of ``slot_id``; ``grasp_hand_pose``: ``T_base_hand``
-    when the fingers closed (None if they never did)."""
+                  config: JudgeConfig = JudgeConfig()) -> Verdict:
+    """Verdict on harvesting the plant of ``slot_id``; ``records``: the robot's
+    executions during the task."""
     wc = physics.workcell
     plant = wc.plants.get(slot_id)
     failures = _contact_failures(records, "")
     details: dict = {}
     if plant is None:
         return Verdict(False, (Failure.PLANT_NOT_TAKEN,), details)
-    grasped = [names for _, names in physics.grasped]
-    if not any(plant.stem_name in names for names in grasped):
-        failures.append(Failure.NOT_BY_STEM if grasped else Failure.PLANT_NOT_TAKEN)
+    t_start = records[0].t_start_s if records else 0.0
+    grasps = [(names, T) for t, names, T in physics.grasped if t >= t_start - 1e-9]
+    if not any(plant.stem_name in names for names, _ in grasps):
+        failures.append(Failure.NOT_BY_STEM if grasps else Failure.PLANT_NOT_TAKEN)
+    grasp_hand_pose = next((T for names, T in grasps if plant.stem_name in names), None)
     if grasp_hand_pose is not None:
-        caught = _caught_neighbours(physics, grasp_hand_pose, plant.stem_name)
+        caught = _caught_neighbours(physics, grasp_hand_pose, plant.stem_name, wc.plant_shape.stem_diameter_m)
         if caught:
             failures.append(Failure.NEIGHBOUR_CAUGHT)
             details["caught"] = caught
         # The stem's root must travel along the slot axis while inside the collar.
         T_slot = wc.slot_pose(slot_id)
-        T_hand_stem = grasp_hand_pose.inverse() * wc.world.objects[plant.stem_name].T_base_obj
+        T_hand_stem = grasp_hand_pose.inverse() * T_slot  # the stem's frame is the slot's when gripped
         deviation = _pull_deviation(physics, records, T_slot, T_hand_stem, wc.spec.tube_of(slot_id).collar_length_m)
         details["pull_deviation_m"] = deviation
         if deviation > config.max_pull_deviation_m:
@@ -138,18 +149,19 @@ def judge_harvest(physics: CellPhysics, slot_id: SlotId, records: list[Execution
 
 def _pull_deviation(physics: CellPhysics, records: list[ExecutionRecord], T_base_slot: pin.SE3,
                     T_hand_stem_at_grasp: pin.SE3, collar_length_m: float) -> float:
-    """Largest distance (m) of the stem's root from the slot axis while the root is
-    between the seat and the collar's far end, over the executions after the grasp.
-    ``T_hand_stem_at_grasp`` is measured at the end (the stem's pose moved with the hand)."""
+    """Largest distance (m) of the stem's origin (at the mouth when planted) from the
+    slot axis while it is still within the collar, over the executions after the grasp;
+    ``T_hand_stem_at_grasp``: the stem in the hand frame when the fingers closed."""
     robot = physics.robot
     worst = 0.0
     t_grasp = physics.grasped[-1][0] if physics.grasped else 0.0
     for rec in records:
-        if rec.t_start_s < t_grasp - 1e-9:
-            continue
-        for q in rec.q[:: max(1, len(rec.q) // 400)]:
-            T_hand = robot.hand_pose_at(q)
-            root = T_base_slot.actInv((T_hand * T_hand_stem_at_grasp).translation)
-            if -collar_length_m <= root[2] <= 0.05:
-                worst = max(worst, float(np.hypot(root[0], root[1])))
+        for k in range(0, len(rec.q), PULL_CHECK_STRIDE):
+            if rec.t_start_s + k * 1e-3 < t_grasp - 1e-9:
+                continue
+            stem = (robot.hand_pose_at(rec.q[k]) * T_hand_stem_at_grasp).translation
+            root = T_base_slot.actInv(stem)
+            if root[2] < -collar_length_m:
+                return worst  # out of the collar: from here on it may go anywhere
+            worst = max(worst, float(np.hypot(root[0], root[1])))
     return worst

@@ -44,7 +44,8 @@ class CellPhysics:
     gripper: SimGripper
     rule: SeatingRule = field(default_factory=SeatingRule)
     seated: dict[str, SlotId] = field(default_factory=dict)  # pod name -> slot it slid into
-    grasped: list[tuple[float, tuple[str, ...]]] = field(default_factory=list)  # (t_s, names)
+    #: every grasp that held something: (t_s, names, T_base_hand when the fingers closed)
+    grasped: list[tuple[float, tuple[str, ...], pin.SE3]] = field(default_factory=list)
     in_tray: set[str] = field(default_factory=set)  # plant stems that fell into the tray
     pod_checks: dict[str, dict] = field(default_factory=dict)  # pod -> measurements at release
 
@@ -60,8 +61,9 @@ class CellPhysics:
         return []
 
     def _on_grasp(self, names: tuple[str, ...]) -> None:
-        self.grasped.append((self.robot.clock.now_s, names))
-        T_hand_base = self.robot.T_base_hand().inverse()
+        T_base_hand = self.robot.T_base_hand()
+        self.grasped.append((self.robot.clock.now_s, names, T_base_hand))
+        T_hand_base = T_base_hand.inverse()
         world = self.workcell.world
         for name in names:
             if world.objects[name].kind != "stem":

@@ -15,6 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.panel import PanelSpec, SlotId
+from cvfd.hal.types import GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
 from cvfd.skill.teach import demonstration_from_recording
@@ -42,6 +43,8 @@ class SimSession:
     camera: SimCamera
     physics: CellPhysics
     model: PandaModel
+    #: the robot's own recording of the last teach session (1 kHz)
+    last_recording: GuidingRecording | None = None
 
     @classmethod
     def build(cls, spec: PanelSpec | str | Path | None = None, seed: int = 0, faults: FaultInjection | None = None,
@@ -69,6 +72,7 @@ class SimSession:
         farmer = farmer or Farmer(self.model, seed=pod_index)
         T_pod, T_slot = self.pod_pose(pod_index), self.workcell.slot_pose(slot_id)
         rec = farmer.guide(self.robot, self.gripper, farmer.transplant_strokes(T_pod, T_slot))
+        self.last_recording = rec
         task = TaskInstance({"pod": T_pod, "slot": T_slot})
         return demonstration_from_recording(rec.t, rec.q, rec.gripper_width_m, self.model, task, TaskKind.TRANSPLANT,
                                             metadata={"source": "sim teach", "slot": list(slot_id)})
@@ -78,6 +82,7 @@ class SimSession:
         farmer = farmer or Farmer(self.model, seed=1)
         T_slot, T_tray = self.workcell.slot_pose(slot_id), self.workcell.T_base_collection_tray
         rec = farmer.guide(self.robot, self.gripper, farmer.harvest_strokes(T_slot, T_tray))
+        self.last_recording = rec
         task = TaskInstance({"slot": T_slot, "tray": T_tray})
         return demonstration_from_recording(rec.t, rec.q, rec.gripper_width_m, self.model, task, TaskKind.HARVEST,
                                             metadata={"source": "sim teach", "slot": list(slot_id)})

@@ -29,7 +29,7 @@ class GripperEventConfig:
     ``still_m`` width change per sample below which the fingers count as still (m)."""
 
     min_change_m: float = 0.005
-    still_m: float = 1e-4
+    still_m: float = 1e-5
 
 
 @dataclass(frozen=True)
@@ -52,13 +52,6 @@ def _start_of_change(w: np.ndarray, k: int, sign: float, still_m: float) -> int:
     return k
 
 
-def _settled_width(w: np.ndarray, k: int, still_m: float) -> float:
-    """Width once the fingers stop moving after sample k."""
-    while k + 1 < len(w) and abs(w[k + 1] - w[k]) > still_m:
-        k += 1
-    return float(w[k])
-
-
 def detect_gripper_events(width_m: np.ndarray, config: GripperEventConfig = GripperEventConfig()) -> list[GripperEvent]:
     """Grasp and release events, in time order, from widths (N,) in metres."""
     w = np.asarray(width_m, dtype=float)
@@ -72,12 +65,24 @@ def detect_gripper_events(width_m: np.ndarray, config: GripperEventConfig = Grip
             ref = max(ref, w[k])
             if ref - w[k] >= config.min_change_m:
                 start = _start_of_change(w, k, -1.0, config.still_m)
-                events.append(GripperEvent(start, GripperAction.GRASP, _settled_width(w, k, config.still_m)))
+                events.append(GripperEvent(start, GripperAction.GRASP, float(w[k])))
                 closed, ref = True, w[k]
         else:
             ref = min(ref, w[k])
             if w[k] - ref >= config.min_change_m:
                 start = _start_of_change(w, k, +1.0, config.still_m)
-                events.append(GripperEvent(start, GripperAction.RELEASE, _settled_width(w, k, config.still_m)))
+                events.append(GripperEvent(start, GripperAction.RELEASE, float(w[k])))
                 closed, ref = False, w[k]
-    return events
+    return _with_settled_widths(w, events)
+
+
+def _with_settled_widths(w: np.ndarray, events: list[GripperEvent]) -> list[GripperEvent]:
+    """Each event's width: where the fingers settled before the next event (closed on
+    the object: the narrowest; opened: the widest), whatever the recording rate."""
+    out = []
+    for n, e in enumerate(events):
+        end = events[n + 1].index if n + 1 < len(events) else len(w)
+        window = w[e.index : max(end, e.index + 1)]
+        settled = float(window.min() if e.action is GripperAction.GRASP else window.max())
+        out.append(GripperEvent(e.index, e.action, settled))
+    return out

@@ -1,0 +1,126 @@
+"""The simulated workstation end to end: teach through the HAL, replay, transfer,
+execute, judge; and the upper bound with ground-truth poses (tests only)."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from cvfd.hal.types import JointTrajectory
+from cvfd.planning.execute import execute_motion
+from cvfd.planning.planner import plan_motion
+from cvfd.planning.timescale import TimeScalingConfig
+from cvfd.skill.demonstration import TaskInstance
+from cvfd.skill.gripper_events import GripperAction, detect_gripper_events
+from cvfd.skill.skill import learn_skill, transfer
+from sim_backend.judge import Failure, judge_harvest, judge_transplant
+from sim_backend.session import SimSession
+from sim_backend.upper_bound import go_ready, transplant_panel
+
+TAUGHT = (1, 2)
+SPEED = TimeScalingConfig(speed_factor=0.5)
+
+
+@pytest.fixture(scope="module")
+def taught():
+    session = SimSession.build(seed=0)
+    n0 = len(session.robot.executions)
+    demo = session.teach_transplant(0, TAUGHT)
+    verdict = judge_transplant(session.physics, TAUGHT, session.pod_name(0), session.robot.executions[n0:])
+    return session, demo, verdict, session.last_recording
+
+
+def test_teach_mode_records_a_successful_transplant(taught):
+    session, demo, verdict, rec = taught
+    assert verdict.success, verdict.reason
+    assert demo.q is not None and demo.gripper_width is not None
+    assert abs(1.0 / np.median(np.diff(demo.t)) - 100.0) < 1.0  # stored at 100 Hz
+    assert np.allclose(np.diff(rec.t), 1e-3)  # the robot recorded at 1 kHz
+    assert [e.action for e in detect_gripper_events(demo.gripper_width)] == [GripperAction.GRASP, GripperAction.RELEASE]
+
+
+def _replay(session: SimSession, rec) -> None:
+    """Replay the recorded joint stream, with the hand's actions where they happened."""
+    events = detect_gripper_events(rec.gripper_width_m)
+    start = 0
+    for e in [*events, None]:
+        end = len(rec.t) - 1 if e is None else e.index
+        if end > start:
+            q = rec.q[start : end + 1]
+            dq = np.gradient(q, 1e-3, axis=0)
+            result = session.robot.execute(JointTrajectory(np.arange(len(q)) * 1e-3, q, dq))
+            assert result.completed, result.fault
+        if e is not None:
+            if e.action is GripperAction.GRASP:
+                assert session.gripper.grasp(e.width_m, 0.05, 20.0, 0.004, 0.004).held
+            else:
+                session.gripper.move(session.gripper.max_width_m)
+        start = end
+
+
+def test_replayed_demonstration_succeeds_on_its_own_instance(taught):
+    _, _, _, rec = taught
+    fresh = SimSession.build(seed=0)  # the same panel arrival and tray
+    n0 = len(fresh.robot.executions)
+    _replay(fresh, rec)
+    verdict = judge_transplant(fresh.physics, TAUGHT, fresh.pod_name(0), fresh.robot.executions[n0:])
+    assert verdict.success, verdict.reason
+
+
+@pytest.mark.parametrize(
+    "name, T_slot_wrong",
+    [
+        ("offset 10 mm", pin.SE3(np.eye(3), np.array([0.010, 0.0, 0.0]))),
+        ("tilted 15 deg", pin.SE3(pin.utils.rotate("x", np.radians(15.0)), np.zeros(3))),
+    ],
+)
+def test_judge_rejects_bad_executions_with_reasons(taught, name, T_slot_wrong):
+    _, demo, _, _ = taught
+    session = SimSession.build(seed=0)
+    skill = learn_skill(demo)
+    sid = (1, 1)
+    wrong = session.workcell.slot_pose(sid) * T_slot_wrong  # a slot pose that is off, in the slot's frame
+    motion = plan_motion(session.model, session.robot.state().q,
+                         transfer(skill, TaskInstance({"pod": session.pod_pose(1), "slot": wrong})), time_scaling=SPEED)
+    n0 = len(session.robot.executions)
+    execute_motion(motion, session.robot, session.gripper)
+    verdict = judge_transplant(session.physics, sid, session.pod_name(1), session.robot.executions[n0:])
+    assert not verdict.success
+    expected = {Failure.POD_NOT_INSERTED, Failure.POD_HIT_RIM, Failure.FINGER_HIT_SLOT, Failure.POD_STILL_HELD}
+    assert set(verdict.failures) & expected, verdict.reason
+
+
+def test_harvest_taught_then_transferred_to_another_slot():
+    # At growth 0.7 the foliage of the slot below does not yet reach this stem; fully
+    # grown it sometimes does, and the judge then reports NEIGHBOUR_CAUGHT (the paper's
+    # harvesting failure).
+    session = SimSession.build(seed=1)
+    session.workcell.plant_all(0.7)
+    n0 = len(session.robot.executions)
+    demo = session.teach_harvest(TAUGHT)
+    first = judge_harvest(session.physics, TAUGHT, session.robot.executions[n0:])
+    assert first.success, first.reason
+    skill = learn_skill(demo)
+    go_ready(session, SPEED)
+    sid = (1, 1)
+    # Bottom-up, as a harvest job goes: the plant below is gone, its foliage cannot
+    # reach up between the fingers.
+    session.workcell.remove_plant((1, 0))
+    task = TaskInstance({"slot": session.workcell.slot_pose(sid), "tray": session.workcell.T_base_collection_tray})
+    motion = plan_motion(session.model, session.robot.state().q, transfer(skill, task), time_scaling=SPEED)
+    n0 = len(session.robot.executions)
+    report = execute_motion(motion, session.robot, session.gripper)
+    verdict = judge_harvest(session.physics, sid, session.robot.executions[n0:])
+    assert report.completed and verdict.success, verdict.reason
+
+
+@pytest.mark.slow
+def test_upper_bound_with_true_slot_poses_over_the_default_panel():
+    """Every slot of the default panel, planned from the true poses (the best perception
+    could do). All slots of the taught tube specification (45 deg) must succeed; the
+    60 deg tubes are the paper's 'different specification' trials."""
+    run = transplant_panel(seed=0, taught_slot=TAUGHT, speed=SPEED)
+    assert len(run.verdicts) + len(run.unreachable) == 19
+    same_spec = {sid: v for sid, v in run.verdicts.items() if sid[0] in (0, 1)}
+    assert all(v == "success" for v in same_spec.values()), same_spec
+    assert run.successes >= 14
+    assert all(v for v in run.verdicts.values())  # every failure carries a reason

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from cvfd.errors import ConfigError
+from cvfd.hal.factory import HalConfig
 from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.gripper_events import GripperEventConfig
@@ -29,6 +30,7 @@ class CvfdConfig:
     skill: SkillConfig = field(default_factory=SkillConfig)
     planning: RmrcConfig = field(default_factory=RmrcConfig)
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
+    hal: HalConfig = field(default_factory=HalConfig)
 
 
 #: TOML section -> (path of attributes in CvfdConfig, dataclass)
@@ -38,6 +40,7 @@ _SECTIONS: dict[str, tuple[tuple[str, ...], type]] = {
     "gripper_events": (("skill", "gripper"), GripperEventConfig),
     "planning": (("planning",), RmrcConfig),
     "time_scaling": (("time_scaling",), TimeScalingConfig),
+    "hal": (("hal",), HalConfig),
 }
 
 #: The documented default configuration shipped with the sources.

@@ -34,3 +34,27 @@ def test_bad_config_is_a_config_error_naming_the_key(tmp_path, text, message):
 def test_missing_config_file(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_hal_section_builds_simulated_devices(tmp_path):
+    from cvfd.hal import Camera, Gripper, Robot
+    from cvfd.hal.factory import build_devices
+
+    cfg = load_config(DEFAULT_CONFIG_PATH)
+    devices = build_devices(cfg.hal)
+    assert isinstance(devices.robot, Robot) and isinstance(devices.gripper, Gripper)
+    assert isinstance(devices.camera, Camera)
+    assert devices.camera.T_hand_cam.isApprox(cfg.hal.T_hand_cam)
+    frame = devices.camera.capture()
+    assert frame.depth_m.shape == (frame.intrinsics.height, frame.intrinsics.width)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[hal]\nrobot = 'kuka'\n", "no such backend"),
+    ("[hal]\nhand_eye_quaternion = [0, 0, 0, 2]\n", "unit norm"),
+])
+def test_bad_hal_config(tmp_path, text, message):
+    f = tmp_path / "c.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(f)

@@ -124,3 +124,62 @@ def test_upper_bound_with_true_slot_poses_over_the_default_panel():
     assert all(v == "success" for v in same_spec.values()), same_spec
     assert run.successes >= 14
     assert all(v for v in run.verdicts.values())  # every failure carries a reason
+
+
+def _rim_pixels(session, camera, sid, T_base_cam, offset_m):
+    """Pixels of points on a circle ``offset_m`` outside (+) or inside (-) the mouth's rim,
+    and their true z-depth in the camera."""
+    tube = session.workcell.spec.tube_of(sid)
+    r = tube.slot_diameter_m / 2 + offset_m
+    phi = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    p_slot = np.column_stack([r * np.cos(phi), r * np.sin(phi), np.zeros_like(phi)])
+    T_cam_slot = T_base_cam.inverse() * session.workcell.slot_pose(sid)
+    p_cam = p_slot @ T_cam_slot.rotation.T + T_cam_slot.translation
+    uv = camera.intrinsics.project(p_cam)
+    return np.rint(uv).astype(int), p_cam[:, 2]
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_slot_rim_in_the_depth_image_lies_where_the_truth_says(noise):
+    from sim_backend.camera import SimCamera, SimCameraConfig
+
+    session = SimSession.build(seed=3)
+    sid = (1, 2)
+    T_base_cam = session.workcell.slot_pose(sid) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -0.25]))
+    camera = SimCamera(session.workcell.world, lambda: T_base_cam, pin.SE3.Identity(),
+                       SimCameraConfig(noise=noise), rng=np.random.default_rng(0))
+    depth = camera.capture().depth_m
+    (u_out, z_out), (u_in, z_in) = (_rim_pixels(session, camera, sid, T_base_cam, d) for d in (0.002, -0.002))
+    outside = depth[u_out[:, 1], u_out[:, 0]]
+    inside = depth[u_in[:, 1], u_in[:, 0]]
+    # Just outside the rim: the collar's face at the mouth; just inside: deeper (the bore).
+    valid = outside > 0
+    sigma = camera.config.depth_noise_std_m(0.25)
+    tol = 1e-5 if not noise else 4 * sigma + camera.config.depth_unit_m
+    assert valid.mean() > (0.99 if not noise else 0.6)
+    assert np.abs(outside[valid] - z_out[valid]).max() < tol
+    assert np.all((inside == 0) | (inside > z_in + 0.005))
+
+
+def test_collision_reflex_when_the_fingers_are_driven_into_a_tube():
+    from cvfd.hal.types import FaultKind
+    from cvfd.planning.sclerp_rmrc import ScrewFollower
+    from cvfd.planning.timescale import time_scale
+    from sim_backend.farmer import Layout
+
+    session = SimSession.build(seed=0)
+    session.gripper.move(0.015)  # fingers as around a pod (open, they would straddle the collar)
+    T_slot = session.workcell.slot_pose((1, 2))
+    follower = ScrewFollower(session.model)
+    T0 = session.robot.T_base_tcp()
+    T_pre = T_slot * Layout().T_slot_tcp(-0.08)
+    T_deep = T_slot * Layout().T_slot_tcp(+0.03)  # the fingers cannot enter a 30 mm bore
+    approach = follower.follow(session.robot.state().q, T0, T_pre)
+    into = follower.follow(approach.q[-1], T_pre, T_deep)
+    traj = time_scale([approach, into], session.model.limits, SPEED)
+    result = session.robot.execute(JointTrajectory.from_trajectory(traj))
+    assert not result.completed and result.fault.kind == FaultKind.COLLISION.value
+    assert "finger" in str(result.fault) and "tube1" in str(result.fault)
+    # it stopped at the obstacle: the TCP is short of the deep target, past the pre-pose
+    along = (T_slot.inverse() * session.robot.T_base_tcp()).translation[2]
+    assert -0.08 < along < 0.03

@@ -1,0 +1,92 @@
+"""Builds the HAL backends a configuration names.
+
+Only ``sim`` exists so far (the simulated workstation); the Franka Panda / Franka Hand
+and RealSense D415 backends are issue 7. This factory is one of the two places (with
+the simulation entry points) allowed to import ``sim_backend``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.errors import ConfigError, DataError
+from cvfd.hal.protocols import Camera, Gripper, Robot
+from cvfd.screw.se3 import pose_from_xyz_quat
+
+BACKENDS = ("sim",)
+
+
+@dataclass(frozen=True)
+class HalConfig:
+    """Which devices cvfd drives, and the hand-eye calibration.
+
+    Attributes
+    ----------
+    robot, gripper, camera : str
+        Backend names; ``"sim"``: the simulated workstation.
+    hand_eye_position_m : list of 3 floats
+        Camera origin in the ``panda_hand`` frame (m).
+    hand_eye_quaternion : list of 4 floats
+        Camera orientation in the ``panda_hand`` frame ``[qx, qy, qz, qw]``; the camera
+        frame is OpenCV's (x right, y down, z forward).
+    sim_panel_spec : str
+        Simulator only: the panel spec the simulated conveyor brings ("" = default).
+    sim_seed : int
+        Simulator only: seed of the panel arrivals, noise and faults.
+    sim_camera_noise : bool
+        Simulator only: the D415 noise model on or off.
+    """
+
+    robot: str = "sim"
+    gripper: str = "sim"
+    camera: str = "sim"
+    hand_eye_position_m: tuple = (0.06, 0.0, 0.04)
+    hand_eye_quaternion: tuple = (0.0, 0.0, -0.7071067811865476, 0.7071067811865476)
+    sim_panel_spec: str = ""
+    sim_seed: int = 0
+    sim_camera_noise: bool = True
+
+    def __post_init__(self) -> None:
+        for role in ("robot", "gripper", "camera"):
+            name = getattr(self, role)
+            if name not in BACKENDS:
+                raise ConfigError(
+                    f"hal.{role} = {name!r}: no such backend here; available: {list(BACKENDS)} "
+                    "(the Franka and RealSense backends are not part of this build yet)"
+                )
+        try:
+            object.__setattr__(self, "hand_eye_position_m", tuple(float(v) for v in self.hand_eye_position_m))
+            object.__setattr__(self, "hand_eye_quaternion", tuple(float(v) for v in self.hand_eye_quaternion))
+            self.T_hand_cam
+        except (TypeError, ValueError, DataError) as e:
+            raise ConfigError(f"hal: hand-eye calibration: {e}") from e
+
+    @property
+    def T_hand_cam(self) -> pin.SE3:
+        return pose_from_xyz_quat([*self.hand_eye_position_m, *self.hand_eye_quaternion], "hand-eye")
+
+
+@dataclass
+class Devices:
+    """The backends, and for the simulator its session (ground truth: entry points only)."""
+
+    robot: Robot
+    gripper: Gripper
+    camera: Camera
+    sim: Any = None
+
+
+def build_devices(config: HalConfig = HalConfig()) -> Devices:
+    """The devices ``config`` names, connected and ready."""
+    from sim_backend.camera import SimCameraConfig
+    from sim_backend.session import SimSession
+
+    spec = Path(config.sim_panel_spec) if config.sim_panel_spec else None
+    session = SimSession.build(spec, seed=config.sim_seed, camera_config=SimCameraConfig(noise=config.sim_camera_noise),
+                               T_hand_cam=config.T_hand_cam)
+    return Devices(session.robot, session.gripper, session.camera, session)

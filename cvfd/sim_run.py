@@ -1,16 +1,18 @@
 """``cvfd sim``: the pipeline on the simulated workstation.
 
-Today this is the skill pipeline on the kinematic simulation: the simulated farmer
+Two parts. First the skill pipeline on the kinematic model: the simulated farmer
 shows a transplant and a harvest once each; cvfd stores each demonstration (MCAP),
-reads it back as production would, learns the skill and plans it for other slots of
-the panel (ScLERP-RMRC, ruckig, 1 kHz check). The simulated devices, perception and the
-daemon join in later issues.
+reads it back as production would, learns the skill and plans it for other slots
+(ScLERP-RMRC, ruckig, 1 kHz check). Then the simulated workstation through the HAL:
+teach in guiding mode, plan, execute on the simulated Panda and hand, and the judge's
+verdicts. Perception and the daemon join in later issues.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -92,8 +94,63 @@ def run_sim(out_dir: Path, n_slots: int = 5, seed: int = 0, config: CvfdConfig =
     results = {}
     for name, demo, instances in (("transplant", transplant, t_instances), ("harvest", harvest, h_instances)):
         results[name], _ = _run_task(name, demo, instances, model, config, out_dir)
+    ws_ok, ws_n = run_workstation(seed=seed, config=config)
+    results["workstation"] = {"successes": ws_ok, "attempts": ws_n}
     (out_dir / "summary.json").write_text(json.dumps(results, indent=2))
-    n_ok = sum(r["ok"] for rows in results.values() for r in rows)
-    n_all = sum(len(rows) for rows in results.values())
+    n_ok = sum(r["ok"] for name in ("transplant", "harvest") for r in results[name])
+    n_all = sum(len(results[name]) for name in ("transplant", "harvest"))
     print(f"\n{n_ok}/{n_all} plans made and checked; files in {out_dir}/")
     return 0 if n_ok == n_all else 1
+
+
+def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdConfig()) -> tuple[int, int]:
+    """Teach, plan, execute and judge on the simulated workstation (devices through the HAL).
+
+    The farmer teaches one transplant in guiding mode; cvfd then plans the other slots
+    from what it knows without perception (which comes next): the panel spec's nominal
+    slot poses and the sapling tray's cell poses. The simulator's judge, from ground
+    truth, says how that went. Returns (successes, attempts)."""
+    from cvfd.hal.factory import build_devices
+    from cvfd.planning.execute import execute_motion
+    from sim_backend.judge import judge_transplant
+    from sim_backend.upper_bound import go_ready
+
+    hal = replace(config.hal, sim_seed=seed)
+    devices = build_devices(hal)
+    session = devices.sim  # ground truth: the farmer and the judge only
+    spec = session.workcell.spec
+    taught = (1, 2)
+    demo = session.teach_transplant(0, taught)
+    session.workcell.plant(taught, 0.0, pod_name=session.pod_name(0))
+    # What cvfd knows of the taught instance: the tray cell and the nominal slot pose.
+    tray = session.workcell.sapling_tray
+    demo = replace(demo, task=TaskInstance({"pod": tray.cell_pose(0), "slot": spec.nominal_slot_pose(taught)}))
+    skill = learn_skill(demo, config.skill)
+    model = session.model
+    print(f"\nworkstation: the farmer taught a transplant into slot {taught} in guiding mode "
+          f"({demo.duration:.1f} s, {skill.segmentation.n_segments} segments); planning from the panel spec's "
+          "nominal slot poses (no perception yet), executing on the simulated Panda, judged from ground truth:")
+    others = [s for s in spec.slot_ids() if s != taught and s[0] in (0, 1)][:n_slots]
+    successes = 0
+    for k, sid in enumerate(others, start=1):
+        go_ready(session, config.time_scaling)
+        task = TaskInstance({"pod": tray.cell_pose(k), "slot": spec.nominal_slot_pose(sid)})
+        try:
+            motion = plan_motion(model, devices.robot.state().q, transfer(skill, task), config.planning,
+                                 config.time_scaling)
+        except PlanningError as e:
+            print(f"  slot {sid}: not planned: {e}")
+            continue
+        n0 = len(session.robot.executions)
+        report = execute_motion(motion, devices.robot, devices.gripper)
+        verdict = judge_transplant(session.physics, sid, session.pod_name(k), session.robot.executions[n0:])
+        true_error = (spec.nominal_slot_pose(sid).inverse() * session.workcell.slot_pose(sid)).translation
+        print(f"  slot {sid}: {verdict.reason:<40} (nominal pose off by {np.linalg.norm(true_error) * 1e3:.1f} mm)")
+        successes += verdict.success
+        if not report.completed:
+            devices.robot.recover()
+            devices.gripper.move(devices.gripper.max_width_m)
+        if verdict.success:
+            session.workcell.plant(sid, 0.0, pod_name=session.pod_name(k))
+    print(f"  {successes}/{len(others)} transplants succeeded without perception")
+    return successes, len(others)

@@ -94,7 +94,7 @@ def run_sim(out_dir: Path, n_slots: int = 5, seed: int = 0, config: CvfdConfig =
     results = {}
     for name, demo, instances in (("transplant", transplant, t_instances), ("harvest", harvest, h_instances)):
         results[name], _ = _run_task(name, demo, instances, model, config, out_dir)
-    ws_ok, ws_n = run_workstation(seed=seed, config=config)
+    ws_ok, ws_n = run_workstation(seed=seed, config=config, out_dir=out_dir)
     results["workstation"] = {"successes": ws_ok, "attempts": ws_n}
     (out_dir / "summary.json").write_text(json.dumps(results, indent=2))
     n_ok = sum(r["ok"] for name in ("transplant", "harvest") for r in results[name])
@@ -103,7 +103,8 @@ def run_sim(out_dir: Path, n_slots: int = 5, seed: int = 0, config: CvfdConfig =
     return 0 if n_ok == n_all else 1
 
 
-def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdConfig()) -> tuple[int, int]:
+def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdConfig(),
+                    out_dir: Path | None = None) -> tuple[int, int]:
     """Teach, plan, execute and judge on the simulated workstation (devices through the HAL).
 
     The farmer teaches one transplant in guiding mode; cvfd then plans the other slots
@@ -125,6 +126,8 @@ def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdCo
     # What cvfd knows of the taught instance: the tray cell and the nominal slot pose.
     tray = session.workcell.sapling_tray
     demo = replace(demo, task=TaskInstance({"pod": tray.cell_pose(0), "slot": spec.nominal_slot_pose(taught)}))
+    if out_dir is not None:
+        write_demonstration(demo, out_dir / "workstation_transplant_demo.mcap")
     skill = learn_skill(demo, config.skill)
     model = session.model
     print(f"\nworkstation: the farmer taught a transplant into slot {taught} in guiding mode "

@@ -9,7 +9,6 @@ key and the problem. ``config/cvfd.toml`` is the documented default.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from cvfd.skill.gripper_events import GripperEventConfig
 from cvfd.skill.roi import RoiConfig
 from cvfd.skill.segmentation import SegmentationConfig
 from cvfd.skill.skill import SkillConfig
-from cvfd.typed_config import build_section
+from cvfd.typed_config import build_section, read_toml
 
 
 @dataclass(frozen=True)
@@ -55,13 +54,7 @@ def load_config(path: str | Path | None = None) -> CvfdConfig:
             return CvfdConfig()
         path = DEFAULT_CONFIG_PATH
     path = Path(path)
-    try:
-        with path.open("rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError as e:
-        raise ConfigError(f"configuration file {path} does not exist") from e
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from e
+    doc = read_toml(path, "configuration")
     unknown = sorted(set(doc) - set(_SECTIONS))
     if unknown:
         raise ConfigError(f"{path}: unknown section(s) {unknown}; known: {sorted(_SECTIONS)}")

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,7 +50,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from cvfd.typed_config import build_section
+from cvfd.typed_config import build_section, read_toml
 from cvfd.errors import ConfigError, DataError
 
 #: A slot's identity: (tube index, slot index within the tube; 0 = lowest).
@@ -403,14 +402,7 @@ def load_panel_spec(path: str | Path) -> PanelSpec:
     format). Raises :class:`~cvfd.errors.ConfigError` naming the file and the key for a
     missing file, bad TOML, unknown, missing, mistyped or out-of-range keys."""
     path = Path(path)
-    try:
-        with path.open("rb") as f:
-            doc = tomllib.load(f)
-    except FileNotFoundError as e:
-        raise ConfigError(f"panel spec file {path} does not exist") from e
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML: {e}") from e
-    return panel_spec_from_dict(doc, str(path))
+    return panel_spec_from_dict(read_toml(path, "panel spec"), str(path))
 
 
 #: The panel specs shipped with the sources.

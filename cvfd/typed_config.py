@@ -7,8 +7,10 @@ own section (the panel spec, the pipeline options) without importing the others.
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 import types
 import typing
+from pathlib import Path
 from typing import Any
 
 from cvfd.errors import ConfigError, CvfdError
@@ -51,3 +53,18 @@ def build_section(cls: type, table: dict, where: str) -> Any:
         raise ConfigError(f"{where}: {e}") from e
 
 
+
+
+def read_toml(path: str | Path, what: str) -> dict:
+    """The TOML document in ``path``; ConfigError naming the file if it is missing or
+    not valid TOML (``what``: "configuration", "panel spec", ... for the message)."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError as e:
+        raise ConfigError(f"{what} file {path} does not exist") from e
+    except IsADirectoryError as e:
+        raise ConfigError(f"{what} file {path} is a folder") from e
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from e

@@ -207,9 +207,97 @@ def cmd_sim(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.what == "perception":
+        from cvfd.bench_perception import run_perception_bench
+        from cvfd.perception.prior import ViewConfig
+
+        run_perception_bench(n_slots=args.slots, seed=args.seed, noise_scale=args.noise_scale,
+                             view=ViewConfig(distance_m=args.view_distance), json_out=args.json)
+        return 0
     from cvfd.bench import run_skill_bench
 
     return run_skill_bench(seed=args.seed, json_out=args.json, config=_config(args))
+
+
+def _parse_slot(text: str):
+    from cvfd.errors import DataError
+
+    try:
+        tube, slot = (int(v) for v in text.split(","))
+    except ValueError as e:
+        raise DataError(f"--slot: expected TUBE,SLOT (two integers), got {text!r}") from e
+    return tube, slot
+
+
+def cmd_perceive(args) -> int:
+    """On the simulated workstation: move the camera to the slot's view pose, capture,
+    estimate the slot pose, write the pictures."""
+    from dataclasses import replace
+
+    from cvfd.hal.factory import build_devices
+    from cvfd.hal.types import JointTrajectory
+    from cvfd.perception.captures import draw_overlay, save_capture, save_overlay
+    from cvfd.perception.classical import ClassicalSegmenter
+    from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates, view_pose_tcp
+    from cvfd.perception.slot_fit import estimate_slot_pose
+    from cvfd.perception.types import SlotObservation
+    from cvfd.planning.robot_model import PandaModel
+    from cvfd.planning.sclerp_rmrc import ScrewFollower
+    from cvfd.planning.timescale import time_scale
+
+    cfg = _config(args)
+    devices = build_devices(replace(cfg.hal, sim_seed=args.seed))
+    spec = devices.sim.workcell.spec  # the panel spec: what cvfd knows of the panel
+    sid = _parse_slot(args.slot)
+    if sid not in spec.slot_ids():
+        from cvfd.errors import DataError
+
+        raise DataError(f"--slot {args.slot}: panel {spec.name!r} has slots {spec.slot_ids()}")
+    model = PandaModel()
+    prior = slot_prior(spec, sid)
+    T_hand_tcp = model.fk_frame(devices.robot.state().q, "panda_hand").inverse() * model.fk(devices.robot.state().q)
+    q = devices.robot.state().q
+    follower = ScrewFollower(model, cfg.planning)
+    path, refusals = None, []
+    for view in view_candidates(ViewConfig(distance_m=args.view_distance)):
+        T_goal = view_pose_tcp(prior, devices.camera.T_hand_cam, T_hand_tcp, view)
+        try:
+            path = follower.follow(q, model.fk(q), T_goal, label=f"to view pose {view.distance_m:.2f} m")
+            break
+        except CvfdError as e:  # unreachable: try the next view
+            refusals.append(str(e))
+    if path is None:
+        from cvfd.errors import PlanningError
+
+        raise PlanningError(f"no view pose of slot {sid} can be reached: " + "; ".join(refusals[:2]))
+    result = devices.robot.execute(JointTrajectory.from_trajectory(time_scale([path], model.limits, cfg.time_scaling)))
+    if not result.completed:
+        raise result.fault
+    frame = devices.camera.capture()
+    q = devices.robot.state().q
+    T_base_cam = model.fk_frame(q, "panda_hand") * devices.camera.T_hand_cam
+    out = Path(args.out)
+    name = f"slot{sid[0]}_{sid[1]}"
+    try:
+        est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), ClassicalSegmenter())
+    except CvfdError as e:
+        save_capture(out, name, frame)
+        save_overlay(out, name, draw_overlay(frame, T_base_cam, text=f"refused: {e}"[:90]))
+        raise
+    save_capture(out, name, frame, est.mask)
+    overlay = draw_overlay(frame, T_base_cam, est.prompt_uv, est.mask, est.T_base_slot,
+                           text=f"slot {sid}: quality {est.quality:.2f}")
+    save_overlay(out, name, overlay)
+    doc = {"slot": list(sid), "pose": pose_to_json(est.T_base_slot), "position_sigma_m": est.position_sigma_m,
+           "axis_sigma_rad": est.axis_sigma_rad, "quality": est.quality, "files": str(out / f"{name}_*.png")}
+    if args.json:
+        _print_json(doc)
+    else:
+        p = np.round(doc["pose"]["position"], 4).tolist()
+        print(f"slot {sid}: position {p} m, axis {np.round(est.T_base_slot.rotation[:, 2], 4).tolist()}, "
+              f"sigma {est.position_sigma_m * 1e3:.2f} mm / {np.degrees(est.axis_sigma_rad):.2f} deg, "
+              f"quality {est.quality:.2f}; pictures in {out}/{name}_*.png")
+    return 0
 
 
 # --- parser ------------------------------------------------------------------------------
@@ -281,10 +369,26 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_plan)
 
-    b = sub.add_parser("bench", help="measure segmentation and planning speed, trajectory durations")
+    b = sub.add_parser("bench", help="measure the skill pipeline's speed, or perception's accuracy",
+                       description="skill: segmentation and planning speed, trajectory durations. perception: "
+                       "slot-pose errors against the simulator's truth over many panels and slots, and time per slot.")
+    b.add_argument("what", nargs="?", choices=["skill", "perception"], default="skill")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--slots", type=int, default=60, help="perception: number of slots (default 60)")
+    b.add_argument("--noise-scale", type=float, default=1.0, help="perception: D415 noise x this (0: exact images)")
+    b.add_argument("--view-distance", type=float, default=0.25, help="perception: camera to slot mouth (m)")
     b.add_argument("--json", type=Path, help="also write the figures as JSON")
     b.set_defaults(func=cmd_bench)
+
+    pc = sub.add_parser("perceive", help="look at a slot and estimate its pose (simulated workstation)",
+                        description="Moves the wrist camera to the slot's view pose, takes one RGB-D image, "
+                        "estimates the slot pose and writes colour, depth (16-bit mm), mask and overlay PNGs.")
+    pc.add_argument("--slot", default="1,2", help="TUBE,SLOT (default 1,2)")
+    pc.add_argument("--seed", type=int, default=0, help="the simulated panel arrival")
+    pc.add_argument("--view-distance", type=float, default=0.25, help="camera to slot mouth (m)")
+    pc.add_argument("--out", default="out/perceive", help="folder for the pictures")
+    pc.add_argument("--json", action="store_true")
+    pc.set_defaults(func=cmd_perceive)
     return p
 
 

@@ -77,3 +77,21 @@ def test_help_explains_itself(capsys):
     text = capsys.readouterr().out
     for word in ("sim", "demo", "plan", "bench", "demonstration"):
         assert word in text
+
+
+def test_perceive_writes_pictures_and_prints_the_pose(tmp_path, capsys):
+    assert main(["perceive", "--slot", "1,1", "--out", str(tmp_path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["slot"] == [1, 1] and len(doc["pose"]["position"]) == 3 and 0 < doc["quality"] <= 1
+    for kind in ("color", "depth", "mask", "overlay"):
+        assert (tmp_path / f"slot1_1_{kind}.png").is_file()
+    assert main(["perceive", "--slot", "9,9", "--out", str(tmp_path)]) == EXIT_ERROR
+    assert "has slots" in capsys.readouterr().err
+
+
+def test_bench_perception_reports_errors_and_refusals(tmp_path, capsys):
+    out = tmp_path / "p.json"
+    assert main(["bench", "perception", "--slots", "5", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["slots"] == 5 and figures["estimated"] + figures["refused"] == 5
+    assert "position error" in capsys.readouterr().out

@@ -58,3 +58,13 @@ def test_overlay_draws_the_axis_where_the_slot_projects():
     img = draw_overlay(frame, T_base_cam, prompt_uv=np.array([100.0, 100.0]), T_base_slot=T_base_slot)
     assert img[240, 320].tolist() == [0, 0, 255]  # the axis' start, red, at the slot centre
     assert img[100, 100].tolist() == [255, 0, 255]  # the prompt marker
+
+
+def test_view_candidates_start_with_the_preferred_view_and_stay_in_range():
+    from cvfd.perception.prior import MIN_VIEW_DISTANCE_M, view_candidates
+
+    views = view_candidates(ViewConfig(distance_m=0.2))
+    assert views[0] == ViewConfig(distance_m=0.2)
+    assert len(set(views)) == len(views) > 3
+    assert all(v.distance_m >= MIN_VIEW_DISTANCE_M for v in views)
+    assert any(v.tilt_rad != 0 for v in views)

@@ -22,6 +22,10 @@ from cvfd.panel import PanelSpec, SlotId
 from cvfd.perception.types import SlotPrior
 
 
+#: Closest view (m): the D415's minimum depth distance.
+MIN_VIEW_DISTANCE_M = 0.16
+
+
 @dataclass(frozen=True)
 class ViewConfig:
     """``distance_m``: camera to the slot's mouth along the prior's axis (m);
@@ -33,10 +37,29 @@ class ViewConfig:
     tilt_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        if not 0.16 <= self.distance_m <= 1.0:
+        if not MIN_VIEW_DISTANCE_M <= self.distance_m <= 1.0:
             raise ConfigError(f"view distance must be within the D415's useful range 0.16..1.0 m, got {self.distance_m}")
         if not abs(self.tilt_rad) <= np.radians(30.0):
             raise ConfigError(f"view tilt must be within ±30°, got {np.degrees(self.tilt_rad):.1f}°")
+
+
+#: Fallback views when the preferred one cannot be reached or seen: distance factors
+#: and tilts (rad), tried in this order.
+VIEW_DISTANCE_FACTORS = (1.0, 0.8, 0.68)
+VIEW_TILTS_RAD = (0.0, np.radians(12.0), np.radians(-12.0))
+
+
+def view_candidates(view: ViewConfig = ViewConfig()) -> list[ViewConfig]:
+    """The preferred view first, then closer and tilted ones (the closest stays within
+    the D415's range)."""
+    out = []
+    for tilt in VIEW_TILTS_RAD:
+        for f in VIEW_DISTANCE_FACTORS:
+            d = max(view.distance_m * f, MIN_VIEW_DISTANCE_M)
+            candidate = ViewConfig(distance_m=d, tilt_rad=view.tilt_rad + tilt)
+            if candidate not in out:
+                out.append(candidate)
+    return out
 
 
 def slot_prior(spec: PanelSpec, slot_id: SlotId) -> SlotPrior:

@@ -235,15 +235,12 @@ def cmd_perceive(args) -> int:
     from dataclasses import replace
 
     from cvfd.hal.factory import build_devices
-    from cvfd.hal.types import JointTrajectory
+    from cvfd.errors import PerceptionError
     from cvfd.perception.captures import draw_overlay, save_capture, save_overlay
     from cvfd.perception.classical import ClassicalSegmenter
-    from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates, view_pose_tcp
-    from cvfd.perception.slot_fit import estimate_slot_pose
-    from cvfd.perception.types import SlotObservation
+    from cvfd.perception.look import look_at_slot
+    from cvfd.perception.prior import ViewConfig, slot_prior
     from cvfd.planning.robot_model import PandaModel
-    from cvfd.planning.sclerp_rmrc import ScrewFollower
-    from cvfd.planning.timescale import time_scale
 
     cfg = _config(args)
     devices = build_devices(replace(cfg.hal, sim_seed=args.seed))
@@ -254,39 +251,19 @@ def cmd_perceive(args) -> int:
 
         raise DataError(f"--slot {args.slot}: panel {spec.name!r} has slots {spec.slot_ids()}")
     model = PandaModel()
-    prior = slot_prior(spec, sid)
-    T_hand_tcp = model.fk_frame(devices.robot.state().q, "panda_hand").inverse() * model.fk(devices.robot.state().q)
-    q = devices.robot.state().q
-    follower = ScrewFollower(model, cfg.planning)
-    path, refusals = None, []
-    for view in view_candidates(ViewConfig(distance_m=args.view_distance)):
-        T_goal = view_pose_tcp(prior, devices.camera.T_hand_cam, T_hand_tcp, view)
-        try:
-            path = follower.follow(q, model.fk(q), T_goal, label=f"to view pose {view.distance_m:.2f} m")
-            break
-        except CvfdError as e:  # unreachable: try the next view
-            refusals.append(str(e))
-    if path is None:
-        from cvfd.errors import PlanningError
-
-        raise PlanningError(f"no view pose of slot {sid} can be reached: " + "; ".join(refusals[:2]))
-    result = devices.robot.execute(JointTrajectory.from_trajectory(time_scale([path], model.limits, cfg.time_scaling)))
-    if not result.completed:
-        raise result.fault
-    frame = devices.camera.capture()
-    q = devices.robot.state().q
-    T_base_cam = model.fk_frame(q, "panda_hand") * devices.camera.T_hand_cam
+    look = look_at_slot(devices.robot, devices.camera, model, slot_prior(spec, sid), ClassicalSegmenter(),
+                        ViewConfig(distance_m=args.view_distance), cfg.planning, cfg.time_scaling)
     out = Path(args.out)
     name = f"slot{sid[0]}_{sid[1]}"
-    try:
-        est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), ClassicalSegmenter())
-    except CvfdError as e:
-        save_capture(out, name, frame)
-        save_overlay(out, name, draw_overlay(frame, T_base_cam, text=f"refused: {e}"[:90]))
-        raise
+    est, frame, T_base_cam = look.estimate, look.frame, look.T_base_cam
+    if est is None:
+        if frame is not None:
+            save_capture(out, name, frame)
+            save_overlay(out, name, draw_overlay(frame, T_base_cam, text="refused"))
+        raise PerceptionError(f"slot {sid}: no view gave a trustworthy estimate: " + " | ".join(look.refusals[-3:]))
     save_capture(out, name, frame, est.mask)
     overlay = draw_overlay(frame, T_base_cam, est.prompt_uv, est.mask, est.T_base_slot,
-                           text=f"slot {sid}: quality {est.quality:.2f}")
+                           text=f"slot {sid}: quality {est.quality:.2f}, view {look.view.distance_m:.2f} m")
     save_overlay(out, name, overlay)
     doc = {"slot": list(sid), "pose": pose_to_json(est.T_base_slot), "position_sigma_m": est.position_sigma_m,
            "axis_sigma_rad": est.axis_sigma_rad, "quality": est.quality, "files": str(out / f"{name}_*.png")}

@@ -105,39 +105,57 @@ def run_sim(out_dir: Path, n_slots: int = 5, seed: int = 0, config: CvfdConfig =
 
 def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdConfig(),
                     out_dir: Path | None = None) -> tuple[int, int]:
-    """Teach, plan, execute and judge on the simulated workstation (devices through the HAL).
+    """Look, teach, plan, execute and judge on the simulated workstation (HAL devices).
 
-    The farmer teaches one transplant in guiding mode; cvfd then plans the other slots
-    from what it knows without perception (which comes next): the panel spec's nominal
-    slot poses and the sapling tray's cell poses. The simulator's judge, from ground
-    truth, says how that went. Returns (successes, attempts)."""
+    cvfd looks at the slot to be taught (perception from one RGB-D image) and the
+    farmer teaches the transplant there in guiding mode; for every other slot cvfd
+    looks, transfers the skill onto the estimated slot pose and the tray's next cell,
+    plans, and executes. The simulator's judge gives each verdict from ground truth
+    (the pipeline never sees it). Returns (successes, attempts)."""
     from cvfd.hal.factory import build_devices
+    from cvfd.perception.classical import ClassicalSegmenter
+    from cvfd.perception.look import look_at_slot
+    from cvfd.perception.prior import slot_prior
     from cvfd.planning.execute import execute_motion
     from sim_backend.judge import judge_transplant
     from sim_backend.upper_bound import go_ready
 
-    hal = replace(config.hal, sim_seed=seed)
-    devices = build_devices(hal)
+    devices = build_devices(replace(config.hal, sim_seed=seed))
     session = devices.sim  # ground truth: the farmer and the judge only
     spec = session.workcell.spec
+    tray = session.workcell.sapling_tray
+    model = session.model
+    segmenter = ClassicalSegmenter()
+
+    def look(sid):
+        return look_at_slot(devices.robot, devices.camera, model, slot_prior(spec, sid), segmenter,
+                            planning=config.planning, time_scaling=config.time_scaling)
+
     taught = (1, 2)
+    seen = look(taught)
+    if seen.estimate is None:
+        print(f"\nworkstation: slot {taught} could not be seen: {seen.refusals[-1]}")
+        return 0, 0
+    go_ready(session, config.time_scaling)
     demo = session.teach_transplant(0, taught)
     session.workcell.plant(taught, 0.0, pod_name=session.pod_name(0))
-    # What cvfd knows of the taught instance: the tray cell and the nominal slot pose.
-    tray = session.workcell.sapling_tray
-    demo = replace(demo, task=TaskInstance({"pod": tray.cell_pose(0), "slot": spec.nominal_slot_pose(taught)}))
+    demo = replace(demo, task=TaskInstance({"pod": tray.cell_pose(0), "slot": seen.estimate.T_base_slot}))
     if out_dir is not None:
         write_demonstration(demo, out_dir / "workstation_transplant_demo.mcap")
     skill = learn_skill(demo, config.skill)
-    model = session.model
-    print(f"\nworkstation: the farmer taught a transplant into slot {taught} in guiding mode "
-          f"({demo.duration:.1f} s, {skill.segmentation.n_segments} segments); planning from the panel spec's "
-          "nominal slot poses (no perception yet), executing on the simulated Panda, judged from ground truth:")
+    print(f"\nworkstation: cvfd looked at slot {taught}, the farmer taught a transplant there in guiding mode "
+          f"({demo.duration:.1f} s, {skill.segmentation.n_segments} segments). For each other slot: look, "
+          "estimate the slot pose, plan, execute on the simulated Panda; the judge's verdicts:")
     others = [s for s in spec.slot_ids() if s != taught and s[0] in (0, 1)][:n_slots]
     successes = 0
     for k, sid in enumerate(others, start=1):
         go_ready(session, config.time_scaling)
-        task = TaskInstance({"pod": tray.cell_pose(k), "slot": spec.nominal_slot_pose(sid)})
+        seen = look(sid)
+        if seen.estimate is None:
+            print(f"  slot {sid}: skipped, not seen: {seen.refusals[-1]}")
+            continue
+        go_ready(session, config.time_scaling)
+        task = TaskInstance({"pod": tray.cell_pose(k), "slot": seen.estimate.T_base_slot})
         try:
             motion = plan_motion(model, devices.robot.state().q, transfer(skill, task), config.planning,
                                  config.time_scaling)
@@ -147,13 +165,14 @@ def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdCo
         n0 = len(session.robot.executions)
         report = execute_motion(motion, devices.robot, devices.gripper)
         verdict = judge_transplant(session.physics, sid, session.pod_name(k), session.robot.executions[n0:])
-        true_error = (spec.nominal_slot_pose(sid).inverse() * session.workcell.slot_pose(sid)).translation
-        print(f"  slot {sid}: {verdict.reason:<40} (nominal pose off by {np.linalg.norm(true_error) * 1e3:.1f} mm)")
+        error = (seen.estimate.T_base_slot.inverse() * session.workcell.slot_pose(sid)).translation
+        print(f"  slot {sid}: {verdict.reason:<40} (estimate off by {np.linalg.norm(error) * 1e3:.2f} mm, "
+              f"judged from ground truth)")
         successes += verdict.success
         if not report.completed:
             devices.robot.recover()
             devices.gripper.move(devices.gripper.max_width_m)
         if verdict.success:
             session.workcell.plant(sid, 0.0, pod_name=session.pod_name(k))
-    print(f"  {successes}/{len(others)} transplants succeeded without perception")
+    print(f"  {successes}/{len(others)} transplants succeeded")
     return successes, len(others)

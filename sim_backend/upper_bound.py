@@ -52,17 +52,22 @@ RETREAT_M = 0.10
 
 
 def go_ready(session: SimSession, speed: TimeScalingConfig) -> None:
-    """Back straight off the panel, then to the ready pose by a joint-space move."""
+    """Back out along the hand's axis (if the arm can), then along one screw to the
+    ready pose's TCP pose (away from the panel), and the last small joint-space move
+    onto the ready configuration."""
     q = session.robot.state().q
     T_now = session.model.fk(q)
-    T_back = T_now * pin.SE3(np.eye(3), np.array([0.0, 0.0, -RETREAT_M]))
     follower = ScrewFollower(session.model)
-    back = follower.follow(q, T_now, T_back, label="retreat")
-    # Then along one screw to the ready pose's TCP pose (away from the panel, towards
-    # the robot), and the last small joint-space move onto the ready configuration.
-    up = follower.follow(back.q[-1], T_back, session.model.fk(Q_READY), label="to ready")
-    for traj in (time_scale([back, up], session.model.limits, speed),
-                 plan_joint_move(session.model, up.q[-1], Q_READY, speed, label="back to ready")):
+    paths = []
+    try:
+        T_back = T_now * pin.SE3(np.eye(3), np.array([0.0, 0.0, -RETREAT_M]))
+        paths.append(follower.follow(q, T_now, T_back, label="retreat"))
+        q, T_now = paths[-1].q[-1], T_back
+    except PlanningError:
+        pass  # already far enough out (a view pose): go straight
+    paths.append(follower.follow(q, T_now, session.model.fk(Q_READY), label="to ready"))
+    for traj in (time_scale(paths, session.model.limits, speed),
+                 plan_joint_move(session.model, paths[-1].q[-1], Q_READY, speed, label="back to ready")):
         result = session.robot.execute(JointTrajectory.from_trajectory(traj))
         if not result.completed:
             raise RuntimeError(f"could not return to the ready pose: {result.fault}")

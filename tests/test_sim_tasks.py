@@ -183,3 +183,11 @@ def test_collision_reflex_when_the_fingers_are_driven_into_a_tube():
     # it stopped at the obstacle: the TCP is short of the deep target, past the pre-pose
     along = (T_slot.inverse() * session.robot.T_base_tcp()).translation[2]
     assert -0.08 < along < 0.03
+
+
+def test_look_teach_look_plan_execute_on_the_workstation(capsys):
+    """The main job's workstation part: perception in the loop, no ground truth in cvfd."""
+    from cvfd.sim_run import run_workstation
+
+    successes, attempts = run_workstation(n_slots=2, seed=4)
+    assert attempts == 2 and successes == 2, capsys.readouterr().out

@@ -40,7 +40,7 @@ def _percentiles(values: list[float]) -> dict:
 
 
 def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 1.0, view: ViewConfig = ViewConfig(),
-                         json_out: Path | None = None, progress: bool = True) -> dict:
+                         json_out: Path | None = None, progress: bool = True, segmenter=None) -> dict:
     from sim_backend.camera import SimCamera, SimCameraConfig
     from sim_backend.workcell import Workcell
 
@@ -49,7 +49,8 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
     cam_cfg = (replace(base_cfg, noise=False) if noise_scale == 0 else
                replace(base_cfg, subpixel_px=base_cfg.subpixel_px * noise_scale,
                        color_noise_std=base_cfg.color_noise_std * noise_scale))
-    segmenter = ClassicalSegmenter()
+    segmenter = segmenter if segmenter is not None else ClassicalSegmenter()
+    name = type(segmenter).__name__.replace("Segmenter", "").lower()
     pos_err, axis_err, times, refusals, wrong = [], [], [], Counter(), 0
     by_spec: dict[str, list[float]] = {}
     n_arrivals = -(-n_slots // SLOTS_PER_ARRIVAL)
@@ -97,7 +98,7 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
         "position_error_by_spec_m": {k: _percentiles(v) for k, v in by_spec.items()},
     }
     p, ax, t = result["position_error_m"], result["axis_error_deg"], result["time_per_slot_s"]
-    print(f"perception (classical), {done} slots, noise x{noise_scale:g}, view {view.distance_m:.2f} m: "
+    print(f"perception ({name}), {done} slots, noise x{noise_scale:g}, view {view.distance_m:.2f} m: "
           f"{len(pos_err)} estimated, {result['refused']} refused, {wrong} silently wrong (> 5 mm or 5°)")
     if p:
         print(f"  position error: p50 {p['p50'] * 1e3:.2f} mm, p95 {p['p95'] * 1e3:.2f} mm, max {p['max'] * 1e3:.2f} mm "

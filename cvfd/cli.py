@@ -211,8 +211,11 @@ def cmd_bench(args) -> int:
         from cvfd.bench_perception import run_perception_bench
         from cvfd.perception.prior import ViewConfig
 
+        from cvfd.perception.segmenters import build_segmenter
+
         run_perception_bench(n_slots=args.slots, seed=args.seed, noise_scale=args.noise_scale,
-                             view=ViewConfig(distance_m=args.view_distance), json_out=args.json)
+                             view=ViewConfig(distance_m=args.view_distance), json_out=args.json,
+                             segmenter=build_segmenter(_config(args).perception))
         return 0
     from cvfd.bench import run_skill_bench
 
@@ -237,8 +240,8 @@ def cmd_perceive(args) -> int:
     from cvfd.hal.factory import build_devices
     from cvfd.errors import PerceptionError
     from cvfd.perception.captures import draw_overlay, save_capture, save_overlay
-    from cvfd.perception.classical import ClassicalSegmenter
     from cvfd.perception.look import look_at_slot
+    from cvfd.perception.segmenters import build_segmenter
     from cvfd.perception.prior import ViewConfig, slot_prior
     from cvfd.planning.robot_model import PandaModel
 
@@ -251,8 +254,9 @@ def cmd_perceive(args) -> int:
 
         raise DataError(f"--slot {args.slot}: panel {spec.name!r} has slots {spec.slot_ids()}")
     model = PandaModel()
-    look = look_at_slot(devices.robot, devices.camera, model, slot_prior(spec, sid), ClassicalSegmenter(),
-                        ViewConfig(distance_m=args.view_distance), cfg.planning, cfg.time_scaling)
+    distance = args.view_distance if args.view_distance is not None else cfg.perception.view_distance_m
+    look = look_at_slot(devices.robot, devices.camera, model, slot_prior(spec, sid), build_segmenter(cfg.perception),
+                        ViewConfig(distance_m=distance), cfg.planning, cfg.time_scaling)
     out = Path(args.out)
     name = f"slot{sid[0]}_{sid[1]}"
     est, frame, T_base_cam = look.estimate, look.frame, look.T_base_cam
@@ -362,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "estimates the slot pose and writes colour, depth (16-bit mm), mask and overlay PNGs.")
     pc.add_argument("--slot", default="1,2", help="TUBE,SLOT (default 1,2)")
     pc.add_argument("--seed", type=int, default=0, help="the simulated panel arrival")
-    pc.add_argument("--view-distance", type=float, default=0.25, help="camera to slot mouth (m)")
+    pc.add_argument("--view-distance", type=float, default=None, help="camera to slot mouth (m; default: config)")
     pc.add_argument("--out", default="out/perceive", help="folder for the pictures")
     pc.add_argument("--json", action="store_true")
     pc.set_defaults(func=cmd_perceive)

@@ -15,6 +15,7 @@ from typing import Any
 
 from cvfd.errors import ConfigError
 from cvfd.hal.factory import HalConfig
+from cvfd.perception.segmenters import PerceptionConfig
 from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.gripper_events import GripperEventConfig
@@ -30,6 +31,7 @@ class CvfdConfig:
     planning: RmrcConfig = field(default_factory=RmrcConfig)
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
     hal: HalConfig = field(default_factory=HalConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
 
 
 #: TOML section -> (path of attributes in CvfdConfig, dataclass)
@@ -40,6 +42,7 @@ _SECTIONS: dict[str, tuple[tuple[str, ...], type]] = {
     "planning": (("planning",), RmrcConfig),
     "time_scaling": (("time_scaling",), TimeScalingConfig),
     "hal": (("hal",), HalConfig),
+    "perception": (("perception",), PerceptionConfig),
 }
 
 #: The documented default configuration shipped with the sources.

@@ -113,7 +113,7 @@ def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdCo
     plans, and executes. The simulator's judge gives each verdict from ground truth
     (the pipeline never sees it). Returns (successes, attempts)."""
     from cvfd.hal.factory import build_devices
-    from cvfd.perception.classical import ClassicalSegmenter
+    from cvfd.perception.segmenters import build_segmenter
     from cvfd.perception.look import look_at_slot
     from cvfd.perception.prior import slot_prior
     from cvfd.planning.execute import execute_motion
@@ -125,7 +125,7 @@ def run_workstation(n_slots: int = 4, seed: int = 0, config: CvfdConfig = CvfdCo
     spec = session.workcell.spec
     tray = session.workcell.sapling_tray
     model = session.model
-    segmenter = ClassicalSegmenter()
+    segmenter = build_segmenter(config.perception)
 
     def look(sid):
         return look_at_slot(devices.robot, devices.camera, model, slot_prior(spec, sid), segmenter,

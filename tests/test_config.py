@@ -58,3 +58,17 @@ def test_bad_hal_config(tmp_path, text, message):
     f.write_text(text)
     with pytest.raises(ConfigError, match=message):
         load_config(f)
+
+
+def test_perception_section_picks_the_segmenter(tmp_path):
+    from cvfd.perception.classical import ClassicalSegmenter
+    from cvfd.perception.segmenters import build_segmenter
+
+    assert isinstance(build_segmenter(load_config(DEFAULT_CONFIG_PATH).perception), ClassicalSegmenter)
+    f = tmp_path / "c.toml"
+    f.write_text("[perception]\nsegmenter = 'sam'\n")
+    with pytest.raises(ConfigError, match="sam_checkpoint"):
+        load_config(f)
+    f.write_text(f"[perception]\nsegmenter = 'sam'\nsam_checkpoint = '{tmp_path / 'missing.pth'}'\n")
+    with pytest.raises(ConfigError, match="missing.pth"):
+        build_segmenter(load_config(f).perception)

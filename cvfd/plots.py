@@ -14,6 +14,10 @@ from cvfd.skill.demonstration import Demonstration
 from cvfd.skill.skill import Skill, TaskPlan
 
 
+#: Resolution of the written PNGs.
+DPI = 110
+
+
 def _pyplot():
     import matplotlib
 
@@ -21,6 +25,15 @@ def _pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save(plt, fig, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(out, dpi=DPI)
+    plt.close(fig)
+    return out
 
 
 def _sphere(ax, centre: np.ndarray, radius: float, colour) -> None:
@@ -74,12 +87,7 @@ def plot_demonstration(demo: Demonstration, skill: Skill, out: str | Path, plan:
     ax.set_zlabel("z [m]")
     ax.set_title(title or f"{demo.kind.value} demonstration: {seg.n_segments} constant-screw segments")
     ax.legend(loc="upper left", fontsize=7)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out)
 
 
 def plot_trajectory(times: np.ndarray, q: np.ndarray, dq: np.ndarray, dq_max: np.ndarray, out: str | Path,
@@ -97,9 +105,4 @@ def plot_trajectory(times: np.ndarray, q: np.ndarray, dq: np.ndarray, dq_max: np
     a2.axhline(-1.0, color="k", linewidth=0.5)
     a1.legend(ncol=7, fontsize=7)
     a1.set_title(title)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out)

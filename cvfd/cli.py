@@ -199,6 +199,20 @@ def cmd_plan(args) -> int:
     return 0
 
 
+# --- config ---------------------------------------------------------------------------
+def cmd_config_check(args) -> int:
+    """Load and validate a configuration file without starting anything."""
+    from cvfd.config import load_config
+    from cvfd.panel import load_panel_spec
+
+    cfg = load_config(args.file)
+    if cfg.hal.sim_panel_spec:
+        load_panel_spec(cfg.hal.sim_panel_spec)
+    print(f"{args.file}: ok (backends: robot {cfg.hal.robot}, gripper {cfg.hal.gripper}, camera {cfg.hal.camera}; "
+          f"segmenter {cfg.perception.segmenter}; speed factor {cfg.time_scaling.speed_factor})")
+    return 0
+
+
 # --- sim & bench -------------------------------------------------------------------------
 def cmd_sim(args) -> int:
     from cvfd.sim_run import run_sim
@@ -349,6 +363,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--csv", type=Path, help="write the 1 kHz trajectory (t, q1..q7, dq1..dq7)")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_plan)
+
+    cf = sub.add_parser("config", help="check a configuration file")
+    cfsub = cf.add_subparsers(dest="config_command", required=True, metavar="ACTION")
+    cc = cfsub.add_parser("check", help="validate FILE: unknown keys, wrong types, out-of-range values")
+    cc.add_argument("file", type=Path)
+    cc.set_defaults(func=cmd_config_check)
 
     b = sub.add_parser("bench", help="measure the skill pipeline's speed, or perception's accuracy",
                        description="skill: segmentation and planning speed, trajectory durations. perception: "

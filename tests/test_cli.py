@@ -95,3 +95,15 @@ def test_bench_perception_reports_errors_and_refusals(tmp_path, capsys):
     figures = json.loads(out.read_text())
     assert figures["slots"] == 5 and figures["estimated"] + figures["refused"] == 5
     assert "position error" in capsys.readouterr().out
+
+
+def test_config_check(tmp_path, capsys):
+    from cvfd.config import DEFAULT_CONFIG_PATH
+
+    assert main(["config", "check", str(DEFAULT_CONFIG_PATH)]) == 0
+    assert "ok" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[segmentation]\nposition_tolerance = 0.01\n")
+    assert main(["config", "check", str(bad)]) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "position_tolerance" in err

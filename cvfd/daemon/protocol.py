@@ -1,0 +1,146 @@
+"""The daemon's bus protocol: command payloads, their validation, replies.
+
+Commands arrive as Zenoh queries under ``<prefix>/cmd/<name>`` with a JSON object as
+payload; every query gets exactly one reply: ``{"ok": true, ...}`` or
+``{"ok": false, "error": {"code": ..., "message": ...}}``. Nothing a payload contains
+can raise out of :func:`parse_command`: malformed, oversized, wrong-typed or
+out-of-range input becomes a :class:`ProtocolError` with a code a PLC gateway can
+switch on and a message a person can read. Units: SI; slots are ``[tube, slot]``
+integer pairs.
+
+Commands (payload fields; all others refused):
+
+| name | fields |
+| --- | --- |
+| ``panel_arrival`` | ``panel_id`` (str, 1–64 of ``[A-Za-z0-9._-]``), ``spec`` (str, a panel spec name), ``job`` ("transplant" or "harvest"), ``slots`` ("all" or a list of ``[tube, slot]``, at most 1000) |
+| ``pause``, ``resume``, ``abort``, ``estop``, ``reset``, ``teach_stop``, ``status``, ``health`` | none |
+| ``teach_start`` | ``task`` ("transplant" or "harvest"), optional ``slot`` ``[tube, slot]`` |
+| ``slot_registry`` | ``panel_id`` |
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+from cvfd.errors import CvfdError
+
+#: Largest accepted payload (bytes): a panel arrival with 1000 slots fits many times.
+MAX_PAYLOAD_BYTES = 64 * 1024
+MAX_SLOTS = 1000
+MAX_INDEX = 10_000
+PANEL_ID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+SPEC_NAME = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+JOBS = ("transplant", "harvest")
+NO_FIELDS = ("pause", "resume", "abort", "estop", "reset", "teach_stop", "status", "health")
+
+
+class ProtocolError(CvfdError):
+    """A command that cannot be accepted; ``code`` is one of ``too_large``,
+    ``not_json``, ``not_object``, ``unknown_command``, ``unknown_field``,
+    ``missing_field``, ``bad_value``."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+@dataclass(frozen=True)
+class Command:
+    name: str
+    args: dict[str, Any] = field(default_factory=dict)
+
+
+def _fields(name: str, doc: dict, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> None:
+    unknown = sorted(set(doc) - set(required) - set(optional))
+    if unknown:
+        raise ProtocolError("unknown_field", f"{name}: unknown field(s) {unknown}; expected {list(required + optional)}")
+    missing = [k for k in required if k not in doc]
+    if missing:
+        raise ProtocolError("missing_field", f"{name}: missing field(s) {missing}")
+
+
+def _string(name: str, key: str, value: Any, pattern: re.Pattern) -> str:
+    if not isinstance(value, str) or not pattern.match(value):
+        raise ProtocolError("bad_value", f"{name}.{key}: expected 1-64 characters of letters, digits, '.', '_' or '-', "
+                                         f"got {str(value)[:80]!r}")
+    return value
+
+
+def _choice(name: str, key: str, value: Any, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ProtocolError("bad_value", f"{name}.{key}: expected one of {list(choices)}, got {str(value)[:80]!r}")
+    return value
+
+
+def _slot(name: str, value: Any) -> tuple[int, int]:
+    ok = (isinstance(value, list) and len(value) == 2
+          and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INDEX for v in value))
+    if not ok:
+        raise ProtocolError("bad_value", f"{name}: a slot is [tube, slot], two integers 0..{MAX_INDEX - 1}, "
+                                         f"got {str(value)[:80]!r}")
+    return value[0], value[1]
+
+
+def _parse_args(name: str, doc: dict) -> dict:
+    if name in NO_FIELDS:
+        _fields(name, doc, ())
+        return {}
+    if name == "panel_arrival":
+        _fields(name, doc, ("panel_id", "spec", "job", "slots"))
+        slots = doc["slots"]
+        if slots == "all":
+            parsed: Any = "all"
+        elif isinstance(slots, list) and 0 < len(slots) <= MAX_SLOTS:
+            parsed = [_slot(f"{name}.slots[{i}]", s) for i, s in enumerate(slots)]
+            if len(set(parsed)) != len(parsed):
+                raise ProtocolError("bad_value", f"{name}.slots: a slot is listed twice")
+        else:
+            raise ProtocolError("bad_value", f"{name}.slots: expected \"all\" or a list of 1..{MAX_SLOTS} [tube, slot]")
+        return {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
+                "spec": _string(name, "spec", doc["spec"], SPEC_NAME),
+                "job": _choice(name, "job", doc["job"], JOBS), "slots": parsed}
+    if name == "teach_start":
+        _fields(name, doc, ("task",), ("slot",))
+        args = {"task": _choice(name, "task", doc["task"], JOBS)}
+        if "slot" in doc:
+            args["slot"] = _slot(f"{name}.slot", doc["slot"])
+        return args
+    if name == "slot_registry":
+        _fields(name, doc, ("panel_id",))
+        return {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID)}
+    raise ProtocolError("unknown_command", f"unknown command {name[:64]!r}; known: {sorted(COMMANDS)}")
+
+
+COMMANDS = frozenset(NO_FIELDS) | {"panel_arrival", "teach_start", "slot_registry"}
+
+
+def parse_command(name: str, payload: bytes | bytearray | memoryview | None) -> Command:
+    """The validated command ``name`` with ``payload`` (UTF-8 JSON object; empty = ``{}``).
+    Raises :class:`ProtocolError` for anything else, never another exception."""
+    if not isinstance(name, str) or name not in COMMANDS:
+        raise ProtocolError("unknown_command", f"unknown command {str(name)[:64]!r}; known: {sorted(COMMANDS)}")
+    raw = bytes(payload or b"")
+    if len(raw) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("too_large", f"{name}: payload of {len(raw)} bytes, at most {MAX_PAYLOAD_BYTES}")
+    if not raw.strip():
+        doc: Any = {}
+    else:
+        try:
+            doc = json.loads(raw.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+            raise ProtocolError("not_json", f"{name}: payload is not UTF-8 JSON ({type(e).__name__})") from None
+    if not isinstance(doc, dict):
+        raise ProtocolError("not_object", f"{name}: payload must be a JSON object, got {type(doc).__name__}")
+    return Command(name, _parse_args(name, doc))
+
+
+def ok_reply(**fields: Any) -> bytes:
+    return json.dumps({"ok": True, **fields}).encode()
+
+
+def error_reply(error: ProtocolError | CvfdError) -> bytes:
+    code = getattr(error, "code", type(error).__name__)
+    return json.dumps({"ok": False, "error": {"code": code, "message": str(error)}}).encode()

@@ -1,0 +1,1 @@
+"""The cvfd workstation daemon: persistent store, task state machine and messaging."""

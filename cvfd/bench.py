@@ -74,7 +74,7 @@ def run_skill_bench(seed: int = 0, json_out: Path | None = None, config: CvfdCon
             "demo_duration_s": long_demo.duration, "samples": long_demo.n_samples, "rate_hz": RATE_HZ,
             "segments": seg.n_segments, "median_time_s": seg_s, "target_s": 0.5,
         },
-        "learn_skill_21s_demo_median_s": learn_s,
+        "learn_skill_median_s": learn_s,
         "planning": {
             "what": "transfer + ScLERP-RMRC + ruckig time-scaling + 1 kHz limits check, full transplant",
             "median_time_s": statistics.median(plan_times), "max_time_s": max(plan_times), "target_s": 0.1,

@@ -78,3 +78,26 @@ def pose_errors(estimate: SlotEstimate | pin.SE3, T_true: pin.SE3) -> tuple[floa
     za, zb = T.rotation[:, 2], T_true.rotation[:, 2]
     axis = float(math.atan2(np.linalg.norm(np.cross(za, zb)), float(za @ zb)))
     return position, axis
+
+
+def assert_segmenter_contract(segmenter, frame, uv, radius_px) -> None:
+    """What every Segmenter must do (the protocol's tests, shared by all segmenters): a
+    bool mask of the image's shape containing the prompt, plausible in size, a score in
+    [0, 1]; a PerceptionError for prompts outside the image and for a frame without depth."""
+    import pytest
+
+    from cvfd.errors import PerceptionError
+    from cvfd.perception.types import SegmentationResult
+
+    result = segmenter.segment(frame, uv, radius_px)
+    assert isinstance(result, SegmentationResult)
+    assert result.mask.dtype == bool and result.mask.shape == frame.depth_m.shape
+    u, v = np.rint(uv).astype(int)
+    assert result.mask[v, u] and 0.0 <= result.score <= 1.0
+    assert 0.5 < result.mask.sum() / (math.pi * radius_px**2) < 1.5
+    for outside in ([-5.0, 100.0], [100.0, 480.0], [np.nan, 3.0]):
+        with pytest.raises(PerceptionError):
+            segmenter.segment(frame, np.array(outside), radius_px)
+    blind = RgbdFrame(frame.t_s, frame.color, np.zeros_like(frame.depth_m), frame.intrinsics)
+    with pytest.raises(PerceptionError):
+        segmenter.segment(blind, uv, radius_px)

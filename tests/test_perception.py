@@ -22,7 +22,7 @@ from cvfd.hal.types import RgbdFrame
 from cvfd.perception.classical import ClassicalConfig, ClassicalSegmenter
 from cvfd.perception.slot_fit import DIAGNOSTICS, SlotEstimateRejected, SlotFitConfig, estimate_slot_pose
 from cvfd.perception.types import SegmentationResult, Segmenter, SlotObservation, SlotPrior
-from perception_fixtures import Viewer, pose_errors, random_view, slot_prior, view_pose
+from perception_fixtures import Viewer, assert_segmenter_contract, pose_errors, random_view, slot_prior, view_pose
 from sim_backend.panel_world import collar_name
 from sim_backend.workcell import Workcell
 
@@ -324,19 +324,7 @@ def test_segmenter_protocol(cell, noisy_viewer, name):
     frame = noisy_viewer.capture(T_cam)
     uv = _true_centre_uv(noisy_viewer, T_cam, slot_id)
     radius_px = 605.0 * 0.0175 / (T_cam.inverse() * cell.slot_pose(slot_id)).translation[2]
-    result = segmenter.segment(frame, uv, radius_px)
-    assert isinstance(result, SegmentationResult)
-    assert result.mask.dtype == bool and result.mask.shape == frame.depth_m.shape
-    u, v = np.rint(uv).astype(int)
-    assert result.mask[v, u]
-    assert 0.0 <= result.score <= 1.0
-    assert 0.5 < result.mask.sum() / (math.pi * radius_px**2) < 1.5
-    for outside in ([-5.0, 100.0], [100.0, 480.0], [np.nan, 3.0]):
-        with pytest.raises(PerceptionError):
-            segmenter.segment(frame, np.array(outside), radius_px)
-    blind = RgbdFrame(frame.t_s, frame.color, np.zeros_like(frame.depth_m), frame.intrinsics)
-    with pytest.raises(PerceptionError):
-        segmenter.segment(blind, uv, radius_px)
+    assert_segmenter_contract(segmenter, frame, uv, radius_px)
 
 
 def test_classical_segmenter_refuses_a_prompt_on_a_plain_surface(cell, noisy_viewer):

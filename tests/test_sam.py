@@ -28,7 +28,7 @@ from cvfd.perception.classical import ClassicalSegmenter  # noqa: E402
 from cvfd.perception.sam import (SamArchitecture, SamConfig, SamSegmenter, _build_custom, _piece_under,  # noqa: E402
                                  load_sam)
 from cvfd.perception.types import SegmentationResult, Segmenter  # noqa: E402
-from perception_fixtures import Viewer, slot_prior, view_pose  # noqa: E402
+from perception_fixtures import Viewer, assert_segmenter_contract, slot_prior, view_pose  # noqa: E402
 from sim_backend.panel_world import collar_name  # noqa: E402
 from sim_backend.workcell import Workcell  # noqa: E402
 
@@ -296,18 +296,7 @@ def test_protocol_on_a_rendered_view_with_a_sam_that_finds_the_opening(scene):
     opening = ClassicalSegmenter().segment(frame, uv, radius_px).mask
     collar = (names == collar_name(SLOT)) | opening
     segmenter, _ = _known([opening, collar, names == "tube3"], [0.88, 0.93, 0.97])
-    result = segmenter.segment(frame, uv, radius_px)
-    assert isinstance(result, SegmentationResult)
-    assert result.mask.dtype == bool and result.mask.shape == frame.depth_m.shape
-    u, v = np.rint(uv).astype(int)
-    assert result.mask[v, u] and 0.0 <= result.score <= 1.0
-    assert 0.5 < result.mask.sum() / (math.pi * radius_px**2) < 1.5
-    for outside in ([-5.0, 100.0], [100.0, 480.0], [np.nan, 3.0]):
-        with pytest.raises(PerceptionError):
-            segmenter.segment(frame, np.array(outside), radius_px)
-    blind = RgbdFrame(frame.t_s, frame.color, np.zeros_like(frame.depth_m), frame.intrinsics)
-    with pytest.raises(PerceptionError):
-        segmenter.segment(blind, uv, radius_px)
+    assert_segmenter_contract(segmenter, frame, uv, radius_px)
 
 
 # ------------------------------------------------------------------------------ checkpoints

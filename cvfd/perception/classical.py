@@ -283,14 +283,14 @@ def _pick_opening(deep: np.ndarray, prompt_uv: np.ndarray, r: float, cfg: Classi
                                       "(it runs to the edge of the search window)"))
             continue
         component = labels[y : y + bh, x : x + bw] == label
-        filled = _fill_holes(component)
+        filled = fill_holes(component)
         filled_area = int(filled.sum())
         ratio = filled_area / expected_area
         if not cfg.min_area_ratio <= ratio <= cfg.max_area_ratio:
             reasons.append((distance, f"the opening's area is {ratio:.2f} x the expected "
                                       f"(allowed {cfg.min_area_ratio:g}-{cfg.max_area_ratio:g})"))
             continue
-        roundness = _roundness(filled)
+        roundness = roundness_of(filled)
         if roundness is None:
             reasons.append((distance, "the opening's outline is too small to fit an ellipse"))
             continue
@@ -323,10 +323,10 @@ def _grow_into_missing(mask: np.ndarray, missing: np.ndarray, grow_px: int) -> n
         return mask
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1, 2 * grow_px + 1))
     near = cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
-    return _fill_holes(mask | (near & missing))
+    return fill_holes(mask | (near & missing))
 
 
-def _fill_holes(component: np.ndarray) -> np.ndarray:
+def fill_holes(component: np.ndarray) -> np.ndarray:
     """(h, w) bool: ``component`` with its holes filled (outer contours drawn filled)."""
     contours, _ = cv2.findContours(component.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     out = np.zeros(component.shape, dtype=np.uint8)
@@ -334,7 +334,7 @@ def _fill_holes(component: np.ndarray) -> np.ndarray:
     return out.astype(bool)
 
 
-def _roundness(filled: np.ndarray) -> tuple[float, float] | None:
+def roundness_of(filled: np.ndarray) -> tuple[float, float] | None:
     """(minor / major axis ratio, area / ellipse area) of the ellipse fitted to the
     largest outer contour of ``filled``; None when the contour is too short."""
     contours, _ = cv2.findContours(filled.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)

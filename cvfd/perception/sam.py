@@ -40,7 +40,7 @@ import numpy as np
 
 from cvfd.errors import ConfigError, PerceptionError
 from cvfd.hal.types import RgbdFrame
-from cvfd.perception.classical import MIN_EXPECTED_RADIUS_PX, _fill_holes, _roundness
+from cvfd.perception.classical import MIN_EXPECTED_RADIUS_PX, fill_holes, roundness_of
 from cvfd.perception.types import SegmentationResult
 
 #: The model types of segment-anything's ``sam_model_registry`` cvfd accepts, each with
@@ -486,7 +486,7 @@ class SamSegmenter:
         ratio = float(piece.sum()) / (math.pi * r * r)
         if not cfg.min_area_ratio <= ratio <= cfg.max_area_ratio:
             return refuse(f"area {ratio:.2f} x the expected (allowed {cfg.min_area_ratio:g}-{cfg.max_area_ratio:g})")
-        roundness = _roundness(piece)
+        roundness = roundness_of(piece)
         if roundness is None:
             return refuse("outline too small to fit an ellipse")
         axis_ratio, fill_ratio = roundness
@@ -530,4 +530,4 @@ def _piece_under(mask: np.ndarray, u: int, v: int) -> np.ndarray:
     """(H, W) bool: the 8-connected piece of ``mask`` holding pixel ``(u, v)``, holes
     filled (SAM leaves speckles inside a dark bore)."""
     _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
-    return _fill_holes(labels == labels[v, u])
+    return fill_holes(labels == labels[v, u])

@@ -205,9 +205,14 @@ def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slo
         plan_task(model, Q_READY, skill, objects, turn_object="tray")
 
 
-def test_slot_turns_config():
+def test_slot_turns_and_grasp_tilts_config():
     assert CellConfig().slot_turns_rad[0] == 0.0
     assert CellConfig(slot_turns_deg=[0, 45]).slot_turns_rad == pytest.approx((0.0, np.pi / 4))
     for bad in ([], [0, 200], ["x"], [True]):
         with pytest.raises(ConfigError, match="slot_turns_deg"):
             CellConfig(slot_turns_deg=bad)
+    assert CellConfig().grasp_tilts_rad[0] == 0.0
+    assert CellConfig(grasp_tilts_deg=[0, -15]).grasp_tilts_rad == pytest.approx((0.0, -np.pi / 12))
+    for bad in ([], [0, 60], "15", [None]):  # beyond +-45 deg the pads would hardly hold a pod
+        with pytest.raises(ConfigError, match="grasp_tilts_deg"):
+            CellConfig(grasp_tilts_deg=bad)

@@ -6,7 +6,7 @@ from cvfd.errors import ConfigError
 
 def test_shipped_default_config_loads():
     cfg = load_config(DEFAULT_CONFIG_PATH)
-    assert cfg.skill.segmentation.position_tolerance_m == 0.015
+    assert cfg.skill.segmentation.position_tolerance_m == 0.010
     assert cfg.skill.roi.radius_m == 0.30
     assert 0 < cfg.time_scaling.speed_factor <= 1
 

@@ -192,6 +192,7 @@ def test_full_job_through_zenoh_transplant_grow_harvest_store_agrees_with_judge(
     judge on every task."""
     import json
 
+    from cvfd.daemon.settings import CellConfig
     from cvfd.daemon.store import Store
     from cvfd.sim_run import run_sim
 
@@ -219,6 +220,9 @@ def test_full_job_through_zenoh_transplant_grow_harvest_store_agrees_with_judge(
         for t in job_tasks:
             assert (t.status == "succeeded") == (by_slot[(t.slot_id, t.kind)]["judge"] == "success")
             assert t.metrics["cycle_s"] > 0 and "planning_s" in t.metrics
+            # the grasp each plan was made at, one the configuration offers
+            assert min(abs(t.metrics["grasp_tilt_deg"] - a) for a in CellConfig().grasp_tilts_deg) < 1e-9
+            assert min(abs(t.metrics["turn_about_slot_axis_deg"] - a) for a in CellConfig().slot_turns_deg) < 1e-9
         assert len(store.demonstrations()) == 2
 
 
@@ -244,3 +248,31 @@ def test_release_opens_as_demonstrated_or_just_wider_than_the_pod(taught, cleara
     assert clearance_m == 0.0 or session.gripper.width() < release.gripper_width_m - 0.01  # really narrower
     verdict = judge_transplant(session.physics, sid, session.pod_name(1), session.robot.executions[n0:])
     assert verdict.success, verdict.reason
+
+
+def test_a_steep_slot_blocked_at_the_demonstrated_grasp_is_done_with_the_hand_tilted(taught):
+    """On the 60 deg tubes the hand, held as the farmer held it on a 45 deg tube, would
+    touch the collar above; tilted about its closing axis it clears it, and the pod still
+    goes in along the slot axis (the judge's verdict, in the simulated cell)."""
+    from cvfd.errors import PlanningError
+    from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles
+    from cvfd.planning.planner import plan_task
+
+    _, demo, _, _ = taught
+    skill = learn_skill(demo)
+    sid = (2, 1)
+    session = SimSession.build(seed=3)
+    spec, T_slot = session.workcell.spec, session.workcell.slot_pose(sid)
+    objects = {"pod": session.pod_pose(0), "slot": T_slot}
+    panel = CellModel(session.model, panel_obstacles(spec, session.workcell.panel.T_base_panel, skip=(sid,)),
+                      CollisionConfig(margin_m=0.005))
+    q0 = session.robot.state().q
+    with pytest.raises(PlanningError, match="collar"):
+        plan_task(session.model, q0, skill, objects, time_scaling=SPEED, panel=panel)
+    tilts = np.radians([0.0, 15.0, -15.0, 30.0])
+    motion = plan_task(session.model, q0, skill, objects, time_scaling=SPEED, panel=panel, tilts_rad=tilts)
+    assert motion.tilt_rad != 0.0
+    n0 = len(session.robot.executions)
+    report = execute_motion(motion, session.robot, session.gripper)
+    verdict = judge_transplant(session.physics, sid, session.pod_name(0), session.robot.executions[n0:])
+    assert report.completed and verdict.success, verdict.reason

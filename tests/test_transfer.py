@@ -6,11 +6,12 @@ from cvfd.errors import TransferError
 from cvfd.skill.demonstration import Demonstration, TaskInstance
 from cvfd.skill.gripper_events import GripperAction, detect_gripper_events
 from cvfd.skill.segmentation import SegmentationConfig
-from cvfd.skill.skill import SkillConfig, learn_skill, transfer
+from cvfd.skill.skill import SkillConfig, learn_skill, tilt_grasp, transfer
 
-#: The authors' settings (kinlib / MATLAB): boundary at the first sample outside the
-#: tolerance, nearest point on the screw by position only, no corner refinement.
-AUTHORS = SkillConfig(segmentation=SegmentationConfig(boundary="first_outside", nearest="position", refine_corners=False))
+#: The authors' settings (kinlib / MATLAB): 15 mm, boundary at the first sample outside
+#: the tolerance, nearest point on the screw by position only, no corner refinement.
+AUTHORS = SkillConfig(segmentation=SegmentationConfig(position_tolerance_m=0.015, boundary="first_outside",
+                                                      nearest="position", refine_corners=False))
 
 
 def _stacked(path):
@@ -91,3 +92,21 @@ def test_gripper_events_from_width_signal():
     assert abs(ev[0].index - 50) <= 2 and abs(ev[1].index - 180) <= 2
     assert ev[0].width_m == pytest.approx(0.015, abs=5e-4)
     assert detect_gripper_events(np.full(100, 0.04)) == []
+
+
+@pytest.mark.parametrize("angle_deg", [15.0, -30.0])
+def test_a_tilted_grasp_keeps_the_tcp_path_and_turns_the_hand_about_its_closing_axis(scoop, angle_deg):
+    demo, new, _ = scoop
+    skill = learn_skill(demo)
+    angle = np.radians(angle_deg)
+    plan, tilted = transfer(skill, new), transfer(tilt_grasp(skill, angle), new)
+    for w, t in zip(plan.waypoints, tilted.waypoints, strict=True):
+        assert (t.object_name, t.action, t.enters_phase) == (w.object_name, w.action, w.enters_phase)
+        assert np.allclose(t.T_w_tcp.translation, w.T_w_tcp.translation, atol=1e-12)  # the TCP's path
+        # in the hand's own frame, about its y (closing) axis, by the angle; the
+        # reference poses are orthonormal to 1e-7
+        rel = w.T_w_tcp.inverse() * t.T_w_tcp
+        assert np.allclose(rel.rotation, pin.utils.rotate("y", angle), atol=1e-6)
+    untilted = transfer(tilt_grasp(skill, 0.0), new)
+    assert all(np.allclose(a.T_w_tcp.homogeneous, b.T_w_tcp.homogeneous, atol=1e-12)
+               for a, b in zip(untilted.waypoints, plan.waypoints, strict=True))

@@ -123,6 +123,16 @@ class DaemonConfig:
         return path
 
 
+def _angles_deg(name: str, angles, limit_deg: float, max_count: int) -> tuple[float, ...]:
+    """``cell.<name>`` as a tuple of 1 to ``max_count`` angles within +-``limit_deg`` (deg)."""
+    if (not isinstance(angles, (list, tuple)) or not 1 <= len(angles) <= max_count
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and -limit_deg <= a <= limit_deg
+                       for a in angles)):
+        raise ConfigError(f"cell.{name}: expected 1 to {max_count} angles in [-{limit_deg:g}, {limit_deg:g}] deg, "
+                          f"got {angles!r}")
+    return tuple(float(a) for a in angles)
+
+
 @dataclass(frozen=True)
 class CellConfig:
     """The cell's furniture in the robot's base frame (m), z up.
@@ -154,13 +164,23 @@ class CellConfig:
         panel: a slot where the hand would touch a neighbour is skipped with the reason
         (instead of a collision reflex and a call for the operator).
     task_check_margin_m : float
-        Clearance that check asks for (m); 0: no contact.
+        Clearance that check asks for (m); 0: no contact. It covers the slot
+        estimate's error: a plan that passes by less is refused, and the next turn or
+        grasp tilt is tried.
     slot_turns_deg : tuple of float
         The slots are round bores: where the demonstration, done at the hand's
         demonstrated roll about the slot axis, cannot be planned (a neighbouring collar
         in the way, a joint limit, out of reach), it is tried turned about that axis by
         each of these angles in order (deg; the first is usually 0: as demonstrated).
         ``[0.0]``: never turned.
+    grasp_tilts_deg : tuple of float
+        The fingers hold a round pod or stem at any tilt in the plane of their pads: at
+        each turn, the task is also tried with the hand tilted about its closing axis
+        (through the TCP) by each of these angles in order (deg, within +-45; the first
+        is usually 0: as demonstrated). The pod still goes in along the slot axis; the
+        hand's body and the wrist are elsewhere: on the default panel's 60 deg tubes
+        the demonstrated attitude touches the collar above, tilted by +15 deg it clears
+        it. ``[0.0]``: never tilted.
     """
 
     sapling_tray_position_m: tuple = (0.40, -0.35, 0.10)
@@ -174,16 +194,13 @@ class CellConfig:
     free_moves_in_joint_space: bool = True
     collision_margin_m: float = 0.03
     check_task_against_panel: bool = True
-    task_check_margin_m: float = 0.0
+    task_check_margin_m: float = 0.005
     slot_turns_deg: tuple = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
+    grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0)
 
     def __post_init__(self) -> None:
-        turns = self.slot_turns_deg
-        if (not isinstance(turns, (list, tuple)) or not 1 <= len(turns) <= 24
-                or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and -180.0 <= t <= 180.0
-                           for t in turns)):
-            raise ConfigError(f"cell.slot_turns_deg: expected 1 to 24 angles in [-180, 180] deg, got {turns!r}")
-        object.__setattr__(self, "slot_turns_deg", tuple(float(t) for t in turns))
+        object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))
+        object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
         if not 0.0 <= self.task_check_margin_m <= 0.05:
             raise ConfigError(f"cell.task_check_margin_m: expected 0..0.05 m, got {self.task_check_margin_m!r}")
         if not 0.0 <= self.collision_margin_m <= 0.2:
@@ -199,6 +216,10 @@ class CellConfig:
     @property
     def slot_turns_rad(self) -> tuple[float, ...]:
         return tuple(float(np.radians(t)) for t in self.slot_turns_deg)
+
+    @property
+    def grasp_tilts_rad(self) -> tuple[float, ...]:
+        return tuple(float(np.radians(t)) for t in self.grasp_tilts_deg)
 
     @property
     def n_pod_cells(self) -> int:

@@ -887,7 +887,8 @@ class Workstation:
             with work.timer.wall("planning"):
                 return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
                                  self.settings.time_scaling, cell=job.cell, panel=panel,
-                                 turns_rad=self.settings.cell.slot_turns_rad)
+                                 turns_rad=self.settings.cell.slot_turns_rad,
+                                 tilts_rad=self.settings.cell.grasp_tilts_rad)
 
         try:
             try:
@@ -966,6 +967,8 @@ class Workstation:
             metrics["slot_position_sigma_m"] = float(work.estimate.position_sigma_m)
         if work.motion is not None:
             metrics["planned_motion_s"] = float(work.motion.trajectory.duration)
+            metrics["turn_about_slot_axis_deg"] = float(np.degrees(work.motion.turn_rad))
+            metrics["grasp_tilt_deg"] = float(np.degrees(work.motion.tilt_rad))
         if work.pod_cell is not None:
             metrics["pod_cell"] = work.pod_cell
         if work.seen_from is not None:

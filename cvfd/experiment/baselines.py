@@ -50,6 +50,8 @@ class PlanningOptions:
     pose_step_rad: float = 0.05
     #: cvfd only: the task's turns about the slot axis it may try (rad; see plan_task).
     slot_turns_rad: tuple[float, ...] = (0.0,)
+    #: cvfd only: the grasp tilts about the hand's closing axis it may try (rad; see plan_task).
+    grasp_tilts_rad: tuple[float, ...] = (0.0,)
 
 
 Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, PlanningOptions], "MotionPlan | Replay"]
@@ -57,7 +59,7 @@ Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, 
 
 def plan_cvfd(demo, skill, task, model, q_start, options: PlanningOptions) -> MotionPlan:
     return plan_task(model, q_start, skill, task.objects, options.rmrc, options.time_scaling, cell=options.cell,
-                     panel=options.panel, turns_rad=options.slot_turns_rad)
+                     panel=options.panel, turns_rad=options.slot_turns_rad, tilts_rad=options.grasp_tilts_rad)
 
 
 def _stretches(skill: Skill, n_samples: int) -> list[tuple[int, int, GripperAction | None, float | None, str]]:

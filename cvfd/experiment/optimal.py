@@ -30,9 +30,10 @@ What is compared, so that the ratio is fair:
   (``join_dwell_periods``, 2 ms each) and its rounding of every segment to whole control
   periods; both are in the ratio (a few ms per motion).
 
-The ratio thus lumps together, on cvfd's side: the jerk limit, the 0.95 margin, the
-single (worst-case) set of path rates per segment where TOPP-RA lets the path speed vary
-along the segment, and the 1 ms rounding.
+The ratio thus lumps together, on cvfd's side: the jerk limit, the 0.95 margin, path
+rates that are constant per segment or per piece of it
+(:mod:`cvfd.planning.piecewise_rates`, with a stop of the path acceleration at each
+piece's end) where TOPP-RA lets the path speed vary continuously, and the 1 ms rounding.
 
 Numerics: toppra works with the squared path speed and absolute tolerances, and fails
 (or hits its internal speed cap) on paths that move very little per unit of ``s``. Each

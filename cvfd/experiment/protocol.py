@@ -264,7 +264,7 @@ class Experiment:
             panel = CellModel(self.model, panel_obstacles(spec, T_panel, skip=(sid,)),
                               CollisionConfig(margin_m=self.cell.task_check_margin_m))
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
-                                  slot_turns_rad=self.cell.slot_turns_rad)
+                                  slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad)
         for k, (method, planner) in enumerate(self.planners.items()):
             session = first if (k == 0 and first is not None) else _session(spec, seed, self.config)
             result = Trial(task, method, d, m, spec.name, sid, tube_label(spec, sid[0]), tube_label(spec, taught[0]),

@@ -25,7 +25,7 @@ from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
 from cvfd.planning.timescale import TimeScalingConfig, Trajectory, time_scale
 from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.demonstration import TaskInstance
-from cvfd.skill.skill import Skill, TaskPlan, transfer
+from cvfd.skill.skill import Skill, TaskPlan, tilt_grasp, transfer
 
 
 #: Waypoint spacing of joint-space moves (rad).
@@ -54,6 +54,8 @@ class MotionPlan:
     planning_time_s: float
     #: The task's turn about the slot axis this plan was made at (rad; see :func:`plan_task`).
     turn_rad: float = 0.0
+    #: The grasp's tilt about the hand's closing axis (rad; see :func:`plan_task`).
+    tilt_rad: float = 0.0
 
     @property
     def q_end(self) -> np.ndarray:
@@ -67,6 +69,7 @@ class MotionPlan:
             "duration_s": float(self.trajectory.duration),
             "planning_time_s": float(self.planning_time_s),
             "turn_about_slot_axis_rad": float(self.turn_rad),
+            "grasp_tilt_rad": float(self.tilt_rad),
             "gripper_actions": [
                 {"after_segment": i, "action": s.action.value, "width_m": s.gripper_width_m}
                 for i, s in enumerate(self.steps)
@@ -155,42 +158,47 @@ def plan_task(
     panel: CellModel | None = None,
     turns_rad: Sequence[float] = (0.0,),
     turn_object: str = "slot",
+    tilts_rad: Sequence[float] = (0.0,),
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_w_obj``),
-    the task turned about the z axis of ``objects[turn_object]`` by each of ``turns_rad``
-    in turn until one plans.
+    trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
+    at each turn, each grasp tilt of ``tilts_rad`` (:func:`~cvfd.skill.skill.tilt_grasp`),
+    in that order, until one plans.
 
     A slot is a round bore: the pod goes in, the stem comes out, along its axis
     whatever the hand's roll about it, so the demonstration may be done at any turn
-    about that axis. Where the demonstrated roll brings the hand onto a neighbouring
-    collar (``panel``), past a joint limit or out of reach, another roll may not.
-    ``panel`` stays where the slot estimate puts it (it does not turn). The plan made
-    records its turn (``MotionPlan.turn_rad``).
+    about that axis; and the fingers hold the round pod or stem at any tilt in the plane
+    of their pads. Where the demonstrated attitude brings the hand onto a neighbouring
+    collar (``panel``), past a joint limit or out of reach, another may not. ``panel``
+    stays where the slot estimate puts it (it does not turn). The plan made records its
+    turn and tilt (``MotionPlan.turn_rad``, ``MotionPlan.tilt_rad``).
 
     Raises
     ------
     PlanningError
-        When no turn plans; the message gives each turn's reason.
+        When no turn and tilt plans; the message gives each one's reason.
     """
     if turn_object not in objects:
         raise PlanningError(f"the task has no {turn_object!r} to turn about (objects: {sorted(objects)})")
-    if len(turns_rad) == 0:
-        raise PlanningError("plan_task: no turns to try")
+    if len(turns_rad) == 0 or len(tilts_rad) == 0:
+        raise PlanningError("plan_task: no turns or no grasp tilts to try")
+    tilted = {float(tilt): tilt_grasp(skill, tilt) if tilt != 0.0 else skill for tilt in tilts_rad}
     why = []
     for turn in turns_rad:
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", float(turn)), np.zeros(3))
-        try:
-            motion = plan_motion(model, q_start, transfer(skill, TaskInstance(turned)), rmrc, time_scaling,
-                                 cell=cell, panel=panel)
-        except PlanningError as e:
-            why.append((turn, e))
-            continue
-        return replace(motion, turn_rad=float(turn))
+        for tilt, tilted_skill in tilted.items():
+            try:
+                motion = plan_motion(model, q_start, transfer(tilted_skill, TaskInstance(turned)), rmrc,
+                                     time_scaling, cell=cell, panel=panel)
+            except PlanningError as e:
+                why.append((float(turn), tilt, e))
+                continue
+            return replace(motion, turn_rad=float(turn), tilt_rad=tilt)
     if len(why) == 1:
-        raise why[0][1]
-    reasons = "; ".join(f"turned {np.degrees(t):+.0f} deg: {e}" for t, e in why)
-    raise type(why[0][1])(f"no roll about the {turn_object} axis plans ({len(why)} tried): {reasons}")
+        raise why[0][2]
+    reasons = "; ".join(f"turned {np.degrees(t):+.0f} deg, tilted {np.degrees(a):+.0f} deg: {e}" for t, a, e in why)
+    raise type(why[0][2])(f"no roll about the {turn_object} axis and grasp tilt plans ({len(why)} tried): {reasons}")
 
 
 def joint_line(q_from: np.ndarray, q_to: np.ndarray, T_w_start: pin.SE3, T_w_end: pin.SE3, label: str) -> JointPath:

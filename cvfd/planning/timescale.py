@@ -29,16 +29,20 @@ Segments run back to back, each from rest to rest (with a rest of
 multiples of the control period (the time-optimal law slowed uniformly to the next
 one), so a 1 kHz command stream lands on every segment's end point exactly.
 
-One set of path rates per segment, from the worst ``q', q'', q'''`` on it: where the
-joint motion per unit of ``s`` varies along a segment, the time law is slower than a
-time-optimal one would be. Since ``s`` is only a parameter of the curve, each segment
-is time-scaled along each of ``config.parameterisations`` of its waypoints
-(:func:`spline_knots`): the ScLERP parameter itself, and the joints' arc length in
-units of their velocity limits (which evens out ``|q'|`` along the segment); the faster
-time law is kept. Both splines pass through the same waypoints;
-:meth:`Trajectory.sample_s` maps the spline's parameter back to the path's ``s``.
+One set of path rates per segment, from the worst ``q', q'', q'''`` on it, is slower
+than a time-optimal law where the joint motion per unit of ``s`` varies along the
+segment. Two remedies, each kept only where it is faster. Since ``s`` is only a
+parameter of the curve, each segment is time-scaled along each of
+``config.parameterisations`` of its waypoints (:func:`spline_knots`): the ScLERP
+parameter itself, and the joints' arc length in units of their velocity limits (which
+evens out ``|q'|`` along the segment). Both splines pass through the same waypoints;
+:meth:`Trajectory.sample_s` maps the spline's parameter back to the path's ``s``. And
+with ``config.piecewise_velocity`` each is also planned with rates that vary along it
+(:mod:`cvfd.planning.piecewise_rates`: pieces of the spline with their own maxima). The
+bounds themselves are in :mod:`cvfd.planning.path_rates`.
 
-Limitations: every join is a stop; still one set of path rates per segment.
+Limitations: every join is a stop; a piecewise law comes to zero path acceleration at
+each boundary between its pieces.
 
 Typical use::
 
@@ -53,7 +57,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from ruckig import InputParameter, Result, Ruckig, RuckigError
+from ruckig import InputParameter, Ruckig, RuckigError
 from ruckig import Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
@@ -61,14 +65,17 @@ from cvfd.errors import PlanningError, TrajectoryLimitError
 from cvfd.planning.check import check_trajectory, peak_ratios  # check.py needs this module for typing only
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
+from cvfd.planning.path_rates import PATH_RATE_CAP as _PATH_RATE_CAP
+from cvfd.planning.path_rates import (  # noqa: F401 (re-exported: part of this module's interface)
+    PathDerivativeBounds,
+    PathRateLimits,
+    derivative_bounds,
+    path_rate_limits,
+    rest_to_rest_duration,
+)
+from cvfd.planning.piecewise_rates import RUCKIG_OK as _RUCKIG_OK
+from cvfd.planning.piecewise_rates import PiecewiseRates, piecewise_rates, plan_phases, ruckig_phases
 
-#: Largest path rates ever planned (1/s, 1/s^2, 1/s^3). A segment whose joints barely
-#: move would otherwise get near-infinite rates from the chain rule, which ruckig's
-#: floating-point arithmetic does not like; with these caps such a segment lasts a few
-#: milliseconds, which is immaterial.
-_PATH_RATE_CAP = (1.0e3, 1.0e6, 1.0e9)
-#: Numerical zero for derivative maxima along ``s`` (rad per unit of s).
-_DERIVATIVE_EPS = 1e-12
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
 #: made-up end derivatives.
 _SPLINE_BC = "not-a-knot"
@@ -80,8 +87,6 @@ _TIME_ROUNDING = 1e-9
 _ARC_LENGTH_BLEND = 1e-6
 #: The parameterisations :func:`spline_knots` knows.
 PARAMETERISATIONS = ("path", "arc_length")
-#: ruckig results that mean "a trajectory was calculated".
-_RUCKIG_OK = (Result.Working, Result.Finished)
 
 
 @dataclass(frozen=True)
@@ -139,6 +144,10 @@ class TimeScalingConfig:
     parameterisations : tuple of str, default ("path", "arc_length")
         The parameters of each segment's curve its time law is planned along (see
         :func:`spline_knots`); the fastest is kept. One entry: that one only.
+    piecewise_velocity : bool, default True
+        Also plan each segment with a path-velocity limit that varies along it
+        (:mod:`cvfd.planning.piecewise_rates`: each part of the curve as fast as its own
+        joint motion allows) and keep it where it is faster than one set of rates.
     """
 
     speed_factor: float = 1.0
@@ -154,6 +163,7 @@ class TimeScalingConfig:
     join_dwell_periods: int = 2
     bound_grid: int = 12
     parameterisations: tuple = PARAMETERISATIONS
+    piecewise_velocity: bool = True
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -174,42 +184,11 @@ class TimeScalingConfig:
         object.__setattr__(self, "parameterisations", tuple(self.parameterisations))
         need(len(self.parameterisations) > 0 and set(self.parameterisations) <= set(PARAMETERISATIONS),
              f"parameterisations must be some of {list(PARAMETERISATIONS)}, got {list(self.parameterisations)}")
+        need(isinstance(self.piecewise_velocity, bool), f"piecewise_velocity must be true or false, got "
+             f"{self.piecewise_velocity!r}")
 
 
-# --------------------------------------------------------------------------- path rates
-
-
-@dataclass(frozen=True)
-class PathRateLimits:
-    """Limits of the time law ``s(t)``: ``|s_d| <= velocity`` (1/s), ``|s_dd| <=
-    acceleration`` (1/s^2), ``|s_ddd| <= jerk`` (1/s^3)."""
-
-    velocity: float
-    acceleration: float
-    jerk: float
-
-    def compressed(self, k: float) -> "PathRateLimits":
-        """The limits of the time law ``s(k t)``: ``k < 1`` is slower, ``k > 1`` faster.
-
-        A rest-to-rest time-optimal profile under ``(k v, k^2 a, k^3 j)`` is exactly the
-        original one run ``k`` times faster, and every joint velocity, acceleration and
-        jerk scales by ``k``, ``k^2``, ``k^3``.
-        """
-        return PathRateLimits(self.velocity * k, self.acceleration * k**2, self.jerk * k**3)
-
-    def capped(self) -> "PathRateLimits":
-        v, a, j = _PATH_RATE_CAP
-        return PathRateLimits(min(self.velocity, v), min(self.acceleration, a), min(self.jerk, j))
-
-
-@dataclass(frozen=True)
-class PathDerivativeBounds:
-    """Exact maxima over a segment of ``|q'|`` (rad), ``|q''|`` (rad), ``|q'''|`` (rad)
-    per joint, shape (n,) each; ``'`` is the derivative along ``s``."""
-
-    d1: np.ndarray
-    d2: np.ndarray
-    d3: np.ndarray
+# --------------------------------------------------------------------------- curves
 
 
 def spline_knots(path: JointPath, parameterisation: str = "path", dq_max: np.ndarray | None = None) -> np.ndarray:
@@ -237,92 +216,6 @@ def joint_spline(path: JointPath, parameterisation: str = "path", dq_max: np.nda
     """C2 curve ``q(u)`` through the path's waypoints: knots ``u`` (M,) from
     :func:`spline_knots`, ``q`` (M, n)."""
     return CubicSpline(spline_knots(path, parameterisation, dq_max), path.q, axis=0, bc_type=_SPLINE_BC)
-
-
-def derivative_bounds(spline: CubicSpline) -> PathDerivativeBounds:
-    """Exact maxima of ``|q'|``, ``|q''|``, ``|q'''|`` of a cubic spline, per joint.
-
-    On each interval ``q = c0 h^3 + c1 h^2 + c2 h + c3`` (``h`` from the knot):
-    ``q'''`` is constant, ``q''`` is linear (extremes at the knots), ``q'`` is a
-    parabola (extremes at the knots or at its vertex ``h = -c1 / (3 c0)``).
-    """
-    c0, c1, c2 = spline.c[0], spline.c[1], spline.c[2]  # (M-1, n) each
-    h = np.diff(spline.x)[:, None]  # (M-1, 1)
-    d1_ends = np.maximum(np.abs(c2), np.abs(3.0 * c0 * h**2 + 2.0 * c1 * h + c2))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h_vertex = -c1 / (3.0 * c0)
-        inside = (c0 != 0.0) & (h_vertex > 0.0) & (h_vertex < h)
-        d1_vertex = np.where(inside, np.abs(c2 - c1**2 / (3.0 * c0)), 0.0)
-    d1 = np.maximum(d1_ends, d1_vertex).max(axis=0)
-    d2 = np.maximum(np.abs(2.0 * c1), np.abs(6.0 * c0 * h + 2.0 * c1)).max(axis=0)
-    d3 = np.abs(6.0 * c0).max(axis=0)
-    return PathDerivativeBounds(d1, d2, d3)
-
-
-def rest_to_rest_duration(v: np.ndarray, a: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """Duration (s) of the time-optimal jerk-limited 1-DoF motion over a distance of 1
-    from rest to rest, under velocity ``v``, acceleration ``a``, jerk ``j`` (arrays
-    broadcast together; all > 0). The classical 7-phase profile in closed form (what
-    ruckig computes, without its discretisation), used to compare candidates fast."""
-    v, a, j = np.broadcast_arrays(np.asarray(v, float), np.asarray(a, float), np.asarray(j, float))
-
-    def time_to_speed(w: np.ndarray) -> np.ndarray:
-        # From rest to speed w: with a constant-acceleration phase if w >= a^2 / j.
-        return np.where(w * j >= a * a, w / a + a / j, 2.0 * np.sqrt(w / j))
-
-    t_v = time_to_speed(v)
-    cruises = v * t_v <= 1.0  # speeding up and slowing down cover v * t_v
-    t_cruise = t_v + 1.0 / v
-    # Peak speed w < v where the motion never cruises: w * time_to_speed(w) = 1.
-    w_acc = 0.5 * a * (-a / j + np.sqrt((a / j) ** 2 + 4.0 / a))
-    w = np.where(w_acc * j >= a * a, w_acc, (0.5 * np.sqrt(j)) ** (2.0 / 3.0))
-    return np.where(cruises, t_cruise, 2.0 * time_to_speed(w))
-
-
-def path_rate_limits(
-    bounds: PathDerivativeBounds, dq_max: np.ndarray, ddq_max: np.ndarray, dddq_max: np.ndarray, grid: int
-) -> PathRateLimits:
-    """Largest path rates ``(V, A, J)`` that keep every joint within its limits.
-
-    With ``d1, d2, d3`` the maxima of ``|q'|, |q''|, |q'''|`` over the segment, the
-    chain rule bounds every joint ``i`` everywhere by::
-
-        d1_i V                          <= dq_max_i
-        d1_i A + d2_i V^2               <= ddq_max_i
-        d1_i J + 3 d2_i V A + d3_i V^3  <= dddq_max_i
-
-    (conservative: the maxima need not coincide). Velocity eats into the acceleration
-    budget and both into the jerk budget, so the split matters; the candidates are a
-    ``grid`` x ``grid`` set of ``V`` (fractions of its largest feasible value) and
-    ``A`` (fractions of the largest one left by that ``V``), ``J`` the largest one left
-    by both, and the one with the shortest rest-to-rest duration wins. Joints that do
-    not move (``d1 = 0``) bound nothing.
-    """
-    moving = bounds.d1 > _DERIVATIVE_EPS
-    if not np.any(moving):
-        return PathRateLimits(*_PATH_RATE_CAP)
-    d1, d2, d3 = bounds.d1[moving], bounds.d2[moving], bounds.d3[moving]
-    vl, al, jl = dq_max[moving], ddq_max[moving], dddq_max[moving]
-    with np.errstate(divide="ignore"):
-        v_top = min(
-            np.min(vl / d1),
-            np.min(np.sqrt(al / d2)),  # beyond it q'' V^2 alone breaks the acceleration limit
-            np.min(np.cbrt(jl / d3)),  # beyond it q''' V^3 alone breaks the jerk limit
-            _PATH_RATE_CAP[0],
-        )
-    fractions = np.arange(1, grid + 1) / (grid + 1)  # open interval: 0 and 1 leave no budget
-    V = v_top * np.r_[fractions, 1.0][:, None, None]  # (G+1, 1, 1); V = v_top is fine if A, J > 0
-    A_top = np.minimum(np.min((al - d2 * V**2) / d1, axis=-1, keepdims=True), _PATH_RATE_CAP[1])  # (G+1, 1, 1)
-    A = A_top * np.r_[fractions, 1.0][None, :, None]  # (G+1, G+1, 1)
-    J = np.minimum(np.min((jl - 3.0 * d2 * V * A - d3 * V**3) / d1, axis=-1), _PATH_RATE_CAP[2])  # (G+1, G+1)
-    V, A = np.broadcast_to(V[..., 0], J.shape), A[..., 0]
-    feasible = (A > 0.0) & (J > 0.0)
-    if not np.any(feasible):
-        raise PlanningError("time scaling: no path rates satisfy the joint limits (path too curved?)")
-    T = np.full(J.shape, np.inf)
-    T[feasible] = rest_to_rest_duration(V[feasible], A[feasible], J[feasible])
-    best = np.unravel_index(np.argmin(T), T.shape)
-    return PathRateLimits(float(V[best]), float(A[best]), float(J[best]))
 
 
 # --------------------------------------------------------------------------- time law
@@ -362,21 +255,7 @@ class TimeLaw:
     @staticmethod
     def from_ruckig(trajectory: RuckigTrajectory) -> "TimeLaw":
         """Phases of ruckig's 1-DoF profile (its brake phases first, if any)."""
-        profile = trajectory.profiles[0][0]
-        durations, j, a, v, p = [], [], [], [], []
-        brake = profile.brake
-        if brake.duration > 0.0:  # never at a rest start; kept for a general profile
-            nb = int(np.count_nonzero(np.asarray(brake.t) > 0.0))
-            durations += list(brake.t)[:nb]
-            j += list(brake.j)[:nb]
-            a += list(brake.a)[:nb]
-            v += list(brake.v)[:nb]
-            p += list(brake.p)[:nb]
-        durations += list(profile.t)
-        j += list(profile.j)
-        a += list(profile.a)[:-1]
-        v += list(profile.v)[:-1]
-        p += list(profile.p)[:-1]
+        durations, j, a, v, p = ruckig_phases(trajectory)
         starts = np.r_[0.0, np.cumsum(durations)[:-1]]
         return TimeLaw(float(trajectory.duration), starts, np.array(p), np.array(v), np.array(a), np.array(j))
 
@@ -429,14 +308,18 @@ class _TimeLawPlanner:
         self._inp.target_acceleration = [0.0]
         self._out = RuckigTrajectory(1)
 
-    def plan(self, rates: PathRateLimits) -> TimeLaw:
-        """Time-optimal law under ``rates``, then slowed uniformly to the next whole
-        number of control periods (at least one).
+    def plan(self, rates: PathRateLimits | PiecewiseRates) -> TimeLaw:
+        """Time-optimal law under ``rates`` (for :class:`PiecewiseRates`: piece by piece,
+        :func:`~cvfd.planning.piecewise_rates.plan_phases`), then slowed uniformly to the
+        next whole number of control periods (at least one).
 
         Uniform slowing ``s(c tau)``, ``c <= 1``, lowers every derivative, so the
         rates still hold. (ruckig's own discrete durations re-solve the profile for
         the rounded time, which fails numerically for very short, stiff laws.)
         """
+        if isinstance(rates, PiecewiseRates):
+            starts, s0, sd0, sdd0, jerk, duration = plan_phases(rates)
+            return self._rounded(TimeLaw(duration, starts, s0, sd0, sdd0, jerk))
         self._inp.max_velocity = [rates.velocity]
         self._inp.max_acceleration = [rates.acceleration]
         self._inp.max_jerk = [rates.jerk]
@@ -446,7 +329,9 @@ class _TimeLawPlanner:
             raise PlanningError(f"time scaling: ruckig failed for path rates {rates}: {e}") from e
         if result not in _RUCKIG_OK:
             raise PlanningError(f"time scaling: ruckig failed ({result}) for path rates {rates}")
-        law = TimeLaw.from_ruckig(self._out)
+        return self._rounded(TimeLaw.from_ruckig(self._out))
+
+    def _rounded(self, law: TimeLaw) -> TimeLaw:
         periods = max(1, math.ceil(law.duration / self._period - _TIME_ROUNDING))
         return law.slowed(law.duration / (periods * self._period), periods * self._period)
 
@@ -661,8 +546,9 @@ def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarra
 
 
 def _tightened(
-    spline: CubicSpline, rates: PathRateLimits, target: JointLimits, planner: _TimeLawPlanner, config: TimeScalingConfig
-) -> PathRateLimits:
+    spline: CubicSpline, rates: PathRateLimits | PiecewiseRates, target: JointLimits, planner: _TimeLawPlanner,
+    config: TimeScalingConfig,
+) -> PathRateLimits | PiecewiseRates:
     """Compress ``rates`` until the segment's command stream meets ``target``."""
     rate_hz = 1.0 / config.control_period_s
     best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
@@ -697,13 +583,31 @@ def _plan_segment(
     for parameterisation in config.parameterisations:
         spline = joint_spline(path, parameterisation, target.dq_max)
         bounds = derivative_bounds(spline)
-        rates = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
-        if config.tighten:
-            rates = _tightened(spline, rates, target, planner, config)
-        duration = float(rest_to_rest_duration(rates.velocity, rates.acceleration, rates.jerk))
-        if fastest is None or duration < fastest[0]:
-            fastest = (duration, _SegmentPlan(path, spline, rates, still=False))
+        single = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
+        candidates: list[PathRateLimits | PiecewiseRates] = [single]
+        if config.piecewise_velocity:
+            piecewise = piecewise_rates(spline, single, target.dq_max, target.ddq_max, target.dddq_max,
+                                        config.bound_grid)
+            candidates += [] if piecewise is None else [piecewise]
+        for rates in candidates:
+            try:
+                if config.tighten:
+                    rates = _tightened(spline, rates, target, planner, config)
+                duration = _law_duration(rates, planner)
+            except PlanningError:
+                if rates is single:
+                    raise
+                continue  # the piecewise law is an option; the single one always exists
+            if fastest is None or duration < fastest[0]:
+                fastest = (duration, _SegmentPlan(path, spline, rates, still=False))
     return fastest[1]
+
+
+def _law_duration(rates: PathRateLimits | PiecewiseRates, planner: _TimeLawPlanner) -> float:
+    """Duration (s) of the time law under ``rates``: closed form for one set of rates."""
+    if isinstance(rates, PiecewiseRates):
+        return planner.plan(rates).duration
+    return float(rest_to_rest_duration(rates.velocity, rates.acceleration, rates.jerk))
 
 
 def _assemble(plans: Sequence[_SegmentPlan], planner: _TimeLawPlanner, config: TimeScalingConfig) -> Trajectory:

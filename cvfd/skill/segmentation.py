@@ -67,7 +67,10 @@ class SegmentationConfig:
     Attributes
     ----------
     position_tolerance_m : float
-        Largest distance (m) of a sample from its segment's screw path.
+        Largest distance (m) of a sample from its segment's screw path. It bounds how
+        far a transferred screw may cut a corner of the demonstration, e.g. the pull out
+        of a collar into the way to the tray: 10 mm by default (a slot's collar holds a
+        stem to a few millimetres).
     rotation_tolerance : float
         Largest quaternion chordal distance of a sample from the screw path
         (0.15 is about 17 degrees).
@@ -82,7 +85,7 @@ class SegmentationConfig:
         How a sample's nearest point on a screw is found (see module doc).
     """
 
-    position_tolerance_m: float = 0.015
+    position_tolerance_m: float = 0.010
     rotation_tolerance: float = 0.15
     pause_position_m: float = 0.002
     pause_rotation: float = 0.01

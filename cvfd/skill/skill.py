@@ -4,12 +4,13 @@
 forced key poses), finds the phases of the key poses in the task objects' regions of
 interest, and stores each phase's key poses in its object's frame. ``transfer`` places
 them on the new object poses: ``T'_w_tcp = T'_w_obj T_obj_tcp``, object by object.
-Gripper events ride on the key pose where they happened.
+Gripper events ride on the key pose where they happened. ``tilt_grasp`` holds the
+same objects along the same paths with the hand tilted about its closing axis.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pinocchio as pin
@@ -185,3 +186,24 @@ def transfer(skill: Skill, task: TaskInstance) -> TaskPlan:
                 )
             )
     return TaskPlan(kind=skill.kind, waypoints=tuple(waypoints))
+
+
+def tilt_grasp(skill: Skill, angle_rad: float) -> Skill:
+    """``skill`` with the hand tilted by ``angle_rad`` (rad) about its closing axis (the
+    TCP's y axis, through the TCP) at every key pose: ``T_obj_tcp' = T_obj_tcp R_y(angle)``.
+
+    Parallel fingers hold a round pod or stem at any tilt in the plane of their pads, so
+    the tilted skill moves every object along the same path as the demonstration: the
+    TCP point's path is unchanged, a held object's pose ``T_w_tcp' T_tcp'_obj`` too (it
+    is grasped tilted by ``-angle`` in the hand), and the screws keep their axes. Only
+    the hand's body and the arm's joints differ: where the demonstrated attitude brings
+    the hand onto a neighbouring collar, or a wrist joint to its limit, a tilted one may
+    not. The pivot is the TCP, between the pads, so what the demonstration held there
+    stays between them.
+    """
+    R_tcp_tilted = pin.SE3(pin.utils.rotate("y", float(angle_rad)), np.zeros(3))
+    phases = tuple(
+        replace(p, key_poses=tuple(replace(k, T_obj_tcp=k.T_obj_tcp * R_tcp_tilted) for k in p.key_poses))
+        for p in skill.phases
+    )
+    return replace(skill, phases=phases)

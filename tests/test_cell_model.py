@@ -203,6 +203,9 @@ def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slo
         plan_task(model, Q_READY, skill, objects, time_scaling=FAST, panel=blocked, turns_rad=turns)
     with pytest.raises(PlanningError, match="no 'tray'"):
         plan_task(model, Q_READY, skill, objects, turn_object="tray")
+    # What planned for the slot before goes first, even where the demonstrated roll plans.
+    remembered = plan_task(model, Q_READY, skill, objects, time_scaling=FAST, turns_rad=turns, first=(np.pi / 2, 0.0))
+    assert remembered.turn_rad == pytest.approx(np.pi / 2)
 
 
 def test_slot_turns_and_grasp_tilts_config():

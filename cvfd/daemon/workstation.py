@@ -101,6 +101,9 @@ class _Job:
     cell: CellModel | None = None
     #: The same, on the plan-ahead thread's own robot model.
     cell_ahead: CellModel | None = None
+    #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
+    #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
+    grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
 
 
 @dataclass
@@ -883,29 +886,33 @@ class Workstation:
             objects = {"slot": work.T_base_slot, "tray": self.settings.cell.T_base_collection_tray}
         panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot)
 
-        def plan():
+        def plan(turns_rad):
             with work.timer.wall("planning"):
                 return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
-                                 self.settings.time_scaling, cell=job.cell, panel=panel,
-                                 turns_rad=self.settings.cell.slot_turns_rad,
-                                 tilts_rad=self.settings.cell.grasp_tilts_rad)
+                                 self.settings.time_scaling, cell=job.cell, panel=panel, turns_rad=turns_rad,
+                                 tilts_rad=self.settings.cell.grasp_tilts_rad,
+                                 first=job.grasp_by_tube.get(work.slot_id[0]))
 
+        turns = self.settings.cell.slot_turns_rad
         try:
             try:
-                work.motion = plan()
+                # From here, only at the first turn: trying every turn costs more than
+                # the way to the ready pose.
+                work.motion = plan(turns[:1] if direct else turns)
             except PlanningError:
                 if not direct:
                     raise
                 # Not from here: from the ready pose, as the demonstration started.
                 with work.timer.robot("ready_motion"):
                     self._to_ready()
-                work.motion = plan()
+                work.motion = plan(turns)
         except (PlanningError, DataError) as e:
             self._fire(self.machine.plan_failed, str(e))
             return
         except RobotFault as e:
             self._robot_fault(e, holding=False)
             return
+        job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
         self._fire(self.machine.planned)
 
     def _execute(self) -> None:

@@ -159,6 +159,7 @@ def plan_task(
     turns_rad: Sequence[float] = (0.0,),
     turn_object: str = "slot",
     tilts_rad: Sequence[float] = (0.0,),
+    first: tuple[float, float] | None = None,
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_w_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
@@ -171,7 +172,8 @@ def plan_task(
     of their pads. Where the demonstrated attitude brings the hand onto a neighbouring
     collar (``panel``), past a joint limit or out of reach, another may not. ``panel``
     stays where the slot estimate puts it (it does not turn). The plan made records its
-    turn and tilt (``MotionPlan.turn_rad``, ``MotionPlan.tilt_rad``).
+    turn and tilt (``MotionPlan.turn_rad``, ``MotionPlan.tilt_rad``). ``first``, a
+    ``(turn, tilt)`` (rad) that planned for a similar slot, is tried before the others.
 
     Raises
     ------
@@ -182,19 +184,22 @@ def plan_task(
         raise PlanningError(f"the task has no {turn_object!r} to turn about (objects: {sorted(objects)})")
     if len(turns_rad) == 0 or len(tilts_rad) == 0:
         raise PlanningError("plan_task: no turns or no grasp tilts to try")
-    tilted = {float(tilt): tilt_grasp(skill, tilt) if tilt != 0.0 else skill for tilt in tilts_rad}
+    candidates = [(float(turn), float(tilt)) for turn in turns_rad for tilt in tilts_rad]
+    if first is not None:
+        first = (float(first[0]), float(first[1]))
+        candidates = [first] + [c for c in candidates if c != first]
     why = []
-    for turn in turns_rad:
+    for turn, tilt in candidates:
         turned = dict(objects)
-        turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", float(turn)), np.zeros(3))
-        for tilt, tilted_skill in tilted.items():
-            try:
-                motion = plan_motion(model, q_start, transfer(tilted_skill, TaskInstance(turned)), rmrc,
-                                     time_scaling, cell=cell, panel=panel)
-            except PlanningError as e:
-                why.append((float(turn), tilt, e))
-                continue
-            return replace(motion, turn_rad=float(turn), tilt_rad=tilt)
+        turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
+        try:
+            motion = plan_motion(model, q_start, transfer(tilt_grasp(skill, tilt) if tilt else skill,
+                                                          TaskInstance(turned)),
+                                 rmrc, time_scaling, cell=cell, panel=panel)
+        except PlanningError as e:
+            why.append((turn, tilt, e))
+            continue
+        return replace(motion, turn_rad=turn, tilt_rad=tilt)
     if len(why) == 1:
         raise why[0][2]
     reasons = "; ".join(f"turned {np.degrees(t):+.0f} deg, tilted {np.degrees(a):+.0f} deg: {e}" for t, a, e in why)

@@ -353,8 +353,8 @@ class TimedSegment:
         ``q(s)``: the C2 joint curve through the path's waypoints.
     time_law : TimeLaw
         ``s(tau)``, ``tau = t - start_time``.
-    rates : PathRateLimits
-        The limits the time law was planned under.
+    rates : PathRateLimits or PiecewiseRates
+        The limits the time law was planned under (one set, or per piece of the path).
     """
 
     start_time: float
@@ -362,7 +362,7 @@ class TimedSegment:
     path: JointPath
     spline: CubicSpline = field(repr=False)
     time_law: TimeLaw = field(repr=False)
-    rates: PathRateLimits
+    rates: PathRateLimits | PiecewiseRates
 
     @property
     def label(self) -> str:
@@ -499,7 +499,7 @@ class _SegmentPlan:
 
     path: JointPath
     spline: CubicSpline
-    rates: PathRateLimits
+    rates: PathRateLimits | PiecewiseRates
     still: bool
 
 
@@ -589,13 +589,12 @@ def _plan_segment(
             piecewise = piecewise_rates(spline, single, target.dq_max, target.ddq_max, target.dddq_max,
                                         config.bound_grid)
             candidates += [] if piecewise is None else [piecewise]
-        for rates in candidates:
+        for candidate in candidates:
             try:
-                if config.tighten:
-                    rates = _tightened(spline, rates, target, planner, config)
+                rates = _tightened(spline, candidate, target, planner, config) if config.tighten else candidate
                 duration = _law_duration(rates, planner)
             except PlanningError:
-                if rates is single:
+                if candidate is single:
                     raise
                 continue  # the piecewise law is an option; the single one always exists
             if fastest is None or duration < fastest[0]:

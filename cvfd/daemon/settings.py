@@ -196,7 +196,7 @@ class CellConfig:
     check_task_against_panel: bool = True
     task_check_margin_m: float = 0.005
     slot_turns_deg: tuple = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
-    grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0)
+    grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0, -5.0, 5.0, -10.0, 10.0, -20.0, 20.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))

@@ -199,7 +199,7 @@ def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slo
     # Every turn blocked: one error naming each.
     blocked = CellModel(model, post.obstacles + _post_beside_the_finger(
         model, T_slot * pin.SE3(pin.utils.rotate("z", np.pi / 2), np.zeros(3))).obstacles, post.config)
-    with pytest.raises(PlanningError, match=r"2 tried.*\+0 deg.*\+90 deg"):
+    with pytest.raises(PlanningError, match=r"2 tried\). Turned \+0 deg, tilted \+0 deg: .*post.*The others: 1 would touch"):
         plan_task(model, Q_READY, skill, objects, time_scaling=FAST, panel=blocked, turns_rad=turns)
     with pytest.raises(PlanningError, match="no 'tray'"):
         plan_task(model, Q_READY, skill, objects, turn_object="tray")

@@ -42,7 +42,8 @@ TASKS = ("transplant", "harvest")
 METHODS = ("cvfd", "replay", "rigid", "dmp")
 #: The sapling-tray cell of every trial's pod: the demonstration's (each trial is a fresh, full tray).
 TRIAL_POD_CELL = 0
-#: How much of a planner's refusal a trial keeps (characters): every turn's reason.
+#: How much of a planner's refusal a trial keeps (characters): all of cvfd's summary of
+#: its turns and tilts.
 REASON_CHARS = 2000
 #: The axis deviation counts TCP samples this close to the slot axis (m): at the mouth,
 #: not passing by on the way elsewhere.

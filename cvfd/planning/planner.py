@@ -10,13 +10,14 @@ is time-scaled along its own path (ruckig), and the whole trajectory is checked 
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 import pinocchio as pin
 
-from cvfd.errors import PlanningError
+from cvfd.errors import JointLimitError, PlanningError, TrajectoryLimitError, UnreachablePoseError
 from cvfd.planning.cell_model import CellModel, path_contact
 from cvfd.planning.check import TrajectoryReport, check_trajectory
 from cvfd.planning.path import JointPath
@@ -202,8 +203,24 @@ def plan_task(
         return replace(motion, turn_rad=turn, tilt_rad=tilt)
     if len(why) == 1:
         raise why[0][2]
-    reasons = "; ".join(f"turned {np.degrees(t):+.0f} deg, tilted {np.degrees(a):+.0f} deg: {e}" for t, a, e in why)
-    raise type(why[0][2])(f"no roll about the {turn_object} axis and grasp tilt plans ({len(why)} tried): {reasons}")
+    turn, tilt, e = why[0]
+    others = Counter(_refusal_kind(e) for _, _, e in why[1:])
+    raise type(e)(
+        f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
+        f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {e}. The others: "
+        + ", ".join(f"{n} {kind}" for kind, n in others.most_common())
+    )
+
+
+def _refusal_kind(error: PlanningError) -> str:
+    """Why one candidate of :func:`plan_task` did not plan, in a few words."""
+    if "into contact" in str(error):
+        return "would touch the panel"
+    if isinstance(error, (JointLimitError, TrajectoryLimitError)):
+        return "at a joint limit"
+    if isinstance(error, UnreachablePoseError):
+        return "cannot follow a screw"
+    return "other: " + type(error).__name__
 
 
 def joint_line(q_from: np.ndarray, q_to: np.ndarray, T_w_start: pin.SE3, T_w_end: pin.SE3, label: str) -> JointPath:

@@ -189,14 +189,14 @@ def plan_task(
     if first is not None:
         first = (float(first[0]), float(first[1]))
         candidates = [first] + [c for c in candidates if c != first]
+    tilted = {tilt: tilt_grasp(skill, tilt) if tilt else skill for _, tilt in candidates}  # once per tilt
     why = []
     for turn, tilt in candidates:
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
         try:
-            motion = plan_motion(model, q_start, transfer(tilt_grasp(skill, tilt) if tilt else skill,
-                                                          TaskInstance(turned)),
-                                 rmrc, time_scaling, cell=cell, panel=panel)
+            motion = plan_motion(model, q_start, transfer(tilted[tilt], TaskInstance(turned)), rmrc, time_scaling,
+                                 cell=cell, panel=panel)
         except PlanningError as e:
             why.append((turn, tilt, e))
             continue

@@ -66,8 +66,7 @@ from cvfd.planning.check import check_trajectory, peak_ratios  # check.py needs 
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
 from cvfd.planning.path_rates import PATH_RATE_CAP as _PATH_RATE_CAP
-from cvfd.planning.path_rates import (  # noqa: F401 (re-exported: part of this module's interface)
-    PathDerivativeBounds,
+from cvfd.planning.path_rates import (
     PathRateLimits,
     derivative_bounds,
     path_rate_limits,

@@ -440,7 +440,7 @@ def test_mtls_farmer_only_watches_and_reads(farm, certs):
         assert wait_for(lambda: request(c, "status", timeout_s=0.5) != "timeout", 10), "no session to the router"
         assert request(c, "health") == {"ok": True, "done": "health"}
         assert request(c, "slot_registry", {"panel_id": "P-1"}) == {"ok": True, "done": "slot_registry"}
-        assert c.latest_status(timeout_s=2.0) == {"state": "idle"}
+        assert c.latest_status(timeout_s=5.0) == {"state": "idle"}  # generous: a loaded machine answers late
         before = handler.count("abort") + handler.count("estop")
         assert request(c, "abort", timeout_s=0.7) == "timeout"  # dropped by the router: no reply
         assert request(c, "estop", timeout_s=0.7) == "timeout"

@@ -6,7 +6,7 @@ from cvfd.errors import JointLimitError, PlanningError, UnreachablePoseError
 from cvfd.planning.check import check_trajectory
 from cvfd.planning.planner import plan_motion
 from cvfd.planning.robot_model import Q_READY
-from cvfd.planning.sclerp_rmrc import ScrewFollower
+from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
 from cvfd.skill.skill import TaskPlan, learn_skill, transfer
@@ -30,6 +30,65 @@ def test_follow_keeps_the_screw_and_reaches_the_goal(panda):
         err = pin.log6(panda.fk(q).inverse() * path.T_w_planned(s)).vector
         assert np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(err[3:]) < 1e-3
     assert np.linalg.norm(pin.log6(panda.fk(path.q[-1]).inverse() * T1).vector[:3]) < 1e-4
+
+
+#: The arm bent low over the panel's lowest slots (rad): not singular, but the Jacobian's
+#: smallest singular value is 0.009 (0.22 at the ready pose).
+Q_BENT_LOW = np.array([0.661, -0.009, -0.355, -2.663, 1.023, 3.35, 0.016])
+
+
+def _hardest_direction(panda, q):
+    """TCP pose at q, and the unit body translation the arm is worst at (smallest singular value)."""
+    T, J = panda.fk_jacobian(q)
+    U, sigma, _ = np.linalg.svd(J)
+    assert sigma[-1] < 0.01
+    return T, U[:3, -1] / np.linalg.norm(U[:3, -1])
+
+
+def test_follow_near_a_singularity_halves_its_steps_and_keeps_the_tcp_on_the_screw(panda):
+    """Near a singularity the joints turn fast for a small TCP step: linear joint
+    interpolation between waypoints would leave the screw, so the follower makes the
+    waypoints denser there, and every waypoint is still on the screw."""
+    cfg = RmrcConfig()
+    T0, v = _hardest_direction(panda, Q_BENT_LOW)
+    T1 = T0 * pin.SE3(np.eye(3), 0.02 * v)
+    path = ScrewFollower(panda, cfg).follow(Q_BENT_LOW, T0, T1)
+    nominal = cfg.max_step_m / 0.02
+    assert np.diff(path.s).min() < 0.75 * nominal  # halved somewhere
+    for k in range(len(path.s)):
+        err = pin.log6(panda.fk(path.q[k]).inverse() * path.T_w_planned(path.s[k])).vector
+        assert np.linalg.norm(err[:3]) <= cfg.tolerance_m and np.linalg.norm(err[3:]) <= cfg.tolerance_rad
+    for k in range(len(path.s) - 1):
+        q_mid = 0.5 * (path.q[k] + path.q[k + 1])
+        err = pin.log6(panda.fk(q_mid).inverse() * path.T_w_planned(0.5 * (path.s[k] + path.s[k + 1]))).vector
+        assert np.linalg.norm(err[:3]) <= cfg.between_tolerance_m
+        assert np.linalg.norm(err[3:]) <= cfg.between_tolerance_rad
+
+
+def test_follow_bent_low_converges_in_a_few_corrections_damped_only_near_a_singularity(panda):
+    """Bent low is not singular: undamped steps converge at once. Damping that starts
+    earlier (a larger ``singular_value``) slows every correction there and the arm
+    cannot follow the screw."""
+    T0, v = _hardest_direction(panda, Q_BENT_LOW)
+    T1 = T0 * pin.SE3(np.eye(3), 0.01 * v)
+    path = ScrewFollower(panda, RmrcConfig(max_corrections=3)).follow(Q_BENT_LOW, T0, T1)
+    assert np.linalg.norm(pin.log6(panda.fk(path.q[-1]).inverse() * T1).vector[:3]) < 1e-4
+    with pytest.raises(UnreachablePoseError, match="cannot follow the screw"):
+        ScrewFollower(panda, RmrcConfig(max_corrections=10, singular_value=0.03)).follow(Q_BENT_LOW, T0, T1)
+
+
+def test_follow_near_a_singularity_without_halving_is_refused_not_a_path_off_the_screw(panda):
+    T0, v = _hardest_direction(panda, Q_BENT_LOW)
+    T1 = T0 * pin.SE3(np.eye(3), 0.02 * v)
+    with pytest.raises(UnreachablePoseError, match="near a singularity.*between waypoints"):
+        ScrewFollower(panda, RmrcConfig(max_halvings=0)).follow(Q_BENT_LOW, T0, T1)
+
+
+def test_rmrc_config_rejects_what_cannot_work():
+    for bad in ({"between_tolerance_m": 0.0}, {"singular_value": -1.0}, {"max_halvings": -1},
+                {"max_halvings": 11}, {"max_corrections": 0}):
+        with pytest.raises(ValueError, match="RmrcConfig"):
+            RmrcConfig(**bad)
 
 
 @pytest.mark.parametrize("slot", [(0.1, 0.4), (-0.15, 0.25), (0.15, 0.46)])

@@ -9,9 +9,13 @@ sample is exactly the authors' resolved-motion-rate step (the pseudo-inverse app
 to the screw increment); the following ones remove the drift that the pure rate scheme
 accumulates, so the TCP stays on the screw all along, not only at the end.
 
-Redundancy: the Panda has 7 joints for 6 constraints; the null space pushes joints
-that come within ``limit_zone`` of a limit back towards the middle of their range.
-Damping grows near singularities (small manipulability), keeping steps bounded.
+Redundancy: the Panda has 7 joints for 6 constraints; the null space (the self-motion
+that keeps the TCP where it is) pushes joints that come within ``limit_zone`` of a
+limit back towards the middle of their range. Damping grows only near a singularity,
+where the Jacobian's smallest singular value falls below ``singular_value``
+(Chiaverini's singular-region damping): a pose that is merely awkward, the arm bent low
+over the lowest slots, still converges in a few corrections, while steps stay bounded
+where the arm is truly singular.
 
 A pose that cannot be reached, or a joint limit in the way, raises a typed
 :class:`~cvfd.errors.PlanningError`: no partial path is ever returned.
@@ -53,8 +57,19 @@ class RmrcConfig:
         Damped least-squares corrections per waypoint before giving up.
     damping : float
         Base damping of the least squares (m-equivalent; small).
-    singular_manipulability : float
-        Manipulability ``sqrt(det(J J^T))`` below which damping rises.
+    singular_value : float
+        Smallest singular value of the (6, 7) body Jacobian (m/rad and rad/rad alike)
+        below which the damping rises, to ``max_damping`` at a singularity.
+        The Panda's is about 0.2 at the ready pose and 0.01 bent low over the
+        panel's lowest slots, where the arm must still follow the screws.
+    max_damping : float
+        Damping added at a singularity.
+    between_tolerance_m, between_tolerance_rad : float
+        How far the TCP may leave the screw halfway between two waypoints, the joints
+        interpolated linearly there (0.5 mm, 0.3 degrees by default).
+    max_halvings : int
+        Times a waypoint step may be halved where the arm cannot follow it or the
+        TCP would leave the screw between waypoints (4: down to 1/16 of a step).
     limit_margin_rad : float
         Waypoints keep this far from every joint limit.
     limit_zone : float
@@ -69,17 +84,24 @@ class RmrcConfig:
     tolerance_rad: float = 1e-3
     max_corrections: int = 25
     damping: float = 1e-4
-    singular_manipulability: float = 0.01
+    singular_value: float = 0.005
+    max_damping: float = 0.05
+    between_tolerance_m: float = 5e-4
+    between_tolerance_rad: float = 5e-3
+    max_halvings: int = 4
     limit_margin_rad: float = 0.01
     limit_zone: float = 0.1
     null_space_gain: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("max_step_m", "max_step_rad", "tolerance_m", "tolerance_rad"):
+        for name in ("max_step_m", "max_step_rad", "tolerance_m", "tolerance_rad", "singular_value",
+                     "between_tolerance_m", "between_tolerance_rad"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"RmrcConfig.{name} must be > 0")
         if self.max_corrections < 1:
             raise ValueError("RmrcConfig.max_corrections must be >= 1")
+        if not 0 <= self.max_halvings <= 10:
+            raise ValueError("RmrcConfig.max_halvings must be 0..10")
 
 
 class ScrewFollower:
@@ -101,6 +123,12 @@ class ScrewFollower:
         above = np.clip((q - (lim.q_max - self._zone)) / self._zone, 0.0, 1.0)
         return self.config.null_space_gain * (below - above)
 
+    def _damping(self, sigma_min: float) -> float:
+        """Damping of the least squares for the Jacobian's smallest singular value."""
+        cfg = self.config
+        closeness = max(0.0, 1.0 - (sigma_min / cfg.singular_value) ** 2)
+        return cfg.damping + cfg.max_damping * closeness
+
     def _correct(self, q: np.ndarray, T_goal: pin.SE3) -> tuple[np.ndarray, float, float, bool]:
         """Damped least-squares corrections of q towards T_goal.
 
@@ -113,15 +141,13 @@ class ScrewFollower:
             e_pos, e_rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
             if e_pos <= cfg.tolerance_m and e_rot <= cfg.tolerance_rad:
                 return q, e_pos, e_rot, clamped
-            JJt = J @ J.T
-            manip = math.sqrt(max(np.linalg.det(JJt), 0.0))
-            lam = cfg.damping + max(0.0, 1.0 - manip / cfg.singular_manipulability) * 0.05
-            A = JJt + lam * lam * np.eye(6)
-            dq = J.T @ np.linalg.solve(A, err)
+            U, sigma, Vt = np.linalg.svd(J)  # J = U diag(sigma) Vt[:6]; Vt[6] spans the null space
+            lam = self._damping(float(sigma[-1]))
+            dq = Vt[:6].T @ (sigma / (sigma * sigma + lam * lam) * (U.T @ err))
             push = self._null_space_push(q)
             if np.any(push):
-                J_pinv = J.T @ np.linalg.solve(A, np.eye(6))
-                dq += push - J_pinv @ (J @ push)
+                self_motion = Vt[6]
+                dq += self_motion * float(self_motion @ push)
             q_next = q + dq
             q_clip = np.clip(q_next, self._lo, self._hi)
             clamped = clamped or bool(np.any(q_clip != q_next))
@@ -134,7 +160,10 @@ class ScrewFollower:
         """Joint path from ``q_start`` along the screw ``T_w_start -> T_w_end``.
 
         ``q_start`` (7,) rad should put the TCP at ``T_w_start``; it is corrected onto it
-        first (within the tolerance) if it does not.
+        first (within the tolerance) if it does not. Where a waypoint step cannot be
+        followed, or the TCP would leave the screw between two waypoints by more than
+        ``between_tolerance_m`` / ``between_tolerance_rad`` (the joints turn fast near
+        a singularity), the step is halved, up to ``max_halvings`` times.
 
         Raises
         ------
@@ -149,20 +178,68 @@ class ScrewFollower:
             raise PlanningError(f"start joint angles must be {self.model.nq} finite numbers")
         if not self.model.limits.within_position(q):
             raise JointLimitError(f"{label or 'segment'}: start configuration is outside the joint limits")
-        xi = pin.log6(T_w_start.inverse() * T_w_end).vector
-        dist, angle = float(np.linalg.norm(xi[:3])), float(np.linalg.norm(xi[3:]))
-        n = max(1, math.ceil(max(dist / cfg.max_step_m, angle / cfg.max_step_rad)))
-        s_values = np.linspace(0.0, 1.0, n + 1)
-        qs = np.empty((n + 1, self.model.nq))
-        for k, s in enumerate(s_values):
-            T_goal = T_w_start * pin.exp6(s * xi)
-            q, e_pos, e_rot, clamped = self._correct(q, T_goal)
-            if e_pos > cfg.tolerance_m or e_rot > cfg.tolerance_rad:
-                where = f"{label or 'segment'} at s = {s:.3f} (TCP {np.round(T_goal.translation, 3).tolist()} m)"
-                detail = f"off the screw by {e_pos * 1e3:.2f} mm / {np.degrees(e_rot):.2f} deg"
-                at_limit = np.flatnonzero((q <= self._lo + 1e-9) | (q >= self._hi - 1e-9)) + 1
-                if clamped and at_limit.size:
-                    raise JointLimitError(f"{where}: joint(s) {at_limit.tolist()} at their limit, {detail}")
-                raise UnreachablePoseError(f"{where}: the arm cannot follow the screw, {detail}")
-            qs[k] = q
-        return JointPath(s=s_values, q=qs, T_w_start=T_w_start, T_w_end=T_w_end, label=label)
+        screw = _Screw(T_w_start, pin.log6(T_w_start.inverse() * T_w_end).vector, label or "segment")
+        dist, angle = float(np.linalg.norm(screw.xi[:3])), float(np.linalg.norm(screw.xi[3:]))
+        ds_nominal = 1.0 / max(1, math.ceil(max(dist / cfg.max_step_m, angle / cfg.max_step_rad)))
+        ds_min = ds_nominal / 2**cfg.max_halvings
+        q, failure = self._waypoint(q, screw, 0.0)
+        if failure is not None:
+            raise failure
+        s_values, qs = [0.0], [q]
+        s, ds = 0.0, ds_nominal
+        while s < 1.0:
+            s_next = 1.0 if 1.0 - (s + ds) < 0.5 * ds_min else s + ds
+            q_next, failure = self._waypoint(q, screw, s_next)
+            if failure is None:
+                failure = self._leaves_screw_between(q, q_next, screw, s, s_next)
+            if failure is None:
+                s, q = s_next, q_next
+                s_values.append(s)
+                qs.append(q)
+                ds = min(ds_nominal, 2.0 * ds)
+            elif ds > ds_min * (1.0 + 1e-9):
+                ds *= 0.5
+            else:
+                raise failure
+        return JointPath(s=np.array(s_values), q=np.array(qs), T_w_start=T_w_start, T_w_end=T_w_end, label=label)
+
+    def _waypoint(self, q: np.ndarray, screw: "_Screw", s: float) -> tuple[np.ndarray, PlanningError | None]:
+        """Joint angles from ``q`` that put the TCP on the screw at ``s``, or why not."""
+        cfg = self.config
+        T_goal = screw.at(s)
+        q, e_pos, e_rot, clamped = self._correct(q, T_goal)
+        if e_pos <= cfg.tolerance_m and e_rot <= cfg.tolerance_rad:
+            return q, None
+        where = f"{screw.label} at s = {s:.3f} (TCP {np.round(T_goal.translation, 3).tolist()} m)"
+        detail = f"off the screw by {e_pos * 1e3:.2f} mm / {np.degrees(e_rot):.2f} deg"
+        at_limit = np.flatnonzero((q <= self._lo + 1e-9) | (q >= self._hi - 1e-9)) + 1
+        if clamped and at_limit.size:
+            return q, JointLimitError(f"{where}: joint(s) {at_limit.tolist()} at their limit, {detail}")
+        return q, UnreachablePoseError(f"{where}: the arm cannot follow the screw, {detail}")
+
+    def _leaves_screw_between(self, q_a: np.ndarray, q_b: np.ndarray, screw: "_Screw", s_a: float,
+                              s_b: float) -> UnreachablePoseError | None:
+        """Why the TCP would leave the screw halfway between two waypoints (joints
+        interpolated linearly), or None if it stays within the between-tolerance."""
+        cfg = self.config
+        s_mid = 0.5 * (s_a + s_b)
+        err = pin.log6(self.model.fk(0.5 * (q_a + q_b)).inverse() * screw.at(s_mid)).vector
+        e_pos, e_rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+        if e_pos <= cfg.between_tolerance_m and e_rot <= cfg.between_tolerance_rad:
+            return None
+        return UnreachablePoseError(
+            f"{screw.label} at s = {s_mid:.3f}: near a singularity, the TCP would leave the screw by "
+            f"{e_pos * 1e3:.2f} mm / {np.degrees(e_rot):.2f} deg between waypoints (joints turning up to "
+            f"{np.abs(q_b - q_a).max():.2f} rad in a step of s = {s_b - s_a:.4f})")
+
+
+@dataclass(frozen=True)
+class _Screw:
+    """The constant screw a segment follows: ``T_w_start exp(s xi)`` for s in [0, 1]."""
+
+    T_w_start: pin.SE3
+    xi: np.ndarray
+    label: str
+
+    def at(self, s: float) -> pin.SE3:
+        return self.T_w_start * pin.exp6(s * self.xi)

@@ -3,8 +3,10 @@
 Only the tests and this benchmark use it: it reads ground truth, which the real
 pipeline never does. Everything else is the production path: the demonstration is
 taught through the HAL's guiding mode, the skill learnt from it, each transplant
-planned (ScLERP-RMRC + ruckig), executed on the simulated Panda and Franka Hand, and
-judged. ``python -m sim_backend.upper_bound`` transplants every slot of the default
+planned as the daemon plans it (ScLERP-RMRC + ruckig; the cell's collision model, the
+check against the panel, the turns about the slot axis and the grasp tilts of
+:class:`~cvfd.daemon.settings.CellConfig`), executed on the simulated Panda and Franka
+Hand, and judged. ``python -m sim_backend.upper_bound`` transplants every slot of the default
 panel and reports the wall-clock time.
 """
 
@@ -16,15 +18,16 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 
+from cvfd.daemon.settings import CellConfig
 from cvfd.errors import PlanningError, RobotFault
 from cvfd.panel import SlotId
+from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles, panel_pose_from_slot
 from cvfd.planning.execute import execute_motion
 from cvfd.planning.moves import move_to_ready
-from cvfd.planning.planner import plan_motion
+from cvfd.planning.planner import plan_task
 from cvfd.planning.robot_model import Q_READY
 from cvfd.planning.timescale import TimeScalingConfig
-from cvfd.skill.demonstration import TaskInstance
-from cvfd.skill.skill import learn_skill, transfer
+from cvfd.skill.skill import learn_skill
 from sim_backend.judge import judge_transplant
 from sim_backend.session import SimSession
 
@@ -52,9 +55,13 @@ def go_ready(session: SimSession, speed: TimeScalingConfig) -> None:
 
 
 def transplant_panel(seed: int = 0, taught_slot: SlotId = (1, 2), slots: list[SlotId] | None = None,
-                     speed: TimeScalingConfig = TimeScalingConfig(speed_factor=0.5), verbose: bool = False) -> PanelRun:
+                     speed: TimeScalingConfig = TimeScalingConfig(speed_factor=0.5), cell: CellConfig = CellConfig(),
+                     verbose: bool = False) -> PanelRun:
     t0 = time.perf_counter()
     session = SimSession.build(seed=seed)
+    spec = session.workcell.spec
+    cell_model = CellModel(session.model, panel_obstacles(spec) + cell.obstacles(),
+                           CollisionConfig(margin_m=cell.collision_margin_m))
     run = PanelRun(taught_slot)
     demo = session.teach_transplant(0, taught_slot)
     session.workcell.plant(taught_slot, 0.0, pod_name=session.pod_name(0))
@@ -69,10 +76,16 @@ def transplant_panel(seed: int = 0, taught_slot: SlotId = (1, 2), slots: list[Sl
             session.robot.recover()
             session.robot.teleport(Q_READY)
         pod = session.pod_name(k)
-        task = TaskInstance({"pod": session.pod_pose(k), "slot": session.workcell.slot_pose(sid)})
+        T_slot = session.workcell.slot_pose(sid)
+        panel = None
+        if cell.check_task_against_panel:
+            T_panel = panel_pose_from_slot(spec, sid, T_slot)
+            panel = CellModel(session.model, panel_obstacles(spec, T_panel, skip=(sid,)),
+                              CollisionConfig(margin_m=cell.task_check_margin_m))
         try:
-            motion = plan_motion(session.model, session.robot.state().q, transfer(skill, task),
-                                 time_scaling=speed)
+            motion = plan_task(session.model, session.robot.state().q, skill, {"pod": session.pod_pose(k), "slot": T_slot},
+                               time_scaling=speed, cell=cell_model, panel=panel, turns_rad=cell.slot_turns_rad,
+                               tilts_rad=cell.grasp_tilts_rad)
         except PlanningError as e:
             run.unreachable[sid] = str(e)
             continue

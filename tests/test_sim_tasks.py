@@ -115,15 +115,15 @@ def test_harvest_taught_then_transferred_to_another_slot():
 
 @pytest.mark.slow
 def test_upper_bound_with_true_slot_poses_over_the_default_panel():
-    """Every slot of the default panel, planned from the true poses (the best perception
-    could do). All slots of the taught tube specification (45 deg) must succeed; the
-    60 deg tubes are the paper's 'different specification' trials."""
+    """Every slot of the default panel, planned as the daemon plans (cell model, panel
+    check, turns and grasp tilts) from the true poses: the best perception could do. The
+    60 deg tubes are the paper's 'different specification' trials; with the tilted grasps
+    they succeed as well."""
     run = transplant_panel(seed=0, taught_slot=TAUGHT, speed=SPEED)
     assert len(run.verdicts) + len(run.unreachable) == 19
-    same_spec = {sid: v for sid, v in run.verdicts.items() if sid[0] in (0, 1)}
-    assert all(v == "success" for v in same_spec.values()), same_spec
-    assert run.successes >= 14
-    assert all(v for v in run.verdicts.values())  # every failure carries a reason
+    assert not run.unreachable, run.unreachable
+    assert run.successes == 19, {sid: v for sid, v in run.verdicts.items() if v != "success"}
+    assert not run.operator_resets
 
 
 def _rim_pixels(session, camera, sid, T_base_cam, offset_m):

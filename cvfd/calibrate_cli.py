@@ -114,7 +114,6 @@ def cmd_calibrate_hand_eye(args) -> int:
     from cvfd.calibration.hand_eye import HandEyeConfig, calibrate_hand_eye
     from cvfd.calibration.target import BoardSpec
     from cvfd.config import load_config
-    from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles
     from cvfd.planning.robot_model import PandaModel
 
     config_path = getattr(args, "config", None)
@@ -130,8 +129,7 @@ def cmd_calibrate_hand_eye(args) -> int:
     if devices.sim is not None:
         hand_eye = replace(hand_eye, settle_s=SIM_SETTLE_S)
     model = PandaModel()
-    cell = CellModel(model, panel_obstacles(spec) + cfg.cell.obstacles(),
-                     CollisionConfig(margin_m=cfg.cell.collision_margin_m))
+    cell = cfg.cell.cell_model(model, spec)
 
     def progress(i: int, label: str, outcome: str) -> None:
         print(f"  {label}: {outcome}", file=sys.stderr)

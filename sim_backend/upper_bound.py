@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from cvfd.daemon.settings import CellConfig
 from cvfd.errors import PlanningError, RobotFault
 from cvfd.panel import SlotId
-from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles, panel_pose_from_slot
 from cvfd.planning.execute import execute_motion
 from cvfd.planning.moves import move_to_ready
 from cvfd.planning.planner import plan_task
@@ -60,8 +59,7 @@ def transplant_panel(seed: int = 0, taught_slot: SlotId = (1, 2), slots: list[Sl
     t0 = time.perf_counter()
     session = SimSession.build(seed=seed)
     spec = session.workcell.spec
-    cell_model = CellModel(session.model, panel_obstacles(spec) + cell.obstacles(),
-                           CollisionConfig(margin_m=cell.collision_margin_m))
+    cell_model = cell.cell_model(session.model, spec)
     run = PanelRun(taught_slot)
     demo = session.teach_transplant(0, taught_slot)
     session.workcell.plant(taught_slot, 0.0, pod_name=session.pod_name(0))
@@ -77,15 +75,10 @@ def transplant_panel(seed: int = 0, taught_slot: SlotId = (1, 2), slots: list[Sl
             session.robot.teleport(Q_READY)
         pod = session.pod_name(k)
         T_slot = session.workcell.slot_pose(sid)
-        panel = None
-        if cell.check_task_against_panel:
-            T_panel = panel_pose_from_slot(spec, sid, T_slot)
-            panel = CellModel(session.model, panel_obstacles(spec, T_panel, skip=(sid,)),
-                              CollisionConfig(margin_m=cell.task_check_margin_m))
         try:
             motion = plan_task(session.model, session.robot.state().q, skill, {"pod": session.pod_pose(k), "slot": T_slot},
-                               time_scaling=speed, cell=cell_model, panel=panel, turns_rad=cell.slot_turns_rad,
-                               tilts_rad=cell.grasp_tilts_rad)
+                               time_scaling=speed, cell=cell_model, panel=cell.panel_model(session.model, spec, sid, T_slot),
+                               turns_rad=cell.slot_turns_rad, tilts_rad=cell.grasp_tilts_rad)
         except PlanningError as e:
             run.unreachable[sid] = str(e)
             continue

@@ -219,3 +219,17 @@ def test_slot_turns_and_grasp_tilts_config():
     for bad in ([], [0, 60], "15", [None]):  # beyond +-45 deg the pads would hardly hold a pod
         with pytest.raises(ConfigError, match="grasp_tilts_deg"):
             CellConfig(grasp_tilts_deg=bad)
+
+
+def test_cell_config_builds_the_cell_and_the_panel_check_models(model):
+    cfg = CellConfig()
+    names = {o.name for o in cfg.cell_model(model, SPEC).obstacles}
+    assert {"sapling_tray", "collection_tray", "table", "tube1/slot0/collar"} <= names
+    sid = (1, 0)
+    panel = cfg.panel_model(model, SPEC, sid, SPEC.nominal_slot_pose(sid))
+    assert panel.config.margin_m == cfg.task_check_margin_m
+    panel_names = {o.name for o in panel.obstacles}
+    assert "tube1/slot0/collar" not in panel_names and "tube1/slot1/collar" in panel_names
+    assert "table" not in panel_names  # the panel only: the rest is the free moves' business
+    assert cfg.panel_model(model, SPEC, sid, None) is None  # slot not seen: nothing to check against
+    assert CellConfig(check_task_against_panel=False).panel_model(model, SPEC, sid, SPEC.nominal_slot_pose(sid)) is None

@@ -238,6 +238,27 @@ class CellConfig:
     def T_base_collection_tray(self) -> pin.SE3:
         return pin.SE3(np.eye(3), np.asarray(self.collection_tray_position_m))
 
+    def cell_model(self, model, spec):
+        """What cvfd knows of the cell's obstacles without looking, for its free-space
+        moves: ``spec``'s panel at its nominal pose, the trays and the table
+        (:meth:`obstacles`), kept ``collision_margin_m`` away
+        (:class:`cvfd.planning.cell_model.CellModel` of ``model``, a ``PandaModel``)."""
+        from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles
+
+        return CellModel(model, panel_obstacles(spec) + self.obstacles(), CollisionConfig(margin_m=self.collision_margin_m))
+
+    def panel_model(self, model, spec, slot_id, T_base_slot: pin.SE3 | None):
+        """The panel's other collars and its tubes where the estimate ``T_base_slot`` of
+        ``slot_id`` puts them, kept ``task_check_margin_m`` away: what the task's motion at
+        the slot is checked against. None if that check is off or the slot is not seen."""
+        from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles, panel_pose_from_slot
+
+        if not self.check_task_against_panel or T_base_slot is None:
+            return None
+        T_panel = panel_pose_from_slot(spec, slot_id, T_base_slot)
+        return CellModel(model, panel_obstacles(spec, T_panel, skip=(tuple(slot_id),)),
+                         CollisionConfig(margin_m=self.task_check_margin_m))
+
     def obstacles(self) -> list:
         """The trays and the table as boxes (:class:`cvfd.planning.cell_model.Obstacle`):
         the sapling tray up to its pods' tops, the collection tray down from its opening."""

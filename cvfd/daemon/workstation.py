@@ -54,7 +54,7 @@ from cvfd.perception.segmenters import PerceptionConfig
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotObservation
 from cvfd.planning.execute import GripperSettings, execute_motion
-from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles, panel_pose_from_slot
+from cvfd.planning.cell_model import CellModel
 from cvfd.planning.moves import ReadyMoveConfig, back_out, move_to_ready
 from cvfd.planning.planner import plan_task
 from cvfd.planning.robot_model import PandaModel
@@ -365,17 +365,11 @@ class Workstation:
         cell = self.settings.cell
         if not cell.free_moves_in_joint_space or model is None:
             return None
-        return CellModel(model, panel_obstacles(spec) + cell.obstacles(),
-                         CollisionConfig(margin_m=cell.collision_margin_m))
+        return cell.cell_model(model, spec)
 
     def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot) -> CellModel | None:
         """The panel's other collars and its tubes, where the slot's estimate puts them."""
-        cell = self.settings.cell
-        if not cell.check_task_against_panel or T_base_slot is None:
-            return None
-        T_panel = panel_pose_from_slot(spec, slot_id, T_base_slot)
-        return CellModel(self.model, panel_obstacles(spec, T_panel, skip=(tuple(slot_id),)),
-                         CollisionConfig(margin_m=cell.task_check_margin_m))
+        return self.settings.cell.panel_model(self.model, spec, slot_id, T_base_slot)
 
     def _ahead_robot_model(self) -> PandaModel | None:
         d = self.settings.daemon

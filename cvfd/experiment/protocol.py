@@ -30,7 +30,6 @@ from cvfd.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec
 from cvfd.perception.look import look_at_slot
 from cvfd.perception.prior import ViewConfig, slot_prior
 from cvfd.perception.segmenters import build_segmenter
-from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles, panel_pose_from_slot
 from cvfd.planning.execute import GripperSettings, execute_motion
 from cvfd.planning.moves import move_to_ready
 from cvfd.planning.robot_model import PandaModel
@@ -257,13 +256,9 @@ class Experiment:
         if look.estimate is not None:
             E = look.estimate.T_base_slot.inverse() * truth
             err_m, err_rad = float(np.linalg.norm(E.translation)), float(np.linalg.norm(pin.log3(E.rotation)))
-        cell_model = CellModel(self.model, panel_obstacles(spec) + self.cell.obstacles(),
-                               CollisionConfig(margin_m=self.cell.collision_margin_m))
-        panel = None
-        if look.estimate is not None and self.cell.check_task_against_panel:
-            T_panel = panel_pose_from_slot(spec, sid, look.estimate.T_base_slot)
-            panel = CellModel(self.model, panel_obstacles(spec, T_panel, skip=(sid,)),
-                              CollisionConfig(margin_m=self.cell.task_check_margin_m))
+        cell_model = self.cell.cell_model(self.model, spec)
+        panel = self.cell.panel_model(self.model, spec, sid,
+                                      look.estimate.T_base_slot if look.estimate is not None else None)
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
                                   slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad)
         for k, (method, planner) in enumerate(self.planners.items()):

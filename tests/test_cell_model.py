@@ -88,7 +88,9 @@ def test_free_moves_with_an_empty_hand_become_joint_lines_where_clear(model, cel
     on_screw = [s.path.on_screw for s in lines.steps]
     assert on_screw[0] is False and all(on_screw[1:]), on_screw  # only the empty-hand free move
     assert np.allclose(lines.steps[0].path.q[-1], screws.steps[0].path.q[-1])  # the same end
-    assert lines.trajectory.duration < screws.trajectory.duration - 0.2
+    # the joint line is the shorter way to the same joints (16 % on this slot)
+    assert lines.trajectory.segments[0].duration < 0.9 * screws.trajectory.segments[0].duration
+    assert lines.trajectory.duration < screws.trajectory.duration
     assert lines.report.max_path_deviation_m < 1e-3  # the screws that remain are still followed
 
 

@@ -77,8 +77,8 @@ def test_the_piecewise_law_keeps_each_piece_within_its_own_rates(bumpy_path):
 
 
 def test_time_scaling_keeps_the_piecewise_law_where_faster_and_within_the_limits(bumpy_path):
-    single = time_scale([bumpy_path], PANDA_LIMITS, TimeScalingConfig(piecewise_velocity=False))
-    both = time_scale([bumpy_path], PANDA_LIMITS, TimeScalingConfig())
+    single = time_scale([bumpy_path], PANDA_LIMITS, TimeScalingConfig(piecewise_velocity=False, topp_law=False))
+    both = time_scale([bumpy_path], PANDA_LIMITS, TimeScalingConfig(piecewise_velocity=True, topp_law=False))
     assert isinstance(both.segments[0].rates, PiecewiseRates)
     assert both.duration < 0.9 * single.duration
     report = check_trajectory(both, PANDA_LIMITS, rate_hz=1.0 / CONTROL_PERIOD_S)

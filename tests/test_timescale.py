@@ -335,12 +335,13 @@ def test_arc_length_parameter_speeds_up_a_path_whose_joints_rush_at_one_end(pand
     q0, q1 = Q_READY + OFFSETS[0], Q_READY + OFFSETS[1]
     path = JointPath(s, q0 + np.outer(along(s), q1 - q0), panda_model.fk(q0), panda_model.fk(q1))
     durations = {}
+    rates_only = TimeScalingConfig(topp_law=False)  # the TOPP-RA law follows the curve, whatever its parameter
     for name in ("path", "arc_length"):
-        traj = time_scale([path], PANDA_LIMITS, TimeScalingConfig(parameterisations=(name,)))
+        traj = time_scale([path], PANDA_LIMITS, replace(rates_only, parameterisations=(name,)))
         assert_within(check_trajectory(traj, PANDA_LIMITS), name)
         durations[name] = traj.duration
     assert durations["arc_length"] < 0.8 * durations["path"]
-    both = time_scale([path], PANDA_LIMITS)
+    both = time_scale([path], PANDA_LIMITS, replace(rates_only, parameterisations=("path", "arc_length")))
     assert both.duration == pytest.approx(min(durations.values()), abs=DT)
     # The time law runs along the arc length; sample_s gives the path's own s back.
     seg = both.segments[0]

@@ -179,11 +179,11 @@ def test_failed_grasp_retries_with_next_pod_and_plants(make_cell):
     assert c.ws.machine.state == "idle"
 
 
-@pytest.mark.parametrize("after_s,holding", [(1.0, False), (6.0, True)], ids=["before_grasp", "holding_pod"])
+@pytest.mark.parametrize("after_s,holding", [(1.0, False), (4.0, True)], ids=["before_grasp", "holding_pod"])
 def test_reflex_mid_motion_stops_job(make_cell, after_s, holding):
     """A reflex ``after_s`` into the first task motion (of simulated time). The task
-    motion goes to the pod (~2.9 s), grasps, carries it to the slot (~4.7 s), releases and
-    retreats: 1 s in, the hand is empty; 6 s in, it holds the pod."""
+    motion goes to the pod, grasps, carries it to the slot, releases and retreats: 1 s in,
+    the hand is empty; 4 s in, it holds the pod (it does from 3 s to past 5 s)."""
     c = make_cell()
     armed: list[float] = []
 

@@ -1,11 +1,14 @@
 """How far cvfd's executed motion is from time-optimal on the same paths (TOPP-RA).
 
 cvfd time-scales each :class:`~cvfd.planning.path.JointPath` with a jerk-limited 1-DoF
-time law ``s(t)`` (ruckig, :mod:`cvfd.planning.timescale`), one set of path rates per
-segment, rest to rest. The benchmark compares that with the *time-optimal* rest-to-rest
-parameterisation of the very same paths, computed by the ``toppra`` package
-(TOPP-RA: reachability analysis over a grid of path parameters), and reports the ratio
-``cvfd duration / optimal duration``.
+time law ``s(t)`` (:mod:`cvfd.planning.timescale`), rest to rest: a TOPP-RA law of its
+own, smoothed to the jerk limit (:mod:`cvfd.planning.topp_law`), or a ruckig profile
+under path rates, whichever is faster. The benchmark compares that with the
+*time-optimal* rest-to-rest parameterisation of the very same paths, computed by the
+``toppra`` package (TOPP-RA: reachability analysis over a grid of path parameters), and
+reports the ratio ``cvfd duration / optimal duration``. The reference is computed
+here, on its own finer grid and against the limits without cvfd's margin, and shares
+no code with the planner's law: a yardstick should not move with what it measures.
 
 What is compared, so that the ratio is fair:
 
@@ -30,10 +33,10 @@ What is compared, so that the ratio is fair:
   (``join_dwell_periods``, 2 ms each) and its rounding of every segment to whole control
   periods; both are in the ratio (a few ms per motion).
 
-The ratio thus lumps together, on cvfd's side: the jerk limit, the 0.95 margin, path
-rates that are constant per segment or per piece of it
-(:mod:`cvfd.planning.piecewise_rates`, with a stop of the path acceleration at each
-piece's end) where TOPP-RA lets the path speed vary continuously, and the 1 ms rounding.
+The ratio thus lumps together, on cvfd's side: the jerk limit (the smoothing window of
+its TOPP-RA law, a few ms per segment), the 0.95 margin (``1 / sqrt(0.95)`` = 1.026
+where acceleration bounds the motion), its coarser grid, and the 1 ms rounding; on a
+segment where the path-rate law is kept, rates that are constant over the segment.
 
 Numerics: toppra works with the squared path speed and absolute tolerances, and fails
 (or hits its internal speed cap) on paths that move very little per unit of ``s``. Each

@@ -41,6 +41,13 @@ with ``config.piecewise_velocity`` each is also planned with rates that vary alo
 (:mod:`cvfd.planning.piecewise_rates`: pieces of the spline with their own maxima). The
 bounds themselves are in :mod:`cvfd.planning.path_rates`.
 
+The fastest remedy, on by default (``config.topp_law``): the time-optimal law under the
+velocity and acceleration limits (TOPP-RA, the ``toppra`` package), its path speed
+varying continuously along the curve, averaged over a few milliseconds so that its
+acceleration jumps meet the jerk limit (:mod:`cvfd.planning.topp_law`). It is a
+candidate like the others, measured and compressed at 1 kHz like them; the single law
+is always planned too, and is what remains if toppra fails.
+
 Limitations: every join is a stop; a piecewise law comes to zero path acceleration at
 each boundary between its pieces.
 
@@ -74,6 +81,7 @@ from cvfd.planning.path_rates import (
 )
 from cvfd.planning.piecewise_rates import RUCKIG_OK as _RUCKIG_OK
 from cvfd.planning.piecewise_rates import PiecewiseRates, piecewise_rates, plan_phases, ruckig_phases
+from cvfd.planning.topp_law import FixedLaw, topp_law
 
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
 #: made-up end derivatives.
@@ -140,13 +148,29 @@ class TimeScalingConfig:
     bound_grid : int, default 12
         Candidate values per axis when splitting the joint limits between the terms of
         the chain rule (see :func:`path_rate_limits`).
-    parameterisations : tuple of str, default ("path", "arc_length")
+    parameterisations : tuple of str, default ("arc_length",)
         The parameters of each segment's curve its time law is planned along (see
-        :func:`spline_knots`); the fastest is kept. One entry: that one only.
-    piecewise_velocity : bool, default True
+        :func:`spline_knots`); the fastest is kept. With the TOPP-RA law the parameter
+        hardly matters (the law follows the curve, not its parameter): on 12 plans of
+        the benchmark's slowest trials, adding ``"path"`` changed no motion's duration
+        by more than 0.1 % and doubled the time scaling's cost.
+    piecewise_velocity : bool, default False
         Also plan each segment with a path-velocity limit that varies along it
         (:mod:`cvfd.planning.piecewise_rates`: each part of the curve as fast as its own
-        joint motion allows) and keep it where it is faster than one set of rates.
+        joint motion allows) and keep it where it is faster than one set of rates. The
+        TOPP-RA law is faster wherever this one is; an option for ``topp_law=False``.
+    topp_law : bool, default True
+        Also plan each segment with the time-optimal law under the velocity and
+        acceleration limits (TOPP-RA), smoothed to the jerk limit
+        (:mod:`cvfd.planning.topp_law`), and keep it where it is the fastest.
+    topp_gridpoints : int, default 200
+        Parameters along the segment at which TOPP-RA enforces the limits (>= 10),
+        spaced evenly along the joints' arc length; between them the 1 kHz measurement
+        and compression keep the law within the limits. 200: within 0.5 % of 400 and
+        half the cost (about 10 ms a segment).
+    topp_jerk_share : float, in (0, 1], default 0.8
+        Share of the jerk limit the smoothed acceleration jumps of the TOPP-RA law may
+        use; the rest is left to the chain rule's other jerk terms.
     """
 
     speed_factor: float = 1.0
@@ -161,8 +185,11 @@ class TimeScalingConfig:
     join_tolerance_rad: float = 1e-6
     join_dwell_periods: int = 2
     bound_grid: int = 12
-    parameterisations: tuple = PARAMETERISATIONS
-    piecewise_velocity: bool = True
+    parameterisations: tuple = ("arc_length",)
+    piecewise_velocity: bool = False
+    topp_law: bool = True
+    topp_gridpoints: int = 200
+    topp_jerk_share: float = 0.8
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -185,6 +212,10 @@ class TimeScalingConfig:
              f"parameterisations must be some of {list(PARAMETERISATIONS)}, got {list(self.parameterisations)}")
         need(isinstance(self.piecewise_velocity, bool), f"piecewise_velocity must be true or false, got "
              f"{self.piecewise_velocity!r}")
+        need(isinstance(self.topp_law, bool), f"topp_law must be true or false, got {self.topp_law!r}")
+        need(int(self.topp_gridpoints) == self.topp_gridpoints and self.topp_gridpoints >= 10,
+             f"topp_gridpoints must be an integer >= 10, got {self.topp_gridpoints}")
+        need(0.0 < self.topp_jerk_share <= 1.0, f"topp_jerk_share must be in (0, 1], got {self.topp_jerk_share}")
 
 
 # --------------------------------------------------------------------------- curves
@@ -307,8 +338,9 @@ class _TimeLawPlanner:
         self._inp.target_acceleration = [0.0]
         self._out = RuckigTrajectory(1)
 
-    def plan(self, rates: PathRateLimits | PiecewiseRates) -> TimeLaw:
-        """Time-optimal law under ``rates`` (for :class:`PiecewiseRates`: piece by piece,
+    def plan(self, rates: PathRateLimits | PiecewiseRates | FixedLaw) -> TimeLaw:
+        """Time-optimal law under ``rates`` (a :class:`FixedLaw` as it is; for
+        :class:`PiecewiseRates`: piece by piece,
         :func:`~cvfd.planning.piecewise_rates.plan_phases`), then slowed uniformly to the
         next whole number of control periods (at least one).
 
@@ -316,6 +348,9 @@ class _TimeLawPlanner:
         rates still hold. (ruckig's own discrete durations re-solve the profile for
         the rounded time, which fails numerically for very short, stiff laws.)
         """
+        if isinstance(rates, FixedLaw):
+            return self._rounded(TimeLaw(rates.duration, rates.phase_start, rates.s0, rates.sd0, rates.sdd0,
+                                         rates.jerk))
         if isinstance(rates, PiecewiseRates):
             starts, s0, sd0, sdd0, jerk, duration = plan_phases(rates)
             return self._rounded(TimeLaw(duration, starts, s0, sd0, sdd0, jerk))
@@ -352,8 +387,9 @@ class TimedSegment:
         ``q(s)``: the C2 joint curve through the path's waypoints.
     time_law : TimeLaw
         ``s(tau)``, ``tau = t - start_time``.
-    rates : PathRateLimits or PiecewiseRates
-        The limits the time law was planned under (one set, or per piece of the path).
+    rates : PathRateLimits or PiecewiseRates or FixedLaw
+        The limits the time law was planned under (one set, or per piece of the path),
+        or the law itself (TOPP-RA's, smoothed).
     """
 
     start_time: float
@@ -361,7 +397,7 @@ class TimedSegment:
     path: JointPath
     spline: CubicSpline = field(repr=False)
     time_law: TimeLaw = field(repr=False)
-    rates: PathRateLimits | PiecewiseRates
+    rates: PathRateLimits | PiecewiseRates | FixedLaw
 
     @property
     def label(self) -> str:
@@ -498,7 +534,7 @@ class _SegmentPlan:
 
     path: JointPath
     spline: CubicSpline
-    rates: PathRateLimits | PiecewiseRates
+    rates: PathRateLimits | PiecewiseRates | FixedLaw
     still: bool
 
 
@@ -526,6 +562,10 @@ _TIME_SCALING_EXPONENTS = np.array([1.0, 2.0, 3.0])
 #: difference over 3 ms) grows more slowly than k^3 when jerk phases last only a few
 #: control periods.
 _EXPONENT_RANGE = (0.5, 3.0)
+#: A measured law that would need slowing by more than 1 / this is not near its limits
+#: but broken somewhere (a law with a jump in it would be stretched without end):
+#: :func:`_tightened` refuses it.
+_SMALLEST_COMPRESSION = 0.25
 #: Smallest |log k| from which an exponent is re-estimated (below it, noise).
 _EXPONENT_MIN_LOG_STEP = 1e-3
 
@@ -545,9 +585,9 @@ def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarra
 
 
 def _tightened(
-    spline: CubicSpline, rates: PathRateLimits | PiecewiseRates, target: JointLimits, planner: _TimeLawPlanner,
-    config: TimeScalingConfig,
-) -> PathRateLimits | PiecewiseRates:
+    spline: CubicSpline, rates: PathRateLimits | PiecewiseRates | FixedLaw, target: JointLimits,
+    planner: _TimeLawPlanner, config: TimeScalingConfig,
+) -> PathRateLimits | PiecewiseRates | FixedLaw:
     """Compress ``rates`` until the segment's command stream meets ``target``."""
     rate_hz = 1.0 / config.control_period_s
     best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
@@ -564,6 +604,9 @@ def _tightened(
         k = _compression(ratios, exponents)
         if not np.isfinite(k):
             break
+        if k < _SMALLEST_COMPRESSION:
+            raise PlanningError(f"time scaling: a time law measured {np.max(ratios):.3g} x its limits at 1 kHz; "
+                                f"refused rather than slowed {1.0 / k:.3g} times")
         if np.all(ratios <= 1.0):  # measured within the target: the fastest such rates so far
             best = rates
             if k - 1.0 <= config.tighten_tolerance:
@@ -583,11 +626,17 @@ def _plan_segment(
         spline = joint_spline(path, parameterisation, target.dq_max)
         bounds = derivative_bounds(spline)
         single = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
-        candidates: list[PathRateLimits | PiecewiseRates] = [single]
+        candidates: list[PathRateLimits | PiecewiseRates | FixedLaw] = [single]
         if config.piecewise_velocity:
             piecewise = piecewise_rates(spline, single, target.dq_max, target.ddq_max, target.dddq_max,
                                         config.bound_grid)
             candidates += [] if piecewise is None else [piecewise]
+        if config.topp_law:
+            try:
+                candidates.append(topp_law(spline, target.dq_max, target.ddq_max, target.dddq_max,
+                                           config.topp_gridpoints, config.topp_jerk_share))
+            except PlanningError:
+                pass  # an option, as the piecewise law
         for candidate in candidates:
             try:
                 rates = _tightened(spline, candidate, target, planner, config) if config.tighten else candidate
@@ -601,9 +650,9 @@ def _plan_segment(
     return fastest[1]
 
 
-def _law_duration(rates: PathRateLimits | PiecewiseRates, planner: _TimeLawPlanner) -> float:
+def _law_duration(rates: PathRateLimits | PiecewiseRates | FixedLaw, planner: _TimeLawPlanner) -> float:
     """Duration (s) of the time law under ``rates``: closed form for one set of rates."""
-    if isinstance(rates, PiecewiseRates):
+    if isinstance(rates, (PiecewiseRates, FixedLaw)):
         return planner.plan(rates).duration
     return float(rest_to_rest_duration(rates.velocity, rates.acceleration, rates.jerk))
 

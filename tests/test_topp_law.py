@@ -22,7 +22,7 @@ from cvfd.planning.topp_law import FixedLaw, even_grid, optimal_speeds, smoothed
 
 SPEED_FACTOR = 0.5
 LIMITS = PANDA_LIMITS.scaled(SPEED_FACTOR, SPEED_FACTOR, SPEED_FACTOR)
-GRIDPOINTS = 200
+GRIDPOINTS = 100
 JERK_SHARE = 0.8
 
 
@@ -142,3 +142,20 @@ def test_toppra_failure_is_a_planning_error(monkeypatch: pytest.MonkeyPatch) -> 
 def test_config_rejects_topp_options_that_cannot_work(options: dict) -> None:
     with pytest.raises(ValueError, match="topp"):
         TimeScalingConfig(**options)
+
+
+def test_a_straight_joint_line_keeps_the_single_law_without_asking_toppra(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[int] = []
+
+    def counted(*args, **kwargs) -> FixedLaw:
+        calls.append(1)
+        return topp_law(*args, **kwargs)
+
+    monkeypatch.setattr(timescale, "topp_law", counted)
+    s = np.linspace(0.0, 1.0, 30)
+    q = np.array(Q_READY) + np.outer(s, [0.6, -0.3, 0.2, 0.5, -0.1, 0.4, 0.8])
+    line = JointPath(s=s, q=q, T_w_start=pin.SE3.Identity(), T_w_end=pin.SE3.Identity(), label="line")
+    traj = time_scale([line], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
+    assert not calls and not isinstance(traj.segments[0].rates, FixedLaw)
+    time_scale([curved()], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
+    assert calls  # a curve is worth it

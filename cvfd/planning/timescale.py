@@ -92,6 +92,10 @@ _TIME_ROUNDING = 1e-9
 #: strictly increasing where waypoints do not move the joints at all, and is too small
 #: to bend the curve anywhere else (a larger share would, where the joints move slowly).
 _ARC_LENGTH_BLEND = 1e-6
+#: The TOPP-RA law is planned only where the single law takes longer than this times
+#: the slowest joint's own rest-to-rest time (a lower bound of any law): on a straight
+#: joint line the single law is within 3 % of it, and TOPP-RA could gain nothing.
+TOPP_GAIN_FACTOR = 1.03
 #: The parameterisations :func:`spline_knots` knows.
 PARAMETERISATIONS = ("path", "arc_length")
 
@@ -163,11 +167,14 @@ class TimeScalingConfig:
         Also plan each segment with the time-optimal law under the velocity and
         acceleration limits (TOPP-RA), smoothed to the jerk limit
         (:mod:`cvfd.planning.topp_law`), and keep it where it is the fastest.
-    topp_gridpoints : int, default 200
+    topp_gridpoints : int, default 100
         Parameters along the segment at which TOPP-RA enforces the limits (>= 10),
         spaced evenly along the joints' arc length; between them the 1 kHz measurement
-        and compression keep the law within the limits. 200: within 0.5 % of 400 and
-        half the cost (about 10 ms a segment).
+        and compression keep the law within the limits. On 12 of the benchmark's
+        slowest plans, 100 points made the motions 0.2 % longer on average than 200
+        (2 % at most) for two thirds of the time scaling's cost (about 5 ms a segment
+        on this machine). TOPP-RA is skipped where the single law is within
+        :data:`TOPP_GAIN_FACTOR` of a lower bound (a straight joint line).
     topp_jerk_share : float, in (0, 1], default 0.8
         Share of the jerk limit the smoothed acceleration jumps of the TOPP-RA law may
         use; the rest is left to the chain rule's other jerk terms.
@@ -188,7 +195,7 @@ class TimeScalingConfig:
     parameterisations: tuple = ("arc_length",)
     piecewise_velocity: bool = False
     topp_law: bool = True
-    topp_gridpoints: int = 200
+    topp_gridpoints: int = 100
     topp_jerk_share: float = 0.8
 
     def __post_init__(self) -> None:
@@ -626,28 +633,45 @@ def _plan_segment(
         spline = joint_spline(path, parameterisation, target.dq_max)
         bounds = derivative_bounds(spline)
         single = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
-        candidates: list[PathRateLimits | PiecewiseRates | FixedLaw] = [single]
-        if config.piecewise_velocity:
-            piecewise = piecewise_rates(spline, single, target.dq_max, target.ddq_max, target.dddq_max,
-                                        config.bound_grid)
-            candidates += [] if piecewise is None else [piecewise]
-        if config.topp_law:
-            try:
-                candidates.append(topp_law(spline, target.dq_max, target.ddq_max, target.dddq_max,
-                                           config.topp_gridpoints, config.topp_jerk_share))
-            except PlanningError:
-                pass  # an option, as the piecewise law
-        for candidate in candidates:
+        rates = _tightened(spline, single, target, planner, config) if config.tighten else single
+        options = [(_law_duration(rates, planner), rates)]  # the single law always exists
+        for candidate in _optional_laws(path, spline, single, options[0][0], target, config):
             try:
                 rates = _tightened(spline, candidate, target, planner, config) if config.tighten else candidate
-                duration = _law_duration(rates, planner)
+                options.append((_law_duration(rates, planner), rates))
             except PlanningError:
-                if candidate is single:
-                    raise
-                continue  # the piecewise law is an option; the single one always exists
-            if fastest is None or duration < fastest[0]:
-                fastest = (duration, _SegmentPlan(path, spline, rates, still=False))
+                continue  # an option: the single law remains
+        duration, rates = min(options, key=lambda option: option[0])
+        if fastest is None or duration < fastest[0]:
+            fastest = (duration, _SegmentPlan(path, spline, rates, still=False))
     return fastest[1]
+
+
+def _optional_laws(path: JointPath, spline: CubicSpline, single: PathRateLimits, single_s: float,
+                   target: JointLimits, config: TimeScalingConfig) -> list[PiecewiseRates | FixedLaw]:
+    """The laws the config asks for beside the single one (``single_s``: its duration),
+    those that are worth planning and could be."""
+    laws: list[PiecewiseRates | FixedLaw] = []
+    if config.piecewise_velocity:
+        piecewise = piecewise_rates(spline, single, target.dq_max, target.ddq_max, target.dddq_max,
+                                    config.bound_grid)
+        laws += [] if piecewise is None else [piecewise]
+    if config.topp_law and single_s > TOPP_GAIN_FACTOR * _joint_travel_bound(path, target):
+        try:
+            laws.append(topp_law(spline, target.dq_max, target.ddq_max, target.dddq_max, config.topp_gridpoints,
+                                 config.topp_jerk_share))
+        except PlanningError:
+            pass  # toppra failed: the single law remains
+    return laws
+
+
+def _joint_travel_bound(path: JointPath, target: JointLimits) -> float:
+    """A lower bound (s) of any rest-to-rest law along ``path``: the slowest joint's
+    time-optimal move over its net travel alone, under the velocity and acceleration
+    limits (bang-coast-bang)."""
+    d = np.abs(path.q[-1] - path.q[0])
+    v, a = target.dq_max, target.ddq_max
+    return float(np.max(np.where(d > v * v / a, d / v + v / a, 2.0 * np.sqrt(d / a))))
 
 
 def _law_duration(rates: PathRateLimits | PiecewiseRates | FixedLaw, planner: _TimeLawPlanner) -> float:

@@ -70,6 +70,7 @@ from toppra.exceptions import ToppraError
 from cvfd.errors import PlanningError
 from cvfd.planning.limits import JointLimits
 from cvfd.planning.path import JointPath
+from cvfd.planning.path_rates import bang_coast_bang_duration
 from cvfd.planning.timescale import Trajectory
 
 #: Spline end conditions of the geometric curve: those of
@@ -103,12 +104,6 @@ class OptimalConfig:
     def __post_init__(self) -> None:
         if int(self.gridpoints) != self.gridpoints or self.gridpoints < 2:
             raise ValueError(f"optimal: gridpoints must be an integer >= 2, got {self.gridpoints}")
-
-
-def _bang_coast_bang(d: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Rest-to-rest time-optimal durations (s) over distances ``d`` under velocity ``v``
-    and acceleration ``a`` (arrays broadcast together; v, a > 0)."""
-    return np.where(d > v * v / a, d / v + v / a, 2.0 * np.sqrt(d / a))
 
 
 def time_optimal_duration(path: JointPath, limits: JointLimits, gridpoints: int | None = None,
@@ -158,7 +153,7 @@ def time_optimal_duration(path: JointPath, limits: JointLimits, gridpoints: int 
     # Normalised units (see the module's notes): travel D -> 1, time T0 -> 1.
     travel = np.abs(np.diff(q, axis=0)).sum(axis=0)  # (n,) rad, per joint
     d_scale = float(travel.max())
-    t_scale = float(_bang_coast_bang(travel, v, a).max())
+    t_scale = float(bang_coast_bang_duration(travel, v, a).max())
     u = np.asarray(path.s if knots is None else knots, dtype=float)
     u = (u - u[0]) / (u[-1] - u[0])  # the grid below spans [0, 1]
     curve = toppra.SplineInterpolator(u, offset / d_scale, bc_type=SPLINE_BC)

@@ -118,6 +118,11 @@ def rest_to_rest_duration(v: np.ndarray, a: np.ndarray, j: np.ndarray) -> np.nda
     return np.where(cruises, t_cruise, 2.0 * time_to_speed(w))
 
 
+def bang_coast_bang_duration(d: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Duration (s) of the time-optimal rest-to-rest motion over distances ``d`` (rad)
+    under velocity ``v`` and acceleration ``a`` alone, no jerk limit (arrays broadcast
+    together; v, a > 0): a lower bound of any motion that covers ``d``."""
+    return np.where(d > v * v / a, d / v + v / a, 2.0 * np.sqrt(d / a))
 
 
 def path_rate_limits(

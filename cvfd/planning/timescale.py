@@ -75,6 +75,7 @@ from cvfd.planning.path import JointPath
 from cvfd.planning.path_rates import PATH_RATE_CAP as _PATH_RATE_CAP
 from cvfd.planning.path_rates import (
     PathRateLimits,
+    bang_coast_bang_duration,
     derivative_bounds,
     path_rate_limits,
     rest_to_rest_duration,
@@ -83,6 +84,9 @@ from cvfd.planning.piecewise_rates import RUCKIG_OK as _RUCKIG_OK
 from cvfd.planning.piecewise_rates import PiecewiseRates, piecewise_rates, plan_phases, ruckig_phases
 from cvfd.planning.topp_law import FixedLaw, topp_law
 
+#: What a segment's time law is planned from: path-rate limits (one set, or one per
+#: piece of the path), or the law itself (TOPP-RA's, smoothed).
+LawSpec = PathRateLimits | PiecewiseRates | FixedLaw
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
 #: made-up end derivatives.
 _SPLINE_BC = "not-a-knot"
@@ -345,7 +349,7 @@ class _TimeLawPlanner:
         self._inp.target_acceleration = [0.0]
         self._out = RuckigTrajectory(1)
 
-    def plan(self, rates: PathRateLimits | PiecewiseRates | FixedLaw) -> TimeLaw:
+    def plan(self, rates: LawSpec) -> TimeLaw:
         """Time-optimal law under ``rates`` (a :class:`FixedLaw` as it is; for
         :class:`PiecewiseRates`: piece by piece,
         :func:`~cvfd.planning.piecewise_rates.plan_phases`), then slowed uniformly to the
@@ -404,7 +408,7 @@ class TimedSegment:
     path: JointPath
     spline: CubicSpline = field(repr=False)
     time_law: TimeLaw = field(repr=False)
-    rates: PathRateLimits | PiecewiseRates | FixedLaw
+    rates: LawSpec
 
     @property
     def label(self) -> str:
@@ -541,7 +545,7 @@ class _SegmentPlan:
 
     path: JointPath
     spline: CubicSpline
-    rates: PathRateLimits | PiecewiseRates | FixedLaw
+    rates: LawSpec
     still: bool
 
 
@@ -592,9 +596,9 @@ def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarra
 
 
 def _tightened(
-    spline: CubicSpline, rates: PathRateLimits | PiecewiseRates | FixedLaw, target: JointLimits,
+    spline: CubicSpline, rates: LawSpec, target: JointLimits,
     planner: _TimeLawPlanner, config: TimeScalingConfig,
-) -> PathRateLimits | PiecewiseRates | FixedLaw:
+) -> LawSpec:
     """Compress ``rates`` until the segment's command stream meets ``target``."""
     rate_hz = 1.0 / config.control_period_s
     best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
@@ -669,12 +673,10 @@ def _joint_travel_bound(path: JointPath, target: JointLimits) -> float:
     """A lower bound (s) of any rest-to-rest law along ``path``: the slowest joint's
     time-optimal move over its net travel alone, under the velocity and acceleration
     limits (bang-coast-bang)."""
-    d = np.abs(path.q[-1] - path.q[0])
-    v, a = target.dq_max, target.ddq_max
-    return float(np.max(np.where(d > v * v / a, d / v + v / a, 2.0 * np.sqrt(d / a))))
+    return float(np.max(bang_coast_bang_duration(np.abs(path.q[-1] - path.q[0]), target.dq_max, target.ddq_max)))
 
 
-def _law_duration(rates: PathRateLimits | PiecewiseRates | FixedLaw, planner: _TimeLawPlanner) -> float:
+def _law_duration(rates: LawSpec, planner: _TimeLawPlanner) -> float:
     """Duration (s) of the time law under ``rates``: closed form for one set of rates."""
     if isinstance(rates, (PiecewiseRates, FixedLaw)):
         return planner.plan(rates).duration

@@ -88,6 +88,8 @@ class FixedLaw:
                         self.duration / k)
 
     def capped(self) -> "FixedLaw":
+        """Itself: the caps of :data:`~cvfd.planning.path_rates.PATH_RATE_CAP` keep ruckig
+        away from near-infinite path rates, and no ruckig profile is computed here."""
         return self
 
 

@@ -211,11 +211,18 @@ def cmd_config_check(args) -> int:
     from cvfd.config import load_config
     from cvfd.panel import load_panel_spec
 
+    from cvfd.typed_config import read_toml
+
     cfg = load_config(args.file)
     if cfg.hal.sim_panel_spec:
         load_panel_spec(cfg.hal.sim_panel_spec)
-    print(f"{args.file}: ok (backends: robot {cfg.hal.robot}, gripper {cfg.hal.gripper}, camera {cfg.hal.camera}; "
-          f"segmenter {cfg.perception.segmenter}; speed factor {cfg.time_scaling.speed_factor})")
+    given = "speed_factor" in read_toml(args.file, "configuration").get("time_scaling", {})
+    print(f"{args.file}: ok")
+    print(f"  SPEED FACTOR {cfg.time_scaling.speed_factor:g}: motions use {cfg.time_scaling.speed_factor:.0%} of the "
+          f"Panda's velocity, acceleration and jerk limits ([time_scaling] speed_factor"
+          f"{'' if given else ', not set in this file: the default'})")
+    print(f"  backends: robot {cfg.hal.robot}, gripper {cfg.hal.gripper}, camera {cfg.hal.camera}; "
+          f"segmenter {cfg.perception.segmenter}")
     return 0
 
 

@@ -58,9 +58,10 @@ def cmd_run(args) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     ws = build_workstation(cfg)
-    ws.start()
-    log.info("cvfd daemon up: prefix %s, listening on %s, store %s (log format %s)", cfg.zenoh.prefix,
-             cfg.zenoh.listen or cfg.zenoh.router_endpoints, cfg.daemon.store_path, fmt)
+    ws.start()  # closes what it opened and raises if it fails: no half-started daemon
+    log.info("cvfd daemon up (%s): prefix %s, listening on %s, store %s, speed factor %g (log format %s)",
+             ws.machine.state, cfg.zenoh.prefix, cfg.zenoh.listen or cfg.zenoh.router_endpoints,
+             cfg.daemon.store_path, cfg.time_scaling.speed_factor, fmt)
     try:
         while not stop.wait(0.5):
             pass

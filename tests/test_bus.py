@@ -99,7 +99,7 @@ def test_valid_command_reaches_handler(bus_pair):
     ("panel_arrival", {"panel_id": "P1", "spec": "s", "job": "dance", "slots": "all"}, "bad_value"),
     ("pause", {"force": True}, "unknown_field"),
     ("pause", b" " + b"x" * (MAX_PAYLOAD_BYTES + 10), "too_large"),
-    ("panel_arrival", os.urandom(1 << 20), "too_large"),
+    ("panel_arrival", os.urandom(200_000), "too_large"),
     ("launch_missiles", {}, "unknown_command"),
 ])
 def test_malformed_commands_get_error_replies(bus_pair, name, payload, code):
@@ -111,6 +111,16 @@ def test_malformed_commands_get_error_replies(bus_pair, name, payload, code):
     assert reply["error"]["message"]
     assert len(rec.commands) == n  # never reached the daemon
     assert client.request("resume", {}, timeout_s=2)["ok"] is True  # still serving
+
+
+def test_a_message_over_the_transport_limit_is_dropped_unread(bus_pair):
+    _, client, rec, _ = bus_pair
+    n = len(rec.commands)
+    with pytest.raises(BusError) as e:
+        client.request("panel_arrival", os.urandom(1 << 20), timeout_s=1)
+    assert e.value.code == "timeout"
+    assert len(rec.commands) == n
+    assert client.request("resume", {}, timeout_s=2)["ok"] is True  # the session goes on
 
 
 def test_handler_failures_become_error_replies(bus_pair):
@@ -206,6 +216,8 @@ def test_request_without_daemon_times_out():
     {"prefix": ""}, {"prefix": "cvf/*/ws0"}, {"prefix": "cvf//ws0"}, {"prefix": "/cvf"},
     {"prefix": "cvf/**"}, {"prefix": "a/$b"}, {"mode": "router"}, {"listen": "tcp/1.2.3.4:1"},
     {"heartbeat_s": 0}, {"heartbeat_s": True}, {"tls_cert": "c.pem"}, {"mode": "client"},
+    {"prefix": "cvf/site0/ws0\n"}, {"prefix": "cvf/site 0/ws0"},
+    {"log_refusals_burst": -1}, {"log_refusals_burst": 2.5}, {"log_refusals_interval_s": 0.1},
 ])
 def test_config_validation(kwargs):
     with pytest.raises(ConfigError):
@@ -259,3 +271,113 @@ def test_zenoh_config_bad_acl(tmp_path):
     bad.write_text("{enabled: ")
     with pytest.raises(ConfigError, match="access_control_file"):
         zenoh_config(BusConfig(access_control_file=str(bad)))
+
+
+# --- the e-stop over the bus (issue 14.1) and the refusal log (issue 14.7) ---------------
+@pytest.mark.parametrize("payload, problem", [
+    ({"reason": "operator"}, None),
+    (b"null", "not_object"),
+    (b"[]", "not_object"),
+    (b"\xff\xfe\xfd", "not_json"),
+    (b" " * (MAX_PAYLOAD_BYTES + 100), "too_large"),
+    (b'{"n": ' + b"1" * 5000 + b"}", "bad_value"),
+])
+def test_estop_with_any_payload_reaches_the_daemon(bus_pair, payload, problem):
+    _, client, rec, _ = bus_pair
+    reply = client.request("estop", payload, timeout_s=2)
+    assert reply["ok"] is True, reply
+    (command,) = [c for c in rec.commands if c.name == "estop"]
+    assert command.args["reason"] == ("operator" if problem is None else None)
+    if problem is None:
+        assert command.args["payload_problem"] is None
+    else:
+        assert problem in command.args["payload_problem"]
+
+
+def test_a_flood_of_refusals_is_counted_not_logged_line_by_line(caplog):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = BusConfig(prefix=PREFIX, listen=[endpoint], heartbeat_s=0.05, log_refusals_burst=5,
+                    log_refusals_interval_s=1.0)
+    caplog.set_level("INFO", logger="cvfd.daemon.bus")
+    with Bus(cfg, Recorder()) as _bus, BusClient(BusConfig(prefix=PREFIX, listen=[], connect=[endpoint])) as client:
+        assert wait_for(lambda: _try(client), 5.0)
+        t0 = time.monotonic()
+        for i in range(300):
+            assert client.request("pause" if i % 2 else "nope", b"junk", timeout_s=2)["ok"] is False
+        busy_s = time.monotonic() - t0
+        time.sleep(1.3)  # the interval ends: the heartbeat reports the count
+    lines = [r.getMessage() for r in caplog.records if r.name == "cvfd.daemon.bus"]
+    refused = [m for m in lines if m.startswith("bus: refused")]
+    summaries = [m for m in lines if "not logged" in m]
+    n_intervals = int(busy_s / 1.0) + 2
+    assert 5 <= len(refused) <= 5 * n_intervals, (len(refused), busy_s)
+    assert summaries, lines[-3:]
+    counted = sum(int(m.split()[0]) for m in summaries)
+    assert counted + len(refused) == 300, (counted, len(refused))
+    assert "not_json" in summaries[-1] and "unknown_command" in " ".join(summaries)
+
+
+# --- memory under new client sessions (issue 14.3) ---------------------------------------
+def test_zenoh_config_bounds_memory():
+    cfg = zenoh_config(BusConfig())
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(cfg.get_json("transport/link/rx/max_message_size")) == 256 * 1024
+    tls = zenoh_config(BusConfig(tls_root_ca="ca.pem", tls_cert="c.pem", tls_key="k.pem", max_message_bytes=100_000))
+    assert json.loads(tls.get_json("transport/link/rx/max_message_size")) == 100_000
+    assert json.loads(tls.get_json("transport/link/tls/enable_mtls")) is True
+    with pytest.raises(ConfigError, match="max_message_bytes"):
+        BusConfig(max_message_bytes=MAX_PAYLOAD_BYTES)
+
+
+_SERVER = """
+import sys, time
+from cvfd.daemon.bus import Bus, BusConfig
+bus = Bus(BusConfig(prefix=sys.argv[1], listen=[sys.argv[2]]), lambda command: {})
+print("up", flush=True)
+sys.stdin.read()  # until the test closes our stdin
+bus.close()
+"""
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        kb = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    return kb / 1024
+
+
+@pytest.mark.slow
+def test_new_sessions_sending_large_payloads_do_not_grow_the_daemon(tmp_path):
+    """Each new client session that sent more than 3 KB used to leave 16 MiB of zenoh's
+    shared memory mapped in the daemon for good (+96 MB for these 6 sessions)."""
+    import subprocess
+    import sys
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    prefix = f"cvf/test/mem{os.getpid()}"
+    server = subprocess.Popen([sys.executable, "-c", _SERVER, prefix, endpoint], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert server.stdout.readline().strip() == "up"
+        cfg = BusConfig(prefix=prefix, listen=[], connect=[endpoint])
+
+        def session(n_requests: int) -> None:
+            with BusClient(cfg) as client:
+                assert wait_for(lambda: _try(client), 10.0)
+                for i in range(n_requests):
+                    assert client.request("pause", b'{"x": "' + b"y" * 30_000 + b'"}', timeout_s=5)["ok"] is False
+                    time.sleep(0.05)  # zenoh sets up its shared memory lazily, after the first messages
+
+        session(3)  # warm: the daemon's own first allocations
+        time.sleep(0.5)
+        before = _rss_mb(server.pid)
+        for _ in range(6):
+            session(10)
+        time.sleep(1.0)
+        grown = _rss_mb(server.pid) - before
+        assert grown < 30.0, f"the daemon grew by {grown:.0f} MB over 6 sessions"
+    finally:
+        server.stdin.close()
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()

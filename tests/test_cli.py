@@ -101,7 +101,12 @@ def test_config_check(tmp_path, capsys):
     from cvfd.config import DEFAULT_CONFIG_PATH
 
     assert main(["config", "check", str(DEFAULT_CONFIG_PATH)]) == 0
-    assert "ok" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "ok" in out and "SPEED FACTOR 0.5: motions use 50% of the Panda's" in out and "not set" not in out
+    partial = tmp_path / "partial.toml"
+    partial.write_text("[segmentation]\nposition_tolerance_m = 0.012\n")
+    assert main(["config", "check", str(partial)]) == 0
+    assert "SPEED FACTOR 0.5" in (out := capsys.readouterr().out) and "not set in this file: the default" in out
     bad = tmp_path / "bad.toml"
     bad.write_text("[segmentation]\nposition_tolerance = 0.01\n")
     assert main(["config", "check", str(bad)]) == EXIT_ERROR

@@ -42,15 +42,43 @@ def test_bad_config_is_a_config_error_naming_the_key(tmp_path, text, message):
     assert str(f) in str(e.value)
 
 
-def test_daemon_sections_of_the_shipped_file_match_the_defaults():
-    from cvfd.daemon.bus import BusConfig
-    from cvfd.daemon.settings import CellConfig, DaemonConfig
-    from cvfd.planning.execute import GripperSettings
+def _defaults_differing_from(cls, table: dict, where: str) -> list[str]:
+    """Keys of the TOML ``table`` whose value is not the default of ``cls``'s field."""
+    import dataclasses
 
-    cfg = load_config(DEFAULT_CONFIG_PATH)
-    # the file documents the defaults: a key left out means the same as the shipped value
-    assert cfg.daemon == DaemonConfig() and cfg.cell == CellConfig()
-    assert cfg.zenoh == BusConfig() and cfg.gripper == GripperSettings()
+    out = []
+    for f in dataclasses.fields(cls):
+        if f.name not in table:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        value = table[f.name]
+        if dataclasses.is_dataclass(default):
+            out += _defaults_differing_from(type(default), value, f"{where}.{f.name}")
+            continue
+        same = list(default) == value if isinstance(default, (tuple, list)) else default == value
+        if not same:
+            out.append(f"{where}.{f.name}: the file says {value!r}, the code's default is {default!r}")
+    return out
+
+
+def test_shipped_file_and_code_defaults_agree_key_by_key():
+    """Issue 14.6: one source for defaults. A key the file sets is the code's default, so
+    a file that leaves a section out gets what config/cvfd.toml documents."""
+    from cvfd.config import CvfdConfig, _SECTIONS
+    from cvfd.typed_config import read_toml
+
+    doc = read_toml(DEFAULT_CONFIG_PATH, "configuration")
+    differing = [line for section, (_, cls) in _SECTIONS.items()
+                 for line in _defaults_differing_from(cls, doc.get(section, {}), f"[{section}]")]
+    assert not differing, "\n".join(differing)
+    assert load_config(DEFAULT_CONFIG_PATH) == CvfdConfig()
+
+
+def test_a_file_without_time_scaling_runs_at_the_documented_speed(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text("[segmentation]\nposition_tolerance_m = 0.012\n")
+    shipped = load_config(DEFAULT_CONFIG_PATH).time_scaling.speed_factor
+    assert load_config(f).time_scaling.speed_factor == shipped == 0.5
 
 
 def test_cell_geometry_agrees_with_the_simulated_workcell():

@@ -134,3 +134,34 @@ def test_noisy_loggers_held_at_warning(stream):
 def test_bad_level():
     with pytest.raises(ValueError, match="log level"):
         setup_logging("LOUD", environ={})
+
+
+def test_rate_limited_log_logs_a_burst_then_counts_per_interval(caplog):
+    from cvfd.daemon.logs import RateLimitedLog
+
+    now = [100.0]
+    logger = logging.getLogger("cvfd.test.ratelimit")
+    limited = RateLimitedLog(logger, burst=3, interval_s=10.0, clock=lambda: now[0])
+    caplog.set_level(logging.INFO, logger="cvfd.test.ratelimit")
+    for i in range(50):
+        limited.log(logging.WARNING, "bad_value" if i % 2 else "not_json", "refused %d", i)
+    assert [r.getMessage() for r in caplog.records] == ["refused 0", "refused 1", "refused 2"]
+    limited.flush_due()  # the interval is not over: nothing yet
+    assert len(caplog.records) == 3
+    now[0] += 10.0
+    limited.flush_due()
+    summary = caplog.records[-1].getMessage()
+    assert summary.startswith("47 more like these not logged in the last 10 s") and "bad_value 24" in summary \
+        and "not_json 23" in summary, summary
+    limited.flush_due()  # counted once
+    assert len(caplog.records) == 4
+    limited.log(logging.WARNING, "x", "refused again")  # a new interval: in full
+    assert caplog.records[-1].getMessage() == "refused again"
+
+
+@pytest.mark.parametrize("kwargs", [{"burst": -1}, {"burst": 1.5}, {"interval_s": 0}])
+def test_rate_limited_log_checks_its_options(kwargs):
+    from cvfd.daemon.logs import RateLimitedLog
+
+    with pytest.raises(ValueError):
+        RateLimitedLog(logging.getLogger("x"), **kwargs)

@@ -53,3 +53,78 @@ def test_random_bytes_never_escape_as_other_exceptions():
 
 def test_ok_reply_is_json():
     assert json.loads(ok_reply(state="idle")) == {"ok": True, "state": "idle"}
+
+
+# --- the e-stop is never refused (issue 14.1) ------------------------------------------
+@pytest.mark.parametrize("payload, reason, problem", [
+    (b"", None, None),
+    (b"{}", None, None),
+    (b'{"reason": "operator"}', "operator", None),
+    (b'{"reason": "light curtain\\n\\u0000broken"}', "light curtain  broken", None),
+    (json.dumps({"reason": "r" * 1000}).encode(), "r" * 200, None),
+    (b"null", None, "not_object"),
+    (b"[]", None, "not_object"),
+    (b"\xff\xfe\x00 not utf-8", None, "not_json"),
+    (b" " * (MAX_PAYLOAD_BYTES + 1), None, "too_large"),
+    (b'{"n": ' + b"9" * 5000 + b"}", None, "bad_value"),
+    (b'{"reason": 42}', None, "reason must be a string"),
+    (b'{"reason": "operator", "force": true}', "operator", "unknown field(s) ['force']"),
+    (b"[" * 100_000, None, "too_large"),
+    (b"{" * 20_000, None, "not_json"),
+])
+def test_estop_is_never_refused_whatever_its_payload(payload, reason, problem):
+    command = parse_command("estop", payload)
+    assert command.name == "estop"
+    assert command.args["reason"] == reason
+    if problem is None:
+        assert command.args["payload_problem"] is None
+    else:
+        assert problem in command.args["payload_problem"]
+
+
+def test_estop_with_random_bytes_is_always_an_estop():
+    rng = np.random.default_rng(1)
+    for _ in range(500):
+        payload = rng.integers(0, 256, int(rng.integers(0, 300)), dtype=np.uint8).tobytes()
+        assert parse_command("estop", payload).name == "estop"
+
+
+# --- numbers Python cannot convert, and NaN (issue 14.4) --------------------------------
+@pytest.mark.parametrize("payload", [
+    b'{"panel_id": ' + b"1" * 4301 + b', "spec": "s", "job": "transplant", "slots": "all"}',
+    b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[' + b"7" * 5000 + b', 1]]}',
+    b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[1.' + b"5" * 5000 + b', 1]]}',
+    b'{"panel_id": NaN, "spec": "s", "job": "transplant", "slots": "all"}',
+    b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[Infinity, 1]]}',
+])
+def test_huge_numbers_and_nan_are_bad_values(payload):
+    with pytest.raises(ProtocolError) as e:
+        parse_command("panel_arrival", payload)
+    assert e.value.code == "bad_value", e.value
+
+
+# --- identifiers match whole (issue 14.5) -----------------------------------------------
+def _arrival(panel_id: object, spec: object = "default") -> bytes:
+    return json.dumps({"panel_id": panel_id, "spec": spec, "job": "transplant", "slots": "all"}).encode()
+
+
+@pytest.mark.parametrize("panel_id", [
+    "NL1\n", "NL1\r\n", "\nNL1", "NL1 ", "",
+    "P\u0421",        # Cyrillic capital ES, looks like C
+    "P\uff11",        # fullwidth digit one
+    "P\u0661",        # Arabic-Indic digit one (str.isdigit() is true)
+    "caf\u00e9", "P1\u200b",  # accented letter, zero-width space
+    "x" * 65,
+])
+def test_identifiers_outside_the_pattern_are_refused(panel_id):
+    for payload in (_arrival(panel_id), _arrival("P1", spec=panel_id)):
+        with pytest.raises(ProtocolError) as e:
+            parse_command("panel_arrival", payload)
+        assert e.value.code == "bad_value"
+    with pytest.raises(ProtocolError):
+        parse_command("slot_registry", json.dumps({"panel_id": panel_id}).encode())
+
+
+@pytest.mark.parametrize("panel_id", ["x" * 64, "a", "P-0042_b.c", "0"])
+def test_identifiers_inside_the_pattern_pass(panel_id):
+    assert parse_command("panel_arrival", _arrival(panel_id)).args["panel_id"] == panel_id

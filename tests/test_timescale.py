@@ -47,6 +47,8 @@ SCREW_TOLERANCE = 1e-9
 #: A time-optimal rest-to-rest motion of one joint may not be beaten by more than the
 #: sampling allows, nor missed by more than the safety margin and rounding do.
 OPTIMALITY_BAND = (0.95, 1.10)
+#: The tests that compare with the Panda's own limits plan at them (the default is 0.5).
+FULL_SPEED = TimeScalingConfig(speed_factor=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -174,7 +176,7 @@ def test_durations_are_whole_control_periods(panda_model):
 def test_single_joint_motion_is_near_time_optimal(panda_model):
     """Joint 7 alone on a line: the best possible is ruckig's 1-DoF optimum for joint 7."""
     path = joint7_path(panda_model, Q_READY, JOINT7_TURN, np.linspace(0.0, 1.0, WAYPOINTS))
-    traj = time_scale([path])
+    traj = time_scale([path], config=FULL_SPEED)
     L = PANDA_LIMITS
     optimum = float(rest_to_rest_duration(*(lim[6] / JOINT7_TURN for lim in (L.dq_max, L.ddq_max, L.dddq_max))))
     low, high = OPTIMALITY_BAND
@@ -316,10 +318,10 @@ def test_verification_slows_down_or_names_the_offender(panda_model, monkeypatch)
     real_check = timescale.check_trajectory
     monkeypatch.setattr(timescale, "check_trajectory", lambda traj, limits, **kw: real_check(traj, strict, **kw))
     paths = chain(panda_model, 2)
-    traj = time_scale(paths)
+    traj = time_scale(paths, config=FULL_SPEED)
     assert_within(real_check(traj, strict), "after retries")
     with pytest.raises(TrajectoryLimitError, match=r"joint \d (velocity|acceleration|jerk) .* in segment \d"):
-        time_scale(paths, config=TimeScalingConfig(max_retries=0))
+        time_scale(paths, config=replace(FULL_SPEED, max_retries=0))
 
 
 def along(s: np.ndarray) -> np.ndarray:

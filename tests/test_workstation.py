@@ -428,6 +428,36 @@ def test_estop_over_bus_stops_motion_within_one_cycle(make_cell):
     assert c.ws.status()["counts"]["estops"] == 2
 
 
+def test_estop_with_a_bad_payload_still_stops_the_motion(make_cell):
+    """Issue 14.1: the payloads that used to be refused while the arm moved on."""
+    c = make_cell(bus=True, prefix=f"cvf/test/eb{os.getpid()}")
+    client = c.client()
+    c.pace_task_motions(1.0)
+    rounds = [(S1, {"reason": "operator"}, "operator", None), (S2, b"\xff\xfe not utf-8", None, "not_json"),
+              (S3, b'{"reason": ' + b"9" * 5000 + b"}", None, "bad_value")]
+    for slot, payload, reason, problem in rounds:
+        since = c.mark()
+        c.arrive([slot])
+        wait_until(lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
+                   30, f"the task motion at {slot}")
+        n_before = len(c.session.robot.executions)
+        time.sleep(0.3)
+        reply = client.request("estop", payload, timeout_s=5)
+        assert reply["ok"] is True and reply["state"] == "estopped" and reply["reason"] == reason, reply
+        assert (reply.get("payload_problem") is None) if problem is None else problem in reply["payload_problem"]
+        wait_until(lambda: len(c.session.robot.executions) > n_before, 5, "the stopped execution's record")
+        rec = c.session.robot.executions[n_before]
+        assert not rec.completed and 0 <= rec.stopped_at - rec.stop_requested_at <= 1, slot
+        stored = c.wait_event("estop", 5, since=since)
+        assert stored["reason"] == reason and stored["from_state"] == "job_executing"
+        assert (client.request("status", {}, timeout_s=5)["status"]["estop_reason"]) == reason
+        c.wait_event("panel_done", 10, since=since)
+        assert client.request("reset", {}, timeout_s=5)["ok"] is True
+        c.wait_state("idle")
+        assert c.ws.wait_until_settled(20)
+    assert [e.payload["reason"] for e in c.ws.store.events() if e.kind == "estop"] == [r[2] for r in rounds]
+
+
 @pytest.fixture
 def estopped_during_slow_stop(make_cell):
     """E-stop during the task motion, with a second e-stop hook that takes 0.3 s (another

@@ -25,6 +25,13 @@ Zenoh configuration built by :func:`zenoh_config`:
   ``enable_mtls`` is true when a CA, a certificate and a key are all given (mutual TLS:
   the peer must present a certificate signed by the CA). Endpoints must then use the
   ``tls/host:port`` scheme.
+- Memory (``transport``): zenoh's shared-memory transport is off. With it on (zenoh 1.x's
+  default) every client session on the same host that sends a message over 3 KB makes
+  the daemon map and lock that session's 16 MiB pool, and never unmap it (zenoh issues
+  #1700, #2787): 40 sessions took a daemon from 0.5 to 1 GB. ``link/rx/max_message_size``
+  = ``max_message_bytes`` (256 KiB): a larger message is dropped by the transport before
+  it is buffered (the querier gets no reply and times out); with zenoh's default (1 GiB)
+  one 50 MB request grew the process by about 100 MB for as long as it was read.
 - ``access_control_file``: a JSON5 file holding the value of zenoh's
   ``access_control`` section (``enabled``, ``default_permission``, ``rules``,
   ``subjects``, ``policies``), inserted verbatim under ``access_control``.
@@ -42,13 +49,19 @@ from typing import Any, Callable
 
 import zenoh
 
-from cvfd.daemon.protocol import Command, ProtocolError, error_reply, ok_reply, parse_command
+from cvfd.daemon.logs import RateLimitedLog
+from cvfd.daemon.protocol import MAX_PAYLOAD_BYTES, Command, ProtocolError, error_reply, ok_reply, parse_command
 from cvfd.errors import ConfigError, CvfdError
+from cvfd.typed_config import check_int, check_number
 
 log = logging.getLogger(__name__)
 
-_CHUNK = re.compile(r"^[^*$?#/]+$")
+_CHUNK = re.compile(r"[^*$?#/\s]+")  # fullmatch
 MODES = ("peer", "client")
+#: Bounds of ``BusConfig.max_message_bytes``: a command's payload and its headers must
+#: fit; more than 64 MiB is no longer a bound on what a stranger can make us buffer.
+MIN_MESSAGE_BYTES = MAX_PAYLOAD_BYTES + 4096
+MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 
 
 class BusError(CvfdError):
@@ -75,14 +88,20 @@ class BusConfig:
     tls_key: str | None = None
     access_control_file: str | None = None
     heartbeat_s: float = 1.0
+    #: Largest message the transport takes (bytes): above it zenoh drops the message
+    #: unread. At least the command limit (64 KiB) and room for an oversized e-stop.
+    max_message_bytes: int = 256 * 1024
+    #: Refused requests logged in full per interval; the rest are counted in one line.
+    log_refusals_burst: int = 10
+    log_refusals_interval_s: float = 60.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.prefix, str) or not self.prefix:
             raise ConfigError("zenoh.prefix: expected a non-empty key expression such as 'cvf/site0/ws0'")
-        bad = [c for c in self.prefix.split("/") if not _CHUNK.match(c)]
+        bad = [c for c in self.prefix.split("/") if not _CHUNK.fullmatch(c)]
         if bad:
             raise ConfigError(f"zenoh.prefix {self.prefix!r}: chunks must be non-empty and free of "
-                              f"'*', '$', '?', '#' (bad: {bad})")
+                              f"'*', '$', '?', '#' and white space (bad: {bad})")
         if self.mode not in MODES:
             raise ConfigError(f"zenoh.mode: expected one of {list(MODES)}, got {self.mode!r}")
         for name in ("listen", "connect", "router_endpoints"):
@@ -99,6 +118,9 @@ class BusConfig:
         if (isinstance(self.heartbeat_s, bool) or not isinstance(self.heartbeat_s, (int, float))
                 or not 0.01 <= self.heartbeat_s <= 3600):
             raise ConfigError(f"zenoh.heartbeat_s: expected seconds in [0.01, 3600], got {self.heartbeat_s!r}")
+        check_int("zenoh.max_message_bytes", self.max_message_bytes, MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES)
+        check_int("zenoh.log_refusals_burst", self.log_refusals_burst, 0, 10_000)
+        check_number("zenoh.log_refusals_interval_s", self.log_refusals_interval_s, 1.0, 86_400.0)
         if self.mode == "client" and not (self.router_endpoints or self.connect):
             raise ConfigError("zenoh.mode 'client' needs router_endpoints (or connect)")
 
@@ -116,6 +138,8 @@ def zenoh_config_dict(cfg: BusConfig) -> dict[str, Any]:
     }
     if cfg.mode == "peer":
         doc["listen"] = {"endpoints": list(cfg.listen)}
+    link: dict[str, Any] = {"rx": {"max_message_size": cfg.max_message_bytes}}
+    doc["transport"] = {"shared_memory": {"enabled": False}, "link": link}
     tls: dict[str, Any] = {}
     if cfg.tls_root_ca:
         tls["root_ca_certificate"] = str(cfg.tls_root_ca)
@@ -125,7 +149,7 @@ def zenoh_config_dict(cfg: BusConfig) -> dict[str, Any]:
         if cfg.tls_root_ca:
             tls["enable_mtls"] = True
     if tls:
-        doc["transport"] = {"link": {"tls": tls}}
+        link["tls"] = tls
     return doc
 
 
@@ -184,6 +208,8 @@ class Bus:
         self._closed = False
         self._stop = threading.Event()
         self._declared: list[Any] = []
+        #: Refusals are what strangers can cause: a flood is counted, not logged line by line.
+        self._refusals = RateLimitedLog(log, cfg.log_refusals_burst, cfg.log_refusals_interval_s)
         self._session = _open(cfg)
         try:
             s = self._session
@@ -220,13 +246,15 @@ class Bus:
             answer = {k: v for k, v in answer.items() if k != "ok"}
             reply = ok_reply(**answer)
         except ProtocolError as e:
-            log.warning("bus: refused %s: %s: %s", key[:200], e.code, e)
+            self._refusals.log(logging.WARNING, e.code, "bus: refused %s: %s: %s", key[:200], e.code, e)
             reply = error_reply(e)
         except CvfdError as e:
-            log.warning("bus: %s failed: %s: %s", key[:200], type(e).__name__, e)
+            self._refusals.log(logging.WARNING, type(e).__name__, "bus: %s failed: %s: %s", key[:200],
+                               type(e).__name__, e)
             reply = error_reply(e)
         except Exception as e:  # noqa: BLE001 - nothing may escape the callback
-            log.exception("bus: internal error answering %s", key[:200])
+            self._refusals.log(logging.ERROR, "internal", "bus: internal error answering %s", key[:200],
+                               exc_info=True)
             reply = error_reply(_InternalError(f"internal error ({type(e).__name__}); see the daemon log"))
         query.reply(query.key_expr, reply, encoding=zenoh.Encoding.APPLICATION_JSON)
 
@@ -245,6 +273,7 @@ class Bus:
 
     def _beat(self) -> None:
         while not self._stop.wait(self.cfg.heartbeat_s):
+            self._refusals.flush_due()
             with self._lock:
                 latest = None if self._closed else self._latest
                 if latest is not None:

@@ -22,7 +22,9 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from typing import IO, Mapping
+import threading
+import time
+from typing import IO, Callable, Mapping
 
 JOURNAL = "journal"
 PLAIN = "plain"
@@ -118,3 +120,62 @@ def setup_logging(level: str | int = "INFO", stream: IO | None = None,
     for name in NOISY_LOGGERS:
         logging.getLogger(name).setLevel(max(levelno, logging.WARNING))
     return chosen
+
+
+class RateLimitedLog:
+    """At most ``burst`` records per ``interval_s`` in full, then only a count.
+
+    For what strangers can cause (refused requests): a flood must not fill the disk or
+    drown a real fault in journald. Within each interval the first ``burst`` calls are
+    logged as given; the rest are counted by ``kind`` and reported in one line when the
+    interval is over (at the next call, or at :meth:`flush_due`, which a periodic thread
+    calls so that the count of the last burst is not held back). Thread-safe."""
+
+    def __init__(self, logger: logging.Logger, burst: int = 10, interval_s: float = 60.0,
+                 clock: Callable[[], float] | None = None):
+        if isinstance(burst, bool) or not isinstance(burst, int) or burst < 0:
+            raise ValueError(f"burst: expected a whole number >= 0, got {burst!r}")
+        if not interval_s > 0:
+            raise ValueError(f"interval_s: expected seconds > 0, got {interval_s!r}")
+        self._log = logger
+        self.burst = burst
+        self.interval_s = float(interval_s)
+        self._clock = clock or time.monotonic
+        self._lock = threading.Lock()
+        self._start = self._clock()
+        self._logged = 0
+        self._suppressed: dict[str, int] = {}
+
+    def log(self, level: int, kind: str, msg: str, *args: object, exc_info: object = None) -> None:
+        """Log ``msg % args`` at ``level``, or count it under ``kind`` if over the burst."""
+        with self._lock:
+            summary = self._roll()
+            full = self._logged < self.burst
+            if full:
+                self._logged += 1
+            else:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+        if summary:
+            self._log.warning(summary)
+        if full:
+            self._log.log(level, msg, *args, exc_info=exc_info)
+
+    def flush_due(self) -> None:
+        """Report the counts of an interval that is over (call it periodically)."""
+        with self._lock:
+            summary = self._roll()
+        if summary:
+            self._log.warning(summary)
+
+    def _roll(self) -> str | None:
+        now = self._clock()
+        if now - self._start < self.interval_s:
+            return None
+        n, counts = sum(self._suppressed.values()), self._suppressed
+        elapsed = now - self._start
+        self._start, self._logged, self._suppressed = now, 0, {}
+        if not n:
+            return None
+        by_kind = ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:8])
+        return (f"{n} more like these not logged in the last {elapsed:.0f} s ({by_kind}); "
+                f"at most {self.burst} logged per {self.interval_s:g} s")

@@ -136,11 +136,13 @@ class Workstation:
         self.machine = WorkstationMachine(max_retakes=d.max_retakes, grasp_retries=d.grasp_retries,
                                           on_estop=[self._stop_motion])
         self.machine.add_listener(self._on_change)
+        self._estop_reason: str | None = None
         self._store: Store | None = None
         self._store_lock = threading.RLock()
         self._bus: Bus | None = None
         self._work: queue.Queue = queue.Queue()
         self._closing = threading.Event()
+        self._up = threading.Event()  # start() is over: commands are served
         self._threads: list[threading.Thread] = []
         self._job: _Job | None = None
         self._job_lock = threading.Lock()  # the accepted job vs. the release of the last one
@@ -157,6 +159,8 @@ class Workstation:
         #: Planning ahead (plan_ahead): its own thread and robot model (pinocchio's data
         #: are not shared between threads), and the view move being planned.
         self._ahead_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
+        #: What a bus command causes that may wait (the store): never on zenoh's thread.
+        self._side_effects = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-side-effects")
         self._ahead_model: PandaModel | None = None
         self._ahead: Future | None = None
         #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
@@ -174,13 +178,28 @@ class Workstation:
 
     # ================================================================ lifecycle
     def start(self, bus: bool = True) -> "Workstation":
+        """Open the store, the bus and the threads, then leave ``booting``; tell systemd.
+
+        The bus opens first, so an e-stop is taken during start-up too; every other
+        command is refused until the daemon is up. Start-up ends in ``idle``, or in
+        ``estopped`` (or ``fault``) when that came meanwhile; either way the daemon is up
+        and systemd is told READY. A start that fails closes what it opened and raises."""
+        try:
+            self._start(bus)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _start(self, bus: bool) -> None:
         d = self.settings.daemon
         Path(d.store_path).parent.mkdir(parents=True, exist_ok=True)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._store = Store(d.store_path, clock=self._clock, check_same_thread=False)
-        interrupted = self._store.recover_interrupted()
         if bus:
             self._bus = Bus(self.settings.bus, self.handle_command, initial_status=self.status())
+        with self._store_lock:
+            interrupted = self.store.recover_interrupted()
         for task in interrupted:
             msg = (f"task {task.id} ({task.kind} of panel {task.panel_id} slot {slot_key(task.slot_id)}) was "
                    f"interrupted by a restart: slot state unknown, not retried; check the slot by hand")
@@ -192,9 +211,14 @@ class Workstation:
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
-        self.machine.booted()
+        try:
+            self.machine.booted()
+        except StateError:
+            if self.machine.state not in ("estopped", "fault"):
+                raise
+            log.warning("start-up ended in %s (commanded while starting)", self.machine.state)
+        self._up.set()
         self.notifier.ready(self._status_line())
-        return self
 
     def wait_until_settled(self, timeout_s: float = 30.0) -> bool:
         """Wait until the worker has nothing queued and the robot is not moving (e.g.
@@ -221,6 +245,7 @@ class Workstation:
         for t in self._threads:
             t.join(timeout=30)
         self._ahead_pool.shutdown(wait=True, cancel_futures=True)
+        self._side_effects.shutdown(wait=True)
         if self._bus is not None:
             self._bus.close()
         with self._store_lock:
@@ -251,8 +276,12 @@ class Workstation:
         anything that moves the robot is queued for the worker."""
         name, args = command.name, command.args
         if name == "estop":
-            out = self.machine.estop()
-            return {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue"}
+            return self._estop(args.get("reason"), args.get("payload_problem"))
+        if not self._up.is_set() and name != "status":
+            # Nothing else while the store is being recovered: a command that waited for
+            # the store here would hold up zenoh's dispatch thread, and an e-stop behind it.
+            raise StateError(f"{name!r}: the daemon is starting up (opening the store, recovering interrupted "
+                             f"tasks); send it again once it is up", self.machine.state, name, ["estop"])
         if name == "status":
             return {"status": self.status()}
         if name == "health":
@@ -446,6 +475,24 @@ class Workstation:
             self._resumed.notify_all()
         return {"state": out.dest, "note": out.note}
 
+    def _estop(self, reason: str | None, payload_problem: str | None) -> dict:
+        """Stop first (the machine's hook), then record who asked and why."""
+        out = self.machine.estop()
+        self._estop_reason = reason
+        text = f"e-stop ({reason})" if reason else "e-stop"
+        log.warning("%s: every motion stopped (was %s)%s", text, out.source,
+                    f"; payload: {payload_problem}" if payload_problem else "")
+        self._last_error = text
+        # Stored and published off this thread: the store may be busy (a long recovery at
+        # start-up), and the bus's dispatch thread must never wait for it.
+        self._side_effects.submit(self._publish_event, {
+            "event": "estop", "reason": reason, "payload_problem": payload_problem, "from_state": out.source})
+        reply = {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue",
+                 "reason": reason}
+        if payload_problem:
+            reply["payload_problem"] = payload_problem
+        return reply
+
     def _reset(self) -> dict:
         if self.machine.state != "estopped":
             raise StateError(f"'reset' leaves the e-stop; the workstation is {self.machine.state!r}",
@@ -493,6 +540,7 @@ class Workstation:
             "slot": list(parse_slot_key(job.current)) if job and job.current else None,
             "progress": {"done": len(job.done), "skipped": len(job.skipped), "total": len(job.slots)} if job else None,
             "pause_pending": m.pause_pending, "last_error": self._last_error, "alerts": list(self._alerts),
+            "estop_reason": self._estop_reason if m.state == "estopped" else None,
             "counts": {**m.counters, "tasks_finished": self.tasks_finished},
             "teach": {"task": teach.kind, "slot": list(teach.slot_id), "phase": teach.phase} if teach else None,
             "time": self._clock(), "uptime_s": round(time.monotonic() - self._started, 3), "seq": self._seq,

@@ -110,7 +110,7 @@ class TimeScalingConfig:
 
     Attributes
     ----------
-    speed_factor : float, in (0, 1], default 1.0
+    speed_factor : float, in (0, 1], default 0.5
         Fraction of the robot's dynamic limits the trajectory may use: velocity,
         acceleration and jerk limits all become ``v * f``, ``a * f``, ``j * f``
         (the positions are untouched). The duration grows by somewhat less than
@@ -184,7 +184,7 @@ class TimeScalingConfig:
         use; the rest is left to the chain rule's other jerk terms.
     """
 
-    speed_factor: float = 1.0
+    speed_factor: float = 0.5
     safety_margin: float = 0.95
     control_period_s: float = CONTROL_PERIOD_S
     tighten: bool = True

@@ -347,6 +347,11 @@ def cmd_bench(args) -> int:
                              view=ViewConfig(distance_m=args.view_distance), json_out=args.json,
                              segmenter=build_segmenter(_config(args).perception))
         return 0
+    if args.what == "soak":
+        from cvfd.bench_soak import SoakConfig, run_soak
+
+        soak = SoakConfig(requests=args.requests, sessions=args.sessions, settle_s=args.settle, seed=args.seed)
+        return run_soak(Path(args.out or "out/bench_soak"), soak, json_out=args.json)
     if args.what == "throughput":
         from dataclasses import replace
 
@@ -510,8 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "trials of transplanting and harvesting, each a fresh panel arrival seen through the D415; "
                        "the paper's table, rates with 95%% intervals, failure reasons, JSON and pictures. "
                        "skill: segmentation and planning speed, trajectory durations. perception: "
-                       "slot-pose errors against the simulator's truth over many panels and slots, and time per slot.")
-    b.add_argument("what", nargs="?", choices=["paper", "skill", "perception", "throughput"], default="paper")
+                       "slot-pose errors against the simulator's truth over many panels and slots, and time per slot. "
+                       "soak: the daemon's memory under a flood of mixed requests from many new client sessions.")
+    b.add_argument("what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak"], default="paper")
     b.add_argument("--out", default=None, help="paper / throughput: the folder for JSON, pictures, the run's store")
     b.add_argument("--panel", action="append", type=Path, help="paper: panel spec file(s) (default: the default panel)")
     b.add_argument("--demos", type=int, default=2, help="paper: demonstrations per task and panel (default 2)")
@@ -525,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--slots", type=int, default=60, help="perception: number of slots (default 60)")
     b.add_argument("--noise-scale", type=float, default=1.0, help="perception: D415 noise x this (0: exact images)")
     b.add_argument("--view-distance", type=float, default=0.25, help="perception: camera to slot mouth (m)")
+    b.add_argument("--requests", type=int, default=100_000, help="soak: requests in all (default 100000)")
+    b.add_argument("--sessions", type=int, default=40, help="soak: concurrent client sessions (default 40)")
+    b.add_argument("--settle", type=float, default=15.0, help="soak: idle time before the last reading (s)")
     b.add_argument("--json", type=Path, help="also write the figures as JSON")
     b.set_defaults(func=cmd_bench)
 

@@ -245,9 +245,9 @@ class Workstation:
         for t in self._threads:
             t.join(timeout=30)
         self._ahead_pool.shutdown(wait=True, cancel_futures=True)
-        self._side_effects.shutdown(wait=True)
         if self._bus is not None:
             self._bus.close()
+        self._side_effects.shutdown(wait=True)  # after the bus: no e-stop comes in any more
         with self._store_lock:
             if self._store is not None:
                 self._store.close()
@@ -281,7 +281,7 @@ class Workstation:
             # Nothing else while the store is being recovered: a command that waited for
             # the store here would hold up zenoh's dispatch thread, and an e-stop behind it.
             raise StateError(f"{name!r}: the daemon is starting up (opening the store, recovering interrupted "
-                             f"tasks); send it again once it is up", self.machine.state, name, ["estop"])
+                             f"tasks); send it again once it is up", self.machine.state, name, ["estop", "status"])
         if name == "status":
             return {"status": self.status()}
         if name == "health":
@@ -485,8 +485,11 @@ class Workstation:
         self._last_error = text
         # Stored and published off this thread: the store may be busy (a long recovery at
         # start-up), and the bus's dispatch thread must never wait for it.
-        self._side_effects.submit(self._publish_event, {
-            "event": "estop", "reason": reason, "payload_problem": payload_problem, "from_state": out.source})
+        event = {"event": "estop", "reason": reason, "payload_problem": payload_problem, "from_state": out.source}
+        try:
+            self._side_effects.submit(self._publish_event, event)
+        except RuntimeError:  # closed: the e-stop stands, its record is only logged
+            log.warning("e-stop event not stored: the daemon is closing (%s)", event)
         reply = {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue",
                  "reason": reason}
         if payload_problem:

@@ -12,12 +12,9 @@ the thread that receives it — the machine's e-stop hook stops the robot at onc
 keeps stopping it until the running execution has returned (a stop that lands in the
 instant before an execution starts would otherwise be lost).
 
-One panel job (transplant or harvest) walks its slots through the machine's steps;
-every step is one method that fires exactly one trigger, so pause, resume, abort,
-faults and e-stop are the machine's business (:mod:`cvfd.daemon.machine`). For a
-harvest, *capturing* and *segmenting* take the slot pose registered when the slot was
-planted (a grown plant hides the slot's mouth from the camera); the panel's docking at
-the workstation must repeat its pose to within the harvest's tolerance.
+A panel job's steps, slot by slot, are :class:`~cvfd.daemon.job_runner.JobRunner`'s;
+this class is their host (:class:`~cvfd.daemon.job_runner.JobHost`): the store, the
+events, faults, the way to the ready pose.
 """
 
 from __future__ import annotations
@@ -25,38 +22,34 @@ from __future__ import annotations
 import logging
 import os
 import queue
-from concurrent.futures import Future, ThreadPoolExecutor
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from cvfd.daemon.bus import Bus, BusConfig
+from cvfd.daemon.job_runner import JobRunner
 from cvfd.daemon.machine import StateError, WorkstationMachine
 from cvfd.daemon.motion_gate import MotionGate
 from cvfd.daemon.notify import SystemdNotifier
 from cvfd.daemon.protocol import Command
 from cvfd.daemon.settings import CellConfig, DaemonConfig
-from cvfd.daemon.slot_work import SlotWork, TaskTimer, parse_slot_key, slot_key
-from cvfd.daemon.store import (
-    SLOT_EMPTY, SLOT_PLANTED, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError)
-from cvfd.errors import (
-    CameraError, CommunicationError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault)
+from cvfd.daemon.slot_work import TaskTimer, parse_slot_key, slot_key
+from cvfd.daemon.store import SLOT_EMPTY, SLOT_PLANTED, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
+from cvfd.errors import CommunicationError, CvfdError, DataError, PerceptionError
 from cvfd.hal.factory import Devices
 from cvfd.panel import PanelSpec, SlotId, load_panel_spec
-from cvfd.perception.captures import save_capture
-from cvfd.perception.look import ViewMove, capture_view, look_at_slot, plan_view_move
-from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
+from cvfd.perception.look import look_at_slot
+from cvfd.perception.prior import ViewConfig, slot_prior
 from cvfd.perception.segmenters import PerceptionConfig
-from cvfd.perception.slot_fit import estimate_slot_pose
-from cvfd.perception.types import Segmenter, SlotObservation
-from cvfd.planning.execute import GripperSettings, execute_motion
-from cvfd.planning.cell_model import CellModel
-from cvfd.planning.moves import ReadyMoveConfig, back_out, move_to_ready
-from cvfd.planning.planner import plan_task
+from cvfd.perception.types import Segmenter
+from cvfd.planning.execute import GripperSettings
+from cvfd.planning.moves import move_to_ready
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
@@ -88,22 +81,6 @@ class WorkstationSettings:
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     gripper: GripperSettings = field(default_factory=GripperSettings)
-
-
-@dataclass
-class _Job:
-    panel_id: str
-    spec: PanelSpec
-    kind: str
-    demonstration_id: int
-    skill: Skill
-    #: The obstacles free-space moves are checked against (None: screws only).
-    cell: CellModel | None = None
-    #: The same, on the plan-ahead thread's own robot model.
-    cell_ahead: CellModel | None = None
-    #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
-    #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
-    grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
 
 
 @dataclass
@@ -141,40 +118,28 @@ class Workstation:
         self._store_lock = threading.RLock()
         self._bus: Bus | None = None
         self._work: queue.Queue = queue.Queue()
-        self._closing = threading.Event()
+        self.closing = threading.Event()
         self._up = threading.Event()  # start() is over: commands are served
         self._threads: list[threading.Thread] = []
-        self._job: _Job | None = None
-        self._job_lock = threading.Lock()  # the accepted job vs. the release of the last one
         self._teach: _Teach | None = None
-        self._slot: SlotWork | None = None
-        self._abort_requested = False
         self._executing = threading.Event()  # a command stream is running (or starting)
-        self._estop_seen = threading.Event()  # set by the e-stop hook, cleared by reset
-        self._task_running = threading.Event()  # a task's motion plan is being executed
+        self.estop_seen = threading.Event()  # set by the e-stop hook, cleared by reset
         #: The robot as the worker moves it: nothing starts once an e-stop is accepted.
-        self.robot = MotionGate(devices.robot, self._estop_seen, self._executing)
+        self.robot = MotionGate(devices.robot, self.estop_seen, self._executing)
         self._resumed = threading.Condition()
         self._skills: dict[int, Skill] = {}
-        #: Planning ahead (plan_ahead): its own thread and robot model (pinocchio's data
-        #: are not shared between threads), and the view move being planned.
-        self._ahead_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
         #: What a bus command causes that may wait (the store): never on zenoh's thread.
         self._side_effects = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-side-effects")
-        self._ahead_model: PandaModel | None = None
-        self._ahead: Future | None = None
-        #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
-        self._seen_from: dict[SlotId, tuple[Any, SlotId]] = {}
         self._specs: dict[str, PanelSpec] = {}
         self._last_error: str | None = None
         self._alerts: list[str] = []
         self._alerted_state_since: float | None = None
-        self._camera_timeouts = 0
         self._state_since = clock()
         self._started = time.monotonic()
         self._seq = 0
-        self.tasks_finished = 0
         self._event_listeners: list[Callable[[dict], None]] = []
+        #: The panel job's steps, on the worker thread.
+        self.jobs = JobRunner(self)
 
     # ================================================================ lifecycle
     def start(self, bus: bool = True) -> "Workstation":
@@ -205,7 +170,7 @@ class Workstation:
                    f"interrupted by a restart: slot state unknown, not retried; check the slot by hand")
             log.warning(msg)
             self._last_error = msg
-            self._publish_event({"event": "task_interrupted", "task_id": task.id, "panel_id": task.panel_id,
+            self.publish_event({"event": "task_interrupted", "task_id": task.id, "panel_id": task.panel_id,
                                  "slot": list(task.slot_id), "kind": task.kind, "reason": task.outcome_reason})
         for target, name in ((self._worker, "cvfd-worker"), (self._watchdog, "cvfd-watchdog")):
             t = threading.Thread(target=target, name=name, daemon=True)
@@ -232,11 +197,11 @@ class Workstation:
 
     def close(self) -> None:
         """Stop the threads (a running motion is stopped), close the bus and the store."""
-        if self._closing.is_set():
+        if self.closing.is_set():
             return
-        self._closing.set()
+        self.closing.set()
         self.notifier.stopping()
-        if self._executing.is_set() or self._task_running.is_set():
+        if self._executing.is_set() or self.jobs.task_running.is_set():
             self.devices.robot.stop()
         if self._teach is not None:
             self._teach.stop.set()
@@ -244,7 +209,7 @@ class Workstation:
             self._resumed.notify_all()
         for t in self._threads:
             t.join(timeout=30)
-        self._ahead_pool.shutdown(wait=True, cancel_futures=True)
+        self.jobs.close()
         if self._bus is not None:
             self._bus.close()
         self._side_effects.shutdown(wait=True)  # after the bus: no e-stop comes in any more
@@ -258,6 +223,16 @@ class Workstation:
 
     def __exit__(self, *_exc: Any) -> None:
         self.close()
+
+    @contextmanager
+    def locked_store(self) -> Iterator[Store]:
+        """The store, held for the block (the worker, the bus and the watchdog share it)."""
+        with self._store_lock:
+            yield self.store
+
+    def clock(self) -> float:
+        """Wall-clock time (Unix s) the daemon stamps its records with."""
+        return self._clock()
 
     @property
     def store(self) -> Store:
@@ -376,62 +351,16 @@ class Workstation:
                     excluded[slot_key(sid)] = "slot has a task that is not finished"
                 else:
                     excluded[slot_key(sid)] = f"slot is {states.get(sid)!r}; a {kind} needs {needed!r}"
-        with self._job_lock:
-            self._job = _Job(panel_id, spec, kind, demo_id, skill, self._cell_model(spec, self.model),
-                             self._cell_model(spec, self._ahead_robot_model()))
-            self._abort_requested = False
-            self._seen_from = {}
+        with self.jobs.job_lock:
+            self.jobs.new_job(panel_id, spec, kind, demo_id, skill)
             try:
                 out = self.machine.panel_arrived(panel_id, [slot_key(s) for s in slots])
             except CvfdError:
-                self._job = None
+                self.jobs.job = None
                 raise
         self._work.put(("job",))
         return {"state": out.dest, "panel_id": panel_id, "job": kind, "slots": [list(s) for s in slots],
                 "excluded": excluded, "demonstration_id": demo_id}
-
-    def _cell_model(self, spec: PanelSpec, model: PandaModel | None) -> CellModel | None:
-        cell = self.settings.cell
-        if not cell.free_moves_in_joint_space or model is None:
-            return None
-        return cell.cell_model(model, spec)
-
-    def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot) -> CellModel | None:
-        """The panel's other collars and its tubes, where the slot's estimate puts them."""
-        return self.settings.cell.panel_model(self.model, spec, slot_id, T_base_slot)
-
-    def _ahead_robot_model(self) -> PandaModel | None:
-        d = self.settings.daemon
-        if not (d.plan_ahead and d.direct_moves):
-            return None
-        if self._ahead_model is None:
-            self._ahead_model = PandaModel()
-        return self._ahead_model
-
-    def _plan_next_view_ahead(self, work: SlotWork) -> None:
-        """While this task's motion runs: plan the camera's way from where it will end
-        to the next slot's first view (nothing moves on that thread)."""
-        job, progress = self._job, self.machine.job
-        self._ahead = None
-        if job is None or job.cell_ahead is None or progress is None or not progress.remaining:
-            return
-        if job.kind != TASK_TRANSPLANT or work.motion is None:
-            return
-        prior = slot_prior(job.spec, parse_slot_key(progress.remaining[0]))
-        view = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
-        self._ahead = self._ahead_pool.submit(
-            plan_view_move, self._ahead_model, work.motion.q_end, prior, self.devices.camera.T_hand_cam, view,
-            self.settings.planning, self.settings.time_scaling, job.cell_ahead, True)
-
-    def _planned_ahead(self, slot_id: SlotId) -> ViewMove | None:
-        future, self._ahead = self._ahead, None
-        if future is None:
-            return None
-        try:
-            move = future.result(timeout=10.0)  # finished long before the motion ended
-        except Exception:  # noqa: BLE001 - no plan ahead: planned afresh, as without
-            return None
-        return move if move.slot_id == slot_id else None
 
     def _bottom_up(self, panel_id: str, slots: list[SlotId]) -> list[SlotId]:
         """Harvest order: lowest registered slot first, so that no plant is pulled out
@@ -467,8 +396,8 @@ class Workstation:
                                            "guiding mode; send teach_stop when done"}
 
     def _abort(self) -> dict:
-        if self._task_running.is_set() and self.machine.state == "job_executing":
-            self._abort_requested = True
+        if self.jobs.task_running.is_set() and self.machine.state == "job_executing":
+            self.jobs.abort_requested = True
             return {"state": self.machine.state, "note": "abort queued: the panel is released when this motion ends"}
         out = self.machine.abort()
         with self._resumed:
@@ -487,7 +416,7 @@ class Workstation:
         # start-up), and the bus's dispatch thread must never wait for it.
         event = {"event": "estop", "reason": reason, "payload_problem": payload_problem, "from_state": out.source}
         try:
-            self._side_effects.submit(self._publish_event, event)
+            self._side_effects.submit(self.publish_event, event)
         except RuntimeError:  # closed: the e-stop stands, its record is only logged
             log.warning("e-stop event not stored: the daemon is closing (%s)", event)
         reply = {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue",
@@ -502,7 +431,7 @@ class Workstation:
                              self.machine.state, "reset", self.machine.allowed_triggers())
         self.devices.robot.recover()  # raises (typed) while a user stop is still engaged
         out = self.machine.reset()
-        self._estop_seen.clear()
+        self.estop_seen.clear()
         self._work.put(("to_ready",))
         return {"state": out.dest, "note": "e-stop reset; the arm returns to ready"}
 
@@ -526,8 +455,8 @@ class Workstation:
         with self._store_lock:
             integrity = self.store.integrity_check()
         return {"robot": {"ok": robot_ok, "detail": robot_msg},
-                "camera": {"ok": self._camera_timeouts < self.settings.daemon.camera_timeouts_to_fault,
-                           "consecutive_timeouts": self._camera_timeouts},
+                "camera": {"ok": self.jobs.camera_timeouts < self.settings.daemon.camera_timeouts_to_fault,
+                           "consecutive_timeouts": self.jobs.camera_timeouts},
                 "store": {"ok": integrity == ["ok"], "path": str(self.store.path), "detail": integrity[:3]},
                 "worker_alive": all(t.is_alive() for t in self._threads), "state": self.machine.state}
 
@@ -539,12 +468,12 @@ class Workstation:
         teach = self._teach
         return {
             "workstation": self.settings.bus.prefix, "state": m.state, "since": self._state_since,
-            "panel": job.panel if job else None, "job": self._job.kind if (job and self._job) else None,
+            "panel": job.panel if job else None, "job": self.jobs.job.kind if (job and self.jobs.job) else None,
             "slot": list(parse_slot_key(job.current)) if job and job.current else None,
             "progress": {"done": len(job.done), "skipped": len(job.skipped), "total": len(job.slots)} if job else None,
             "pause_pending": m.pause_pending, "last_error": self._last_error, "alerts": list(self._alerts),
             "estop_reason": self._estop_reason if m.state == "estopped" else None,
-            "counts": {**m.counters, "tasks_finished": self.tasks_finished},
+            "counts": {**m.counters, "tasks_finished": self.jobs.tasks_finished},
             "teach": {"task": teach.kind, "slot": list(teach.slot_id), "phase": teach.phase} if teach else None,
             "time": self._clock(), "uptime_s": round(time.monotonic() - self._started, 3), "seq": self._seq,
         }
@@ -559,15 +488,15 @@ class Workstation:
             line += f"; last error: {s['last_error'][:120]}"
         return line
 
-    def _publish_status(self) -> None:
-        if self._bus is not None and not self._closing.is_set():
+    def publish_status(self) -> None:
+        if self._bus is not None and not self.closing.is_set():
             try:
                 self._bus.publish_status(self.status())
             except CvfdError:
                 log.warning("status not published (bus closed)")
         self.notifier.status(self._status_line())
 
-    def _publish_event(self, event: dict) -> None:
+    def publish_event(self, event: dict) -> None:
         event = {"time": self._clock(), **event}
         if self._store is not None:
             with self._store_lock:
@@ -575,7 +504,7 @@ class Workstation:
                     self.store.log_event(event.get("event", "event"), event)
                 except CvfdError:
                     log.exception("event not stored")
-        if self._bus is not None and not self._closing.is_set():
+        if self._bus is not None and not self.closing.is_set():
             try:
                 self._bus.publish_event(event)
             except CvfdError:
@@ -594,26 +523,26 @@ class Workstation:
         log.info("state %s -> %s (%s)", old, new, trigger)
         report = self.machine.last_report
         job_over = (old.startswith("job_") or old == "paused") and not (new.startswith("job_") or new == "paused")
-        if job_over and report is not None and self._job is not None and report.panel == self._job.panel_id:
+        job = self.jobs.job
+        if job_over and report is not None and job is not None and report.panel == job.panel_id:
             self._panel_done(report)
-        self._publish_status()
+        self.publish_status()
 
     def _panel_done(self, report) -> None:
-        with self._job_lock:
-            job = self._job
-            self._job = None
+        with self.jobs.job_lock:
+            job, self.jobs.job = self.jobs.job, None
         with self._store_lock:
             try:
                 self.store.release_panel(report.panel)
             except CvfdError:
                 log.exception("panel %s not released in the store", report.panel)
-        self._publish_event({
+        self.publish_event({
             "event": "panel_done", "panel_id": report.panel, "job": job.kind if job else None,
             "ended_by": report.ended_by, "completed": report.completed, "done": list(report.done),
             "skipped": dict(report.skipped), "not_started": list(report.remaining),
             "interrupted": report.interrupted, "interrupted_step": report.interrupted_step})
 
-    def _error(self, message: str) -> None:
+    def error(self, message: str) -> None:
         self._last_error = message
         log.warning(message)
 
@@ -622,7 +551,7 @@ class Workstation:
         """The machine's e-stop hook (any thread): stop the robot now, and again until
         the execution that may be starting right now has returned."""
         robot = self.devices.robot
-        self._estop_seen.set()  # before the machine's state changes: the worker reads this
+        self.estop_seen.set()  # before the machine's state changes: the worker reads this
         robot.stop()
 
         def keep_stopping() -> None:
@@ -636,11 +565,11 @@ class Workstation:
     # ================================================================ watchdog
     def _watchdog(self) -> None:
         d = self.settings.daemon
-        while not self._closing.wait(d.watchdog_period_s):
+        while not self.closing.wait(d.watchdog_period_s):
             try:
                 self._check_devices()
                 self._check_alerts()
-                self._publish_status()
+                self.publish_status()
                 if all(t.is_alive() for t in self._threads if t is not threading.current_thread()):
                     self.notifier.watchdog()
             except Exception:  # noqa: BLE001 - the watchdog must outlive any bug it meets
@@ -652,15 +581,15 @@ class Workstation:
         try:
             self.devices.robot.state()
         except CommunicationError as e:
-            self._device_fault(f"robot not answering: {e}")
+            self.device_fault(f"robot not answering: {e}")
 
-    def _device_fault(self, message: str) -> None:
-        self._error(message)
+    def device_fault(self, message: str) -> None:
+        self.error(message)
         try:
             self.machine.robot_fault(message)
         except StateError:
             pass  # already in fault or e-stop
-        self._publish_event({"event": "fault", "reason": message})
+        self.publish_event({"event": "fault", "reason": message})
 
     def _check_alerts(self) -> None:
         state = self.machine.state
@@ -674,18 +603,18 @@ class Workstation:
                     f"{self._last_error or 'no error recorded'}")
             self._alerts.append(text)
             log.error("ALERT %s", text)
-            self._publish_event({"event": "alert", "state": state, "seconds": waited, "message": text})
+            self.publish_event({"event": "alert", "state": state, "seconds": waited, "message": text})
 
     # ================================================================ worker
     def _worker(self) -> None:
-        while not self._closing.is_set():
+        while not self.closing.is_set():
             try:
                 item = self._work.get(timeout=0.1)
             except queue.Empty:
                 continue
             try:
-                {"job": self._run_job, "teach": self._run_teach, "recover": self._run_recover,
-                 "to_ready": self._run_to_ready}[item[0]]()
+                {"job": self.jobs.run_job, "teach": self._run_teach, "recover": self._run_recover,
+                 "to_ready": self.run_to_ready}[item[0]]()
             except Exception as e:  # noqa: BLE001 - a bug must not kill the daemon
                 self._worker_failed(item[0], e)
             finally:
@@ -693,14 +622,14 @@ class Workstation:
 
     def _worker_failed(self, what: str, e: Exception) -> None:
         log.error("worker: %s failed", what, exc_info=e)
-        self._error(f"internal error in {what} ({type(e).__name__}: {e}); see the log")
+        self.error(f"internal error in {what} ({type(e).__name__}: {e}); see the log")
         if self.machine.state not in ("fault", "estopped", "idle"):
             try:
                 self.machine.robot_fault(self._last_error or "internal error")
             except StateError:
                 pass
 
-    def _fire(self, trigger: Callable[..., Any], *args: Any) -> Any:
+    def fire(self, trigger: Callable[..., Any], *args: Any) -> Any:
         """Fire a trigger from the worker; None if the machine moved on meanwhile
         (e-stop, abort, a fault from the watchdog)."""
         try:
@@ -709,192 +638,38 @@ class Workstation:
             log.info("worker: %s", e)
             return None
 
-    def _wait_runnable(self) -> str:
+    def wait_runnable(self) -> str:
         """The machine's state once it is not paused (or the daemon closes)."""
         with self._resumed:
-            while self.machine.state == "paused" and not self._closing.is_set():
+            while self.machine.state == "paused" and not self.closing.is_set():
                 self._resumed.wait(0.2)
         return self.machine.state
 
-    def _to_ready(self) -> float:
+    def to_ready(self) -> float:
         """Back out of the panel and move to the ready pose (through the e-stop gate);
         raises PlanningError or the robot's fault."""
         return move_to_ready(self.robot, self.model, self.settings.time_scaling, self.settings.planning)
 
-    def _run_to_ready(self) -> None:
+    def run_to_ready(self) -> None:
         try:
-            self._to_ready()
+            self.to_ready()
         except CvfdError as e:
-            self._error(f"could not return to the ready pose: {e}")
+            self.error(f"could not return to the ready pose: {e}")
 
     def _run_recover(self) -> None:
         robot = self.robot
         try:
             robot.recover()
-            self._to_ready()
+            self.to_ready()
             self.devices.gripper.move(self.devices.gripper.max_width_m)
         except CvfdError as e:
-            self._error(f"recovery failed, operator needed: {e}")
+            self.error(f"recovery failed, operator needed: {e}")
             return
-        self._camera_timeouts = 0
-        self._fire(self.machine.recovered)
+        self.jobs.camera_timeouts = 0
+        self.fire(self.machine.recovered)
 
     # ---------------------------------------------------------------- the panel job
-    def _run_job(self) -> None:
-        m = self.machine
-        steps = {"job_capturing": self._capture, "job_segmenting": self._segment, "job_planning": self._plan,
-                 "job_executing": self._execute, "job_logging": self._log_task}
-        while not self._closing.is_set():
-            state = self._wait_runnable()
-            job = m.job
-            if job is None or not state.startswith("job_") or self._estop_seen.is_set():
-                break
-            if state == "job_ready":
-                self._slot = None
-                if self._abort_requested:
-                    self._fire(m.abort)
-                elif not job.remaining:
-                    self._fire(m.job_done)
-                else:
-                    self._start_slot()
-                continue
-            steps[state]()
-        work = self._slot
-        if work is not None and work.task_id is not None and work.report is not None and work.report.completed:
-            # The job ended (abort, e-stop, fault) after the motion, before the log step.
-            self._finish(True, "success (the job ended before the task was logged)")
-        self._slot = None
-        if m.state not in ("fault", "estopped") and not self._closing.is_set() and not self._estop_seen.is_set():
-            self._run_to_ready()
-
-    def _start_slot(self) -> None:
-        job = self._job
-        assert job is not None
-        out = self._fire(self.machine.slot_started)
-        if out is None:
-            return
-        sid = parse_slot_key(self.machine.job.current)
-        self._slot = SlotWork(job.panel_id, sid, job.kind, TaskTimer(self.devices.robot))
-        self._publish_status()
-
-    def _capture(self) -> None:
-        work, job = self._slot, self._job
-        assert work is not None and job is not None
-        if work.kind == TASK_HARVEST:
-            with self._store_lock:
-                record = self.store.slot(work.panel_id, work.slot_id)
-            if record is None or record.pose is None:
-                self._fire(self.machine.perception_refused, "no registered pose for this slot")
-                return
-            work.T_base_slot = record.pose
-            self._fire(self.machine.captured)
-            return
-        reused = self._seen_from.pop(work.slot_id, None) if self.machine.job.view == 0 else None
-        if reused is not None:  # this slot was estimated in an earlier slot's image
-            work.estimate, work.seen_from = reused
-            self._fire(self.machine.captured)
-            return
-        views = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))
-        view = views[min(self.machine.job.view, len(views) - 1)]
-        prior = slot_prior(job.spec, work.slot_id)
-        try:
-            with work.timer.robot("view_motion"), work.timer.wall("capture"):
-                work.capture = self._move_and_capture(prior, view, first_view=self.machine.job.view == 0)
-        except CameraError as e:
-            self._camera_timeouts += 1
-            if self._camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:
-                self._device_fault(f"camera not answering: {self._camera_timeouts} frames in a row never came "
-                                   f"({e}); check its USB cable, then send recover")
-            else:
-                self._fire(self.machine.perception_refused, f"no frame: {e}")
-            return
-        except PlanningError as e:
-            self._fire(self.machine.perception_refused, f"view pose not reachable: {e}")
-            return
-        except RobotFault as e:
-            self._robot_fault(e, holding=False)
-            return
-        self._camera_timeouts = 0
-        if self.settings.daemon.save_captures:
-            folder = self.data_dir / "captures" / work.panel_id
-            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_view{self.machine.job.view}_{int(self._clock())}"
-            work.captures += [str(p) for p in save_capture(folder, name, work.capture.frame)]
-        self._fire(self.machine.captured)
-
-    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool):
-        """The camera to ``view`` and an image. The first view of a slot comes after a
-        task: with direct moves, straight there if the way is clear, else back out of
-        the panel first, else through the ready pose; without, through the ready pose."""
-        ts, rmrc, d = self.settings.time_scaling, self.settings.planning, self.settings.daemon
-        cell = self._job.cell if self._job is not None else None
-
-        def capture(**kw):
-            return capture_view(self.robot, self.devices.camera, self.model, prior, view, rmrc, ts, cell=cell, **kw)
-
-        if not first_view:
-            return capture()
-        if not d.direct_moves:
-            self._to_ready()
-            return capture()
-        if cell is not None:
-            try:
-                # refused before anything moves
-                return capture(require_clear=True, planned=self._planned_ahead(prior.slot_id))
-            except PlanningError:
-                pass
-        back_out(self.robot, self.model, ts, rmrc, ReadyMoveConfig(retreat_m=d.view_retreat_m))
-        try:
-            return capture()
-        except PlanningError:
-            self._to_ready()  # from ready, the usual way
-            return capture()
-
-    def _segment(self) -> None:
-        work, job = self._slot, self._job
-        assert work is not None and job is not None
-        if work.kind == TASK_HARVEST:
-            self._fire(self.machine.segmented)
-            return
-        if work.estimate is None:
-            try:
-                with work.timer.wall("slot_fit"):
-                    work.estimate = estimate_slot_pose(
-                        SlotObservation(work.capture.frame, work.capture.T_base_cam,
-                                        slot_prior(job.spec, work.slot_id)), self.segmenter)
-            except PerceptionError as e:
-                self._fire(self.machine.perception_refused, str(e))
-                return
-            if self.settings.daemon.reuse_views:
-                with work.timer.wall("slot_fit"):
-                    self._estimate_neighbours(work)
-        work.T_base_slot = work.estimate.T_base_slot
-        with self._store_lock:
-            self.store.set_slot(work.panel_id, work.slot_id, SLOT_EMPTY, work.T_base_slot, work.estimate.quality)
-        self._fire(self.machine.segmented)
-
-    def _estimate_neighbours(self, work: SlotWork) -> None:
-        """Estimate the job's remaining slots that this image shows near its centre, and
-        keep the confident fits for when their turn comes (their own view move is saved)."""
-        job, d = self._job, self.settings.daemon
-        frame, T_base_cam = work.capture.frame, work.capture.T_base_cam
-        K = frame.intrinsics
-        centre, half = np.array([K.cx, K.cy]), 0.5 * K.width
-        for key in self.machine.job.remaining:
-            sid = parse_slot_key(key)
-            if sid in self._seen_from:
-                continue
-            prior = slot_prior(job.spec, sid)
-            p_cam = T_base_cam.actInv(prior.T_base_slot.translation)
-            if p_cam[2] <= 0 or np.linalg.norm(K.project(p_cam)[0] - centre) > d.reuse_max_offset * half:
-                continue
-            try:
-                est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), self.segmenter)
-            except PerceptionError:
-                continue
-            if est.axis_sigma_rad <= d.reuse_max_axis_sigma_rad and est.position_sigma_m <= d.reuse_max_position_sigma_m:
-                self._seen_from[sid] = (est, work.slot_id)
-
-    def _next_pod_cell(self) -> int | None:
+    def next_pod_cell(self) -> int | None:
         with self._store_lock:
             cell = int(self.store.value(TRAY_NEXT_CELL, 0))
             if cell >= self.settings.cell.n_pod_cells:
@@ -903,167 +678,29 @@ class Workstation:
             self.store.set_value(TRAY_NEXT_CELL, cell + 1)
         return cell
 
-    def _plan(self) -> None:
-        work, job = self._slot, self._job
-        assert work is not None and job is not None
-        robot = self.robot
-        direct = self.settings.daemon.direct_moves
-        try:
-            with work.timer.robot("ready_motion"):
-                if not direct:
-                    self._to_ready()
-                elif work.kind == TASK_HARVEST:
-                    back_out(robot, self.model, self.settings.time_scaling, self.settings.planning)
-        except PlanningError as e:
-            self._fire(self.machine.plan_failed, f"no way back to the ready pose: {e}")
-            return
-        except RobotFault as e:
-            self._robot_fault(e, holding=False)
-            return
-        if work.kind == TASK_TRANSPLANT:
-            if work.pod_cell is None:
-                work.pod_cell = self._next_pod_cell()
-            if work.pod_cell is None:
-                self._fire(self.machine.plan_failed, "the sapling tray is empty: refill it, then send tray_refilled")
-                return
-            objects = {"pod": self.settings.cell.T_base_pod(work.pod_cell), "slot": work.T_base_slot}
-        else:
-            objects = {"slot": work.T_base_slot, "tray": self.settings.cell.T_base_collection_tray}
-        panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot)
-
-        def plan(turns_rad):
-            with work.timer.wall("planning"):
-                return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
-                                 self.settings.time_scaling, cell=job.cell, panel=panel, turns_rad=turns_rad,
-                                 tilts_rad=self.settings.cell.grasp_tilts_rad,
-                                 first=job.grasp_by_tube.get(work.slot_id[0]))
-
-        turns = self.settings.cell.slot_turns_rad
-        try:
-            try:
-                # From here, only at the first turn: trying every turn costs more than
-                # the way to the ready pose.
-                work.motion = plan(turns[:1] if direct else turns)
-            except PlanningError:
-                if not direct:
-                    raise
-                # Not from here: from the ready pose, as the demonstration started.
-                with work.timer.robot("ready_motion"):
-                    self._to_ready()
-                work.motion = plan(turns)
-        except (PlanningError, DataError) as e:
-            self._fire(self.machine.plan_failed, str(e))
-            return
-        except RobotFault as e:
-            self._robot_fault(e, holding=False)
-            return
-        job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
-        self._fire(self.machine.planned)
-
-    def _execute(self) -> None:
-        work, job = self._slot, self._job
-        assert work is not None and job is not None
-        with self._store_lock:
-            try:
-                work.task_id = self.store.begin_task(work.panel_id, work.slot_id, job.kind, job.demonstration_id)
-            except StoreError as e:
-                self._fire(self.machine.grasp_failed, f"refused by the store: {e}")
-                return
-        self._task_running.set()
-        try:
-            if self.machine.state != "job_executing" or self._estop_seen.is_set():  # e-stopped: never start
-                report = None
-            else:
-                with self._store_lock:
-                    self.store.task_running(work.task_id)
-                t0 = work.timer.robot_now()
-                self._plan_next_view_ahead(work)
-                report = execute_motion(work.motion, self.robot, self.devices.gripper,
-                                        self.settings.gripper)
-                # The arm's streams are the motion; the rest of the robot's time, the hand.
-                work.timer.add("motion", report.executed_s)
-                work.timer.add("gripper", max(work.timer.robot_now() - t0 - report.executed_s, 0.0))
-        finally:
-            self._task_running.clear()
-        work.report = report
-        holding = report is not None and _holding(work.motion, report)
-        if report is not None and report.completed:
-            if self._fire(self.machine.executed) is None:  # e-stopped just as the motion ended
-                self._finish(True, "success (the motion ended before the e-stop)")
-            return
-        if self._estop_seen.is_set() or self.machine.state == "estopped" or report is None:
-            self._finish(False, "e-stop during the motion" if report else "e-stopped before the motion",
-                         slot_unknown=holding)
-            return
-        if isinstance(report.fault, GripperError):
-            self._finish(False, f"grasp failed: {report.fault}", slot_unknown=False)
-            try:
-                self.devices.gripper.move(self.devices.gripper.max_width_m)
-                self._to_ready()
-            except CvfdError as e:
-                self._robot_fault(e, holding=False)
-                return
-            work.pod_cell = None  # the retry takes the next pod
-            self._fire(self.machine.grasp_failed, str(report.fault))
-            return
-        fault = report.fault if report.fault is not None else RobotFault("the motion stopped before its end")
-        self._finish(False, f"robot fault: {fault}", slot_unknown=holding)
-        self._robot_fault(fault, holding=holding)
-
-    def _finish(self, succeeded: bool, reason: str, slot_unknown: bool = False) -> None:
-        work = self._slot
-        assert work is not None and work.task_id is not None
-        metrics = work.timer.metrics()
-        if work.estimate is not None:
-            metrics["slot_quality"] = float(work.estimate.quality)
-            metrics["slot_position_sigma_m"] = float(work.estimate.position_sigma_m)
-        if work.motion is not None:
-            metrics["planned_motion_s"] = float(work.motion.trajectory.duration)
-            metrics["turn_about_slot_axis_deg"] = float(np.degrees(work.motion.turn_rad))
-            metrics["grasp_tilt_deg"] = float(np.degrees(work.motion.tilt_rad))
-        if work.pod_cell is not None:
-            metrics["pod_cell"] = work.pod_cell
-        if work.seen_from is not None:
-            metrics["seen_from_slot"] = list(work.seen_from)
-        if work.capture is not None:
-            metrics["view_planned_ahead"] = bool(work.capture.planned_ahead)
-        with self._store_lock:
-            self.store.finish_task(work.task_id, succeeded, reason, metrics, work.captures,
-                                   pose=work.T_base_slot if succeeded else None, slot_unknown=slot_unknown)
-        self.tasks_finished += 1
-        self._publish_event({"event": "task_result", "task_id": work.task_id, "panel_id": work.panel_id,
-                             "slot": list(work.slot_id), "kind": work.kind, "succeeded": succeeded,
-                             "reason": reason, "slot_unknown": slot_unknown, "metrics": metrics,
-                             "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot)})
-        work.task_id = None
-
-    def _log_task(self) -> None:
-        self._finish(True, "success")
-        self._fire(self.machine.logged)
-
-    def _robot_fault(self, fault: Exception, holding: bool) -> None:
+    def robot_fault(self, fault: Exception, holding: bool) -> None:
         """A reflex or a lost link stops the job; recover where it is safe (nothing in
         the hand, the robot clears its error, the way to ready is free), else wait for
         the operator (``recover`` once the arm is clear)."""
         message = f"robot fault: {fault}"
-        self._error(message)
-        if self._fire(self.machine.robot_fault, message) is None:
+        self.error(message)
+        if self.fire(self.machine.robot_fault, message) is None:
             return
-        self._publish_event({"event": "fault", "reason": message, "holding": holding})
-        if self._estop_seen.is_set():
+        self.publish_event({"event": "fault", "reason": message, "holding": holding})
+        if self.estop_seen.is_set():
             return  # e-stopped meanwhile: nothing moves until reset
         if holding:
-            self._error(f"{message.rstrip('.')}. Operator needed: the hand may hold a pod or a plant next to the panel; "
+            self.error(f"{message.rstrip('.')}. Operator needed: the hand may hold a pod or a plant next to the panel; "
                         "free the arm by hand, then send recover")
             return
         try:
             self.devices.robot.recover()
-            self._to_ready()
+            self.to_ready()
         except CvfdError as e:
-            self._error(f"{message.rstrip('.')}. Automatic recovery failed ({e}); operator needed: free the arm, then "
+            self.error(f"{message.rstrip('.')}. Automatic recovery failed ({e}); operator needed: free the arm, then "
                         "send recover")
             return
-        self._fire(self.machine.recovered)
+        self.fire(self.machine.recovered)
 
     # ---------------------------------------------------------------- teaching
     def _run_teach(self) -> None:
@@ -1073,7 +710,7 @@ class Workstation:
         try:
             event = self._teach_session(teach)
         except CvfdError as e:
-            self._error(f"teaching failed: {e}")
+            self.error(f"teaching failed: {e}")
             event = {"event": "teach_failed", "task": teach.kind, "reason": str(e)}
             try:
                 self.devices.robot.stop_guiding()
@@ -1081,10 +718,10 @@ class Workstation:
                 pass
         finally:
             self._teach = None
-            self._fire(self.machine.teach_stop)
+            self.fire(self.machine.teach_stop)
         # Published once the daemon is idle again: whoever waits for it may send the next command.
         if event is not None:
-            self._publish_event(event)
+            self.publish_event(event)
 
     def _teach_session(self, teach: _Teach) -> dict:
         robot, cell = self.robot, self.settings.cell
@@ -1096,10 +733,10 @@ class Workstation:
                     self.store.set_slot(teach.panel_id, sid, SLOT_EMPTY)
         timer = TaskTimer(robot)
         pod_cell = None
-        self._to_ready()
+        self.to_ready()
         if teach.kind == TASK_TRANSPLANT:
             teach.phase = "looking"
-            self._publish_status()
+            self.publish_status()
             seen = look_at_slot(robot, self.devices.camera, self.model, slot_prior(spec, teach.slot_id),
                                 self.segmenter, ViewConfig(distance_m=self.settings.perception.view_distance_m),
                                 self.settings.planning, self.settings.time_scaling)
@@ -1109,8 +746,8 @@ class Workstation:
             T_slot = seen.estimate.T_base_slot
             with self._store_lock:
                 self.store.set_slot(teach.panel_id, teach.slot_id, SLOT_EMPTY, T_slot, seen.estimate.quality)
-            self._to_ready()
-            pod_cell = self._next_pod_cell()
+            self.to_ready()
+            pod_cell = self.next_pod_cell()
             if pod_cell is None:
                 raise DataError("the sapling tray is empty: refill it, then send tray_refilled")
             objects = {"pod": cell.T_base_pod(pod_cell), "slot": T_slot}
@@ -1119,18 +756,18 @@ class Workstation:
                 T_slot = self.store.slot(teach.panel_id, teach.slot_id).pose
             objects = {"slot": T_slot, "tray": cell.T_base_collection_tray}
         teach.phase = "guiding"
-        self._publish_status()
+        self.publish_status()
         robot.start_guiding()
         if self.teacher is not None:
             self.teacher(teach.kind, teach.slot_id, pod_cell)
             teach.phase = "guided"
-            self._publish_status()
+            self.publish_status()
         while not teach.stop.wait(0.05):
-            if self.machine.state != "teaching" or self._closing.is_set():
+            if self.machine.state != "teaching" or self.closing.is_set():
                 break
         teach.phase = "saving"
         recording = robot.stop_guiding()
-        if self.machine.state != "teaching" or self._closing.is_set():
+        if self.machine.state != "teaching" or self.closing.is_set():
             raise DataError(f"teaching ended in state {self.machine.state!r}: the demonstration is discarded")
         demo = demonstration_from_recording(
             recording.t, recording.q, recording.gripper_width_m, self.model, TaskInstance(objects),
@@ -1151,15 +788,3 @@ class Workstation:
                              "path": str(path), "duration_s": float(demo.duration),
                              "segments": skill.segmentation.n_segments, "panel_id": teach.panel_id,
                              "slot": list(teach.slot_id), "pod_cell": pod_cell})
-
-
-def _holding(motion, report) -> bool:
-    """Whether the hand may hold the object when the execution stopped: the last gripper
-    action of the steps that ran was a grasp that held (a reflex after the release, on
-    the way back, leaves the hand empty)."""
-    from cvfd.skill.gripper_events import GripperAction
-
-    actions = [st.action for st in motion.steps[:report.steps_done] if st.action is not None]
-    if report.grasps and not report.grasps[-1].held:
-        return False
-    return bool(actions) and actions[-1] is GripperAction.GRASP

@@ -1,0 +1,478 @@
+"""One panel job, slot by slot: the steps the worker thread runs for each slot.
+
+:class:`JobRunner` walks the machine's job states (``job_ready`` → capturing →
+segmenting → planning → executing → logging → ``job_ready`` …): each step is one
+method that fires exactly one trigger, so pause, resume, abort, faults and e-stop stay
+the machine's business (:mod:`cvfd.daemon.machine`). It runs on the daemon's worker
+thread only (the only thread that moves the robot, and only after the task's intent is
+committed to the store) and reaches the rest of the daemon through its
+:class:`JobHost` (the :class:`~cvfd.daemon.workstation.Workstation`).
+
+For a harvest, *capturing* and *segmenting* take the slot pose registered when the
+slot was planted (a grown plant hides the slot's mouth from the camera); the panel's
+docking at the workstation must repeat its pose to within the harvest's tolerance.
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import AbstractContextManager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from cvfd.daemon.machine import WorkstationMachine
+from cvfd.daemon.slot_work import SlotWork, TaskTimer, parse_slot_key
+from cvfd.daemon.store import SLOT_EMPTY, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
+from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
+from cvfd.hal.factory import Devices
+from cvfd.hal.protocols import Robot
+from cvfd.panel import PanelSpec, SlotId
+from cvfd.perception.captures import save_capture
+from cvfd.perception.look import ViewMove, capture_view, plan_view_move
+from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
+from cvfd.perception.slot_fit import estimate_slot_pose
+from cvfd.perception.types import Segmenter, SlotObservation
+from cvfd.planning.cell_model import CellModel
+from cvfd.planning.execute import execute_motion
+from cvfd.planning.moves import ReadyMoveConfig, back_out
+from cvfd.planning.planner import plan_task
+from cvfd.planning.robot_model import PandaModel
+from cvfd.screw.se3 import pose_to_json
+from cvfd.skill.skill import Skill
+
+
+@dataclass
+class Job:
+    """The accepted panel job: what it works with, fixed for its slots."""
+
+    panel_id: str
+    spec: PanelSpec
+    kind: str
+    demonstration_id: int
+    skill: Skill
+    #: The obstacles free-space moves are checked against (None: screws only).
+    cell: CellModel | None = None
+    #: The same, on the plan-ahead thread's own robot model.
+    cell_ahead: CellModel | None = None
+    #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
+    #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
+    grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
+
+
+class JobHost(Protocol):
+    """What the runner uses of the daemon around it."""
+
+    settings: Any  # WorkstationSettings
+    devices: Devices
+    model: PandaModel
+    segmenter: Segmenter
+    machine: WorkstationMachine
+    #: The robot behind the e-stop gate: every motion goes through it.
+    robot: Robot
+    data_dir: Path
+    estop_seen: threading.Event
+    closing: threading.Event
+
+    def fire(self, trigger: Callable[..., Any], *args: Any) -> Any: ...
+    def robot_fault(self, fault: Exception, holding: bool) -> None: ...
+    def device_fault(self, message: str) -> None: ...
+    def to_ready(self) -> float: ...
+    def run_to_ready(self) -> None: ...
+    def wait_runnable(self) -> str: ...
+    def next_pod_cell(self) -> int | None: ...
+    def locked_store(self) -> AbstractContextManager[Store]: ...
+    def publish_event(self, event: dict) -> None: ...
+    def publish_status(self) -> None: ...
+    def clock(self) -> float: ...
+
+
+class JobRunner:
+    """The panel job's steps (see the module docstring). ``job`` is the accepted job
+    (None between panels), ``slot`` the slot in progress."""
+
+    def __init__(self, host: JobHost):
+        self.host = host
+        self.settings = host.settings
+        self.devices = host.devices
+        self.model = host.model
+        self.robot = host.robot
+        self.machine = host.machine
+        self.segmenter = host.segmenter
+        self.data_dir = host.data_dir
+        self.job: Job | None = None
+        self.job_lock = threading.Lock()  # the accepted job vs. the release of the last one
+        self.slot: SlotWork | None = None
+        self.abort_requested = False
+        self.task_running = threading.Event()  # a task's motion plan is being executed
+        self.camera_timeouts = 0
+        self.tasks_finished = 0
+        #: Planning ahead (plan_ahead): its own thread and robot model (pinocchio's data
+        #: are not shared between threads), and the view move being planned.
+        self._ahead_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
+        self._ahead_model: PandaModel | None = None
+        self._ahead: Future | None = None
+        #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
+        self._seen_from: dict[SlotId, tuple[Any, SlotId]] = {}
+
+    def new_job(self, panel_id: str, spec: PanelSpec, kind: str, demonstration_id: int, skill: Skill) -> Job:
+        """The job for a panel that arrives (call with :attr:`job_lock` held)."""
+        self.abort_requested = False
+        self._seen_from = {}
+        self.job = Job(panel_id, spec, kind, demonstration_id, skill, self._cell_model(spec, self.model),
+                       self._cell_model(spec, self._ahead_robot_model()))
+        return self.job
+
+    def close(self) -> None:
+        self._ahead_pool.shutdown(wait=True, cancel_futures=True)
+
+    def _cell_model(self, spec: PanelSpec, model: PandaModel | None) -> CellModel | None:
+        cell = self.settings.cell
+        if not cell.free_moves_in_joint_space or model is None:
+            return None
+        return cell.cell_model(model, spec)
+
+    def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot) -> CellModel | None:
+        """The panel's other collars and its tubes, where the slot's estimate puts them."""
+        return self.settings.cell.panel_model(self.model, spec, slot_id, T_base_slot)
+
+    def _ahead_robot_model(self) -> PandaModel | None:
+        d = self.settings.daemon
+        if not (d.plan_ahead and d.direct_moves):
+            return None
+        if self._ahead_model is None:
+            self._ahead_model = PandaModel()
+        return self._ahead_model
+
+    def _plan_next_view_ahead(self, work: SlotWork) -> None:
+        """While this task's motion runs: plan the camera's way from where it will end
+        to the next slot's first view (nothing moves on that thread)."""
+        job, progress = self.job, self.machine.job
+        self._ahead = None
+        if job is None or job.cell_ahead is None or progress is None or not progress.remaining:
+            return
+        if job.kind != TASK_TRANSPLANT or work.motion is None:
+            return
+        prior = slot_prior(job.spec, parse_slot_key(progress.remaining[0]))
+        view = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
+        self._ahead = self._ahead_pool.submit(
+            plan_view_move, self._ahead_model, work.motion.q_end, prior, self.devices.camera.T_hand_cam, view,
+            self.settings.planning, self.settings.time_scaling, job.cell_ahead, True)
+
+    def _planned_ahead(self, slot_id: SlotId) -> ViewMove | None:
+        future, self._ahead = self._ahead, None
+        if future is None:
+            return None
+        try:
+            move = future.result(timeout=10.0)  # finished long before the motion ended
+        except Exception:  # noqa: BLE001 - no plan ahead: planned afresh, as without
+            return None
+        return move if move.slot_id == slot_id else None
+
+    def run_job(self) -> None:
+        m = self.machine
+        steps = {"job_capturing": self._capture, "job_segmenting": self._segment, "job_planning": self._plan,
+                 "job_executing": self._execute, "job_logging": self._log_task}
+        while not self.host.closing.is_set():
+            state = self.host.wait_runnable()
+            job = m.job
+            if job is None or not state.startswith("job_") or self.host.estop_seen.is_set():
+                break
+            if state == "job_ready":
+                self.slot = None
+                if self.abort_requested:
+                    self.host.fire(m.abort)
+                elif not job.remaining:
+                    self.host.fire(m.job_done)
+                else:
+                    self._start_slot()
+                continue
+            steps[state]()
+        work = self.slot
+        if work is not None and work.task_id is not None and work.report is not None and work.report.completed:
+            # The job ended (abort, e-stop, fault) after the motion, before the log step.
+            self._finish(True, "success (the job ended before the task was logged)")
+        self.slot = None
+        if m.state not in ("fault", "estopped") and not self.host.closing.is_set() and not self.host.estop_seen.is_set():
+            self.host.run_to_ready()
+
+    def _start_slot(self) -> None:
+        job = self.job
+        assert job is not None
+        out = self.host.fire(self.machine.slot_started)
+        if out is None:
+            return
+        sid = parse_slot_key(self.machine.job.current)
+        self.slot = SlotWork(job.panel_id, sid, job.kind, TaskTimer(self.devices.robot))
+        self.host.publish_status()
+
+    def _capture(self) -> None:
+        work, job = self.slot, self.job
+        assert work is not None and job is not None
+        if work.kind == TASK_HARVEST:
+            with self.host.locked_store() as store:
+                record = store.slot(work.panel_id, work.slot_id)
+            if record is None or record.pose is None:
+                self.host.fire(self.machine.perception_refused, "no registered pose for this slot")
+                return
+            work.T_base_slot = record.pose
+            self.host.fire(self.machine.captured)
+            return
+        reused = self._seen_from.pop(work.slot_id, None) if self.machine.job.view == 0 else None
+        if reused is not None:  # this slot was estimated in an earlier slot's image
+            work.estimate, work.seen_from = reused
+            self.host.fire(self.machine.captured)
+            return
+        views = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))
+        view = views[min(self.machine.job.view, len(views) - 1)]
+        prior = slot_prior(job.spec, work.slot_id)
+        try:
+            with work.timer.robot("view_motion"), work.timer.wall("capture"):
+                work.capture = self._move_and_capture(prior, view, first_view=self.machine.job.view == 0)
+        except CameraError as e:
+            self.camera_timeouts += 1
+            if self.camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:
+                self.host.device_fault(f"camera not answering: {self.camera_timeouts} frames in a row never came "
+                                   f"({e}); check its USB cable, then send recover")
+            else:
+                self.host.fire(self.machine.perception_refused, f"no frame: {e}")
+            return
+        except PlanningError as e:
+            self.host.fire(self.machine.perception_refused, f"view pose not reachable: {e}")
+            return
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return
+        self.camera_timeouts = 0
+        if self.settings.daemon.save_captures:
+            folder = self.data_dir / "captures" / work.panel_id
+            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_view{self.machine.job.view}_{int(self.host.clock())}"
+            work.captures += [str(p) for p in save_capture(folder, name, work.capture.frame)]
+        self.host.fire(self.machine.captured)
+
+    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool):
+        """The camera to ``view`` and an image. The first view of a slot comes after a
+        task: with direct moves, straight there if the way is clear, else back out of
+        the panel first, else through the ready pose; without, through the ready pose."""
+        ts, rmrc, d = self.settings.time_scaling, self.settings.planning, self.settings.daemon
+        cell = self.job.cell if self.job is not None else None
+
+        def capture(**kw):
+            return capture_view(self.robot, self.devices.camera, self.model, prior, view, rmrc, ts, cell=cell, **kw)
+
+        if not first_view:
+            return capture()
+        if not d.direct_moves:
+            self.host.to_ready()
+            return capture()
+        if cell is not None:
+            try:
+                # refused before anything moves
+                return capture(require_clear=True, planned=self._planned_ahead(prior.slot_id))
+            except PlanningError:
+                pass
+        back_out(self.robot, self.model, ts, rmrc, ReadyMoveConfig(retreat_m=d.view_retreat_m))
+        try:
+            return capture()
+        except PlanningError:
+            self.host.to_ready()  # from ready, the usual way
+            return capture()
+
+    def _segment(self) -> None:
+        work, job = self.slot, self.job
+        assert work is not None and job is not None
+        if work.kind == TASK_HARVEST:
+            self.host.fire(self.machine.segmented)
+            return
+        if work.estimate is None:
+            try:
+                with work.timer.wall("slot_fit"):
+                    work.estimate = estimate_slot_pose(
+                        SlotObservation(work.capture.frame, work.capture.T_base_cam,
+                                        slot_prior(job.spec, work.slot_id)), self.segmenter)
+            except PerceptionError as e:
+                self.host.fire(self.machine.perception_refused, str(e))
+                return
+            if self.settings.daemon.reuse_views:
+                with work.timer.wall("slot_fit"):
+                    self._estimate_neighbours(work)
+        work.T_base_slot = work.estimate.T_base_slot
+        with self.host.locked_store() as store:
+            store.set_slot(work.panel_id, work.slot_id, SLOT_EMPTY, work.T_base_slot, work.estimate.quality)
+        self.host.fire(self.machine.segmented)
+
+    def _estimate_neighbours(self, work: SlotWork) -> None:
+        """Estimate the job's remaining slots that this image shows near its centre, and
+        keep the confident fits for when their turn comes (their own view move is saved)."""
+        job, d = self.job, self.settings.daemon
+        frame, T_base_cam = work.capture.frame, work.capture.T_base_cam
+        K = frame.intrinsics
+        centre, half = np.array([K.cx, K.cy]), 0.5 * K.width
+        for key in self.machine.job.remaining:
+            sid = parse_slot_key(key)
+            if sid in self._seen_from:
+                continue
+            prior = slot_prior(job.spec, sid)
+            p_cam = T_base_cam.actInv(prior.T_base_slot.translation)
+            if p_cam[2] <= 0 or np.linalg.norm(K.project(p_cam)[0] - centre) > d.reuse_max_offset * half:
+                continue
+            try:
+                est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), self.segmenter)
+            except PerceptionError:
+                continue
+            if est.axis_sigma_rad <= d.reuse_max_axis_sigma_rad and est.position_sigma_m <= d.reuse_max_position_sigma_m:
+                self._seen_from[sid] = (est, work.slot_id)
+
+    def _plan(self) -> None:
+        work, job = self.slot, self.job
+        assert work is not None and job is not None
+        robot = self.robot
+        direct = self.settings.daemon.direct_moves
+        try:
+            with work.timer.robot("ready_motion"):
+                if not direct:
+                    self.host.to_ready()
+                elif work.kind == TASK_HARVEST:
+                    back_out(robot, self.model, self.settings.time_scaling, self.settings.planning)
+        except PlanningError as e:
+            self.host.fire(self.machine.plan_failed, f"no way back to the ready pose: {e}")
+            return
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return
+        if work.kind == TASK_TRANSPLANT:
+            if work.pod_cell is None:
+                work.pod_cell = self.host.next_pod_cell()
+            if work.pod_cell is None:
+                self.host.fire(self.machine.plan_failed, "the sapling tray is empty: refill it, then send tray_refilled")
+                return
+            objects = {"pod": self.settings.cell.T_base_pod(work.pod_cell), "slot": work.T_base_slot}
+        else:
+            objects = {"slot": work.T_base_slot, "tray": self.settings.cell.T_base_collection_tray}
+        panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot)
+
+        def plan(turns_rad):
+            with work.timer.wall("planning"):
+                return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
+                                 self.settings.time_scaling, cell=job.cell, panel=panel, turns_rad=turns_rad,
+                                 tilts_rad=self.settings.cell.grasp_tilts_rad,
+                                 first=job.grasp_by_tube.get(work.slot_id[0]))
+
+        turns = self.settings.cell.slot_turns_rad
+        try:
+            try:
+                # From here, only at the first turn: trying every turn costs more than
+                # the way to the ready pose.
+                work.motion = plan(turns[:1] if direct else turns)
+            except PlanningError:
+                if not direct:
+                    raise
+                # Not from here: from the ready pose, as the demonstration started.
+                with work.timer.robot("ready_motion"):
+                    self.host.to_ready()
+                work.motion = plan(turns)
+        except (PlanningError, DataError) as e:
+            self.host.fire(self.machine.plan_failed, str(e))
+            return
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return
+        job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
+        self.host.fire(self.machine.planned)
+
+    def _execute(self) -> None:
+        work, job = self.slot, self.job
+        assert work is not None and job is not None
+        with self.host.locked_store() as store:
+            try:
+                work.task_id = store.begin_task(work.panel_id, work.slot_id, job.kind, job.demonstration_id)
+            except StoreError as e:
+                self.host.fire(self.machine.grasp_failed, f"refused by the store: {e}")
+                return
+        self.task_running.set()
+        try:
+            if self.machine.state != "job_executing" or self.host.estop_seen.is_set():  # e-stopped: never start
+                report = None
+            else:
+                with self.host.locked_store() as store:
+                    store.task_running(work.task_id)
+                t0 = work.timer.robot_now()
+                self._plan_next_view_ahead(work)
+                report = execute_motion(work.motion, self.robot, self.devices.gripper,
+                                        self.settings.gripper)
+                # The arm's streams are the motion; the rest of the robot's time, the hand.
+                work.timer.add("motion", report.executed_s)
+                work.timer.add("gripper", max(work.timer.robot_now() - t0 - report.executed_s, 0.0))
+        finally:
+            self.task_running.clear()
+        work.report = report
+        holding = report is not None and _holding(work.motion, report)
+        if report is not None and report.completed:
+            if self.host.fire(self.machine.executed) is None:  # e-stopped just as the motion ended
+                self._finish(True, "success (the motion ended before the e-stop)")
+            return
+        if self.host.estop_seen.is_set() or self.machine.state == "estopped" or report is None:
+            self._finish(False, "e-stop during the motion" if report else "e-stopped before the motion",
+                         slot_unknown=holding)
+            return
+        if isinstance(report.fault, GripperError):
+            self._finish(False, f"grasp failed: {report.fault}", slot_unknown=False)
+            try:
+                self.devices.gripper.move(self.devices.gripper.max_width_m)
+                self.host.to_ready()
+            except CvfdError as e:
+                self.host.robot_fault(e, holding=False)
+                return
+            work.pod_cell = None  # the retry takes the next pod
+            self.host.fire(self.machine.grasp_failed, str(report.fault))
+            return
+        fault = report.fault if report.fault is not None else RobotFault("the motion stopped before its end")
+        self._finish(False, f"robot fault: {fault}", slot_unknown=holding)
+        self.host.robot_fault(fault, holding=holding)
+
+    def _finish(self, succeeded: bool, reason: str, slot_unknown: bool = False) -> None:
+        work = self.slot
+        assert work is not None and work.task_id is not None
+        metrics = work.timer.metrics()
+        if work.estimate is not None:
+            metrics["slot_quality"] = float(work.estimate.quality)
+            metrics["slot_position_sigma_m"] = float(work.estimate.position_sigma_m)
+        if work.motion is not None:
+            metrics["planned_motion_s"] = float(work.motion.trajectory.duration)
+            metrics["turn_about_slot_axis_deg"] = float(np.degrees(work.motion.turn_rad))
+            metrics["grasp_tilt_deg"] = float(np.degrees(work.motion.tilt_rad))
+        if work.pod_cell is not None:
+            metrics["pod_cell"] = work.pod_cell
+        if work.seen_from is not None:
+            metrics["seen_from_slot"] = list(work.seen_from)
+        if work.capture is not None:
+            metrics["view_planned_ahead"] = bool(work.capture.planned_ahead)
+        with self.host.locked_store() as store:
+            store.finish_task(work.task_id, succeeded, reason, metrics, work.captures,
+                                   pose=work.T_base_slot if succeeded else None, slot_unknown=slot_unknown)
+        self.tasks_finished += 1
+        self.host.publish_event({"event": "task_result", "task_id": work.task_id, "panel_id": work.panel_id,
+                             "slot": list(work.slot_id), "kind": work.kind, "succeeded": succeeded,
+                             "reason": reason, "slot_unknown": slot_unknown, "metrics": metrics,
+                             "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot)})
+        work.task_id = None
+
+    def _log_task(self) -> None:
+        self._finish(True, "success")
+        self.host.fire(self.machine.logged)
+
+
+def _holding(motion, report) -> bool:
+    """Whether the hand may hold the object when the execution stopped: the last gripper
+    action of the steps that ran was a grasp that held (a reflex after the release, on
+    the way back, leaves the hand empty)."""
+    from cvfd.skill.gripper_events import GripperAction
+
+    actions = [st.action for st in motion.steps[:report.steps_done] if st.action is not None]
+    if report.grasps and not report.grasps[-1].held:
+        return False
+    return bool(actions) and actions[-1] is GripperAction.GRASP
+

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from cvfd.daemon.motion_gate import MotionGate
-from cvfd.daemon.workstation import _holding
+from cvfd.daemon.job_runner import _holding
 from cvfd.errors import UserStopError
 from cvfd.hal.types import ExecutionResult, GraspResult
 from cvfd.planning.execute import ExecutionReport

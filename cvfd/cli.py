@@ -237,7 +237,8 @@ def cmd_sim(args) -> int:
 
     logging.getLogger("cvfd").setLevel(logging.WARNING)  # the run prints its own progress
     return run_sim(out_dir=Path(args.out), seed=args.seed, config=_config(args), max_slots=args.slots,
-                   keep_store=args.keep_store, real_time_factor=args.real_time_factor)
+                   keep_store=args.keep_store, real_time_factor=args.real_time_factor,
+                   panel=Path(args.panel) if args.panel else None)
 
 
 def cmd_bench_paper(args) -> int:
@@ -458,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the store of the last run (its demonstrations are reused; default: start afresh)")
     s.add_argument("--real-time-factor", type=float, default=0.0,
                    help="pace the simulated arm to the wall clock (1.0: real speed; default 0: as fast as possible)")
+    s.add_argument("--panel", metavar="FILE", default=None,
+                   help="panel spec file the conveyor brings (default: the config's hal.sim_panel_spec, else "
+                   "config/panels/default.toml); the daemon reads it from the file's folder, by the file's name")
     s.set_defaults(func=cmd_sim)
 
     d = sub.add_parser("demo", help="import, inspect, segment, transfer and plot demonstrations")

@@ -19,6 +19,7 @@ from cvfd.daemon.settings import CellConfig, DaemonConfig
 from cvfd.hal.factory import HalConfig
 from cvfd.planning.execute import GripperSettings
 from cvfd.perception.segmenters import PerceptionConfig
+from cvfd.perception.slot_contents import ContentsConfig
 from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.gripper_events import GripperEventConfig
@@ -39,6 +40,7 @@ class CvfdConfig:
     cell: CellConfig = field(default_factory=CellConfig)
     zenoh: BusConfig = field(default_factory=BusConfig)
     gripper: GripperSettings = field(default_factory=GripperSettings)
+    observe: ContentsConfig = field(default_factory=ContentsConfig)
 
     def workstation_settings(self):
         """The daemon's view of this configuration."""
@@ -46,7 +48,7 @@ class CvfdConfig:
 
         return WorkstationSettings(daemon=self.daemon, cell=self.cell, bus=self.zenoh, skill=self.skill,
                                    planning=self.planning, time_scaling=self.time_scaling,
-                                   perception=self.perception, gripper=self.gripper)
+                                   perception=self.perception, gripper=self.gripper, observe=self.observe)
 
 
 #: TOML section -> (path of attributes in CvfdConfig, dataclass)
@@ -62,6 +64,7 @@ _SECTIONS: dict[str, tuple[tuple[str, ...], type]] = {
     "cell": (("cell",), CellConfig),
     "zenoh": (("zenoh",), BusConfig),
     "gripper": (("gripper",), GripperSettings),
+    "observe": (("observe",), ContentsConfig),
 }
 
 #: The documented default configuration shipped with the sources.

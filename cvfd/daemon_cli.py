@@ -178,6 +178,39 @@ def cmd_demo_activate(args) -> int:
     return 0
 
 
+def _reply(reply: dict, what: str) -> dict:
+    if not reply.get("ok"):
+        raise DataError(f"the daemon refused {what}: {reply['error']['message']}")
+    return reply
+
+
+def cmd_slot_list(args) -> int:
+    """The panel's slots as the running daemon knows them (state, note, fit quality)."""
+    with _client(args) as client:
+        reply = _reply(client.request("slot_registry", {"panel_id": args.panel}, timeout_s=5.0), "slot_registry")
+    slots = [s for s in reply["slots"] if not args.attention or s["state"] == "needs_attention"]
+    print(f"panel {reply['panel_id']} ({reply['spec']}): {len(reply['slots'])} slot(s)"
+          + (f", {len(slots)} need attention" if args.attention else ""))
+    for s in slots:
+        quality = "" if s["quality"] is None else f"{s['quality']:.2f}"
+        print(f"  {s['slot'][0]},{s['slot'][1]:<4} {s['state']:<16} {quality:>5}  {s.get('note') or ''}")
+    return 0
+
+
+def cmd_slot_clear(args) -> int:
+    """Tell the daemon what a slot that needed attention now is, after mending it."""
+    from cvfd.cli import _parse_slot
+
+    payload = {"panel_id": args.panel, "slot": list(_parse_slot(args.slot)), "state": args.state}
+    if args.note:
+        payload["note"] = args.note
+    with _client(args) as client:
+        reply = _reply(client.request("slot_clear", payload, timeout_s=5.0), "slot_clear")
+    print(f"slot {reply['slot'][0]},{reply['slot'][1]} of panel {reply['panel_id']} is now {reply['state']} "
+          f"({reply['note']})")
+    return 0
+
+
 def cmd_monitor(args) -> int:
     from cvfd.daemon.monitor import main
 
@@ -185,8 +218,8 @@ def cmd_monitor(args) -> int:
 
 
 def add_commands(sub, demo_sub) -> None:
-    """Add ``run``, ``teach``, ``monitor`` to the top-level subparsers and ``list``,
-    ``show``, ``activate`` to ``cvfd demo``."""
+    """Add ``run``, ``teach``, ``monitor``, ``slot list|clear`` to the top-level
+    subparsers and ``list``, ``show``, ``activate`` to ``cvfd demo``."""
     r = sub.add_parser("run", help="the workstation daemon (foreground; systemd runs it as a service)",
                        description="Serves the conveyor and the farmer over Zenoh: panel jobs, teach mode, "
                        "status. Logs to stderr (journald's format under systemd). Stops on SIGTERM/SIGINT.")
@@ -210,6 +243,26 @@ def add_commands(sub, demo_sub) -> None:
 
     add_arguments(m)
     m.set_defaults(func=cmd_monitor)
+
+    sl = sub.add_parser("slot", help="the slots of a panel through the running daemon: list them, clear one "
+                        "that needs attention", description="A task whose outcome cvfd saw fail (a pod on the rim, "
+                        "a slot not emptied, nothing to see) leaves its slot needing attention: no task begins "
+                        "on it until the farmer has looked, mended it and said what it now is.")
+    slsub = sl.add_subparsers(dest="slot_command", required=True, metavar="ACTION")
+    ls = slsub.add_parser("list", help="every slot of a panel: state, fit quality, note")
+    ls.add_argument("--panel", required=True, help="panel id")
+    ls.add_argument("--attention", action="store_true", help="only the slots that need attention")
+    ls.add_argument("--connect", action="append", help="daemon endpoint (default: the config's)")
+    ls.set_defaults(func=cmd_slot_list)
+    cl = slsub.add_parser("clear", help="after mending a slot: say what it now is")
+    cl.add_argument("--panel", required=True, help="panel id")
+    cl.add_argument("--slot", required=True, help="TUBE,SLOT")
+    cl.add_argument("--state", required=True, choices=["empty", "planted", "harvested"],
+                    help="what the slot now is: empty (pod taken out), planted (pod pushed into its seat), "
+                         "harvested")
+    cl.add_argument("--note", help="what was found and done (kept in the slot's history)")
+    cl.add_argument("--connect", action="append", help="daemon endpoint (default: the config's)")
+    cl.set_defaults(func=cmd_slot_clear)
 
     dl = demo_sub.add_parser("list", help="registered demonstrations (from the store)")
     dl.add_argument("--kind", choices=["transplant", "harvest"])

@@ -15,8 +15,13 @@ Zenoh like the real one (``docs/protocol.md``). The run:
    where the time goes and the throughput it implies.
 
 Exit status 1 if anything failed unexpectedly: a task the judge failed, a task whose
-outcome the daemon got wrong, or a slot skipped for a reason other than being out of
-the arm's reach.
+observed outcome was not a success (whatever the judge says), an operator intervention,
+or a slot skipped for a reason other than being out of the arm's reach.
+
+The panel is ``config/panels/default.toml`` unless a spec file is given (``--panel FILE``,
+or ``hal.sim_panel_spec``): the simulated world then holds that spec, the daemon resolves
+it from the file's folder (``daemon.panels_dir``) and the conveyor announces it by the
+file's name (its stem).
 """
 
 from __future__ import annotations
@@ -26,15 +31,19 @@ import shutil
 import socket
 import sys
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from cvfd.config import CvfdConfig
+from cvfd.errors import ConfigError
 
 SPEC = "default"
 PANEL = "P1"
+#: Where the farmer teaches on the default panel; on a spec without this slot, the
+#: middle slot of the middle tube (:func:`_teach_slot`).
 TEACH_SLOT = (1, 2)
 #: How often the simulated operator frees the arm before the run gives up on a job.
 MAX_OPERATOR_INTERVENTIONS = 5
@@ -51,7 +60,8 @@ def _free_port() -> int:
 def _row_text(j) -> str:
     e, m = j.event, j.event["metrics"]
     err = "   -    " if j.slot_error_m is None else f"{j.slot_error_m * 1e3:5.2f} mm"
-    daemon = "ok" if e["succeeded"] else e["reason"][:38]
+    verdict = e.get("verdict") or ""
+    daemon = (verdict or "ok") if e["succeeded"] else f"{verdict}: {e['reason']}"[:38]
     return (f"  {e['kind']:<10} {e['slot'][0]},{e['slot'][1]:<3} {err} {m.get('planning_s', 0) * 1e3:7.1f} "
             f"{m.get('motion_s', 0):7.2f} {m.get('cycle_s', 0):7.2f}  {daemon:<38} {j.verdict.reason[:40]}")
 
@@ -60,11 +70,44 @@ HEADER = (f"  {'task':<10} {'slot':<5} {'slot err':>8} {'plan ms':>7} {'motion s
           f"{'daemon says':<38} judge (ground truth)")
 
 
+def _teach_slot(spec) -> tuple[int, int]:
+    """The slot the farmer teaches on: :data:`TEACH_SLOT` where the spec has it, else the
+    middle slot of the middle tube."""
+    if TEACH_SLOT in spec.slot_ids():
+        return TEACH_SLOT
+    tube = len(spec.tubes) // 2
+    return (tube, spec.tubes[tube].n_slots // 2)
+
+
+def _panel_spec(config: CvfdConfig, panel: Path | None) -> tuple[CvfdConfig, str]:
+    """The configuration with the world and the daemon on the same panel spec, and the
+    spec's name for the conveyor: ``panel`` (else ``hal.sim_panel_spec``) is the world's
+    spec file, the daemon resolves its stem in the file's folder; neither: "default"."""
+    from cvfd.daemon.protocol import SPEC_NAME
+    from cvfd.panel import load_panel_spec
+
+    given = panel if panel is not None else (Path(config.hal.sim_panel_spec) if config.hal.sim_panel_spec else None)
+    if given is None:
+        return config, SPEC
+    path = Path(given).resolve()
+    load_panel_spec(path)  # a missing or bad file: ConfigError naming it, before anything starts
+    if not SPEC_NAME.fullmatch(path.stem):
+        raise ConfigError(f"panel spec file {path}: the conveyor announces a panel by its file name, which must be "
+                          f"1-64 of [A-Za-z0-9._-]; rename the file (e.g. {path.stem[:64]!r} without other characters)")
+    config = replace(config, hal=replace(config.hal, sim_panel_spec=str(path)),
+                     daemon=replace(config.daemon, panels_dir=str(path.parent)))
+    return config, path.stem
+
+
 def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max_slots: int = 0,
-            keep_store: bool = False, real_time_factor: float = 0.0) -> int:
+            keep_store: bool = False, real_time_factor: float = 0.0, panel: Path | None = None) -> int:
+    """``panel``: a panel spec file for the world and the daemon (None: the config's
+    ``hal.sim_panel_spec``, else the default panel)."""
     from cvfd.daemon.bus import BusConfig
     from cvfd.daemon_cli import build_workstation
     from sim_backend.conveyor import SimConveyor, SimJudge
+
+    config, spec_name = _panel_spec(config, panel)
 
     out_dir = Path(out_dir)
     if not keep_store:
@@ -86,18 +129,19 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
     ws.add_event_listener(lambda e: _progress(e, judge))
     ws.start()
     conveyor = SimConveyor(session, config.zenoh, seed=seed)
-    summary: dict = {"seed": seed, "panel": PANEL, "spec": SPEC, "jobs": {}}
+    teach_slot = _teach_slot(session.workcell.spec)
+    summary: dict = {"seed": seed, "panel": PANEL, "spec": spec_name, "jobs": {}}
     try:
         conveyor.wait_daemon()
         print(f"cvfd sim: daemon up on {endpoint} (prefix cvf/sim/ws0), store {out_dir / 'cvfd.sqlite'}; "
-              f"panel {PANEL} of spec {SPEC!r}, {len(session.workcell.slot_ids())} slots")
+              f"panel {PANEL} of spec {spec_name!r}, {len(session.workcell.slot_ids())} slots")
         print(HEADER)
-        slots = _slots(session, max_slots)
+        slots = _slots(session, max_slots, teach_slot)
         if ws.store.active_demonstration("transplant") is None:
-            saved = conveyor.teach("transplant", PANEL, SPEC, TEACH_SLOT)
-            print(f"  farmer taught a transplant on slot {TEACH_SLOT}: {saved['duration_s']:.1f} s, "
+            saved = conveyor.teach("transplant", PANEL, spec_name, teach_slot)
+            print(f"  farmer taught a transplant on slot {teach_slot}: {saved['duration_s']:.1f} s, "
                   f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}")
-        summary["jobs"]["transplant"] = _job(conveyor, "transplant", slots)
+        summary["jobs"]["transplant"] = _job(conveyor, "transplant", slots, spec_name)
         n_plants = conveyor.grow(1.0)
         conveyor.redock()
         print(f"  ... panel {PANEL} released; {n_plants} plants grew; the panel is back at the workstation")
@@ -106,11 +150,11 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
             if not planted:
                 print("  no planted slot to teach a harvest on")
                 return 1
-            teach_slot = TEACH_SLOT if TEACH_SLOT in planted else planted[0]
-            saved = conveyor.teach("harvest", PANEL, SPEC, teach_slot)
+            teach_slot = teach_slot if teach_slot in planted else planted[0]
+            saved = conveyor.teach("harvest", PANEL, spec_name, teach_slot)
             print(f"  farmer taught a harvest on slot {teach_slot}: {saved['duration_s']:.1f} s, "
                   f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}")
-        summary["jobs"]["harvest"] = _job(conveyor, "harvest", "all")
+        summary["jobs"]["harvest"] = _job(conveyor, "harvest", "all", spec_name)
     finally:
         ws.wait_until_settled()  # the arm's last way back to ready
         conveyor.close()
@@ -119,13 +163,13 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
     return _report(judge, summary, wall_s, session.clock.now_s, out_dir)
 
 
-def _job(conveyor, kind: str, slots) -> dict:
+def _job(conveyor, kind: str, slots, spec: str = SPEC) -> dict:
     """Run a job; when the daemon stops it for the operator (a reflex with something in
     the hand), the operator frees the arm and the conveyor brings the panel again for
     the slots left (each intervention is reported as unexpected)."""
     out: dict = {"panel_done": {"skipped": {}}, "operator_interventions": []}
     for _ in range(MAX_OPERATOR_INTERVENTIONS + 1):
-        reply, done = conveyor.run_panel(PANEL, SPEC, kind, slots)
+        reply, done = conveyor.run_panel(PANEL, spec, kind, slots)
         out.setdefault("accepted", reply)
         out["panel_done"]["skipped"].update(done["skipped"])
         out["panel_done"]["ended_by"] = done["ended_by"]
@@ -160,10 +204,10 @@ def _settled_status(conveyor) -> dict:
     return status
 
 
-def _slots(session, max_slots: int):
+def _slots(session, max_slots: int, teach_slot=TEACH_SLOT):
     if not max_slots:
         return "all"
-    others = [s for s in session.workcell.slot_ids() if s != TEACH_SLOT]
+    others = [s for s in session.workcell.slot_ids() if s != teach_slot]
     return [list(s) for s in others[:max_slots]]
 
 
@@ -193,10 +237,18 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
         if cycles:
             line += f"; cycle {np.mean(cycles):.1f} s -> {3600 / np.mean(cycles):.0f} per hour"
         print(line)
+        verdicts = Counter(j.event.get("verdict") or "none" for j in mine)
+        if verdicts:
+            print("    observed: " + ", ".join(f"{n} {v}" for v, n in verdicts.most_common())
+                  + f"; daemon vs judge: {sum(j.agrees for j in mine)} agree, "
+                  f"{sum(j.event['succeeded'] and not j.verdict.success for j in mine)} silent failure(s), "
+                  f"{sum(not j.event['succeeded'] and j.verdict.success for j in mine)} false alarm(s)")
         for j in mine:
-            if not j.verdict.success or not j.agrees:
-                unexpected.append(f"{kind} slot {j.event['slot']}: daemon {'ok' if j.event['succeeded'] else 'failed'}"
-                                  f", judge: {j.verdict.reason}")
+            # Any task not seen to succeed, whatever the judge says, and any the judge failed.
+            if not j.event["succeeded"] or not j.verdict.success:
+                unexpected.append(f"{kind} slot {j.event['slot']}: daemon "
+                                  f"{'ok' if j.event['succeeded'] else 'failed'} ({j.event.get('verdict')}), "
+                                  f"judge: {j.verdict.reason}")
         for item in summary["jobs"].get(kind, {}).get("operator_interventions", []):
             unexpected.append(f"{kind}: operator had to free the arm after slot {item['slot']}")
         for slot, reason in skipped.items():
@@ -207,6 +259,7 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
             print("    where the time goes (mean per task, s): " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items()))
         summary["jobs"].setdefault(kind, {})["tasks"] = [
             {"slot": j.event["slot"], "daemon_succeeded": j.event["succeeded"], "daemon_reason": j.event["reason"],
+             "verdict": j.event.get("verdict"), "observation": j.event.get("observation"),
              "judge": j.verdict.reason, "slot_error_m": j.slot_error_m, "slot_error_rad": j.slot_error_rad,
              "metrics": j.event["metrics"]} for j in mine]
     print(f"  wall clock {wall_s:.0f} s for {sim_s:.0f} s of simulated robot time")
@@ -219,5 +272,6 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
 
 
 def _phases(metrics: list[dict]) -> dict[str, float]:
-    keys = ("view_motion_s", "capture_s", "slot_fit_s", "planning_s", "ready_motion_s", "motion_s", "gripper_s")
+    keys = ("view_motion_s", "capture_s", "slot_fit_s", "planning_s", "ready_motion_s", "motion_s", "gripper_s",
+            "observe_motion_s", "observe_s")
     return {k.removesuffix("_s"): float(np.mean([m.get(k, 0.0) for m in metrics])) for k in keys} if metrics else {}

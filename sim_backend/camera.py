@@ -3,7 +3,9 @@
 :class:`SimCamera` implements :class:`cvfd.hal.protocols.Camera`. Each capture casts one
 ray per colour pixel into an open3d ``RaycastingScene`` built from
 :meth:`sim_backend.world.World.render_meshes` (rebuilt only when ``World.version``
-changed), from the camera pose ``T_base_cam = pose_provider() * T_hand_cam``, and turns
+changed), from the camera pose ``T_base_cam = pose_provider() * T_hand_cam_true``
+(the calibrated hand-eye ``T_hand_cam``, which is what cvfd is told, times the
+mount's error, identity unless set), and turns
 the hits into what a D415 with depth aligned to colour delivers:
 
 - **colour** (H, W, 3) uint8 RGB: each object's colour (or, on an object with a
@@ -462,7 +464,8 @@ class SimCamera:
         Current ``T_base_hand``: the pose of the ``panda_hand`` frame in the robot base
         frame (the simulated robot wires it).
     T_hand_cam : pin.SE3
-        The camera's (OpenCV) frame in the ``panda_hand`` frame (hand-eye calibration).
+        The camera's (OpenCV) frame in the ``panda_hand`` frame as calibrated: what
+        :attr:`T_hand_cam` reports to cvfd (the hand-eye calibration).
     config : SimCameraConfig
         Streams, noise model and faults.
     rng : numpy Generator, optional
@@ -470,14 +473,20 @@ class SimCamera:
         Default: two streams spawned from ``SeedSequence(config.seed)``.
     clock : callable () -> float, optional
         Time (s) stamped on each frame; default ``time.monotonic``.
+    mount_error : pin.SE3, optional
+        How the camera really sits against its calibration: the frames are rendered from
+        ``T_hand_cam_true = T_hand_cam * mount_error`` (the error expressed in the
+        calibrated camera frame); identity (default) = exactly as calibrated. See
+        :meth:`set_mount_error` (a mount knocked during a run).
     """
 
     def __init__(self, world: World, pose_provider: Callable[[], pin.SE3], T_hand_cam: pin.SE3,
                  config: SimCameraConfig = SimCameraConfig(), rng: np.random.Generator | None = None,
-                 clock: Callable[[], float] | None = None) -> None:
+                 clock: Callable[[], float] | None = None, mount_error: pin.SE3 | None = None) -> None:
         self._world = world
         self._pose_provider = pose_provider
         self._T_hand_cam = pin.SE3(T_hand_cam)
+        self._mount_error = pin.SE3.Identity() if mount_error is None else pin.SE3(mount_error)
         self._config = config
         self._intrinsics = config.intrinsics
         self._inverse_ray_length = _inverse_ray_length(self._intrinsics)
@@ -500,7 +509,9 @@ class SimCamera:
 
     @property
     def T_hand_cam(self) -> pin.SE3:
-        """The camera's pose in the ``panda_hand`` frame (a copy)."""
+        """The camera's pose in the ``panda_hand`` frame as calibrated (a copy): what a
+        real camera's driver is configured with. Where the simulated camera really sits
+        may differ (:attr:`T_hand_cam_true`); cvfd is never told."""
         return pin.SE3(self._T_hand_cam)
 
     def capture(self) -> RgbdFrame:
@@ -548,9 +559,26 @@ class SimCamera:
         """How often the ray-casting scene was (re)built: once per world version seen."""
         return self._scene_builds
 
+    @property
+    def T_hand_cam_true(self) -> pin.SE3:
+        """Where the camera really sits on the hand: ``T_hand_cam * mount_error``
+        (ground truth; the frames are rendered from it)."""
+        return self._T_hand_cam * self._mount_error
+
+    @property
+    def mount_error(self) -> pin.SE3:
+        """The true camera frame in the calibrated one (identity: as calibrated)."""
+        return pin.SE3(self._mount_error)
+
+    def set_mount_error(self, mount_error: pin.SE3) -> None:
+        """The mount is knocked: from the next capture on, the camera renders from
+        ``T_hand_cam * mount_error``; :attr:`T_hand_cam` (the calibration) is unchanged."""
+        self._mount_error = pin.SE3(mount_error)
+
     def pose(self) -> pin.SE3:
-        """Current ``T_base_cam`` = ``pose_provider() * T_hand_cam`` (ground truth)."""
-        return pin.SE3(self._pose_provider()) * self._T_hand_cam
+        """Current ``T_base_cam`` = ``pose_provider() * T_hand_cam_true`` (ground truth:
+        where the camera really is, mount error included)."""
+        return pin.SE3(self._pose_provider()) * self.T_hand_cam_true
 
     def render_truth(self, T_base_cam: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
         """Ground truth seen from camera pose ``T_base_cam`` (base frame, OpenCV camera):

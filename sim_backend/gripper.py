@@ -17,10 +17,13 @@ and, being coupled, centre them on the closing axis (the objects slide by
 ``[width - epsilon_inner, width + epsilon_outer]``; a held object is attached to the
 hand (``attached_to = "hand"``, its ``T_hand_obj`` stored on the robot) and moves with
 it. Opening (a ``move`` to a wider width, or homing) releases: the object is detached
-and stays where it is ("dropped where it is": no physics, the pose is left as is).
+where it is, and the release listeners are told (the cell's physics,
+:mod:`sim_backend.physics`, then seats it, rests it on a slot's rim or lets it fall).
 
 The force is checked against the hand's range but not modelled (the object does not
-slip or deform). Time: a finger motion takes ``|change of width| / speed`` of simulated
+deform); a pod slipping along the fingers at the grasp, or falling out of them during a
+carry (:meth:`SimGripper.lose`), are the cell's conditions (:mod:`sim_backend.conditions`,
+off by default). Time: a finger motion takes ``|change of width| / speed`` of simulated
 time, recorded at 1 kHz by the robot while it is in guiding mode (the gripper width of
 a demonstration). Collisions are not checked while the fingers move.
 """
@@ -175,6 +178,23 @@ class SimGripper:
     def held_objects(self) -> tuple[str, ...]:
         """Every object held, widest first."""
         return self._held
+
+    def lose(self, name: str, T_base_obj: pin.SE3) -> None:
+        """Sim-only (a fault of the cell): held object ``name`` slips out of the fingers
+        at ``T_base_obj`` (where it was when it slipped). It is let go there (the release
+        listeners settle it: it falls), and if nothing else is held the fingers close
+        fully, as the Franka Hand does when the object it squeezes is gone: ``width()``
+        reads 0 from then on. No simulated time passes (the arm's execution goes on)."""
+        if name not in self._held:
+            raise GripperError(f"the gripper does not hold {name!r}; it holds {list(self._held)}")
+        self.robot.detach(name)
+        self.robot.world.move(name, T_base_obj)
+        self._held = tuple(n for n in self._held if n != name)
+        if not self._held:
+            self._width_m = 0.0
+            self.robot.set_finger_width(0.0)
+        for listener in self.release_listeners:
+            listener((name,))
 
     # ------------------------------------------------------------------ internals
 

@@ -10,7 +10,8 @@ watertight. Frames (metres, z up unless said otherwise):
 ``sapling tray``
     Centre of the grid of cells, at the height of the pods' tops, z up; cell
     ``index = row * cols + col``, row along the tray's x (row 0 at -x), col along y.
-    A pod in its cell has ``T_tray_pod`` = translation to the cell, no rotation.
+    A pod in its cell has ``T_tray_pod`` = translation to the cell (plus its scatter in
+    the pocket, :meth:`SaplingTray.scatter_pods`), no rotation.
 ``collection tray``
     Centre of the open top (the opening), z up; the box hangs below.
 ``table``
@@ -81,6 +82,9 @@ POD_PROTRUSION_M = 0.025
 #: Clearance of a cell's pocket around a pod's top width (m), and below its bottom.
 POCKET_CLEARANCE_M = 0.002
 POCKET_FLOOR_GAP_M = 0.001
+#: Least gap a scattered pod keeps to its pocket's wall (m): it rests in the pocket, it
+#: does not press into the wall (the scatter is clipped at the clearance less this).
+POCKET_WALL_GAP_M = 0.0001
 #: Rim of tray around the outer cells (m), and least material below the pockets (m).
 TRAY_MARGIN_M = 0.02
 MIN_TRAY_FLOOR_M = 0.005
@@ -108,6 +112,11 @@ class SaplingTray:
         The tray's object name; pods are named ``{pod_prefix}{index}``.
     occupied : list of bool
         Which cells still hold their pod (all, at first).
+    pod_offsets_m : list of (2,) arrays
+        Where each cell's pod really sits in its pocket: its offset (m) along the tray's
+        x and y from the cell's centre (all zero at first; :meth:`scatter_pods` draws
+        them). The pocket leaves :data:`POCKET_CLEARANCE_M` around the pod, so a pod put
+        in by hand is never exactly where the cell was commissioned.
     """
 
     T_base_tray: pin.SE3
@@ -119,6 +128,7 @@ class SaplingTray:
     name: str = "sapling_tray"
     pod_prefix: str = "pod"
     occupied: list[bool] = field(default_factory=list)
+    pod_offsets_m: list[np.ndarray] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.rows < 1 or self.cols < 1:
@@ -132,6 +142,11 @@ class SaplingTray:
             self.occupied = [True] * (self.rows * self.cols)
         if len(self.occupied) != self.rows * self.cols:
             raise DataError(f"sapling tray: occupied has {len(self.occupied)} cells, expected {self.rows * self.cols}")
+        if not self.pod_offsets_m:
+            self.pod_offsets_m = [np.zeros(2) for _ in range(self.rows * self.cols)]
+        if len(self.pod_offsets_m) != self.rows * self.cols:
+            raise DataError(f"sapling tray: pod_offsets_m has {len(self.pod_offsets_m)} cells, "
+                            f"expected {self.rows * self.cols}")
 
     @property
     def n_cells(self) -> int:
@@ -149,16 +164,40 @@ class SaplingTray:
                          (col - (self.cols - 1) / 2) * self.pitch_y_m, 0.0])
 
     def cell_pose(self, index: int) -> pin.SE3:
-        """``T_base_pod`` of a pod sitting in cell ``index``."""
+        """``T_base_pod`` of a pod sitting in the middle of cell ``index``'s pocket (what
+        a cell is commissioned with)."""
         return self.T_base_tray * pin.SE3(np.eye(3), self.cell_offset_m(index))
+
+    def pod_pose(self, index: int) -> pin.SE3:
+        """``T_base_pod`` of the pod of cell ``index`` where it really sits in its pocket
+        (:attr:`pod_offsets_m`; the cell pose when not scattered)."""
+        dx, dy = self.pod_offsets_m[index] if 0 <= index < self.n_cells else (0.0, 0.0)
+        return self.cell_pose(index) * pin.SE3(np.eye(3), np.array([dx, dy, 0.0]))
+
+    def scatter_pods(self, rng: np.random.Generator, sigma_m: float) -> None:
+        """Draw where each pod sits in its pocket (call before :meth:`add_to_world`, and
+        again when the tray is refilled): Gaussian offsets along the tray's x and y of
+        ``sigma_m`` (m), clipped so that the pod stays inside its pocket without touching
+        its wall. ``sigma_m`` 0: every pod in the middle (no draws)."""
+        if not (np.isfinite(sigma_m) and sigma_m >= 0.0):
+            raise DataError(f"sapling tray: pod scatter sigma must be a finite number >= 0 m, got {sigma_m!r}")
+        if sigma_m == 0.0:
+            self.pod_offsets_m = [np.zeros(2) for _ in range(self.n_cells)]
+            return
+        # Drawn for every cell in a fixed order, so that an empty cell does not shift the
+        # other pods' draws.
+        reach = POCKET_CLEARANCE_M - POCKET_WALL_GAP_M
+        draws = np.clip(rng.normal(0.0, sigma_m, size=(self.n_cells, 2)), -reach, reach)
+        self.pod_offsets_m = [d for d in draws]
 
     def pod_name(self, index: int) -> str:
         self._check(index)
         return f"{self.pod_prefix}{index}"
 
     def pod_poses(self) -> dict[int, pin.SE3]:
-        """``T_base_pod`` of every cell that still holds its pod, by cell index."""
-        return {i: self.cell_pose(i) for i in range(self.n_cells) if self.occupied[i]}
+        """``T_base_pod`` of every cell that still holds its pod, by cell index, where
+        the pod really sits (:meth:`pod_pose`)."""
+        return {i: self.pod_pose(i) for i in range(self.n_cells) if self.occupied[i]}
 
     def take(self, index: int) -> str:
         """Mark cell ``index`` empty and return the name of its pod (the object stays in
@@ -174,12 +213,16 @@ class SaplingTray:
         name = self.take(index)
         world.remove(name)
 
+    @property
+    def extents_xy_m(self) -> tuple[float, float]:
+        """The tray block's size along the tray's x and y (m)."""
+        return (self.rows * self.pitch_x_m + 2 * TRAY_MARGIN_M, self.cols * self.pitch_y_m + 2 * TRAY_MARGIN_M)
+
     def mesh(self) -> trimesh.Trimesh:
         """The tray block with its pockets, tray frame."""
         top = -POD_PROTRUSION_M
         floor = -POD_HEIGHT_M - POCKET_FLOOR_GAP_M
-        ex = self.rows * self.pitch_x_m + 2 * TRAY_MARGIN_M
-        ey = self.cols * self.pitch_y_m + 2 * TRAY_MARGIN_M
+        ex, ey = self.extents_xy_m
         height = self.base_height_m + top
         block = box(extents=[ex, ey, height])
         block.apply_translation([0.0, 0.0, top - height / 2])

@@ -442,6 +442,11 @@ class SimRobot:
         self.faults = faults if isinstance(faults, FaultInjector) else FaultInjector(faults)
         self.config = config
         self.executions: list[ExecutionRecord] = []
+        #: Called as ``listener(record, commanded_s)`` after each :meth:`execute` that
+        #: started (not a refused one), with its :class:`ExecutionRecord` and the
+        #: commanded duration (s): the cell's conditions hook in here (a pod that falls
+        #: out of the fingers during a carry); a listener may edit the record.
+        self.execution_listeners: list = []
 
         urdf, _, share = panda_description_files()
         self._model = pin.buildModelFromUrdf(str(urdf))
@@ -565,7 +570,10 @@ class SimRobot:
             self.faults.not_reached(injected)  # stopped before it: a one-shot event stays armed
         completed = fault is None and not outcome.interrupted and at == K - 1
         self._dq = trajectory.dq[-1].copy() if completed else np.zeros(ARM_DOF)
-        return self._finish("execute", t0, q_cmd[: at + 1], outcome, completed, fault)
+        result = self._finish("execute", t0, q_cmd[: at + 1], outcome, completed, fault)
+        for listener in self.execution_listeners:
+            listener(self.executions[-1], (K - 1) * CONTROL_PERIOD_S)
+        return result
 
     def stop(self) -> None:
         """Stop the motion within one control cycle (callable from any thread; the arm

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from cvfd.hal.sim_conditions import SimConditions
 from cvfd.panel import PanelSpec, SlotId
 from cvfd.hal.types import GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
@@ -21,6 +22,7 @@ from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
 from cvfd.skill.teach import demonstration_from_recording
 from sim_backend.camera import SimCamera, SimCameraConfig
 from sim_backend.clock import SimClock
+from sim_backend.conditions import CellConditions, panel_arrival
 from sim_backend.faults import FaultInjection
 from sim_backend.farmer import Farmer, FarmerStyle, Layout
 from sim_backend.gripper import SimGripper
@@ -44,17 +46,25 @@ class SimSession:
     camera: SimCamera
     physics: CellPhysics
     model: PandaModel
+    #: the cell's imperfections at run time (mount knock, grasp slip, pod drops)
+    conditions: CellConditions | None = None
     #: the robot's own recording of the last teach session (1 kHz)
     last_recording: GuidingRecording | None = None
 
     @classmethod
     def build(cls, spec: PanelSpec | str | Path | None = None, seed: int = 0, faults: FaultInjection | None = None,
               camera_config: SimCameraConfig = SimCameraConfig(), T_hand_cam: pin.SE3 = DEFAULT_T_HAND_CAM,
-              real_time_factor: float | None = None, fingers: FingerGeometry = FingerGeometry()) -> "SimSession":
+              real_time_factor: float | None = None, fingers: FingerGeometry = FingerGeometry(),
+              conditions: SimConditions = SimConditions()) -> "SimSession":
         """``real_time_factor``: None runs the arm as fast as the computer can; r paces
         it to the wall clock at r times real speed (see :class:`SimRobotConfig`);
-        ``fingers``: the fingertips' size against the Franka Hand's."""
-        workcell = Workcell.build(spec, seed=seed)
+        ``fingers``: the fingertips' size against the Franka Hand's; ``T_hand_cam``: the
+        camera's calibrated hand-eye (what the camera reports); ``conditions``: what goes
+        wrong in the cell (``[hal.sim]``; the defaults are a realistic cell: the
+        conveyor's and the panels' errors, pods scattered in their pockets, nothing
+        knocked, slipping or dropped)."""
+        workcell = Workcell.build(spec, seed=seed, arrival=panel_arrival(conditions),
+                                  pod_position_sigma_m=conditions.pod_position_sigma_m)
         clock = SimClock()
         robot = SimRobot(workcell.world, clock, faults,
                          SimRobotConfig(real_time_factor=real_time_factor, fingers=fingers), q_start=Q_READY)
@@ -63,7 +73,9 @@ class SimSession:
         camera = SimCamera(workcell.world, robot.T_base_hand, T_hand_cam, camera_config,
                            rng=np.random.default_rng(seed + 1), clock=lambda: clock.now_s)
         physics = CellPhysics(workcell, robot, gripper)
-        return cls(workcell, clock, robot, gripper, camera, physics, PandaModel())
+        # After the physics: a grasp is recorded before the pod slips, a drop settles.
+        cell = CellConditions(conditions, seed, robot, gripper, camera)
+        return cls(workcell, clock, robot, gripper, camera, physics, PandaModel(), conditions=cell)
 
     def pod_pose(self, index: int) -> pin.SE3:
         name = self.workcell.sapling_tray.pod_name(index)

@@ -131,16 +131,19 @@ class Workcell:
     @classmethod
     def build(cls, spec: PanelSpec | str | Path | None = None, *, seed: int = 0,
               rng: np.random.Generator | None = None, arrival: PanelArrival = PanelArrival(),
-              layout: WorkcellLayout = WorkcellLayout()) -> Workcell:
+              layout: WorkcellLayout = WorkcellLayout(), pod_position_sigma_m: float = 0.0) -> Workcell:
         """A workcell with a fresh panel arrival of ``spec`` (a spec, a spec file, or
         None for ``config/panels/default.toml``), drawn from ``rng`` (default:
-        ``np.random.default_rng(seed)``), and a full sapling tray."""
+        ``np.random.default_rng(seed)``), and a full sapling tray whose pods sit in their
+        pockets scattered by ``pod_position_sigma_m`` (m, x and y; 0: in the middle)."""
         if spec is None:
             spec = DEFAULT_PANEL_PATH
         if not isinstance(spec, PanelSpec):
             spec = load_panel_spec(spec)
         rng = rng if rng is not None else np.random.default_rng(seed)
         plant_rng = rng.spawn(1)[0]  # does not advance rng's own stream
+        # A second child: the pods' scatter changes neither the arrivals nor the plants.
+        pod_rng = rng.spawn(1)[0]
         world = World()
         L = layout
         table_pose = _translation([L.table_centre_xy_m[0], L.table_centre_xy_m[1], L.table_top_z_m])
@@ -148,6 +151,7 @@ class Workcell:
         tray = SaplingTray(_translation(L.sapling_tray_position_m), rows=L.sapling_rows, cols=L.sapling_cols,
                            pitch_x_m=L.sapling_pitch_x_m, pitch_y_m=L.sapling_pitch_y_m,
                            base_height_m=L.sapling_tray_position_m[2] - L.table_top_z_m)
+        tray.scatter_pods(pod_rng, pod_position_sigma_m)
         tray.add_to_world(world)
         T_collect = _translation(L.collection_tray_position_m)
         world.add(make_collection_tray(T_collect, L.collection_tray_extents_m))

@@ -7,9 +7,9 @@ import pinocchio as pin
 import pytest
 
 from cvfd.daemon.settings import CellConfig
-from cvfd.errors import ConfigError
+from cvfd.errors import ConfigError, PlanningError
 from cvfd.panel import DEFAULT_PANEL_PATH, load_panel_spec
-from cvfd.planning.cell_model import CellModel, CollisionConfig, box, panel_obstacles
+from cvfd.planning.cell_model import CellModel, CollisionConfig, box, panel_obstacles, path_contact
 from cvfd.planning.planner import plan_motion
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import ScrewFollower
@@ -94,15 +94,19 @@ def test_free_moves_with_an_empty_hand_become_joint_lines_where_clear(model, cel
     assert lines.report.max_path_deviation_m < 1e-3  # the screws that remain are still followed
 
 
-def test_a_blocked_free_move_keeps_its_screw(model, transplant_skill):
+def test_a_blocked_free_move_keeps_its_screw_or_is_refused(model, transplant_skill):
     skill, L = transplant_skill
     task = TaskInstance({"pod": CellConfig().T_base_pod(4), "slot": SPEC.nominal_slot_pose((0, 2))})
-    # a wall between the ready pose and the tray, only a joint-space sweep would touch
-    wall = CellModel(model, [box("wall", [0.40, -0.20, 0.20], [0.6, 0.02, 0.4])], CollisionConfig(margin_m=0.0))
-    plan = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, cell=wall)
+    # a block where the joint-space sweep passes the hand, 7 cm from the screw's way
+    block = CellModel(model, [box("block", [0.388, -0.181, 0.446], [0.04] * 3)], CollisionConfig(margin_m=0.0))
+    plan = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, cell=block)
     first = plan.steps[0]
-    assert wall.joint_line_contact(first.path.q[0], first.path.q[-1]) is not None  # the wall is in the way
-    assert first.path.on_screw  # so the move stays the screw
+    assert block.joint_line_contact(first.path.q[0], first.path.q[-1]) is not None  # it is in the line's way
+    assert first.path.on_screw and path_contact(block, first.path.q) is None  # so the move stays the screw
+    # a wall between the ready pose and the tray, in the way of both: refused before moving
+    wall = CellModel(model, [box("wall", [0.40, -0.20, 0.20], [0.6, 0.02, 0.4])], CollisionConfig(margin_m=0.0))
+    with pytest.raises(PlanningError, match="wall"):
+        plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, cell=wall)
 
 
 def test_view_move_takes_the_clear_joint_line_or_refuses_before_moving():

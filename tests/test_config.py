@@ -94,6 +94,9 @@ def test_cell_geometry_agrees_with_the_simulated_workcell():
     for k in range(cell.n_pod_cells):
         assert np.allclose(cell.T_base_pod(k).homogeneous, wc.sapling_tray.cell_pose(k).homogeneous)
     assert np.allclose(cell.T_base_collection_tray.homogeneous, wc.T_base_collection_tray.homogeneous)
+    from sim_backend.objects import POD_SEATED_DEPTH_M
+
+    assert cell.pod_seated_depth_m == POD_SEATED_DEPTH_M  # where the camera looks for a seated pod
     with pytest.raises(Exception, match="cells 0"):
         cell.T_base_pod(cell.n_pod_cells)
 

@@ -24,6 +24,7 @@ def _walk_slot(m: WorkstationMachine) -> None:
     m.segmented()
     m.planned()
     m.executed()
+    m.observed()
     m.logged()
 
 
@@ -47,19 +48,19 @@ def test_full_job_over_three_slots_and_listeners_see_every_transition():
     states = []
     for _ in range(3):
         m.slot_started()
-        for trig in ("captured", "segmented", "planned", "executed", "logged"):
+        for trig in ("captured", "segmented", "planned", "executed", "observed", "logged"):
             states.append(m.state)
             getattr(m, trig)()
-    assert states[:5] == ["job_capturing", "job_segmenting", "job_planning", "job_executing",
-                          "job_logging"]
+    assert states[:6] == ["job_capturing", "job_segmenting", "job_planning", "job_executing",
+                          "job_observing", "job_logging"]
     assert m.job.done == ["s1", "s2", "s3"] and m.job.remaining == []
     out = m.job_done()
     assert m.state == "idle" and m.job is None
     assert out.report.completed and out.report.done == ("s1", "s2", "s3")
     assert out.report.remaining == () and out.report.skipped == {}
     assert m.counters["slots_done"] == 3 and m.counters["jobs_done"] == 1
-    # booted + panel_arrived + 3 * 6 + job_done
-    assert len(seen) == 1 + 1 + 18 + 1
+    # booted + panel_arrived + 3 * 7 + job_done
+    assert len(seen) == 1 + 1 + 21 + 1
     assert seen[0] == ("booting", "idle", "booted")
     assert seen[1] == ("idle", "job_ready", "panel_arrived")
     assert seen[2] == ("job_ready", "job_capturing", "slot_started")
@@ -156,7 +157,7 @@ def _drive_to(state: str) -> WorkstationMachine:
     if state == "paused":
         m.pause()
         return m
-    path = ["slot_started", "captured", "segmented", "planned", "executed"]
+    path = ["slot_started", "captured", "segmented", "planned", "executed", "observed"]
     for trig in path:
         if m.state == state:
             break
@@ -181,7 +182,8 @@ def test_estop_from_every_state_and_only_reset_leaves(state):
             continue
         with pytest.raises(StateError) as err:
             getattr(m, trig)(*(["P", ["s"]] if trig == "panel_arrived" else
-                               ["why"] if trig in ("perception_refused", "plan_failed", "grasp_failed") else []))
+                               ["why"] if trig in ("perception_refused", "plan_failed", "grasp_failed",
+                                                   "push_planned") else []))
         assert err.value.state == "estopped" and err.value.trigger == trig
     m.estop()  # still accepted
     assert m.state == "estopped"
@@ -218,7 +220,8 @@ def test_pause_during_executing_takes_effect_after_executed():
     with pytest.raises(StateError):
         m.slot_started()
     m.resume()
-    assert m.state == "job_logging"
+    assert m.state == "job_observing"  # the outcome is looked at after the pause
+    m.observed()
     m.logged()
     assert m.job.done == ["s1"]
     # pause between motions is immediate, and resume returns to the same step
@@ -234,7 +237,29 @@ def test_pause_during_executing_takes_effect_after_executed():
     with pytest.raises(StateError, match="no pause is queued"):
         m.resume()
     m.executed()
-    assert m.state == "job_logging"
+    assert m.state == "job_observing"
+
+
+def test_an_observed_recoverable_outcome_executes_a_recovery_then_looks_again():
+    m, _ = _in_job(slots=["s1", "s2"], push_retries=1)
+    m.slot_started(); m.captured(); m.segmented(); m.planned(); m.executed()
+    assert m.state == "job_observing"
+    out = m.push_planned("pod on the rim")
+    assert m.state == "job_executing" and m.job.pushes == 1 and "pod on the rim" in out.note
+    m.executed()
+    assert m.state == "job_observing"
+    with pytest.raises(StateError, match="has had its 1 recovery motion"):  # once per slot
+        m.push_planned("still on the rim")
+    m.observed(); m.logged()
+    m.slot_started(); m.captured(); m.segmented(); m.planned(); m.executed()
+    m.push_planned("a fresh slot gets its own retry")
+    assert m.counters["push_retries"] == 2
+    # paused while looking: resume looks again
+    m.executed()
+    m.pause()
+    assert m.state == "paused"
+    m.resume()
+    assert m.state == "job_observing"
 
 
 def test_pause_queued_then_grasp_failure_pauses_and_resume_retries():

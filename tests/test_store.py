@@ -316,3 +316,73 @@ def test_bad_inputs_raise_typed_errors(store):
     # nothing of the refused calls was written
     assert store.task(task_id).status == "intent"
     assert [h.state for h in store.slot_history(PANEL, SLOT)] == ["empty"]
+
+
+# --- slots that need attention (issue 15) ---------------------------------------------------
+def _version_2_store(path: Path) -> None:
+    """A store as cvfd wrote it at schema version 2, with a planted slot, its history,
+    a task and an unknown slot."""
+    conn = sqlite3.connect(path, isolation_level=None)
+    conn.execute("PRAGMA foreign_keys = ON")
+    for script in store_mod.MIGRATIONS[:2]:
+        for statement in store_mod._split_statements(script):
+            conn.execute(statement)
+    conn.execute("PRAGMA user_version = 2")
+    conn.execute("INSERT INTO panels VALUES ('P-old', 'default', 1.0, NULL)")
+    for tube, slot, state in ((0, 0, "planted"), (0, 1, "unknown"), (0, 2, "empty")):
+        conn.execute("INSERT INTO slots VALUES ('P-old', ?, ?, ?, NULL, 0.5, 2.0)", (tube, slot, state))
+        conn.execute("INSERT INTO slot_history (panel_id, tube, slot, state, pose_json, at, task_id) "
+                     "VALUES ('P-old', ?, ?, ?, NULL, 2.0, NULL)", (tube, slot, state))
+    conn.execute("INSERT INTO tasks (panel_id, tube, slot, kind, demonstration_id, status, intent_at, finished_at, "
+                 "outcome_reason) VALUES ('P-old', 0, 0, 'transplant', NULL, 'succeeded', 1.5, 2.0, 'success')")
+    conn.close()
+
+
+def test_version_2_store_is_migrated_keeping_every_record(db):
+    _version_2_store(db)
+    with Store(db) as s:
+        assert s.schema_version() == SCHEMA_VERSION == 3
+        assert s.integrity_check() == ["ok"]
+        assert s.conn.execute("PRAGMA foreign_key_check").fetchall() == []
+        assert s.conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1  # back on after the migration
+        assert {r.slot_id: (r.state, r.quality, r.note) for r in s.slots("P-old")} == {
+            (0, 0): ("planted", 0.5, None), (0, 1): ("unknown", 0.5, None), (0, 2): ("empty", 0.5, None)}
+        assert [h.state for h in s.slot_history("P-old", (0, 0))] == ["planted"]
+        (task,) = s.tasks("P-old")
+        assert task.status == "succeeded" and task.observation is None
+        s.clear_slot("P-old", (0, 1), "empty", "farmer: looked, no pod in it")
+        assert s.slot("P-old", (0, 1)).state == "empty"
+        with pytest.raises(sqlite3.IntegrityError, match="append-only"):  # the history's guards are back
+            s.conn.execute("DELETE FROM slot_history")
+
+
+def test_a_failed_outcome_needs_attention_and_is_never_planted_into(store):
+    task = store.begin_task(PANEL, SLOT, "transplant", None)
+    observed = {"verdict": "on_rim", "look": {"shares": {"front": 0.7}}, "captures": ["a_color.png"]}
+    store.finish_task(task, False, "pod on the rim", {"wall_s": 1.0}, ["a_color.png"],
+                      attention="pod on the rim after one push", observation=observed)
+    record = store.slot(PANEL, SLOT)
+    assert record.state == "needs_attention" and record.note == "pod on the rim after one push"
+    assert record.pose is not None  # the estimate is kept for the farmer
+    assert store.task(task).observation == observed
+    assert not store.can_transplant(PANEL, SLOT) and not store.can_harvest(PANEL, SLOT)
+    with pytest.raises(StoreError, match="needs_attention"):
+        store.begin_task(PANEL, SLOT, "transplant", None)
+    assert [r.slot_id for r in store.slots_needing_attention()] == [SLOT]
+
+
+def test_clearing_a_slot_takes_the_farmers_word_and_logs_it(store):
+    with pytest.raises(StoreError, match="only a slot that"):  # an empty slot has nothing to clear
+        store.clear_slot(PANEL, SLOT, "planted", "farmer")
+    task = store.begin_task(PANEL, SLOT, "transplant", None)
+    store.finish_task(task, False, "pod missing", {}, [], attention="pod not in the slot")
+    with pytest.raises(DataError):
+        store.clear_slot(PANEL, SLOT, "needs_attention", "farmer")
+    with pytest.raises(DataError):
+        store.clear_slot(PANEL, SLOT, "planted", "")
+    record = store.clear_slot(PANEL, SLOT, "planted", "farmer: pushed the pod in by hand")
+    assert record.state == "planted" and record.note == "farmer: pushed the pod in by hand"
+    assert store.can_harvest(PANEL, SLOT)
+    (event,) = [e for e in store.events() if e.kind == "slot_cleared"]
+    assert event.payload["was"] == "needs_attention" and event.payload["reason_was"] == "pod not in the slot"
+    assert [h.state for h in store.slot_history(PANEL, SLOT)][-2:] == ["needs_attention", "planted"]

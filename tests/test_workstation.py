@@ -22,7 +22,7 @@ from cvfd.errors import CommunicationError
 from cvfd.hal.types import RobotMode
 from sim_backend.camera import CameraFaults
 from sim_backend.faults import FaultInjection
-from workstation_fixtures import GOOD_SLOTS, PANEL, SPEC, TEACH_SLOT, Cell, teach_demonstration, wait_until
+from workstation_fixtures import GOOD_SLOTS, PANEL, SPEC, TEACH_SLOT, Cell, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -34,41 +34,6 @@ def key(sid) -> str:
 
 
 # =================================================================== fixtures
-@pytest.fixture(scope="module")
-def taught(tmp_path_factory):
-    """One teach session; what it left behind, and the demonstration file."""
-    path, saved, cell = teach_demonstration(tmp_path_factory.mktemp("teach"))
-    try:
-        facts = {
-            "path": path, "saved": saved, "state": cell.ws.machine.state,
-            "grasp_calls": cell.session.robot.faults._grasp_calls,
-            "tray_next": cell.ws.store.value("sapling_tray_next_cell"),
-            "tasks": cell.ws.store.tasks(PANEL),
-            "slot": cell.ws.store.slot(PANEL, TEACH_SLOT),
-            "seated": dict(cell.session.physics.seated),
-            "active": cell.ws.store.active_demonstration("transplant"),
-        }
-    finally:
-        cell.close()
-    return facts
-
-
-@pytest.fixture
-def make_cell(tmp_path, taught):
-    """``make_cell(**kw)``: a fresh cell with the taught demonstration registered."""
-    cells: list[Cell] = []
-
-    def make(**kw) -> Cell:
-        kw.setdefault("demo_path", taught["path"])
-        c = Cell(tmp_path / f"cell{len(cells)}", **kw)
-        cells.append(c)
-        return c
-
-    yield make
-    for c in cells:
-        c.close()
-
-
 def store_tasks(cell: Cell, sid) -> list:
     return [t for t in cell.ws.store.tasks(PANEL) if t.slot_id == tuple(sid)]
 
@@ -538,7 +503,7 @@ def test_pause_during_motion_is_queued_then_resume_completes(make_cell):
     status = c.ws.status()
     assert status["pause_pending"] is False and status["panel"] == PANEL and status["slot"] == list(S1)
     reply = c.cmd("resume")
-    assert reply["state"] == "job_logging", reply
+    assert reply["state"] == "job_observing", reply  # the outcome is looked at, then logged
     done = c.wait_event("panel_done", 30)
     assert done["ended_by"] == "job_done" and done["done"] == [key(S1), key(S2)]
     assert [r["succeeded"] for r in c.of("task_result")] == [True, True]
@@ -617,18 +582,22 @@ def test_abort_while_paused_releases_panel(aborted_while_paused):
 
 
 def test_abort_while_paused_after_motion_finishes_the_task(aborted_while_paused):
-    c, _, _ = aborted_while_paused
+    c, _, done = aborted_while_paused
     (task,) = store_tasks(c, S1)
     assert task.status not in OPEN_STATUSES, f"task {task.id} left {task.status!r} after the panel was released"
-    # the motion completed: the pod is in the slot, and the store says so
-    assert task.status == "succeeded" and slot_state(c, S1) == "planted"
-    assert [r["succeeded"] for r in c.of("task_result")] == [True]
+    # the motion completed, but nobody looked at the slot: not a success, the farmer looks
+    assert task.status == "failed" and "not observed" in task.outcome_reason
+    assert slot_state(c, S1) == "needs_attention"
+    (result,) = c.of("task_result")
+    assert result["succeeded"] is False and result["needs_attention"] is True
     assert not c.ws.store.can_transplant(PANEL, S1)
+    # released before the task's record was closed: its task_result says it, not panel_done
+    assert done["needs_attention"] == [] and c.ws.status()["needs_attention"] == 1
 
 
 def test_abort_while_paused_reports_the_paused_step(aborted_while_paused):
     _, _, done = aborted_while_paused
-    assert done["interrupted_step"] == "logging"
+    assert done["interrupted_step"] == "observing"
 
 
 # =================================================================== watchdog
@@ -688,6 +657,6 @@ def test_the_next_view_move_is_planned_during_the_current_motion(make_cell, ahea
     c.wait_event("panel_done", 60)
     results = c.of("task_result")
     assert len(results) == 3 and all(r["succeeded"] for r in results)
-    used = [r["metrics"]["view_planned_ahead"] for r in results]
-    assert used[0] is False  # nothing ran before the first slot
-    assert any(used[1:]) if ahead else not any(used), used
+    # the camera's move to look at the outcome is planned while the task's motion runs
+    used = [r["metrics"]["look_planned_ahead"] for r in results]
+    assert any(used) if ahead else not any(used), used

@@ -22,6 +22,7 @@ from cvfd.daemon.bus import BusClient, BusConfig, BusError
 from cvfd.daemon.protocol import Command
 from cvfd.daemon.workstation import Workstation
 from cvfd.hal.factory import Devices
+from cvfd.hal.sim_conditions import SimConditions
 from cvfd.perception.segmenters import build_segmenter
 from sim_backend.conveyor import SimTeacher
 from sim_backend.faults import FaultInjection
@@ -58,19 +59,21 @@ class Cell:
     """A fresh simulated session with a started Workstation (close it!)."""
 
     def __init__(self, tmp: Path, *, faults: FaultInjection | None = None, demo_path: str | None = None,
+                 conditions: SimConditions = SimConditions(), seed: int = 0,
                  bus: bool = False, teacher: bool = False, real_time_factor: float | None = None,
                  prefix: str = "cvf/test/ws", **daemon: Any):
         tmp = Path(tmp)
         tmp.mkdir(parents=True, exist_ok=True)
         st = _CFG.workstation_settings()
-        st = replace(st, daemon=replace(st.daemon, store_path=str(tmp / "store.sqlite"), data_dir=str(tmp),
-                                        watchdog_period_s=0.1, save_captures=False, **daemon))
+        daemon = {"watchdog_period_s": 0.1, "save_captures": False, **daemon}
+        st = replace(st, daemon=replace(st.daemon, store_path=str(tmp / "store.sqlite"), data_dir=str(tmp), **daemon))
         self.endpoint: str | None = None
         if bus:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             st = replace(st, bus=BusConfig(prefix=prefix, listen=[self.endpoint], heartbeat_s=0.1))
         self.settings = st
-        self.session = SimSession.build(seed=0, faults=faults, real_time_factor=real_time_factor)
+        self.session = SimSession.build(seed=seed, faults=faults, real_time_factor=real_time_factor,
+                                        conditions=conditions)
         s = self.session
         self.devices = Devices(s.robot, s.gripper, s.camera, s)
         self.events: list[dict] = []

@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
+import pinocchio as pin
 
 from cvfd.daemon.machine import WorkstationMachine
+from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import SlotWork, TaskTimer, parse_slot_key
 from cvfd.daemon.store import SLOT_EMPTY, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
 from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
@@ -34,14 +36,17 @@ from cvfd.panel import PanelSpec, SlotId
 from cvfd.perception.captures import save_capture
 from cvfd.perception.look import ViewMove, capture_view, plan_view_move
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
+from cvfd.perception.slot_contents import SlotLook, look_into_slot
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotObservation
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion
 from cvfd.planning.moves import ReadyMoveConfig, back_out
-from cvfd.planning.planner import plan_task
+from cvfd.planning.planner import MotionPlan, plan_task
+from cvfd.planning.recovery import plan_push_in
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
+from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.skill import Skill
 
 
@@ -88,6 +93,7 @@ class JobHost(Protocol):
     def publish_event(self, event: dict) -> None: ...
     def publish_status(self) -> None: ...
     def clock(self) -> float: ...
+    def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None: ...
 
 
 class JobRunner:
@@ -149,15 +155,14 @@ class JobRunner:
 
     def _plan_next_view_ahead(self, work: SlotWork) -> None:
         """While this task's motion runs: plan the camera's way from where it will end
-        to the next slot's first view (nothing moves on that thread)."""
-        job, progress = self.job, self.machine.job
+        to the view that looks at this slot's outcome (nothing moves on that thread)."""
+        job = self.job
         self._ahead = None
-        if job is None or job.cell_ahead is None or progress is None or not progress.remaining:
+        if job is None or job.cell_ahead is None or work.motion is None:
             return
-        if job.kind != TASK_TRANSPLANT or work.motion is None:
-            return
-        prior = slot_prior(job.spec, parse_slot_key(progress.remaining[0]))
-        view = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
+        prior = slot_prior(job.spec, work.slot_id)
+        view = work.capture.view if work.capture is not None else \
+            view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
         self._ahead = self._ahead_pool.submit(
             plan_view_move, self._ahead_model, work.motion.q_end, prior, self.devices.camera.T_hand_cam, view,
             self.settings.planning, self.settings.time_scaling, job.cell_ahead, True)
@@ -175,7 +180,7 @@ class JobRunner:
     def run_job(self) -> None:
         m = self.machine
         steps = {"job_capturing": self._capture, "job_segmenting": self._segment, "job_planning": self._plan,
-                 "job_executing": self._execute, "job_logging": self._log_task}
+                 "job_executing": self._execute, "job_observing": self._observe, "job_logging": self._log_task}
         while not self.host.closing.is_set():
             state = self.host.wait_runnable()
             job = m.job
@@ -193,8 +198,8 @@ class JobRunner:
             steps[state]()
         work = self.slot
         if work is not None and work.task_id is not None and work.report is not None and work.report.completed:
-            # The job ended (abort, e-stop, fault) after the motion, before the log step.
-            self._finish(True, "success (the job ended before the task was logged)")
+            # The job ended (abort, e-stop, fault) after the motion, before its outcome was logged.
+            self._finish_unseen("the job ended")
         self.slot = None
         if m.state not in ("fault", "estopped") and not self.host.closing.is_set() and not self.host.estop_seen.is_set():
             self.host.run_to_ready()
@@ -236,7 +241,7 @@ class JobRunner:
             self.camera_timeouts += 1
             if self.camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:
                 self.host.device_fault(f"camera not answering: {self.camera_timeouts} frames in a row never came "
-                                   f"({e}); check its USB cable, then send recover")
+                                       f"({e}); check its USB cable, then send recover")
             else:
                 self.host.fire(self.machine.perception_refused, f"no frame: {e}")
             return
@@ -381,24 +386,28 @@ class JobRunner:
             self.host.robot_fault(e, holding=False)
             return
         job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
+        work.task_motion = work.motion
         self.host.fire(self.machine.planned)
 
     def _execute(self) -> None:
         work, job = self.slot, self.job
         assert work is not None and job is not None
-        with self.host.locked_store() as store:
-            try:
-                work.task_id = store.begin_task(work.panel_id, work.slot_id, job.kind, job.demonstration_id)
-            except StoreError as e:
-                self.host.fire(self.machine.grasp_failed, f"refused by the store: {e}")
-                return
+        recovering = work.task_id is not None  # a recovery motion of the open task
+        if not recovering:
+            with self.host.locked_store() as store:
+                try:
+                    work.task_id = store.begin_task(work.panel_id, work.slot_id, job.kind, job.demonstration_id)
+                except StoreError as e:
+                    self.host.fire(self.machine.grasp_failed, f"refused by the store: {e}")
+                    return
         self.task_running.set()
         try:
             if self.machine.state != "job_executing" or self.host.estop_seen.is_set():  # e-stopped: never start
                 report = None
             else:
-                with self.host.locked_store() as store:
-                    store.task_running(work.task_id)
+                if not recovering:
+                    with self.host.locked_store() as store:
+                        store.task_running(work.task_id)
                 t0 = work.timer.robot_now()
                 self._plan_next_view_ahead(work)
                 report = execute_motion(work.motion, self.robot, self.devices.gripper,
@@ -412,11 +421,21 @@ class JobRunner:
         holding = report is not None and _holding(work.motion, report)
         if report is not None and report.completed:
             if self.host.fire(self.machine.executed) is None:  # e-stopped just as the motion ended
-                self._finish(True, "success (the motion ended before the e-stop)")
+                self._finish_unseen("e-stopped as the motion ended")
             return
         if self.host.estop_seen.is_set() or self.machine.state == "estopped" or report is None:
             self._finish(False, "e-stop during the motion" if report else "e-stopped before the motion",
                          slot_unknown=holding)
+            return
+        if isinstance(report.fault, GripperError) and recovering:
+            # The pod was not where the look put it: nothing moved it. Look again.
+            work.notes.append(f"recovery: {report.fault}")
+            try:
+                self.devices.gripper.move(self.devices.gripper.max_width_m)
+            except CvfdError as e:
+                self.host.robot_fault(e, holding=False)
+                return
+            self.host.fire(self.machine.executed)
             return
         if isinstance(report.fault, GripperError):
             self._finish(False, f"grasp failed: {report.fault}", slot_unknown=False)
@@ -433,7 +452,10 @@ class JobRunner:
         self._finish(False, f"robot fault: {fault}", slot_unknown=holding)
         self.host.robot_fault(fault, holding=holding)
 
-    def _finish(self, succeeded: bool, reason: str, slot_unknown: bool = False) -> None:
+    def _finish(self, succeeded: bool, reason: str, slot_unknown: bool = False, attention: str | None = None,
+                observation: dict | None = None) -> None:
+        """Write the task's outcome (store, ``task_result`` event). ``attention``: the
+        slot needs the farmer (an outcome seen to fail, or not seen): why."""
         work = self.slot
         assert work is not None and work.task_id is not None
         metrics = work.timer.metrics()
@@ -450,18 +472,123 @@ class JobRunner:
             metrics["seen_from_slot"] = list(work.seen_from)
         if work.capture is not None:
             metrics["view_planned_ahead"] = bool(work.capture.planned_ahead)
+        if work.outcomes:
+            metrics["look_planned_ahead"] = bool(work.look_planned_ahead)
         with self.host.locked_store() as store:
             store.finish_task(work.task_id, succeeded, reason, metrics, work.captures,
-                                   pose=work.T_base_slot if succeeded else None, slot_unknown=slot_unknown)
+                              pose=work.T_base_slot if succeeded else None, slot_unknown=slot_unknown,
+                              attention=None if slot_unknown else attention, observation=observation)
         self.tasks_finished += 1
         self.host.publish_event({"event": "task_result", "task_id": work.task_id, "panel_id": work.panel_id,
-                             "slot": list(work.slot_id), "kind": work.kind, "succeeded": succeeded,
-                             "reason": reason, "slot_unknown": slot_unknown, "metrics": metrics,
-                             "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot)})
+                                 "slot": list(work.slot_id), "kind": work.kind, "succeeded": succeeded,
+                                 "reason": reason, "slot_unknown": slot_unknown,
+                                 "needs_attention": attention is not None and not slot_unknown,
+                                 "verdict": (observation or {}).get("verdict"), "observation": observation,
+                                 "metrics": metrics,
+                                 "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot)})
+        if attention is not None and not slot_unknown:
+            self.host.slot_needs_attention(work.panel_id, work.slot_id, work.kind, attention, work.task_id)
         work.task_id = None
 
+    def _finish_unseen(self, why: str) -> None:
+        """The task's motion ended but its outcome was never looked at: not a success."""
+        self._finish(False, f"outcome not observed: {why} before the slot was looked at",
+                     attention=f"unobservable: {why} before the slot was looked at after the task",
+                     observation={"verdict": "unobservable", "reason": why})
+
+    # ---------------------------------------------------------------- observing
+    def _observe(self) -> None:
+        """Look at the slot (from the view its estimate came from), read the hand's
+        widths, decide the outcome; a pod on the rim gets one recovery motion."""
+        work, job = self.slot, self.job
+        assert work is not None and job is not None and work.report is not None
+        look, error = self._look_after_task(work, job)
+        tolerance = self.settings.gripper.epsilon_inner_m
+        judge = transplant_outcome if work.kind == TASK_TRANSPLANT else harvest_outcome
+        outcome = judge(work.report, look, tolerance, error)
+        if self.machine.state != "job_observing":
+            return  # paused, aborted, e-stopped or faulted meanwhile: the machine decides
+        work.outcomes.append(outcome)
+        progress = self.machine.job
+        if outcome.recoverable and work.kind == TASK_TRANSPLANT and progress.pushes < self.machine.push_retries:
+            try:
+                with work.timer.wall("planning"):
+                    work.motion = self._plan_push(work, job, outcome)
+            except PlanningError as e:
+                work.notes.append(f"no recovery motion planned: {e}")
+            else:
+                self.host.fire(self.machine.push_planned, outcome.reason)
+                return
+        self.host.fire(self.machine.observed)
+
+    def _look_after_task(self, work: SlotWork, job: Job) -> tuple[SlotLook | None, str | None]:
+        prior = slot_prior(job.spec, work.slot_id)
+        view = work.capture.view if work.capture is not None else \
+            view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
+        try:
+            with work.timer.robot("observe_motion"), work.timer.wall("observe"):
+                capture = self._move_and_capture(prior, view, first_view=True)
+                look = look_into_slot(capture.frame, capture.T_base_cam, work.T_base_slot,
+                                      self.settings.cell.pod_seated_depth_m,
+                                      job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,
+                                      self.settings.observe)
+        except CameraError as e:
+            return None, f"no frame ({e})"
+        except PlanningError as e:
+            return None, f"the view pose cannot be reached ({e})"
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return None, f"robot fault on the way to the view ({e})"
+        work.look_planned_ahead = work.look_planned_ahead or capture.planned_ahead
+        if self.settings.daemon.save_captures:
+            folder = self.data_dir / "captures" / work.panel_id
+            name = (f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_after{len(work.outcomes)}_"
+                    f"{int(self.host.clock())}")
+            saved = [str(p) for p in save_capture(folder, name, capture.frame)]
+            work.captures += saved
+            work.look_captures += saved
+        return look, None
+
+    def _plan_push(self, work: SlotWork, job: Job, outcome: TaskOutcome) -> MotionPlan:
+        """The recovery motion of a pod on the rim (:func:`~cvfd.planning.recovery.plan_push_in`):
+        where the pod's top was when the task let it go follows from the task's grasp at
+        the sapling tray (the pod's commissioned pose there) and its release."""
+        steps = work.task_motion.steps if work.task_motion is not None else ()
+        grasp = next((st for st in steps if st.action is GripperAction.GRASP), None)
+        release = next((st for st in reversed(steps) if st.action is GripperAction.RELEASE), None)
+        if grasp is None or release is None or work.pod_cell is None or not work.report.grasps:
+            raise PlanningError("the task's motion has no grasp at the tray and release to recover from")
+        T_tcp_pod = grasp.path.T_w_end.actInv(self.settings.cell.T_base_pod(work.pod_cell))
+        released_depth = work.T_base_slot.actInv((release.path.T_w_end * T_tcp_pod).translation)[2]
+        look = outcome.look
+        top = look.depth_m.get("standing")
+        if top is None:
+            top = look.depth_m["front"]
+        # The pod stands where the task let it go; the bore is minus its observed offset
+        # from there: where the panel really is (what the motion is checked against).
+        dx, dy = look.pod_offset_m
+        corrected = pin.SE3(np.eye(3), work.T_base_slot.rotation @ np.array([-dx, -dy, 0.0])) * work.T_base_slot
+        return plan_push_in(self.model, self.robot.state().q, work.T_base_slot, release.path.T_w_end, top,
+                            released_depth, look.pod_offset_m, work.report.grasps[-1].width_m,
+                            work.report.releases[-1].target_m, self.settings.planning, self.settings.time_scaling,
+                            cell=job.cell, panel=self._panel_model(job.spec, work.slot_id, corrected))
+
     def _log_task(self) -> None:
-        self._finish(True, "success")
+        work = self.slot
+        assert work is not None
+        outcome = work.outcomes[-1] if work.outcomes else None
+        if outcome is None:
+            self._finish_unseen("nothing was observed")
+        else:
+            observation = {"verdict": outcome.verdict.value, "reason": outcome.reason, **outcome.evidence,
+                           "looks": len(work.outcomes), "recoveries": [o.verdict.value for o in work.outcomes[:-1]],
+                           "captures": list(work.look_captures), "notes": list(work.notes)}
+            reason = outcome.reason if not work.outcomes[:-1] else \
+                f"{outcome.reason} (after {len(work.outcomes) - 1} recovery motion(s))"
+            if outcome.success:
+                self._finish(True, reason, observation=observation)
+            else:
+                self._finish(False, reason, attention=f"{outcome.verdict.value}: {reason}", observation=observation)
         self.host.fire(self.machine.logged)
 
 

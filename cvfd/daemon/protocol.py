@@ -23,6 +23,7 @@ Commands (payload fields; all others refused):
 | ``pause``, ``resume``, ``abort``, ``reset``, ``recover``, ``tray_refilled``, ``teach_stop``, ``status``, ``health`` | none |
 | ``teach_start`` | ``task`` ("transplant" or "harvest"), ``slot`` ``[tube, slot]``, ``panel_id``, ``spec`` (the daemon needs all four; the parser takes the last three as optional so that the daemon's refusal can say what is missing) |
 | ``slot_registry`` | ``panel_id`` |
+| ``slot_clear`` | ``panel_id``, ``slot`` ``[tube, slot]``, ``state`` ("empty", "planted" or "harvested": what the farmer found and left), ``note`` (optional str, at most 200 characters) |
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ MAX_NUMBER_DIGITS = 20
 PANEL_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 SPEC_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
 JOBS = ("transplant", "harvest")
+#: What the farmer may say a mended slot now is (``slot_clear``).
+CLEARED = ("empty", "planted", "harvested")
 ESTOP = "estop"
 #: Longest e-stop reason kept (characters); the rest is cut.
 MAX_REASON_CHARS = 200
@@ -98,6 +101,11 @@ def _slot(name: str, value: Any) -> tuple[int, int]:
     return value[0], value[1]
 
 
+def _printable(text: str) -> str:
+    """``text`` with control characters (newlines too) turned into spaces, stripped."""
+    return "".join(c if c.isprintable() else " " for c in text).strip()
+
+
 def _parse_args(name: str, doc: dict) -> dict:
     if name in NO_FIELDS:
         _fields(name, doc, ())
@@ -129,10 +137,20 @@ def _parse_args(name: str, doc: dict) -> dict:
     if name == "slot_registry":
         _fields(name, doc, ("panel_id",))
         return {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID)}
+    if name == "slot_clear":
+        _fields(name, doc, ("panel_id", "slot", "state"), ("note",))
+        args = {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
+                "slot": _slot(f"{name}.slot", doc["slot"]), "state": _choice(name, "state", doc["state"], CLEARED)}
+        if "note" in doc:
+            note = doc["note"]
+            if not isinstance(note, str) or not note.strip() or len(note) > MAX_REASON_CHARS:
+                raise ProtocolError("bad_value", f"{name}.note: expected 1-{MAX_REASON_CHARS} characters of text")
+            args["note"] = _printable(note)
+        return args
     raise ProtocolError("unknown_command", f"unknown command {name[:64]!r}; known: {sorted(COMMANDS)}")
 
 
-COMMANDS = frozenset(NO_FIELDS) | {ESTOP, "panel_arrival", "teach_start", "slot_registry"}
+COMMANDS = frozenset(NO_FIELDS) | {ESTOP, "panel_arrival", "teach_start", "slot_registry", "slot_clear"}
 
 
 def _bounded(convert: Callable[[str], Any]) -> Callable[[str], Any]:
@@ -201,7 +219,7 @@ def parse_estop(payload: bytes | bytearray | memoryview | None) -> Command:
     if "reason" in doc:
         value = doc["reason"]
         if isinstance(value, str):
-            reason = "".join(c if c.isprintable() else " " for c in value[:MAX_REASON_CHARS]).strip() or None
+            reason = _printable(value[:MAX_REASON_CHARS]) or None
         else:
             problems.append(f"reason must be a string, got {type(value).__name__}; ignored")
     return Command(ESTOP, {"reason": reason, "payload_problem": "; ".join(problems) or None})

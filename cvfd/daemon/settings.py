@@ -51,6 +51,9 @@ class DaemonConfig:
         Retakes from the next view pose after a perception refusal, per slot.
     grasp_retries : int
         Retries with the next pod after a failed grasp, per slot.
+    push_retries : int
+        Recovery motions per slot when the pod is seen resting on the slot's rim after
+        a transplant: taken again and pushed in along the axis, then looked at again.
     camera_timeouts_to_fault : int
         Consecutive frames that never came before the camera counts as silent (fault).
     watchdog_period_s : float
@@ -86,6 +89,7 @@ class DaemonConfig:
     panels_dir: str = ""
     max_retakes: int = 3
     grasp_retries: int = 1
+    push_retries: int = 1
     camera_timeouts_to_fault: int = 3
     watchdog_period_s: float = 1.0
     alert_after_s: float = 300.0
@@ -102,7 +106,7 @@ class DaemonConfig:
         for name in ("store_path", "data_dir"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"daemon.{name}: expected a path")
-        for name in ("max_retakes", "grasp_retries"):
+        for name in ("max_retakes", "grasp_retries", "push_retries"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 10:
                 raise ConfigError(f"daemon.{name}: expected an integer 0..10, got {v!r}")
@@ -181,6 +185,10 @@ class CellConfig:
         hand's body and the wrist are elsewhere: on the default panel's 60 deg tubes
         the demonstrated attitude touches the collar above, tilted by +15 deg it clears
         it. ``[0.0]``: never tilted.
+    pod_seated_depth_m : float
+        How deep a seated pod's top lies inside the slot's mouth, along the axis (m): a
+        property of the pods and the tubes' seats, where the camera looks for it after
+        a transplant.
     """
 
     sapling_tray_position_m: tuple = (0.40, -0.35, 0.10)
@@ -197,12 +205,15 @@ class CellConfig:
     task_check_margin_m: float = 0.005
     slot_turns_deg: tuple = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
     grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0, -5.0, 5.0, -10.0, 10.0, -20.0, 20.0)
+    pod_seated_depth_m: float = 0.02
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))
         object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
         if not 0.0 <= self.task_check_margin_m <= 0.05:
             raise ConfigError(f"cell.task_check_margin_m: expected 0..0.05 m, got {self.task_check_margin_m!r}")
+        if not 0.0 < self.pod_seated_depth_m <= 0.1:
+            raise ConfigError(f"cell.pod_seated_depth_m: expected (0, 0.1] m, got {self.pod_seated_depth_m!r}")
         if not 0.0 <= self.collision_margin_m <= 0.2:
             raise ConfigError(f"cell.collision_margin_m: expected 0..0.2 m, got {self.collision_margin_m!r}")
         for name in ("sapling_tray_position_m", "collection_tray_position_m", "collection_tray_extents_m"):

@@ -1,9 +1,9 @@
 """One slot's work in a panel job, and where its time goes.
 
 :class:`SlotWork` is the mutable record the job runner fills while one slot walks
-capture → segment → plan → execute → log: the images, the slot estimate, the pod cell,
-the plan, the execution report, and a :class:`TaskTimer` that charges every second to
-a phase. Times come in two clocks: ``wall`` (this computer: perception, planning) and
+capture → segment → plan → execute → observe → log: the images, the slot estimate, the
+pod cell, the plan, the execution report, what was observed of the outcome, and a
+:class:`TaskTimer` that charges every second to a phase. Times come in two clocks: ``wall`` (this computer: perception, planning) and
 ``robot`` (the robot's own clock, :attr:`JointState.t_s`: arm motion and gripper
 actions; in the simulator it runs faster than the wall clock). A real cell's cycle
 time is their sum where they do not overlap.
@@ -23,8 +23,8 @@ from cvfd.hal.protocols import Robot
 from cvfd.panel import SlotId
 
 #: Phases a task's time is charged to (wall clock unless marked robot).
-WALL_PHASES = ("capture", "slot_fit", "planning")
-ROBOT_PHASES = ("view_motion", "ready_motion", "motion", "gripper")
+WALL_PHASES = ("capture", "slot_fit", "planning", "observe")
+ROBOT_PHASES = ("view_motion", "ready_motion", "motion", "gripper", "observe_motion")
 
 
 def slot_key(slot_id: SlotId) -> str:
@@ -110,7 +110,15 @@ class SlotWork:
     #: The slot whose image gave this slot's estimate (reuse_views), None: its own.
     seen_from: SlotId | None = None
     motion: Any = None
+    #: The task's own motion (``motion`` may be a recovery motion later).
+    task_motion: Any = None
     report: Any = None
     task_id: int | None = None
     captures: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    #: Each look at the outcome (a recovery motion makes a second), the last one counts.
+    outcomes: list = field(default_factory=list)
+    #: The image files of those looks (the outcome's evidence).
+    look_captures: list[str] = field(default_factory=list)
+    #: The camera's move to a look was planned during the motion before it.
+    look_planned_ahead: bool = False

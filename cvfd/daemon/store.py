@@ -57,8 +57,16 @@ SLOT_EMPTY = "empty"
 SLOT_PLANTED = "planted"
 SLOT_HARVESTED = "harvested"
 SLOT_UNKNOWN = "unknown"
+#: A task's outcome was seen to fail (a pod on the rim, a slot not emptied, nothing to
+#: see): the farmer looks, mends and clears it (:meth:`Store.clear_slot`); no task
+#: begins on it before.
+SLOT_NEEDS_ATTENTION = "needs_attention"
 #: Every state a slot can be in.
-SLOT_STATES = (SLOT_EMPTY, SLOT_PLANTED, SLOT_HARVESTED, SLOT_UNKNOWN)
+SLOT_STATES = (SLOT_EMPTY, SLOT_PLANTED, SLOT_HARVESTED, SLOT_UNKNOWN, SLOT_NEEDS_ATTENTION)
+#: The states the farmer may set by hand (after looking at the slot), and those a slot
+#: must be in for that.
+CLEARED_STATES = (SLOT_EMPTY, SLOT_PLANTED, SLOT_HARVESTED)
+CLEARABLE_STATES = (SLOT_NEEDS_ATTENTION, SLOT_UNKNOWN)
 
 TASK_TRANSPLANT = "transplant"
 TASK_HARVEST = "harvest"
@@ -82,6 +90,8 @@ SUCCESS_SLOT_STATE = {TASK_TRANSPLANT: SLOT_PLANTED, TASK_HARVEST: SLOT_HARVESTE
 
 #: Event kind logged by :meth:`Store.recover_interrupted` for each interrupted task.
 EVENT_TASK_INTERRUPTED = "task_interrupted"
+#: Event kind logged by :meth:`Store.clear_slot`.
+EVENT_SLOT_CLEARED = "slot_cleared"
 #: ``outcome_reason`` of a task found open at start-up.
 INTERRUPTED_REASON = "interrupted: cvfd stopped while the task was {status}; slot state unknown"
 
@@ -93,6 +103,8 @@ BUSY_TIMEOUT_S = 10.0
 
 # --- schema -------------------------------------------------------------------------
 
+#: The slot states of schema versions 1 and 2 (a shipped migration never changes).
+_SLOT_STATES_V1_SQL = "'empty', 'planted', 'harvested', 'unknown'"
 _SLOT_STATES_SQL = ", ".join(f"'{s}'" for s in SLOT_STATES)
 _TASK_KINDS_SQL = ", ".join(f"'{k}'" for k in TASK_KINDS)
 _TASK_STATUSES_SQL = ", ".join(f"'{s}'" for s in TASK_STATUSES)
@@ -109,7 +121,7 @@ CREATE TABLE slots (
     panel_id   TEXT NOT NULL REFERENCES panels(id),
     tube       INTEGER NOT NULL CHECK (tube >= 0),
     slot       INTEGER NOT NULL CHECK (slot >= 0),
-    state      TEXT NOT NULL CHECK (state IN ({_SLOT_STATES_SQL})),
+    state      TEXT NOT NULL CHECK (state IN ({_SLOT_STATES_V1_SQL})),
     pose_json  TEXT,            -- estimated T_base_slot, NULL if not estimated
     quality    REAL,
     updated_at REAL NOT NULL,
@@ -147,7 +159,7 @@ CREATE TABLE slot_history (
     panel_id  TEXT NOT NULL,
     tube      INTEGER NOT NULL,
     slot      INTEGER NOT NULL,
-    state     TEXT NOT NULL CHECK (state IN ({_SLOT_STATES_SQL})),
+    state     TEXT NOT NULL CHECK (state IN ({_SLOT_STATES_V1_SQL})),
     pose_json TEXT,
     at        REAL NOT NULL,
     task_id   INTEGER REFERENCES tasks(id),
@@ -183,7 +195,57 @@ CREATE TABLE workstation_values (
 );
 """
 
-MIGRATIONS: tuple[str, ...] = (_MIGRATION_1, _MIGRATION_2)
+#: Version 3: slots may need attention (the state ``needs_attention``, and a ``note``
+#: saying why or who cleared them); tasks keep what was observed of their outcome.
+#: SQLite cannot change a CHECK: the two slot tables are rebuilt (SQLite's documented
+#: procedure, foreign keys off meanwhile and checked before the commit).
+_MIGRATION_3 = f"""
+CREATE TABLE slots_v3 (
+    panel_id   TEXT NOT NULL REFERENCES panels(id),
+    tube       INTEGER NOT NULL CHECK (tube >= 0),
+    slot       INTEGER NOT NULL CHECK (slot >= 0),
+    state      TEXT NOT NULL CHECK (state IN ({_SLOT_STATES_SQL})),
+    pose_json  TEXT,
+    quality    REAL,
+    updated_at REAL NOT NULL,
+    note       TEXT,
+    PRIMARY KEY (panel_id, tube, slot)
+);
+INSERT INTO slots_v3 (panel_id, tube, slot, state, pose_json, quality, updated_at)
+    SELECT panel_id, tube, slot, state, pose_json, quality, updated_at FROM slots;
+DROP TABLE slots;
+ALTER TABLE slots_v3 RENAME TO slots;
+
+CREATE TABLE slot_history_v3 (
+    id        INTEGER PRIMARY KEY,
+    panel_id  TEXT NOT NULL,
+    tube      INTEGER NOT NULL,
+    slot      INTEGER NOT NULL,
+    state     TEXT NOT NULL CHECK (state IN ({_SLOT_STATES_SQL})),
+    pose_json TEXT,
+    at        REAL NOT NULL,
+    task_id   INTEGER REFERENCES tasks(id),
+    note      TEXT,
+    FOREIGN KEY (panel_id, tube, slot) REFERENCES slots(panel_id, tube, slot)
+);
+INSERT INTO slot_history_v3 (id, panel_id, tube, slot, state, pose_json, at, task_id)
+    SELECT id, panel_id, tube, slot, state, pose_json, at, task_id FROM slot_history;
+DROP TABLE slot_history;
+ALTER TABLE slot_history_v3 RENAME TO slot_history;
+CREATE INDEX slot_history_by_slot ON slot_history(panel_id, tube, slot);
+CREATE TRIGGER slot_history_no_update BEFORE UPDATE ON slot_history
+BEGIN
+    SELECT RAISE(ABORT, 'slot_history is append-only');
+END;
+CREATE TRIGGER slot_history_no_delete BEFORE DELETE ON slot_history
+BEGIN
+    SELECT RAISE(ABORT, 'slot_history is append-only');
+END;
+
+ALTER TABLE tasks ADD COLUMN observation_json TEXT;
+"""
+
+MIGRATIONS: tuple[str, ...] = (_MIGRATION_1, _MIGRATION_2, _MIGRATION_3)
 #: The schema version this code writes.
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -203,7 +265,8 @@ class PanelRecord:
 
 @dataclass(frozen=True)
 class SlotRecord:
-    """A slot's current state and estimated pose ``T_base_slot`` (None if not estimated)."""
+    """A slot's current state and estimated pose ``T_base_slot`` (None if not estimated);
+    ``note``: why it needs attention, or who cleared it and how (None otherwise)."""
 
     panel_id: str
     slot_id: SlotId
@@ -211,6 +274,7 @@ class SlotRecord:
     pose: pin.SE3 | None
     quality: float | None
     updated_at: float
+    note: str | None = None
 
 
 @dataclass(frozen=True)
@@ -252,6 +316,8 @@ class TaskRecord:
     outcome_reason: str | None
     metrics: dict[str, Any]
     captures: list[str]
+    #: What was observed of the outcome (verdict, the hand's widths, the camera's look).
+    observation: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -444,6 +510,9 @@ class Store:
 
     def _migrate(self) -> None:
         conn = self.conn
+        # A migration may rebuild a table others refer to: foreign keys are off until the
+        # commit (they cannot change inside a transaction) and checked before it.
+        conn.execute("PRAGMA foreign_keys = OFF")
         conn.execute("BEGIN IMMEDIATE")  # re-read the version under the write lock
         try:
             version = conn.execute("PRAGMA user_version").fetchone()[0]
@@ -456,12 +525,18 @@ class Store:
             for number in range(version + 1, SCHEMA_VERSION + 1):
                 for statement in _split_statements(MIGRATIONS[number - 1]):
                     conn.execute(statement)
+            broken = conn.execute("PRAGMA foreign_key_check").fetchall()
+            if broken:
+                raise StoreError(f"the store {self.path}: migrating to schema {SCHEMA_VERSION} would break "
+                                 f"{len(broken)} reference(s) (e.g. {broken[0]}); nothing was changed")
             conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             conn.execute("COMMIT")
         except BaseException:
             if conn.in_transaction:
                 conn.execute("ROLLBACK")
             raise
+        finally:
+            conn.execute("PRAGMA foreign_keys = ON")
 
     def schema_version(self) -> int:
         """The database's schema version (``PRAGMA user_version``)."""
@@ -556,28 +631,29 @@ class Store:
             self._write_slot(conn, panel_id, slot_id, state, pose_json, quality, task_id)
 
     def _write_slot(self, conn: sqlite3.Connection, panel_id: str, slot_id: SlotId, state: str,
-                    pose_json: str | None, quality: float | None, task_id: int | None) -> None:
+                    pose_json: str | None, quality: float | None, task_id: int | None,
+                    note: str | None = None) -> None:
         now = self._clock()
         conn.execute(
-            "INSERT INTO slots (panel_id, tube, slot, state, pose_json, quality, updated_at) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?) "
+            "INSERT INTO slots (panel_id, tube, slot, state, pose_json, quality, updated_at, note) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?) "
             "ON CONFLICT (panel_id, tube, slot) DO UPDATE SET state = excluded.state, "
             "pose_json = excluded.pose_json, quality = excluded.quality, "
-            "updated_at = excluded.updated_at",
-            (panel_id, *slot_id, state, pose_json, quality, now),
+            "updated_at = excluded.updated_at, note = excluded.note",
+            (panel_id, *slot_id, state, pose_json, quality, now, note),
         )
         conn.execute(
-            "INSERT INTO slot_history (panel_id, tube, slot, state, pose_json, at, task_id) "
-            "VALUES (?, ?, ?, ?, ?, ?, ?)",
-            (panel_id, *slot_id, state, pose_json, now, task_id),
+            "INSERT INTO slot_history (panel_id, tube, slot, state, pose_json, at, task_id, note) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (panel_id, *slot_id, state, pose_json, now, task_id, note),
         )
 
-    _SLOT_COLUMNS = "panel_id, tube, slot, state, pose_json, quality, updated_at"
+    _SLOT_COLUMNS = "panel_id, tube, slot, state, pose_json, quality, updated_at, note"
 
     def _slot_record(self, row: tuple) -> SlotRecord:
-        panel_id, tube, slot, state, pose_json, quality, updated_at = row
+        panel_id, tube, slot, state, pose_json, quality, updated_at, note = row
         pose = _pose_from_json(pose_json, f"stored pose of {panel_id} slot {(tube, slot)}")
-        return SlotRecord(panel_id, (tube, slot), state, pose, quality, updated_at)
+        return SlotRecord(panel_id, (tube, slot), state, pose, quality, updated_at, note)
 
     def slot(self, panel_id: str, slot_id: SlotId) -> SlotRecord | None:
         """The slot's current record, or None if it was never set."""
@@ -608,6 +684,45 @@ class Store:
             SlotHistoryRecord(i, p, (t, s), st, _pose_from_json(pj, f"history pose of {p}"), at, tid)
             for i, p, t, s, st, pj, at, tid in rows
         ]
+
+    def slots_needing_attention(self) -> list[SlotRecord]:
+        """Every slot (of every panel) in ``needs_attention``, ordered by panel and slot."""
+        rows = self._read(f"SELECT {self._SLOT_COLUMNS} FROM slots WHERE state = ? ORDER BY panel_id, tube, slot",
+                          (SLOT_NEEDS_ATTENTION,))
+        return [self._slot_record(r) for r in rows]
+
+    def clear_slot(self, panel_id: str, slot_id: SlotId, state: str, note: str) -> SlotRecord:
+        """The farmer has looked at a slot that needs attention (or whose state is
+        unknown), mended it, and says what it now is: ``state`` one of
+        :data:`CLEARED_STATES`; ``note`` who and what (kept in the history). The pose is
+        kept. Refused while a task is open on the slot, or for a slot in another state
+        (nothing to clear). Returns the new record; logs :data:`EVENT_SLOT_CLEARED`."""
+        slot_id = _check_slot_id(slot_id)
+        _check_choice(state, CLEARED_STATES, "cleared slot state")
+        _check_text(note, "note")
+        with self._transaction() as conn:
+            self._panel_row(conn, panel_id)
+            row = conn.execute("SELECT state, pose_json, quality, note FROM slots WHERE panel_id = ? AND tube = ? "
+                               "AND slot = ?", (panel_id, *slot_id)).fetchone()
+            if row is None:
+                raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} is not in the store")
+            if row[0] not in CLEARABLE_STATES:
+                raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} is {row[0]!r}: only a slot that "
+                                 f"{' or '.join(repr(s) for s in CLEARABLE_STATES)} is cleared")
+            open_task = conn.execute(
+                f"SELECT id FROM tasks WHERE panel_id = ? AND tube = ? AND slot = ? "
+                f"AND status IN ({', '.join('?' * len(OPEN_STATUSES))})", (panel_id, *slot_id, *OPEN_STATUSES),
+            ).fetchone()
+            if open_task:
+                raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} has open task {open_task[0]}")
+            self._write_slot(conn, panel_id, slot_id, state, row[1], row[2], None, note)
+            payload = {"panel_id": panel_id, "slot": list(slot_id), "was": row[0], "state": state, "note": note,
+                       "reason_was": row[3]}
+            conn.execute("INSERT INTO events (at, kind, payload_json) VALUES (?, ?, ?)",
+                         (self._clock(), EVENT_SLOT_CLEARED, json.dumps(payload)))
+            record = conn.execute(f"SELECT {self._SLOT_COLUMNS} FROM slots WHERE panel_id = ? AND tube = ? "
+                                  f"AND slot = ?", (panel_id, *slot_id)).fetchone()
+        return self._slot_record(record)
 
     def can_transplant(self, panel_id: str, slot_id: SlotId) -> bool:
         """True only for an ``empty`` slot with no open task: never plant twice, never
@@ -741,6 +856,8 @@ class Store:
         *,
         pose: pin.SE3 | None = None,
         slot_unknown: bool = False,
+        attention: str | None = None,
+        observation: dict[str, Any] | None = None,
     ) -> None:
         """Write a task's outcome and its slot's new state in one transaction.
 
@@ -748,7 +865,10 @@ class Store:
         the task used, or the slot's stored pose if None); a successful harvest leaves it
         ``harvested``. A failed task leaves the slot as it was, unless ``slot_unknown``
         says the failure left the slot's state unknown (e.g. a reflex mid-insertion);
-        then the slot becomes ``unknown`` and is never retried blindly.
+        then the slot becomes ``unknown`` and is never retried blindly; or unless
+        ``attention`` says why the farmer must look at it (an outcome seen to fail):
+        then it becomes ``needs_attention`` with that note. ``observation``: what was
+        observed of the outcome (JSON-serialisable), kept with the task.
 
         ``metrics`` (times per phase etc.) must be a JSON-serialisable dict with finite
         numbers; ``captures`` the paths of the task's capture files."""
@@ -767,6 +887,9 @@ class Store:
         except TypeError:
             raise DataError(f"task captures must be file paths, got {captures!r}") from None
         pose_json = _pose_json(pose, f"pose used by task {task_id}")
+        if attention is not None:
+            _check_text(attention, "attention note")
+        observation_json = None if observation is None else _to_json(observation, f"observation of task {task_id}")
         with self._transaction() as conn:
             row = self._task_row(conn, task_id)
             _, panel_id, tube, slot, kind, status = row[:6]
@@ -774,19 +897,24 @@ class Store:
                 raise StoreError(f"task {task_id} is already finished ({status!r})")
             conn.execute(
                 "UPDATE tasks SET status = ?, finished_at = ?, outcome_reason = ?, "
-                "metrics_json = ?, captures_json = ? WHERE id = ?",
+                "metrics_json = ?, captures_json = ?, observation_json = ? WHERE id = ?",
                 (STATUS_SUCCEEDED if succeeded else STATUS_FAILED, self._clock(), reason,
-                 metrics_json, json.dumps(capture_paths), task_id),
+                 metrics_json, json.dumps(capture_paths), observation_json, task_id),
             )
-            if not succeeded and not slot_unknown:
+            if not succeeded and not slot_unknown and attention is None:
                 return
             old_pose, old_quality = conn.execute(
                 "SELECT pose_json, quality FROM slots WHERE panel_id = ? AND tube = ? AND slot = ?",
                 (panel_id, tube, slot),
             ).fetchone()
-            new_state = SUCCESS_SLOT_STATE[kind] if succeeded else SLOT_UNKNOWN
+            if succeeded:
+                new_state, note = SUCCESS_SLOT_STATE[kind], None
+            elif slot_unknown:
+                new_state, note = SLOT_UNKNOWN, reason
+            else:
+                new_state, note = SLOT_NEEDS_ATTENTION, attention
             self._write_slot(conn, panel_id, (tube, slot), new_state,
-                             pose_json if pose_json is not None else old_pose, old_quality, task_id)
+                             pose_json if pose_json is not None else old_pose, old_quality, task_id, note)
 
     def recover_interrupted(self) -> list[TaskRecord]:
         """Call once at start-up, before any task begins: every task still ``intent`` or
@@ -810,7 +938,8 @@ class Store:
                     "SELECT pose_json, quality FROM slots WHERE panel_id = ? AND tube = ? AND slot = ?",
                     (panel_id, tube, slot),
                 ).fetchone()
-                self._write_slot(conn, panel_id, (tube, slot), SLOT_UNKNOWN, old_pose, old_quality, task_id)
+                self._write_slot(conn, panel_id, (tube, slot), SLOT_UNKNOWN, old_pose, old_quality, task_id,
+                                 reason)
                 payload = {"task_id": task_id, "panel_id": panel_id, "slot": [tube, slot],
                            "was": status, "reason": reason}
                 conn.execute(
@@ -821,7 +950,7 @@ class Store:
         return recovered
 
     _TASK_COLUMNS = ("id, panel_id, tube, slot, kind, status, demonstration_id, intent_at, "
-                     "finished_at, outcome_reason, metrics_json, captures_json")
+                     "finished_at, outcome_reason, metrics_json, captures_json, observation_json")
 
     def _task_row(self, conn: sqlite3.Connection, task_id: int) -> tuple:
         _check_id(task_id, "task id")
@@ -833,12 +962,13 @@ class Store:
     @staticmethod
     def _task_record(row: tuple) -> TaskRecord:
         (i, panel_id, tube, slot, kind, status, demo_id, intent_at, finished_at, reason,
-         metrics_json, captures_json) = row
+         metrics_json, captures_json, observation_json) = row
         return TaskRecord(
             id=i, panel_id=panel_id, slot_id=(tube, slot), kind=kind, demonstration_id=demo_id,
             status=status, intent_at=intent_at, finished_at=finished_at, outcome_reason=reason,
             metrics=json.loads(metrics_json) if metrics_json else {},
             captures=json.loads(captures_json) if captures_json else [],
+            observation=json.loads(observation_json) if observation_json else None,
         )
 
     def task(self, task_id: int) -> TaskRecord | None:

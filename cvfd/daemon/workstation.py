@@ -47,6 +47,7 @@ from cvfd.panel import PanelSpec, SlotId, load_panel_spec
 from cvfd.perception.look import look_at_slot
 from cvfd.perception.prior import ViewConfig, slot_prior
 from cvfd.perception.segmenters import PerceptionConfig
+from cvfd.perception.slot_contents import ContentsConfig
 from cvfd.perception.types import Segmenter
 from cvfd.planning.execute import GripperSettings
 from cvfd.planning.moves import move_to_ready
@@ -81,6 +82,7 @@ class WorkstationSettings:
     time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     gripper: GripperSettings = field(default_factory=GripperSettings)
+    observe: ContentsConfig = field(default_factory=ContentsConfig)
 
 
 @dataclass
@@ -111,7 +113,7 @@ class Workstation:
         d = settings.daemon
         self.data_dir = Path(d.data_dir)
         self.machine = WorkstationMachine(max_retakes=d.max_retakes, grasp_retries=d.grasp_retries,
-                                          on_estop=[self._stop_motion])
+                                          push_retries=d.push_retries, on_estop=[self._stop_motion])
         self.machine.add_listener(self._on_change)
         self._estop_reason: str | None = None
         self._store: Store | None = None
@@ -138,6 +140,8 @@ class Workstation:
         self._started = time.monotonic()
         self._seq = 0
         self._event_listeners: list[Callable[[dict], None]] = []
+        #: Slots that need the farmer: (panel, "tube,slot") -> why (loaded at start).
+        self._attention: dict[tuple[str, str], str] = {}
         #: The panel job's steps, on the worker thread.
         self.jobs = JobRunner(self)
 
@@ -165,6 +169,8 @@ class Workstation:
             self._bus = Bus(self.settings.bus, self.handle_command, initial_status=self.status())
         with self._store_lock:
             interrupted = self.store.recover_interrupted()
+            self._attention = {(r.panel_id, slot_key(r.slot_id)): r.note or "" for r in
+                               self.store.slots_needing_attention()}
         for task in interrupted:
             msg = (f"task {task.id} ({task.kind} of panel {task.panel_id} slot {slot_key(task.slot_id)}) was "
                    f"interrupted by a restart: slot state unknown, not retried; check the slot by hand")
@@ -293,6 +299,8 @@ class Workstation:
             return {"pods": self.settings.cell.n_pod_cells}
         if name == "teach_start":
             return self._accept_teach(args)
+        if name == "slot_clear":
+            return self._clear_slot(args)
         if name == "teach_stop":
             teach = self._teach
             if teach is None or self.machine.state != "teaching":
@@ -435,6 +443,30 @@ class Workstation:
         self._work.put(("to_ready",))
         return {"state": out.dest, "note": "e-stop reset; the arm returns to ready"}
 
+    def _clear_slot(self, args: dict) -> dict:
+        """The farmer mended a slot that needed attention (or whose state was unknown)."""
+        panel_id, sid, state = args["panel_id"], tuple(args["slot"]), args["state"]
+        progress = self.machine.job
+        if progress is not None and progress.panel == panel_id and progress.current == slot_key(sid):
+            raise StateError(f"slot {list(sid)} of panel {panel_id!r} is being worked on; clear it after the job",
+                             self.machine.state, "slot_clear")
+        note = f"cleared by the farmer: {args.get('note') or 'no note'}"
+        with self._store_lock:
+            record = self.store.clear_slot(panel_id, sid, state, note)  # typed StoreError if not clearable
+        self._attention.pop((panel_id, slot_key(sid)), None)
+        self.publish_event({"event": "slot_cleared", "panel_id": panel_id, "slot": list(sid), "state": state,
+                            "note": note})
+        self.publish_status()
+        return {"panel_id": panel_id, "slot": list(sid), "state": record.state, "note": record.note}
+
+    def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None:
+        """A task's outcome was seen to fail (the job goes on): tell the farmer."""
+        self._attention[(panel_id, slot_key(slot_id))] = reason
+        log.warning("slot %s of panel %s needs attention after a %s: %s", slot_key(slot_id), panel_id, kind, reason)
+        self.publish_event({"event": "slot_needs_attention", "panel_id": panel_id, "slot": list(slot_id),
+                            "kind": kind, "task_id": task_id, "reason": reason,
+                            "note": "look at the slot, mend it, then clear it (cvfd slot clear)"})
+
     def _slot_registry(self, panel_id: str) -> dict:
         with self._store_lock:
             panel = self.store.panel(panel_id)
@@ -443,7 +475,7 @@ class Workstation:
             slots = self.store.slots(panel_id)
         return {"panel_id": panel_id, "spec": panel.spec_name, "slots": [
             {"slot": list(r.slot_id), "state": r.state, "quality": r.quality, "updated_at": r.updated_at,
-             "pose": None if r.pose is None else pose_to_json(r.pose)} for r in slots]}
+             "note": r.note, "pose": None if r.pose is None else pose_to_json(r.pose)} for r in slots]}
 
     def health(self) -> dict:
         robot_ok, robot_msg = True, "answering"
@@ -473,6 +505,7 @@ class Workstation:
             "progress": {"done": len(job.done), "skipped": len(job.skipped), "total": len(job.slots)} if job else None,
             "pause_pending": m.pause_pending, "last_error": self._last_error, "alerts": list(self._alerts),
             "estop_reason": self._estop_reason if m.state == "estopped" else None,
+            "needs_attention": len(self._attention),
             "counts": {**m.counters, "tasks_finished": self.jobs.tasks_finished},
             "teach": {"task": teach.kind, "slot": list(teach.slot_id), "phase": teach.phase} if teach else None,
             "time": self._clock(), "uptime_s": round(time.monotonic() - self._started, 3), "seq": self._seq,
@@ -540,7 +573,8 @@ class Workstation:
             "event": "panel_done", "panel_id": report.panel, "job": job.kind if job else None,
             "ended_by": report.ended_by, "completed": report.completed, "done": list(report.done),
             "skipped": dict(report.skipped), "not_started": list(report.remaining),
-            "interrupted": report.interrupted, "interrupted_step": report.interrupted_step})
+            "interrupted": report.interrupted, "interrupted_step": report.interrupted_step,
+            "needs_attention": sorted(k for (panel, k) in self._attention if panel == report.panel)})
 
     def error(self, message: str) -> None:
         self._last_error = message
@@ -648,7 +682,9 @@ class Workstation:
     def to_ready(self) -> float:
         """Back out of the panel and move to the ready pose (through the e-stop gate);
         raises PlanningError or the robot's fault."""
-        return move_to_ready(self.robot, self.model, self.settings.time_scaling, self.settings.planning)
+        job = self.jobs.job
+        return move_to_ready(self.robot, self.model, self.settings.time_scaling, self.settings.planning,
+                             cell=job.cell if job is not None else None)
 
     def run_to_ready(self) -> None:
         try:

@@ -19,6 +19,7 @@ from cvfd.errors import ConfigError, DataError
 from cvfd.hal.franka_config import FrankaConfig
 from cvfd.hal.protocols import Camera, Gripper, Robot
 from cvfd.hal.realsense_config import RealSenseConfig
+from cvfd.hal.sim_conditions import SimConditions
 from cvfd.screw.se3 import pose_from_xyz_quat
 
 #: The backends of each role.
@@ -55,6 +56,11 @@ class HalConfig:
         Real cell only: the arm's address and driver options (``[hal.franka]``).
     realsense : RealSenseConfig
         Real cell only: the camera's serial number and streams (``[hal.realsense]``).
+    sim : SimConditions
+        Simulator only: what goes wrong in the simulated cell (``[hal.sim]``): the
+        conveyor's and the panels' errors, the camera's mount against the hand-eye
+        above (which cvfd keeps using), pods scattered in the tray, dropped or slipping
+        in the fingers.
     """
 
     robot: str = "sim"
@@ -68,6 +74,7 @@ class HalConfig:
     sim_real_time_factor: float = 0.0
     franka: FrankaConfig = field(default_factory=FrankaConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
+    sim: SimConditions = field(default_factory=SimConditions)
 
     def __post_init__(self) -> None:
         for role, names in BACKENDS.items():
@@ -125,7 +132,9 @@ def build_devices(config: HalConfig = HalConfig()) -> Devices:
     from sim_backend.session import SimSession
 
     spec = Path(config.sim_panel_spec) if config.sim_panel_spec else None
+    # The camera reports the configured hand-eye; it renders from it times the mount's
+    # error ([hal.sim]), which cvfd is never told.
     session = SimSession.build(spec, seed=config.sim_seed, camera_config=SimCameraConfig(noise=config.sim_camera_noise),
                                T_hand_cam=config.T_hand_cam,
-                               real_time_factor=config.sim_real_time_factor or None)
+                               real_time_factor=config.sim_real_time_factor or None, conditions=config.sim)
     return Devices(session.robot, session.gripper, session.camera, session)

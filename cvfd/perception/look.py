@@ -20,7 +20,7 @@ from cvfd.hal.types import JointTrajectory, RgbdFrame
 from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_tcp
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotEstimate, SlotObservation, SlotPrior
-from cvfd.planning.cell_model import CellModel
+from cvfd.planning.cell_model import CellModel, path_contact
 from cvfd.planning.planner import joint_line
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
@@ -81,7 +81,8 @@ def plan_view_move(model: PandaModel, q: np.ndarray, prior: SlotPrior, T_hand_ca
 
     With ``cell`` (the hand must be empty), the way to the stand-off pose is the
     straight joint-space line where that keeps the collision margin; with
-    ``require_clear`` it must be. Raises :class:`PlanningError`. Touches nothing but
+    ``require_clear`` it must be; the screws must keep the margin too. Raises
+    :class:`PlanningError`. Touches nothing but
     ``model`` (so another thread may plan with its own model while the robot moves)."""
     q = np.asarray(q, dtype=float)
     T_hand_tcp = model.fk_frame(q, HAND_FRAME).inverse() * model.fk(q)
@@ -102,6 +103,11 @@ def plan_view_move(model: PandaModel, q: np.ndarray, prior: SlotPrior, T_hand_ca
             paths[0] = joint_line(q, paths[0].q[-1], paths[0].T_w_start, paths[0].T_w_end, f"{label} (joint move)")
         elif require_clear:
             raise PlanningError(f"{label}: the direct way is not clear ({contact})")
+        for path in paths:  # the screws too: nothing moves into what cvfd knows is there
+            contact = path_contact(cell, path.q, leaving=path is paths[0]) if path.on_screw else None
+            if contact is not None:
+                raise PlanningError(f"{path.label}: the move would bring {contact} into contact (cvfd's model of "
+                                    f"the cell)")
     stream = JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))
     return ViewMove(prior.slot_id, view, q, stream)
 

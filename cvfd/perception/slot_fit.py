@@ -280,7 +280,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(math.atan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))
 
 
-def _rays(intrinsics: CameraIntrinsics, uv: np.ndarray) -> np.ndarray:
+def pixel_rays(intrinsics: CameraIntrinsics, uv: np.ndarray) -> np.ndarray:
     """(N, 3) camera-frame ray directions with z = 1 through pixels ``uv`` (N, 2),
     undistorted with the intrinsics' Brown-Conrady coefficients where they are not 0."""
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
@@ -363,7 +363,7 @@ class _Roi:
         u1, v1 = min(int(u.max()) + margin_px + 1, width), min(int(v.max()) + margin_px + 1, height)
         sub = depth[v0:v1, u0:u1]
         vv, uu = np.mgrid[v0:v1, u0:u1]
-        rays = _rays(intr, np.column_stack([uu.ravel(), vv.ravel()])).reshape(*sub.shape, 3)
+        rays = pixel_rays(intr, np.column_stack([uu.ravel(), vv.ravel()])).reshape(*sub.shape, 3)
         valid = sub > 0.0
         return cls(u0, v0, mask[v0:v1, u0:u1], valid, rays * np.where(valid, sub, 1.0)[..., None])
 
@@ -594,7 +594,7 @@ def _trace_rim(roi: _Roi, plane: _Plane, intr: CameraIntrinsics, reach_px: int, 
     to hole", but they lie farther out or face the other way."""
     tolerance = max(cfg.face_tolerance_m, 3.0 * plane.rms_m)
     rim_uv, outward = _rim_edges(roi, plane, reach_px, tolerance)
-    rays = _rays(intr, rim_uv)
+    rays = pixel_rays(intr, rim_uv)
     edge_points = rays * (plane.offset / (rays @ plane.normal))[:, None]
     if around is not None and len(rim_uv):
         radial = edge_points - around.centre_cam

@@ -109,9 +109,19 @@ class CellModel:
         self._request = coal.CollisionRequest()
         self._request.security_margin = config.margin_m
 
-    def first_contact(self, q: np.ndarray) -> str | None:
+    def first_contact(self, q: np.ndarray, exempt: frozenset[int] = frozenset()) -> str | None:
         """``"arm part ~ obstacle"`` for the first pair closer than the margin at joint
-        angles ``q`` (7,), or None if clear."""
+        angles ``q`` (7,), or None if clear; obstacles whose index is in ``exempt`` are
+        not checked."""
+        for name, _ in self._contacts(q, exempt, first_only=True):
+            return name
+        return None
+
+    def contact_indices(self, q: np.ndarray) -> frozenset[int]:
+        """Indices of the obstacles closer than the margin to the arm at ``q`` (7,)."""
+        return frozenset(n for _, n in self._contacts(q, frozenset(), first_only=False))
+
+    def _contacts(self, q: np.ndarray, exempt: frozenset[int], first_only: bool):
         m = self.model
         pin.updateGeometryPlacements(m.model, m.data, self._geom, self._gdata, np.asarray(q, dtype=float))
         for (k, g), r_arm in zip(self._arm, self._arm_radius):
@@ -119,11 +129,14 @@ class CellModel:
             centre = T.act(g.geometry.aabb_center)
             near = np.linalg.norm(self._obs_centre - centre, axis=1) <= self._obs_radius + r_arm + self.config.margin_m
             for n in np.flatnonzero(near):
+                if n in exempt:
+                    continue
                 result = coal.CollisionResult()
                 if coal.collide(g.geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n],
                                 self._request, result):
-                    return f"{g.name} ~ {self.obstacles[n].name}"
-        return None
+                    yield f"{g.name} ~ {self.obstacles[n].name}", int(n)
+                    if first_only:
+                        return
 
     def joint_line_contact(self, q_from: np.ndarray, q_to: np.ndarray) -> str | None:
         """The first contact along the straight joint-space line ``q_from`` → ``q_to``
@@ -144,13 +157,21 @@ def panel_pose_from_slot(spec: PanelSpec, slot_id, T_base_slot_estimated: pin.SE
     return shift * spec.T_base_panel
 
 
-def path_contact(cell: CellModel, q_path: np.ndarray) -> str | None:
+def path_contact(cell: CellModel, q_path: np.ndarray, leaving: bool = False) -> str | None:
     """The first contact along a sampled joint path (M, 7), with configurations added
     between samples so that none is more than ``max_step_rad`` from the next; each
-    configuration is checked once. None if clear."""
+    configuration is checked once. None if clear.
+
+    ``leaving``: the path may start within the margin of something (the hand at work
+    next to a collar) and move out of it: an obstacle the arm is closer than the margin
+    to at the start is not checked until the arm is clear of it; from then on it is."""
     q_path = np.asarray(q_path, dtype=float)
-    for q in _densified(q_path, cell.config.max_step_rad):
-        contact = cell.first_contact(q)
+    dense = _densified(q_path, cell.config.max_step_rad)
+    exempt = cell.contact_indices(dense[0]) if leaving else frozenset()
+    for q in dense:
+        if exempt:
+            exempt = exempt & cell.contact_indices(q)
+        contact = cell.first_contact(q, exempt)
         if contact is not None:
             return contact
     return None

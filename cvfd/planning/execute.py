@@ -54,16 +54,29 @@ class GripperSettings:
 
 
 @dataclass(frozen=True)
+class ReleaseRecord:
+    """What the hand said at a release: its opening just before (m: what it still held
+    then, ~0 if the object was lost on the way), the opening asked for, and where the
+    fingers got to (less than asked: something blocks them)."""
+
+    width_before_m: float
+    target_m: float
+    width_after_m: float
+
+
+@dataclass(frozen=True)
 class ExecutionReport:
     """``completed``: every segment ran and every grasp held. ``steps_done``: segments
     finished; ``executed_s``: arm motion time; ``fault``: what stopped it (a
-    RobotFault or GripperError), None if completed; ``grasps``: each grasp's result."""
+    RobotFault or GripperError), None if completed; ``grasps``: each grasp's result;
+    ``releases``: each release's widths (the evidence of what the hand held)."""
 
     completed: bool
     steps_done: int
     executed_s: float
     fault: CvfdError | None = None
     grasps: tuple[GraspResult, ...] = field(default_factory=tuple)
+    releases: tuple[ReleaseRecord, ...] = field(default_factory=tuple)
 
 
 def _groups(motion: MotionPlan) -> list[tuple[int, int]]:
@@ -90,11 +103,13 @@ def command_stream(motion: MotionPlan, first: int, last: int, period_s: float = 
 
 
 def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: float | None,
-                   settings: GripperSettings, grasps: list[GraspResult], where: str) -> GripperError | None:
+                   settings: GripperSettings, grasps: list[GraspResult], where: str,
+                   releases: list[ReleaseRecord] | None = None) -> GripperError | None:
     """Do one gripper action with the arm at rest: a grasp on an object ``width_m`` wide
     (its result appended to ``grasps``), or a release (opening as wide as ``width_m``,
-    or less with ``settings.release_clearance_m``). Returns the error when a grasp holds
-    nothing (``where`` says where, for the message), else None."""
+    or less with ``settings.release_clearance_m``; its widths appended to ``releases``).
+    Returns the error when a grasp holds nothing (``where`` says where, for the
+    message), else None."""
     if action is GripperAction.GRASP:
         width = width_m if width_m is not None else 0.0
         grasp = gripper.grasp(width, settings.grasp_speed_m_s, settings.grasp_force_n,
@@ -108,21 +123,25 @@ def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: floa
         if settings.release_clearance_m > 0.0 and grasps and grasps[-1].held:
             # Open just enough to let go: the next grasp then has less to close.
             width = min(width, grasps[-1].width_m + settings.release_clearance_m)
-        gripper.move(min(width, gripper.max_width_m), settings.open_speed_m_s)
+        target = min(width, gripper.max_width_m)
+        before = gripper.width()
+        gripper.move(target, settings.open_speed_m_s)
+        if releases is not None:
+            releases.append(ReleaseRecord(float(before), float(target), float(gripper.width())))
     return None
 
 
 def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking)."""
-    executed, grasps = 0.0, []
+    executed, grasps, releases = 0.0, [], []
     for first, last in _groups(motion):
         result = robot.execute(command_stream(motion, first, last))
         executed += result.executed_s
         if not result.completed:
-            return ExecutionReport(False, first, executed, result.fault, tuple(grasps))
+            return ExecutionReport(False, first, executed, result.fault, tuple(grasps), tuple(releases))
         step = motion.steps[last]
         fault = gripper_action(gripper, step.action, step.gripper_width_m, settings, grasps,
-                               f"after segment {last} ({step.object_name})")
+                               f"after segment {last} ({step.object_name})", releases)
         if fault is not None:
-            return ExecutionReport(False, last + 1, executed, fault, tuple(grasps))
-    return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps))
+            return ExecutionReport(False, last + 1, executed, fault, tuple(grasps), tuple(releases))
+    return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps), tuple(releases))

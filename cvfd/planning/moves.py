@@ -6,8 +6,13 @@ axis (a joint-space line next to the tubes would swing the fingers into them), t
 one constant screw to the ready pose's TCP pose, then the last small joint-space move
 onto the ready configuration (the screw ends at the right pose, not necessarily at the
 same joint angles). Where the screw would run into a joint limit, the joint-space move
-takes over from where the retreat ended. Neither move is checked for collisions: they
-start clear of the panel (backed out, or at a view pose), which is what makes them safe.
+takes over from where the retreat ended. With a model of the cell, the screw and the
+joint-space move are checked against it (a screw's helix can swing the hand back into
+the panel): where the screw is not clear the joint-space line is tried, and where
+neither is, no way is planned. The retreat is not checked: it leaves the way the hand
+came in, and starts inside the margin of what the hand was working at; the moves after
+it may start there too, and must leave it (:func:`~cvfd.planning.cell_model.path_contact`
+``leaving``).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import pinocchio as pin
 from cvfd.errors import PlanningError
 from cvfd.hal.protocols import Robot
 from cvfd.hal.types import JointTrajectory
+from cvfd.planning.cell_model import CellModel, path_contact
 from cvfd.planning.planner import plan_joint_move
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
@@ -38,9 +44,10 @@ class ReadyMoveConfig:
 
 def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingConfig = TimeScalingConfig(),
                   planning: RmrcConfig = RmrcConfig(), config: ReadyMoveConfig = ReadyMoveConfig(),
-                  q_ready: np.ndarray = Q_READY) -> list[JointTrajectory]:
+                  q_ready: np.ndarray = Q_READY, cell: CellModel | None = None) -> list[JointTrajectory]:
     """The 1 kHz command streams from joint angles ``q`` (7,) rad to ``q_ready``:
-    empty if the arm is there already. Raises :class:`PlanningError` if no way is found."""
+    empty if the arm is there already. ``cell``: what the way must keep clear of (see
+    the module docstring). Raises :class:`PlanningError` if no way is found."""
     q = np.asarray(q, dtype=float)
     if np.max(np.abs(q - q_ready)) < config.at_ready_rad:
         return []
@@ -54,7 +61,9 @@ def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingCon
     except PlanningError:
         pass  # cannot back out further (e.g. at a view pose, already clear): go straight
     try:
-        paths.append(follower.follow(q, T_now, model.fk(q_ready), label="to ready"))
+        screw = follower.follow(q, T_now, model.fk(q_ready), label="to ready")
+        if cell is None or path_contact(cell, screw.q, leaving=True) is None:
+            paths.append(screw)
     except PlanningError:
         # The screw runs into a joint limit (e.g. from a view pose, with the wrist far
         # turned): the rest of the way in joint space, already clear of the panel.
@@ -62,17 +71,22 @@ def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingCon
     streams = [JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))] if paths else []
     q_end = paths[-1].q[-1] if paths else q
     if np.max(np.abs(q_end - q_ready)) >= config.at_ready_rad:
+        contact = None if cell is None else path_contact(cell, np.stack([q_end, q_ready]), leaving=True)
+        if contact is not None:
+            raise PlanningError(f"no clear way to the ready pose: the screw and the joint-space line would bring "
+                                f"{contact} into contact (cvfd's model of the cell); move the arm clear by hand")
         streams.append(JointTrajectory.from_trajectory(
             plan_joint_move(model, q_end, q_ready, time_scaling, label="onto ready")))
     return streams
 
 
 def move_to_ready(robot: Robot, model: PandaModel, time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                  planning: RmrcConfig = RmrcConfig(), config: ReadyMoveConfig = ReadyMoveConfig()) -> float:
+                  planning: RmrcConfig = RmrcConfig(), config: ReadyMoveConfig = ReadyMoveConfig(),
+                  cell: CellModel | None = None) -> float:
     """Plan and execute :func:`plan_to_ready` from where the robot is; returns the arm's
     motion time (s). Raises :class:`PlanningError`, or the robot's fault if it stopped."""
     executed = 0.0
-    for stream in plan_to_ready(model, robot.state().q, time_scaling, planning, config):
+    for stream in plan_to_ready(model, robot.state().q, time_scaling, planning, config, cell=cell):
         result = robot.execute(stream)
         executed += result.executed_s
         if not result.completed:

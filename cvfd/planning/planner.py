@@ -94,8 +94,10 @@ def plan_motion(
 
     With ``cell`` (what cvfd knows of the cell's obstacles), a free-space move made
     with an empty hand becomes a straight line in joint space to the same joint angles
-    where that line keeps the collision margin: the same end, in less time. Screws
-    inside the regions of interest are never replaced.
+    where that line keeps the collision margin: the same end, in less time; where it
+    does not, the screw must (else :class:`~cvfd.errors.PlanningError`: the caller may
+    start from elsewhere, e.g. the ready pose). Screws inside the regions of interest
+    are never replaced.
 
     With ``panel`` (the panel's tubes and collars where the slot estimate puts them),
     every motion of the slot's phase (the way in and the demonstrated screws) is checked
@@ -126,8 +128,14 @@ def plan_motion(
         kind = "screw" if not wp.enters_phase else "free"
         label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
         path = follower.follow(q, T_from, wp.T_w_tcp, label=label)
-        if wp.enters_phase and hand_empty and cell is not None and cell.joint_line_contact(q, path.q[-1]) is None:
-            path = joint_line(q, path.q[-1], T_from, wp.T_w_tcp, f"{n}: joint move to {wp.object_name}")
+        if wp.enters_phase and hand_empty and cell is not None:
+            if cell.joint_line_contact(q, path.q[-1]) is None:
+                path = joint_line(q, path.q[-1], T_from, wp.T_w_tcp, f"{n}: joint move to {wp.object_name}")
+            else:
+                contact = path_contact(cell, path.q)
+                if contact is not None:
+                    raise PlanningError(f"{label}: the free-space move would bring {contact} into contact "
+                                        f"(cvfd's model of the cell), by the straight joint line and by the screw")
         if wp.action is GripperAction.GRASP:
             hand_empty = False
         elif wp.action is GripperAction.RELEASE:

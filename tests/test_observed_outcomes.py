@@ -1,0 +1,122 @@
+"""Every task's outcome observed (issue 15), on the simulated cell: the daemon's verdict
+against what the simulator knows, recovery of a pod on the rim, slots that need
+attention, and the farmer clearing them over the bus.
+
+The cells come from ``make_cell`` (tests/conftest.py): a fresh simulated session with
+the one taught transplant registered. The judge's ground truth is read here, in the
+test, never by cvfd.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from cvfd.hal.sim_conditions import SimConditions
+from workstation_fixtures import GOOD_SLOTS, PANEL
+
+pytestmark = pytest.mark.timeout(180)
+
+S1, S2, S3 = GOOD_SLOTS
+#: The camera knocked after teaching by 5 mm and 1.5 deg (the issue's bound): every pod
+#: is let go beside the bore of a 30 mm slot and comes to rest on its rim.
+KNOCKED = SimConditions(camera_mount_error_m=(0.004, 0.003, 0.0), camera_mount_error_deg=(0.0, 1.5, 0.0))
+
+
+def seated_where(cell) -> dict:
+    """Ground truth: slot -> pod seated there (the simulator's physics)."""
+    return {sid: pod for pod, sid in cell.session.physics.seated.items()}
+
+
+def test_seated_pods_are_seen_seated_with_their_evidence_stored(make_cell, tmp_path):
+    c = make_cell(save_captures=True)
+    reply, done = c.run_panel([S1, S2])
+    results = c.of("task_result")
+    assert [r["verdict"] for r in results] == ["seated", "seated"] and all(r["succeeded"] for r in results)
+    assert set(seated_where(c)) == {S1, S2}
+    for r in results:
+        obs = r["observation"]
+        assert obs["look"]["contents"] == "seated" and obs["look"]["shares"]["seat"] >= 0.6
+        assert obs["hand"]["releases"][0]["width_before_m"] > 0.01  # the pod was still held at the release
+        assert obs["captures"] and all(Path(p).is_file() for p in obs["captures"])
+        task = c.ws.store.task(r["task_id"])
+        assert task.observation["verdict"] == "seated" and task.observation["captures"] == obs["captures"]
+        assert r["metrics"]["observe_motion_s"] > 0
+    assert done["needs_attention"] == []
+
+
+def test_a_knocked_camera_leaves_pods_on_the_rim_and_one_push_seats_them(make_cell):
+    c = make_cell(conditions=KNOCKED)
+    c.run_panel([S1, S2], timeout_s=120)
+    results = c.of("task_result")
+    truth = seated_where(c)
+    for r in results:
+        sid = tuple(r["slot"])
+        # never a silent failure: cvfd's word agrees with the physics, slot by slot
+        assert r["succeeded"] == (sid in truth), (sid, r["verdict"], r["reason"])
+        assert r["observation"]["recoveries"] == ["on_rim"], r["observation"]  # seen on the rim first
+    assert any(r["succeeded"] for r in results), [r["reason"] for r in results]
+    assert c.ws.machine.counters["push_retries"] == len(results)
+
+
+def test_without_a_push_a_pod_on_the_rim_needs_attention_and_is_never_planted_into(make_cell):
+    c = make_cell(conditions=KNOCKED, push_retries=0, bus=True, prefix=f"cvf/test/na{os.getpid()}")
+    _, done = c.run_panel([S1], timeout_s=120)
+    (result,) = c.of("task_result")
+    assert result["verdict"] == "on_rim" and not result["succeeded"] and result["needs_attention"]
+    assert S1 not in seated_where(c)
+    record = c.ws.store.slot(PANEL, S1)
+    assert record.state == "needs_attention" and "on_rim" in record.note
+    (alert,) = c.of("slot_needs_attention")
+    assert alert["slot"] == list(S1) and "on_rim" in alert["reason"]
+    assert done["needs_attention"] == [f"{S1[0]},{S1[1]}"]
+    client = c.client()
+    status = client.request("status", {}, timeout_s=5)["status"]
+    assert status["needs_attention"] == 1
+    # the next panel job leaves it alone
+    reply = c.arrive([S1, S2])
+    assert reply["slots"] == [list(S2)] and "needs_attention" in reply["excluded"][f"{S1[0]},{S1[1]}"]
+    c.wait_event("panel_done", 60, lambda e: e["done"] == [f"{S2[0]},{S2[1]}"])
+    c.wait_state("idle")
+    # the farmer pushes the pod in by hand and says so; then the slot is planted
+    refused = client.request("slot_clear", {"panel_id": PANEL, "slot": list(S3), "state": "planted"}, timeout_s=5)
+    assert refused["ok"] is False and "only a slot that" in refused["error"]["message"]
+    waiting = client.request("status", {}, timeout_s=5)["status"]["needs_attention"]  # S2 went on the rim too
+    assert waiting == len(c.ws.store.slots_needing_attention()) >= 1
+    reply = client.request("slot_clear", {"panel_id": PANEL, "slot": list(S1), "state": "planted",
+                                          "note": "pushed the pod in by hand"}, timeout_s=5)
+    assert reply["ok"] is True and reply["state"] == "planted", reply
+    assert c.ws.store.slot(PANEL, S1).state == "planted" and "by hand" in c.ws.store.slot(PANEL, S1).note
+    assert client.request("status", {}, timeout_s=5)["status"]["needs_attention"] == waiting - 1
+    assert c.of("slot_cleared")
+
+
+def test_a_pod_dropped_on_the_way_is_seen_missing_not_planted(make_cell):
+    c = make_cell(conditions=SimConditions(pod_drop_probability=1.0))
+    c.run_panel([S1], timeout_s=120)
+    (result,) = c.of("task_result")
+    assert result["verdict"] == "dropped" and not result["succeeded"], result["reason"]
+    assert result["observation"]["hand"]["releases"][0]["width_before_m"] < 0.002  # the fingers closed on nothing
+    assert c.ws.store.slot(PANEL, S1).state == "needs_attention" and not seated_where(c)
+
+
+def test_slot_clear_commands_are_validated(make_cell):
+    from cvfd.daemon.protocol import CLEARED, ProtocolError, parse_command
+    from cvfd.daemon.store import CLEARED_STATES
+
+    assert tuple(CLEARED) == tuple(CLEARED_STATES)
+    ok = parse_command("slot_clear", b'{"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": "pod\\nremoved"}')
+    assert ok.args == {"panel_id": "P1", "slot": (1, 2), "state": "empty", "note": "pod removed"}
+    for bad in (b'{"panel_id": "P1", "slot": [1, 2], "state": "needs_attention"}',
+                b'{"panel_id": "P1", "slot": [1, 2]}',
+                b'{"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": ""}',
+                b'{"panel_id": "P1", "slot": [1], "state": "empty"}'):
+        with pytest.raises(ProtocolError):
+            parse_command("slot_clear", bad)
+    c = make_cell()
+    from cvfd.errors import CvfdError
+
+    with pytest.raises(CvfdError, match="unknown panel"):
+        c.cmd("slot_clear", panel_id="nope", slot=(1, 1), state="empty")

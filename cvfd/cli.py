@@ -252,7 +252,9 @@ def cmd_bench_paper(args) -> int:
     cfg = _config(args)
     bench = BenchConfig(panels=tuple(str(p) for p in args.panel or ()), demos=args.demos, trials=args.trials,
                         seed=args.seed, tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
-                        noise_scale=args.noise_scale, speed_factor=cfg.time_scaling.speed_factor)
+                        noise_scale=args.noise_scale, speed_factor=cfg.time_scaling.speed_factor,
+                        mount_error_m=args.mount_error[0] * 1e-3, mount_error_deg=args.mount_error[1],
+                        pod_drop_probability=args.pod_drop)
     t0 = time.perf_counter()
 
     def progress(done: int, total: int, trial) -> None:
@@ -266,9 +268,12 @@ def cmd_bench_paper(args) -> int:
     if args.ablation:
         return _bench_ablation(args, cfg, bench, progress)
     exp = Experiment(bench, time_scaling=cfg.time_scaling, skill_config=cfg.skill, cell=cfg.cell,
-                     gripper=cfg.gripper, perception=cfg.perception, progress=progress)
+                     gripper=cfg.gripper, perception=cfg.perception, progress=progress, observe=cfg.observe,
+                     push_retries=cfg.daemon.push_retries)
     print(f"cvfd bench: {len(bench.tasks)} task(s) x {bench.demos} demonstration(s) x {bench.trials} trial(s) x "
-          f"{len(exp.planners)} method(s) = {exp.total} runs (seed {bench.seed}, noise x{bench.noise_scale:g})")
+          f"{len(exp.planners)} method(s) = {exp.total} runs (seed {bench.seed}, noise x{bench.noise_scale:g}; "
+          f"camera mount off by up to {bench.mount_error_m * 1e3:g} mm / {bench.mount_error_deg:g} deg, pod drop "
+          f"probability {bench.pod_drop_probability:g})")
     results = exp.run()
     _sys.stderr.write("\n")
     summary = summarise(results)
@@ -534,6 +539,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--slots", type=int, default=60, help="perception: number of slots (default 60)")
     b.add_argument("--noise-scale", type=float, default=1.0, help="perception: D415 noise x this (0: exact images)")
+    b.add_argument("--mount-error", type=float, nargs=2, default=(0.0, 0.0), metavar=("MM", "DEG"),
+                   help="paper: each trial's camera knocked off its calibration (after teaching) by a random direction "
+                        "and up to MM mm and DEG deg")
+    b.add_argument("--pod-drop", type=float, default=0.0, metavar="P",
+                   help="paper: chance that a carried pod falls out of the fingers on the way")
     b.add_argument("--view-distance", type=float, default=0.25, help="perception: camera to slot mouth (m)")
     b.add_argument("--requests", type=int, default=100_000, help="soak: requests in all (default 100000)")
     b.add_argument("--sessions", type=int, default=40, help="soak: concurrent client sessions (default 40)")

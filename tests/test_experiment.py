@@ -75,6 +75,29 @@ def test_every_method_runs_on_the_same_trials(small_run):
     assert all(r.slot_error_m is not None and r.slot_error_m < 0.002 for r in cvfd)
     assert all(r.optimal_ratio is None or r.optimal_ratio >= 0.99 for r in cvfd)
     assert exp.demonstrations[0]["tube_spec"] == "30 mm / 45 deg"  # tube 1
+    # cvfd looked at every outcome as the daemon does; on a clean cell it saw what the judge knows
+    assert all(r.observed in ("seated", "slot_empty", "plant_to_tray") for r in cvfd if r.success)
+    assert [r.observed_success for r in cvfd] == [r.success for r in cvfd]
+    assert all(r.observed is None for r in results if r.method != "cvfd")
+
+
+def test_observed_against_judge_counts_silent_failures_and_false_alarms():
+    from cvfd.experiment.protocol import Trial
+    from cvfd.experiment.report import observed_against_judge
+
+    def trial(ok: bool, seen: bool, verdict: str, recovered: bool = False) -> Trial:
+        return Trial("transplant", "cvfd", 0, 0, "P", (0, 0), "s", "s", ok, "success" if ok else "x",
+                     observed=verdict, observed_success=seen, recovered=recovered)
+
+    rs = [trial(True, True, "seated")] * 5 + [trial(False, False, "on_rim")] * 3 + [trial(False, True, "seated")] + \
+        [trial(True, False, "unobservable")] + [trial(True, True, "seated", recovered=True)] * 2
+    s = observed_against_judge(rs)
+    assert s["confusion"] == {"judge_ok_seen_ok": 7, "judge_ok_seen_failed": 1, "judge_failed_seen_ok": 1,
+                              "judge_failed_seen_failed": 3}
+    assert s["silent_failures"] == 1 and s["false_alarms"] == 1 and s["false_alarm_rate"] == 1 / 8
+    assert 0 < s["silent_rate_ci95"][0] < 0.25 < s["silent_rate_ci95"][1]
+    assert s["verdicts"] == {"seated": 8, "on_rim": 3, "unobservable": 1}
+    assert (s["recovered"], s["recovered_then_succeeded"], s["recovered_then_seen_ok"]) == (2, 2, 2)
 
 
 def test_json_report_round_trips(small_run, tmp_path):

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
-import pinocchio as pin
 
 from cvfd.daemon.machine import WorkstationMachine
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
@@ -43,10 +42,9 @@ from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion
 from cvfd.planning.moves import ReadyMoveConfig, back_out
 from cvfd.planning.planner import MotionPlan, plan_task
-from cvfd.planning.recovery import plan_push_in
+from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
-from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.skill import Skill
 
 
@@ -550,28 +548,17 @@ class JobRunner:
         return look, None
 
     def _plan_push(self, work: SlotWork, job: Job, outcome: TaskOutcome) -> MotionPlan:
-        """The recovery motion of a pod on the rim (:func:`~cvfd.planning.recovery.plan_push_in`):
-        where the pod's top was when the task let it go follows from the task's grasp at
-        the sapling tray (the pod's commissioned pose there) and its release."""
-        steps = work.task_motion.steps if work.task_motion is not None else ()
-        grasp = next((st for st in steps if st.action is GripperAction.GRASP), None)
-        release = next((st for st in reversed(steps) if st.action is GripperAction.RELEASE), None)
-        if grasp is None or release is None or work.pod_cell is None or not work.report.grasps:
-            raise PlanningError("the task's motion has no grasp at the tray and release to recover from")
-        T_tcp_pod = grasp.path.T_w_end.actInv(self.settings.cell.T_base_pod(work.pod_cell))
-        released_depth = work.T_base_slot.actInv((release.path.T_w_end * T_tcp_pod).translation)[2]
+        """The recovery motion of a pod on the rim (:func:`~cvfd.planning.recovery.plan_recovery`)."""
+        if work.task_motion is None or work.pod_cell is None:
+            raise PlanningError("no transplant motion to recover from")
         look = outcome.look
         top = look.depth_m.get("standing")
         if top is None:
             top = look.depth_m["front"]
-        # The pod stands where the task let it go; the bore is minus its observed offset
-        # from there: where the panel really is (what the motion is checked against).
-        dx, dy = look.pod_offset_m
-        corrected = pin.SE3(np.eye(3), work.T_base_slot.rotation @ np.array([-dx, -dy, 0.0])) * work.T_base_slot
-        return plan_push_in(self.model, self.robot.state().q, work.T_base_slot, release.path.T_w_end, top,
-                            released_depth, look.pod_offset_m, work.report.grasps[-1].width_m,
-                            work.report.releases[-1].target_m, self.settings.planning, self.settings.time_scaling,
-                            cell=job.cell, panel=self._panel_model(job.spec, work.slot_id, corrected))
+        return plan_recovery(self.model, self.robot.state().q, work.task_motion, work.report, work.T_base_slot,
+                             self.settings.cell.T_base_pod(work.pod_cell), top, look.pod_offset_m,
+                             self.settings.planning, self.settings.time_scaling, cell=job.cell,
+                             panel_at=lambda T: self._panel_model(job.spec, work.slot_id, T))
 
     def _log_task(self) -> None:
         work = self.slot

@@ -12,6 +12,14 @@ trial (the same seed: the same panel, the same image, the same slot estimate; ea
 fresh copy of the world; the pod in the tray cell the farmer took his from). The
 demonstration's own task instance is what cvfd perceived
 when the farmer taught (as in the paper), not the truth.
+
+cvfd's trials end as the daemon's tasks do: the wrist camera looks at the slot again
+and the hand's widths are read (:mod:`cvfd.daemon.outcome`); a pod seen on the rim gets
+the daemon's one recovery motion and a second look. The trial keeps cvfd's observed
+verdict beside the judge's, for the confusion matrix of observed against true outcomes.
+What goes wrong in a real cell may be injected per trial, after the demonstrations
+were taught (``mount_error_m``, ``mount_error_deg``: the camera knocked off its
+calibration by a random direction and an amount up to these; ``pod_drop_probability``).
 """
 
 from __future__ import annotations
@@ -24,14 +32,18 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.daemon.settings import CellConfig
+from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.errors import ConfigError, CvfdError, PlanningError
+from cvfd.hal.sim_conditions import SimConditions
 from cvfd.experiment.baselines import PlanningOptions, Replay, execute_replay, planners
 from cvfd.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec
-from cvfd.perception.look import look_at_slot
+from cvfd.perception.look import capture_view, look_at_slot
+from cvfd.perception.slot_contents import ContentsConfig, look_into_slot
 from cvfd.perception.prior import ViewConfig, slot_prior
 from cvfd.perception.segmenters import build_segmenter
 from cvfd.planning.execute import GripperSettings, execute_motion
 from cvfd.planning.moves import move_to_ready
+from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.demonstration import TaskInstance
@@ -70,6 +82,9 @@ class BenchConfig:
     growth: tuple[float, float] = (0.8, 1.0)
     speed_factor: float = 0.5
     finger_extra_m: tuple[float, float] = (0.0, 0.0)
+    mount_error_m: float = 0.0
+    mount_error_deg: float = 0.0
+    pod_drop_probability: float = 0.0
 
     def __post_init__(self) -> None:
         if self.demos < 1 or self.trials < 1:
@@ -80,6 +95,9 @@ class BenchConfig:
                               f"{list(METHODS)}")
         if not 0.0 <= self.noise_scale <= 10.0:
             raise ConfigError(f"bench: noise scale must be 0..10, got {self.noise_scale}")
+        SimConditions(camera_mount_error_m=(self.mount_error_m, 0.0, 0.0),  # checks the bounds
+                      camera_mount_error_deg=(self.mount_error_deg, 0.0, 0.0),
+                      pod_drop_probability=self.pod_drop_probability)
         try:
             self.fingers
         except ValueError as e:
@@ -112,6 +130,11 @@ class Trial:
     motion_s: float | None = None
     axis_deviation_m: float | None = None
     optimal_ratio: float | None = None
+    #: cvfd only: the verdict it observed (None: the motion did not end), whether that is
+    #: a success, and whether a recovery motion ran.
+    observed: str | None = None
+    observed_success: bool | None = None
+    recovered: bool = False
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -124,14 +147,31 @@ def tube_label(spec: PanelSpec, tube_index: int) -> str:
     return f"{t.slot_diameter_m * 1e3:.0f} mm / {np.degrees(t.slot_angle_rad):.0f} deg"
 
 
-def _session(spec: PanelSpec, seed: int, config: BenchConfig, noise_scale: float | None = None):
+def _session(spec: PanelSpec, seed: int, config: BenchConfig, noise_scale: float | None = None,
+             conditions: SimConditions = SimConditions()):
     """A fresh simulated cell for ``config``'s experiment (its noise unless ``noise_scale``)."""
     from sim_backend.camera import SimCameraConfig
     from sim_backend.session import SimSession
 
     k = config.noise_scale if noise_scale is None else noise_scale
     return SimSession.build(spec, seed=seed, camera_config=SimCameraConfig().with_noise_scale(k),
-                            fingers=config.fingers)
+                            fingers=config.fingers, conditions=conditions)
+
+
+def _random_direction(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def trial_conditions(config: BenchConfig, seed: int) -> SimConditions:
+    """What goes wrong in one trial's cell (after teaching): the camera's mount off by a
+    random direction and an amount uniform up to the bounds, pods that may drop."""
+    rng = np.random.default_rng([seed, 15])
+    m = _random_direction(rng) * rng.uniform(0.0, config.mount_error_m)
+    r = _random_direction(rng) * rng.uniform(0.0, config.mount_error_deg)
+    return SimConditions(camera_mount_error_m=tuple(float(v) for v in m),
+                         camera_mount_error_deg=tuple(float(v) for v in r),
+                         pod_drop_probability=config.pod_drop_probability)
 
 
 def _grow_for_harvest(session, spec: PanelSpec, sid: SlotId, growth: float) -> None:
@@ -164,12 +204,15 @@ class Experiment:
     def __init__(self, config: BenchConfig, time_scaling: TimeScalingConfig | None = None,
                  skill_config: SkillConfig = SkillConfig(), cell: CellConfig = CellConfig(),
                  gripper: GripperSettings = GripperSettings(), perception=None,
-                 progress: Callable[[int, int, Trial], None] | None = None):
+                 progress: Callable[[int, int, Trial], None] | None = None,
+                 observe: ContentsConfig = ContentsConfig(), push_retries: int = 1):
         self.config = config
         self.time_scaling = time_scaling or TimeScalingConfig(speed_factor=config.speed_factor)
         self.skill_config = skill_config
         self.cell = cell
         self.gripper = gripper
+        self.observe = observe
+        self.push_retries = push_retries
         self.segmenter = build_segmenter(perception) if perception is not None else build_segmenter()
         self.progress = progress
         self.model = PandaModel()
@@ -247,7 +290,8 @@ class Experiment:
     def _trial(self, task, spec, d, m, demo, skill, taught, seed, rng) -> None:
         sid = spec.slot_ids()[int(rng.integers(len(spec.slot_ids())))]
         growth = float(rng.uniform(*self.config.growth))
-        first = _session(spec, seed, self.config)
+        conditions = trial_conditions(self.config, seed)
+        first = _session(spec, seed, self.config, conditions=conditions)
         look, at_ready = self._look(first, spec, sid)
         if not at_ready:  # the next method's fresh copy of the same world starts at ready
             first = None
@@ -262,7 +306,8 @@ class Experiment:
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
                                   slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad)
         for k, (method, planner) in enumerate(self.planners.items()):
-            session = first if (k == 0 and first is not None) else _session(spec, seed, self.config)
+            session = first if (k == 0 and first is not None) else _session(spec, seed, self.config,
+                                                                            conditions=conditions)
             result = Trial(task, method, d, m, spec.name, sid, tube_label(spec, sid[0]), tube_label(spec, taught[0]),
                            False, "", err_m, err_rad)
             self._run_method(result, session, spec, sid, demo, skill, planner, options, look, growth)
@@ -273,6 +318,8 @@ class Experiment:
     def _run_method(self, r: Trial, session, spec, sid, demo, skill, planner, options, look, growth) -> None:
         from sim_backend.judge import judge_harvest, judge_transplant
 
+        if r.method == "cvfd":
+            r.observed, r.observed_success = "not attempted", False  # until the motion runs
         if look.estimate is None and r.method != "replay":
             r.reason = f"slot not seen: {look.refusals[-1] if look.refusals else 'no view'}"
             return
@@ -296,6 +343,11 @@ class Experiment:
             report = execute_replay(motion, session.robot, session.gripper, self.gripper)
         else:
             report = execute_motion(motion, session.robot, session.gripper, self.gripper)
+        if r.method == "cvfd":
+            r.observed = "motion did not end"
+            if report.completed:
+                outcome = self._observe_and_recover(r, session, spec, sid, T_slot, look, motion, report, options)
+                r.observed, r.observed_success = outcome.verdict.value, outcome.success
         records = session.robot.executions[n0:]
         r.motion_s = float(report.executed_s)
         if r.task == "transplant":
@@ -323,3 +375,47 @@ class Experiment:
             except CvfdError as e:
                 r.optimal_ratio = None
                 r.reason += f" (no time-optimal bound: {e})"
+
+
+    # ----------------------------------------------------------------------------------
+    def _look_after(self, session, spec: PanelSpec, sid: SlotId, T_slot: pin.SE3, look, cell):
+        """The daemon's look at the outcome: from the view the estimate came from."""
+        view = look.view or ViewConfig()
+        try:
+            capture = capture_view(session.robot, session.camera, self.model, slot_prior(spec, sid), view,
+                                   time_scaling=self.time_scaling, cell=cell)
+        except CvfdError:
+            try:  # as the daemon does: from the ready pose, the usual way
+                move_to_ready(session.robot, self.model, self.time_scaling, cell=cell)
+                capture = capture_view(session.robot, session.camera, self.model, slot_prior(spec, sid), view,
+                                       time_scaling=self.time_scaling, cell=cell)
+            except CvfdError as e:
+                return None, str(e)
+        collar = spec.tube_of(sid).collar_outer_diameter_m / 2
+        return look_into_slot(capture.frame, capture.T_base_cam, T_slot, self.cell.pod_seated_depth_m, collar,
+                              self.observe), None
+
+    def _observe_and_recover(self, r: Trial, session, spec, sid, T_slot, look, motion, report,
+                             options) -> TaskOutcome:
+        judge = transplant_outcome if r.task == "transplant" else harvest_outcome
+        tolerance = self.gripper.epsilon_inner_m
+        seen, error = self._look_after(session, spec, sid, T_slot, look, options.cell)
+        outcome = judge(report, seen, tolerance, error)
+        for _ in range(self.push_retries):
+            if not (outcome.recoverable and r.task == "transplant"):
+                break
+            top = seen.depth_m.get("standing") or seen.depth_m["front"]
+            try:
+                push = plan_recovery(self.model, session.robot.state().q, motion, report, T_slot,
+                                     self.cell.T_base_pod(TRIAL_POD_CELL), top, seen.pod_offset_m,
+                                     time_scaling=self.time_scaling, cell=options.cell,
+                                     panel_at=lambda T: self.cell.panel_model(self.model, spec, sid, T))
+            except CvfdError:
+                break
+            r.recovered = True
+            report = execute_motion(push, session.robot, session.gripper, self.gripper)
+            if not report.completed:
+                return TaskOutcome(outcome.verdict, f"recovery motion stopped: {report.fault}")
+            seen, error = self._look_after(session, spec, sid, T_slot, look, options.cell)
+            outcome = judge(report, seen, tolerance, error)
+        return outcome

@@ -63,7 +63,31 @@ def summarise(results: list[Trial]) -> dict:
             "planning_s": _stats([r.planning_s for r in rs]), "motion_s": _stats([r.motion_s for r in rs]),
             "optimal_ratio": _stats([r.optimal_ratio for r in rs]),
         }
+        if method == "cvfd":
+            out[task][method]["observed"] = observed_against_judge(rs)
     return out
+
+
+def observed_against_judge(rs: list[Trial]) -> dict:
+    """cvfd's observed outcome against the judge's, over trials: the confusion matrix,
+    silent failures (the judge failed what cvfd saw succeed) among the judge's failures
+    and false alarms (cvfd saw fail what the judge passed) among its successes, with 95 %
+    Wilson intervals; the verdicts; the recoveries and how they ended."""
+    pairs = [(r.success, bool(r.observed_success)) for r in rs]
+    true_ok = [seen for ok, seen in pairs if ok]
+    true_failed = [seen for ok, seen in pairs if not ok]
+    silent, alarms = sum(true_failed), sum(not seen for seen in true_ok)
+    recovered = [r for r in rs if r.recovered]
+    return {
+        "confusion": {"judge_ok_seen_ok": sum(true_ok), "judge_ok_seen_failed": alarms,
+                      "judge_failed_seen_ok": silent, "judge_failed_seen_failed": len(true_failed) - silent},
+        "silent_failures": silent, "silent_rate_ci95": list(wilson_interval(silent, len(true_failed))),
+        "false_alarms": alarms, "false_alarm_rate": alarms / len(true_ok) if true_ok else 0.0,
+        "false_alarm_ci95": list(wilson_interval(alarms, len(true_ok))),
+        "verdicts": dict(Counter(r.observed or "none" for r in rs).most_common()),
+        "recovered": len(recovered), "recovered_then_succeeded": sum(r.success for r in recovered),
+        "recovered_then_seen_ok": sum(bool(r.observed_success) for r in recovered),
+    }
 
 
 def _reasons(reason: str) -> list[str]:
@@ -104,6 +128,18 @@ def render(summary: dict) -> str:
             lines.append(f"  {method:<8} by tube spec: {specs}")
             if s["failure_reasons"]:
                 lines.append(f"  {'':<8} failures: " + "; ".join(f"{n} x {k}" for k, n in s["failure_reasons"].items()))
+        seen = methods.get("cvfd", {}).get("observed")
+        if seen:
+            c = seen["confusion"]
+            lines.append(f"  cvfd observed vs judge: {c['judge_ok_seen_ok']} ok/ok, {c['judge_failed_seen_failed']} "
+                         f"failed/failed, {seen['silent_failures']} silent failure(s) (judge failed, cvfd saw ok; "
+                         f"95% CI of their rate [{100 * seen['silent_rate_ci95'][0]:.1f}, "
+                         f"{100 * seen['silent_rate_ci95'][1]:.1f}]%), {seen['false_alarms']} false alarm(s) "
+                         f"({100 * seen['false_alarm_rate']:.1f}% [{100 * seen['false_alarm_ci95'][0]:.1f}, "
+                         f"{100 * seen['false_alarm_ci95'][1]:.1f}]%)")
+            lines.append("  cvfd verdicts: " + ", ".join(f"{n} {v}" for v, n in seen["verdicts"].items())
+                         + (f"; {seen['recovered']} recovery motion(s), {seen['recovered_then_succeeded']} then "
+                            f"succeeded (judge), {seen['recovered_then_seen_ok']} seen ok" if seen["recovered"] else ""))
         first = next(iter(methods.values()))
         lines.append(f"  slot pose error (perception) p50 / p95: {_fmt(first['slot_error_m'], 1e3, 'mm')}, "
                      f"{_fmt(first['slot_error_rad'], 180 / math.pi, 'deg')}")

@@ -24,11 +24,13 @@ used (z along the axis into the tube):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import ConfigError, PlanningError
+from cvfd.planning.execute import ExecutionReport
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.planner import MotionPlan, plan_motion
 from cvfd.planning.robot_model import PandaModel
@@ -95,3 +97,33 @@ def plan_push_in(model: PandaModel, q_start: np.ndarray, T_base_slot: pin.SE3, T
     plan = TaskPlan(TaskKind.TRANSPLANT, tuple(
         PlanWaypoint(T, "slot", -1, enters, action, width) for T, enters, action, width in poses))
     return plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel)
+
+
+def plan_recovery(model: PandaModel, q_start: np.ndarray, task_motion: MotionPlan, report: ExecutionReport,
+                  T_base_slot: pin.SE3, T_base_pod_at_grasp: pin.SE3, pod_top_depth_m: float,
+                  pod_offset_m: tuple[float, float], rmrc: RmrcConfig = RmrcConfig(),
+                  time_scaling: TimeScalingConfig = TimeScalingConfig(), config: PushConfig = PushConfig(),
+                  cell: CellModel | None = None,
+                  panel_at: Callable[[pin.SE3], CellModel | None] | None = None) -> MotionPlan:
+    """:func:`plan_push_in` for a transplant whose pod was seen on the rim.
+
+    ``task_motion``: the transplant's plan (its grasp at the tray and its release);
+    ``report``: the execution whose outcome was seen (the grasp's width, the release's
+    opening); ``T_base_pod_at_grasp``: the pod's commissioned pose in the tray (where the
+    task grasped it: with the task's grasp pose it gives where the pod sat in the hand,
+    so where its top was when it was let go); ``pod_top_depth_m``, ``pod_offset_m``: the
+    look's. ``panel_at(T_base_slot)``: the panel model where a slot pose puts it; the
+    recovery is checked against the panel at the slot the look found (the estimate moved
+    by minus the pod's offset). Raises :class:`PlanningError`."""
+    grasp = next((st for st in task_motion.steps if st.action is GripperAction.GRASP), None)
+    release = next((st for st in reversed(task_motion.steps) if st.action is GripperAction.RELEASE), None)
+    if grasp is None or release is None or not report.grasps or not report.releases:
+        raise PlanningError("the task's motion has no grasp and release to recover from")
+    T_tcp_pod = grasp.path.T_w_end.actInv(T_base_pod_at_grasp)
+    released_depth = T_base_slot.actInv((release.path.T_w_end * T_tcp_pod).translation)[2]
+    dx, dy = (float(v) for v in pod_offset_m)
+    T_slot_seen = _along_slot(T_base_slot, -dx, -dy, 0.0) * T_base_slot
+    panel = panel_at(T_slot_seen) if panel_at is not None else None
+    return plan_push_in(model, q_start, T_base_slot, release.path.T_w_end, pod_top_depth_m, released_depth,
+                        (dx, dy), report.grasps[-1].width_m, report.releases[-1].target_m, rmrc, time_scaling,
+                        config, cell=cell, panel=panel)

@@ -75,6 +75,17 @@ def add_calibrate_commands(sub) -> None:
                    "hand-eye, to watch the calibration find it")
     h.set_defaults(func=cmd_calibrate_hand_eye)
 
+    k = csub.add_parser(
+        "check", help="check the camera's mount on the fixed board ([mount_check]); print where the board is",
+        description="Moves the wrist camera over the small board fixed in the cell ([mount_check]), finds it, and "
+        "prints where it is (the board_centre_m and board_yaw_deg to commission, right after a hand-eye "
+        "calibration) and how far that is from the commissioned pose (the daemon does the same at every job's start).")
+    k.add_argument("--config", type=Path, default=argparse.SUPPRESS, help="configuration TOML (the cell to use)")
+    k.add_argument("--json", action="store_true", help="machine-readable output")
+    k.add_argument("--sim-mount-error", default=None, metavar="MM,DEG",
+                   help="simulator only: the simulated camera knocked this far (mm, deg) off its calibration")
+    k.set_defaults(func=cmd_calibrate_check)
+
 
 def _mount_error(text: str) -> pin.SE3:
     """A pose ``MM`` mm and ``DEG`` degrees away from the identity, along fixed skew
@@ -192,3 +203,39 @@ def render(doc: dict, board) -> str:
         lines.append("  to use it: run again with --config FILE --write, or put these values into [hal] "
                      "hand_eye_position_m / hand_eye_quaternion")
     return "\n".join(lines)
+
+
+def cmd_calibrate_check(args) -> int:
+    """The check of the camera's mount on the fixed board, and the board's measured pose."""
+    from cvfd.calibration.drift import check_mount
+    from cvfd.config import load_config
+    from cvfd.hal.factory import build_devices
+    from cvfd.planning.robot_model import PandaModel
+
+    cfg = load_config(getattr(args, "config", None))
+    hal = cfg.hal
+    if args.sim_mount_error:
+        if hal.cell != "sim":
+            raise ConfigError("--sim-mount-error is for the simulator only; this configuration names the real cell")
+        from cvfd.screw.se3 import pose_to_xyz_quat
+
+        error = _mount_error(args.sim_mount_error)
+        xyzquat = pose_to_xyz_quat(error)
+        hal = replace(hal, sim=replace(hal.sim, camera_mount_error_m=tuple(xyzquat[:3]),
+                                       camera_mount_error_deg=tuple(np.degrees(pin.log3(error.rotation)))))
+    devices = build_devices(hal)
+    reading = check_mount(devices.robot, devices.camera, PandaModel(), cfg.mount_check, cfg.planning,
+                          cfg.time_scaling)
+    T_centre = reading.T_base_board * pin.SE3(np.eye(3), cfg.mount_check.board_spec.centre_board_m)
+    x = reading.T_base_board.rotation[:, 0]
+    measured = {"board_centre_m": [round(float(v), 5) for v in T_centre.translation],
+                "board_yaw_deg": round(math.degrees(math.atan2(x[1], x[0])), 3)}
+    doc = {**reading.to_json(), "message": reading.message(cfg.mount_check), "measured": measured}
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(doc["message"])
+        print(f"  corners {reading.corners}, reprojection {reading.reprojection_rms_px:.3f} px")
+        print(f"  measured: board_centre_m = {measured['board_centre_m']}, board_yaw_deg = {measured['board_yaw_deg']}"
+              "  (to commission: put these in [mount_check] right after `cvfd calibrate hand-eye --write`)")
+    return 0 if reading.level == "ok" else 1

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cvfd.calibration.drift import MountCheckConfig
 from cvfd.errors import ConfigError
 from cvfd.daemon.bus import BusConfig
 from cvfd.daemon.settings import CellConfig, DaemonConfig
@@ -41,6 +42,7 @@ class CvfdConfig:
     zenoh: BusConfig = field(default_factory=BusConfig)
     gripper: GripperSettings = field(default_factory=GripperSettings)
     observe: ContentsConfig = field(default_factory=ContentsConfig)
+    mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
 
     def workstation_settings(self):
         """The daemon's view of this configuration."""
@@ -48,7 +50,8 @@ class CvfdConfig:
 
         return WorkstationSettings(daemon=self.daemon, cell=self.cell, bus=self.zenoh, skill=self.skill,
                                    planning=self.planning, time_scaling=self.time_scaling,
-                                   perception=self.perception, gripper=self.gripper, observe=self.observe)
+                                   perception=self.perception, gripper=self.gripper, observe=self.observe,
+                                   mount_check=self.mount_check)
 
 
 #: TOML section -> (path of attributes in CvfdConfig, dataclass)
@@ -65,6 +68,7 @@ _SECTIONS: dict[str, tuple[tuple[str, ...], type]] = {
     "zenoh": (("zenoh",), BusConfig),
     "gripper": (("gripper",), GripperSettings),
     "observe": (("observe",), ContentsConfig),
+    "mount_check": (("mount_check",), MountCheckConfig),
 }
 
 #: The documented default configuration shipped with the sources.

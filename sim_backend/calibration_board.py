@@ -102,15 +102,16 @@ DEFAULT_THICKNESS_M = 0.005
 
 
 def board_plate(board: BoardSpec, T_base_board: pin.SE3, thickness_m: float = DEFAULT_THICKNESS_M,
-                margin_squares: float = 1.0) -> WorldObject:
+                margin_squares: float = 1.0, name: str = BOARD_NAME) -> WorldObject:
     """The plate carrying ``board`` at ``T_base_board`` (its printed face towards the
-    board frame's -z), ``margin_squares`` of white around the pattern."""
+    board frame's -z), ``margin_squares`` of white around the pattern; ``name``: the
+    world object's name (the calibration board's by default)."""
     texture = board_texture(board, margin_squares)
     w, h = board.size_m
     m = margin_squares * board.square_m
     mesh = trimesh.creation.box(extents=(w + 2 * m, h + 2 * m, thickness_m))
     mesh.apply_translation((w / 2, h / 2, thickness_m / 2))
-    return WorldObject(BOARD_NAME, BOARD_KIND, mesh, pin.SE3(T_base_board), PLATE_COLOUR, collides=True,
+    return WorldObject(name, BOARD_KIND, mesh, pin.SE3(T_base_board), PLATE_COLOUR, collides=True,
                        texture=texture)
 
 

@@ -71,6 +71,11 @@ class WorkcellLayout:
         Centre of the collection tray's opening (see farmer.Layout).
     collection_tray_extents_m : tuple of 3 floats
         Collection tray outer size x, y and depth (its floor rests on the table).
+    check_board : str or None
+        The small ChArUco board fixed on the table for cvfd's check of the camera's
+        mount (``BoardSpec.parse`` text; None: no board), the centre of its printed face
+        (m) and the turn of its x from the base's x (deg); it lies face up, its plate on
+        the table. Must agree with cvfd's ``[mount_check]`` defaults.
     """
 
     table_top_z_m: float = 0.0
@@ -83,6 +88,25 @@ class WorkcellLayout:
     sapling_pitch_y_m: float = 0.065
     collection_tray_position_m: tuple[float, float, float] = (0.40, 0.38, 0.10)
     collection_tray_extents_m: tuple[float, float, float] = (0.20, 0.24, 0.10)
+    check_board: str | None = "6x5,0.02,0.015,DICT_5X5_50"
+    check_board_centre_m: tuple[float, float, float] = (0.35, 0.16, 0.005)
+    check_board_yaw_deg: float = 90.0
+
+
+#: The world object of the fixed board (never the calibration board's name).
+CHECK_BOARD_NAME = "check_board"
+
+
+def check_board_plate(layout: "WorkcellLayout") -> WorldObject:
+    """The fixed board of ``layout`` lying face up on the table (its plate from the table
+    up to the printed face)."""
+    from cvfd.calibration.target import BoardSpec
+    from sim_backend.calibration_board import board_plate, sim_board_pose
+
+    board = BoardSpec.parse(layout.check_board)
+    T_base_board = sim_board_pose(board, layout.check_board_centre_m, np.radians(layout.check_board_yaw_deg))
+    return board_plate(board, T_base_board, layout.check_board_centre_m[2] - layout.table_top_z_m,
+                       name=CHECK_BOARD_NAME)
 
 
 def _translation(p) -> pin.SE3:
@@ -155,6 +179,8 @@ class Workcell:
         tray.add_to_world(world)
         T_collect = _translation(L.collection_tray_position_m)
         world.add(make_collection_tray(T_collect, L.collection_tray_extents_m))
+        if L.check_board is not None:
+            world.add(check_board_plate(L))
         truth = arrive(spec, rng, arrival)
         add_panel_to_world(world, truth)
         return cls(world, layout, truth, tray, T_collect, arrival, rng, plant_rng)

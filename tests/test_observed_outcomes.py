@@ -10,6 +10,7 @@ test, never by cvfd.
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -20,9 +21,12 @@ from workstation_fixtures import GOOD_SLOTS, PANEL
 pytestmark = pytest.mark.timeout(180)
 
 S1, S2, S3 = GOOD_SLOTS
-#: The camera knocked after teaching by 5 mm and 1.5 deg (the issue's bound): every pod
-#: is let go beside the bore of a 30 mm slot and comes to rest on its rim.
-KNOCKED = SimConditions(camera_mount_error_m=(0.004, 0.003, 0.0), camera_mount_error_deg=(0.0, 1.5, 0.0))
+#: The camera knocked by 5 mm and 1.5 deg (the issue's bound) at the job's first grasp,
+#: after the mount check at the job's start passed: every pod after that is let go beside
+#: the bore of a 30 mm slot and comes to rest on its rim.
+KNOCK_M, KNOCK_DEG = (0.004, 0.003, 0.0), (0.0, 1.5, 0.0)
+KNOCKED = SimConditions(camera_mount_error_m=KNOCK_M, camera_mount_error_deg=KNOCK_DEG,
+                        camera_mount_error_after_grasps=1)
 
 
 def seated_where(cell) -> dict:
@@ -49,20 +53,45 @@ def test_seated_pods_are_seen_seated_with_their_evidence_stored(make_cell, tmp_p
 
 def test_a_knocked_camera_leaves_pods_on_the_rim_and_one_push_seats_them(make_cell):
     c = make_cell(conditions=KNOCKED)
-    c.run_panel([S1, S2], timeout_s=120)
+    c.run_panel([S1, S2, S3], timeout_s=180)
+    assert c.of("mount_check")[0]["level"] == "ok"  # knocked after the check
     results = c.of("task_result")
     truth = seated_where(c)
-    for r in results:
-        sid = tuple(r["slot"])
-        # never a silent failure: cvfd's word agrees with the physics, slot by slot
-        assert r["succeeded"] == (sid in truth), (sid, r["verdict"], r["reason"])
-        assert r["observation"]["recoveries"] == ["on_rim"], r["observation"]  # seen on the rim first
-    assert any(r["succeeded"] for r in results), [r["reason"] for r in results]
-    assert c.ws.machine.counters["push_retries"] == len(results)
+    for r in results:  # never a silent failure
+        assert not r["succeeded"] or tuple(r["slot"]) in truth, (r["slot"], r["verdict"], r["reason"])
+    # The first slot was seen before the knock and looked at after it, through the knocked
+    # camera: its look may miss its seated pod (a false alarm: the farmer looks). The slots
+    # seen after the knock are estimated and looked at alike: pods on the rim, pushed in.
+    knocked = results[1:]
+    for r in knocked:
+        assert r["succeeded"] == (tuple(r["slot"]) in truth), (r["slot"], r["verdict"], r["reason"])
+        assert r["observation"]["recoveries"] == ["on_rim"], r["observation"]
+    assert any(r["succeeded"] for r in knocked), [r["reason"] for r in knocked]
+
+
+def test_the_mount_check_refuses_a_job_with_a_knocked_camera_and_alerts_on_a_small_shift(make_cell):
+    c = make_cell(conditions=SimConditions(camera_mount_error_m=KNOCK_M, camera_mount_error_deg=KNOCK_DEG))
+    n_exec = len(c.session.robot.executions)
+    reply, done = c.run_panel([S1, S2])
+    (check,) = c.of("mount_check")
+    assert check["level"] == "refuse" and check["error_deg"] > 1.0 and "cvfd calibrate hand-eye" in check["message"]
+    assert done["ended_by"] == "abort" and done["not_started"] == [f"{s[0]},{s[1]}" for s in (S1, S2)]
+    assert "recalibrated" in done["reason"] and not c.of("task_result")
+    assert [e for e in c.of("alert") if e.get("kind") == "mount_check"]
+    assert c.ws.status()["mount_check"]["level"] == "refuse"
+    assert all(r.t_end_s is not None for r in c.session.robot.executions[n_exec:])  # only the look at the board
+    # a slight shift: the job goes on, with an alert to recalibrate
+    small = make_cell(conditions=SimConditions(camera_mount_error_deg=(0.45, 0.0, 0.0)))
+    _, done = small.run_panel([S1])
+    (check,) = small.of("mount_check")
+    assert check["level"] == "alert" and done["ended_by"] == "job_done", check
+    assert [e for e in small.of("alert") if e.get("kind") == "mount_check"]
 
 
 def test_without_a_push_a_pod_on_the_rim_needs_attention_and_is_never_planted_into(make_cell):
-    c = make_cell(conditions=KNOCKED, push_retries=0, bus=True, prefix=f"cvf/test/na{os.getpid()}")
+    # knocked from the start, in a cell without the fixed board that would have caught it
+    c = make_cell(conditions=replace(KNOCKED, camera_mount_error_after_grasps=0), mount_check=False, push_retries=0,
+                  bus=True, prefix=f"cvf/test/na{os.getpid()}")
     _, done = c.run_panel([S1], timeout_s=120)
     (result,) = c.of("task_result")
     assert result["verdict"] == "on_rim" and not result["succeeded"] and result["needs_attention"]

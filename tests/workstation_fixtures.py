@@ -59,7 +59,7 @@ class Cell:
     """A fresh simulated session with a started Workstation (close it!)."""
 
     def __init__(self, tmp: Path, *, faults: FaultInjection | None = None, demo_path: str | None = None,
-                 conditions: SimConditions = SimConditions(), seed: int = 0,
+                 conditions: SimConditions = SimConditions(), seed: int = 0, mount_check: bool = True,
                  bus: bool = False, teacher: bool = False, real_time_factor: float | None = None,
                  prefix: str = "cvf/test/ws", **daemon: Any):
         tmp = Path(tmp)
@@ -67,6 +67,8 @@ class Cell:
         st = _CFG.workstation_settings()
         daemon = {"watchdog_period_s": 0.1, "save_captures": False, **daemon}
         st = replace(st, daemon=replace(st.daemon, store_path=str(tmp / "store.sqlite"), data_dir=str(tmp), **daemon))
+        if not mount_check:  # a cell without the fixed board
+            st = replace(st, mount_check=replace(st.mount_check, enabled=False))
         self.endpoint: str | None = None
         if bus:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"

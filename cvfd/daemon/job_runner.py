@@ -24,6 +24,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+from cvfd.calibration.drift import check_mount
 from cvfd.daemon.machine import WorkstationMachine
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import SlotWork, TaskTimer, parse_slot_key
@@ -92,6 +93,8 @@ class JobHost(Protocol):
     def publish_status(self) -> None: ...
     def clock(self) -> float: ...
     def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None: ...
+    def mount_checked(self, reading: dict) -> None: ...
+    def error(self, message: str) -> None: ...
 
 
 class JobRunner:
@@ -179,6 +182,7 @@ class JobRunner:
         m = self.machine
         steps = {"job_capturing": self._capture, "job_segmenting": self._segment, "job_planning": self._plan,
                  "job_executing": self._execute, "job_observing": self._observe, "job_logging": self._log_task}
+        job_checked = False
         while not self.host.closing.is_set():
             state = self.host.wait_runnable()
             job = m.job
@@ -186,6 +190,10 @@ class JobRunner:
                 break
             if state == "job_ready":
                 self.slot = None
+                if not job_checked:
+                    job_checked = True
+                    if not self._check_mount():
+                        continue
                 if self.abort_requested:
                     self.host.fire(m.abort)
                 elif not job.remaining:
@@ -201,6 +209,29 @@ class JobRunner:
         self.slot = None
         if m.state not in ("fault", "estopped") and not self.host.closing.is_set() and not self.host.estop_seen.is_set():
             self.host.run_to_ready()
+
+    def _check_mount(self) -> bool:
+        """At the job's start: has the camera's mount moved since its calibration? False
+        when the job must not go on (refused, or the check itself stopped the arm)."""
+        mc = self.settings.mount_check
+        if not mc.enabled:
+            return True
+        try:
+            reading = check_mount(self.robot, self.devices.camera, self.model, mc, self.settings.planning,
+                                  self.settings.time_scaling, cell=self.job.cell if self.job else None)
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return False
+        except CvfdError as e:
+            self.host.mount_checked({"level": "unchecked", "message": f"the camera's mount could not be checked: {e}"})
+            return True
+        message = reading.message(mc)
+        self.host.mount_checked({**reading.to_json(), "message": message})
+        if reading.level == "refuse":
+            self.host.error(message)
+            self.host.fire(self.machine.abort)
+            return False
+        return True
 
     def _start_slot(self) -> None:
         job = self.job

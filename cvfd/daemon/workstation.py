@@ -32,6 +32,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from cvfd.calibration.drift import MountCheckConfig
 from cvfd.daemon.bus import Bus, BusConfig
 from cvfd.daemon.job_runner import JobRunner
 from cvfd.daemon.machine import StateError, WorkstationMachine
@@ -83,6 +84,7 @@ class WorkstationSettings:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     gripper: GripperSettings = field(default_factory=GripperSettings)
     observe: ContentsConfig = field(default_factory=ContentsConfig)
+    mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
 
 
 @dataclass
@@ -140,6 +142,8 @@ class Workstation:
         self._started = time.monotonic()
         self._seq = 0
         self._event_listeners: list[Callable[[dict], None]] = []
+        #: The last check of the camera's mount (the event's fields), None before one.
+        self.mount_check: dict | None = None
         #: Slots that need the farmer: (panel, "tube,slot") -> why (loaded at start).
         self._attention: dict[tuple[str, str], str] = {}
         #: The panel job's steps, on the worker thread.
@@ -459,6 +463,17 @@ class Workstation:
         self.publish_status()
         return {"panel_id": panel_id, "slot": list(sid), "state": record.state, "note": record.note}
 
+    def mount_checked(self, reading: dict) -> None:
+        """The check of the camera's mount at a job's start (``level`` ok, alert, refuse
+        or unchecked): kept in the status, published; past ``ok`` an alert."""
+        self.mount_check = {**reading, "time": self._clock()}
+        self.publish_event({"event": "mount_check", **reading})
+        if reading["level"] != "ok":
+            log.warning("mount check: %s", reading["message"])
+            self.publish_event({"event": "alert", "kind": "mount_check", "state": self.machine.state,
+                                "message": reading["message"]})
+        self.publish_status()
+
     def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None:
         """A task's outcome was seen to fail (the job goes on): tell the farmer."""
         self._attention[(panel_id, slot_key(slot_id))] = reason
@@ -505,7 +520,7 @@ class Workstation:
             "progress": {"done": len(job.done), "skipped": len(job.skipped), "total": len(job.slots)} if job else None,
             "pause_pending": m.pause_pending, "last_error": self._last_error, "alerts": list(self._alerts),
             "estop_reason": self._estop_reason if m.state == "estopped" else None,
-            "needs_attention": len(self._attention),
+            "needs_attention": len(self._attention), "mount_check": self.mount_check,
             "counts": {**m.counters, "tasks_finished": self.jobs.tasks_finished},
             "teach": {"task": teach.kind, "slot": list(teach.slot_id), "phase": teach.phase} if teach else None,
             "time": self._clock(), "uptime_s": round(time.monotonic() - self._started, 3), "seq": self._seq,
@@ -574,7 +589,8 @@ class Workstation:
             "ended_by": report.ended_by, "completed": report.completed, "done": list(report.done),
             "skipped": dict(report.skipped), "not_started": list(report.remaining),
             "interrupted": report.interrupted, "interrupted_step": report.interrupted_step,
-            "needs_attention": sorted(k for (panel, k) in self._attention if panel == report.panel)})
+            "needs_attention": sorted(k for (panel, k) in self._attention if panel == report.panel),
+            "reason": None if report.completed else self._last_error})
 
     def error(self, message: str) -> None:
         self._last_error = message

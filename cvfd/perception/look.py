@@ -17,7 +17,7 @@ import pinocchio as pin
 from cvfd.errors import CameraError, PerceptionError, PlanningError
 from cvfd.hal.protocols import Camera, Robot
 from cvfd.hal.types import JointTrajectory, RgbdFrame
-from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_tcp
+from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_camera
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotEstimate, SlotObservation, SlotPrior
 from cvfd.planning.cell_model import CellModel, path_contact
@@ -75,20 +75,30 @@ class ViewMove:
 def plan_view_move(model: PandaModel, q: np.ndarray, prior: SlotPrior, T_hand_cam, view: ViewConfig,
                    planning: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
                    cell: CellModel | None = None, require_clear: bool = False) -> ViewMove:
-    """The move from joint angles ``q`` to ``view`` of ``prior``'s slot: to a stand-off
-    pose behind the view pose, then in along the camera's axis (one screw from afar
-    could sweep the fingers through the collars next to the slot).
+    """The move from joint angles ``q`` to ``view`` of ``prior``'s slot
+    (:func:`plan_camera_move` to the view pose's camera)."""
+    stream = plan_camera_move(model, q, view_pose_camera(prior, view), T_hand_cam, f"to {view_label(view)}",
+                              planning, time_scaling, cell, require_clear)
+    return ViewMove(prior.slot_id, view, np.asarray(q, dtype=float), stream)
+
+
+def plan_camera_move(model: PandaModel, q: np.ndarray, T_base_cam: pin.SE3, T_hand_cam, label: str,
+                     planning: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
+                     cell: CellModel | None = None, require_clear: bool = False) -> JointTrajectory:
+    """The command stream from joint angles ``q`` that puts the camera (on the hand at
+    ``T_hand_cam``) at ``T_base_cam``: to a stand-off pose behind it, then in along the
+    camera's axis (one screw from afar could sweep the fingers through the collars next
+    to what it looks at).
 
     With ``cell`` (the hand must be empty), the way to the stand-off pose is the
     straight joint-space line where that keeps the collision margin; with
     ``require_clear`` it must be; the screws must keep the margin too. Raises
-    :class:`PlanningError`. Touches nothing but
-    ``model`` (so another thread may plan with its own model while the robot moves)."""
+    :class:`PlanningError`. Touches nothing but ``model`` (so another thread may plan
+    with its own model while the robot moves)."""
     q = np.asarray(q, dtype=float)
     T_hand_tcp = model.fk_frame(q, HAND_FRAME).inverse() * model.fk(q)
-    T_goal = view_pose_tcp(prior, T_hand_cam, T_hand_tcp, view)
+    T_goal = T_base_cam * T_hand_cam.inverse() * T_hand_tcp
     follower = ScrewFollower(model, planning)
-    label = f"to {view_label(view)}"
     try:
         T_standoff = T_goal * pin.SE3(np.eye(3), np.array([0.0, 0.0, -VIEW_STANDOFF_M]))
         first = follower.follow(q, model.fk(q), T_standoff, label=f"{label} (stand-off)")
@@ -108,8 +118,7 @@ def plan_view_move(model: PandaModel, q: np.ndarray, prior: SlotPrior, T_hand_ca
             if contact is not None:
                 raise PlanningError(f"{path.label}: the move would bring {contact} into contact (cvfd's model of "
                                     f"the cell)")
-    stream = JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))
-    return ViewMove(prior.slot_id, view, q, stream)
+    return JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))
 
 
 def capture_view(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPrior, view: ViewConfig,

@@ -1002,7 +1002,10 @@ class SimRobot:
             kind=kind, t_start_s=t0_s, t_end_s=self.clock.now_s, q=q_passed, contacts=outcome.contacts,
             held_contacts=outcome.held_contacts, completed=completed, fault=fault,
             stop_requested_at=outcome.stop_requested_at, stopped_at=outcome.at if outcome.interrupted else None))
-        return ExecutionResult(completed=completed, executed_s=executed_s, q_end=self._q.copy(), fault=fault)
+        # What the real arm's contact detection reports: a held object pressing on the world.
+        felt = min((h.t_s for h in outcome.held_contacts), default=None)
+        return ExecutionResult(completed=completed, executed_s=executed_s, q_end=self._q.copy(), fault=fault,
+                               contact_at_s=None if felt is None else max(felt - t0_s, 0.0))
 
     def _record(self, q_passed: np.ndarray) -> None:
         """Guiding: append the passed samples (and the finger width) and let their time pass."""

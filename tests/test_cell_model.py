@@ -239,3 +239,29 @@ def test_cell_config_builds_the_cell_and_the_panel_check_models(model):
     assert "table" not in panel_names  # the panel only: the rest is the free moves' business
     assert cfg.panel_model(model, SPEC, sid, None) is None  # slot not seen: nothing to check against
     assert CellConfig(check_task_against_panel=False).panel_model(model, SPEC, sid, SPEC.nominal_slot_pose(sid)) is None
+
+
+def test_the_pods_left_in_the_tray_and_the_held_pod_are_checked(model, transplant_skill):
+    from cvfd.planning.planner import plan_task
+
+    skill, L = transplant_skill
+    cell_cfg = CellConfig()
+    objects = {"pod": cell_cfg.T_base_pod(4), "slot": SPEC.nominal_slot_pose((0, 2))}
+    tray = cell_cfg.tray_model(model, 4)
+    assert len(tray.obstacles) == cell_cfg.n_pod_cells - 5  # the cells after the one picked still hold pods
+    plan = plan_task(model, Q_READY, skill, objects, time_scaling=FAST, tray=tray, pod_size_m=cell_cfg.pod_size_m)
+    pod_steps = [st for st in plan.steps if st.object_name == "pod"]
+    assert pod_steps and all(path_contact(tray, st.path.q) is None for st in pod_steps)
+    # a pod left where the fingers close (a pocket not emptied): refused before anything moves
+    in_the_way = CellModel(model, [box("stray pod", cell_cfg.T_base_pod(4).translation + [0.0, 0.016, -0.02],
+                                       [0.015, 0.015, 0.04])], CollisionConfig(margin_m=0.0))
+    with pytest.raises(PlanningError, match="sapling tray"):
+        plan_task(model, Q_READY, skill, objects, time_scaling=FAST, tray=in_the_way)
+    # the held pod hangs below the fingers: a block the empty hand would pass over stops the pod
+    lift = next(st for st in plan.steps if st.object_name == "slot" and not st.constrained)  # the carry
+    T_mid = model.fk(lift.path.q[len(lift.path.q) // 2])
+    below = CellModel(model, [box("block", T_mid.translation + [0.0, 0.0, -0.06], [0.05, 0.05, 0.03])],
+                      CollisionConfig(margin_m=0.0))
+    assert path_contact(below, lift.path.q) is None  # the arm alone clears it
+    with pytest.raises(PlanningError, match="pod in the hand"):
+        plan_task(model, Q_READY, skill, objects, time_scaling=FAST, cell=below, pod_size_m=cell_cfg.pod_size_m)

@@ -94,9 +94,10 @@ def test_cell_geometry_agrees_with_the_simulated_workcell():
     for k in range(cell.n_pod_cells):
         assert np.allclose(cell.T_base_pod(k).homogeneous, wc.sapling_tray.cell_pose(k).homogeneous)
     assert np.allclose(cell.T_base_collection_tray.homogeneous, wc.T_base_collection_tray.homogeneous)
-    from sim_backend.objects import POD_SEATED_DEPTH_M
+    from sim_backend.objects import POD_HEIGHT_M, POD_SEATED_DEPTH_M, POD_TOP_WIDTH_M
 
     assert cell.pod_seated_depth_m == POD_SEATED_DEPTH_M  # where the camera looks for a seated pod
+    assert cell.pod_size_m == (POD_TOP_WIDTH_M, POD_HEIGHT_M)  # what the tray's pods and the held one are
     with pytest.raises(Exception, match="cells 0"):
         cell.T_base_pod(cell.n_pod_cells)
 

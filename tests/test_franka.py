@@ -469,6 +469,19 @@ def test_player_follows_the_robots_clock_and_ends_with_motion_finished():
     assert player.index == 9
 
 
+def test_player_remembers_when_the_robot_first_felt_a_contact():
+    from types import SimpleNamespace
+
+    player = StreamPlayer(driver_commands(np.zeros((10, 7)), FakeJointPositions))
+    for k, contact in enumerate([0, 0, 0, 1, 1, 0]):
+        player(SimpleNamespace(cartesian_contact=[0.0] * 5 + [float(contact)]), FakeDuration(0 if k == 0 else 1))
+    assert player.contact_index == 3
+    quiet = StreamPlayer(driver_commands(np.zeros((3, 7)), FakeJointPositions))
+    quiet(SimpleNamespace(cartesian_contact=[0.0] * 6), FakeDuration(0))
+    quiet(None, FakeDuration(1))  # a state without the flags (an older driver): no contact
+    assert quiet.contact_index is None
+
+
 def test_driver_commands_are_libfrankas_joint_positions():
     lf = pytest.importorskip("panda_py.libfranka")
     q = min_jerk(Q_START, Q_START + 0.1, 0.05).q

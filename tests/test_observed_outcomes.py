@@ -34,6 +34,17 @@ def seated_where(cell) -> dict:
     return {sid: pod for pod, sid in cell.session.physics.seated.items()}
 
 
+def judged(cell, result: dict) -> bool:
+    """The simulator's judge on one transplant of the daemon (its executions between the
+    task's two robot-clock readings)."""
+    from sim_backend.judge import judge_transplant
+
+    m = result["metrics"]
+    records = [r for r in cell.session.robot.executions if m["robot_t0_s"] - 1e-9 <= r.t_start_s <= m["robot_t1_s"]]
+    pod = cell.session.pod_name(m["pod_cell"])
+    return judge_transplant(cell.session.physics, tuple(result["slot"]), pod, records).success
+
+
 def test_seated_pods_are_seen_seated_with_their_evidence_stored(make_cell, tmp_path):
     c = make_cell(save_captures=True)
     reply, done = c.run_panel([S1, S2])
@@ -58,15 +69,17 @@ def test_a_knocked_camera_leaves_pods_on_the_rim_and_one_push_seats_them(make_ce
     results = c.of("task_result")
     truth = seated_where(c)
     for r in results:  # never a silent failure
-        assert not r["succeeded"] or tuple(r["slot"]) in truth, (r["slot"], r["verdict"], r["reason"])
+        assert not r["succeeded"] or (tuple(r["slot"]) in truth and judged(c, r)), (r["slot"], r["verdict"])
     # The first slot was seen before the knock and looked at after it, through the knocked
     # camera: its look may miss its seated pod (a false alarm: the farmer looks). The slots
     # seen after the knock are estimated and looked at alike: pods on the rim, pushed in.
     knocked = results[1:]
-    for r in knocked:
-        assert r["succeeded"] == (tuple(r["slot"]) in truth), (r["slot"], r["verdict"], r["reason"])
+    for r in knocked:  # what cvfd saw is what the judge says (a pod that scraped the rim is felt: "touched")
+        assert r["succeeded"] == judged(c, r), (r["slot"], r["verdict"], r["reason"])
         assert r["observation"]["recoveries"] == ["on_rim"], r["observation"]
-    assert any(r["succeeded"] for r in knocked), [r["reason"] for r in knocked]
+    # the push seats them; the first try scraped the rim, which the arm felt and the judge counts
+    assert all(tuple(r["slot"]) in truth for r in knocked), [r["reason"] for r in knocked]
+    assert all(r["verdict"] in ("seated", "touched") for r in knocked), [r["verdict"] for r in knocked]
 
 
 def test_the_mount_check_refuses_a_job_with_a_knocked_camera_and_alerts_on_a_small_shift(make_cell):

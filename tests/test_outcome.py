@@ -109,6 +109,13 @@ def test_transplant_verdicts(cell):
     assert transplant_outcome(report(), empty, EPS).verdict is Verdict.MISSING
     dropped = transplant_outcome(report(before=0.0005), empty, EPS)
     assert dropped.verdict is Verdict.DROPPED and "before letting go" in dropped.reason
+    touched = ExecutionReport(True, 6, 4.0, None, (GraspResult(True, POD_WIDTH),),
+                              (ReleaseRecord(POD_WIDTH, 0.035, 0.035),), ("slot",))
+    out = transplant_outcome(touched, seated, EPS)  # seen seated, but felt scraping the rim on the way in
+    assert out.verdict is Verdict.TOUCHED and not out.success and out.evidence["hand"]["contacts_felt"] == ["slot"]
+    at_the_tray = ExecutionReport(True, 6, 4.0, None, (GraspResult(True, POD_WIDTH),),
+                                  (ReleaseRecord(POD_WIDTH, 0.035, 0.035),), ("pod",))
+    assert transplant_outcome(at_the_tray, seated, EPS).verdict is Verdict.SEATED  # lifting it from its pocket
     stuck = transplant_outcome(report(after=POD_WIDTH), seated, EPS)  # the fingers did not open
     assert stuck.verdict is Verdict.STILL_HELD and not stuck.success
     blind = transplant_outcome(report(), None, EPS, look_error="no frame (timed out)")

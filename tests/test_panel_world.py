@@ -502,7 +502,8 @@ def test_workcell_agrees_with_the_farmers_layout():
 
 def test_workcell_holds_every_object(planted):
     kinds = {o.kind for o in planted.world.objects.values()}
-    assert kinds == {"table", "sapling_tray", "pod", "tray", "tube", "collar", "stem", "foliage"}
+    assert kinds == {"table", "sapling_tray", "pod", "tray", "tube", "collar", "stem", "foliage", "calibration_board"}
+    assert "check_board" in planted.world.objects  # the board cvfd checks its camera's mount on
     assert len(planted.sapling_tray.pod_poses()) == 21
     for o in planted.world.objects.values():
         assert o.mesh.is_watertight, o.name

@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import AbstractContextManager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
@@ -111,6 +111,8 @@ class JobRunner:
         self.segmenter = host.segmenter
         self.data_dir = host.data_dir
         self.job: Job | None = None
+        #: The job before (its cell model serves the moves after it: the panel is still there).
+        self.last_job: Job | None = None
         self.job_lock = threading.Lock()  # the accepted job vs. the release of the last one
         self.slot: SlotWork | None = None
         self.abort_requested = False
@@ -129,7 +131,7 @@ class JobRunner:
         """The job for a panel that arrives (call with :attr:`job_lock` held)."""
         self.abort_requested = False
         self._seen_from = {}
-        self.job = Job(panel_id, spec, kind, demonstration_id, skill, self._cell_model(spec, self.model),
+        self.last_job = self.job = Job(panel_id, spec, kind, demonstration_id, skill, self._cell_model(spec, self.model),
                        self._cell_model(spec, self._ahead_robot_model()))
         return self.job
 
@@ -229,6 +231,15 @@ class JobRunner:
         self.host.mount_checked({**reading.to_json(), "message": message})
         if reading.level == "refuse":
             self.host.error(message)
+            self.host.fire(self.machine.abort)
+            return False
+        try:  # the job starts from the ready pose, as the demonstrations did
+            self.host.to_ready()
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return False
+        except PlanningError as e:
+            self.host.error(f"no way back to the ready pose from the mount check: {e}")
             self.host.fire(self.machine.abort)
             return False
         return True
@@ -387,13 +398,15 @@ class JobRunner:
         else:
             objects = {"slot": work.T_base_slot, "tray": self.settings.cell.T_base_collection_tray}
         panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot)
+        tray = self.settings.cell.tray_model(self.model, work.pod_cell) if work.kind == TASK_TRANSPLANT else None
 
         def plan(turns_rad):
             with work.timer.wall("planning"):
                 return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
                                  self.settings.time_scaling, cell=job.cell, panel=panel, turns_rad=turns_rad,
                                  tilts_rad=self.settings.cell.grasp_tilts_rad,
-                                 first=job.grasp_by_tube.get(work.slot_id[0]))
+                                 first=job.grasp_by_tube.get(work.slot_id[0]), tray=tray,
+                                 pod_size_m=self.settings.cell.pod_size_m)
 
         turns = self.settings.cell.slot_turns_rad
         try:
@@ -534,7 +547,9 @@ class JobRunner:
         look, error = self._look_after_task(work, job)
         tolerance = self.settings.gripper.epsilon_inner_m
         judge = transplant_outcome if work.kind == TASK_TRANSPLANT else harvest_outcome
-        outcome = judge(work.report, look, tolerance, error)
+        # A contact felt in any of the task's motions (the first try, a recovery) counts.
+        work.contacts_felt += [c for c in work.report.contacts_felt]
+        outcome = judge(replace(work.report, contacts_felt=tuple(work.contacts_felt)), look, tolerance, error)
         if self.machine.state != "job_observing":
             return  # paused, aborted, e-stopped or faulted meanwhile: the machine decides
         work.outcomes.append(outcome)

@@ -34,6 +34,7 @@ class Verdict(str, enum.Enum):
     MISSING = "missing"
     DROPPED = "dropped"
     STILL_HELD = "still_held"
+    TOUCHED = "touched"
     SLOT_EMPTY = "slot_empty"
     PLANT_TO_TRAY = "plant_to_tray"
     SLOT_NOT_EMPTY = "slot_not_empty"
@@ -67,10 +68,12 @@ class TaskOutcome:
 
 
 def hand_evidence(report: ExecutionReport) -> dict:
-    """The execution's gripper record as JSON-ready numbers (m)."""
+    """The execution's gripper record as JSON-ready numbers (m), and where the robot
+    felt a contact (the phases: ``pod``, ``slot``, ...)."""
     return {"grasps": [{"held": g.held, "width_m": round(g.width_m, 5)} for g in report.grasps],
             "releases": [{"width_before_m": round(r.width_before_m, 5), "target_m": round(r.target_m, 5),
-                          "width_after_m": round(r.width_after_m, 5)} for r in report.releases]}
+                          "width_after_m": round(r.width_after_m, 5)} for r in report.releases],
+            "contacts_felt": list(report.contacts_felt)}
 
 
 def _evidence(report: ExecutionReport, look: SlotLook | None, look_error: str | None) -> dict:
@@ -108,6 +111,9 @@ def transplant_outcome(report: ExecutionReport, look: SlotLook | None, tolerance
     if look is None:
         return TaskOutcome(Verdict.UNOBSERVABLE, f"the slot could not be looked at after the task: {look_error}",
                            evidence, look)
+    if look.contents is SlotContents.SEATED and "slot" in report.contacts_felt:
+        return TaskOutcome(Verdict.TOUCHED, "pod seen seated, but the robot felt a contact at the slot on the way "
+                           "in: the pod may have scraped the rim (crooked or damaged); look at it", evidence, look)
     if look.contents is SlotContents.SEATED:
         return TaskOutcome(Verdict.SEATED, "pod seated (seen in the slot at "
                            f"{look.depth_m['seat'] * 1e3:.0f} mm inside the mouth)", evidence, look)

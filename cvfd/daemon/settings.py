@@ -189,6 +189,9 @@ class CellConfig:
         How deep a seated pod's top lies inside the slot's mouth, along the axis (m): a
         property of the pods and the tubes' seats, where the camera looks for it after
         a transplant.
+    pod_width_m, pod_height_m : float
+        A pod's size (m; square, its widest at the top): the tray's pods are obstacles
+        for the fingers picking their neighbour, and a held pod moves with the hand.
     """
 
     sapling_tray_position_m: tuple = (0.40, -0.35, 0.10)
@@ -206,12 +209,17 @@ class CellConfig:
     slot_turns_deg: tuple = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
     grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0, -5.0, 5.0, -10.0, 10.0, -20.0, 20.0)
     pod_seated_depth_m: float = 0.02
+    pod_width_m: float = 0.015
+    pod_height_m: float = 0.04
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))
         object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
         if not 0.0 <= self.task_check_margin_m <= 0.05:
             raise ConfigError(f"cell.task_check_margin_m: expected 0..0.05 m, got {self.task_check_margin_m!r}")
+        for name in ("pod_width_m", "pod_height_m"):
+            if not 0.0 < getattr(self, name) <= 0.2:
+                raise ConfigError(f"cell.{name}: expected (0, 0.2] m, got {getattr(self, name)!r}")
         if not 0.0 < self.pod_seated_depth_m <= 0.1:
             raise ConfigError(f"cell.pod_seated_depth_m: expected (0, 0.1] m, got {self.pod_seated_depth_m!r}")
         if not 0.0 <= self.collision_margin_m <= 0.2:
@@ -267,8 +275,28 @@ class CellConfig:
         if not self.check_task_against_panel or T_base_slot is None:
             return None
         T_panel = panel_pose_from_slot(spec, slot_id, T_base_slot)
+        # The held pod goes into its slot's bore, through its tube's wall.
         return CellModel(model, panel_obstacles(spec, T_panel, skip=(tuple(slot_id),)),
-                         CollisionConfig(margin_m=self.task_check_margin_m))
+                         CollisionConfig(margin_m=self.task_check_margin_m),
+                         held_may_touch=frozenset({f"tube{slot_id[0]}"}))
+
+    def tray_model(self, model, taking: int):
+        """The pods still in the sapling tray when the pod of cell ``taking`` is picked
+        (those of the cells after it: the tray is emptied in order), as boxes at their
+        commissioned cells, kept ``task_check_margin_m`` away: what the pod's phase of a
+        transplant is checked against. None if the task check is off."""
+        from cvfd.planning.cell_model import CellModel, CollisionConfig, box
+
+        if not self.check_task_against_panel:
+            return None
+        pods = [box(f"pod in tray cell {c}", self.T_base_pod(c).act(np.array([0.0, 0.0, -self.pod_height_m / 2])),
+                    (self.pod_width_m, self.pod_width_m, self.pod_height_m)) for c in range(taking + 1, self.n_pod_cells)]
+        return CellModel(model, pods, CollisionConfig(margin_m=self.task_check_margin_m))
+
+    @property
+    def pod_size_m(self) -> tuple[float, float]:
+        """(width, height) of a pod (m): what the hand holds in a transplant."""
+        return self.pod_width_m, self.pod_height_m
 
     def obstacles(self) -> list:
         """The trays and the table as boxes (:class:`cvfd.planning.cell_model.Obstacle`):

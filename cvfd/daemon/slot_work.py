@@ -122,3 +122,6 @@ class SlotWork:
     look_captures: list[str] = field(default_factory=list)
     #: The camera's move to a look was planned during the motion before it.
     look_planned_ahead: bool = False
+    #: The phases (``pod``, ``slot``) of every motion of the task, recoveries included,
+    #: in which the robot felt a contact.
+    contacts_felt: list[str] = field(default_factory=list)

@@ -698,7 +698,7 @@ class Workstation:
     def to_ready(self) -> float:
         """Back out of the panel and move to the ready pose (through the e-stop gate);
         raises PlanningError or the robot's fault."""
-        job = self.jobs.job
+        job = self.jobs.job or self.jobs.last_job  # after a job, its panel is still there
         return move_to_ready(self.robot, self.model, self.settings.time_scaling, self.settings.planning,
                              cell=job.cell if job is not None else None)
 

@@ -304,6 +304,8 @@ class Experiment:
         panel = self.cell.panel_model(self.model, spec, sid,
                                       look.estimate.T_base_slot if look.estimate is not None else None)
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
+                                  tray=self.cell.tray_model(self.model, TRIAL_POD_CELL) if task == "transplant" else None,
+                                  pod_size_m=self.cell.pod_size_m,
                                   slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad)
         for k, (method, planner) in enumerate(self.planners.items()):
             session = first if (k == 0 and first is not None) else _session(spec, seed, self.config,
@@ -400,6 +402,7 @@ class Experiment:
         judge = transplant_outcome if r.task == "transplant" else harvest_outcome
         tolerance = self.gripper.epsilon_inner_m
         seen, error = self._look_after(session, spec, sid, T_slot, look, options.cell)
+        felt = list(report.contacts_felt)  # as the daemon: a contact in any of the task's motions counts
         outcome = judge(report, seen, tolerance, error)
         for _ in range(self.push_retries):
             if not (outcome.recoverable and r.task == "transplant"):
@@ -417,5 +420,6 @@ class Experiment:
             if not report.completed:
                 return TaskOutcome(outcome.verdict, f"recovery motion stopped: {report.fault}")
             seen, error = self._look_after(session, spec, sid, T_slot, look, options.cell)
-            outcome = judge(report, seen, tolerance, error)
+            felt += report.contacts_felt
+            outcome = judge(replace(report, contacts_felt=tuple(felt)), seen, tolerance, error)
         return outcome

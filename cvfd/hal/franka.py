@@ -275,7 +275,8 @@ class FrankaRobot:
             fault = fault or e
             q_end = np.array(player.state.q, dtype=float) if player.state is not None else np.full(7, np.nan)
         completed = fault is None and not self._stop_requested.is_set() and player.index == n_commands - 1
-        return ExecutionResult(completed, max(player.index, 0) * CONTROL_PERIOD_S, q_end, fault)
+        felt = None if player.contact_index is None else player.contact_index * CONTROL_PERIOD_S
+        return ExecutionResult(completed, max(player.index, 0) * CONTROL_PERIOD_S, q_end, fault, felt)
 
     def stop(self) -> None:
         """Stop a running trajectory now (any thread): libfranka's ``Robot.stop()``

@@ -151,7 +151,9 @@ class StreamPlayer:
     ``player(robot_state, period)`` returns the command of the robot's elapsed time:
     the sum of ``period.to_msec()`` since the first call (0 on it), clamped to the
     last. ``index`` is the last command returned (-1 before the first call);
-    ``state`` the last robot state libfranka passed (None before the first call).
+    ``state`` the last robot state libfranka passed (None before the first call);
+    ``contact_index``: the first index at which the state's ``cartesian_contact`` flags
+    said the robot felt a contact (None: it felt none).
     """
 
     def __init__(self, commands):
@@ -162,11 +164,14 @@ class StreamPlayer:
         self._elapsed_ms = 0
         self.index = -1
         self.state = None
+        self.contact_index: int | None = None
 
     def __call__(self, robot_state, period):
         self.state = robot_state
         self._elapsed_ms += int(period.to_msec())
         self.index = min(self._elapsed_ms, self._last)
+        if self.contact_index is None and any(getattr(robot_state, "cartesian_contact", ())):
+            self.contact_index = self.index
         return self._commands[self.index]
 
 

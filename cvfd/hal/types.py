@@ -88,12 +88,16 @@ class JointTrajectory:
 @dataclass(frozen=True)
 class ExecutionResult:
     """Outcome of :meth:`Robot.execute`: ``completed`` or stopped by ``fault``;
-    ``executed_s`` of the trajectory ran; ``q_end`` (7,) where the arm stopped."""
+    ``executed_s`` of the trajectory ran; ``q_end`` (7,) where the arm stopped;
+    ``contact_at_s``: when into the trajectory (s) the robot first felt a contact below
+    its reflex thresholds (libfranka's ``cartesian_contact``: something touched what the
+    hand holds, or the hand), None if it felt none."""
 
     completed: bool
     executed_s: float
     q_end: np.ndarray
     fault: RobotFault | None = None
+    contact_at_s: float | None = None
 
 
 @dataclass(frozen=True)

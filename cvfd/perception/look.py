@@ -29,6 +29,11 @@ from cvfd.planning.timescale import TimeScalingConfig, time_scale
 HAND_FRAME = "panda_hand"
 #: The camera approaches its view pose along its own axis over this last stretch (m).
 VIEW_STANDOFF_M = 0.10
+#: A camera move may not end with a wrist joint (0-based indices) closer than this to its
+#: limit (rad): from there the next move (the task, the next view, the way to ready)
+#: cannot be planned.
+END_LIMIT_MARGIN_RAD = 0.1
+WRIST_JOINTS = (4, 5, 6)
 #: A planned view move is used only if the arm is this close to its start (rad).
 START_TOLERANCE_RAD = 1e-4
 
@@ -118,6 +123,15 @@ def plan_camera_move(model: PandaModel, q: np.ndarray, T_base_cam: pin.SE3, T_ha
             if contact is not None:
                 raise PlanningError(f"{path.label}: the move would bring {contact} into contact (cvfd's model of "
                                     f"the cell)")
+    q_end = paths[-1].q[-1]
+    room = np.minimum(q_end - model.limits.q_min, model.limits.q_max - q_end)
+    wrist = list(WRIST_JOINTS)
+    if room[wrist].min() < END_LIMIT_MARGIN_RAD:
+        # From a wrist turned to its stop nothing else can be planned: not there. (The
+        # elbow near its stop is how the arm reaches the lowest slots: allowed.)
+        joint = wrist[int(np.argmin(room[wrist]))]
+        raise PlanningError(f"{label}: the move would end {np.degrees(room[joint]):.1f} deg from joint "
+                            f"{joint + 1}'s limit (at least {np.degrees(END_LIMIT_MARGIN_RAD):.0f} deg wanted)")
     return JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))
 
 

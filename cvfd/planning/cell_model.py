@@ -8,8 +8,8 @@ collision geometry (pinocchio + coal), hand and fingers included; the base's fir
 links stand on the table and are not checked.
 
 A free-space move whose path is clear by ``margin_m`` may take the time-optimal way, a
-straight line in joint space, instead of following a screw: that is the only use.
-Nothing held in the hand is modelled, so only moves with an empty hand are checked.
+straight line in joint space, instead of following a screw. What the hand holds (a pod,
+a plant's stem) is one more moving part (:meth:`CellModel.holding`), fixed to the TCP.
 """
 
 from __future__ import annotations
@@ -94,10 +94,16 @@ def panel_obstacles(spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: 
 class CellModel:
     """The obstacles, and the check of a joint path against them."""
 
-    def __init__(self, model: PandaModel, obstacles: list[Obstacle], config: CollisionConfig = CollisionConfig()):
+    def __init__(self, model: PandaModel, obstacles: list[Obstacle], config: CollisionConfig = CollisionConfig(),
+                 held: Obstacle | None = None, held_may_touch: frozenset[str] = frozenset()):
         self.model = model
         self.obstacles = list(obstacles)
         self.config = config
+        #: What the hand holds: its geometry, ``T_base_obj`` read as its pose in the TCP frame.
+        self.held = held
+        #: Obstacles the held object goes into (its tray, the tube of its slot): not checked for it.
+        self.held_may_touch = frozenset(held_may_touch)
+        self._held_exempt = frozenset(n for n, o in enumerate(self.obstacles) if o.name in self.held_may_touch)
         self._geom, self._gdata = model.collision
         self._arm = [(k, g) for k, g in enumerate(self._geom.geometryObjects) if g.name not in UNCHECKED_GEOMETRIES]
         for _, g in self._arm:
@@ -117,24 +123,38 @@ class CellModel:
             return name
         return None
 
+    def holding(self, held: Obstacle | None, may_touch=()) -> "CellModel":
+        """The same obstacles, with ``held`` (its ``T_base_obj`` read as ``T_tcp_obj``)
+        moving with the hand; None: the hand is empty. ``may_touch``: names of the
+        obstacles it goes into or comes out of (not checked for it), besides this model's own."""
+        return CellModel(self.model, self.obstacles, self.config, held, self.held_may_touch | frozenset(may_touch))
+
     def contact_indices(self, q: np.ndarray) -> frozenset[int]:
         """Indices of the obstacles closer than the margin to the arm at ``q`` (7,)."""
         return frozenset(n for _, n in self._contacts(q, frozenset(), first_only=False))
 
-    def _contacts(self, q: np.ndarray, exempt: frozenset[int], first_only: bool):
+    def _moving_parts(self, q: np.ndarray):
+        """(name, geometry, T_base_part, centre, radius) of the arm's parts at ``q``, and
+        of what the hand holds."""
         m = self.model
         pin.updateGeometryPlacements(m.model, m.data, self._geom, self._gdata, np.asarray(q, dtype=float))
         for (k, g), r_arm in zip(self._arm, self._arm_radius):
             T = self._gdata.oMg[k]
-            centre = T.act(g.geometry.aabb_center)
-            near = np.linalg.norm(self._obs_centre - centre, axis=1) <= self._obs_radius + r_arm + self.config.margin_m
+            yield g.name, g.geometry, T, T.act(g.geometry.aabb_center), r_arm, frozenset()
+        if self.held is not None:
+            T = m.fk(q) * self.held.T_base_obj
+            yield f"held {self.held.name}", self.held.geometry, T, T.translation, self.held.radius_m, self._held_exempt
+
+    def _contacts(self, q: np.ndarray, exempt: frozenset[int], first_only: bool):
+        for name, geometry, T, centre, radius, its_own in self._moving_parts(q):
+            near = np.linalg.norm(self._obs_centre - centre, axis=1) <= self._obs_radius + radius + self.config.margin_m
             for n in np.flatnonzero(near):
-                if n in exempt:
+                if n in exempt or n in its_own:
                     continue
                 result = coal.CollisionResult()
-                if coal.collide(g.geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n],
+                if coal.collide(geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n],
                                 self._request, result):
-                    yield f"{g.name} ~ {self.obstacles[n].name}", int(n)
+                    yield f"{name} ~ {self.obstacles[n].name}", int(n)
                     if first_only:
                         return
 

@@ -77,6 +77,9 @@ class ExecutionReport:
     fault: CvfdError | None = None
     grasps: tuple[GraspResult, ...] = field(default_factory=tuple)
     releases: tuple[ReleaseRecord, ...] = field(default_factory=tuple)
+    #: The plan's objects (step's ``object_name``) of the steps during which the robot
+    #: felt a contact, in order (at most one per arm stream: its first).
+    contacts_felt: tuple[str, ...] = field(default_factory=tuple)
 
 
 def _groups(motion: MotionPlan) -> list[tuple[int, int]]:
@@ -133,15 +136,24 @@ def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: floa
 
 def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking)."""
-    executed, grasps, releases = 0.0, [], []
+    executed, grasps, releases, felt = 0.0, [], [], []
     for first, last in _groups(motion):
         result = robot.execute(command_stream(motion, first, last))
         executed += result.executed_s
+        if result.contact_at_s is not None:
+            felt.append(motion.steps[_step_at(motion, first, last, result.contact_at_s)].object_name)
         if not result.completed:
-            return ExecutionReport(False, first, executed, result.fault, tuple(grasps), tuple(releases))
+            return ExecutionReport(False, first, executed, result.fault, tuple(grasps), tuple(releases), tuple(felt))
         step = motion.steps[last]
         fault = gripper_action(gripper, step.action, step.gripper_width_m, settings, grasps,
                                f"after segment {last} ({step.object_name})", releases)
         if fault is not None:
-            return ExecutionReport(False, last + 1, executed, fault, tuple(grasps), tuple(releases))
-    return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps), tuple(releases))
+            return ExecutionReport(False, last + 1, executed, fault, tuple(grasps), tuple(releases), tuple(felt))
+    return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps), tuple(releases), tuple(felt))
+
+
+def _step_at(motion: MotionPlan, first: int, last: int, t_s: float) -> int:
+    """The step of steps ``first..last`` (one arm stream) running ``t_s`` into the stream."""
+    segs = motion.trajectory.segments
+    t = segs[first].start_time + t_s
+    return next((k for k in range(first, last + 1) if t <= segs[k].start_time + segs[k].duration), last)

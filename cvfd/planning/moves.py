@@ -68,16 +68,50 @@ def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingCon
         # The screw runs into a joint limit (e.g. from a view pose, with the wrist far
         # turned): the rest of the way in joint space, already clear of the panel.
         pass
-    streams = [JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))] if paths else []
     q_end = paths[-1].q[-1] if paths else q
+    if np.max(np.abs(q_end - q_ready)) >= config.at_ready_rad and cell is not None \
+            and path_contact(cell, np.stack([q_end, q_ready]), leaving=True) is not None:
+        # Neither straight way is clear from here: first a straight move away, then in
+        # joint space.
+        paths.append(_escape(follower, cell, q_end, model.fk(q_end), q_ready))
+        q_end = paths[-1].q[-1]
+    streams = [JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))] if paths else []
     if np.max(np.abs(q_end - q_ready)) >= config.at_ready_rad:
-        contact = None if cell is None else path_contact(cell, np.stack([q_end, q_ready]), leaving=True)
-        if contact is not None:
-            raise PlanningError(f"no clear way to the ready pose: the screw and the joint-space line would bring "
-                                f"{contact} into contact (cvfd's model of the cell); move the arm clear by hand")
         streams.append(JointTrajectory.from_trajectory(
             plan_joint_move(model, q_end, q_ready, time_scaling, label="onto ready")))
     return streams
+
+
+#: The straight moves the way to the ready pose may start with when neither straight way
+#: from where the hand is keeps clear of the cell, in order: further back along the
+#: hand's axis, away from the panel (base -x), up (base z); (label, in the TCP frame,
+#: translation m).
+ESCAPES: tuple[tuple[str, bool, tuple[float, float, float]], ...] = (
+    ("back 0.10 m", True, (0.0, 0.0, -0.10)), ("back 0.20 m", True, (0.0, 0.0, -0.20)),
+    ("away 0.10 m", False, (-0.10, 0.0, 0.0)), ("away 0.20 m", False, (-0.20, 0.0, 0.0)),
+    ("up 0.10 m", False, (0.0, 0.0, 0.10)), ("up 0.20 m", False, (0.0, 0.0, 0.20)),
+    ("away and up 0.15 m", False, (-0.15, 0.0, 0.15)))
+
+
+def _escape(follower: ScrewFollower, cell: CellModel, q: np.ndarray, T_now: pin.SE3, q_ready: np.ndarray):
+    """A straight move of the TCP (:data:`ESCAPES`) after which the joint-space line to
+    the ready pose is clear; PlanningError if none is."""
+    why = []
+    for label, in_tcp, shift in ESCAPES:
+        move = pin.SE3(np.eye(3), np.array(shift))
+        T_to = T_now * move if in_tcp else move * T_now
+        try:
+            path = follower.follow(q, T_now, T_to, label=label)
+        except PlanningError as e:
+            why.append(f"{label}: {type(e).__name__}")
+            continue
+        contact = path_contact(cell, path.q, leaving=True) or \
+            path_contact(cell, np.stack([path.q[-1], q_ready]), leaving=True)
+        if contact is None:
+            return path
+        why.append(f"{label}: {contact}")
+    raise PlanningError("no clear way to the ready pose (cvfd's model of the cell): by the screw, the joint-space "
+                        "line, or after a straight move (" + "; ".join(why) + "); move the arm clear by hand")
 
 
 def move_to_ready(robot: Robot, model: PandaModel, time_scaling: TimeScalingConfig = TimeScalingConfig(),

@@ -14,11 +14,12 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+import coal
 import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import JointLimitError, PlanningError, TrajectoryLimitError, UnreachablePoseError
-from cvfd.planning.cell_model import CellModel, path_contact
+from cvfd.planning.cell_model import CellModel, Obstacle, path_contact
 from cvfd.planning.check import TrajectoryReport, check_trajectory
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import PandaModel
@@ -89,6 +90,8 @@ def plan_motion(
     check_path_deviation: bool = False,
     cell: CellModel | None = None,
     panel: CellModel | None = None,
+    tray: CellModel | None = None,
+    held: Obstacle | None = None,
 ) -> MotionPlan:
     """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad.
 
@@ -104,7 +107,11 @@ def plan_motion(
     against it: a demonstration that
     would bring the hand into a neighbouring collar is refused
     (:class:`~cvfd.errors.PlanningError` naming the part and the collar) before
-    anything moves.
+    anything moves. With ``tray`` (the pods still in the sapling tray), every motion of
+    the pod's phase likewise. ``held``: what the hand holds after the plan's first grasp
+    (its ``T_base_obj`` read as its pose in the TCP frame); from then on it moves with
+    the hand in every check, and a free-space move with it is checked against ``cell``
+    too (the screw: it may leave the margin of the tray it comes from).
 
     The limits check at 1 kHz always runs (a failed one raises); the check of the
     TCP's deviation from the screws costs one forward kinematics per millisecond of
@@ -122,12 +129,13 @@ def plan_motion(
     follower = ScrewFollower(model, rmrc)
     q = np.asarray(q_start, dtype=float)
     T_from = model.fk(q)
-    steps = []
+    steps, carrying = [], []
     hand_empty = True
     for n, wp in enumerate(plan.waypoints):
         kind = "screw" if not wp.enters_phase else "free"
         label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
         path = follower.follow(q, T_from, wp.T_w_tcp, label=label)
+        carrying.append(not hand_empty)  # during the motion that comes here
         if wp.enters_phase and hand_empty and cell is not None:
             if cell.joint_line_contact(q, path.q[-1]) is None:
                 path = joint_line(q, path.q[-1], T_from, wp.T_w_tcp, f"{n}: joint move to {wp.object_name}")
@@ -136,19 +144,31 @@ def plan_motion(
                 if contact is not None:
                     raise PlanningError(f"{label}: the free-space move would bring {contact} into contact "
                                         f"(cvfd's model of the cell), by the straight joint line and by the screw")
+        elif wp.enters_phase and held is not None and not hand_empty:
+            # The carry: the held pod leaves the tray it came from (its pods are the tray's
+            # model), and keeps clear of everything else.
+            for model_here in (m for m in (cell, tray) if m is not None):
+                contact = path_contact(model_here.holding(held, may_touch=("sapling_tray",)), path.q, leaving=True)
+                if contact is not None:
+                    raise PlanningError(f"{label}: the free-space move with the {held.name} in the hand would bring "
+                                        f"{contact} into contact (cvfd's model of the cell)")
         if wp.action is GripperAction.GRASP:
             hand_empty = False
         elif wp.action is GripperAction.RELEASE:
             hand_empty = True
         steps.append(PlannedStep(path, not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = path.q[-1], wp.T_w_tcp
-    if panel is not None:
-        for n, step in enumerate(steps):
-            # Every motion at the slot: the way in (free) and the demonstrated screws.
-            contact = path_contact(panel, step.path.q) if step.object_name == "slot" else None
-            if contact is not None:
-                raise PlanningError(f"{step.path.label}: the demonstrated motion would bring {contact} into contact "
-                                    f"(cvfd's model of the panel); this slot cannot be done with this demonstration")
+    checks = {"slot": (panel, "panel"), "pod": (tray, "sapling tray")}
+    for step, held_here in zip(steps, carrying):
+        # Every motion at an object: the way in (free) and the demonstrated screws.
+        model_here, what = checks.get(step.object_name, (None, ""))
+        if model_here is None:
+            continue
+        contact = path_contact(model_here.holding(held if held_here else None), step.path.q)
+        if contact is not None:
+            raise PlanningError(f"{step.path.label}: the demonstrated motion would bring {contact} into contact "
+                                f"(cvfd's model of the {what}); this {step.object_name} cannot be done with this "
+                                f"demonstration")
     trajectory = time_scale([s.path for s in steps], model.limits, time_scaling)
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
@@ -169,6 +189,8 @@ def plan_task(
     turn_object: str = "slot",
     tilts_rad: Sequence[float] = (0.0,),
     first: tuple[float, float] | None = None,
+    tray: CellModel | None = None,
+    pod_size_m: tuple[float, float] | None = None,
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_w_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
@@ -183,6 +205,9 @@ def plan_task(
     stays where the slot estimate puts it (it does not turn). The plan made records its
     turn and tilt (``MotionPlan.turn_rad``, ``MotionPlan.tilt_rad``). ``first``, a
     ``(turn, tilt)`` (rad) that planned for a similar slot, is tried before the others.
+    ``tray``: the pods left in the sapling tray (the pod's phase is checked against
+    them); ``pod_size_m``: (width, height) of the pod, held from the grasp on at the
+    pose the transferred grasp puts it in the hand (:func:`plan_motion`'s ``held``).
 
     Raises
     ------
@@ -202,9 +227,10 @@ def plan_task(
     for turn, tilt in candidates:
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
+        plan = transfer(tilted[tilt], TaskInstance(turned))
         try:
-            motion = plan_motion(model, q_start, transfer(tilted[tilt], TaskInstance(turned)), rmrc, time_scaling,
-                                 cell=cell, panel=panel)
+            motion = plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel, tray=tray,
+                                 held=_held_pod(plan, objects, pod_size_m))
         except PlanningError as e:
             why.append((turn, tilt, e))
             continue
@@ -220,8 +246,21 @@ def plan_task(
     )
 
 
+def _held_pod(plan: TaskPlan, objects: dict[str, pin.SE3], pod_size_m: tuple[float, float] | None) -> Obstacle | None:
+    """The pod as the hand holds it from the plan's grasp at the pod on: a box
+    (``pod_size_m``: width, height) hanging from its top, in the TCP frame."""
+    grasp = next((w for w in plan.waypoints if w.action is GripperAction.GRASP and w.object_name == "pod"), None)
+    if pod_size_m is None or grasp is None or "pod" not in objects:
+        return None
+    width, height = pod_size_m
+    T_tcp_centre = grasp.T_w_tcp.actInv(objects["pod"]) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -height / 2]))
+    return Obstacle("pod", coal.Box(width, width, height), T_tcp_centre, float(np.linalg.norm([width, width, height]) / 2))
+
+
 def _refusal_kind(error: PlanningError) -> str:
     """Why one candidate of :func:`plan_task` did not plan, in a few words."""
+    if "sapling tray" in str(error):
+        return "would touch a pod in the tray"
     if "into contact" in str(error):
         return "would touch the panel"
     if isinstance(error, (JointLimitError, TrajectoryLimitError)):

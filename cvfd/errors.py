@@ -33,6 +33,15 @@ class PlanningError(CvfdError):
     """No motion could be planned; nothing partial is returned."""
 
 
+class ContactForeseenError(PlanningError):
+    """The motion would touch something in cvfd's model of the cell; ``what`` names the
+    model ("panel", "sapling tray", ...)."""
+
+    def __init__(self, message: str, what: str = ""):
+        super().__init__(message)
+        self.what = what
+
+
 class UnreachablePoseError(PlanningError):
     """The arm cannot reach a key pose (out of workspace or joint limits)."""
 

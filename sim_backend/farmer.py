@@ -25,11 +25,14 @@ import numpy as np
 import pinocchio as pin
 from scipy.interpolate import CubicSpline
 
+from cvfd.cell_layout import CellLayout
 from cvfd.hal.types import CONTROL_PERIOD_S, GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
 from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind
 from sim_backend.hand import FingerGeometry
+
+_CELL = CellLayout()  # where cvfd's [cell] defaults and the simulated cell put the trays
 
 
 def _rot_x(a: float) -> np.ndarray:
@@ -46,10 +49,10 @@ class Layout:
 
     panel_x_m: float = 0.55
     slot_angle_rad: float = np.radians(45.0)
-    pod_tray_position_m: tuple[float, float, float] = (0.40, -0.35, 0.10)
-    collection_tray_position_m: tuple[float, float, float] = (0.40, 0.38, 0.10)
+    pod_tray_position_m: tuple[float, float, float] = _CELL.sapling_tray_position_m
+    collection_tray_position_m: tuple[float, float, float] = _CELL.collection_tray_position_m
     open_width_m: float = 0.08
-    pod_width_m: float = 0.015
+    pod_width_m: float = _CELL.pod_width_m
     stem_width_m: float = 0.008
     approach_height_m: float = 0.10
     pre_insertion_m: float = 0.08

@@ -31,15 +31,20 @@ import pinocchio as pin
 import trimesh
 from trimesh.creation import box, cylinder, icosphere, revolve
 
+from cvfd.cell_layout import CellLayout
 from cvfd.errors import DataError
 from sim_backend.world import World, WorldObject
+
+#: The furniture's sizes are cvfd's (one definition: cvfd.cell_layout); the simulated
+#: cell is built from them.
+_CELL = CellLayout()
 
 # Pods ------------------------------------------------------------------------------------
 #: Pod: square cross-section, 15 mm at its widest (the top, as in the paper), tapering
 #: to 10 mm at the bottom, 40 mm high.
-POD_TOP_WIDTH_M = 0.015
+POD_TOP_WIDTH_M = _CELL.pod_width_m
 POD_BOTTOM_WIDTH_M = 0.010
-POD_HEIGHT_M = 0.040
+POD_HEIGHT_M = _CELL.pod_height_m
 #: How deep the pod's top sits inside the slot's mouth, along the slot axis, once
 #: transplanted (m). Must agree with ``sim_backend.farmer.Layout.insertion_depth_m``
 #: (where the farmer's hand, holding the pod by its top, lets go).
@@ -78,7 +83,7 @@ def T_slot_pod_seated(depth_m: float = POD_SEATED_DEPTH_M) -> pin.SE3:
 
 # Sapling tray ----------------------------------------------------------------------------
 #: How far the pods' tops stand above the tray's top surface (m): room for the fingers.
-POD_PROTRUSION_M = 0.025
+POD_PROTRUSION_M = _CELL.pod_protrusion_m
 #: Clearance of a cell's pocket around a pod's top width (m), and below its bottom.
 POCKET_CLEARANCE_M = 0.002
 POCKET_FLOOR_GAP_M = 0.001
@@ -86,7 +91,7 @@ POCKET_FLOOR_GAP_M = 0.001
 #: does not press into the wall (the scatter is clipped at the clearance less this).
 POCKET_WALL_GAP_M = 0.0001
 #: Rim of tray around the outer cells (m), and least material below the pockets (m).
-TRAY_MARGIN_M = 0.02
+TRAY_MARGIN_M = _CELL.sapling_tray_rim_m
 MIN_TRAY_FLOOR_M = 0.005
 SAPLING_TRAY_COLOUR = (0.15, 0.15, 0.16)  # black plastic
 
@@ -108,6 +113,8 @@ class SaplingTray:
         Cell spacing along x and y (m).
     base_height_m : float
         Height of the tray frame above the surface the tray stands on (m).
+    rim_m : float
+        How far the block reaches beyond the outer cells' pitch (m).
     name, pod_prefix : str
         The tray's object name; pods are named ``{pod_prefix}{index}``.
     occupied : list of bool
@@ -125,6 +132,7 @@ class SaplingTray:
     pitch_x_m: float = 0.04
     pitch_y_m: float = 0.065
     base_height_m: float = 0.10
+    rim_m: float = TRAY_MARGIN_M
     name: str = "sapling_tray"
     pod_prefix: str = "pod"
     occupied: list[bool] = field(default_factory=list)
@@ -216,7 +224,7 @@ class SaplingTray:
     @property
     def extents_xy_m(self) -> tuple[float, float]:
         """The tray block's size along the tray's x and y (m)."""
-        return (self.rows * self.pitch_x_m + 2 * TRAY_MARGIN_M, self.cols * self.pitch_y_m + 2 * TRAY_MARGIN_M)
+        return (self.rows * self.pitch_x_m + 2 * self.rim_m, self.cols * self.pitch_y_m + 2 * self.rim_m)
 
     def mesh(self) -> trimesh.Trimesh:
         """The tray block with its pockets, tray frame."""
@@ -245,16 +253,17 @@ class SaplingTray:
 
 # Collection tray and table ---------------------------------------------------------------
 #: Wall and floor thickness of the collection tray (m).
-COLLECTION_TRAY_WALL_M = 0.005
+COLLECTION_TRAY_WALL_M = _CELL.collection_tray_wall_m
 COLLECTION_TRAY_COLOUR = (0.20, 0.35, 0.65)
 TABLE_COLOUR = (0.55, 0.50, 0.45)
 
 
-def collection_tray_mesh(extents_m: tuple[float, float, float]) -> trimesh.Trimesh:
+def collection_tray_mesh(extents_m: tuple[float, float, float],
+                         wall_m: float = COLLECTION_TRAY_WALL_M) -> trimesh.Trimesh:
     """An open box, frame at the centre of its opening (z up): outer ``extents_m``
-    (x, y, depth) in m, walls and floor ``COLLECTION_TRAY_WALL_M``."""
+    (x, y, depth) in m, walls and floor ``wall_m`` thick."""
     ex, ey, depth = extents_m
-    w = COLLECTION_TRAY_WALL_M
+    w = wall_m
     if not (ex > 2 * w and ey > 2 * w and depth > w):
         raise DataError(f"collection tray extents {extents_m} m too small for {w} m walls")
     outer = box(extents=[ex, ey, depth])
@@ -264,13 +273,14 @@ def collection_tray_mesh(extents_m: tuple[float, float, float]) -> trimesh.Trime
     return trimesh.boolean.difference([outer, inner], engine="manifold")
 
 
-def make_collection_tray(T_base_tray: pin.SE3, extents_m: tuple[float, float, float] = (0.20, 0.24, 0.10),
-                         name: str = "collection_tray") -> WorldObject:
+def make_collection_tray(T_base_tray: pin.SE3, extents_m: tuple[float, float, float] = _CELL.collection_tray_extents_m,
+                         name: str = "collection_tray", wall_m: float = COLLECTION_TRAY_WALL_M) -> WorldObject:
     """The collection tray (kind ``tray``) at ``T_base_tray`` (centre of the opening)."""
-    return WorldObject(name, "tray", collection_tray_mesh(extents_m), pin.SE3(T_base_tray), COLLECTION_TRAY_COLOUR)
+    return WorldObject(name, "tray", collection_tray_mesh(extents_m, wall_m), pin.SE3(T_base_tray),
+                       COLLECTION_TRAY_COLOUR)
 
 
-def make_table(T_base_table: pin.SE3, extents_m: tuple[float, float, float] = (1.3, 1.5, 0.04),
+def make_table(T_base_table: pin.SE3, extents_m: tuple[float, float, float] = _CELL.table_extents_m,
                name: str = "table") -> WorldObject:
     """A table (kind ``table``): a box of ``extents_m`` (m) whose top face is centred at
     ``T_base_table``. The robot's base link stands on it: the collision reflex must

@@ -37,7 +37,6 @@ import pinocchio as pin
 
 from cvfd.panel import SlotId
 from sim_backend.objects import (
-    COLLECTION_TRAY_WALL_M,
     POD_BOTTOM_WIDTH_M,
     POD_HEIGHT_M,
     POD_PROTRUSION_M,
@@ -181,9 +180,10 @@ class CellPhysics:
         T_tray = wc.T_base_collection_tray
         ex, ey, depth = wc.layout.collection_tray_extents_m
         p = T_tray.actInv(centre)
-        inner = (ex / 2 - COLLECTION_TRAY_WALL_M, ey / 2 - COLLECTION_TRAY_WALL_M)
+        wall = wc.layout.collection_tray_wall_m
+        inner = (ex / 2 - wall, ey / 2 - wall)
         if abs(p[0]) < inner[0] and abs(p[1]) < inner[1] and p[2] > -depth:
-            surface = T_tray.translation[2] - depth + COLLECTION_TRAY_WALL_M
+            surface = T_tray.translation[2] - depth + wall
         tray = wc.sapling_tray
         q = tray.T_base_tray.actInv(centre)
         tx, ty = tray.extents_xy_m

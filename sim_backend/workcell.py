@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from cvfd.cell_layout import CellLayout
 from cvfd.errors import DataError
 from cvfd.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec, slot_name
 from sim_backend.objects import (
@@ -49,28 +50,13 @@ from sim_backend.world import World, WorldObject
 
 
 @dataclass(frozen=True)
-class WorkcellLayout:
-    """Where the fixed furniture stands, base frame (m).
+class WorkcellLayout(CellLayout):
+    """Where the fixed furniture stands, base frame (m): cvfd's
+    :class:`~cvfd.cell_layout.CellLayout` (the same numbers cvfd's ``[cell]`` defaults
+    have: one definition), and the check board.
 
     Attributes
     ----------
-    table_top_z_m : float
-        Height of the table's top (the robot's base stands on it; the conveyor and the
-        panel's floor line are at the same height).
-    table_extents_m : tuple of 3 floats
-        Table size along x, y and its thickness.
-    table_centre_xy_m : tuple of 2 floats
-        Centre of the table's top in x, y.
-    sapling_tray_position_m : tuple of 3 floats
-        Sapling tray frame: its centre cell's pod top (see farmer.Layout).
-    sapling_rows, sapling_cols : int
-        Cells along x and y (odd: a cell at the tray frame).
-    sapling_pitch_x_m, sapling_pitch_y_m : float
-        Cell spacing (m); wider along y, the fingers' closing direction.
-    collection_tray_position_m : tuple of 3 floats
-        Centre of the collection tray's opening (see farmer.Layout).
-    collection_tray_extents_m : tuple of 3 floats
-        Collection tray outer size x, y and depth (its floor rests on the table).
     check_board : str or None
         The small ChArUco board fixed on the table for cvfd's check of the camera's
         mount (``BoardSpec.parse`` text; None: no board), the centre of its printed face
@@ -78,16 +64,6 @@ class WorkcellLayout:
         the table. Must agree with cvfd's ``[mount_check]`` defaults.
     """
 
-    table_top_z_m: float = 0.0
-    table_extents_m: tuple[float, float, float] = (1.3, 1.5, 0.04)
-    table_centre_xy_m: tuple[float, float] = (0.30, 0.0)
-    sapling_tray_position_m: tuple[float, float, float] = (0.40, -0.35, 0.10)
-    sapling_rows: int = 7
-    sapling_cols: int = 3
-    sapling_pitch_x_m: float = 0.04
-    sapling_pitch_y_m: float = 0.065
-    collection_tray_position_m: tuple[float, float, float] = (0.40, 0.38, 0.10)
-    collection_tray_extents_m: tuple[float, float, float] = (0.20, 0.24, 0.10)
     check_board: str | None = "6x5,0.02,0.015,DICT_5X5_50"
     check_board_centre_m: tuple[float, float, float] = (0.35, 0.16, 0.005)
     check_board_yaw_deg: float = 90.0
@@ -174,11 +150,12 @@ class Workcell:
         world.add(make_table(table_pose, L.table_extents_m))
         tray = SaplingTray(_translation(L.sapling_tray_position_m), rows=L.sapling_rows, cols=L.sapling_cols,
                            pitch_x_m=L.sapling_pitch_x_m, pitch_y_m=L.sapling_pitch_y_m,
-                           base_height_m=L.sapling_tray_position_m[2] - L.table_top_z_m)
+                           base_height_m=L.sapling_tray_position_m[2] - L.table_top_z_m,
+                           rim_m=L.sapling_tray_rim_m)
         tray.scatter_pods(pod_rng, pod_position_sigma_m)
         tray.add_to_world(world)
         T_collect = _translation(L.collection_tray_position_m)
-        world.add(make_collection_tray(T_collect, L.collection_tray_extents_m))
+        world.add(make_collection_tray(T_collect, L.collection_tray_extents_m, wall_m=L.collection_tray_wall_m))
         if L.check_board is not None:
             world.add(check_board_plate(L))
         truth = arrive(spec, rng, arrival)

@@ -35,7 +35,7 @@ def taught(tmp_path_factory):
         facts = {
             "path": path, "saved": saved, "state": cell.ws.machine.state,
             "grasp_calls": cell.session.robot.faults._grasp_calls,
-            "tray_next": cell.ws.store.value("sapling_tray_next_cell"),
+            "tray_taken": cell.ws.store.value("sapling_tray_taken"),
             "tasks": cell.ws.store.tasks(PANEL),
             "slot": cell.ws.store.slot(PANEL, TEACH_SLOT),
             "seated": dict(cell.session.physics.seated),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -98,8 +100,11 @@ def test_a_blocked_free_move_keeps_its_screw_or_is_refused(model, transplant_ski
     skill, L = transplant_skill
     task = TaskInstance({"pod": CellConfig().T_base_pod(4), "slot": SPEC.nominal_slot_pose((0, 2))})
     # a block where the joint-space sweep passes the hand, 7 cm from the screw's way
+    # (and in the carry's: the plan is the way to the pod alone)
     block = CellModel(model, [box("block", [0.388, -0.181, 0.446], [0.04] * 3)], CollisionConfig(margin_m=0.0))
-    plan = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, cell=block)
+    full = transfer(skill, task)
+    to_pod = replace(full, waypoints=full.waypoints[:next(n for n, w in enumerate(full.waypoints) if w.action)])
+    plan = plan_motion(model, Q_READY, to_pod, time_scaling=FAST, cell=block)
     first = plan.steps[0]
     assert block.joint_line_contact(first.path.q[0], first.path.q[-1]) is not None  # it is in the line's way
     assert first.path.on_screw and path_contact(block, first.path.q) is None  # so the move stays the screw
@@ -248,7 +253,7 @@ def test_the_pods_left_in_the_tray_and_the_held_pod_are_checked(model, transplan
     cell_cfg = CellConfig()
     objects = {"pod": cell_cfg.T_base_pod(4), "slot": SPEC.nominal_slot_pose((0, 2))}
     tray = cell_cfg.tray_model(model, 4)
-    assert len(tray.obstacles) == cell_cfg.n_pod_cells - 5  # the cells after the one picked still hold pods
+    assert len(tray.obstacles) == 1 + cell_cfg.n_pod_cells - 5  # the block, and the cells after the one picked
     plan = plan_task(model, Q_READY, skill, objects, time_scaling=FAST, tray=tray, pod_size_m=cell_cfg.pod_size_m)
     pod_steps = [st for st in plan.steps if st.object_name == "pod"]
     assert pod_steps and all(path_contact(tray, st.path.q) is None for st in pod_steps)
@@ -265,3 +270,45 @@ def test_the_pods_left_in_the_tray_and_the_held_pod_are_checked(model, transplan
     assert path_contact(below, lift.path.q) is None  # the arm alone clears it
     with pytest.raises(PlanningError, match="pod in the hand"):
         plan_task(model, Q_READY, skill, objects, time_scaling=FAST, cell=below, pod_size_m=cell_cfg.pod_size_m)
+
+
+
+@pytest.fixture(scope="module")
+def harvest_skill(model):
+    from sim_backend.farmer import Farmer
+
+    farmer = Farmer(model, seed=0)
+    return learn_skill(farmer.harvest(SPEC.nominal_slot_pose((1, 2)), farmer.layout.tray_pose()))
+
+
+def test_a_harvest_whose_fingers_would_touch_the_collection_tray_is_refused(model):
+    from cvfd.errors import ContactForeseenError
+    from cvfd.planning.planner import plan_task
+    from sim_backend.farmer import Farmer, Layout
+
+    # a farmer who lets go of the plant 3 cm inside the tray's opening
+    farmer = Farmer(model, layout=Layout(approach_height_m=-0.03))
+    skill = learn_skill(farmer.harvest(SPEC.nominal_slot_pose((1, 2)), farmer.layout.tray_pose()))
+    for extents, fits in (((0.20, 0.24, 0.10), True), ((0.20, 0.07, 0.10), False)):
+        cell = CellConfig(collection_tray_extents_m=extents)
+        objects = {"slot": SPEC.nominal_slot_pose((1, 2)), "tray": cell.T_base_collection_tray}
+        if fits:  # the shipped tray: the open fingers go in
+            plan = plan_task(model, Q_READY, skill, objects, time_scaling=FAST,
+                             collection=cell.collection_tray_model(model))
+            assert plan.steps[-1].object_name == "tray"
+            continue
+        with pytest.raises(ContactForeseenError, match="finger.*collection_tray/wall") as refused:
+            plan_task(model, Q_READY, skill, objects, time_scaling=FAST, collection=cell.collection_tray_model(model))
+        assert refused.value.what == "collection tray"
+
+
+def test_a_harvest_carrying_its_plant_into_something_is_refused(model, harvest_skill):
+    from cvfd.planning.planner import plan_task
+
+    objects = {"slot": SPEC.nominal_slot_pose((1, 2)), "tray": CellConfig().T_base_collection_tray}
+    plan = plan_task(model, Q_READY, harvest_skill, objects, time_scaling=FAST)
+    carry = next(st for st in plan.steps if st.object_name == "tray" and not st.constrained)
+    T_mid = model.fk(carry.path.q[len(carry.path.q) // 2])
+    block = CellModel(model, [box("block", T_mid.translation, [0.04, 0.04, 0.04])], CollisionConfig(margin_m=0.0))
+    with pytest.raises(PlanningError, match="what it grasped in the hand"):
+        plan_task(model, Q_READY, harvest_skill, objects, time_scaling=FAST, cell=block)

@@ -6,7 +6,7 @@ import pinocchio as pin
 import pytest
 
 from cvfd.hal.types import JointTrajectory
-from cvfd.planning.execute import execute_motion
+from cvfd.planning.execute import GripperSettings, execute_motion
 from cvfd.planning.planner import plan_motion
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.demonstration import TaskInstance
@@ -87,6 +87,28 @@ def test_judge_rejects_bad_executions_with_reasons(taught, name, T_slot_wrong):
     assert not verdict.success
     expected = {Failure.POD_NOT_INSERTED, Failure.POD_HIT_RIM, Failure.FINGER_HIT_SLOT, Failure.POD_STILL_HELD}
     assert set(verdict.failures) & expected, verdict.reason
+
+
+def test_a_hand_open_wide_approaches_a_grasp_with_the_modelled_opening(taught):
+    """The collision model has the fingers at ``approach_width_m``: a hand opened wider
+    (after a recovery, a harvest's release) is narrowed before the motion that grasps,
+    not swept open past the neighbouring pods."""
+    _, demo, _, _ = taught
+    session = SimSession.build(seed=0)
+    session.gripper.move(session.gripper.max_width_m)
+    motion = plan_motion(session.model, session.robot.state().q,
+                         transfer(learn_skill(demo), TaskInstance({"pod": session.pod_pose(1),
+                                                                   "slot": session.workcell.slot_pose((1, 1))})),
+                         time_scaling=SPEED)
+    log: list[tuple[str, float]] = []
+    move, execute = session.gripper.move, session.robot.execute
+    session.gripper.move = lambda width_m, *a, **k: (log.append(("move", width_m)), move(width_m, *a, **k))[1]
+    session.robot.execute = lambda trajectory: (log.append(("execute", session.gripper.width())), execute(trajectory))[1]
+    settings = GripperSettings()
+    report = execute_motion(motion, session.robot, session.gripper, settings)
+    assert report.completed
+    assert log[0] == ("move", settings.approach_width_m)
+    assert log[1] == ("execute", pytest.approx(settings.approach_width_m, abs=1e-3))
 
 
 def test_harvest_taught_then_transferred_to_another_slot():

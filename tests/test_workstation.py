@@ -13,6 +13,7 @@ import json
 import os
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -54,7 +55,7 @@ def test_teach_saves_and_activates_the_demonstration(taught):
     # the farmer's own task is a task on that slot like any other; the pod is taken from the tray
     assert [(t.status, t.outcome_reason) for t in taught["tasks"]] == [("succeeded", "taught by the farmer")]
     assert taught["slot"].state == "planted" and taught["slot"].pose is not None
-    assert taught["tray_next"] == 1
+    assert taught["tray_taken"] == [0]
     assert TEACH_SLOT in taught["seated"].values()
     # the farmer's grasp goes through the gripper (grasp call 0 of the teach session), so
     # in a fresh session the first job grasp is call 0
@@ -82,7 +83,7 @@ def test_dropped_frames_camera_silent_faults_then_recover_returns_to_idle(make_c
     assert health["camera"]["ok"] is False and health["camera"]["consecutive_timeouts"] == 3
     # nothing planted, no task begun, no pod taken for the interrupted slot
     assert slot_state(c, S1) == "empty" and store_tasks(c, S1) == []
-    assert c.ws.store.value("sapling_tray_next_cell", 0) == 0
+    assert c.ws.pod_cells_left()[0] == 0  # the first pod still there
     assert not c.of("task_result")
     assert all(r.kind == "execute" for r in c.session.robot.executions[n_exec:])  # only view moves
     # still faulted until the operator clears it
@@ -122,8 +123,47 @@ def test_depth_hole_at_slot_retakes_then_skips_and_job_continues(make_cell):
     # nothing attempted on the skipped slot; the next one planted with the first pod
     assert store_tasks(c, S1) == [] and slot_state(c, S1) == "empty"
     assert [t.status for t in store_tasks(c, S2)] == ["succeeded"] and slot_state(c, S2) == "planted"
-    assert c.ws.store.value("sapling_tray_next_cell") == 1
+    assert c.ws.store.value("sapling_tray_taken") == [0]
     assert c.ws.machine.state == "idle"
+
+
+def _block_pod_cell(c: Cell, blocked: int) -> None:
+    """cvfd's tray model gets a stray object right where the fingers close on the pod of
+    cell ``blocked`` (a pocket edge broken off, say): that pod cannot be picked."""
+    from cvfd.planning.cell_model import CellModel, box
+
+    cell_cfg = replace(c.ws.settings.cell)  # this cell's own copy: the settings are shared
+    tray_model = cell_cfg.tray_model
+
+    def with_stray(model, taking, left=None):
+        m = tray_model(model, taking, left)
+        if taking != blocked:
+            return m
+        stray = box("stray object", cell_cfg.T_base_pod(blocked).translation + [0.0, 0.016, -0.01], [0.01, 0.006, 0.02])
+        return CellModel(m.model, [*m.obstacles, stray], m.config, held_may_touch=m.held_may_touch)
+
+    object.__setattr__(cell_cfg, "tray_model", with_stray)  # the settings are frozen
+    object.__setattr__(c.ws.settings, "cell", cell_cfg)
+    assert c.ws.jobs.settings.cell is cell_cfg
+
+
+def test_a_pod_the_fingers_cannot_reach_is_left_and_the_next_one_planted(make_cell):
+    c = make_cell()
+    _block_pod_cell(c, 0)
+    _, done = c.run_panel([S1])
+    assert done["ended_by"] == "job_done" and done["done"] == [key(S1)], done
+    tasks = store_tasks(c, S1)
+    assert [t.status for t in tasks] == ["succeeded"] and tasks[0].metrics["pod_cell"] == 1
+    assert c.ws.store.value("sapling_tray_taken") == [1]
+    assert c.ws.pod_cells_left()[:2] == [0, 2]  # the pod left behind stays booked as there
+
+
+def test_with_no_other_pod_to_try_the_slot_is_refused_with_the_reason(make_cell):
+    c = make_cell(pod_alternatives=0)
+    _block_pod_cell(c, 0)
+    _, done = c.run_panel([S1])
+    assert done["done"] == [] and "sapling tray" in done["skipped"][key(S1)], done
+    assert store_tasks(c, S1) == [] and c.ws.pod_cells_left()[0] == 0  # no task begun, no pod taken
 
 
 def test_failed_grasp_retries_with_next_pod_and_plants(make_cell):
@@ -137,7 +177,7 @@ def test_failed_grasp_retries_with_next_pod_and_plants(make_cell):
     assert tasks[0].outcome_reason.startswith("grasp failed")
     assert [t.metrics["pod_cell"] for t in tasks] == [0, 1]
     assert slot_state(c, S1) == "planted"
-    assert c.ws.store.value("sapling_tray_next_cell") == 2  # two pods taken
+    assert c.ws.store.value("sapling_tray_taken") == [0, 1]  # two pods taken
     results = c.of("task_result")
     assert [(r["succeeded"], r["slot_unknown"]) for r in results] == [(False, False), (True, False)]
     assert c.session.physics.seated.get(c.session.pod_name(1)) == S1  # the second pod is in the slot
@@ -471,6 +511,9 @@ def test_estop_just_before_a_view_motion_starts_stops_it(make_cell):
         if c.ws.machine.state == "job_capturing" and not at:
             at.append(len(robot.executions))
             assert c.cmd("estop")["state"] == "estopped"
+            # at a real arm's pace: unpaced, the simulator ends a short stream in less
+            # time than the e-stop thread needs to be scheduled
+            robot.config = replace(robot.config, real_time_factor=2.0)
         return execute(trajectory)
 
     robot.execute = estop_then_execute

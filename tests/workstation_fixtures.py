@@ -4,8 +4,8 @@
 published (in-process listener) and waits with deadlines. :func:`teach_demonstration`
 runs one real teach session (the simulated farmer in guiding mode) and returns the
 demonstration file, so that other cells can register it in their own store instead of
-teaching again (a fresh session's sapling tray is full, and a fresh store's
-``sapling_tray_next_cell`` is 0: the first job takes pod 0).
+teaching again (a fresh session's sapling tray is full, and a fresh store has
+taken no pod: the first job takes pod 0).
 """
 
 from __future__ import annotations

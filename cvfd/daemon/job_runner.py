@@ -42,7 +42,7 @@ from cvfd.perception.types import Segmenter, SlotObservation
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion
 from cvfd.planning.moves import ReadyMoveConfig, back_out
-from cvfd.planning.planner import MotionPlan, plan_task
+from cvfd.planning.planner import MotionPlan, plan_task, refused_by_tray
 from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
@@ -87,7 +87,8 @@ class JobHost(Protocol):
     def to_ready(self) -> float: ...
     def run_to_ready(self) -> None: ...
     def wait_runnable(self) -> str: ...
-    def next_pod_cell(self) -> int | None: ...
+    def pod_cells_left(self) -> list[int]: ...
+    def take_pod_cell(self, cell: int) -> None: ...
     def locked_store(self) -> AbstractContextManager[Store]: ...
     def publish_event(self, event: dict) -> None: ...
     def publish_status(self) -> None: ...
@@ -153,7 +154,7 @@ class JobRunner:
         if not (d.plan_ahead and d.direct_moves):
             return None
         if self._ahead_model is None:
-            self._ahead_model = PandaModel()
+            self._ahead_model = PandaModel(finger_width_m=self.settings.gripper.approach_width_m)
         return self._ahead_model
 
     def _plan_next_view_ahead(self, work: SlotWork) -> None:
@@ -388,48 +389,74 @@ class JobRunner:
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
             return
+        left: list[int] = []
         if work.kind == TASK_TRANSPLANT:
-            if work.pod_cell is None:
-                work.pod_cell = self.host.next_pod_cell()
-            if work.pod_cell is None:
+            left = self.host.pod_cells_left()
+            cells: list[int | None] = [work.pod_cell] if work.pod_cell is not None else list(left)
+            if not cells:
                 self.host.fire(self.machine.plan_failed, "the sapling tray is empty: refill it, then send tray_refilled")
                 return
-            objects = {"pod": self.settings.cell.T_base_pod(work.pod_cell), "slot": work.T_base_slot}
         else:
-            objects = {"slot": work.T_base_slot, "tray": self.settings.cell.T_base_collection_tray}
+            cells = [None]
         panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot)
-        tray = self.settings.cell.tray_model(self.model, work.pod_cell) if work.kind == TASK_TRANSPLANT else None
+        turns = self.settings.cell.slot_turns_rad
+        tried: list[str] = []
+        for cell in cells[: 1 + self.settings.daemon.pod_alternatives]:
+            try:
+                work.motion = self._plan_task(work, panel, cell, left, turns, direct)
+            except (PlanningError, DataError) as e:
+                # Another pod helps only where the fingers met this one's neighbours.
+                if cell is None or not refused_by_tray(e) or len(cells) == 1:
+                    self.host.fire(self.machine.plan_failed, "; ".join([*tried, str(e)]))
+                    return
+                tried.append(f"the pod of tray cell {cell}: {e}")
+                continue
+            except RobotFault as e:
+                self.host.robot_fault(e, holding=False)
+                return
+            if cell is not None and work.pod_cell is None:
+                self.host.take_pod_cell(cell)  # taken before the grasp: never grasped twice
+                work.pod_cell = cell
+            break
+        else:
+            self.host.fire(self.machine.plan_failed, "; ".join(tried))
+            return
+        job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
+        work.task_motion = work.motion
+        self.host.fire(self.machine.planned)
+
+    def _plan_task(self, work: SlotWork, panel, pod_cell: int | None, cells_left: list, turns, direct: bool):
+        """The task's motion from where the arm is (with the pod of tray cell
+        ``pod_cell`` for a transplant, ``cells_left`` still holding theirs); raises
+        PlanningError, DataError or the robot's fault."""
+        job, robot, cell_cfg = self.job, self.robot, self.settings.cell
+        assert job is not None
+        if pod_cell is None:
+            objects, tray = {"slot": work.T_base_slot, "tray": cell_cfg.T_base_collection_tray}, None
+            collection = cell_cfg.collection_tray_model(self.model)
+        else:
+            objects = {"pod": cell_cfg.T_base_pod(pod_cell), "slot": work.T_base_slot}
+            tray, collection = cell_cfg.tray_model(self.model, pod_cell, left=cells_left), None
 
         def plan(turns_rad):
             with work.timer.wall("planning"):
                 return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
                                  self.settings.time_scaling, cell=job.cell, panel=panel, turns_rad=turns_rad,
-                                 tilts_rad=self.settings.cell.grasp_tilts_rad,
+                                 tilts_rad=cell_cfg.grasp_tilts_rad,
                                  first=job.grasp_by_tube.get(work.slot_id[0]), tray=tray,
-                                 pod_size_m=self.settings.cell.pod_size_m)
+                                 pod_size_m=cell_cfg.pod_size_m, collection=collection)
 
-        turns = self.settings.cell.slot_turns_rad
         try:
-            try:
-                # From here, only at the first turn: trying every turn costs more than
-                # the way to the ready pose.
-                work.motion = plan(turns[:1] if direct else turns)
-            except PlanningError:
-                if not direct:
-                    raise
-                # Not from here: from the ready pose, as the demonstration started.
-                with work.timer.robot("ready_motion"):
-                    self.host.to_ready()
-                work.motion = plan(turns)
-        except (PlanningError, DataError) as e:
-            self.host.fire(self.machine.plan_failed, str(e))
-            return
-        except RobotFault as e:
-            self.host.robot_fault(e, holding=False)
-            return
-        job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
-        work.task_motion = work.motion
-        self.host.fire(self.machine.planned)
+            # From here, only at the first turn: trying every turn costs more than the
+            # way to the ready pose.
+            return plan(turns[:1] if direct else turns)
+        except PlanningError:
+            if not direct:
+                raise
+        # Not from here: from the ready pose, as the demonstration started.
+        with work.timer.robot("ready_motion"):
+            self.host.to_ready()
+        return plan(turns)
 
     def _execute(self) -> None:
         work, job = self.slot, self.job

@@ -10,10 +10,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import pinocchio as pin
 
+from cvfd.cell_layout import CellLayout
 from cvfd.errors import ConfigError, DataError
 from cvfd.panel import PANELS_DIR
 
@@ -22,16 +24,6 @@ def _positive(where: str, **values: float) -> None:
     for name, value in values.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
             raise ConfigError(f"{where}.{name}: expected a finite number > 0, got {value!r}")
-
-
-def _point(where: str, name: str, value) -> tuple[float, float, float]:
-    try:
-        p = tuple(float(v) for v in value)
-    except (TypeError, ValueError):
-        p = ()
-    if len(p) != 3 or not all(math.isfinite(v) for v in p):
-        raise ConfigError(f"{where}.{name}: expected [x, y, z] in metres, got {value!r}")
-    return p  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -54,6 +46,10 @@ class DaemonConfig:
     push_retries : int
         Recovery motions per slot when the pod is seen resting on the slot's rim after
         a transplant: taken again and pushed in along the axis, then looked at again.
+    pod_alternatives : int
+        Where the fingers picking the tray's next pod would touch the tray or a
+        neighbouring pod (at every turn and tilt), that many other pods still in the
+        tray are tried in turn, in the tray's order, before the slot is refused.
     camera_timeouts_to_fault : int
         Consecutive frames that never came before the camera counts as silent (fault).
     watchdog_period_s : float
@@ -90,6 +86,7 @@ class DaemonConfig:
     max_retakes: int = 3
     grasp_retries: int = 1
     push_retries: int = 1
+    pod_alternatives: int = 3
     camera_timeouts_to_fault: int = 3
     watchdog_period_s: float = 1.0
     alert_after_s: float = 300.0
@@ -106,7 +103,7 @@ class DaemonConfig:
         for name in ("store_path", "data_dir"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"daemon.{name}: expected a path")
-        for name in ("max_retakes", "grasp_retries", "push_retries"):
+        for name in ("max_retakes", "grasp_retries", "push_retries", "pod_alternatives"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 10:
                 raise ConfigError(f"daemon.{name}: expected an integer 0..10, got {v!r}")
@@ -138,24 +135,12 @@ def _angles_deg(name: str, angles, limit_deg: float, max_count: int) -> tuple[fl
 
 
 @dataclass(frozen=True)
-class CellConfig:
-    """The cell's furniture in the robot's base frame (m), z up.
+class CellConfig(CellLayout):
+    """The cell's furniture (:class:`cvfd.cell_layout.CellLayout`: the trays, their pods
+    and the table, base frame, m, z up) and how cvfd plans around it.
 
     Attributes
     ----------
-    sapling_tray_position_m : [x, y, z]
-        The sapling tray's centre cell: the top of the pod in it.
-    sapling_rows, sapling_cols : int
-        Cells along the base's x and y; cells are numbered row by row from the
-        smallest x and y.
-    sapling_pitch_x_m, sapling_pitch_y_m : float
-        Cell spacing along x and y.
-    collection_tray_position_m : [x, y, z]
-        The centre of the collection tray's opening.
-    collection_tray_extents_m : [x, y, depth]
-        Its outer size (m).
-    table_top_z_m : float
-        Height of the table the robot and the trays stand on.
     free_moves_in_joint_space : bool
         Free-space moves with an empty hand take the straight joint-space line (faster)
         where it keeps ``collision_margin_m`` from the panel (spec, nominal pose), the
@@ -165,8 +150,9 @@ class CellConfig:
     check_task_against_panel : bool
         Before a task moves, check its demonstrated motion at the slot against the
         panel's other collars and its tubes, placed where the slot estimate puts the
-        panel: a slot where the hand would touch a neighbour is skipped with the reason
-        (instead of a collision reflex and a call for the operator).
+        panel, and its pod phase against the sapling tray and the pods left in it: a
+        slot where the hand would touch something is skipped with the reason (instead
+        of a collision reflex and a call for the operator).
     task_check_margin_m : float
         Clearance that check asks for (m); 0: no contact. It covers the slot
         estimate's error: a plan that passes by less is refused, and the next turn or
@@ -189,19 +175,8 @@ class CellConfig:
         How deep a seated pod's top lies inside the slot's mouth, along the axis (m): a
         property of the pods and the tubes' seats, where the camera looks for it after
         a transplant.
-    pod_width_m, pod_height_m : float
-        A pod's size (m; square, its widest at the top): the tray's pods are obstacles
-        for the fingers picking their neighbour, and a held pod moves with the hand.
     """
 
-    sapling_tray_position_m: tuple = (0.40, -0.35, 0.10)
-    sapling_rows: int = 7
-    sapling_cols: int = 3
-    sapling_pitch_x_m: float = 0.04
-    sapling_pitch_y_m: float = 0.065
-    collection_tray_position_m: tuple = (0.40, 0.38, 0.10)
-    collection_tray_extents_m: tuple = (0.20, 0.24, 0.10)
-    table_top_z_m: float = 0.0
     free_moves_in_joint_space: bool = True
     collision_margin_m: float = 0.03
     check_task_against_panel: bool = True
@@ -209,28 +184,17 @@ class CellConfig:
     slot_turns_deg: tuple = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
     grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0, -5.0, 5.0, -10.0, 10.0, -20.0, 20.0)
     pod_seated_depth_m: float = 0.02
-    pod_width_m: float = 0.015
-    pod_height_m: float = 0.04
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))
         object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
         if not 0.0 <= self.task_check_margin_m <= 0.05:
             raise ConfigError(f"cell.task_check_margin_m: expected 0..0.05 m, got {self.task_check_margin_m!r}")
-        for name in ("pod_width_m", "pod_height_m"):
-            if not 0.0 < getattr(self, name) <= 0.2:
-                raise ConfigError(f"cell.{name}: expected (0, 0.2] m, got {getattr(self, name)!r}")
         if not 0.0 < self.pod_seated_depth_m <= 0.1:
             raise ConfigError(f"cell.pod_seated_depth_m: expected (0, 0.1] m, got {self.pod_seated_depth_m!r}")
         if not 0.0 <= self.collision_margin_m <= 0.2:
             raise ConfigError(f"cell.collision_margin_m: expected 0..0.2 m, got {self.collision_margin_m!r}")
-        for name in ("sapling_tray_position_m", "collection_tray_position_m", "collection_tray_extents_m"):
-            object.__setattr__(self, name, _point("cell", name, getattr(self, name)))
-        for name in ("sapling_rows", "sapling_cols"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
-                raise ConfigError(f"cell.{name}: expected an integer 1..100, got {v!r}")
-        _positive("cell", sapling_pitch_x_m=self.sapling_pitch_x_m, sapling_pitch_y_m=self.sapling_pitch_y_m)
 
     @property
     def slot_turns_rad(self) -> tuple[float, ...]:
@@ -240,18 +204,9 @@ class CellConfig:
     def grasp_tilts_rad(self) -> tuple[float, ...]:
         return tuple(float(np.radians(t)) for t in self.grasp_tilts_deg)
 
-    @property
-    def n_pod_cells(self) -> int:
-        return self.sapling_rows * self.sapling_cols
-
     def T_base_pod(self, cell: int) -> pin.SE3:
         """Pose of the pod in sapling-tray cell ``cell`` (its top, z up)."""
-        if isinstance(cell, bool) or not isinstance(cell, (int, np.integer)) or not 0 <= cell < self.n_pod_cells:
-            raise DataError(f"the sapling tray has cells 0..{self.n_pod_cells - 1}, not {cell!r}")
-        row, col = divmod(int(cell), self.sapling_cols)
-        offset = np.array([(row - (self.sapling_rows - 1) / 2) * self.sapling_pitch_x_m,
-                           (col - (self.sapling_cols - 1) / 2) * self.sapling_pitch_y_m, 0.0])
-        return pin.SE3(np.eye(3), np.asarray(self.sapling_tray_position_m) + offset)
+        return pin.SE3(np.eye(3), self.pod_top_m(cell))
 
     @property
     def T_base_collection_tray(self) -> pin.SE3:
@@ -280,18 +235,33 @@ class CellConfig:
                          CollisionConfig(margin_m=self.task_check_margin_m),
                          held_may_touch=frozenset({f"tube{slot_id[0]}"}))
 
-    def tray_model(self, model, taking: int):
-        """The pods still in the sapling tray when the pod of cell ``taking`` is picked
-        (those of the cells after it: the tray is emptied in order), as boxes at their
-        commissioned cells, kept ``task_check_margin_m`` away: what the pod's phase of a
-        transplant is checked against. None if the task check is off."""
+    def tray_model(self, model, taking: int, left: Iterable[int] | None = None):
+        """The sapling tray's block and the pods still in it when the pod of cell
+        ``taking`` is picked (``left``: the cells still holding one besides it; default
+        those after it, the tray emptied in order), at their commissioned cells, kept
+        ``task_check_margin_m`` away: what the pod's phase of a transplant is checked
+        against (the held pod may touch the block: it leaves its pocket). None if the
+        task check is off."""
         from cvfd.planning.cell_model import CellModel, CollisionConfig, box
 
         if not self.check_task_against_panel:
             return None
-        pods = [box(f"pod in tray cell {c}", self.T_base_pod(c).act(np.array([0.0, 0.0, -self.pod_height_m / 2])),
-                    (self.pod_width_m, self.pod_width_m, self.pod_height_m)) for c in range(taking + 1, self.n_pod_cells)]
-        return CellModel(model, pods, CollisionConfig(margin_m=self.task_check_margin_m))
+        cells = range(taking + 1, self.n_pod_cells) if left is None else sorted(set(left) - {taking})
+        boxes = [self.sapling_tray_box(with_pods=False)] + [self.pod_box(c) for c in cells]
+        return CellModel(model, [box(*b) for b in boxes], CollisionConfig(margin_m=self.task_check_margin_m),
+                         held_may_touch=frozenset({boxes[0][0]}))
+
+    def collection_tray_model(self, model):
+        """The collection tray's floor and walls (:meth:`CellLayout.collection_tray_walls`),
+        kept ``task_check_margin_m`` away: what a harvest's way to the tray and its motion
+        there are checked against (the hand goes into its opening, where the free moves'
+        solid block would stop it). None if the task check is off."""
+        from cvfd.planning.cell_model import CellModel, CollisionConfig, box
+
+        if not self.check_task_against_panel:
+            return None
+        return CellModel(model, [box(*b) for b in self.collection_tray_walls()],
+                         CollisionConfig(margin_m=self.task_check_margin_m))
 
     @property
     def pod_size_m(self) -> tuple[float, float]:
@@ -299,16 +269,9 @@ class CellConfig:
         return self.pod_width_m, self.pod_height_m
 
     def obstacles(self) -> list:
-        """The trays and the table as boxes (:class:`cvfd.planning.cell_model.Obstacle`):
-        the sapling tray up to its pods' tops, the collection tray down from its opening."""
+        """The trays and the table (:meth:`CellLayout.furniture_boxes`) as
+        :class:`cvfd.planning.cell_model.Obstacle` boxes: the sapling tray up to its
+        pods' tops, the collection tray down from its opening."""
         from cvfd.planning.cell_model import box
 
-        z0 = self.table_top_z_m
-        tray = np.asarray(self.sapling_tray_position_m)
-        size = np.array([self.sapling_rows * self.sapling_pitch_x_m, self.sapling_cols * self.sapling_pitch_y_m,
-                         tray[2] - z0])
-        collect = np.asarray(self.collection_tray_position_m)
-        extents = np.asarray(self.collection_tray_extents_m)
-        return [box("sapling_tray", [tray[0], tray[1], z0 + size[2] / 2], size),
-                box("collection_tray", [collect[0], collect[1], collect[2] - extents[2] / 2], extents),
-                box("table", [0.30, 0.0, z0 - 0.02], [1.3, 1.5, 0.04])]
+        return [box(*b) for b in self.furniture_boxes()]

@@ -64,6 +64,9 @@ from cvfd.skill.teach import demonstration_from_recording
 log = logging.getLogger(__name__)
 
 #: Store key of the next sapling-tray cell to take a pod from.
+#: The cells of the sapling tray whose pod was taken since its refill (a JSON list).
+TRAY_TAKEN = "sapling_tray_taken"
+#: What a store from before kept instead: the count of cells taken, in order.
 TRAY_NEXT_CELL = "sapling_tray_next_cell"
 
 #: ``teacher(kind, slot_id, pod_cell)``: moves the arm in guiding mode (the simulated
@@ -107,7 +110,7 @@ class Workstation:
                  notifier: SystemdNotifier | None = None, clock: Callable[[], float] = time.time):
         self.settings = settings
         self.devices = devices
-        self.model = model or PandaModel()
+        self.model = model or PandaModel(finger_width_m=settings.gripper.approach_width_m)
         self.segmenter = segmenter
         self.teacher = teacher
         self.notifier = notifier or SystemdNotifier(environ={})
@@ -298,7 +301,7 @@ class Workstation:
                 raise StateError(f"refill the sapling tray while idle, between panels; the workstation is "
                                  f"{self.machine.state!r}", self.machine.state, "tray_refilled")
             with self._store_lock:
-                self.store.set_value(TRAY_NEXT_CELL, 0)
+                self.store.set_value(TRAY_TAKEN, [])
                 self.store.log_event("tray_refilled", {"cells": self.settings.cell.n_pod_cells})
             return {"pods": self.settings.cell.n_pod_cells}
         if name == "teach_start":
@@ -721,14 +724,37 @@ class Workstation:
         self.fire(self.machine.recovered)
 
     # ---------------------------------------------------------------- the panel job
-    def next_pod_cell(self) -> int | None:
+    def _taken_pod_cells(self) -> set[int]:
+        """The sapling tray's cells whose pod was taken since the last refill (store
+        lock held). A store from before the pods were chosen kept a count instead."""
+        n = self.settings.cell.n_pod_cells
+        taken = self.store.value(TRAY_TAKEN)
+        if taken is None:
+            return set(range(min(int(self.store.value(TRAY_NEXT_CELL, 0)), n)))
+        return {int(c) for c in taken if isinstance(c, int) and 0 <= c < n}
+
+    def pod_cells_left(self) -> list[int]:
+        """The sapling tray's cells that still hold a pod, in the tray's order."""
         with self._store_lock:
-            cell = int(self.store.value(TRAY_NEXT_CELL, 0))
-            if cell >= self.settings.cell.n_pod_cells:
-                return None
-            # Taken before the grasp: after a crash a cell is skipped, never grasped twice.
-            self.store.set_value(TRAY_NEXT_CELL, cell + 1)
-        return cell
+            taken = self._taken_pod_cells()
+        return [c for c in range(self.settings.cell.n_pod_cells) if c not in taken]
+
+    def take_pod_cell(self, cell: int) -> None:
+        """Book cell ``cell``'s pod as taken (before the grasp: after a crash a cell is
+        skipped, never grasped twice)."""
+        with self._store_lock:
+            taken = self._taken_pod_cells()
+            if cell in taken:
+                raise DataError(f"the pod of sapling-tray cell {cell} was already taken")
+            self.store.set_value(TRAY_TAKEN, sorted(taken | {int(cell)}))
+
+    def next_pod_cell(self) -> int | None:
+        """Take the first pod left in the tray (None when it is empty)."""
+        left = self.pod_cells_left()
+        if not left:
+            return None
+        self.take_pod_cell(left[0])
+        return left[0]
 
     def robot_fault(self, fault: Exception, holding: bool) -> None:
         """A reflex or a lost link stops the job; recover where it is safe (nothing in

@@ -44,9 +44,11 @@ class PlanningOptions:
     time_scaling: TimeScalingConfig = TimeScalingConfig()
     cell: CellModel | None = None
     #: cvfd only: its check of the task's motion at the slot against the panel, of the
-    #: pod's phase against the pods left in the tray, and the held pod's size (m).
+    #: pod's phase against the pods left in the tray, of a harvest's tray phase against
+    #: the collection tray's walls, and the held pod's size (m).
     panel: CellModel | None = None
     tray: CellModel | None = None
+    collection: CellModel | None = None
     pod_size_m: tuple[float, float] | None = None
     #: Baselines that follow the demonstrated TCP path keep a pose every this far (m, rad).
     pose_step_m: float = 0.005
@@ -63,7 +65,7 @@ Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, 
 def plan_cvfd(demo, skill, task, model, q_start, options: PlanningOptions) -> MotionPlan:
     return plan_task(model, q_start, skill, task.objects, options.rmrc, options.time_scaling, cell=options.cell,
                      panel=options.panel, turns_rad=options.slot_turns_rad, tilts_rad=options.grasp_tilts_rad,
-                     tray=options.tray, pod_size_m=options.pod_size_m)
+                     tray=options.tray, pod_size_m=options.pod_size_m, collection=options.collection)
 
 
 def _stretches(skill: Skill, n_samples: int) -> list[tuple[int, int, GripperAction | None, float | None, str]]:

@@ -305,6 +305,7 @@ class Experiment:
                                       look.estimate.T_base_slot if look.estimate is not None else None)
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
                                   tray=self.cell.tray_model(self.model, TRIAL_POD_CELL) if task == "transplant" else None,
+                                  collection=self.cell.collection_tray_model(self.model) if task == "harvest" else None,
                                   pod_size_m=self.cell.pod_size_m,
                                   slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad)
         for k, (method, planner) in enumerate(self.planners.items()):

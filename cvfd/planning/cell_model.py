@@ -129,6 +129,13 @@ class CellModel:
         obstacles it goes into or comes out of (not checked for it), besides this model's own."""
         return CellModel(self.model, self.obstacles, self.config, held, self.held_may_touch | frozenset(may_touch))
 
+    def without(self, names) -> "CellModel":
+        """The same model less the obstacles named in ``names`` (another model checks
+        them more closely)."""
+        names = frozenset(names)
+        return CellModel(self.model, [o for o in self.obstacles if o.name not in names], self.config, self.held,
+                         self.held_may_touch)
+
     def contact_indices(self, q: np.ndarray) -> frozenset[int]:
         """Indices of the obstacles closer than the margin to the arm at ``q`` (7,)."""
         return frozenset(n for _, n in self._contacts(q, frozenset(), first_only=False))

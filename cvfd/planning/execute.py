@@ -37,6 +37,10 @@ class GripperSettings:
     #: > 0: a release opens only this much wider than the object held (m), not as wide
     #: as the demonstration did; 0: as demonstrated.
     release_clearance_m: float = 0.02
+    #: The opening the fingers approach an object with (m): a hand open wider is narrowed
+    #: to it before a motion that grasps, so that the fingers are where cvfd's collision
+    #: model has them (:class:`~cvfd.planning.robot_model.PandaModel`'s ``finger_width_m``).
+    approach_width_m: float = 0.04
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.release_clearance_m <= 0.08:
@@ -46,6 +50,8 @@ class GripperSettings:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= MAX_FINGER_SPEED_M_S:
                 raise ConfigError(f"gripper.{name}: expected (0, {MAX_FINGER_SPEED_M_S}] m/s (the Franka Hand's "
                                   f"fastest), got {v!r}")
+        if not 0.0 < self.approach_width_m <= 0.08:
+            raise ConfigError(f"gripper.approach_width_m: expected (0, 0.08] m, got {self.approach_width_m!r}")
         if not 0.0 < self.grasp_force_n <= MAX_GRASP_FORCE_N:
             raise ConfigError(f"gripper.grasp_force_n: expected (0, {MAX_GRASP_FORCE_N}] N, got {self.grasp_force_n!r}")
         for name in ("epsilon_inner_m", "epsilon_outer_m"):
@@ -135,8 +141,12 @@ def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: floa
 
 
 def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
-    """Run ``motion`` on ``robot`` and ``gripper`` (blocking)."""
+    """Run ``motion`` on ``robot`` and ``gripper`` (blocking). A hand open wider than
+    ``settings.approach_width_m`` is narrowed to it first when the motion grasps."""
     executed, grasps, releases, felt = 0.0, [], [], []
+    first_action = next((st.action for st in motion.steps if st.action is not None), None)
+    if first_action is GripperAction.GRASP and gripper.width() > settings.approach_width_m + 1e-4:
+        gripper.move(settings.approach_width_m, settings.open_speed_m_s)
     for first, last in _groups(motion):
         result = robot.execute(command_stream(motion, first, last))
         executed += result.executed_s

@@ -18,7 +18,13 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from cvfd.errors import JointLimitError, PlanningError, TrajectoryLimitError, UnreachablePoseError
+from cvfd.errors import (
+    ContactForeseenError,
+    JointLimitError,
+    PlanningError,
+    TrajectoryLimitError,
+    UnreachablePoseError,
+)
 from cvfd.planning.cell_model import CellModel, Obstacle, path_contact
 from cvfd.planning.check import TrajectoryReport, check_trajectory
 from cvfd.planning.path import JointPath
@@ -92,6 +98,7 @@ def plan_motion(
     panel: CellModel | None = None,
     tray: CellModel | None = None,
     held: Obstacle | None = None,
+    collection: CellModel | None = None,
 ) -> MotionPlan:
     """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad.
 
@@ -107,11 +114,15 @@ def plan_motion(
     against it: a demonstration that
     would bring the hand into a neighbouring collar is refused
     (:class:`~cvfd.errors.PlanningError` naming the part and the collar) before
-    anything moves. With ``tray`` (the pods still in the sapling tray), every motion of
-    the pod's phase likewise. ``held``: what the hand holds after the plan's first grasp
+    anything moves. With ``tray`` (the sapling tray and the pods still in it), every
+    motion of the pod's phase likewise, and with ``collection`` (the collection tray's
+    floor and walls) every motion of the tray's phase. ``held``: what the hand holds after the plan's first grasp
     (its ``T_base_obj`` read as its pose in the TCP frame); from then on it moves with
     the hand in every check, and a free-space move with it is checked against ``cell``
-    too (the screw: it may leave the margin of the tray it comes from).
+    too (the screw: it may leave the margin of the tray it comes from). A free-space move
+    with something grasped but not modelled (a harvested plant) checks the arm and hand
+    against ``cell`` likewise; the way into the collection tray leaves its solid block
+    to ``collection``.
 
     The limits check at 1 kHz always runs (a failed one raises); the check of the
     TCP's deviation from the screws costs one forward kinematics per millisecond of
@@ -131,6 +142,7 @@ def plan_motion(
     T_from = model.fk(q)
     steps, carrying = [], []
     hand_empty = True
+    checks = {"slot": (panel, "panel"), "pod": (tray, "sapling tray"), "tray": (collection, "collection tray")}
     for n, wp in enumerate(plan.waypoints):
         kind = "screw" if not wp.enters_phase else "free"
         label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
@@ -144,31 +156,33 @@ def plan_motion(
                 if contact is not None:
                     raise PlanningError(f"{label}: the free-space move would bring {contact} into contact "
                                         f"(cvfd's model of the cell), by the straight joint line and by the screw")
-        elif wp.enters_phase and held is not None and not hand_empty:
-            # The carry: the held pod leaves the tray it came from (its pods are the tray's
-            # model), and keeps clear of everything else.
+        elif wp.enters_phase and not hand_empty:
+            # The carry: what the hand holds leaves where it came from (the sapling tray,
+            # the slot's collars), and keeps clear of everything else; the hand may go
+            # into the collection tray's opening (the tray's phase checks its walls).
             for model_here in (m for m in (cell, tray) if m is not None):
+                if wp.object_name == "tray":
+                    model_here = model_here.without(("collection_tray",))
                 contact = path_contact(model_here.holding(held, may_touch=("sapling_tray",)), path.q, leaving=True)
                 if contact is not None:
-                    raise PlanningError(f"{label}: the free-space move with the {held.name} in the hand would bring "
+                    what = f"the {held.name}" if held is not None else "what it grasped"
+                    raise PlanningError(f"{label}: the free-space move with {what} in the hand would bring "
                                         f"{contact} into contact (cvfd's model of the cell)")
         if wp.action is GripperAction.GRASP:
             hand_empty = False
         elif wp.action is GripperAction.RELEASE:
             hand_empty = True
+        # Every motion at an object (the way in and the demonstrated screws), checked as
+        # soon as it is planned: a refused pod's phase costs no slot phase.
+        model_here, what = checks.get(wp.object_name, (None, ""))
+        if model_here is not None:
+            contact = path_contact(model_here.holding(held if carrying[-1] else None), path.q)
+            if contact is not None:
+                raise ContactForeseenError(f"{path.label}: the demonstrated motion would bring {contact} into "
+                                           f"contact (cvfd's model of the {what}); this {wp.object_name} cannot be "
+                                           f"done with this demonstration", what)
         steps.append(PlannedStep(path, not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = path.q[-1], wp.T_w_tcp
-    checks = {"slot": (panel, "panel"), "pod": (tray, "sapling tray")}
-    for step, held_here in zip(steps, carrying):
-        # Every motion at an object: the way in (free) and the demonstrated screws.
-        model_here, what = checks.get(step.object_name, (None, ""))
-        if model_here is None:
-            continue
-        contact = path_contact(model_here.holding(held if held_here else None), step.path.q)
-        if contact is not None:
-            raise PlanningError(f"{step.path.label}: the demonstrated motion would bring {contact} into contact "
-                                f"(cvfd's model of the {what}); this {step.object_name} cannot be done with this "
-                                f"demonstration")
     trajectory = time_scale([s.path for s in steps], model.limits, time_scaling)
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
@@ -191,6 +205,7 @@ def plan_task(
     first: tuple[float, float] | None = None,
     tray: CellModel | None = None,
     pod_size_m: tuple[float, float] | None = None,
+    collection: CellModel | None = None,
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_w_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
@@ -208,6 +223,7 @@ def plan_task(
     ``tray``: the pods left in the sapling tray (the pod's phase is checked against
     them); ``pod_size_m``: (width, height) of the pod, held from the grasp on at the
     pose the transferred grasp puts it in the hand (:func:`plan_motion`'s ``held``).
+    ``collection``: the collection tray's floor and walls (a harvest's tray phase).
 
     Raises
     ------
@@ -224,26 +240,39 @@ def plan_task(
         candidates = [first] + [c for c in candidates if c != first]
     tilted = {tilt: tilt_grasp(skill, tilt) if tilt else skill for _, tilt in candidates}  # once per tilt
     why = []
+    tray_refused: set[float] = set()  # the pod's phase does not turn with the slot
     for turn, tilt in candidates:
+        if tilt in tray_refused:
+            continue
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
         plan = transfer(tilted[tilt], TaskInstance(turned))
         try:
             motion = plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel, tray=tray,
-                                 held=_held_pod(plan, objects, pod_size_m))
+                                 held=_held_pod(plan, objects, pod_size_m), collection=collection)
         except PlanningError as e:
             why.append((turn, tilt, e))
+            if refused_by_tray(e):
+                tray_refused.add(tilt)
             continue
         return replace(motion, turn_rad=turn, tilt_rad=tilt)
     if len(why) == 1:
         raise why[0][2]
     turn, tilt, e = why[0]
     others = Counter(_refusal_kind(e) for _, _, e in why[1:])
-    raise type(e)(
-        f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
-        f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {e}. The others: "
-        + ", ".join(f"{n} {kind}" for kind, n in others.most_common())
-    )
+    summary = (f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
+               f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {e}. The others: "
+               + ", ".join(f"{n} {kind}" for kind, n in others.most_common()))
+    in_the_way = {r.what for _, _, r in why if isinstance(r, ContactForeseenError)}
+    if "sapling tray" in in_the_way:  # what the caller can change: another pod
+        raise ContactForeseenError(summary, "sapling tray")
+    raise ContactForeseenError(summary, e.what) if isinstance(e, ContactForeseenError) else type(e)(summary)
+
+
+def refused_by_tray(error: Exception) -> bool:
+    """Whether :func:`plan_task` refused (at some turn or tilt) because the pod's phase
+    would touch the sapling tray or a pod left in it: another pod may plan."""
+    return isinstance(error, ContactForeseenError) and error.what == "sapling tray"
 
 
 def _held_pod(plan: TaskPlan, objects: dict[str, pin.SE3], pod_size_m: tuple[float, float] | None) -> Obstacle | None:
@@ -259,8 +288,10 @@ def _held_pod(plan: TaskPlan, objects: dict[str, pin.SE3], pod_size_m: tuple[flo
 
 def _refusal_kind(error: PlanningError) -> str:
     """Why one candidate of :func:`plan_task` did not plan, in a few words."""
-    if "sapling tray" in str(error):
-        return "would touch a pod in the tray"
+    if refused_by_tray(error):
+        return "would touch the sapling tray or a pod in it"
+    if isinstance(error, ContactForeseenError) and error.what == "collection tray":
+        return "would touch the collection tray"
     if "into contact" in str(error):
         return "would touch the panel"
     if isinstance(error, (JointLimitError, TrajectoryLimitError)):

@@ -55,6 +55,8 @@ class PandaModel:
     """
 
     def __init__(self, finger_width_m: float = 0.04, limits: JointLimits = PANDA_LIMITS):
+        #: The fingers' opening the collision model has (m).
+        self.finger_width_m = float(finger_width_m)
         urdf, self._srdf, self._share = panda_description_files()
         self._urdf = urdf
         full = pin.buildModelFromUrdf(str(urdf))

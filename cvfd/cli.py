@@ -349,9 +349,13 @@ def cmd_bench(args) -> int:
 
         from cvfd.perception.segmenters import build_segmenter
 
+        cfg = _config(args)
         run_perception_bench(n_slots=args.slots, seed=args.seed, noise_scale=args.noise_scale,
                              view=ViewConfig(distance_m=args.view_distance), json_out=args.json,
-                             segmenter=build_segmenter(_config(args).perception))
+                             segmenter=build_segmenter(cfg.perception),
+                             conveyor_error=None if args.conveyor_error is None else
+                             (args.conveyor_error[0] * 1e-3, args.conveyor_error[1]),
+                             register=args.register, registration=cfg.panel_registration)
         return 0
     if args.what == "soak":
         from cvfd.bench_soak import SoakConfig, run_soak
@@ -545,6 +549,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--pod-drop", type=float, default=0.0, metavar="P",
                    help="paper: chance that a carried pod falls out of the fingers on the way")
     b.add_argument("--view-distance", type=float, default=0.25, help="perception: camera to slot mouth (m)")
+    b.add_argument("--conveyor-error", type=float, nargs=2, default=None, metavar=("MM", "DEG"),
+                   help="perception: panels stop up to MM mm (x and y) and DEG deg off (default: the simulator's)")
+    b.add_argument("--register", action="store_true",
+                   help="perception: register each panel from wide views first ([panel_registration])")
     b.add_argument("--requests", type=int, default=100_000, help="soak: requests in all (default 100000)")
     b.add_argument("--sessions", type=int, default=40, help="soak: concurrent client sessions (default 40)")
     b.add_argument("--settle", type=float, default=15.0, help="soak: idle time before the last reading (s)")

@@ -19,6 +19,7 @@ from cvfd.daemon.bus import BusConfig
 from cvfd.daemon.settings import CellConfig, DaemonConfig
 from cvfd.hal.factory import HalConfig
 from cvfd.planning.execute import GripperSettings
+from cvfd.perception.panel_registration import PanelRegistrationConfig
 from cvfd.perception.segmenters import PerceptionConfig
 from cvfd.perception.slot_contents import ContentsConfig
 from cvfd.planning.sclerp_rmrc import RmrcConfig
@@ -43,6 +44,7 @@ class CvfdConfig:
     gripper: GripperSettings = field(default_factory=GripperSettings)
     observe: ContentsConfig = field(default_factory=ContentsConfig)
     mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
+    panel_registration: PanelRegistrationConfig = field(default_factory=PanelRegistrationConfig)
 
     def workstation_settings(self):
         """The daemon's view of this configuration."""
@@ -51,7 +53,7 @@ class CvfdConfig:
         return WorkstationSettings(daemon=self.daemon, cell=self.cell, bus=self.zenoh, skill=self.skill,
                                    planning=self.planning, time_scaling=self.time_scaling,
                                    perception=self.perception, gripper=self.gripper, observe=self.observe,
-                                   mount_check=self.mount_check)
+                                   mount_check=self.mount_check, panel_registration=self.panel_registration)
 
 
 #: TOML section -> (path of attributes in CvfdConfig, dataclass)
@@ -69,6 +71,7 @@ _SECTIONS: dict[str, tuple[tuple[str, ...], type]] = {
     "gripper": (("gripper",), GripperSettings),
     "observe": (("observe",), ContentsConfig),
     "mount_check": (("mount_check",), MountCheckConfig),
+    "panel_registration": (("panel_registration",), PanelRegistrationConfig),
 }
 
 #: The documented default configuration shipped with the sources.

@@ -103,7 +103,9 @@ def test_the_mount_check_refuses_a_job_with_a_knocked_camera_and_alerts_on_a_sma
 
 def test_without_a_push_a_pod_on_the_rim_needs_attention_and_is_never_planted_into(make_cell):
     # knocked from the start, in a cell without the fixed board that would have caught it
+    # and without the panel's registration (whose two views the knock makes disagree)
     c = make_cell(conditions=replace(KNOCKED, camera_mount_error_after_grasps=0), mount_check=False, push_retries=0,
+                  registration={"enabled": False},
                   bus=True, prefix=f"cvf/test/na{os.getpid()}")
     _, done = c.run_panel([S1], timeout_s=120)
     (result,) = c.of("task_result")

@@ -61,7 +61,7 @@ class Cell:
     def __init__(self, tmp: Path, *, faults: FaultInjection | None = None, demo_path: str | None = None,
                  conditions: SimConditions = SimConditions(), seed: int = 0, mount_check: bool = True,
                  bus: bool = False, teacher: bool = False, real_time_factor: float | None = None,
-                 prefix: str = "cvf/test/ws", **daemon: Any):
+                 prefix: str = "cvf/test/ws", registration: dict | None = None, **daemon: Any):
         tmp = Path(tmp)
         tmp.mkdir(parents=True, exist_ok=True)
         st = _CFG.workstation_settings()
@@ -69,6 +69,8 @@ class Cell:
         st = replace(st, daemon=replace(st.daemon, store_path=str(tmp / "store.sqlite"), data_dir=str(tmp), **daemon))
         if not mount_check:  # a cell without the fixed board
             st = replace(st, mount_check=replace(st.mount_check, enabled=False))
+        if registration:  # [panel_registration] options
+            st = replace(st, panel_registration=replace(st.panel_registration, **registration))
         self.endpoint: str | None = None
         if bus:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -8,9 +8,11 @@ thread only (the only thread that moves the robot, and only after the task's int
 committed to the store) and reaches the rest of the daemon through its
 :class:`JobHost` (the :class:`~cvfd.daemon.workstation.Workstation`).
 
-For a harvest, *capturing* and *segmenting* take the slot pose registered when the
-slot was planted (a grown plant hides the slot's mouth from the camera); the panel's
-docking at the workstation must repeat its pose to within the harvest's tolerance.
+Before the first slot the camera's mount is checked and the whole panel registered
+(:mod:`cvfd.perception.panel_registration`): every slot's prior and the cell model come
+from where the panel stopped. For a harvest, *capturing* and *segmenting* take the slot
+pose registered when the slot was planted (a grown plant hides the slot's mouth from
+the camera), moved with the panel by how far its re-registration found it moved since.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
+import pinocchio as pin
 
 from cvfd.calibration.drift import check_mount
 from cvfd.daemon.machine import WorkstationMachine
@@ -34,7 +37,8 @@ from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
 from cvfd.panel import PanelSpec, SlotId
 from cvfd.perception.captures import save_capture
-from cvfd.perception.look import ViewMove, capture_view, plan_view_move
+from cvfd.perception.look import ViewMove, capture_view, look_at_panel, plan_view_move, view_label
+from cvfd.perception.panel_registration import PanelRegistration, PanelRegistrationError
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_contents import SlotLook, look_into_slot
 from cvfd.perception.slot_fit import estimate_slot_pose
@@ -65,6 +69,9 @@ class Job:
     #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
     #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
     grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
+    #: Harvest: how the panel moved since its slots were estimated (base frame; None:
+    #: not measured, or within the registration's repeatability). Applied to their poses.
+    T_moved_since_planting: pin.SE3 | None = None
 
 
 class JobHost(Protocol):
@@ -95,6 +102,7 @@ class JobHost(Protocol):
     def clock(self) -> float: ...
     def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None: ...
     def mount_checked(self, reading: dict) -> None: ...
+    def panel_registered(self, panel_id: str, doc: dict) -> None: ...
     def error(self, message: str) -> None: ...
 
 
@@ -195,7 +203,7 @@ class JobRunner:
                 self.slot = None
                 if not job_checked:
                     job_checked = True
-                    if not self._check_mount():
+                    if not (self._check_mount() and self._register_panel() and self._start_from_ready()):
                         continue
                 if self.abort_requested:
                     self.host.fire(m.abort)
@@ -234,13 +242,74 @@ class JobRunner:
             self.host.error(message)
             self.host.fire(self.machine.abort)
             return False
-        try:  # the job starts from the ready pose, as the demonstrations did
+        return True
+
+    def _register_panel(self) -> bool:
+        """Before the first slot: where did the panel stop? Its slots' priors and the
+        cell model follow the registration. False when the job must not go on (the
+        panel refused, or the look stopped the arm)."""
+        job, rc = self.job, self.settings.panel_registration
+        if job is None or not rc.enabled or (job.kind == TASK_HARVEST and not rc.at_harvest):
+            return True
+        with self.host.locked_store() as store:
+            record = store.panel(job.panel_id)
+        # A returning panel is looked for where it was planted (its plants are not the panel).
+        planted = record.pose if record is not None and job.kind == TASK_HARVEST else None
+        unregistered = None
+        try:
+            reg, _ = look_at_panel(self.robot, self.devices.camera, self.model, job.spec, rc, self.settings.planning,
+                                   self.settings.time_scaling, cell=job.cell, T_expected_base_panel=planted)
+        except RobotFault as e:
+            self.host.robot_fault(e, holding=False)
+            return False
+        except PanelRegistrationError as e:
+            if job.kind == TASK_TRANSPLANT:
+                message = f"panel {job.panel_id} refused: {e}"
+                self.host.panel_registered(job.panel_id, {"registered": False, "check": e.check, "message": message})
+                self.host.error(message)
+                self.host.fire(self.machine.abort)
+                return False
+            unregistered = e  # a harvest: the slots' stored poses, as they are (the plants may hide the panel)
+        except CvfdError as e:  # no view reachable, no frame: the slots' own fits remain (within 25 mm)
+            unregistered = e
+        if unregistered is not None:
+            self.host.panel_registered(job.panel_id, {
+                "registered": False, "check": "unregistered",
+                "message": f"panel {job.panel_id} could not be registered ({unregistered}); its slots' priors are "
+                           f"{'the poses stored at planting' if job.kind == TASK_HARVEST else 'from its spec'}"})
+            return True
+        self.host.panel_registered(job.panel_id, {"registered": True, **reg.to_json(),
+                                                  **self._follow_panel(job, reg, planted)})
+        return True
+
+    def _follow_panel(self, job: Job, reg: PanelRegistration, T_planted: pin.SE3 | None) -> dict:
+        """The job's spec, cell models and (harvest) stored slot poses moved to where
+        ``reg`` found the panel (``T_planted``: where it stood when its slots were
+        estimated); what was done, for the event."""
+        if job.kind == TASK_TRANSPLANT:
+            with self.host.locked_store() as store:
+                store.set_panel_pose(job.panel_id, reg.T_base_panel)
+        job.spec = reg.registered_spec(job.spec)
+        job.cell = self._cell_model(job.spec, self.model)
+        job.cell_ahead = self._cell_model(job.spec, self._ahead_model)
+        if T_planted is None:
+            return {}
+        T_moved = reg.T_base_panel * T_planted.inverse()
+        mouths = np.array([T.translation for T in job.spec.nominal_slot_poses().values()])
+        moved_m = float(np.max(np.linalg.norm(mouths @ T_moved.rotation.T + T_moved.translation - mouths, axis=1)))
+        job.T_moved_since_planting = T_moved if moved_m > self.settings.panel_registration.redock_deadband_m else None
+        return {"moved_since_planting_mm": round(moved_m * 1e3, 2),
+                "slot_poses_moved": job.T_moved_since_planting is not None}
+
+    def _start_from_ready(self) -> bool:
+        """The job starts from the ready pose, as the demonstrations did."""
+        try:
             self.host.to_ready()
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
             return False
         except PlanningError as e:
-            self.host.error(f"no way back to the ready pose from the mount check: {e}")
+            self.host.error(f"no way back to the ready pose before the job's first slot: {e}")
             self.host.fire(self.machine.abort)
             return False
         return True
@@ -264,7 +333,8 @@ class JobRunner:
             if record is None or record.pose is None:
                 self.host.fire(self.machine.perception_refused, "no registered pose for this slot")
                 return
-            work.T_base_slot = record.pose
+            moved = job.T_moved_since_planting
+            work.T_base_slot = record.pose if moved is None else moved * record.pose
             self.host.fire(self.machine.captured)
             return
         reused = self._seen_from.pop(work.slot_id, None) if self.machine.job.view == 0 else None
@@ -593,12 +663,24 @@ class JobRunner:
         self.host.fire(self.machine.observed)
 
     def _look_after_task(self, work: SlotWork, job: Job) -> tuple[SlotLook | None, str | None]:
+        """Look at the slot from the view its estimate came from, else from the other
+        view candidates (after the first, from where the failed try left the arm)."""
         prior = slot_prior(job.spec, work.slot_id)
-        view = work.capture.view if work.capture is not None else \
-            view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
+        views = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))
+        if work.capture is not None:
+            views = [work.capture.view, *(v for v in views if v != work.capture.view)]
+        unreachable: list[str] = []
         try:
             with work.timer.robot("observe_motion"), work.timer.wall("observe"):
-                capture = self._move_and_capture(prior, view, first_view=True)
+                for view in views:
+                    try:
+                        capture = self._move_and_capture(prior, view, first_view=not unreachable)
+                        break
+                    except PlanningError as e:
+                        unreachable.append(f"{view_label(view)}: {e}")
+                else:
+                    raise PlanningError("; ".join(unreachable[:2]) + (f" (and {len(unreachable) - 2} more views)"
+                                                                       if len(unreachable) > 2 else ""))
                 look = look_into_slot(capture.frame, capture.T_base_cam, work.T_base_slot,
                                       self.settings.cell.pod_seated_depth_m,
                                       job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,

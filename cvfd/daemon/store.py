@@ -245,7 +245,13 @@ END;
 ALTER TABLE tasks ADD COLUMN observation_json TEXT;
 """
 
-MIGRATIONS: tuple[str, ...] = (_MIGRATION_1, _MIGRATION_2, _MIGRATION_3)
+#: Version 4: where the panel was registered when its slots were estimated (the
+#: reference its slots' poses are in), so that a returning panel's slots move with it.
+_MIGRATION_4 = """
+ALTER TABLE panels ADD COLUMN pose_json TEXT;
+"""
+
+MIGRATIONS: tuple[str, ...] = (_MIGRATION_1, _MIGRATION_2, _MIGRATION_3, _MIGRATION_4)
 #: The schema version this code writes.
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -255,12 +261,14 @@ SCHEMA_VERSION = len(MIGRATIONS)
 
 @dataclass(frozen=True)
 class PanelRecord:
-    """A panel known to the workstation."""
+    """A panel known to the workstation; ``pose``: its registered ``T_base_panel`` when
+    its slots were estimated (None: never registered)."""
 
     id: str
     spec_name: str
     arrived_at: float
     released_at: float | None
+    pose: pin.SE3 | None = None
 
 
 @dataclass(frozen=True)
@@ -593,9 +601,20 @@ class Store:
     def panel(self, panel_id: str) -> PanelRecord | None:
         """The panel's record, or None if unknown."""
         rows = self._read(
-            "SELECT id, spec_name, arrived_at, released_at FROM panels WHERE id = ?", (panel_id,)
+            "SELECT id, spec_name, arrived_at, released_at, pose_json FROM panels WHERE id = ?", (panel_id,)
         )
-        return PanelRecord(*rows[0]) if rows else None
+        if not rows:
+            return None
+        *head, pose_json = rows[0]
+        return PanelRecord(*head, pose=_pose_from_json(pose_json, f"registered pose of panel {panel_id}"))
+
+    def set_panel_pose(self, panel_id: str, T_base_panel: pin.SE3) -> None:
+        """Record where the panel was registered (the reference of the slot poses
+        estimated on this visit)."""
+        pose_json = _pose_json(T_base_panel, "panel pose")
+        with self._transaction() as conn:
+            self._panel_row(conn, panel_id)
+            conn.execute("UPDATE panels SET pose_json = ? WHERE id = ?", (pose_json, panel_id))
 
     def _panel_row(self, conn: sqlite3.Connection, panel_id: str) -> tuple:
         _check_text(panel_id, "panel id")

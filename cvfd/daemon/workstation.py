@@ -46,6 +46,7 @@ from cvfd.errors import CommunicationError, CvfdError, DataError, PerceptionErro
 from cvfd.hal.factory import Devices
 from cvfd.panel import PanelSpec, SlotId, load_panel_spec
 from cvfd.perception.look import look_at_slot
+from cvfd.perception.panel_registration import PanelRegistrationConfig
 from cvfd.perception.prior import ViewConfig, slot_prior
 from cvfd.perception.segmenters import PerceptionConfig
 from cvfd.perception.slot_contents import ContentsConfig
@@ -88,6 +89,7 @@ class WorkstationSettings:
     gripper: GripperSettings = field(default_factory=GripperSettings)
     observe: ContentsConfig = field(default_factory=ContentsConfig)
     mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
+    panel_registration: PanelRegistrationConfig = field(default_factory=PanelRegistrationConfig)
 
 
 @dataclass
@@ -147,6 +149,7 @@ class Workstation:
         self._event_listeners: list[Callable[[dict], None]] = []
         #: The last check of the camera's mount (the event's fields), None before one.
         self.mount_check: dict | None = None
+        self.panel_registration: dict | None = None
         #: Slots that need the farmer: (panel, "tube,slot") -> why (loaded at start).
         self._attention: dict[tuple[str, str], str] = {}
         #: The panel job's steps, on the worker thread.
@@ -477,6 +480,21 @@ class Workstation:
                                 "message": reading["message"]})
         self.publish_status()
 
+    def panel_registered(self, panel_id: str, doc: dict) -> None:
+        """The arriving panel's registration (``registered`` true with its shift, yaw and
+        fit; false with ``check`` and ``message``): kept in the status, published; a
+        panel refused or left unregistered raises an alert."""
+        self.panel_registration = {"panel_id": panel_id, **doc, "time": self._clock()}
+        self.publish_event({"event": "panel_registered", "panel_id": panel_id, **doc})
+        if not doc["registered"]:
+            if doc["check"] == "unregistered":  # a refusal is logged as the job's error
+                log.warning("panel registration: %s", doc["message"])
+            self.publish_event({"event": "alert", "kind": "panel_registration", "state": self.machine.state,
+                                "message": doc["message"]})
+        else:
+            log.info("panel %s registered: %s", panel_id, doc)
+        self.publish_status()
+
     def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None:
         """A task's outcome was seen to fail (the job goes on): tell the farmer."""
         self._attention[(panel_id, slot_key(slot_id))] = reason
@@ -524,6 +542,7 @@ class Workstation:
             "pause_pending": m.pause_pending, "last_error": self._last_error, "alerts": list(self._alerts),
             "estop_reason": self._estop_reason if m.state == "estopped" else None,
             "needs_attention": len(self._attention), "mount_check": self.mount_check,
+            "panel_registration": self.panel_registration,
             "counts": {**m.counters, "tasks_finished": self.jobs.tasks_finished},
             "teach": {"task": teach.kind, "slot": list(teach.slot_id), "phase": teach.phase} if teach else None,
             "time": self._clock(), "uptime_s": round(time.monotonic() - self._started, 3), "seq": self._seq,

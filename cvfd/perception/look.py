@@ -1,4 +1,4 @@
-"""Look at a slot: move the wrist camera to a view pose, take an image, estimate.
+"""Look at a slot or at the whole panel: move the wrist camera, take an image, estimate.
 
 The view poses are tried in the order of :func:`cvfd.perception.prior.view_candidates`
 until one can be reached and gives an estimate that passes every check; what each
@@ -17,6 +17,9 @@ import pinocchio as pin
 from cvfd.errors import CameraError, PerceptionError, PlanningError
 from cvfd.hal.protocols import Camera, Robot
 from cvfd.hal.types import JointTrajectory, RgbdFrame
+from cvfd.panel import PanelSpec
+from cvfd.perception.panel_registration import (PanelRegistration, PanelRegistrationConfig,
+                                                 panel_view_cameras, register_panel)
 from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_camera
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotEstimate, SlotObservation, SlotPrior
@@ -178,3 +181,42 @@ def look_at_slot(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPri
         except PerceptionError as e:
             look.refusals.append(f"{view_label(candidate)}: {e}")
     return look
+
+
+def least_turn_roll(T_base_cam: pin.SE3, T_base_hand: pin.SE3, T_hand_cam: pin.SE3, step_rad: float = np.radians(5.0)) -> pin.SE3:
+    """``T_base_cam`` turned about its optical axis so that the hand carrying it turns
+    least from ``T_base_hand``: for a view whose image's roll does not matter, this
+    keeps the wrist (joint 7) away from its stops."""
+    best, best_angle = T_base_cam, np.inf
+    for roll in np.arange(0.0, 2 * np.pi, step_rad):
+        T = T_base_cam * pin.SE3(pin.utils.rotate("z", float(roll)), np.zeros(3))
+        R_hand = (T * T_hand_cam.inverse()).rotation
+        angle = float(np.linalg.norm(pin.log3(T_base_hand.rotation.T @ R_hand)))
+        if angle < best_angle:
+            best, best_angle = T, angle
+    return best
+
+
+def look_at_panel(robot: Robot, camera: Camera, model: PandaModel, spec: PanelSpec,
+                  config: PanelRegistrationConfig = PanelRegistrationConfig(), planning: RmrcConfig = RmrcConfig(),
+                  time_scaling: TimeScalingConfig = TimeScalingConfig(), cell: CellModel | None = None,
+                  T_expected_base_panel: pin.SE3 | None = None) -> tuple[PanelRegistration, list[Capture]]:
+    """Move the camera to each of :func:`panel_view_cameras`, take an image at each and
+    register the panel (:func:`register_panel`, with ``T_expected_base_panel``). Raises
+    :class:`PlanningError` (a view cannot be reached, before that move), the robot's
+    fault, :class:`CameraError`, or :class:`PanelRegistrationError`."""
+    captures = []
+    for k, T_base_cam in enumerate(panel_view_cameras(spec, camera.intrinsics, config)):
+        q = robot.state().q
+        T_base_cam = least_turn_roll(T_base_cam, model.fk_frame(q, HAND_FRAME), camera.T_hand_cam)
+        stream = plan_camera_move(model, robot.state().q, T_base_cam, camera.T_hand_cam, f"to panel view {k + 1}",
+                                  planning, time_scaling, cell)
+        result = robot.execute(stream)
+        if not result.completed:
+            if result.fault is not None:
+                raise result.fault
+            raise PlanningError(f"the move to panel view {k + 1} was stopped before it ended")
+        frame = camera.capture()
+        captures.append(Capture(frame, model.fk_frame(robot.state().q, HAND_FRAME) * camera.T_hand_cam,
+                                ViewConfig(distance_m=config.view_distance_m)))
+    return register_panel([(c.frame, c.T_base_cam) for c in captures], spec, config, T_expected_base_panel), captures

@@ -52,6 +52,7 @@ import pinocchio as pin
 
 from cvfd.typed_config import build_section, read_toml
 from cvfd.errors import ConfigError, DataError
+from cvfd.screw.se3 import yaw_rad
 
 #: A slot's identity: (tube index, slot index within the tube; 0 = lowest).
 SlotId = tuple[int, int]
@@ -269,6 +270,12 @@ class PanelSpec:
     def T_base_panel(self) -> pin.SE3:
         """Nominal pose of the panel frame in the base frame."""
         return pin.SE3(pin.utils.rotate("z", self.yaw_rad), np.array(self.position_m))
+
+    def placed_at(self, T_base_panel: pin.SE3) -> "PanelSpec":
+        """This spec standing at ``T_base_panel`` (its position and its turn about z;
+        a panel stands on the floor): e.g. where it was registered."""
+        return dataclasses.replace(self, position_m=tuple(float(v) for v in T_base_panel.translation),
+                                   yaw_rad=yaw_rad(T_base_panel.rotation))
 
     @property
     def centre_in_panel_m(self) -> np.ndarray:

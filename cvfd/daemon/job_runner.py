@@ -162,7 +162,7 @@ class JobRunner:
         if not (d.plan_ahead and d.direct_moves):
             return None
         if self._ahead_model is None:
-            self._ahead_model = PandaModel(finger_width_m=self.settings.gripper.approach_width_m)
+            self._ahead_model = PandaModel(finger_width_m=self.model.finger_width_m)  # the host's twin
         return self._ahead_model
 
     def _plan_next_view_ahead(self, work: SlotWork) -> None:
@@ -251,10 +251,11 @@ class JobRunner:
         job, rc = self.job, self.settings.panel_registration
         if job is None or not rc.enabled or (job.kind == TASK_HARVEST and not rc.at_harvest):
             return True
-        with self.host.locked_store() as store:
-            record = store.panel(job.panel_id)
-        # A returning panel is looked for where it was planted (its plants are not the panel).
-        planted = record.pose if record is not None and job.kind == TASK_HARVEST else None
+        planted = None
+        if job.kind == TASK_HARVEST:  # looked for where it was planted (its plants are not the panel)
+            with self.host.locked_store() as store:
+                record = store.panel(job.panel_id)
+            planted = record.pose if record is not None else None
         unregistered = None
         try:
             reg, _ = look_at_panel(self.robot, self.devices.camera, self.model, job.spec, rc, self.settings.planning,
@@ -289,13 +290,14 @@ class JobRunner:
         if job.kind == TASK_TRANSPLANT:
             with self.host.locked_store() as store:
                 store.set_panel_pose(job.panel_id, reg.T_base_panel)
-        job.spec = reg.registered_spec(job.spec)
+        spec = job.spec
+        job.spec = reg.registered_spec(spec)
         job.cell = self._cell_model(job.spec, self.model)
-        job.cell_ahead = self._cell_model(job.spec, self._ahead_model)
+        job.cell_ahead = self._cell_model(job.spec, self._ahead_robot_model())
         if T_planted is None:
             return {}
         T_moved = reg.T_base_panel * T_planted.inverse()
-        mouths = np.array([T.translation for T in job.spec.nominal_slot_poses().values()])
+        mouths = np.array([T.translation for T in spec.placed_at(T_planted).nominal_slot_poses().values()])
         moved_m = float(np.max(np.linalg.norm(mouths @ T_moved.rotation.T + T_moved.translation - mouths, axis=1)))
         job.T_moved_since_planting = T_moved if moved_m > self.settings.panel_registration.redock_deadband_m else None
         return {"moved_since_planting_mm": round(moved_m * 1e3, 2),

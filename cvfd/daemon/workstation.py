@@ -64,8 +64,7 @@ from cvfd.skill.teach import demonstration_from_recording
 
 log = logging.getLogger(__name__)
 
-#: Store key of the next sapling-tray cell to take a pod from.
-#: The cells of the sapling tray whose pod was taken since its refill (a JSON list).
+#: Store key: the cells of the sapling tray whose pod was taken since its refill (a JSON list).
 TRAY_TAKEN = "sapling_tray_taken"
 #: What a store from before kept instead: the count of cells taken, in order.
 TRAY_NEXT_CELL = "sapling_tray_next_cell"

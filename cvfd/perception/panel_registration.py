@@ -28,7 +28,7 @@ y down, z forward). Units: m, rad.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
@@ -37,6 +37,8 @@ import pinocchio as pin
 from cvfd.errors import ConfigError, PerceptionError
 from cvfd.hal.types import CameraIntrinsics, RgbdFrame
 from cvfd.panel import PanelSpec, TubeSpec
+from cvfd.perception.slot_fit import pixel_rays
+from cvfd.screw.se3 import yaw_rad
 from cvfd.typed_config import check_number
 
 #: The model's sampling step on each surface (m).
@@ -151,8 +153,7 @@ class PanelRegistration:
 
     def registered_spec(self, spec: PanelSpec) -> PanelSpec:
         """``spec`` standing where it was registered: its priors, its cell model."""
-        yaw = float(math.atan2(self.T_base_panel.rotation[1, 0], self.T_base_panel.rotation[0, 0]))
-        return replace(spec, position_m=tuple(float(v) for v in self.T_base_panel.translation), yaw_rad=yaw)
+        return spec.placed_at(self.T_base_panel)
 
     def to_json(self) -> dict:
         return {"shift_mm": [round(float(v) * 1e3, 2) for v in self.shift_m],
@@ -267,23 +268,20 @@ def panel_model_points(spec: PanelSpec, step_m: float = MODEL_STEP_M) -> tuple[n
 
 def depth_points_base(frame: RgbdFrame, T_base_cam: pin.SE3) -> np.ndarray:
     """The frame's valid depth pixels as points (N, 3) in the base frame (m)."""
-    K = frame.intrinsics
     v, u = np.nonzero(np.isfinite(frame.depth_m) & (frame.depth_m > 0))
-    z = frame.depth_m[v, u].astype(float)
-    p_cam = np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
+    p_cam = pixel_rays(frame.intrinsics, np.column_stack([u, v])) * frame.depth_m[v, u].astype(float)[:, None]
     return p_cam @ T_base_cam.rotation.T + T_base_cam.translation
 
 
-def _panel_box(spec: PanelSpec, config: PanelRegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The box (base frame, lo and hi (3,)) the panel can stand in: its nominal extent
-    grown by the accepted shift and what the accepted yaw swings its ends by."""
-    P, _ = panel_model_points(spec, step_m=0.02)
-    P = P @ spec.T_base_panel.rotation.T + spec.T_base_panel.translation
+def _panel_box(spec: PanelSpec, P_base: np.ndarray, config: PanelRegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The box (base frame, lo and hi (3,)) the panel can stand in: the extent of its
+    model points ``P_base`` (N, 3) at the nominal pose, grown by the accepted shift and
+    what the accepted yaw swings its ends by."""
     half_row = (len(spec.tubes) - 1) * spec.tube_spacing_m / 2 + max(t.outer_diameter_m for t in spec.tubes)
     grow = config.max_shift_m + half_row * math.sin(config.max_yaw_rad)
-    lo, hi = P.min(axis=0) - grow, P.max(axis=0) + grow
+    lo, hi = P_base.min(axis=0) - grow, P_base.max(axis=0) + grow
     lo[2] = max(lo[2] + grow, FLOOR_CLEARANCE_M)
-    hi[2] = P.max(axis=0)[2] + 0.01
+    hi[2] = P_base.max(axis=0)[2] + 0.01
     return lo, hi
 
 
@@ -305,8 +303,7 @@ def _icp(source, target, T: np.ndarray, distances: tuple[float, ...], iterations
 
 def _planar(T: pin.SE3) -> pin.SE3:
     """``T`` with only its turn about z and its x, y shift kept."""
-    yaw = math.atan2(T.rotation[1, 0], T.rotation[0, 0])
-    return pin.SE3(pin.utils.rotate("z", yaw), np.array([T.translation[0], T.translation[1], 0.0]))
+    return pin.SE3(pin.utils.rotate("z", yaw_rad(T.rotation)), np.array([T.translation[0], T.translation[1], 0.0]))
 
 
 def _about_centre(centre_m: np.ndarray, dx: float, dy: float, yaw: float) -> pin.SE3:
@@ -328,12 +325,13 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
     panel). Raises :class:`PanelRegistrationError`."""
     if not views:
         raise PanelRegistrationError("no image of the panel to register it from", "views")
-    lo, hi = _panel_box(spec, config)
-    scene = np.vstack([depth_points_base(f, T) for f, T in views])
-    scene = scene[np.all((scene > lo) & (scene < hi), axis=1)]
     model_p, model_n = panel_model_points(spec)
     T_nom = spec.T_base_panel
-    model = _cloud(model_p @ T_nom.rotation.T + T_nom.translation, model_n @ T_nom.rotation.T)
+    model_base = model_p @ T_nom.rotation.T + T_nom.translation
+    lo, hi = _panel_box(spec, model_base, config)
+    scene = np.vstack([depth_points_base(f, T) for f, T in views])
+    scene = scene[np.all((scene > lo) & (scene < hi), axis=1)]
+    model = _cloud(model_base, model_n @ T_nom.rotation.T)
     coarse_model = model.voxel_down_sample(COARSE_VOXEL_M * 2 / 3)
     full = _cloud(scene)
     if T_expected_base_panel is not None:
@@ -371,7 +369,7 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
     moved = T_base_panel * T_nom.inverse()
     new_centre = T_base_panel.act(spec.centre_in_panel_m)
     shift = (new_centre - centre)[:2]
-    yaw = math.atan2(moved.rotation[1, 0], moved.rotation[0, 0])
+    yaw = yaw_rad(moved.rotation)
 
     def far(T: np.ndarray) -> bool:
         # T maps the scene onto the nominal model: its inverse is the panel's motion.

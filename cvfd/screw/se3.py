@@ -93,6 +93,12 @@ def poses_to_xyz_quat(poses: Sequence[pin.SE3]) -> np.ndarray:
     return out
 
 
+def yaw_rad(R: np.ndarray) -> float:
+    """The turn about z (rad) of rotation ``R`` (3, 3): the heading of its x axis in the
+    x-y plane (for a rotation about z alone, its angle)."""
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
 def pose_to_json(T: pin.SE3) -> dict[str, list[float]]:
     """``{"position": [x, y, z], "quaternion": [qx, qy, qz, qw]}`` (m; ``qw >= 0``): the
     pose as it appears in cvfd's JSON files and messages."""

@@ -101,7 +101,7 @@ def _mount_error(text: str) -> pin.SE3:
 def _devices(cfg, args, board):
     """The devices, the pose where the board is expected (simulator only), the panel spec
     for the cell model."""
-    from cvfd.hal.factory import build_devices
+    from cvfd.cells import build_devices
     from cvfd.panel import DEFAULT_PANEL_PATH, load_panel_spec
 
     if cfg.hal.cell == "sim":
@@ -209,7 +209,7 @@ def cmd_calibrate_check(args) -> int:
     """The check of the camera's mount on the fixed board, and the board's measured pose."""
     from cvfd.calibration.drift import check_mount
     from cvfd.config import load_config
-    from cvfd.hal.factory import build_devices
+    from cvfd.cells import build_devices
     from cvfd.planning.robot_model import PandaModel
 
     cfg = load_config(getattr(args, "config", None))

@@ -393,7 +393,7 @@ def cmd_perceive(args) -> int:
     estimate the slot pose, write the pictures."""
     from dataclasses import replace
 
-    from cvfd.hal.factory import build_devices
+    from cvfd.cells import build_devices
     from cvfd.errors import PerceptionError
     from cvfd.perception.captures import draw_overlay, save_capture, save_overlay
     from cvfd.perception.look import look_at_slot

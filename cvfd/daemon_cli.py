@@ -35,12 +35,12 @@ def build_workstation(cfg, teacher=None):
     devices built; with the simulator, the simulated farmer guides in teach mode."""
     from cvfd.daemon.notify import SystemdNotifier
     from cvfd.daemon.workstation import Workstation
-    from cvfd.hal.factory import build_devices
+    from cvfd.cells import build_devices
     from cvfd.perception.segmenters import build_segmenter
 
     devices = build_devices(cfg.hal)
     if teacher is None and devices.sim is not None:
-        from sim_backend.conveyor import SimTeacher
+        from cvfd.cells.conveyor import SimTeacher
 
         teacher = SimTeacher(devices.sim)
     model = devices.sim.model if devices.sim is not None else None

@@ -105,7 +105,7 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
     ``hal.sim_panel_spec``, else the default panel)."""
     from cvfd.daemon.bus import BusConfig
     from cvfd.daemon_cli import build_workstation
-    from sim_backend.conveyor import SimConveyor, SimJudge
+    from cvfd.cells.conveyor import SimConveyor, SimJudge
 
     config, spec_name = _panel_spec(config, panel)
 

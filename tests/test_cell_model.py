@@ -126,7 +126,7 @@ def test_view_move_takes_the_clear_joint_line_or_refuses_before_moving():
     n0 = len(s.robot.executions)
     cap = capture_view(s.robot, s.camera, s.model, prior, ViewConfig(), cell=clear, require_clear=True)
     assert cap.frame.depth_m.shape == (480, 640) and len(s.robot.executions) == n0 + 1
-    from sim_backend.upper_bound import go_ready
+    from cvfd.experiment.upper_bound import go_ready
 
     go_ready(s, FAST)
     # a wall across the way: refused, and nothing moved

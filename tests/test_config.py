@@ -109,7 +109,7 @@ def test_missing_config_file(tmp_path):
 
 def test_hal_section_builds_simulated_devices(tmp_path):
     from cvfd.hal import Camera, Gripper, Robot
-    from cvfd.hal.factory import build_devices
+    from cvfd.cells import build_devices
 
     cfg = load_config(DEFAULT_CONFIG_PATH)
     devices = build_devices(cfg.hal)
@@ -163,7 +163,7 @@ def test_real_cell_without_a_robot_is_a_typed_error_naming_what_to_do(tmp_path):
     """Nothing listens on this machine's FCI port: the factory says so (no traceback)."""
     pytest.importorskip("panda_py")
     from cvfd.errors import CommunicationError
-    from cvfd.hal.factory import build_devices
+    from cvfd.cells import build_devices
 
     f = tmp_path / "c.toml"
     f.write_text("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n"

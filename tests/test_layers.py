@@ -7,12 +7,16 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "cvfd"
-#: Top to bottom; a layer may import itself and the layers below it.
-LAYERS = ["daemon", "calibration", "perception", "planning", "skill", "screw", "hal"]
+#: Top to bottom; a layer may import itself and the layers below it. ``screw`` is SE(3)
+#: math alone (pinocchio, nothing of cvfd's but its errors): the bottom, which the HAL's
+#: pose conversions use too.
+LAYERS = ["daemon", "calibration", "perception", "planning", "skill", "hal", "screw"]
 PIPELINE = {"screw", "skill", "planning", "perception", "calibration", "daemon"}
-#: The HAL factory wires backends (it may import sim_backend, which uses every layer):
-#: it is glue, like the entry points, not part of the bottom layer's code.
-GLUE = {"cvfd/hal/factory.py"}
+SIM = Path(__file__).resolve().parents[1] / "sim_backend"
+#: What the simulator may not import: anything above the HAL and the pipeline (the
+#: daemon, the wiring of the cells, the bench, the entry points).
+ABOVE_THE_PIPELINE = {"daemon", "cells", "experiment", "cli", "daemon_cli", "calibrate_cli", "sim_run", "bench",
+                      "bench_perception", "bench_soak", "plots", "doctor", "config"}
 
 
 def _imports(path: Path) -> set[str]:
@@ -34,8 +38,6 @@ def _files(layer: str):
 def test_layers_import_downwards_only(layer):
     above = set(LAYERS[: LAYERS.index(layer)])
     for f in _files(layer):
-        if str(f.relative_to(ROOT.parent)) in GLUE:
-            continue
         for name in _imports(f):
             parts = name.split(".")
             if parts[0] == "cvfd" and len(parts) > 1:
@@ -43,7 +45,17 @@ def test_layers_import_downwards_only(layer):
                 assert parts[1] not in {"cli", "config", "sim_run", "bench", "plots"}, f"{f} imports entry point {name}"
 
 
-@pytest.mark.parametrize("layer", sorted(PIPELINE))
-def test_pipeline_never_imports_the_simulator(layer):
+@pytest.mark.parametrize("layer", sorted(PIPELINE | {"hal"}))
+def test_pipeline_and_hal_never_import_the_simulator(layer):
     for f in _files(layer):
         assert not any(n.split(".")[0] == "sim_backend" for n in _imports(f)), f"{f} imports sim_backend"
+
+
+def test_the_simulator_imports_nothing_above_the_pipeline():
+    files = sorted(SIM.rglob("*.py"))
+    assert files
+    for f in files:
+        for name in _imports(f):
+            parts = name.split(".")
+            if parts[0] == "cvfd" and len(parts) > 1:
+                assert parts[1] not in ABOVE_THE_PIPELINE, f"{f.relative_to(SIM.parent)} imports {name}"

@@ -13,7 +13,8 @@ import pytest
 
 from cvfd.config import load_config
 from cvfd.errors import ConfigError
-from cvfd.hal.factory import HalConfig, build_devices
+from cvfd.cells import build_devices
+from cvfd.hal.factory import HalConfig
 from cvfd.hal.sim_conditions import MAX_POD_POSITION_SIGMA_M, SimConditions
 from cvfd.hal.types import JointTrajectory
 from cvfd.planning.robot_model import Q_READY

@@ -14,7 +14,7 @@ from cvfd.skill.gripper_events import GripperAction, detect_gripper_events
 from cvfd.skill.skill import learn_skill, transfer
 from sim_backend.judge import Failure, judge_harvest, judge_transplant
 from sim_backend.session import SimSession
-from sim_backend.upper_bound import go_ready, transplant_panel
+from cvfd.experiment.upper_bound import go_ready, transplant_panel
 
 TAUGHT = (1, 2)
 SPEED = TimeScalingConfig(speed_factor=0.5)

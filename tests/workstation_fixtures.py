@@ -24,7 +24,7 @@ from cvfd.daemon.workstation import Workstation
 from cvfd.hal.factory import Devices
 from cvfd.hal.sim_conditions import SimConditions
 from cvfd.perception.segmenters import build_segmenter
-from sim_backend.conveyor import SimTeacher
+from cvfd.cells.conveyor import SimTeacher
 from sim_backend.faults import FaultInjection
 from sim_backend.session import SimSession
 

@@ -1,8 +1,8 @@
 """Hardware abstraction: what cvfd needs of a robot, a gripper and a camera.
 
 The pipeline talks to these protocols only; backends implement them: the simulated
-workstation (``sim_backend``) and, later, the real Franka Panda, Franka Hand and
-RealSense D415. :mod:`cvfd.hal.factory` builds the backends a configuration names.
+workstation (``sim_backend``) and the real Franka Panda, Franka Hand and RealSense D415
+(here). :func:`cvfd.cells.build_devices` builds the backends a configuration names.
 """
 
 from cvfd.hal.protocols import Camera, Gripper, Robot

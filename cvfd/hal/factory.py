@@ -1,16 +1,15 @@
-"""Builds the HAL backends a configuration names.
+"""The HAL's configuration (``[hal]``) and the real cell's backends.
 
 Two cells: ``sim`` everywhere (the simulated workstation), or the real one: ``franka``
 for the Panda and its hand, ``realsense`` for the wrist D415. Switching is a
-configuration change only; the drivers are imported when a real device is built, so
-a real cell's configuration can be checked on any machine. This factory is one of the
-two places (with the simulation entry points) allowed to import ``sim_backend``.
+configuration change only (:func:`cvfd.cells.build_devices` builds either); the
+drivers are imported when a real device is built, so a real cell's configuration can
+be checked on any machine. The HAL never imports the simulator.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import pinocchio as pin
@@ -119,22 +118,13 @@ class Devices:
     sim: Any = None
 
 
-def build_devices(config: HalConfig = HalConfig()) -> Devices:
-    """The devices ``config`` names, connected and ready; a real device that cannot be
-    reached raises a :class:`~cvfd.errors.CvfdError` saying which and why."""
-    if config.cell == "real":
-        from cvfd.hal.franka import connect_franka
-        from cvfd.hal.realsense import open_realsense
+def connect_real_devices(config: HalConfig) -> Devices:
+    """The real cell's Panda, Franka Hand and wrist D415 that ``config`` names,
+    connected and ready; a device that cannot be reached raises a
+    :class:`~cvfd.errors.CvfdError` saying which and why. (Both cells are built by
+    :func:`cvfd.cells.build_devices`.)"""
+    from cvfd.hal.franka import connect_franka
+    from cvfd.hal.realsense import open_realsense
 
-        robot, gripper = connect_franka(config.franka)
-        return Devices(robot, gripper, open_realsense(config.realsense, config.T_hand_cam))
-    from sim_backend.camera import SimCameraConfig
-    from sim_backend.session import SimSession
-
-    spec = Path(config.sim_panel_spec) if config.sim_panel_spec else None
-    # The camera reports the configured hand-eye; it renders from it times the mount's
-    # error ([hal.sim]), which cvfd is never told.
-    session = SimSession.build(spec, seed=config.sim_seed, camera_config=SimCameraConfig(noise=config.sim_camera_noise),
-                               T_hand_cam=config.T_hand_cam,
-                               real_time_factor=config.sim_real_time_factor or None, conditions=config.sim)
-    return Devices(session.robot, session.gripper, session.camera, session)
+    robot, gripper = connect_franka(config.franka)
+    return Devices(robot, gripper, open_realsense(config.realsense, config.T_hand_cam))

@@ -6,7 +6,7 @@ taught through the HAL's guiding mode, the skill learnt from it, each transplant
 planned as the daemon plans it (ScLERP-RMRC + ruckig; the cell's collision model, the
 check against the panel, the turns about the slot axis and the grasp tilts of
 :class:`~cvfd.daemon.settings.CellConfig`), executed on the simulated Panda and Franka
-Hand, and judged. ``python -m sim_backend.upper_bound`` transplants every slot of the default
+Hand, and judged. ``python -m cvfd.experiment.upper_bound`` transplants every slot of the default
 panel and reports the wall-clock time.
 """
 

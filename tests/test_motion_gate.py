@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from cvfd.daemon.motion_gate import MotionGate
-from cvfd.daemon.job_runner import _holding
+from cvfd.planning.execute import may_be_holding
 from cvfd.errors import UserStopError
 from cvfd.hal.types import ExecutionResult, GraspResult
 from cvfd.planning.execute import ExecutionReport
@@ -52,10 +52,10 @@ def test_holding_follows_the_last_gripper_action_that_ran():
     motion = _motion(None, GripperAction.GRASP, None, GripperAction.RELEASE, None)
     held = (GraspResult(True, 0.02),)
     # stopped on the way to the pod: nothing grasped yet
-    assert not _holding(motion, ExecutionReport(False, 1, 1.0, None, ()))
+    assert not may_be_holding(motion, ExecutionReport(False, 1, 1.0, None, ()))
     # stopped between grasp and release: the pod is in the hand
-    assert _holding(motion, ExecutionReport(False, 2, 2.0, None, held))
+    assert may_be_holding(motion, ExecutionReport(False, 2, 2.0, None, held))
     # stopped after the release, on the way back: the hand is empty
-    assert not _holding(motion, ExecutionReport(False, 4, 3.0, None, held))
+    assert not may_be_holding(motion, ExecutionReport(False, 4, 3.0, None, held))
     # a grasp that held nothing
-    assert not _holding(motion, ExecutionReport(False, 2, 2.0, None, (GraspResult(False, 0.0),)))
+    assert not may_be_holding(motion, ExecutionReport(False, 2, 2.0, None, (GraspResult(False, 0.0),)))

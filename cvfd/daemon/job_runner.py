@@ -9,7 +9,7 @@ committed to the store) and reaches the rest of the daemon through its
 :class:`JobHost` (the :class:`~cvfd.daemon.workstation.Workstation`).
 
 Before the first slot the camera's mount is checked and the whole panel registered
-(:mod:`cvfd.perception.panel_registration`): every slot's prior and the cell model come
+(:mod:`cvfd.daemon.job_start`): every slot's prior and the cell model come
 from where the panel stopped. For a harvest, *capturing* and *segmenting* take the slot
 pose registered when the slot was planted (a grown plant hides the slot's mouth from
 the camera), moved with the panel by how far its re-registration found it moved since.
@@ -18,60 +18,37 @@ the camera), moved with the panel by how far its re-registration found it moved 
 from __future__ import annotations
 
 import threading
-from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import AbstractContextManager
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
 import numpy as np
-import pinocchio as pin
 
-from cvfd.calibration.drift import check_mount
+from cvfd.daemon.job_start import JobStart
 from cvfd.daemon.machine import WorkstationMachine
+from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
-from cvfd.daemon.slot_work import SlotWork, TaskTimer, parse_slot_key
+from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
 from cvfd.daemon.store import SLOT_EMPTY, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
 from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
 from cvfd.panel import PanelSpec, SlotId
 from cvfd.perception.captures import save_capture
-from cvfd.perception.look import ViewMove, capture_view, look_at_panel, plan_view_move, view_label
-from cvfd.perception.panel_registration import PanelRegistration, PanelRegistrationError
+from cvfd.perception.look import capture_view, view_label
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_contents import SlotLook, look_into_slot
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotObservation
 from cvfd.planning.cell_model import CellModel
-from cvfd.planning.execute import execute_motion
+from cvfd.planning.execute import execute_motion, may_be_holding
 from cvfd.planning.moves import ReadyMoveConfig, back_out
 from cvfd.planning.planner import MotionPlan, plan_task, refused_by_tray
 from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
 from cvfd.skill.skill import Skill
-
-
-@dataclass
-class Job:
-    """The accepted panel job: what it works with, fixed for its slots."""
-
-    panel_id: str
-    spec: PanelSpec
-    kind: str
-    demonstration_id: int
-    skill: Skill
-    #: The obstacles free-space moves are checked against (None: screws only).
-    cell: CellModel | None = None
-    #: The same, on the plan-ahead thread's own robot model.
-    cell_ahead: CellModel | None = None
-    #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
-    #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
-    grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
-    #: Harvest: how the panel moved since its slots were estimated (base frame; None:
-    #: not measured, or within the registration's repeatability). Applied to their poses.
-    T_moved_since_planting: pin.SE3 | None = None
 
 
 class JobHost(Protocol):
@@ -128,11 +105,9 @@ class JobRunner:
         self.task_running = threading.Event()  # a task's motion plan is being executed
         self.camera_timeouts = 0
         self.tasks_finished = 0
-        #: Planning ahead (plan_ahead): its own thread and robot model (pinocchio's data
-        #: are not shared between threads), and the view move being planned.
-        self._ahead_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
-        self._ahead_model: PandaModel | None = None
-        self._ahead: Future | None = None
+        #: The camera's next move, planned while the arm runs a task (daemon.plan_ahead).
+        self.ahead = PlanAhead(self.settings.daemon, self.settings.planning, self.settings.time_scaling,
+                               self.model.finger_width_m)
         #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
         self._seen_from: dict[SlotId, tuple[Any, SlotId]] = {}
 
@@ -140,12 +115,19 @@ class JobRunner:
         """The job for a panel that arrives (call with :attr:`job_lock` held)."""
         self.abort_requested = False
         self._seen_from = {}
-        self.last_job = self.job = Job(panel_id, spec, kind, demonstration_id, skill, self._cell_model(spec, self.model),
-                       self._cell_model(spec, self._ahead_robot_model()))
+        self.last_job = self.job = Job(panel_id, spec, kind, demonstration_id, skill)
+        self.place_job_panel(self.job, spec)
         return self.job
 
+    def place_job_panel(self, job: Job, spec: PanelSpec) -> None:
+        """``job``'s panel is ``spec`` (standing where that says: e.g. registered): its
+        slots' priors and both cell models follow."""
+        job.spec = spec
+        job.cell = self._cell_model(spec, self.model)
+        job.cell_ahead = self._cell_model(spec, self.ahead.model)
+
     def close(self) -> None:
-        self._ahead_pool.shutdown(wait=True, cancel_futures=True)
+        self.ahead.close()
 
     def _cell_model(self, spec: PanelSpec, model: PandaModel | None) -> CellModel | None:
         cell = self.settings.cell
@@ -157,37 +139,17 @@ class JobRunner:
         """The panel's other collars and its tubes, where the slot's estimate puts them."""
         return self.settings.cell.panel_model(self.model, spec, slot_id, T_base_slot)
 
-    def _ahead_robot_model(self) -> PandaModel | None:
-        d = self.settings.daemon
-        if not (d.plan_ahead and d.direct_moves):
-            return None
-        if self._ahead_model is None:
-            self._ahead_model = PandaModel(finger_width_m=self.model.finger_width_m)  # the host's twin
-        return self._ahead_model
-
     def _plan_next_view_ahead(self, work: SlotWork) -> None:
         """While this task's motion runs: plan the camera's way from where it will end
-        to the view that looks at this slot's outcome (nothing moves on that thread)."""
+        to the view that looks at this slot's outcome."""
         job = self.job
-        self._ahead = None
-        if job is None or job.cell_ahead is None or work.motion is None:
+        if job is None or work.motion is None:
+            self.ahead.drop()
             return
-        prior = slot_prior(job.spec, work.slot_id)
         view = work.capture.view if work.capture is not None else \
             view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
-        self._ahead = self._ahead_pool.submit(
-            plan_view_move, self._ahead_model, work.motion.q_end, prior, self.devices.camera.T_hand_cam, view,
-            self.settings.planning, self.settings.time_scaling, job.cell_ahead, True)
-
-    def _planned_ahead(self, slot_id: SlotId) -> ViewMove | None:
-        future, self._ahead = self._ahead, None
-        if future is None:
-            return None
-        try:
-            move = future.result(timeout=10.0)  # finished long before the motion ended
-        except Exception:  # noqa: BLE001 - no plan ahead: planned afresh, as without
-            return None
-        return move if move.slot_id == slot_id else None
+        self.ahead.submit(work.motion.q_end, slot_prior(job.spec, work.slot_id), self.devices.camera.T_hand_cam, view,
+                          job.cell_ahead)
 
     def run_job(self) -> None:
         m = self.machine
@@ -203,7 +165,7 @@ class JobRunner:
                 self.slot = None
                 if not job_checked:
                     job_checked = True
-                    if not (self._check_mount() and self._register_panel() and self._start_from_ready()):
+                    if self.job is not None and not JobStart(self).run(self.job):
                         continue
                 if self.abort_requested:
                     self.host.fire(m.abort)
@@ -220,101 +182,6 @@ class JobRunner:
         self.slot = None
         if m.state not in ("fault", "estopped") and not self.host.closing.is_set() and not self.host.estop_seen.is_set():
             self.host.run_to_ready()
-
-    def _check_mount(self) -> bool:
-        """At the job's start: has the camera's mount moved since its calibration? False
-        when the job must not go on (refused, or the check itself stopped the arm)."""
-        mc = self.settings.mount_check
-        if not mc.enabled:
-            return True
-        try:
-            reading = check_mount(self.robot, self.devices.camera, self.model, mc, self.settings.planning,
-                                  self.settings.time_scaling, cell=self.job.cell if self.job else None)
-        except RobotFault as e:
-            self.host.robot_fault(e, holding=False)
-            return False
-        except CvfdError as e:
-            self.host.mount_checked({"level": "unchecked", "message": f"the camera's mount could not be checked: {e}"})
-            return True
-        message = reading.message(mc)
-        self.host.mount_checked({**reading.to_json(), "message": message})
-        if reading.level == "refuse":
-            self.host.error(message)
-            self.host.fire(self.machine.abort)
-            return False
-        return True
-
-    def _register_panel(self) -> bool:
-        """Before the first slot: where did the panel stop? Its slots' priors and the
-        cell model follow the registration. False when the job must not go on (the
-        panel refused, or the look stopped the arm)."""
-        job, rc = self.job, self.settings.panel_registration
-        if job is None or not rc.enabled or (job.kind == TASK_HARVEST and not rc.at_harvest):
-            return True
-        planted = None
-        if job.kind == TASK_HARVEST:  # looked for where it was planted (its plants are not the panel)
-            with self.host.locked_store() as store:
-                record = store.panel(job.panel_id)
-            planted = record.pose if record is not None else None
-        unregistered = None
-        try:
-            reg, _ = look_at_panel(self.robot, self.devices.camera, self.model, job.spec, rc, self.settings.planning,
-                                   self.settings.time_scaling, cell=job.cell, T_expected_base_panel=planted)
-        except RobotFault as e:
-            self.host.robot_fault(e, holding=False)
-            return False
-        except PanelRegistrationError as e:
-            if job.kind == TASK_TRANSPLANT:
-                message = f"panel {job.panel_id} refused: {e}"
-                self.host.panel_registered(job.panel_id, {"registered": False, "check": e.check, "message": message})
-                self.host.error(message)
-                self.host.fire(self.machine.abort)
-                return False
-            unregistered = e  # a harvest: the slots' stored poses, as they are (the plants may hide the panel)
-        except CvfdError as e:  # no view reachable, no frame: the slots' own fits remain (within 25 mm)
-            unregistered = e
-        if unregistered is not None:
-            self.host.panel_registered(job.panel_id, {
-                "registered": False, "check": "unregistered",
-                "message": f"panel {job.panel_id} could not be registered ({unregistered}); its slots' priors are "
-                           f"{'the poses stored at planting' if job.kind == TASK_HARVEST else 'from its spec'}"})
-            return True
-        self.host.panel_registered(job.panel_id, {"registered": True, **reg.to_json(),
-                                                  **self._follow_panel(job, reg, planted)})
-        return True
-
-    def _follow_panel(self, job: Job, reg: PanelRegistration, T_planted: pin.SE3 | None) -> dict:
-        """The job's spec, cell models and (harvest) stored slot poses moved to where
-        ``reg`` found the panel (``T_planted``: where it stood when its slots were
-        estimated); what was done, for the event."""
-        if job.kind == TASK_TRANSPLANT:
-            with self.host.locked_store() as store:
-                store.set_panel_pose(job.panel_id, reg.T_base_panel)
-        spec = job.spec
-        job.spec = reg.registered_spec(spec)
-        job.cell = self._cell_model(job.spec, self.model)
-        job.cell_ahead = self._cell_model(job.spec, self._ahead_robot_model())
-        if T_planted is None:
-            return {}
-        T_moved = reg.T_base_panel * T_planted.inverse()
-        mouths = np.array([T.translation for T in spec.placed_at(T_planted).nominal_slot_poses().values()])
-        moved_m = float(np.max(np.linalg.norm(mouths @ T_moved.rotation.T + T_moved.translation - mouths, axis=1)))
-        job.T_moved_since_planting = T_moved if moved_m > self.settings.panel_registration.redock_deadband_m else None
-        return {"moved_since_planting_mm": round(moved_m * 1e3, 2),
-                "slot_poses_moved": job.T_moved_since_planting is not None}
-
-    def _start_from_ready(self) -> bool:
-        """The job starts from the ready pose, as the demonstrations did."""
-        try:
-            self.host.to_ready()
-        except RobotFault as e:
-            self.host.robot_fault(e, holding=False)
-            return False
-        except PlanningError as e:
-            self.host.error(f"no way back to the ready pose before the job's first slot: {e}")
-            self.host.fire(self.machine.abort)
-            return False
-        return True
 
     def _start_slot(self) -> None:
         job = self.job
@@ -389,7 +256,7 @@ class JobRunner:
         if cell is not None:
             try:
                 # refused before anything moves
-                return capture(require_clear=True, planned=self._planned_ahead(prior.slot_id))
+                return capture(require_clear=True, planned=self.ahead.take(prior.slot_id))
             except PlanningError:
                 pass
         back_out(self.robot, self.model, ts, rmrc, ReadyMoveConfig(retreat_m=d.view_retreat_m))
@@ -559,7 +426,7 @@ class JobRunner:
         finally:
             self.task_running.clear()
         work.report = report
-        holding = report is not None and _holding(work.motion, report)
+        holding = report is not None and may_be_holding(work.motion, report)
         if report is not None and report.completed:
             if self.host.fire(self.machine.executed) is None:  # e-stopped just as the motion ended
                 self._finish_unseen("e-stopped as the motion ended")
@@ -599,22 +466,7 @@ class JobRunner:
         slot needs the farmer (an outcome seen to fail, or not seen): why."""
         work = self.slot
         assert work is not None and work.task_id is not None
-        metrics = work.timer.metrics()
-        if work.estimate is not None:
-            metrics["slot_quality"] = float(work.estimate.quality)
-            metrics["slot_position_sigma_m"] = float(work.estimate.position_sigma_m)
-        if work.motion is not None:
-            metrics["planned_motion_s"] = float(work.motion.trajectory.duration)
-            metrics["turn_about_slot_axis_deg"] = float(np.degrees(work.motion.turn_rad))
-            metrics["grasp_tilt_deg"] = float(np.degrees(work.motion.tilt_rad))
-        if work.pod_cell is not None:
-            metrics["pod_cell"] = work.pod_cell
-        if work.seen_from is not None:
-            metrics["seen_from_slot"] = list(work.seen_from)
-        if work.capture is not None:
-            metrics["view_planned_ahead"] = bool(work.capture.planned_ahead)
-        if work.outcomes:
-            metrics["look_planned_ahead"] = bool(work.look_planned_ahead)
+        metrics = work.metrics()
         with self.host.locked_store() as store:
             store.finish_task(work.task_id, succeeded, reason, metrics, work.captures,
                               pose=work.T_base_slot if succeeded else None, slot_unknown=slot_unknown,
@@ -720,13 +572,10 @@ class JobRunner:
     def _log_task(self) -> None:
         work = self.slot
         assert work is not None
-        outcome = work.outcomes[-1] if work.outcomes else None
+        outcome, observation = (work.outcomes[-1] if work.outcomes else None), work.observation()
         if outcome is None:
             self._finish_unseen("nothing was observed")
         else:
-            observation = {"verdict": outcome.verdict.value, "reason": outcome.reason, **outcome.evidence,
-                           "looks": len(work.outcomes), "recoveries": [o.verdict.value for o in work.outcomes[:-1]],
-                           "captures": list(work.look_captures), "notes": list(work.notes)}
             reason = outcome.reason if not work.outcomes[:-1] else \
                 f"{outcome.reason} (after {len(work.outcomes) - 1} recovery motion(s))"
             if outcome.success:
@@ -734,16 +583,3 @@ class JobRunner:
             else:
                 self._finish(False, reason, attention=f"{outcome.verdict.value}: {reason}", observation=observation)
         self.host.fire(self.machine.logged)
-
-
-def _holding(motion, report) -> bool:
-    """Whether the hand may hold the object when the execution stopped: the last gripper
-    action of the steps that ran was a grasp that held (a reflex after the release, on
-    the way back, leaves the hand empty)."""
-    from cvfd.skill.gripper_events import GripperAction
-
-    actions = [st.action for st in motion.steps[:report.steps_done] if st.action is not None]
-    if report.grasps and not report.grasps[-1].held:
-        return False
-    return bool(actions) and actions[-1] is GripperAction.GRASP
-

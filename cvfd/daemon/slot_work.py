@@ -1,6 +1,7 @@
-"""One slot's work in a panel job, and where its time goes.
+"""A panel job's record, one slot's work in it, and where its time goes.
 
-:class:`SlotWork` is the mutable record the job runner fills while one slot walks
+:class:`Job` is what the accepted job works with (the panel, the skill, the cell
+models), fixed for its slots but where the panel's registration moves them. :class:`SlotWork` is the mutable record the job runner fills while one slot walks
 capture → segment → plan → execute → observe → log: the images, the slot estimate, the
 pod cell, the plan, the execution report, what was observed of the outcome, and a
 :class:`TaskTimer` that charges every second to a phase. Times come in two clocks: ``wall`` (this computer: perception, planning) and
@@ -18,9 +19,12 @@ from dataclasses import dataclass, field
 from typing import Any, Iterator
 
 import numpy as np
+import pinocchio as pin
 
 from cvfd.hal.protocols import Robot
-from cvfd.panel import SlotId
+from cvfd.panel import PanelSpec, SlotId
+from cvfd.planning.cell_model import CellModel
+from cvfd.skill.skill import Skill
 
 #: Phases a task's time is charged to (wall clock unless marked robot).
 WALL_PHASES = ("capture", "slot_fit", "planning", "observe")
@@ -96,6 +100,27 @@ class TaskTimer:
 
 
 @dataclass
+class Job:
+    """The accepted panel job: what it works with, fixed for its slots."""
+
+    panel_id: str
+    spec: PanelSpec
+    kind: str
+    demonstration_id: int
+    skill: Skill
+    #: The obstacles free-space moves are checked against (None: screws only).
+    cell: CellModel | None = None
+    #: The same, on the plan-ahead thread's own robot model.
+    cell_ahead: CellModel | None = None
+    #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
+    #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
+    grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
+    #: Harvest: how the panel moved since its slots were estimated (base frame; None:
+    #: not measured, or within the registration's repeatability). Applied to their poses.
+    T_moved_since_planting: pin.SE3 | None = None
+
+
+@dataclass
 class SlotWork:
     """What the runner knows of the slot in progress (see the module doc)."""
 
@@ -125,3 +150,36 @@ class SlotWork:
     #: The phases (``pod``, ``slot``) of every motion of the task, recoveries included,
     #: in which the robot felt a contact.
     contacts_felt: list[str] = field(default_factory=list)
+
+    def metrics(self) -> dict[str, Any]:
+        """The task's figures for the store and the ``task_result`` event: the timer's
+        (:meth:`TaskTimer.metrics`, s) and what the task worked with (the estimate's
+        quality and sigma (m), the planned motion's duration (s), its turn and tilt
+        (deg), the pod cell, where the estimate and the views came from)."""
+        out: dict[str, Any] = self.timer.metrics()
+        if self.estimate is not None:
+            out["slot_quality"] = float(self.estimate.quality)
+            out["slot_position_sigma_m"] = float(self.estimate.position_sigma_m)
+        if self.motion is not None:
+            out["planned_motion_s"] = float(self.motion.trajectory.duration)
+            out["turn_about_slot_axis_deg"] = float(np.degrees(self.motion.turn_rad))
+            out["grasp_tilt_deg"] = float(np.degrees(self.motion.tilt_rad))
+        if self.pod_cell is not None:
+            out["pod_cell"] = self.pod_cell
+        if self.seen_from is not None:
+            out["seen_from_slot"] = list(self.seen_from)
+        if self.capture is not None:
+            out["view_planned_ahead"] = bool(self.capture.planned_ahead)
+        if self.outcomes:
+            out["look_planned_ahead"] = bool(self.look_planned_ahead)
+        return out
+
+    def observation(self) -> dict[str, Any] | None:
+        """What was observed of the outcome (the last look counts; None: nothing was):
+        its verdict, reason and evidence, the looks and recoveries, their images, notes."""
+        if not self.outcomes:
+            return None
+        last = self.outcomes[-1]
+        return {"verdict": last.verdict.value, "reason": last.reason, **last.evidence, "looks": len(self.outcomes),
+                "recoveries": [o.verdict.value for o in self.outcomes[:-1]], "captures": list(self.look_captures),
+                "notes": list(self.notes)}

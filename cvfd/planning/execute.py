@@ -167,3 +167,14 @@ def _step_at(motion: MotionPlan, first: int, last: int, t_s: float) -> int:
     segs = motion.trajectory.segments
     t = segs[first].start_time + t_s
     return next((k for k in range(first, last + 1) if t <= segs[k].start_time + segs[k].duration), last)
+
+
+def may_be_holding(motion: MotionPlan, report: ExecutionReport) -> bool:
+    """Whether the hand may hold the object when the execution stopped: the last gripper
+    action of the steps that ran was a grasp that held (a reflex after the release, on
+    the way back, leaves the hand empty)."""
+    actions = [st.action for st in motion.steps[:report.steps_done] if st.action is not None]
+    if report.grasps and not report.grasps[-1].held:
+        return False
+    return bool(actions) and actions[-1] is GripperAction.GRASP
+

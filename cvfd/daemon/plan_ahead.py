@@ -1,0 +1,78 @@
+"""Planning the camera's next move while the arm runs a task.
+
+A task's motion takes seconds; the camera's way from where it will end to the view
+that looks at the outcome can be planned meanwhile. :class:`PlanAhead` plans on its
+own thread with its own robot model (pinocchio's data are not shared between threads)
+and its own cell model (the job's ``cell_ahead``); nothing moves on that thread. A move
+planned ahead is used only if it is for the slot asked and starts where the arm is
+(:func:`cvfd.perception.look.capture_view` checks that); otherwise it is planned afresh.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.daemon.settings import DaemonConfig
+from cvfd.perception.look import ViewMove, plan_view_move
+from cvfd.perception.prior import ViewConfig
+from cvfd.perception.types import SlotPrior
+from cvfd.planning.cell_model import CellModel
+from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.sclerp_rmrc import RmrcConfig
+from cvfd.planning.timescale import TimeScalingConfig
+
+#: How long a look waits for the move planned ahead (s): it was done long before the
+#: motion ended.
+RESULT_TIMEOUT_S = 10.0
+
+
+class PlanAhead:
+    """One view move planned at a time, off the worker thread (``daemon.plan_ahead``
+    with ``daemon.direct_moves``; otherwise :attr:`model` is None and nothing is planned)."""
+
+    def __init__(self, daemon: DaemonConfig, planning: RmrcConfig, time_scaling: TimeScalingConfig,
+                 finger_width_m: float):
+        self.enabled = daemon.plan_ahead and daemon.direct_moves
+        self._planning, self._time_scaling, self._finger_width_m = planning, time_scaling, finger_width_m
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
+        self._model: PandaModel | None = None
+        self._future: Future | None = None
+
+    @property
+    def model(self) -> PandaModel | None:
+        """The planning thread's robot model (a twin of the daemon's), None when off."""
+        if self.enabled and self._model is None:
+            self._model = PandaModel(finger_width_m=self._finger_width_m)
+        return self._model if self.enabled else None
+
+    def submit(self, q_from: np.ndarray, prior: SlotPrior, T_hand_cam: pin.SE3, view: ViewConfig,
+               cell: CellModel | None) -> None:
+        """Start planning the camera's move from joint angles ``q_from`` (7,) rad to
+        ``view`` of ``prior``'s slot, kept clear of ``cell`` (the job's ``cell_ahead``,
+        built on :attr:`model`); a move planned before and not taken is dropped."""
+        self.drop()
+        if self.model is None or cell is None:
+            return
+        self._future = self._pool.submit(plan_view_move, self.model, q_from, prior, T_hand_cam, view,
+                                         self._planning, self._time_scaling, cell, True)
+
+    def drop(self) -> None:
+        """Forget the move planned ahead (the next look plans its own)."""
+        self._future = None
+
+    def take(self, slot_id) -> ViewMove | None:
+        """The move planned ahead, if it is for ``slot_id`` and could be planned."""
+        future, self._future = self._future, None
+        if future is None:
+            return None
+        try:
+            move = future.result(timeout=RESULT_TIMEOUT_S)
+        except Exception:  # noqa: BLE001 - no plan ahead: planned afresh, as without
+            return None
+        return move if move.slot_id == slot_id else None
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)

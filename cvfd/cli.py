@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from cvfd import __version__
-from cvfd.errors import CvfdError
+from cvfd.errors import ConfigError, CvfdError
 from cvfd.screw.se3 import pose_to_json
 
 EXIT_ERROR = 3
@@ -241,16 +241,30 @@ def cmd_sim(args) -> int:
                    panel=Path(args.panel) if args.panel else None)
 
 
+def _demo_tube(value: str | None, panels: tuple[str, ...]) -> int | None:
+    """``--demo-tube``: a tube index, ``any`` (None), or the default for ``panels``."""
+    if value is None:
+        return None if any(p.startswith("random:") for p in panels) else 1
+    if value == "any":
+        return None
+    if not value.isdigit():
+        raise ConfigError(f"--demo-tube: expected a tube index (0, 1, ...) or 'any', got {value!r}")
+    return int(value)
+
+
 def cmd_bench_paper(args) -> int:
     """The paper's experiment: every method on the same trials, the report."""
     import sys as _sys
     from dataclasses import asdict
 
-    from cvfd.experiment.protocol import BenchConfig, Experiment
+    from cvfd.experiment.protocol import RANDOM_PANELS, BenchConfig, Experiment
     from cvfd.experiment.report import plot, plot_examples, render, summarise, write_json
+    from cvfd.panel import panel_spec_to_toml
 
     cfg = _config(args)
-    bench = BenchConfig(panels=tuple(str(p) for p in args.panel or ()), demos=args.demos, trials=args.trials,
+    panels = tuple(str(p) for p in args.panel or ())
+    bench = BenchConfig(panels=panels, demo_tube=_demo_tube(args.demo_tube, panels),
+                        demos=args.demos, trials=args.trials,
                         seed=args.seed, tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
                         noise_scale=args.noise_scale, speed_factor=cfg.time_scaling.speed_factor,
                         mount_error_m=args.mount_error[0] * 1e-3, mount_error_deg=args.mount_error[1],
@@ -274,12 +288,16 @@ def cmd_bench_paper(args) -> int:
           f"{len(exp.planners)} method(s) = {exp.total} runs (seed {bench.seed}, noise x{bench.noise_scale:g}; "
           f"camera mount off by up to {bench.mount_error_m * 1e3:g} mm / {bench.mount_error_deg:g} deg, pod drop "
           f"probability {bench.pod_drop_probability:g})")
+    out = Path(args.out or "out/bench")
+    out.mkdir(parents=True, exist_ok=True)
+    if any(p.startswith(RANDOM_PANELS) for p in panels):  # for the record: the drawn specs as files
+        (out / "panels").mkdir(exist_ok=True)
+        for spec in exp.specs:
+            (out / "panels" / f"{spec.name}.toml").write_text(panel_spec_to_toml(spec))
     results = exp.run()
     _sys.stderr.write("\n")
     summary = summarise(results)
     print(render(summary))
-    out = Path(args.out or "out/bench")
-    out.mkdir(parents=True, exist_ok=True)
     json_path = write_json(args.json or out / "bench.json", asdict(bench), summary, results, exp.demonstrations)
     pictures = plot(summary, results, out) + plot_examples(exp.examples, exp.model.limits.dq_max, out)
     print(f"\n{len(results)} runs in {time.perf_counter() - t0:.0f} s; JSON {json_path}; pictures "
@@ -532,7 +550,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "soak: the daemon's memory under a flood of mixed requests from many new client sessions.")
     b.add_argument("what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak"], default="paper")
     b.add_argument("--out", default=None, help="paper / throughput: the folder for JSON, pictures, the run's store")
-    b.add_argument("--panel", action="append", type=Path, help="paper: panel spec file(s) (default: the default panel)")
+    b.add_argument("--panel", "--panels", action="append", metavar="FILE|random:N",
+                   help="paper: panel spec file(s), or random:N for N panels drawn from the panel family with "
+                        "--seed (default: the default panel)")
+    b.add_argument("--demo-tube", default=None, metavar="K|any",
+                   help="paper: teach on a random slot of tube K, or of any tube (default: 1 on spec files, any "
+                        "on random panels)")
     b.add_argument("--demos", type=int, default=2, help="paper: demonstrations per task and panel (default 2)")
     b.add_argument("--trials", type=int, default=4, help="paper: trials per demonstration (default 4)")
     b.add_argument("--tasks", default="transplant,harvest", help="paper: tasks, comma-separated")

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -415,3 +416,30 @@ def load_panel_spec(path: str | Path) -> PanelSpec:
 #: The panel specs shipped with the sources.
 PANELS_DIR = Path(__file__).resolve().parent.parent / "config" / "panels"
 DEFAULT_PANEL_PATH = PANELS_DIR / "default.toml"
+
+
+def panel_spec_to_toml(spec: PanelSpec) -> str:
+    """``spec`` as the text of a panel spec file that :func:`load_panel_spec` reads
+    back to an equal spec: every tube written out in full, angles in radians (floats
+    as Python writes them, so nothing is lost on the way)."""
+    def value(v: object) -> str:
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return repr(v)
+
+    lines = ["# A panel spec written by cvfd (cvfd/panel.py documents the format).",
+             f"name = {value(spec.name)}", f"tube_spacing_m = {value(spec.tube_spacing_m)}", "",
+             "[pose]", f"position_m = [{', '.join(value(v) for v in spec.position_m)}]",
+             f"yaw_rad = {value(spec.yaw_rad)}"]
+    for tube in spec.tubes:
+        lines += ["", "[[tubes]]"]
+        lines += [f"{f.name} = {value(getattr(tube, f.name))}" for f in dataclasses.fields(TubeSpec)]
+    return "\n".join(lines) + "\n"
+
+
+def read_panel_toml(text: str, where: str = "panel spec") -> dict:
+    """The TOML document in ``text``; ConfigError naming ``where`` if it is not TOML."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{where}: not valid TOML: {e}") from e

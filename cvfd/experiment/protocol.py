@@ -1,7 +1,8 @@
 """The paper's experiment at scale: demonstrations, trials on other slots, every method.
 
-For each task (transplant, harvest): ``demos`` demonstrations by the simulated farmer,
-each on a random slot of one tube spec (``demo_tube``'s); each demonstration is tried on
+For each task (transplant, harvest) and panel: ``demos`` demonstrations by the simulated
+farmer, each on a random slot of one tube (``demo_tube``; ``None``: any slot of the
+panel the farmer can guide the arm to); each demonstration is tried on
 ``trials`` random slots of the whole panel (every tube spec, the demonstrated one
 included), each trial a fresh panel arrival (conveyor stopping error, manufacturing
 scatter, D415 noise; for harvesting, fully grown plants in every slot). The pipeline
@@ -69,7 +70,9 @@ class BenchConfig:
     """The experiment (see the module doc). ``noise_scale`` multiplies the D415 noise
     model (0: exact images); ``growth`` the plants' growth range at harvest (0..1);
     ``finger_extra_m``: the simulated fingertips' extra (length, thickness) against the
-    Franka Hand's (m; negative: smaller), for demonstrations and trials alike."""
+    Franka Hand's (m; negative: smaller), for demonstrations and trials alike.
+    ``panels``: spec files, or ``random:N`` for N panels drawn from
+    :class:`~cvfd.experiment.panel_family.PanelFamily` with the bench's seed."""
 
     panels: tuple[str, ...] = ()
     demos: int = 2
@@ -77,7 +80,7 @@ class BenchConfig:
     seed: int = 0
     tasks: tuple[str, ...] = TASKS
     methods: tuple[str, ...] = METHODS
-    demo_tube: int = 1
+    demo_tube: int | None = 1
     noise_scale: float = 1.0
     growth: tuple[float, float] = (0.8, 1.0)
     speed_factor: float = 0.5
@@ -140,6 +143,28 @@ class Trial:
         d = asdict(self)
         d["slot"] = list(self.slot)
         return d
+
+
+#: ``BenchConfig.panels`` entry for random panels: ``random:N``.
+RANDOM_PANELS = "random:"
+
+
+def bench_panels(entries: tuple[str, ...], seed: int) -> list[PanelSpec]:
+    """The panels of a bench: each entry a spec file or ``random:N`` (N panels of the
+    default :class:`~cvfd.experiment.panel_family.PanelFamily`, drawn with ``seed``);
+    the default panel when there is none."""
+    from cvfd.experiment.panel_family import random_panels
+
+    specs: list[PanelSpec] = []
+    for entry in entries or (str(DEFAULT_PANEL_PATH),):
+        if entry.startswith(RANDOM_PANELS):
+            count = entry[len(RANDOM_PANELS):]
+            if not count.isdigit() or int(count) < 1:
+                raise ConfigError(f"bench: {entry!r}: expected random:N with N a whole number >= 1")
+            specs += random_panels(int(count), seed)
+        else:
+            specs.append(load_panel_spec(entry))
+    return specs
 
 
 def tube_label(spec: PanelSpec, tube_index: int) -> str:
@@ -221,8 +246,7 @@ class Experiment:
         if missing:
             raise ConfigError(f"bench: method(s) {missing} are not available here (the DMP baseline needs the "
                               "movement-primitives package)")
-        paths = config.panels or (str(DEFAULT_PANEL_PATH),)
-        self.specs = [load_panel_spec(p) for p in paths]
+        self.specs = bench_panels(config.panels, config.seed)
         self.results: list[Trial] = []
         self.demonstrations: list[dict] = []
         #: Task -> cvfd's first successful motion plan (the example trajectory picture).
@@ -254,8 +278,8 @@ class Experiment:
     def _demo(self, task: str, spec: PanelSpec, d: int, seed: int) -> None:
         cfg = self.config
         rng = np.random.default_rng(seed)
-        demo_tube = min(cfg.demo_tube, len(spec.tubes) - 1)
-        candidates = [s for s in spec.slot_ids() if s[0] == demo_tube]
+        demo_tube = None if cfg.demo_tube is None else min(cfg.demo_tube, len(spec.tubes) - 1)
+        candidates = [s for s in spec.slot_ids() if demo_tube is None or s[0] == demo_tube]
         why = []
         for k in rng.permutation(len(candidates)):
             taught = candidates[int(k)]
@@ -278,7 +302,8 @@ class Experiment:
                 continue
             break
         else:
-            raise CvfdError(f"bench: no slot of tube {demo_tube} could be taught (seed {seed}): {'; '.join(why)}")
+            where = "of the panel" if demo_tube is None else f"of tube {demo_tube}"
+            raise CvfdError(f"bench: no slot {where} {spec.name!r} could be taught (seed {seed}): {'; '.join(why)}")
         demo = replace(demo, task=TaskInstance(objects))
         skill = learn_skill(demo, self.skill_config)
         self.demonstrations.append({"task": task, "demo": d, "panel": spec.name, "slot": list(taught),

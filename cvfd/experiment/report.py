@@ -54,9 +54,17 @@ def summarise(results: list[Trial]) -> dict:
             by_spec[spec] = {"trials": len(mine), "successes": sum(r.success for r in mine),
                              "demonstrated_spec": any(r.tube_spec == r.demo_tube_spec for r in mine)}
         reasons = Counter(reason for r in rs if not r.success for reason in _reasons(r.reason))
+        by_panel = {}
+        for panel in dict.fromkeys(r.panel for r in rs):
+            mine = [r for r in rs if r.panel == panel]
+            n_ok = sum(r.success for r in mine)
+            by_panel[panel] = {"trials": len(mine), "successes": n_ok, "ci95": list(wilson_interval(n_ok, len(mine))),
+                               "refused": sum(refused_before_moving(r) for r in mine)}
+        refused = sum(refused_before_moving(r) for r in rs)
         out.setdefault(task, {})[method] = {
             "trials": len(rs), "successes": ok, "rate": ok / len(rs), "ci95": [lo, hi], "rows": rows,
-            "by_tube_spec": by_spec, "failure_reasons": dict(reasons.most_common()),
+            "by_tube_spec": by_spec, "by_panel": by_panel, "failure_reasons": dict(reasons.most_common()),
+            "refused": refused, "failed_after_moving": len(rs) - ok - refused,
             "slot_error_m": _stats([r.slot_error_m for r in rs]),
             "slot_error_rad": _stats([r.slot_error_rad for r in rs]),
             "axis_deviation_m": _stats([r.axis_deviation_m for r in rs]),
@@ -90,6 +98,12 @@ def observed_against_judge(rs: list[Trial]) -> dict:
     }
 
 
+def refused_before_moving(r: Trial) -> bool:
+    """The trial failed without the arm taking the task: the slot was not seen or no
+    plan passed the checks (a refusal with its reason, not a failure in the cell)."""
+    return not r.success and r.reason.startswith(("not planned", "slot not seen"))
+
+
 def _reasons(reason: str) -> list[str]:
     if reason.startswith(("not planned", "slot not seen")):
         return [reason.split(":")[0]]
@@ -108,10 +122,10 @@ def render(summary: dict) -> str:
     lines = []
     for task, methods in summary.items():
         lines.append(f"\n{task}")
-        lines.append(f"  {'method':<8} {'demo':>4} {'trials':>6} {'successes':>9}")
+        lines.append(f"  {'method':<8} {'demo':>4} {'trials':>6} {'successes':>9}  panel")
         for method, s in methods.items():
             for row in s["rows"]:
-                lines.append(f"  {method:<8} {row['demo']:>4} {row['trials']:>6} {row['successes']:>9}")
+                lines.append(f"  {method:<8} {row['demo']:>4} {row['trials']:>6} {row['successes']:>9}  {row['panel']}")
         lines.append(f"  {'method':<8} {'success':>14} {'95% CI':>15}  {'axis dev p50/p95':>18}  "
                      f"{'plan p50':>9} {'motion p50':>10} {'vs optimal':>10}")
         for method, s in methods.items():
@@ -126,6 +140,13 @@ def render(summary: dict) -> str:
             specs = ", ".join(f"{k}{' (demo)' if v['demonstrated_spec'] else ''}: {v['successes']}/{v['trials']}"
                               for k, v in s["by_tube_spec"].items())
             lines.append(f"  {method:<8} by tube spec: {specs}")
+            if len(s["by_panel"]) > 1:
+                lines.append(f"  {method:<8} by panel: " + ", ".join(
+                    f"{k}: {v['successes']}/{v['trials']}" + (f" ({v['refused']} refused)" if v["refused"] else "")
+                    for k, v in s["by_panel"].items()))
+            if s["trials"] > s["successes"]:
+                lines.append(f"  {'':<8} not successful: {s['refused']} refused before moving, "
+                             f"{s['failed_after_moving']} failed after moving")
             if s["failure_reasons"]:
                 lines.append(f"  {'':<8} failures: " + "; ".join(f"{n} x {k}" for k, n in s["failure_reasons"].items()))
         seen = methods.get("cvfd", {}).get("observed")

@@ -178,6 +178,57 @@ def cmd_demo_activate(args) -> int:
     return 0
 
 
+def _panel_spec(cfg, spec: str):
+    """A panel spec by file path or by the name the daemon resolves (``[daemon]``)."""
+    from pathlib import Path
+
+    from cvfd.panel import load_panel_spec
+
+    path = Path(spec)
+    if path.suffix != ".toml" and not path.exists():
+        path = cfg.daemon.panel_spec_path(spec)
+    return load_panel_spec(path)
+
+
+def cmd_panel_check(args) -> int:
+    """The reachability map of a panel spec with the active (or the named) demonstrations."""
+    import json
+
+    from cvfd.config import load_config
+    from cvfd.daemon.task_planning import reachability_map, render_map
+    from cvfd.skill.demo_io import read_demonstration
+    from cvfd.skill.skill import learn_skill
+
+    cfg = load_config(args.config)
+    spec = _panel_spec(cfg, args.spec)
+    with _store(args) as store:
+        records = store.demonstrations()
+        if args.demo:
+            chosen = []
+            for demo_id in args.demo:
+                record = next((r for r in records if r.id == demo_id), None)
+                if record is None:
+                    raise DataError(f"no demonstration {demo_id} in the store (cvfd demo list shows them)")
+                chosen.append(record)
+        else:
+            chosen = [r for r in (store.active_demonstration(k) for k in ("transplant", "harvest")) if r is not None]
+    if args.kind:
+        chosen = [r for r in chosen if r.kind == args.kind]
+    if not chosen:
+        raise DataError("no demonstration to check: teach one (cvfd teach transplant|harvest), or name one with "
+                        "--demo ID (cvfd demo list)")
+    kinds = [r.kind for r in chosen]
+    if len(set(kinds)) < len(kinds):
+        raise DataError(f"--demo: one demonstration per task kind, got kinds {kinds}")
+    skills = {r.kind: (r.id, learn_skill(read_demonstration(r.path), cfg.skill)) for r in chosen}
+    reach = reachability_map(spec, skills, cfg.workstation_settings())
+    if args.json:
+        print(json.dumps({"panel": spec.name, "slots": [r.to_json() for r in reach]}, indent=1))
+    else:
+        print(render_map(spec, reach))
+    return 0 if all(r.plannable for r in reach) else 1
+
+
 def _reply(reply: dict, what: str) -> dict:
     if not reply.get("ok"):
         raise DataError(f"the daemon refused {what}: {reply['error']['message']}")
@@ -218,7 +269,7 @@ def cmd_monitor(args) -> int:
 
 
 def add_commands(sub, demo_sub) -> None:
-    """Add ``run``, ``teach``, ``monitor``, ``slot list|clear`` to the top-level
+    """Add ``run``, ``teach``, ``monitor``, ``slot list|clear``, ``panel check`` to the top-level
     subparsers and ``list``, ``show``, ``activate`` to ``cvfd demo``."""
     r = sub.add_parser("run", help="the workstation daemon (foreground; systemd runs it as a service)",
                        description="Serves the conveyor and the farmer over Zenoh: panel jobs, teach mode, "
@@ -263,6 +314,20 @@ def add_commands(sub, demo_sub) -> None:
     cl.add_argument("--note", help="what was found and done (kept in the slot's history)")
     cl.add_argument("--connect", action="append", help="daemon endpoint (default: the config's)")
     cl.set_defaults(func=cmd_slot_clear)
+
+    pn = sub.add_parser("panel", help="what the demonstrations can do on a panel spec, before the panel arrives")
+    pnsub = pn.add_subparsers(dest="panel_command", required=True, metavar="ACTION")
+    pk = pnsub.add_parser("check", help="reachability map: which slots the active demonstrations serve",
+                          description="Plans every slot of SPEC at its nominal pose from the ready pose with "
+                          "the active transplant and harvest demonstrations (or the ones named), exactly as a job "
+                          "plans them, and prints the map with each refusal's reason. Exit 1 if any slot is not "
+                          "served: teach a second demonstration nearer to those slots.")
+    pk.add_argument("spec", help="panel spec file, or a name the daemon resolves ([daemon] panels_dir)")
+    pk.add_argument("--demo", type=int, action="append", help="check this registered demonstration (repeatable: "
+                    "one per task kind) instead of the active one")
+    pk.add_argument("--kind", choices=["transplant", "harvest"], help="only this task kind")
+    pk.add_argument("--json", action="store_true", help="machine-readable map")
+    pk.set_defaults(func=cmd_panel_check)
 
     dl = demo_sub.add_parser("list", help="registered demonstrations (from the store)")
     dl.add_argument("--kind", choices=["transplant", "harvest"])

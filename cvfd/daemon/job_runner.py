@@ -30,6 +30,7 @@ from cvfd.daemon.machine import WorkstationMachine
 from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
+from cvfd.daemon.task_planning import plan_slot_task
 from cvfd.daemon.store import SLOT_EMPTY, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
 from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
 from cvfd.hal.factory import Devices
@@ -44,7 +45,7 @@ from cvfd.perception.types import Segmenter, SlotObservation
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion, may_be_holding
 from cvfd.planning.moves import ReadyMoveConfig, back_out
-from cvfd.planning.planner import MotionPlan, plan_task, refused_by_tray
+from cvfd.planning.planner import MotionPlan, refused_by_tray
 from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
@@ -368,22 +369,14 @@ class JobRunner:
         """The task's motion from where the arm is (with the pod of tray cell
         ``pod_cell`` for a transplant, ``cells_left`` still holding theirs); raises
         PlanningError, DataError or the robot's fault."""
-        job, robot, cell_cfg = self.job, self.robot, self.settings.cell
+        job, robot = self.job, self.robot
         assert job is not None
-        if pod_cell is None:
-            objects, tray = {"slot": work.T_base_slot, "tray": cell_cfg.T_base_collection_tray}, None
-            collection = cell_cfg.collection_tray_model(self.model)
-        else:
-            objects = {"pod": cell_cfg.T_base_pod(pod_cell), "slot": work.T_base_slot}
-            tray, collection = cell_cfg.tray_model(self.model, pod_cell, left=cells_left), None
 
         def plan(turns_rad):
             with work.timer.wall("planning"):
-                return plan_task(self.model, robot.state().q, job.skill, objects, self.settings.planning,
-                                 self.settings.time_scaling, cell=job.cell, panel=panel, turns_rad=turns_rad,
-                                 tilts_rad=cell_cfg.grasp_tilts_rad,
-                                 first=job.grasp_by_tube.get(work.slot_id[0]), tray=tray,
-                                 pod_size_m=cell_cfg.pod_size_m, collection=collection)
+                return plan_slot_task(self.model, robot.state().q, job.skill, self.settings, work.T_base_slot,
+                                      job.cell, panel, pod_cell, cells_left, turns_rad,
+                                      first=job.grasp_by_tube.get(work.slot_id[0]))
 
         try:
             # From here, only at the first turn: trying every turn costs more than the

@@ -1,0 +1,132 @@
+"""A slot's task motion as the daemon plans it, and the reachability map of a panel spec.
+
+:func:`plan_slot_task` is the one place the daemon turns (skill, slot pose, pod) into a
+checked motion: the task's objects, the tray and collection-tray models, the turns and
+tilts to try. :func:`reachability_map` runs it for every slot of a spec at its nominal
+pose from the ready pose, before any panel arrives (``cvfd panel check``): the farmer
+learns which slots the active demonstrations serve and where a second demonstration is
+needed. Both share the code, so the map says what a job would do with a panel that
+stopped where its spec says (a panel off its pose, registered, moves the slots; the
+map's verdict near the edge of reach may then differ).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from cvfd.errors import DataError, PlanningError
+from cvfd.panel import PanelSpec, SlotId
+from cvfd.planning.cell_model import CellModel
+from cvfd.planning.planner import MotionPlan, plan_task
+from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.skill.skill import Skill
+
+if TYPE_CHECKING:  # the workstation imports this module
+    from cvfd.daemon.workstation import WorkstationSettings
+
+TASK_KINDS = ("transplant", "harvest")
+
+
+def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, settings: "WorkstationSettings",
+                   T_base_slot: pin.SE3, cell: CellModel | None, panel: CellModel | None,
+                   pod_cell: int | None, cells_left: Sequence[int] = (), turns_rad: Sequence[float] | None = None,
+                   first: tuple[float, float] | None = None) -> MotionPlan:
+    """The task's motion from joint angles ``q_start`` (7,) rad to slot ``T_base_slot``:
+    a transplant of the pod in sapling-tray cell ``pod_cell`` (``cells_left``: the cells
+    still holding a pod besides it), or a harvest into the collection tray when
+    ``pod_cell`` is None. ``cell``: the free moves' obstacles; ``panel``: the panel's
+    collars and tubes around the slot (``CellConfig.panel_model``); ``turns_rad``: the
+    rolls about the slot axis to try (default ``[cell] slot_turns_rad``), each with every
+    grasp tilt; ``first``: a (turn, tilt) to try first. Raises PlanningError (with every
+    candidate's reason) or DataError."""
+    cell_cfg = settings.cell
+    if pod_cell is None:
+        objects = {"slot": T_base_slot, "tray": cell_cfg.T_base_collection_tray}
+        tray, collection = None, cell_cfg.collection_tray_model(model)
+    else:
+        objects = {"pod": cell_cfg.T_base_pod(pod_cell), "slot": T_base_slot}
+        tray, collection = cell_cfg.tray_model(model, pod_cell, left=list(cells_left)), None
+    return plan_task(model, q_start, skill, objects, settings.planning, settings.time_scaling, cell=cell,
+                     panel=panel, turns_rad=cell_cfg.slot_turns_rad if turns_rad is None else turns_rad,
+                     tilts_rad=cell_cfg.grasp_tilts_rad, first=first, tray=tray, pod_size_m=cell_cfg.pod_size_m,
+                     collection=collection)
+
+
+@dataclass(frozen=True)
+class SlotReach:
+    """Whether the active demonstration of ``kind`` plans for ``slot_id`` from the ready
+    pose: with which roll about the slot axis and grasp tilt (rad), and in how long
+    (s); or why not (``reason``)."""
+
+    slot_id: SlotId
+    kind: str
+    demonstration_id: int
+    plannable: bool
+    reason: str = ""
+    turn_rad: float | None = None
+    tilt_rad: float | None = None
+    planning_s: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"slot": list(self.slot_id), "kind": self.kind, "demonstration_id": self.demonstration_id,
+                "plannable": self.plannable, "reason": self.reason,
+                "turn_deg": None if self.turn_rad is None else float(np.degrees(self.turn_rad)),
+                "tilt_deg": None if self.tilt_rad is None else float(np.degrees(self.tilt_rad)),
+                "planning_s": self.planning_s}
+
+
+def reachability_map(spec: PanelSpec, skills: dict[str, tuple[int, Skill]], settings: "WorkstationSettings",
+                     model: PandaModel | None = None, pod_cell: int = 0,
+                     slots: Sequence[SlotId] | None = None) -> list[SlotReach]:
+    """Plan every slot of ``spec`` (or ``slots``) at its nominal pose from the ready pose
+    with each ``skills`` entry (kind -> (demonstration id, skill)), as a job would: the
+    transplant with the pod of ``pod_cell`` and a full tray, the harvest into the
+    collection tray. One :class:`SlotReach` per (kind, slot), kinds in ``skills``' order."""
+    unknown = [k for k in skills if k not in TASK_KINDS]
+    if unknown:
+        raise DataError(f"reachability: unknown task kind(s) {unknown}; known: {list(TASK_KINDS)}")
+    model = model or PandaModel()
+    cell = settings.cell.cell_model(model, spec)
+    full_tray = [c for c in range(settings.cell.n_pod_cells) if c != pod_cell]
+    out = []
+    for kind, (demo_id, skill) in skills.items():
+        for sid in slots if slots is not None else spec.slot_ids():
+            T = spec.nominal_slot_pose(sid)
+            t0 = time.perf_counter()
+            try:
+                motion = plan_slot_task(model, Q_READY, skill, settings, T, cell,
+                                        settings.cell.panel_model(model, spec, sid, T),
+                                        pod_cell if kind == "transplant" else None, full_tray)
+            except (PlanningError, DataError) as e:
+                out.append(SlotReach(sid, kind, demo_id, False, str(e), planning_s=time.perf_counter() - t0))
+                continue
+            out.append(SlotReach(sid, kind, demo_id, True, turn_rad=motion.turn_rad, tilt_rad=motion.tilt_rad,
+                                 planning_s=time.perf_counter() - t0))
+    return out
+
+
+def render_map(spec: PanelSpec, reach: list[SlotReach]) -> str:
+    """The map as text: per task kind, the tubes as columns and the slots as rows (top
+    slot first, as the panel stands), ``ok`` or ``--``; then each refusal's reason."""
+    lines = []
+    for kind in dict.fromkeys(r.kind for r in reach):
+        mine = {r.slot_id: r for r in reach if r.kind == kind}
+        demo = next(iter(mine.values())).demonstration_id
+        served = sum(r.plannable for r in mine.values())
+        lines.append(f"{kind} (demonstration {demo}): {served} of {len(mine)} slots of panel {spec.name!r}")
+        lines.append("  slot " + "".join(f"{'tube ' + str(i):>8}" for i in range(len(spec.tubes))))
+        for j in reversed(range(max(t.n_slots for t in spec.tubes))):
+            cells = []
+            for i in range(len(spec.tubes)):
+                r = mine.get((i, j))
+                cells.append("" if r is None else "ok" if r.plannable else "--")
+            lines.append(f"  {j:>4} " + "".join(f"{c:>8}" for c in cells))
+        for r in mine.values():
+            if not r.plannable:
+                lines.append(f"  slot ({r.slot_id[0]}, {r.slot_id[1]}): {r.reason}")
+    return "\n".join(lines)

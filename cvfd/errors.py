@@ -42,6 +42,11 @@ class ContactForeseenError(PlanningError):
         self.what = what
 
 
+class FreeMoveBlockedError(PlanningError):
+    """A free-space move into an object's phase would touch the cell; another way in
+    (a standoff on the phase's first screw) may not."""
+
+
 class UnreachablePoseError(PlanningError):
     """The arm cannot reach a key pose (out of workspace or joint limits)."""
 

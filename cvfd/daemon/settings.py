@@ -171,6 +171,17 @@ class CellConfig(CellLayout):
         hand's body and the wrist are elsewhere: on the default panel's 60 deg tubes
         the demonstrated attitude touches the collar above, tilted by +15 deg it clears
         it. ``[0.0]``: never tilted.
+    other_ways_in : bool
+        Where no turn or tilt plans because the free-space move into a phase (the carry
+        to the slot, the way to the tray) would touch the cell, try those candidates
+        again with other ways in: the move checked against the panel where the slot
+        estimate puts it, at ``task_check_margin_m`` (as the demonstrated screws there
+        are), instead of the nominal panel at ``collision_margin_m``; then by way of each
+        standoff of ``approach_standoffs_m``. The demonstrated screws are unchanged.
+    approach_standoffs_m : tuple of float
+        The standoffs of ``other_ways_in``: the phase's first key pose moved back by each
+        of these distances (m, each in (0, 0.3], at most 4) along the phase's first
+        demonstrated motion, then straight in along that line.
     pod_seated_depth_m : float
         How deep a seated pod's top lies inside the slot's mouth, along the axis (m): a
         property of the pods and the tubes' seats, where the camera looks for it after
@@ -183,10 +194,19 @@ class CellConfig(CellLayout):
     task_check_margin_m: float = 0.005
     slot_turns_deg: tuple = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0)
     grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0, -5.0, 5.0, -10.0, 10.0, -20.0, 20.0)
+    other_ways_in: bool = True
+    approach_standoffs_m: tuple = (0.03, 0.06)
     pod_seated_depth_m: float = 0.02
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        standoffs = self.approach_standoffs_m
+        if (not isinstance(standoffs, (list, tuple)) or len(standoffs) > 4
+                or not all(isinstance(d, (int, float)) and not isinstance(d, bool) and 0.0 < d <= 0.3
+                           for d in standoffs)):
+            raise ConfigError(f"cell.approach_standoffs_m: expected up to 4 distances in (0, 0.3] m, "
+                              f"got {standoffs!r}")
+        object.__setattr__(self, "approach_standoffs_m", tuple(float(d) for d in standoffs))
         object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))
         object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
         if not 0.0 <= self.task_check_margin_m <= 0.05:
@@ -195,6 +215,11 @@ class CellConfig(CellLayout):
             raise ConfigError(f"cell.pod_seated_depth_m: expected (0, 0.1] m, got {self.pod_seated_depth_m!r}")
         if not 0.0 <= self.collision_margin_m <= 0.2:
             raise ConfigError(f"cell.collision_margin_m: expected 0..0.2 m, got {self.collision_margin_m!r}")
+
+    @property
+    def ways_in(self) -> tuple[float, ...] | None:
+        """What planning's ``other_ways_in`` gets: the standoffs (m), or None when off."""
+        return self.approach_standoffs_m if self.other_ways_in else None
 
     @property
     def slot_turns_rad(self) -> tuple[float, ...]:

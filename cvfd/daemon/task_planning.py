@@ -54,7 +54,7 @@ def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, setting
     return plan_task(model, q_start, skill, objects, settings.planning, settings.time_scaling, cell=cell,
                      panel=panel, turns_rad=cell_cfg.slot_turns_rad if turns_rad is None else turns_rad,
                      tilts_rad=cell_cfg.grasp_tilts_rad, first=first, tray=tray, pod_size_m=cell_cfg.pod_size_m,
-                     collection=collection)
+                     collection=collection, other_ways_in=cell_cfg.ways_in)
 
 
 @dataclass(frozen=True)

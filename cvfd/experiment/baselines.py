@@ -57,6 +57,8 @@ class PlanningOptions:
     slot_turns_rad: tuple[float, ...] = (0.0,)
     #: cvfd only: the grasp tilts about the hand's closing axis it may try (rad; see plan_task).
     grasp_tilts_rad: tuple[float, ...] = (0.0,)
+    #: cvfd only: other ways into a phase it may try (standoffs, m; None: never; see plan_task).
+    other_ways_in: tuple[float, ...] | None = None
 
 
 Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, PlanningOptions], "MotionPlan | Replay"]
@@ -65,7 +67,8 @@ Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, 
 def plan_cvfd(demo, skill, task, model, q_start, options: PlanningOptions) -> MotionPlan:
     return plan_task(model, q_start, skill, task.objects, options.rmrc, options.time_scaling, cell=options.cell,
                      panel=options.panel, turns_rad=options.slot_turns_rad, tilts_rad=options.grasp_tilts_rad,
-                     tray=options.tray, pod_size_m=options.pod_size_m, collection=options.collection)
+                     tray=options.tray, pod_size_m=options.pod_size_m, collection=options.collection,
+                     other_ways_in=options.other_ways_in)
 
 
 def _stretches(skill: Skill, n_samples: int) -> list[tuple[int, int, GripperAction | None, float | None, str]]:

@@ -332,7 +332,8 @@ class Experiment:
                                   tray=self.cell.tray_model(self.model, TRIAL_POD_CELL) if task == "transplant" else None,
                                   collection=self.cell.collection_tray_model(self.model) if task == "harvest" else None,
                                   pod_size_m=self.cell.pod_size_m,
-                                  slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad)
+                                  slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad,
+                                  other_ways_in=self.cell.ways_in)
         for k, (method, planner) in enumerate(self.planners.items()):
             session = first if (k == 0 and first is not None) else _session(spec, seed, self.config,
                                                                             conditions=conditions)

@@ -19,6 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import (
+    FreeMoveBlockedError,
     ContactForeseenError,
     JointLimitError,
     PlanningError,
@@ -99,6 +100,7 @@ def plan_motion(
     tray: CellModel | None = None,
     held: Obstacle | None = None,
     collection: CellModel | None = None,
+    ways_in: Sequence[float] | None = None,
 ) -> MotionPlan:
     """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad.
 
@@ -122,7 +124,13 @@ def plan_motion(
     too (the screw: it may leave the margin of the tray it comes from). A free-space move
     with something grasped but not modelled (a harvested plant) checks the arm and hand
     against ``cell`` likewise; the way into the collection tray leaves its solid block
-    to ``collection``.
+    to ``collection``. ``ways_in``: None, the free-space moves into a phase as above;
+    a sequence of distances (m), other ways in where that move would touch the cell
+    (:class:`_FreeMove`): the move checked against the phase's own model (the panel where
+    the estimate puts it, at the task's margin) instead of the cell's nominal copy of
+    it, then by way of a standoff, the phase's first key pose moved back by each
+    distance in turn along the phase's first demonstrated motion, and in along that
+    line. The demonstrated screws stay as they are.
 
     The limits check at 1 kHz always runs (a failed one raises); the check of the
     TCP's deviation from the screws costs one forward kinematics per millisecond of
@@ -146,48 +154,123 @@ def plan_motion(
     for n, wp in enumerate(plan.waypoints):
         kind = "screw" if not wp.enters_phase else "free"
         label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
-        path = follower.follow(q, T_from, wp.T_w_tcp, label=label)
         carrying.append(not hand_empty)  # during the motion that comes here
-        if wp.enters_phase and hand_empty and cell is not None:
-            if cell.joint_line_contact(q, path.q[-1]) is None:
-                path = joint_line(q, path.q[-1], T_from, wp.T_w_tcp, f"{n}: joint move to {wp.object_name}")
-            else:
-                contact = path_contact(cell, path.q)
-                if contact is not None:
-                    raise PlanningError(f"{label}: the free-space move would bring {contact} into contact "
-                                        f"(cvfd's model of the cell), by the straight joint line and by the screw")
-        elif wp.enters_phase and not hand_empty:
-            # The carry: what the hand holds leaves where it came from (the sapling tray,
-            # the slot's collars), and keeps clear of everything else; the hand may go
-            # into the collection tray's opening (the tray's phase checks its walls).
-            for model_here in (m for m in (cell, tray) if m is not None):
-                if wp.object_name == "tray":
-                    model_here = model_here.without(("collection_tray",))
-                contact = path_contact(model_here.holding(held, may_touch=("sapling_tray",)), path.q, leaving=True)
-                if contact is not None:
-                    what = f"the {held.name}" if held is not None else "what it grasped"
-                    raise PlanningError(f"{label}: the free-space move with {what} in the hand would bring "
-                                        f"{contact} into contact (cvfd's model of the cell)")
+        model_here, what = checks.get(wp.object_name, (None, ""))
+        move = _FreeMove(follower, cell, tray, held, hand_empty, wp.object_name)
+        if not wp.enters_phase:
+            paths = [follower.follow(q, T_from, wp.T_w_tcp, label=label)]
+        elif ways_in is None:
+            paths = [move.checked(q, T_from, wp.T_w_tcp, label)]
+        else:
+            paths = move.other_way_in(q, T_from, wp.T_w_tcp, label, model_here, _approach_direction(plan, n),
+                                      ways_in)
         if wp.action is GripperAction.GRASP:
             hand_empty = False
         elif wp.action is GripperAction.RELEASE:
             hand_empty = True
         # Every motion at an object (the way in and the demonstrated screws), checked as
         # soon as it is planned: a refused pod's phase costs no slot phase.
-        model_here, what = checks.get(wp.object_name, (None, ""))
-        if model_here is not None:
+        for path in paths if model_here is not None else ():
             contact = path_contact(model_here.holding(held if carrying[-1] else None), path.q)
             if contact is not None:
                 raise ContactForeseenError(f"{path.label}: the demonstrated motion would bring {contact} into "
                                            f"contact (cvfd's model of the {what}); this {wp.object_name} cannot be "
                                            f"done with this demonstration", what)
-        steps.append(PlannedStep(path, not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
-        q, T_from = path.q[-1], wp.T_w_tcp
+        steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
+        steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
+        q, T_from = paths[-1].q[-1], wp.T_w_tcp
     trajectory = time_scale([s.path for s in steps], model.limits, time_scaling)
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
     report.raise_if_violated()
     return MotionPlan(tuple(steps), trajectory, report, planning_time)
+
+
+@dataclass(frozen=True)
+class _FreeMove:
+    """How :func:`plan_motion` makes and checks a free-space move into an object's phase
+    (``object_name``): with an empty hand, the straight joint line where it keeps clear
+    of ``cell``, else the screw if that does; with something in the hand, the screw,
+    with the held thing, clear of ``cell`` and ``tray`` (it may leave the sapling tray;
+    the way into the collection tray leaves its solid block to the tray's phase)."""
+
+    follower: ScrewFollower
+    cell: CellModel | None
+    tray: CellModel | None
+    held: Obstacle | None
+    hand_empty: bool
+    object_name: str
+
+    def checked(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, label: str,
+                near: CellModel | None = None) -> JointPath:
+        """The move from joint angles ``q`` (at ``T_from``) to TCP pose ``T_to``; raises
+        FreeMoveBlockedError when it would touch the cell. ``near``: a closer model of
+        some of the cell's obstacles that the caller checks the move against; the
+        cell's own copies of them are then left out here."""
+        cell = self.cell
+        if cell is not None and near is not None:
+            cell = cell.without(o.name for o in near.obstacles)
+        path = self.follower.follow(q, T_from, T_to, label=label)
+        if self.hand_empty:
+            if cell is None:
+                return path
+            if cell.joint_line_contact(q, path.q[-1]) is None:
+                return joint_line(q, path.q[-1], T_from, T_to, f"{label.split(':')[0]}: joint move to "
+                                                               f"{self.object_name}")
+            contact = path_contact(cell, path.q)
+            if contact is not None:
+                raise FreeMoveBlockedError(f"{label}: the free-space move would bring {contact} into contact "
+                                           f"(cvfd's model of the cell), by the straight joint line and by the screw")
+            return path
+        for model_here in (m for m in (cell, self.tray) if m is not None):
+            if self.object_name == "tray":
+                model_here = model_here.without(("collection_tray",))
+            contact = path_contact(model_here.holding(self.held, may_touch=("sapling_tray",)), path.q, leaving=True)
+            if contact is not None:
+                what = f"the {self.held.name}" if self.held is not None else "what it grasped"
+                raise FreeMoveBlockedError(f"{label}: the free-space move with {what} in the hand would bring "
+                                           f"{contact} into contact (cvfd's model of the cell)")
+        return path
+
+    def other_way_in(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, label: str, near: CellModel | None,
+                     direction: np.ndarray | None, standoffs_m: Sequence[float]) -> list[JointPath]:
+        """The move to ``T_to`` checked against ``near`` (the phase's own model, which
+        the caller checks it against) in place of the cell's copy of those obstacles;
+        or, where that still touches, by way of ``T_to`` moved back ``d`` (m) along the
+        unit ``direction`` (3,) base frame, the phase's first demonstrated motion, for
+        each ``d`` of ``standoffs_m`` in turn, then straight in along that line. Raises
+        the first FreeMoveBlockedError when none clears."""
+        try:
+            return [self.checked(q, T_from, T_to, label, near)]
+        except FreeMoveBlockedError as blocked:
+            if direction is None:
+                raise
+            for d in standoffs_m:
+                T_via = pin.SE3(T_to.rotation, T_to.translation - d * direction)
+                try:
+                    to_via = self.checked(q, T_from, T_via, f"{label} by a standoff {d * 1e3:.0f} mm back", near)
+                    return [to_via, self.checked(to_via.q[-1], T_via, T_to, f"{label} from the standoff", near)]
+                except PlanningError:
+                    continue
+            raise blocked
+
+
+#: A phase's first demonstrated motion shorter than this (m) gives no approach line.
+MIN_APPROACH_LINE_M = 0.005
+
+
+def _approach_direction(plan: TaskPlan, n: int) -> np.ndarray | None:
+    """(3,) unit vector, base frame: from the phase entry ``plan.waypoints[n]`` towards
+    the first of the phase's later key poses at least :data:`MIN_APPROACH_LINE_M` away
+    (the line the demonstration goes in along); None when the phase has none."""
+    entry = plan.waypoints[n]
+    for wp in plan.waypoints[n + 1:]:
+        if wp.enters_phase:
+            break
+        d = wp.T_w_tcp.translation - entry.T_w_tcp.translation
+        if np.linalg.norm(d) >= MIN_APPROACH_LINE_M:
+            return d / np.linalg.norm(d)
+    return None
 
 
 def plan_task(
@@ -206,6 +289,7 @@ def plan_task(
     tray: CellModel | None = None,
     pod_size_m: tuple[float, float] | None = None,
     collection: CellModel | None = None,
+    other_ways_in: Sequence[float] | None = None,
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_w_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
@@ -224,6 +308,9 @@ def plan_task(
     them); ``pod_size_m``: (width, height) of the pod, held from the grasp on at the
     pose the transferred grasp puts it in the hand (:func:`plan_motion`'s ``held``).
     ``collection``: the collection tray's floor and walls (a harvest's tray phase).
+    ``other_ways_in``: when no candidate plans, those whose free-space move into a phase
+    was blocked are tried again with :func:`plan_motion`'s other ways in (its
+    ``ways_in``: these standoffs, m); None: never.
 
     Raises
     ------
@@ -241,28 +328,45 @@ def plan_task(
     tilted = {tilt: tilt_grasp(skill, tilt) if tilt else skill for _, tilt in candidates}  # once per tilt
     why = []
     tray_refused: set[float] = set()  # the pod's phase does not turn with the slot
-    for turn, tilt in candidates:
-        if tilt in tray_refused:
-            continue
+
+    def attempt(turn: float, tilt: float, ways_in: Sequence[float] | None) -> MotionPlan:
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
         plan = transfer(tilted[tilt], TaskInstance(turned))
+        motion = plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel, tray=tray,
+                             held=_held_pod(plan, objects, pod_size_m), collection=collection,
+                             ways_in=ways_in)
+        return replace(motion, turn_rad=turn, tilt_rad=tilt)
+
+    for turn, tilt in candidates:
+        if tilt in tray_refused:
+            continue
         try:
-            motion = plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel, tray=tray,
-                                 held=_held_pod(plan, objects, pod_size_m), collection=collection)
+            return attempt(turn, tilt, None)
         except PlanningError as e:
             why.append((turn, tilt, e))
             if refused_by_tray(e):
                 tray_refused.add(tilt)
-            continue
-        return replace(motion, turn_rad=turn, tilt_rad=tilt)
-    if len(why) == 1:
+    # Only then another way in: the demonstrated one serves most slots, and faster.
+    blocked = [(turn, tilt) for turn, tilt, e in why if isinstance(e, FreeMoveBlockedError)]
+    by_standoff: Counter[str] = Counter()
+    for turn, tilt in blocked if other_ways_in is not None else ():
+        try:
+            return attempt(turn, tilt, other_ways_in)
+        except PlanningError as e:
+            by_standoff[_refusal_kind(e)] += 1
+    if len(why) == 1 and not by_standoff:
         raise why[0][2]
     turn, tilt, e = why[0]
     others = Counter(_refusal_kind(e) for _, _, e in why[1:])
     summary = (f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
                f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {e}. The others: "
                + ", ".join(f"{n} {kind}" for kind, n in others.most_common()))
+    if by_standoff:
+        summary += (f". Another way in (checked against the panel where the estimate puts it; standoffs "
+                    f"{', '.join(f'{d * 1e3:.0f}' for d in other_ways_in or ())} mm back) "
+                    f"{sum(by_standoff.values())} tried: "
+                    + ", ".join(f"{n} {kind}" for kind, n in by_standoff.most_common()))
     in_the_way = {r.what for _, _, r in why if isinstance(r, ContactForeseenError)}
     if "sapling tray" in in_the_way:  # what the caller can change: another pod
         raise ContactForeseenError(summary, "sapling tray")

@@ -268,7 +268,7 @@ class Experiment:
     def _look(self, session, spec: PanelSpec, sid: SlotId):
         """Look at the slot; returns (look, whether the arm is back at the ready pose)."""
         look = look_at_slot(session.robot, session.camera, self.model, slot_prior(spec, sid), self.segmenter,
-                            ViewConfig(), time_scaling=self.time_scaling)
+                            ViewConfig(), time_scaling=self.time_scaling, cell=self.cell.cell_model(self.model, spec))
         try:
             move_to_ready(session.robot, self.model, self.time_scaling)
         except CvfdError:

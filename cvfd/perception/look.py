@@ -165,12 +165,13 @@ def capture_view(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPri
 
 def look_at_slot(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPrior, segmenter: Segmenter,
                  view: ViewConfig = ViewConfig(), planning: RmrcConfig = RmrcConfig(),
-                 time_scaling: TimeScalingConfig = TimeScalingConfig()) -> Look:
-    """Move to the first view of ``prior``'s slot that works, capture and estimate."""
+                 time_scaling: TimeScalingConfig = TimeScalingConfig(), cell: CellModel | None = None) -> Look:
+    """Move to the first view of ``prior``'s slot that works, capture and estimate
+    (``cell``: every move checked against it, as :func:`capture_view`)."""
     look = Look(None)
     for candidate in view_candidates(view):
         try:
-            capture = capture_view(robot, camera, model, prior, candidate, planning, time_scaling)
+            capture = capture_view(robot, camera, model, prior, candidate, planning, time_scaling, cell=cell)
         except (PlanningError, CameraError) as e:
             look.refusals.append(f"{view_label(candidate)}: {e}")
             continue

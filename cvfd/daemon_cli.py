@@ -172,9 +172,25 @@ def cmd_demo_show(args) -> int:
 def cmd_demo_activate(args) -> int:
     demonstration_path(args, args.id)  # a typed error for an unknown id
     with _store(args) as store:
-        store.activate_demonstration(args.id)
-        record = store.active_demonstration(next(r.kind for r in store.demonstrations() if r.id == args.id))
-    print(f"demonstration {record.id} is now the active {record.kind} demonstration")
+        store.activate_demonstration(args.id, alongside=args.alongside)
+        kind = next(r.kind for r in store.demonstrations() if r.id == args.id)
+        active = [r.id for r in store.active_demonstrations(kind)]
+    if len(active) == 1:
+        print(f"demonstration {args.id} is now the active {kind} demonstration")
+    else:
+        print(f"the active {kind} demonstrations are now {', '.join(str(i) for i in active)}: each slot is "
+              "planned with the one taught nearest to it first")
+    return 0
+
+
+def cmd_demo_deactivate(args) -> int:
+    demonstration_path(args, args.id)
+    with _store(args) as store:
+        kind = next(r.kind for r in store.demonstrations() if r.id == args.id)
+        store.deactivate_demonstration(args.id)
+        active = [r.id for r in store.active_demonstrations(kind)]
+    left = ", ".join(str(i) for i in active) if active else "none (teach one, or activate a registered one)"
+    print(f"demonstration {args.id} is no longer active; active {kind} demonstrations: {left}")
     return 0
 
 
@@ -195,9 +211,8 @@ def cmd_panel_check(args) -> int:
     import json
 
     from cvfd.config import load_config
-    from cvfd.daemon.task_planning import reachability_map, render_map
+    from cvfd.daemon.task_planning import TaughtSkill, reachability_map, render_map, taught_skill
     from cvfd.skill.demo_io import read_demonstration
-    from cvfd.skill.skill import learn_skill
 
     cfg = load_config(args.config)
     spec = _panel_spec(cfg, args.spec)
@@ -211,16 +226,15 @@ def cmd_panel_check(args) -> int:
                     raise DataError(f"no demonstration {demo_id} in the store (cvfd demo list shows them)")
                 chosen.append(record)
         else:
-            chosen = [r for r in (store.active_demonstration(k) for k in ("transplant", "harvest")) if r is not None]
+            chosen = [r for k in ("transplant", "harvest") for r in store.active_demonstrations(k)]
     if args.kind:
         chosen = [r for r in chosen if r.kind == args.kind]
     if not chosen:
         raise DataError("no demonstration to check: teach one (cvfd teach transplant|harvest), or name one with "
                         "--demo ID (cvfd demo list)")
-    kinds = [r.kind for r in chosen]
-    if len(set(kinds)) < len(kinds):
-        raise DataError(f"--demo: one demonstration per task kind, got kinds {kinds}")
-    skills = {r.kind: (r.id, learn_skill(read_demonstration(r.path), cfg.skill)) for r in chosen}
+    skills: dict[str, list[TaughtSkill]] = {}
+    for r in chosen:
+        skills.setdefault(r.kind, []).append(taught_skill(r.id, read_demonstration(r.path), cfg.skill))
     reach = reachability_map(spec, skills, cfg.workstation_settings())
     if args.json:
         print(json.dumps({"panel": spec.name, "slots": [r.to_json() for r in reach]}, indent=1))
@@ -319,12 +333,12 @@ def add_commands(sub, demo_sub) -> None:
     pnsub = pn.add_subparsers(dest="panel_command", required=True, metavar="ACTION")
     pk = pnsub.add_parser("check", help="reachability map: which slots the active demonstrations serve",
                           description="Plans every slot of SPEC at its nominal pose from the ready pose with "
-                          "the active transplant and harvest demonstrations (or the ones named), exactly as a job "
-                          "plans them, and prints the map with each refusal's reason. Exit 1 if any slot is not "
+                          "the active transplant and harvest demonstrations (or the ones named; several of a kind: "
+                          "the one taught nearest to the slot first), exactly as a job plans them, and prints the map with each refusal's reason. Exit 1 if any slot is not "
                           "served: teach a second demonstration nearer to those slots.")
     pk.add_argument("spec", help="panel spec file, or a name the daemon resolves ([daemon] panels_dir)")
-    pk.add_argument("--demo", type=int, action="append", help="check this registered demonstration (repeatable: "
-                    "one per task kind) instead of the active one")
+    pk.add_argument("--demo", type=int, action="append", help="check this registered demonstration instead of "
+                    "the active ones (repeatable)")
     pk.add_argument("--kind", choices=["transplant", "harvest"], help="only this task kind")
     pk.add_argument("--json", action="store_true", help="machine-readable map")
     pk.set_defaults(func=cmd_panel_check)
@@ -337,7 +351,13 @@ def add_commands(sub, demo_sub) -> None:
     dsh.set_defaults(func=cmd_demo_show)
     da = demo_sub.add_parser("activate", help="make a registered demonstration the active one of its kind")
     da.add_argument("id", type=int)
+    da.add_argument("--alongside", action="store_true",
+                    help="keep the kind's other active demonstrations: a job plans each slot with the one taught "
+                         "nearest to it first, then the others (e.g. one taught high, one low)")
     da.set_defaults(func=cmd_demo_activate)
+    dd = demo_sub.add_parser("deactivate", help="take a demonstration out of the active ones (it stays registered)")
+    dd.add_argument("id", type=int)
+    dd.set_defaults(func=cmd_demo_deactivate)
 
 
 __all__ = ["add_commands", "build_workstation"]

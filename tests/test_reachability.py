@@ -12,7 +12,7 @@ import pytest
 from cvfd.cli import main
 from cvfd.config import load_config
 from cvfd.daemon.store import Store
-from cvfd.daemon.task_planning import reachability_map, render_map
+from cvfd.daemon.task_planning import TaughtSkill, reachability_map, render_map
 from cvfd.errors import PlanningError
 from cvfd.experiment.baselines import PlanningOptions, plan_cvfd
 from cvfd.panel import DEFAULT_PANEL_PATH, load_panel_spec
@@ -42,7 +42,8 @@ def far_panel():
 
 @pytest.fixture(scope="module")
 def far_map(far_panel, skill):
-    return reachability_map(far_panel, {"transplant": (7, skill)}, CFG.workstation_settings(), slots=SAMPLE)
+    return reachability_map(far_panel, {"transplant": [TaughtSkill(7, skill)]}, CFG.workstation_settings(),
+                            slots=SAMPLE)
 
 
 def _bench_plans(spec, sid, skill, model) -> bool:

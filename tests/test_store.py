@@ -341,7 +341,7 @@ def _version_2_store(path: Path) -> None:
 def test_version_2_store_is_migrated_keeping_every_record(db):
     _version_2_store(db)
     with Store(db) as s:
-        assert s.schema_version() == SCHEMA_VERSION == 4
+        assert s.schema_version() == SCHEMA_VERSION == 5
         assert s.integrity_check() == ["ok"]
         assert s.conn.execute("PRAGMA foreign_key_check").fetchall() == []
         assert s.conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1  # back on after the migration

@@ -21,7 +21,7 @@ import threading
 from contextlib import AbstractContextManager
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -30,7 +30,7 @@ from cvfd.daemon.machine import WorkstationMachine
 from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
-from cvfd.daemon.task_planning import plan_slot_task
+from cvfd.daemon.task_planning import TaughtSkill, plan_slot_task, plan_with_demonstrations
 from cvfd.daemon.store import SLOT_EMPTY, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
 from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
 from cvfd.hal.factory import Devices
@@ -49,7 +49,6 @@ from cvfd.planning.planner import MotionPlan, refused_by_tray
 from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
-from cvfd.skill.skill import Skill
 
 
 class JobHost(Protocol):
@@ -112,11 +111,11 @@ class JobRunner:
         #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
         self._seen_from: dict[SlotId, tuple[Any, SlotId]] = {}
 
-    def new_job(self, panel_id: str, spec: PanelSpec, kind: str, demonstration_id: int, skill: Skill) -> Job:
+    def new_job(self, panel_id: str, spec: PanelSpec, kind: str, demonstrations: Sequence[TaughtSkill]) -> Job:
         """The job for a panel that arrives (call with :attr:`job_lock` held)."""
         self.abort_requested = False
         self._seen_from = {}
-        self.last_job = self.job = Job(panel_id, spec, kind, demonstration_id, skill)
+        self.last_job = self.job = Job(panel_id, spec, kind, tuple(demonstrations))
         self.place_job_panel(self.job, spec)
         return self.job
 
@@ -361,7 +360,8 @@ class JobRunner:
         else:
             self.host.fire(self.machine.plan_failed, "; ".join(tried))
             return
-        job.grasp_by_tube[work.slot_id[0]] = (work.motion.turn_rad, work.motion.tilt_rad)
+        assert work.demonstration_id is not None
+        job.grasp_by_tube[(work.slot_id[0], work.demonstration_id)] = (work.motion.turn_rad, work.motion.tilt_rad)
         work.task_motion = work.motion
         self.host.fire(self.machine.planned)
 
@@ -373,10 +373,15 @@ class JobRunner:
         assert job is not None
 
         def plan(turns_rad):
-            with work.timer.wall("planning"):
-                return plan_slot_task(self.model, robot.state().q, job.skill, self.settings, work.T_base_slot,
+            def plan_one(taught: TaughtSkill) -> MotionPlan:
+                return plan_slot_task(self.model, robot.state().q, taught.skill, self.settings, work.T_base_slot,
                                       job.cell, panel, pod_cell, cells_left, turns_rad,
-                                      first=job.grasp_by_tube.get(work.slot_id[0]))
+                                      first=job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id)))
+
+            with work.timer.wall("planning"):
+                used, motion = plan_with_demonstrations(job.demonstrations, work.T_base_slot, plan_one)
+            work.demonstration_id = used.demonstration_id
+            return motion
 
         try:
             # From here, only at the first turn: trying every turn costs more than the
@@ -397,7 +402,8 @@ class JobRunner:
         if not recovering:
             with self.host.locked_store() as store:
                 try:
-                    work.task_id = store.begin_task(work.panel_id, work.slot_id, job.kind, job.demonstration_id)
+                    work.task_id = store.begin_task(work.panel_id, work.slot_id, job.kind,
+                                                    work.demonstration_id or job.demonstration_id)
                 except StoreError as e:
                     self.host.fire(self.machine.grasp_failed, f"refused by the store: {e}")
                     return

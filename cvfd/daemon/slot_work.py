@@ -25,6 +25,7 @@ from cvfd.hal.protocols import Robot
 from cvfd.panel import PanelSpec, SlotId
 from cvfd.planning.cell_model import CellModel
 from cvfd.skill.skill import Skill
+from cvfd.daemon.task_planning import TaughtSkill
 
 #: Phases a task's time is charged to (wall clock unless marked robot).
 WALL_PHASES = ("capture", "slot_fit", "planning", "observe")
@@ -106,15 +107,27 @@ class Job:
     panel_id: str
     spec: PanelSpec
     kind: str
-    demonstration_id: int
-    skill: Skill
+    #: The kind's active demonstrations, the newest first: each slot is planned with the
+    #: one that fits it best first (:func:`cvfd.daemon.task_planning.plan_with_demonstrations`).
+    demonstrations: tuple[TaughtSkill, ...]
     #: The obstacles free-space moves are checked against (None: screws only).
     cell: CellModel | None = None
     #: The same, on the plan-ahead thread's own robot model.
     cell_ahead: CellModel | None = None
-    #: Tube index -> the (turn, tilt) (rad) the last task on that tube planned at: tried
-    #: first on its next slot (a tube's slots are alike; a refusal costs every candidate).
-    grasp_by_tube: dict[int, tuple[float, float]] = field(default_factory=dict)
+    #: (tube index, demonstration id) -> the (turn, tilt) (rad) the last task on that tube
+    #: planned at with that demonstration: tried first on its next slot (a tube's slots
+    #: are alike; a refusal costs every candidate).
+    grasp_by_tube: dict[tuple[int, int], tuple[float, float]] = field(default_factory=dict)
+    @property
+    def demonstration_id(self) -> int:
+        """The newest active demonstration's id (the job's own, in events)."""
+        return self.demonstrations[0].demonstration_id
+
+    @property
+    def skill(self) -> Skill:
+        """The newest active demonstration's skill."""
+        return self.demonstrations[0].skill
+
     #: Harvest: how the panel moved since its slots were estimated (base frame; None:
     #: not measured, or within the registration's repeatability). Applied to their poses.
     T_moved_since_planting: pin.SE3 | None = None
@@ -132,6 +145,8 @@ class SlotWork:
     estimate: Any = None
     T_base_slot: Any = None
     pod_cell: int | None = None
+    #: The demonstration the task's motion was planned with (None: not planned yet).
+    demonstration_id: int | None = None
     #: The slot whose image gave this slot's estimate (reuse_views), None: its own.
     seen_from: SlotId | None = None
     motion: Any = None

@@ -251,7 +251,13 @@ _MIGRATION_4 = """
 ALTER TABLE panels ADD COLUMN pose_json TEXT;
 """
 
-MIGRATIONS: tuple[str, ...] = (_MIGRATION_1, _MIGRATION_2, _MIGRATION_3, _MIGRATION_4)
+#: Version 5: several active demonstrations of a kind (a job plans each slot with the
+#: one taught nearest to it first): the one-active-per-kind index goes.
+_MIGRATION_5 = """
+DROP INDEX demonstrations_one_active_per_kind;
+"""
+
+MIGRATIONS: tuple[str, ...] = (_MIGRATION_1, _MIGRATION_2, _MIGRATION_3, _MIGRATION_4, _MIGRATION_5)
 #: The schema version this code writes.
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -792,24 +798,41 @@ class Store:
             )
             return int(cur.lastrowid)
 
-    def activate_demonstration(self, demonstration_id: int) -> None:
-        """Make a registered demonstration the active one of its kind."""
+    def activate_demonstration(self, demonstration_id: int, alongside: bool = False) -> None:
+        """Make a registered demonstration the active one of its kind, or with
+        ``alongside`` one more active one (a job plans each slot with the active
+        demonstration that fits it best: e.g. one taught high, one low)."""
         _check_id(demonstration_id, "demonstration id")
         with self._transaction() as conn:
             row = conn.execute("SELECT kind FROM demonstrations WHERE id = ?", (demonstration_id,)).fetchone()
             if row is None:
                 raise StoreError(f"unknown demonstration {demonstration_id}")
-            conn.execute("UPDATE demonstrations SET active = 0 WHERE kind = ? AND active = 1", (row[0],))
+            if not alongside:
+                conn.execute("UPDATE demonstrations SET active = 0 WHERE kind = ? AND active = 1", (row[0],))
             conn.execute("UPDATE demonstrations SET active = 1 WHERE id = ?", (demonstration_id,))
 
-    def active_demonstration(self, kind: str) -> DemonstrationRecord | None:
-        """The active demonstration of the kind, or None if none is registered."""
+    def deactivate_demonstration(self, demonstration_id: int) -> None:
+        """Take a demonstration out of its kind's active ones (it stays registered)."""
+        _check_id(demonstration_id, "demonstration id")
+        with self._transaction() as conn:
+            cur = conn.execute("UPDATE demonstrations SET active = 0 WHERE id = ?", (demonstration_id,))
+            if cur.rowcount == 0:
+                raise StoreError(f"unknown demonstration {demonstration_id}")
+
+    def active_demonstrations(self, kind: str) -> list[DemonstrationRecord]:
+        """The active demonstrations of the kind, the newest first (empty if none)."""
         _check_choice(kind, TASK_KINDS, "demonstration kind")
         rows = self._read(
-            "SELECT id, kind, path, active, created_at FROM demonstrations WHERE kind = ? AND active = 1",
+            "SELECT id, kind, path, active, created_at FROM demonstrations WHERE kind = ? AND active = 1 "
+            "ORDER BY id DESC",
             (kind,),
         )
-        return self._demo_record(rows[0]) if rows else None
+        return [self._demo_record(r) for r in rows]
+
+    def active_demonstration(self, kind: str) -> DemonstrationRecord | None:
+        """The newest active demonstration of the kind, or None if none is active."""
+        active = self.active_demonstrations(kind)
+        return active[0] if active else None
 
     def demonstrations(self, kind: str | None = None) -> list[DemonstrationRecord]:
         """Registered demonstrations (of one kind, or all), oldest first."""

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -24,12 +24,70 @@ from cvfd.panel import PanelSpec, SlotId
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.planner import MotionPlan, plan_task
 from cvfd.planning.robot_model import Q_READY, PandaModel
-from cvfd.skill.skill import Skill
+from cvfd.skill.skill import Skill, SkillConfig, learn_skill
 
 if TYPE_CHECKING:  # the workstation imports this module
     from cvfd.daemon.workstation import WorkstationSettings
+    from cvfd.skill.demonstration import Demonstration
 
 TASK_KINDS = ("transplant", "harvest")
+#: How much a radian of difference between two slots' axes counts against a
+#: demonstration's fit, in metres of distance between their mouths (m/rad).
+FIT_M_PER_RAD = 0.2
+
+
+@dataclass(frozen=True)
+class TaughtSkill:
+    """One active demonstration of a task: its store id, its skill, and the slot pose it
+    was taught on (``T_base_slot``, base frame; None if it had none)."""
+
+    demonstration_id: int
+    skill: Skill
+    T_base_slot: pin.SE3 | None = None
+
+
+def taught_skill(demonstration_id: int, demo: "Demonstration", config: SkillConfig = SkillConfig()) -> TaughtSkill:
+    """The :class:`TaughtSkill` of a demonstration (learned with ``config``): its slot is
+    the task instance's ``slot`` object."""
+    return TaughtSkill(demonstration_id, learn_skill(demo, config), demo.task.objects.get("slot"))
+
+
+def demonstration_fit(taught: TaughtSkill, T_base_slot: pin.SE3) -> float:
+    """How far ``T_base_slot`` lies from the slot ``taught`` was shown on: distance of the
+    mouths (m) plus :data:`FIT_M_PER_RAD` per radian between the axes (lower fits
+    better; infinite when the demonstration has no slot)."""
+    if taught.T_base_slot is None:
+        return float("inf")
+    d = float(np.linalg.norm(taught.T_base_slot.translation - T_base_slot.translation))
+    cos = float(np.clip(taught.T_base_slot.rotation[:, 2] @ T_base_slot.rotation[:, 2], -1.0, 1.0))
+    return d + FIT_M_PER_RAD * float(np.arccos(cos))
+
+
+def by_fit(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3) -> list[TaughtSkill]:
+    """``taught`` best fitting first (:func:`demonstration_fit`; ties in the given order)."""
+    return sorted(taught, key=lambda t: demonstration_fit(t, T_base_slot))
+
+
+def plan_with_demonstrations(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3,
+                             plan_one: Callable[[TaughtSkill], MotionPlan]) -> tuple[TaughtSkill, MotionPlan]:
+    """Try ``plan_one`` with each demonstration, the best fitting to ``T_base_slot``
+    first, and return the first that plans with its motion. When none does, raises the
+    best-fitting one's PlanningError (its type, e.g. a tray refusal, kept) with each
+    other's reason appended; DataError where no demonstration is given."""
+    if not taught:
+        raise DataError("no active demonstration to plan with")
+    errors: list[tuple[TaughtSkill, PlanningError]] = []
+    for t in by_fit(taught, T_base_slot):
+        try:
+            return t, plan_one(t)
+        except PlanningError as e:
+            errors.append((t, e))
+    first, error = errors[0]
+    if len(errors) == 1:
+        raise error
+    others = "; ".join(f"demonstration {t.demonstration_id}: {e}" for t, e in errors[1:])
+    error.args = (f"demonstration {first.demonstration_id} (the best fit): {error}. Also tried {others}",)
+    raise error
 
 
 def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, settings: "WorkstationSettings",
@@ -80,13 +138,16 @@ class SlotReach:
                 "planning_s": self.planning_s}
 
 
-def reachability_map(spec: PanelSpec, skills: dict[str, tuple[int, Skill]], settings: "WorkstationSettings",
+def reachability_map(spec: PanelSpec, skills: dict[str, Sequence[TaughtSkill]], settings: "WorkstationSettings",
                      model: PandaModel | None = None, pod_cell: int = 0,
                      slots: Sequence[SlotId] | None = None) -> list[SlotReach]:
     """Plan every slot of ``spec`` (or ``slots``) at its nominal pose from the ready pose
-    with each ``skills`` entry (kind -> (demonstration id, skill)), as a job would: the
+    with the demonstrations of each kind in ``skills`` (kind -> its active ones), as a
+    job would (:func:`plan_with_demonstrations`: the best fitting first): the
     transplant with the pod of ``pod_cell`` and a full tray, the harvest into the
-    collection tray. One :class:`SlotReach` per (kind, slot), kinds in ``skills``' order."""
+    collection tray. One :class:`SlotReach` per (kind, slot), kinds in ``skills``'
+    order; its ``demonstration_id`` is the one that served the slot (refused: the best
+    fitting one)."""
     unknown = [k for k in skills if k not in TASK_KINDS]
     if unknown:
         raise DataError(f"reachability: unknown task kind(s) {unknown}; known: {list(TASK_KINDS)}")
@@ -94,37 +155,47 @@ def reachability_map(spec: PanelSpec, skills: dict[str, tuple[int, Skill]], sett
     cell = settings.cell.cell_model(model, spec)
     full_tray = [c for c in range(settings.cell.n_pod_cells) if c != pod_cell]
     out = []
-    for kind, (demo_id, skill) in skills.items():
+    for kind, taught in skills.items():
         for sid in slots if slots is not None else spec.slot_ids():
             T = spec.nominal_slot_pose(sid)
+            panel = settings.cell.panel_model(model, spec, sid, T)
+
+            def plan_one(t: TaughtSkill) -> MotionPlan:
+                return plan_slot_task(model, Q_READY, t.skill, settings, T, cell, panel,
+                                      pod_cell if kind == "transplant" else None, full_tray)
+
             t0 = time.perf_counter()
             try:
-                motion = plan_slot_task(model, Q_READY, skill, settings, T, cell,
-                                        settings.cell.panel_model(model, spec, sid, T),
-                                        pod_cell if kind == "transplant" else None, full_tray)
+                used, motion = plan_with_demonstrations(taught, T, plan_one)
             except (PlanningError, DataError) as e:
-                out.append(SlotReach(sid, kind, demo_id, False, str(e), planning_s=time.perf_counter() - t0))
+                best = by_fit(taught, T)[0].demonstration_id if taught else -1
+                out.append(SlotReach(sid, kind, best, False, str(e), planning_s=time.perf_counter() - t0))
                 continue
-            out.append(SlotReach(sid, kind, demo_id, True, turn_rad=motion.turn_rad, tilt_rad=motion.tilt_rad,
-                                 planning_s=time.perf_counter() - t0))
+            out.append(SlotReach(sid, kind, used.demonstration_id, True, turn_rad=motion.turn_rad,
+                                 tilt_rad=motion.tilt_rad, planning_s=time.perf_counter() - t0))
     return out
 
 
 def render_map(spec: PanelSpec, reach: list[SlotReach]) -> str:
     """The map as text: per task kind, the tubes as columns and the slots as rows (top
-    slot first, as the panel stands), ``ok`` or ``--``; then each refusal's reason."""
+    slot first, as the panel stands), ``ok`` (or ``#ID``, the demonstration that serves
+    it, when several were tried) or ``--``; then each refusal's reason."""
     lines = []
     for kind in dict.fromkeys(r.kind for r in reach):
         mine = {r.slot_id: r for r in reach if r.kind == kind}
-        demo = next(iter(mine.values())).demonstration_id
+        demos = sorted({r.demonstration_id for r in mine.values()})
+        several = len(demos) > 1
         served = sum(r.plannable for r in mine.values())
-        lines.append(f"{kind} (demonstration {demo}): {served} of {len(mine)} slots of panel {spec.name!r}")
+        which = f"demonstration{'s' if several else ''} {', '.join(str(d) for d in demos)}"
+        lines.append(f"{kind} ({which}): {served} of {len(mine)} slots of panel {spec.name!r}"
+                     + (" (each served slot shows the demonstration that serves it)" if several else ""))
         lines.append("  slot " + "".join(f"{'tube ' + str(i):>8}" for i in range(len(spec.tubes))))
         for j in reversed(range(max(t.n_slots for t in spec.tubes))):
             cells = []
             for i in range(len(spec.tubes)):
                 r = mine.get((i, j))
-                cells.append("" if r is None else "ok" if r.plannable else "--")
+                served_by = f"#{r.demonstration_id}" if several else "ok"
+                cells.append("" if r is None else served_by if r.plannable else "--")
             lines.append(f"  {j:>4} " + "".join(f"{c:>8}" for c in cells))
         for r in mine.values():
             if not r.plannable:

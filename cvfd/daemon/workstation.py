@@ -35,6 +35,7 @@ import numpy as np
 from cvfd.calibration.drift import MountCheckConfig
 from cvfd.daemon.bus import Bus, BusConfig
 from cvfd.daemon.job_runner import JobRunner
+from cvfd.daemon.task_planning import TaughtSkill, taught_skill
 from cvfd.daemon.machine import StateError, WorkstationMachine
 from cvfd.daemon.motion_gate import MotionGate
 from cvfd.daemon.notify import SystemdNotifier
@@ -59,7 +60,7 @@ from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.screw.se3 import pose_to_json
 from cvfd.skill.demo_io import read_demonstration, write_demonstration
 from cvfd.skill.demonstration import TaskInstance, TaskKind
-from cvfd.skill.skill import Skill, SkillConfig, learn_skill
+from cvfd.skill.skill import SkillConfig, learn_skill
 from cvfd.skill.teach import demonstration_from_recording
 
 log = logging.getLogger(__name__)
@@ -135,7 +136,7 @@ class Workstation:
         #: The robot as the worker moves it: nothing starts once an e-stop is accepted.
         self.robot = MotionGate(devices.robot, self.estop_seen, self._executing)
         self._resumed = threading.Condition()
-        self._skills: dict[int, Skill] = {}
+        self._skills: dict[int, TaughtSkill] = {}
         #: What a bus command causes that may wait (the store): never on zenoh's thread.
         self._side_effects = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-side-effects")
         self._specs: dict[str, PanelSpec] = {}
@@ -325,16 +326,18 @@ class Workstation:
             self._specs[name] = load_panel_spec(self.settings.daemon.panel_spec_path(name))
         return self._specs[name]
 
-    def _skill(self, kind: str) -> tuple[int, Skill]:
+    def _taught(self, kind: str) -> tuple[TaughtSkill, ...]:
+        """The kind's active demonstrations, the newest first, each learned once."""
         with self._store_lock:
-            record = self.store.active_demonstration(kind)
-        if record is None:
+            records = self.store.active_demonstrations(kind)
+        if not records:
             raise DataError(f"no active {kind} demonstration: teach one (cvfd teach {kind}) or activate a "
                             f"registered one (cvfd demo activate ID)")
-        if record.id not in self._skills:
-            demo = read_demonstration(record.path)
-            self._skills[record.id] = learn_skill(demo, self.settings.skill)
-        return record.id, self._skills[record.id]
+        for record in records:
+            if record.id not in self._skills:
+                self._skills[record.id] = taught_skill(record.id, read_demonstration(record.path),
+                                                       self.settings.skill)
+        return tuple(self._skills[r.id] for r in records)
 
     def _accept_panel(self, args: dict) -> dict:
         panel_id, kind = args["panel_id"], args["job"]
@@ -349,7 +352,7 @@ class Workstation:
             raise DataError(f"panel_arrival: spec {spec.name!r} has no slot(s) {unknown[:10]}")
         if kind == TASK_HARVEST and args["slots"] == "all":
             asked = self._bottom_up(panel_id, asked)
-        demo_id, skill = self._skill(kind)
+        taught = self._taught(kind)
         with self._store_lock:
             self.store.panel_arrived(panel_id, args["spec"])
             states = {r.slot_id: r.state for r in self.store.slots(panel_id)}
@@ -369,7 +372,7 @@ class Workstation:
                 else:
                     excluded[slot_key(sid)] = f"slot is {states.get(sid)!r}; a {kind} needs {needed!r}"
         with self.jobs.job_lock:
-            self.jobs.new_job(panel_id, spec, kind, demo_id, skill)
+            self.jobs.new_job(panel_id, spec, kind, taught)
             try:
                 out = self.machine.panel_arrived(panel_id, [slot_key(s) for s in slots])
             except CvfdError:
@@ -377,7 +380,8 @@ class Workstation:
                 raise
         self._work.put(("job",))
         return {"state": out.dest, "panel_id": panel_id, "job": kind, "slots": [list(s) for s in slots],
-                "excluded": excluded, "demonstration_id": demo_id}
+                "excluded": excluded, "demonstration_id": taught[0].demonstration_id,
+                "demonstration_ids": [t.demonstration_id for t in taught]}
 
     def _bottom_up(self, panel_id: str, slots: list[SlotId]) -> list[SlotId]:
         """Harvest order: lowest registered slot first, so that no plant is pulled out
@@ -879,7 +883,7 @@ class Workstation:
             task_id = self.store.begin_task(teach.panel_id, teach.slot_id, teach.kind, demo_id)
             self.store.finish_task(task_id, True, "taught by the farmer", timer.metrics(), [str(path)],
                                    pose=T_slot)
-        self._skills[demo_id] = skill
+        self._skills[demo_id] = TaughtSkill(demo_id, skill, objects.get("slot"))
         return ({"event": "demonstration_saved", "demonstration_id": demo_id, "task": teach.kind,
                              "path": str(path), "duration_s": float(demo.duration),
                              "segments": skill.segmentation.n_segments, "panel_id": teach.panel_id,

@@ -2,7 +2,8 @@
 
 One kinesthetic demonstration per task, generalised to every slot of a grow panel with
 the screw geometry of motion (constant-screw segmentation, regions of interest around
-the task objects, ScLERP with the Jacobian pseudo-inverse). See ARCHITECTURE.md.
+the task objects, ScLERP with the Jacobian pseudo-inverse). The README describes the
+commands and the layout; docs/ holds the design notes.
 
 Conventions used everywhere in this package:
 

@@ -268,7 +268,7 @@ def cmd_bench_paper(args) -> int:
                         seed=args.seed, tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
                         noise_scale=args.noise_scale, speed_factor=cfg.time_scaling.speed_factor,
                         mount_error_m=args.mount_error[0] * 1e-3, mount_error_deg=args.mount_error[1],
-                        pod_drop_probability=args.pod_drop)
+                        pod_drop_probability=args.pod_drop, demo_set=args.demo_set)
     t0 = time.perf_counter()
 
     def progress(done: int, total: int, trial) -> None:
@@ -557,6 +557,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: teach on a random slot of tube K, or of any tube (default: 1 on spec files, any "
                         "on random panels)")
     b.add_argument("--demos", type=int, default=2, help="paper: demonstrations per task and panel (default 2)")
+    b.add_argument("--demo-set", action="store_true",
+                   help="paper: a panel's demonstrations are all active together, each trial planned with the one "
+                        "taught nearest to its slot first (cvfd alone; the same trials as without)")
     b.add_argument("--trials", type=int, default=4, help="paper: trials per demonstration (default 4)")
     b.add_argument("--tasks", default="transplant,harvest", help="paper: tasks, comma-separated")
     b.add_argument("--methods", default="cvfd,replay,rigid,dmp", help="paper: methods, comma-separated")

@@ -117,3 +117,24 @@ def test_a_bench_on_a_random_panel_taught_anywhere_runs():
     assert result.observed is not None and result.observed != "not attempted" or result.reason.startswith(
         ("not planned", "slot not seen"))
     assert exp.demonstrations[0]["panel"] == "random-2-0"
+
+
+def test_a_demonstration_set_is_cvfds_alone():
+    with pytest.raises(ConfigError, match="demonstration set"):
+        BenchConfig(demo_set=True, methods=("cvfd", "replay"))
+    assert BenchConfig(demo_set=True, methods=("cvfd",)).demo_set
+
+
+@pytest.mark.slow
+def test_a_demonstration_set_plans_the_same_trials_with_every_demonstration():
+    base = dict(panels=("random:1",), demo_tube=None, demos=2, trials=1, tasks=("transplant",), methods=("cvfd",),
+                seed=3)
+    alone = Experiment(BenchConfig(**base))
+    together = Experiment(BenchConfig(**base, demo_set=True))
+    a, b = alone.run(), together.run()
+    assert [(r.demo, r.slot) for r in a] == [(r.demo, r.slot) for r in b]  # the same trials
+    assert [d["slot"] for d in alone.demonstrations] == [d["slot"] for d in together.demonstrations]
+    # With both active, a trial fails only where neither demonstration plans alone.
+    for r_alone, r_set in zip(a, b):
+        if r_set.reason.startswith("not planned"):
+            assert r_alone.reason.startswith("not planned")

@@ -36,7 +36,8 @@ from cvfd.daemon.settings import CellConfig
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.errors import ConfigError, CvfdError, PlanningError
 from cvfd.hal.sim_conditions import SimConditions
-from cvfd.experiment.baselines import PlanningOptions, Replay, execute_replay, planners
+from cvfd.daemon.task_planning import TaughtSkill, plan_with_demonstrations
+from cvfd.experiment.baselines import PlanningOptions, Replay, execute_replay, plan_cvfd, planners
 from cvfd.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec
 from cvfd.perception.look import capture_view, look_at_slot
 from cvfd.perception.slot_contents import ContentsConfig, look_into_slot
@@ -72,7 +73,11 @@ class BenchConfig:
     ``finger_extra_m``: the simulated fingertips' extra (length, thickness) against the
     Franka Hand's (m; negative: smaller), for demonstrations and trials alike.
     ``panels``: spec files, or ``random:N`` for N panels drawn from
-    :class:`~cvfd.experiment.panel_family.PanelFamily` with the bench's seed."""
+    :class:`~cvfd.experiment.panel_family.PanelFamily` with the bench's seed.
+    ``demo_set``: the ``demos`` demonstrations of a task and panel are all active
+    together, and each trial is planned with the one taught nearest to its slot first
+    (:func:`cvfd.daemon.task_planning.plan_with_demonstrations`); otherwise each is
+    tried alone on its own trials."""
 
     panels: tuple[str, ...] = ()
     demos: int = 2
@@ -88,6 +93,7 @@ class BenchConfig:
     mount_error_m: float = 0.0
     mount_error_deg: float = 0.0
     pod_drop_probability: float = 0.0
+    demo_set: bool = False
 
     def __post_init__(self) -> None:
         if self.demos < 1 or self.trials < 1:
@@ -96,6 +102,8 @@ class BenchConfig:
         if unknown:
             raise ConfigError(f"bench: unknown task(s) or method(s) {unknown}; tasks {list(TASKS)}, methods "
                               f"{list(METHODS)}")
+        if self.demo_set and tuple(self.methods) != ("cvfd",):
+            raise ConfigError(f"bench: a demonstration set is cvfd's alone (--methods cvfd), got {list(self.methods)}")
         if not 0.0 <= self.noise_scale <= 10.0:
             raise ConfigError(f"bench: noise scale must be 0..10, got {self.noise_scale}")
         SimConditions(camera_mount_error_m=(self.mount_error_m, 0.0, 0.0),  # checks the bounds
@@ -147,6 +155,18 @@ class Trial:
 
 #: ``BenchConfig.panels`` entry for random panels: ``random:N``.
 RANDOM_PANELS = "random:"
+
+
+def _with_demonstrations(taught: list[TaughtSkill]):
+    """cvfd's planner over a set of demonstrations: the one taught nearest to the
+    trial's slot first, then the others (the daemon's choice)."""
+    def planner(demo, skill, task, model, q_start, options):
+        def plan_one(t: TaughtSkill):
+            return plan_cvfd(demo, t.skill, task, model, q_start, options)
+
+        return plan_with_demonstrations(taught, task.objects["slot"], plan_one)[1]
+
+    return planner
 
 
 def bench_panels(entries: tuple[str, ...], seed: int) -> list[PanelSpec]:
@@ -258,10 +278,23 @@ class Experiment:
         return len(c.tasks) * len(self.specs) * c.demos * c.trials * len(self.planners)
 
     def run(self) -> list[Trial]:
-        for t, task in enumerate(self.config.tasks):
+        cfg = self.config
+        for t, task in enumerate(cfg.tasks):
             for p, spec in enumerate(self.specs):
-                for d in range(self.config.demos):
-                    self._demo(task, spec, d, seed=self.config.seed * 100_000 + t * 10_000 + p * 1_000 + d * 100)
+                seeds = [cfg.seed * 100_000 + t * 10_000 + p * 1_000 + d * 100 for d in range(cfg.demos)]
+                if not cfg.demo_set:
+                    for d, seed in enumerate(seeds):
+                        self._demo(task, spec, d, seed)
+                    continue
+                # The farmer's demonstrations of the panel, all active: every trial is
+                # planned with the one taught nearest to its slot first, as in the daemon.
+                taught = [self._teach(task, spec, d, seed) for d, seed in enumerate(seeds)]
+                chosen = [TaughtSkill(d, skill, demo.task.objects.get("slot")) for d, (demo, skill, _, _) in
+                          enumerate(taught)]
+                planner = _with_demonstrations(chosen)
+                for d, (seed, (demo, skill, slot, rng)) in enumerate(zip(seeds, taught)):
+                    for m in range(cfg.trials):
+                        self._trial(task, spec, d, m, demo, skill, slot, seed + 1 + m, rng, {"cvfd": planner})
         return self.results
 
     # ----------------------------------------------------------------------------------
@@ -276,6 +309,13 @@ class Experiment:
         return look, True
 
     def _demo(self, task: str, spec: PanelSpec, d: int, seed: int) -> None:
+        demo, skill, taught, rng = self._teach(task, spec, d, seed)
+        for m in range(self.config.trials):
+            self._trial(task, spec, d, m, demo, skill, taught, seed + 1 + m, rng)
+
+    def _teach(self, task: str, spec: PanelSpec, d: int, seed: int):
+        """Demonstration ``d`` of ``task`` on ``spec``: (the demonstration, its skill, the
+        slot taught on, the random generator the trials continue with)."""
         cfg = self.config
         rng = np.random.default_rng(seed)
         demo_tube = None if cfg.demo_tube is None else min(cfg.demo_tube, len(spec.tubes) - 1)
@@ -309,10 +349,9 @@ class Experiment:
         self.demonstrations.append({"task": task, "demo": d, "panel": spec.name, "slot": list(taught),
                                     "tube_spec": tube_label(spec, taught[0]), "duration_s": float(demo.duration),
                                     "segments": skill.segmentation.n_segments})
-        for m in range(cfg.trials):
-            self._trial(task, spec, d, m, demo, skill, taught, seed + 1 + m, rng)
+        return demo, skill, taught, rng
 
-    def _trial(self, task, spec, d, m, demo, skill, taught, seed, rng) -> None:
+    def _trial(self, task, spec, d, m, demo, skill, taught, seed, rng, planners=None) -> None:
         sid = spec.slot_ids()[int(rng.integers(len(spec.slot_ids())))]
         growth = float(rng.uniform(*self.config.growth))
         conditions = trial_conditions(self.config, seed)
@@ -334,7 +373,7 @@ class Experiment:
                                   pod_size_m=self.cell.pod_size_m,
                                   slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad,
                                   other_ways_in=self.cell.ways_in)
-        for k, (method, planner) in enumerate(self.planners.items()):
+        for k, (method, planner) in enumerate((planners or self.planners).items()):
             session = first if (k == 0 and first is not None) else _session(spec, seed, self.config,
                                                                             conditions=conditions)
             result = Trial(task, method, d, m, spec.name, sid, tube_label(spec, sid[0]), tube_label(spec, taught[0]),

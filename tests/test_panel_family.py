@@ -138,3 +138,28 @@ def test_a_demonstration_set_plans_the_same_trials_with_every_demonstration():
     for r_alone, r_set in zip(a, b):
         if r_set.reason.startswith("not planned"):
             assert r_alone.reason.startswith("not planned")
+
+
+@pytest.mark.slow
+def test_a_low_flat_slot_is_seen_from_a_turned_view():
+    """On random panel 9 of seed 1 (90 mm tubes, 32 deg slots, the lowest at 0.16 m) the
+    wrist met its stop on the way to every upright view of slot (1, 0); turned by half a
+    turn, the view is reached and the slot estimated."""
+    from cvfd.config import load_config
+    from cvfd.experiment.protocol import _session
+    from cvfd.perception.look import look_at_slot
+    from cvfd.perception.prior import ViewConfig, slot_prior
+    from cvfd.perception.segmenters import build_segmenter
+    from cvfd.planning.robot_model import PandaModel
+
+    cfg = load_config()
+    spec = random_panels(10, seed=1)[9]
+    session = _session(spec, 5, BenchConfig())
+    model = PandaModel()
+    look = look_at_slot(session.robot, session.camera, model, slot_prior(spec, (1, 0)), build_segmenter(),
+                        ViewConfig(), time_scaling=cfg.time_scaling, cell=cfg.cell.cell_model(model, spec))
+    assert look.estimate is not None, look.refusals
+    assert abs(look.view.roll_rad) == pytest.approx(np.pi)
+    assert all("joint(s) [4] at their limit" in r for r in look.refusals)
+    error = look.estimate.T_base_slot.translation - session.workcell.slot_pose((1, 0)).translation
+    assert np.linalg.norm(error) < 0.002

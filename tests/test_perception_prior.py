@@ -68,3 +68,20 @@ def test_view_candidates_start_with_the_preferred_view_and_stay_in_range():
     assert len(set(views)) == len(views) > 3
     assert all(v.distance_m >= MIN_VIEW_DISTANCE_M for v in views)
     assert any(v.tilt_rad != 0 for v in views)
+
+
+def test_turned_views_come_after_every_upright_one_and_turn_about_the_optical_axis():
+    from cvfd.perception.prior import view_candidates, view_pose_camera
+
+    views = view_candidates(ViewConfig(distance_m=0.25))
+    rolls = [v.roll_rad for v in views]
+    first_turned = next(k for k, r in enumerate(rolls) if r != 0.0)
+    assert all(r == 0.0 for r in rolls[:first_turned]) and all(abs(r) == pytest.approx(np.pi) for r in rolls[first_turned:])
+    assert len(views) == 2 * first_turned
+    prior = slot_prior(load_panel_spec(DEFAULT_PANEL_PATH), (1, 2))
+    upright, turned = view_pose_camera(prior, views[0]), view_pose_camera(prior, views[first_turned])
+    assert np.allclose(upright.translation, turned.translation)  # the same place
+    assert np.allclose(upright.rotation[:, 2], turned.rotation[:, 2])  # looking the same way
+    assert np.allclose(upright.rotation[:, 0], -turned.rotation[:, 0])  # the image upside down
+    with pytest.raises(ConfigError, match="roll"):
+        ViewConfig(roll_rad=4.0)

@@ -66,7 +66,8 @@ class Capture:
 
 
 def view_label(view: ViewConfig) -> str:
-    return f"view {view.distance_m:.2f} m, tilt {np.degrees(view.tilt_rad):.0f} deg"
+    roll = f", camera turned {np.degrees(view.roll_rad):.0f} deg" if view.roll_rad else ""
+    return f"view {view.distance_m:.2f} m, tilt {np.degrees(view.tilt_rad):.0f} deg{roll}"
 
 
 @dataclass(frozen=True)

@@ -31,34 +31,46 @@ class ViewConfig:
     """``distance_m``: camera to the slot's mouth along the prior's axis (m);
     ``tilt_rad``: the camera looks at the mouth from this far off the axis, tilted
     about the slot's x (0: straight along the axis; a little tilt shows more of the
-    collar's face below the mouth, where foliage is thinner)."""
+    collar's face below the mouth, where foliage is thinner); ``roll_rad``: the camera
+    turned about its optical axis (0: its x along the slot's x). The slot fit does not
+    depend on the image's roll; the arm's configuration does (a wrist at its stop on the
+    way to one roll may not be on the way to another)."""
 
     distance_m: float = 0.25
     tilt_rad: float = 0.0
+    roll_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if not MIN_VIEW_DISTANCE_M <= self.distance_m <= 1.0:
             raise ConfigError(f"view distance must be within the D415's useful range 0.16..1.0 m, got {self.distance_m}")
         if not abs(self.tilt_rad) <= np.radians(30.0):
             raise ConfigError(f"view tilt must be within ±30°, got {np.degrees(self.tilt_rad):.1f}°")
+        if not abs(self.roll_rad) <= np.pi:
+            raise ConfigError(f"view roll must be within ±180°, got {np.degrees(self.roll_rad):.1f}°")
 
 
 #: Fallback views when the preferred one cannot be reached or seen: distance factors
 #: and tilts (rad), tried in this order.
 VIEW_DISTANCE_FACTORS = (1.0, 0.8, 0.68)
 VIEW_TILTS_RAD = (0.0, np.radians(12.0), np.radians(-12.0))
+#: ... and then the same views with the camera turned upside down about its axis (rad):
+#: on random panels the wrist met its stop on the way to low, flat slots' views
+#: (joint 5), and reached them turned by half a turn.
+VIEW_ROLLS_RAD = (0.0, np.pi)
 
 
 def view_candidates(view: ViewConfig = ViewConfig()) -> list[ViewConfig]:
     """The preferred view first, then closer and tilted ones (the closest stays within
-    the D415's range)."""
+    the D415's range), then all of them with the camera turned by :data:`VIEW_ROLLS_RAD`."""
     out = []
-    for tilt in VIEW_TILTS_RAD:
-        for f in VIEW_DISTANCE_FACTORS:
-            d = max(view.distance_m * f, MIN_VIEW_DISTANCE_M)
-            candidate = ViewConfig(distance_m=d, tilt_rad=view.tilt_rad + tilt)
-            if candidate not in out:
-                out.append(candidate)
+    for roll in VIEW_ROLLS_RAD:
+        for tilt in VIEW_TILTS_RAD:
+            for f in VIEW_DISTANCE_FACTORS:
+                d = max(view.distance_m * f, MIN_VIEW_DISTANCE_M)
+                turned = float(np.arctan2(np.sin(view.roll_rad + roll), np.cos(view.roll_rad + roll)))
+                candidate = ViewConfig(distance_m=d, tilt_rad=view.tilt_rad + tilt, roll_rad=turned)
+                if candidate not in out:
+                    out.append(candidate)
     return out
 
 
@@ -79,6 +91,7 @@ def view_pose_camera(prior: SlotPrior, view: ViewConfig = ViewConfig()) -> pin.S
     T_slot_cam = (
         pin.SE3(pin.utils.rotate("x", view.tilt_rad), np.zeros(3))
         * pin.SE3(np.eye(3), np.array([0.0, 0.0, -view.distance_m]))
+        * pin.SE3(pin.utils.rotate("z", view.roll_rad), np.zeros(3))
     )
     return prior.T_base_slot * T_slot_cam
 

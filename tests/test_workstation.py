@@ -163,6 +163,9 @@ def test_with_no_other_pod_to_try_the_slot_is_refused_with_the_reason(make_cell)
     _block_pod_cell(c, 0)
     _, done = c.run_panel([S1])
     assert done["done"] == [] and "sapling tray" in done["skipped"][key(S1)], done
+    # Said in the farmer's terms first: which slot, with what.
+    assert done["skipped"][key(S1)].startswith(
+        f"not planned: slot ({S1[0]}, {S1[1]}) cannot be done with the active demonstration: "), done
     assert store_tasks(c, S1) == [] and c.ws.pod_cells_left()[0] == 0  # no task begun, no pod taken
 
 

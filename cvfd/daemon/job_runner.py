@@ -346,7 +346,7 @@ class JobRunner:
             except (PlanningError, DataError) as e:
                 # Another pod helps only where the fingers met this one's neighbours.
                 if cell is None or not refused_by_tray(e) or len(cells) == 1:
-                    self.host.fire(self.machine.plan_failed, "; ".join([*tried, str(e)]))
+                    self.host.fire(self.machine.plan_failed, self._out_of_reach(work, job, [*tried, str(e)]))
                     return
                 tried.append(f"the pod of tray cell {cell}: {e}")
                 continue
@@ -358,12 +358,20 @@ class JobRunner:
                 work.pod_cell = cell
             break
         else:
-            self.host.fire(self.machine.plan_failed, "; ".join(tried))
+            self.host.fire(self.machine.plan_failed, self._out_of_reach(work, job, tried))
             return
         assert work.demonstration_id is not None
         job.grasp_by_tube[(work.slot_id[0], work.demonstration_id)] = (work.motion.turn_rad, work.motion.tilt_rad)
         work.task_motion = work.motion
         self.host.fire(self.machine.planned)
+
+    @staticmethod
+    def _out_of_reach(work: SlotWork, job: Job, reasons: list[str]) -> str:
+        """A refused slot in the farmer's terms first, then what planning met."""
+        n = len(job.demonstrations)
+        which = "the active demonstration" if n == 1 else f"any of the {n} active demonstrations"
+        tube, slot = work.slot_id
+        return f"slot ({tube}, {slot}) cannot be done with {which}: " + "; ".join(reasons)
 
     def _plan_task(self, work: SlotWork, panel, pod_cell: int | None, cells_left: list, turns, direct: bool):
         """The task's motion from where the arm is (with the pod of tray cell

@@ -429,7 +429,7 @@ def test_mtls_conveyor_commands_and_watches(farm, certs):
         farm["bus"].publish_event({"event": "for-conveyor"})
         assert wait_for(lambda: {"event": "for-conveyor"} in seen["events"], 3)
         assert seen["alive"] == ["cvf/site0/ws0/alive"]
-        assert alive_keys(c) == ["cvf/site0/ws0/alive"]
+        assert wait_for(lambda: alive_keys(c) == ["cvf/site0/ws0/alive"], 5), alive_keys(c)  # via the router
 
 
 @pytest.mark.slow
@@ -448,7 +448,7 @@ def test_mtls_farmer_only_watches_and_reads(farm, certs):
         assert wait_for(lambda: seen["status"], 3)
         farm["bus"].publish_event({"event": "for-farmer"})
         assert wait_for(lambda: {"event": "for-farmer"} in seen["events"], 3)
-        assert alive_keys(c) == ["cvf/site0/ws0/alive"]
+        assert wait_for(lambda: alive_keys(c) == ["cvf/site0/ws0/alive"], 5), alive_keys(c)  # via the router
 
 
 @pytest.mark.slow

@@ -58,7 +58,9 @@ def test_without_corner_refinement_axes_tilt():
     _, poses, _ = screw_demo(G0, pieces, noise_m=0.001, noise_rad=np.radians(0.1), seed=0)
     greedy = segment_poses(poses, SegmentationConfig(refine_corners=False))
     refined = segment_poses(poses)
-    err = lambda s: max(_axis_error_deg(s.poses[k], s.poses[k + 1], p.xi) for k, p in enumerate(pieces))
+    def err(s):
+        return max(_axis_error_deg(s.poses[k], s.poses[k + 1], p.xi) for k, p in enumerate(pieces))
+
     assert err(refined) < err(greedy)
     assert err(greedy) > 2.0
 

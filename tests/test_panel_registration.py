@@ -44,13 +44,23 @@ def _views(wc: Workcell, spec=None, config=PanelRegistrationConfig(), seed: int 
     return out
 
 
+def _random(k: int):
+    from cvfd.experiment.panel_family import random_panels
+
+    return random_panels(k + 1, seed=1)[k]
+
+
 @pytest.mark.parametrize("spec_file, dx_m, dy_m, yaw_deg, tol_m, tol_deg", [
     (DEFAULT, 0.045, -0.048, 9.0, 0.002, 0.4),
     (DEFAULT, -0.03, 0.05, -10.0, 0.002, 0.4),
     (SINGLE, -0.05, 0.02, 8.0, 0.003, 3.0),
+    ("random 3", 0.04, 0.03, -8.0, 0.002, 0.5),  # 4 mixed tubes: 25-38 mm slots at 36-60 deg
+    ("random 9", -0.045, -0.02, 9.0, 0.002, 0.5),  # 3 tubes of 90 mm, 26 mm slots at 32 deg
 ])
 def test_a_known_stopping_error_is_recovered_and_every_slot_prior_follows(spec_file, dx_m, dy_m, yaw_deg,
                                                                           tol_m, tol_deg):
+    if isinstance(spec_file, str) and spec_file.startswith("random"):
+        spec_file = _random(int(spec_file.split()[1]))  # from the bench's panel family, seed 1
     wc = _stopped(spec_file, dx_m, dy_m, yaw_deg)
     reg = register_panel(_views(wc), wc.spec)
     assert np.allclose(reg.shift_m, [dx_m, dy_m], atol=tol_m), reg.to_json()

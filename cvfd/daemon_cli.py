@@ -211,6 +211,7 @@ def cmd_panel_check(args) -> int:
     import json
 
     from cvfd.config import load_config
+    from cvfd.daemon.store import TASK_KINDS
     from cvfd.daemon.task_planning import TaughtSkill, reachability_map, render_map, taught_skill
     from cvfd.skill.demo_io import read_demonstration
 
@@ -226,7 +227,7 @@ def cmd_panel_check(args) -> int:
                     raise DataError(f"no demonstration {demo_id} in the store (cvfd demo list shows them)")
                 chosen.append(record)
         else:
-            chosen = [r for k in ("transplant", "harvest") for r in store.active_demonstrations(k)]
+            chosen = [r for k in TASK_KINDS for r in store.active_demonstrations(k)]
     if args.kind:
         chosen = [r for r in chosen if r.kind == args.kind]
     if not chosen:

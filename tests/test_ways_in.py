@@ -83,8 +83,8 @@ def test_a_standoff_goes_in_along_the_phases_first_screw(model, skill):
     class Blocking(_FreeMove):
         """Touches whenever the move comes to the phase entry from further than 70 mm."""
 
-        def checked(self, q, T_from, T_to, label, near=None):
-            path = super().checked(q, T_from, T_to, label, near)
+        def checked(self, q, T_from, T_to, label):
+            path = super().checked(q, T_from, T_to, label)
             at_entry = np.allclose(T_to.translation, entry.translation, atol=1e-9)
             if at_entry and np.linalg.norm(T_from.translation - T_to.translation) > 0.07:
                 raise FreeMoveBlockedError(f"{label}: blocked (test)")

@@ -118,6 +118,10 @@ class Job:
     #: planned at with that demonstration: tried first on its next slot (a tube's slots
     #: are alike; a refusal costs every candidate).
     grasp_by_tube: dict[tuple[int, int], tuple[float, float]] = field(default_factory=dict)
+    #: Harvest: how the panel moved since its slots were estimated (base frame; None:
+    #: not measured, or within the registration's repeatability). Applied to their poses.
+    T_moved_since_planting: pin.SE3 | None = None
+
     @property
     def demonstration_id(self) -> int:
         """The newest active demonstration's id (the job's own, in events)."""
@@ -127,10 +131,6 @@ class Job:
     def skill(self) -> Skill:
         """The newest active demonstration's skill."""
         return self.demonstrations[0].skill
-
-    #: Harvest: how the panel moved since its slots were estimated (base frame; None:
-    #: not measured, or within the registration's repeatability). Applied to their poses.
-    T_moved_since_planting: pin.SE3 | None = None
 
 
 @dataclass

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 import pinocchio as pin
 
+from cvfd.daemon.store import TASK_KINDS, TASK_TRANSPLANT
 from cvfd.errors import DataError, PlanningError
 from cvfd.panel import PanelSpec, SlotId
 from cvfd.planning.cell_model import CellModel
@@ -30,7 +31,6 @@ if TYPE_CHECKING:  # the workstation imports this module
     from cvfd.daemon.workstation import WorkstationSettings
     from cvfd.skill.demonstration import Demonstration
 
-TASK_KINDS = ("transplant", "harvest")
 #: How much a radian of difference between two slots' axes counts against a
 #: demonstration's fit, in metres of distance between their mouths (m/rad).
 FIT_M_PER_RAD = 0.2
@@ -162,7 +162,7 @@ def reachability_map(spec: PanelSpec, skills: dict[str, Sequence[TaughtSkill]], 
 
             def plan_one(t: TaughtSkill) -> MotionPlan:
                 return plan_slot_task(model, Q_READY, t.skill, settings, T, cell, panel,
-                                      pod_cell if kind == "transplant" else None, full_tray)
+                                      pod_cell if kind == TASK_TRANSPLANT else None, full_tray)
 
             t0 = time.perf_counter()
             try:

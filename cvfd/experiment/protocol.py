@@ -267,10 +267,17 @@ class Experiment:
             raise ConfigError(f"bench: method(s) {missing} are not available here (the DMP baseline needs the "
                               "movement-primitives package)")
         self.specs = bench_panels(config.panels, config.seed)
+        self._cells: dict[PanelSpec, object] = {}
         self.results: list[Trial] = []
         self.demonstrations: list[dict] = []
         #: Task -> cvfd's first successful motion plan (the example trajectory picture).
         self.examples: dict[str, object] = {}
+
+    def _cell_model(self, spec: PanelSpec):
+        """The cell model of ``spec``'s panel at its nominal pose, built once per panel."""
+        if spec not in self._cells:
+            self._cells[spec] = self.cell.cell_model(self.model, spec)
+        return self._cells[spec]
 
     @property
     def total(self) -> int:
@@ -301,7 +308,7 @@ class Experiment:
     def _look(self, session, spec: PanelSpec, sid: SlotId):
         """Look at the slot; returns (look, whether the arm is back at the ready pose)."""
         look = look_at_slot(session.robot, session.camera, self.model, slot_prior(spec, sid), self.segmenter,
-                            ViewConfig(), time_scaling=self.time_scaling, cell=self.cell.cell_model(self.model, spec))
+                            ViewConfig(), time_scaling=self.time_scaling, cell=self._cell_model(spec))
         try:
             move_to_ready(session.robot, self.model, self.time_scaling)
         except CvfdError:
@@ -364,7 +371,7 @@ class Experiment:
         if look.estimate is not None:
             E = look.estimate.T_base_slot.inverse() * truth
             err_m, err_rad = float(np.linalg.norm(E.translation)), float(np.linalg.norm(pin.log3(E.rotation)))
-        cell_model = self.cell.cell_model(self.model, spec)
+        cell_model = self._cell_model(spec)
         panel = self.cell.panel_model(self.model, spec, sid,
                                       look.estimate.T_base_slot if look.estimate is not None else None)
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,

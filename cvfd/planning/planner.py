@@ -201,15 +201,10 @@ class _FreeMove:
     hand_empty: bool
     object_name: str
 
-    def checked(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, label: str,
-                near: CellModel | None = None) -> JointPath:
+    def checked(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, label: str) -> JointPath:
         """The move from joint angles ``q`` (at ``T_from``) to TCP pose ``T_to``; raises
-        FreeMoveBlockedError when it would touch the cell. ``near``: a closer model of
-        some of the cell's obstacles that the caller checks the move against; the
-        cell's own copies of them are then left out here."""
+        FreeMoveBlockedError when it would touch the cell."""
         cell = self.cell
-        if cell is not None and near is not None:
-            cell = cell.without(o.name for o in near.obstacles)
         path = self.follower.follow(q, T_from, T_to, label=label)
         if self.hand_empty:
             if cell is None:
@@ -240,16 +235,19 @@ class _FreeMove:
         unit ``direction`` (3,) base frame, the phase's first demonstrated motion, for
         each ``d`` of ``standoffs_m`` in turn, then straight in along that line. Raises
         the first FreeMoveBlockedError when none clears."""
+        move = self
+        if self.cell is not None and near is not None:
+            move = replace(self, cell=self.cell.without(o.name for o in near.obstacles))
         try:
-            return [self.checked(q, T_from, T_to, label, near)]
+            return [move.checked(q, T_from, T_to, label)]
         except FreeMoveBlockedError as blocked:
             if direction is None:
                 raise
             for d in standoffs_m:
                 T_via = pin.SE3(T_to.rotation, T_to.translation - d * direction)
                 try:
-                    to_via = self.checked(q, T_from, T_via, f"{label} by a standoff {d * 1e3:.0f} mm back", near)
-                    return [to_via, self.checked(to_via.q[-1], T_via, T_to, f"{label} from the standoff", near)]
+                    to_via = move.checked(q, T_from, T_via, f"{label} by a standoff {d * 1e3:.0f} mm back")
+                    return [to_via, move.checked(to_via.q[-1], T_via, T_to, f"{label} from the standoff")]
                 except PlanningError:
                     continue
             raise blocked

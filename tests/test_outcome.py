@@ -13,7 +13,7 @@ from cvfd.perception.prior import ViewConfig, slot_prior, view_pose_camera
 from cvfd.perception.slot_contents import ContentsConfig, SlotContents, look_into_slot
 from cvfd.planning.execute import ExecutionReport, ReleaseRecord
 from sim_backend.camera import SimCamera, SimCameraConfig
-from sim_backend.objects import POD_HEIGHT_M, POD_SEATED_DEPTH_M, T_slot_pod_seated, make_pod
+from sim_backend.objects import POD_HEIGHT_M, POD_SEATED_DEPTH_M, POD_TOP_WIDTH_M, T_slot_pod_seated, make_pod
 from sim_backend.workcell import Workcell
 
 #: A 45 degree slot and a 60 degree one of the default panel.
@@ -47,7 +47,7 @@ def look(cell, sid, pod_pose_in_slot: pin.SE3 | None = None, T_slot_error: pin.S
         depth[:, :] = 0.0
         frame = RgbdFrame(t_s=frame.t_s, color=frame.color, depth_m=depth, intrinsics=frame.intrinsics)
     collar = wc.spec.tube_of(sid).collar_outer_diameter_m / 2
-    return look_into_slot(frame, pose[0], T_slot * T_slot_error, POD_SEATED_DEPTH_M, collar)
+    return look_into_slot(frame, pose[0], T_slot * T_slot_error, POD_SEATED_DEPTH_M, collar, POD_TOP_WIDTH_M)
 
 
 def on_rim(offset_m: float) -> pin.SE3:
@@ -136,3 +136,42 @@ def test_harvest_verdicts(cell):
     assert harvest_outcome(lost, empty, EPS).verdict is Verdict.PLANT_LOST
     no_record = ExecutionReport(True, 6, 4.0, None, (), ())
     assert harvest_outcome(no_record, empty, EPS).verdict is Verdict.UNOBSERVABLE
+
+
+@pytest.fixture(scope="module")
+def close_panel():
+    """Panel 17 of the bench's random family at seed 1: 63 mm tubes 78 mm apart, whose
+    grown plants' leaves hang past the neighbouring slots' mouths."""
+    from cvfd.experiment.panel_family import random_panels
+
+    return random_panels(20, seed=1)[17]
+
+
+@pytest.mark.parametrize("sid", [(1, 2), (1, 3)])
+def test_a_neighbours_leaves_beside_an_empty_mouth_are_not_a_pod_on_the_rim(close_panel, sid):
+    spec = close_panel
+    wc = Workcell.build(spec, seed=4)
+    z = spec.nominal_slot_pose(sid).translation[2]
+    for other in spec.slot_ids():  # as a bottom-up harvest finds it: this one just taken
+        if other != sid and spec.nominal_slot_pose(other).translation[2] >= z - 1e-9:
+            wc.plant(other, 0.9)
+    pose = [view_pose_camera(slot_prior(spec, sid), ViewConfig())]
+    camera = SimCamera(wc.world, lambda: pose[0], pin.SE3.Identity(), SimCameraConfig(noise=True, seed=5))
+    collar = spec.tube_of(sid).collar_outer_diameter_m / 2
+
+    def seen(pod_pose_in_slot=None, pod_width_m=POD_TOP_WIDTH_M):
+        if pod_pose_in_slot is not None:
+            wc.world.add(make_pod("probe_pod", wc.slot_pose(sid) * pod_pose_in_slot))
+        try:
+            frame = camera.capture()
+        finally:
+            if pod_pose_in_slot is not None:
+                wc.world.remove("probe_pod")
+        return look_into_slot(frame, pose[0], wc.slot_pose(sid), POD_SEATED_DEPTH_M, collar, pod_width_m)
+
+    empty = seen()
+    assert empty.contents is SlotContents.EMPTY, empty
+    # The leaves are there: counted to the collar's edge, they stand in front of the mouth.
+    assert seen(pod_width_m=0.0).contents is SlotContents.ON_RIM
+    rim = seen(on_rim(0.010))
+    assert rim.contents is SlotContents.ON_RIM and abs(np.hypot(*rim.pod_offset_m) - 0.010) < 0.0035, rim

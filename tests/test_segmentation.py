@@ -121,3 +121,21 @@ def test_bad_inputs():
         SegmentationConfig(position_tolerance_m=0.0)
     with pytest.raises(DataError, match="out of range"):
         segment_poses([pin.SE3.Identity()] * 3, forced=[5])
+
+
+def test_the_end_of_a_pull_is_found_where_the_pull_ended():
+    """A farmer's recorded harvest (simulated guiding, random panel 8 of the bench at
+    seed 1) from the grasp to the release, in the slot frame: the pull out along the
+    axis, a pause, the curved way to the tray. The greedy key pose lands 10 mm past the
+    pull's end, on the way to the tray; the corner refinement must bring it back onto the
+    axis, where the pull ended, or the transferred pull leaves the slot at 8 degrees
+    (the 43 mm collars of that panel then bent the stem)."""
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parent / "data" / "harvest_pull_random8.npz")
+    P, Q = data["p_slot_tcp"], data["q_slot_tcp_xyzw"]
+    poses = [pin.XYZQUATToSE3(np.r_[p, q]) for p, q in zip(P, Q)]
+    seg = segment_poses(poses, SegmentationConfig(), forced=[0, len(poses) - 1])
+    end_of_pull = seg.poses[1].translation
+    assert np.hypot(end_of_pull[0], end_of_pull[1]) < 0.002, end_of_pull  # on the axis (m)
+    assert -0.085 < end_of_pull[2] < -0.075  # 80 mm out, where the farmer stopped

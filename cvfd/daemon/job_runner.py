@@ -545,7 +545,7 @@ class JobRunner:
                 look = look_into_slot(capture.frame, capture.T_base_cam, work.T_base_slot,
                                       self.settings.cell.pod_seated_depth_m,
                                       job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,
-                                      self.settings.observe)
+                                      self.settings.cell.pod_width_m, self.settings.observe)
         except CameraError as e:
             return None, f"no frame ({e})"
         except PlanningError as e:

@@ -468,7 +468,7 @@ class Experiment:
                 return None, str(e)
         collar = spec.tube_of(sid).collar_outer_diameter_m / 2
         return look_into_slot(capture.frame, capture.T_base_cam, T_slot, self.cell.pod_seated_depth_m, collar,
-                              self.observe), None
+                              self.cell.pod_width_m, self.observe), None
 
     def _observe_and_recover(self, r: Trial, session, spec, sid, T_slot, look, motion, report,
                              options) -> TaskOutcome:

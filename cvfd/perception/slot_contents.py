@@ -13,7 +13,11 @@ tube), fall into three bands along the axis:
 - **deep**: further in than that: the empty bore (the tube's far wall, or no return).
 
 A seated pod fills the probe at its seat; an empty bore shows only deep points; a pod
-on the rim shows front points. Too few valid points (a depth hole, the view blocked
+on the rim shows front points. Beside the axis, what stands in front of the mouth is a
+pod on the rim only where it reaches within half a pod's width of the collar's inside
+edge (``collar_radius_m - pod_width_m / 2`` of the axis): a pod resting on the collar
+has its centre over it, whereas a neighbour's leaf hanging past the mouth grazes the
+collar's outline from outside. Too few valid points (a depth hole, the view blocked
 at the camera) is :attr:`SlotContents.UNOBSERVABLE`, never a guess. A hand-eye error
 moves the slot estimate and the probe alike when the camera looks from the same view
 pose as for the estimate, so the probe stays on the bore; what the probe sees of a
@@ -126,15 +130,35 @@ def _points_in_slot_frame(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pi
     return p @ T_slot_cam.rotation.T + T_slot_cam.translation
 
 
+#: Rounds of the mean shift that centres a pod on the rim among what stands in front.
+POD_CLUSTER_ROUNDS = 5
+
+
+def _pod_cluster(xy: np.ndarray, standing: np.ndarray, inside: np.ndarray, pod_width_m: float) -> np.ndarray:
+    """The standing points (mask over ``xy``, (N, 2) m, slot frame) within half a pod's
+    width of the pod's centre, found by a mean shift from the points ``inside`` the
+    reach: a leaf grazing the collar's edge elsewhere stays out of the pod's offset."""
+    centre = xy[inside].mean(axis=0)
+    cluster = inside
+    for _ in range(POD_CLUSTER_ROUNDS):
+        cluster = standing & (np.linalg.norm(xy - centre, axis=1) <= pod_width_m / 2)
+        if not cluster.any():
+            return inside
+        centre = xy[cluster].mean(axis=0)
+    return cluster
+
+
 def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, seated_depth_m: float,
-                   collar_radius_m: float, config: ContentsConfig = ContentsConfig()) -> SlotLook:
+                   collar_radius_m: float, pod_width_m: float, config: ContentsConfig = ContentsConfig()) -> SlotLook:
     """What ``frame`` shows in the slot at ``T_base_slot`` (the estimate the task used).
 
     ``T_base_cam``: the camera's pose at the capture (forward kinematics and the
     hand-eye calibration), OpenCV frame; ``seated_depth_m``: how deep a seated pod's top
     lies inside the mouth along the axis (m); ``collar_radius_m``: the collar's outer
     radius (m): a pod resting on the rim stands on the collar's face, within it (the
-    neighbouring collars and the tube lie further out). See the module docstring."""
+    neighbouring collars and the tube lie further out); ``pod_width_m``: a pod's width
+    (m), how far from the collar's edge a pod on the rim reaches towards the axis at
+    least. See the module docstring."""
     c = config
     seat_lo, seat_hi = seated_depth_m - c.seat_tolerance_m, seated_depth_m + c.seat_tolerance_m
     p = _points_in_slot_frame(frame, T_base_cam, T_base_slot, max(collar_radius_m, c.probe_radius_m),
@@ -148,7 +172,10 @@ def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, 
     # In front of the mouth's plane, beside the axis too: a pod resting on the rim. The
     # collar's face (z = 0) is kept out by the tolerance.
     standing = (radial <= collar_radius_m) & (z >= -c.front_limit_m) & (z < -c.seat_tolerance_m)
-    n_standing = int(standing.sum())
+    reach_m = max(collar_radius_m - pod_width_m / 2, c.probe_radius_m)
+    n_standing = int((standing & (radial <= reach_m)).sum())
+    if n_standing >= c.min_points:
+        standing = _pod_cluster(p[:, :2], standing, standing & (radial <= reach_m), pod_width_m)
     notes = []
     offset = None
     if n < c.min_points and n_standing < c.min_points:

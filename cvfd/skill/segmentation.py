@@ -36,7 +36,8 @@ Algorithm
    place where the motion turned, onto the next screw, which tilts the axes of both
    screws. Each interior key pose is moved to the sample that deviates most from the
    screw spanning its two neighbours (where the motion turned, as in Douglas-Peucker)
-   if both screws still fit there. The number of segments does not change.
+   if both screws still fit there, pass after pass until none moves (a corner depends
+   on where the neighbours are). The number of segments does not change.
 5. Nearest point (``nearest``): ``"pose"`` (default) finds each sample's nearest point on
    the screw by position and rotation together, so rotations in place (where all points
    of the path share one position) are judged correctly; ``"position"`` uses position
@@ -205,14 +206,23 @@ def _first_misfit(fit: _Fitter, i: int, cap: int) -> int | None:
 
 
 def _refine_corners(fit: _Fitter, keys: list[int], fixed: set[int]) -> None:
-    """Move each interior key pose (in place) onto the corner between its neighbours."""
-    for n in range(1, len(keys) - 1):
-        if keys[n] in fixed:
-            continue
-        i, j = keys[n - 1], keys[n + 1]
-        _, corner = fit.deviation(i, j)
-        if corner != keys[n] and i < corner < j and fit.fits(i, corner) and fit.fits(corner, j):
-            keys[n] = corner
+    """Move each interior key pose (in place) onto the corner between its neighbours,
+    pass after pass until none moves: a key pose's corner depends on where its
+    neighbours are, and the one after it moves in the same pass (a greedy key pose past
+    the end of a pull stays there, the pull's screw tilted, if its corner is judged
+    against the next neighbour's greedy place). At most one pass per key pose."""
+    for _ in range(max(len(keys) - 2, 1)):
+        moved = False
+        for n in range(1, len(keys) - 1):
+            if keys[n] in fixed:
+                continue
+            i, j = keys[n - 1], keys[n + 1]
+            _, corner = fit.deviation(i, j)
+            if corner != keys[n] and i < corner < j and fit.fits(i, corner) and fit.fits(corner, j):
+                keys[n] = corner
+                moved = True
+        if not moved:
+            return
 
 
 def segment_poses(

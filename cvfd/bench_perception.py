@@ -64,9 +64,11 @@ def _register(cell, cam_cfg, rng: np.random.Generator, registration: PanelRegist
 def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 1.0, view: ViewConfig = ViewConfig(),
                          json_out: Path | None = None, progress: bool = True, segmenter=None,
                          conveyor_error: tuple[float, float] | None = None, register: bool = False,
-                         registration: PanelRegistrationConfig = PanelRegistrationConfig()) -> dict:
+                         registration: PanelRegistrationConfig = PanelRegistrationConfig(),
+                         specs: list | None = None) -> dict:
     """``conveyor_error``: (m, deg) bounds of the panels' stopping error (None: the
-    simulator's default); ``register``: register every panel first."""
+    simulator's default); ``register``: register every panel first; ``specs``: the
+    panel specs the arrivals take in turn (None: the default panel)."""
     from sim_backend.camera import SimCamera, SimCameraConfig
     from sim_backend.panel_world import PanelArrival
     from sim_backend.workcell import Workcell
@@ -81,10 +83,12 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
     arrival = PanelArrival() if conveyor_error is None else PanelArrival(
         position_error_m=conveyor_error[0], yaw_error_rad=float(np.radians(conveyor_error[1])))
     reg_pos_err, reg_yaw_err, reg_times, panel_refusals = [], [], [], Counter()
-    done = 0
+    done, arrivals = 0, Counter()
     for a in range(n_arrivals):
-        cell = Workcell.build(seed=int(rng.integers(1 << 31)), arrival=arrival)
+        cell = Workcell.build(specs[a % len(specs)] if specs else None, seed=int(rng.integers(1 << 31)),
+                              arrival=arrival)
         spec = cell.spec
+        arrivals[spec.name] += 1
         sids = spec.slot_ids()
         n_here = min(SLOTS_PER_ARRIVAL, n_slots - done)
         if register:
@@ -132,7 +136,8 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
         print()
     lo, hi = wilson_interval(len(pos_err), done) if done else (0.0, 0.0)
     result = {
-        "slots": done, "noise_scale": noise_scale, "view_distance_m": view.distance_m,
+        "slots": done, "arrivals_by_panel": dict(arrivals),
+        "noise_scale": noise_scale, "view_distance_m": view.distance_m,
         "conveyor_error": {"position_m": arrival.position_error_m, "yaw_deg": float(np.degrees(arrival.yaw_error_rad))},
         "registered": register,
         "estimated": len(pos_err), "estimated_interval_95": [lo, hi],
@@ -146,7 +151,7 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
                                "time_s": _percentiles(reg_times)} if register else None,
     }
     p, ax, t = result["position_error_m"], result["axis_error_deg"], result["time_per_slot_s"]
-    print(f"perception ({name}), {done} slots, noise x{noise_scale:g}, view {view.distance_m:.2f} m, conveyor error "
+    print(f"perception ({name}), {done} slots on {len(specs) if specs else 1} panel spec(s), noise x{noise_scale:g}, view {view.distance_m:.2f} m, conveyor error "
           f"±{arrival.position_error_m * 1e3:g} mm / ±{np.degrees(arrival.yaw_error_rad):g}°"
           f"{', panels registered' if register else ''}: {len(pos_err)} estimated ({len(pos_err) / max(done, 1):.1%}, "
           f"95 % [{lo:.1%}, {hi:.1%}]), {result['refused']} refused, {wrong} silently wrong (> 5 mm or 5°)")

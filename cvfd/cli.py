@@ -363,6 +363,7 @@ def cmd_bench(args) -> int:
         return cmd_bench_paper(args)
     if args.what == "perception":
         from cvfd.bench_perception import run_perception_bench
+        from cvfd.experiment.protocol import bench_panels
         from cvfd.perception.prior import ViewConfig
 
         from cvfd.perception.segmenters import build_segmenter
@@ -373,7 +374,8 @@ def cmd_bench(args) -> int:
                              segmenter=build_segmenter(cfg.perception),
                              conveyor_error=None if args.conveyor_error is None else
                              (args.conveyor_error[0] * 1e-3, args.conveyor_error[1]),
-                             register=args.register, registration=cfg.panel_registration)
+                             register=args.register, registration=cfg.panel_registration,
+                             specs=bench_panels(tuple(str(x) for x in args.panel), args.seed) if args.panel else None)
         return 0
     if args.what == "soak":
         from cvfd.bench_soak import SoakConfig, run_soak
@@ -551,8 +553,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak"], default="paper")
     b.add_argument("--out", default=None, help="paper / throughput: the folder for JSON, pictures, the run's store")
     b.add_argument("--panel", "--panels", action="append", metavar="FILE|random:N",
-                   help="paper: panel spec file(s), or random:N for N panels drawn from the panel family with "
-                        "--seed (default: the default panel)")
+                   help="paper, perception: panel spec file(s), or random:N for N panels drawn from the panel "
+                        "family with --seed (default: the default panel)")
     b.add_argument("--demo-tube", default=None, metavar="K|any",
                    help="paper: teach on a random slot of tube K, or of any tube (default: 1 on spec files, any "
                         "on random panels)")

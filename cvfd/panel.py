@@ -180,14 +180,13 @@ class TubeSpec:
     # Derived geometry ------------------------------------------------------------------
     @property
     def min_collar_length_m(self) -> float:
-        """Shortest collar (m) whose mouth's upper rim clears the tube by 2 mm."""
-        return self.collar_outer_diameter_m / 2 * math.tan(self.slot_angle_rad) + MIN_RIM_CLEARANCE_M
+        """Shortest collar (m) for this collar and slot angle (:func:`min_collar_length_m`)."""
+        return min_collar_length_m(self.collar_outer_diameter_m, self.slot_angle_rad)
 
     @property
     def collar_footprint_height_m(self) -> float:
-        """Vertical extent (m) of the collar where it meets the tube's front: the
-        ellipse a cylinder tilted ``a`` from the horizontal cuts in a vertical plane."""
-        return self.collar_outer_diameter_m / math.cos(self.slot_angle_rad)
+        """The collar's footprint on the tube (m; :func:`collar_footprint_height_m`)."""
+        return collar_footprint_height_m(self.collar_outer_diameter_m, self.slot_angle_rad)
 
     def mouth_height_m(self, slot_index: int) -> float:
         """Nominal height of slot ``slot_index``'s mouth centre above the tube foot (m)."""
@@ -203,6 +202,19 @@ class TubeSpec:
         if not 0 <= slot_index < self.n_slots:
             raise DataError(f"slot index {slot_index} out of range: the tube has {self.n_slots} slots")
         return slot_frame_in_tube(self, self.pierce_height_m(slot_index), self.slot_angle_rad)
+
+
+def min_collar_length_m(collar_outer_diameter_m: float, slot_angle_rad: float) -> float:
+    """Shortest collar (m) of outer diameter ``collar_outer_diameter_m`` (m) at
+    ``slot_angle_rad`` below the horizontal whose mouth's upper rim clears the tube by
+    ``MIN_RIM_CLEARANCE_M``."""
+    return collar_outer_diameter_m / 2 * math.tan(slot_angle_rad) + MIN_RIM_CLEARANCE_M
+
+
+def collar_footprint_height_m(collar_outer_diameter_m: float, slot_angle_rad: float) -> float:
+    """Vertical extent (m) of a collar where it meets the tube's front: the ellipse a
+    cylinder tilted ``slot_angle_rad`` from the horizontal cuts in a vertical plane."""
+    return collar_outer_diameter_m / math.cos(slot_angle_rad)
 
 
 def slot_frame_in_tube(tube: TubeSpec, pierce_height_m: float, angle_rad: float,

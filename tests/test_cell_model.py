@@ -312,3 +312,54 @@ def test_a_harvest_carrying_its_plant_into_something_is_refused(model, harvest_s
     block = CellModel(model, [box("block", T_mid.translation, [0.04, 0.04, 0.04])], CollisionConfig(margin_m=0.0))
     with pytest.raises(PlanningError, match="what it grasped in the hand"):
         plan_task(model, Q_READY, harvest_skill, objects, time_scaling=FAST, cell=block)
+
+
+def test_the_stems_of_the_slots_that_may_hold_a_plant_are_in_the_task_check(model):
+    cfg = CellConfig()
+    sid = (1, 0)
+    stems = cfg.stems("harvest", [(1, 1), (1, 0), (0, 0)])
+    assert stems.out_m == cfg.grown_stem_out_m and cfg.stems("transplant", []).out_m == cfg.sapling_stem_out_m
+    panel = cfg.panel_model(model, SPEC, sid, SPEC.nominal_slot_pose(sid), stems)
+    by_name = {o.name: o for o in panel.obstacles}
+    # The slot being worked keeps neither its collar nor its stem; the others' stems stand out.
+    assert {"tube1/slot1/stem", "tube0/slot0/stem"} <= set(by_name) and "tube1/slot0/stem" not in by_name
+    assert not any(n.endswith("/stem") for n in {o.name for o in cfg.panel_model(
+        model, SPEC, sid, SPEC.nominal_slot_pose(sid)).obstacles})
+    stem = by_name["tube1/slot1/stem"]
+    in_slot = SPEC.nominal_slot_pose((1, 1)).actInv(stem.T_base_obj)
+    assert np.allclose(in_slot.translation, [0.0, 0.0, -cfg.grown_stem_out_m / 2], atol=1e-9)  # out of the mouth
+    assert np.allclose(in_slot.rotation[:, 2], [0.0, 0.0, 1.0], atol=1e-9)  # along the slot axis
+    assert stem.geometry.radius == pytest.approx(cfg.stem_diameter_m / 2)
+    assert 2 * stem.geometry.halfLength == pytest.approx(cfg.grown_stem_out_m)
+    with pytest.raises(ConfigError, match="cell.grown_stem_out_m"):
+        CellConfig(grown_stem_out_m=0.0)
+
+
+def test_the_daemon_checks_a_task_against_the_stems_its_store_records(model, tmp_path):
+    """The job runner's panel model: stems where the store's slots may hold a plant
+    (planted, unknown, needing attention), none where they are empty or harvested."""
+    from contextlib import contextmanager
+    from types import SimpleNamespace
+
+    from cvfd.daemon.job_runner import JobRunner
+    from cvfd.daemon.store import SLOT_EMPTY, SLOT_HARVESTED, SLOT_NEEDS_ATTENTION, SLOT_PLANTED, Store
+    from cvfd.daemon.workstation import WorkstationSettings
+
+    store = Store(tmp_path / "cvfd.db")
+    store.panel_arrived("P1", SPEC.name)
+    states = {(1, 1): SLOT_PLANTED, (1, 2): SLOT_HARVESTED, (2, 0): SLOT_NEEDS_ATTENTION, (0, 0): SLOT_EMPTY,
+              (1, 0): SLOT_PLANTED}
+    for s, state in states.items():
+        store.set_slot("P1", s, state)
+
+    @contextmanager
+    def locked_store():
+        yield store
+
+    host = SimpleNamespace(settings=WorkstationSettings(), devices=None, model=model, robot=None, machine=None,
+                           segmenter=None, data_dir=tmp_path, locked_store=locked_store)
+    runner = JobRunner(host)
+    runner.new_job("P1", SPEC, "harvest", [])
+    panel = runner._panel_model(SPEC, (1, 0), SPEC.nominal_slot_pose((1, 0)), "harvest")
+    assert {o.name for o in panel.obstacles if o.name.endswith("/stem")} == {"tube1/slot1/stem", "tube2/slot0/stem"}
+    store.close()

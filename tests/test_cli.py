@@ -147,3 +147,15 @@ def test_run_refuses_a_bad_configuration_before_starting(tmp_path, capsys):
     assert main(["--config", str(cfg), "run"]) == EXIT_ERROR
     err = capsys.readouterr().err
     assert "max_retakes" in err and str(cfg) in err
+
+
+def test_bench_perception_on_random_panels_registers_each(tmp_path, capsys):
+    """Random panels stopped off by up to 50 mm / 10 deg, registered first: the arrivals
+    take the drawn specs in turn, and the figures say which."""
+    out = tmp_path / "p.json"
+    assert main(["bench", "perception", "--panels", "random:2", "--seed", "3", "--slots", "10",
+                 "--conveyor-error", "50", "10", "--register", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["arrivals_by_panel"] == {"random-3-0": 1, "random-3-1": 1}
+    assert figures["panel_registration"]["panels"] == 2 and figures["estimated"] + figures["refused"] == 10
+    assert "on 2 panel spec(s)" in capsys.readouterr().out

@@ -16,6 +16,7 @@ from sim_backend.camera import SimCamera, SimCameraConfig
 from sim_backend.objects import POD_HEIGHT_M, POD_SEATED_DEPTH_M, POD_TOP_WIDTH_M, T_slot_pod_seated, make_pod
 from sim_backend.workcell import Workcell
 
+POD_SIZE = (POD_TOP_WIDTH_M, POD_HEIGHT_M)
 #: A 45 degree slot and a 60 degree one of the default panel.
 SLOTS = ((1, 2), (2, 4))
 
@@ -47,7 +48,41 @@ def look(cell, sid, pod_pose_in_slot: pin.SE3 | None = None, T_slot_error: pin.S
         depth[:, :] = 0.0
         frame = RgbdFrame(t_s=frame.t_s, color=frame.color, depth_m=depth, intrinsics=frame.intrinsics)
     collar = wc.spec.tube_of(sid).collar_outer_diameter_m / 2
-    return look_into_slot(frame, pose[0], T_slot * T_slot_error, POD_SEATED_DEPTH_M, collar, POD_TOP_WIDTH_M)
+    return look_into_slot(frame, pose[0], T_slot * T_slot_error, POD_SEATED_DEPTH_M, collar, POD_SIZE)
+
+
+def with_a_leaf_across(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, out_m: float) -> RgbdFrame:
+    """``frame`` with a flat leaf across the whole view, ``out_m`` in front of the slot's
+    mouth (a plane normal to the slot axis), wherever it is nearer than the scene."""
+    from cvfd.perception.slot_fit import pixel_rays
+
+    intr = frame.intrinsics
+    vv, uu = np.mgrid[0:intr.height, 0:intr.width]
+    rays = pixel_rays(intr, np.column_stack([uu.ravel(), vv.ravel()]))
+    T_slot_cam = T_base_slot.actInv(T_base_cam)
+    d_slot, o_slot = rays @ T_slot_cam.rotation.T, T_slot_cam.translation
+    depth = ((-out_m - o_slot[2]) / d_slot[:, 2]).reshape(intr.height, intr.width)  # ray length at z = 1
+    old = np.asarray(frame.depth_m, dtype=float)
+    leaf = (depth > 0) & ((old <= 0) | (depth < old))
+    return RgbdFrame(t_s=frame.t_s, color=frame.color, depth_m=np.where(leaf, depth, old), intrinsics=intr)
+
+
+def test_a_leaf_further_out_than_a_pod_stands_hides_the_slot_and_is_no_verdict(cell):
+    """Seen through a leaf 70 mm out of the mouth (a pod stands 40 mm at most): the slot
+    is unobservable, whether it holds a pod or not, never seen seated, empty or on the rim."""
+    wc, camera, pose = cell
+    sid = (1, 2)
+    T_slot = wc.slot_pose(sid)
+    pose[0] = view_pose_camera(slot_prior(wc.spec, sid), ViewConfig(distance_m=0.25))
+    collar = wc.spec.tube_of(sid).collar_outer_diameter_m / 2
+    frame = with_a_leaf_across(camera.capture(), pose[0], T_slot, 0.07)
+    hidden = look_into_slot(frame, pose[0], T_slot, POD_SEATED_DEPTH_M, collar, POD_SIZE)
+    assert hidden.contents is SlotContents.UNOBSERVABLE and hidden.shares["hidden"] > 0.9, hidden
+    assert "hidden" in hidden.notes[0] and "70 mm in front" in hidden.notes[0], hidden.notes
+    # A leaf nearer than a pod stands is what a pod on the rim would show: not hidden.
+    near = look_into_slot(with_a_leaf_across(camera.capture(), pose[0], T_slot, 0.03), pose[0], T_slot,
+                          POD_SEATED_DEPTH_M, collar, POD_SIZE)
+    assert near.contents is SlotContents.ON_RIM
 
 
 def on_rim(offset_m: float) -> pin.SE3:
@@ -167,7 +202,7 @@ def test_a_neighbours_leaves_beside_an_empty_mouth_are_not_a_pod_on_the_rim(clos
         finally:
             if pod_pose_in_slot is not None:
                 wc.world.remove("probe_pod")
-        return look_into_slot(frame, pose[0], wc.slot_pose(sid), POD_SEATED_DEPTH_M, collar, pod_width_m)
+        return look_into_slot(frame, pose[0], wc.slot_pose(sid), POD_SEATED_DEPTH_M, collar, (pod_width_m, POD_HEIGHT_M))
 
     empty = seen()
     assert empty.contents is SlotContents.EMPTY, empty

@@ -31,7 +31,7 @@ from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
 from cvfd.daemon.task_planning import TaughtSkill, plan_slot_task, plan_with_demonstrations
-from cvfd.daemon.store import SLOT_EMPTY, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
+from cvfd.daemon.store import SLOT_EMPTY, SLOT_HARVESTED, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
 from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
@@ -49,6 +49,9 @@ from cvfd.planning.planner import MotionPlan, refused_by_tray
 from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
 from cvfd.screw.se3 import pose_to_json
+
+#: Slot states in which a slot holds no plant: every other slot's stem is an obstacle.
+NO_PLANT_STATES = (SLOT_EMPTY, SLOT_HARVESTED)
 
 
 class JobHost(Protocol):
@@ -135,9 +138,15 @@ class JobRunner:
             return None
         return cell.cell_model(model, spec)
 
-    def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot) -> CellModel | None:
-        """The panel's other collars and its tubes, where the slot's estimate puts them."""
-        return self.settings.cell.panel_model(self.model, spec, slot_id, T_base_slot)
+    def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str) -> CellModel | None:
+        """The panel's other collars, its tubes and the stems of the slots that may hold a
+        plant (the store's record: all but the empty and harvested ones), where the slot's
+        estimate puts them."""
+        assert self.job is not None
+        with self.host.locked_store() as store:
+            planted = [r.slot_id for r in store.slots(self.job.panel_id) if r.state not in NO_PLANT_STATES]
+        cell = self.settings.cell
+        return cell.panel_model(self.model, spec, slot_id, T_base_slot, cell.stems(kind, planted))
 
     def _plan_next_view_ahead(self, work: SlotWork) -> None:
         """While this task's motion runs: plan the camera's way from where it will end
@@ -337,7 +346,7 @@ class JobRunner:
                 return
         else:
             cells = [None]
-        panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot)
+        panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot, work.kind)
         turns = self.settings.cell.slot_turns_rad
         tried: list[str] = []
         for cell in cells[: 1 + self.settings.daemon.pod_alternatives]:
@@ -384,7 +393,8 @@ class JobRunner:
             def plan_one(taught: TaughtSkill) -> MotionPlan:
                 return plan_slot_task(self.model, robot.state().q, taught.skill, self.settings, work.T_base_slot,
                                       job.cell, panel, pod_cell, cells_left, turns_rad,
-                                      first=job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id)))
+                                      first=job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id)),
+                                      collar_length_m=job.spec.tube_of(work.slot_id).collar_length_m)
 
             with work.timer.wall("planning"):
                 used, motion = plan_with_demonstrations(job.demonstrations, work.T_base_slot, plan_one)
@@ -545,7 +555,7 @@ class JobRunner:
                 look = look_into_slot(capture.frame, capture.T_base_cam, work.T_base_slot,
                                       self.settings.cell.pod_seated_depth_m,
                                       job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,
-                                      self.settings.cell.pod_width_m, self.settings.observe)
+                                      self.settings.cell.pod_size_m, self.settings.observe)
         except CameraError as e:
             return None, f"no frame ({e})"
         except PlanningError as e:
@@ -574,7 +584,7 @@ class JobRunner:
         return plan_recovery(self.model, self.robot.state().q, work.task_motion, work.report, work.T_base_slot,
                              self.settings.cell.T_base_pod(work.pod_cell), top, look.pod_offset_m,
                              self.settings.planning, self.settings.time_scaling, cell=job.cell,
-                             panel_at=lambda T: self._panel_model(job.spec, work.slot_id, T))
+                             panel_at=lambda T: self._panel_model(job.spec, work.slot_id, T, work.kind))
 
     def _log_task(self) -> None:
         work = self.slot

@@ -186,6 +186,17 @@ class CellConfig(CellLayout):
         How deep a seated pod's top lies inside the slot's mouth, along the axis (m): a
         property of the pods and the tubes' seats, where the camera looks for it after
         a transplant.
+    stem_diameter_m, grown_stem_out_m, sapling_stem_out_m : float
+        The plants' stems (m): their diameter, and how far they stand out of the mouth
+        along the slot axis when grown (at harvest) and as saplings (once transplanted).
+        The stems of the panel's other slots that may hold a plant are obstacles in the
+        task's check (:meth:`panel_model`): on the low slots of closely spaced panels a
+        grown plant's stem above stood in the hand's way.
+    max_off_axis_in_collar_m : float
+        How far the point held at the mouth may leave the slot axis while it is less than
+        the collar's length out of it (m): a demonstration whose pull (or push) leaves the
+        axis sooner is refused on that tube before anything moves. 4 mm: a 15 mm pod in
+        the narrowest (25 mm) bore has 5 mm each side, 1 mm kept for the slot estimate.
     """
 
     free_moves_in_joint_space: bool = True
@@ -197,6 +208,10 @@ class CellConfig(CellLayout):
     other_ways_in: bool = True
     approach_standoffs_m: tuple = (0.03, 0.06)
     pod_seated_depth_m: float = 0.02
+    stem_diameter_m: float = 0.008
+    grown_stem_out_m: float = 0.03
+    sapling_stem_out_m: float = 0.01
+    max_off_axis_in_collar_m: float = 0.004
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -211,6 +226,9 @@ class CellConfig(CellLayout):
         object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
         if not 0.0 <= self.task_check_margin_m <= 0.05:
             raise ConfigError(f"cell.task_check_margin_m: expected 0..0.05 m, got {self.task_check_margin_m!r}")
+        for name in ("stem_diameter_m", "grown_stem_out_m", "sapling_stem_out_m", "max_off_axis_in_collar_m"):
+            if not 0.0 < getattr(self, name) <= 0.2:
+                raise ConfigError(f"cell.{name}: expected (0, 0.2] m, got {getattr(self, name)!r}")
         if not 0.0 < self.pod_seated_depth_m <= 0.1:
             raise ConfigError(f"cell.pod_seated_depth_m: expected (0, 0.1] m, got {self.pod_seated_depth_m!r}")
         if not 0.0 <= self.collision_margin_m <= 0.2:
@@ -246,17 +264,28 @@ class CellConfig(CellLayout):
 
         return CellModel(model, panel_obstacles(spec) + self.obstacles(), CollisionConfig(margin_m=self.collision_margin_m))
 
-    def panel_model(self, model, spec, slot_id, T_base_slot: pin.SE3 | None):
-        """The panel's other collars and its tubes where the estimate ``T_base_slot`` of
-        ``slot_id`` puts them, kept ``task_check_margin_m`` away: what the task's motion at
-        the slot is checked against. None if that check is off or the slot is not seen."""
+    def stems(self, kind: str, planted: Iterable):
+        """The stems (:class:`cvfd.planning.cell_model.Stems`) of the slots in ``planted``
+        (those that may hold a plant) as a task of ``kind`` finds them: grown at a
+        harvest, saplings at a transplant."""
+        from cvfd.daemon.store import TASK_HARVEST
+        from cvfd.planning.cell_model import Stems
+
+        out = self.grown_stem_out_m if kind == TASK_HARVEST else self.sapling_stem_out_m
+        return Stems(frozenset(tuple(s) for s in planted), out, self.stem_diameter_m)
+
+    def panel_model(self, model, spec, slot_id, T_base_slot: pin.SE3 | None, stems=None):
+        """The panel's other collars, its tubes and the ``stems`` of its other slots
+        (:meth:`stems`; default none) where the estimate ``T_base_slot`` of ``slot_id``
+        puts them, kept ``task_check_margin_m`` away: what the task's motion at the slot
+        is checked against. None if that check is off or the slot is not seen."""
         from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles, panel_pose_from_slot
 
         if not self.check_task_against_panel or T_base_slot is None:
             return None
         T_panel = panel_pose_from_slot(spec, slot_id, T_base_slot)
         # The held pod goes into its slot's bore, through its tube's wall.
-        return CellModel(model, panel_obstacles(spec, T_panel, skip=(tuple(slot_id),)),
+        return CellModel(model, panel_obstacles(spec, T_panel, skip=(tuple(slot_id),), stems=stems),
                          CollisionConfig(margin_m=self.task_check_margin_m),
                          held_may_touch=frozenset({f"tube{slot_id[0]}"}))
 

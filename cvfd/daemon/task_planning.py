@@ -25,6 +25,7 @@ from cvfd.panel import PanelSpec, SlotId
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.planner import MotionPlan, plan_task
 from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.skill.held_path import check_straight_in_collar
 from cvfd.skill.skill import Skill, SkillConfig, learn_skill
 
 if TYPE_CHECKING:  # the workstation imports this module
@@ -93,16 +94,19 @@ def plan_with_demonstrations(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3
 def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, settings: "WorkstationSettings",
                    T_base_slot: pin.SE3, cell: CellModel | None, panel: CellModel | None,
                    pod_cell: int | None, cells_left: Sequence[int] = (), turns_rad: Sequence[float] | None = None,
-                   first: tuple[float, float] | None = None) -> MotionPlan:
+                   first: tuple[float, float] | None = None, collar_length_m: float | None = None) -> MotionPlan:
     """The task's motion from joint angles ``q_start`` (7,) rad to slot ``T_base_slot``:
     a transplant of the pod in sapling-tray cell ``pod_cell`` (``cells_left``: the cells
     still holding a pod besides it), or a harvest into the collection tray when
     ``pod_cell`` is None. ``cell``: the free moves' obstacles; ``panel``: the panel's
     collars and tubes around the slot (``CellConfig.panel_model``); ``turns_rad``: the
     rolls about the slot axis to try (default ``[cell] slot_turns_rad``), each with every
-    grasp tilt; ``first``: a (turn, tilt) to try first. Raises PlanningError (with every
-    candidate's reason) or DataError."""
+    grasp tilt; ``first``: a (turn, tilt) to try first; ``collar_length_m``: the slot's
+    collar (m), checked first (:func:`check_straight_in_collar`). Raises PlanningError
+    (with every candidate's reason) or DataError."""
     cell_cfg = settings.cell
+    if collar_length_m is not None:
+        check_straight_in_collar(skill, collar_length_m, cell_cfg.max_off_axis_in_collar_m)
     if pod_cell is None:
         objects = {"slot": T_base_slot, "tray": cell_cfg.T_base_collection_tray}
         tray, collection = None, cell_cfg.collection_tray_model(model)
@@ -145,7 +149,8 @@ def reachability_map(spec: PanelSpec, skills: dict[str, Sequence[TaughtSkill]], 
     with the demonstrations of each kind in ``skills`` (kind -> its active ones), as a
     job would (:func:`plan_with_demonstrations`: the best fitting first): the
     transplant with the pod of ``pod_cell`` and a full tray, the harvest into the
-    collection tray. One :class:`SlotReach` per (kind, slot), kinds in ``skills``'
+    collection tray, every other slot holding a plant (the worst a slot meets: their
+    stems are obstacles, :meth:`CellConfig.stems`). One :class:`SlotReach` per (kind, slot), kinds in ``skills``'
     order; its ``demonstration_id`` is the one that served the slot (refused: the best
     fitting one)."""
     unknown = [k for k in skills if k not in TASK_KINDS]
@@ -158,11 +163,13 @@ def reachability_map(spec: PanelSpec, skills: dict[str, Sequence[TaughtSkill]], 
     for kind, taught in skills.items():
         for sid in slots if slots is not None else spec.slot_ids():
             T = spec.nominal_slot_pose(sid)
-            panel = settings.cell.panel_model(model, spec, sid, T)
+            # The worst the slot will meet: every other slot holding a plant.
+            panel = settings.cell.panel_model(model, spec, sid, T, settings.cell.stems(kind, spec.slot_ids()))
 
             def plan_one(t: TaughtSkill) -> MotionPlan:
                 return plan_slot_task(model, Q_READY, t.skill, settings, T, cell, panel,
-                                      pod_cell if kind == TASK_TRANSPLANT else None, full_tray)
+                                      pod_cell if kind == TASK_TRANSPLANT else None, full_tray,
+                                      collar_length_m=spec.tube_of(sid).collar_length_m)
 
             t0 = time.perf_counter()
             try:

@@ -35,6 +35,7 @@ from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.demonstration import Demonstration, TaskInstance
 from cvfd.skill.gripper_events import GripperAction
+from cvfd.skill.held_path import check_straight_in_collar
 from cvfd.skill.skill import Skill
 
 
@@ -59,12 +60,18 @@ class PlanningOptions:
     grasp_tilts_rad: tuple[float, ...] = (0.0,)
     #: cvfd only: other ways into a phase it may try (standoffs, m; None: never; see plan_task).
     other_ways_in: tuple[float, ...] | None = None
+    #: cvfd only: the slot's collar (m) and how far off the axis the held point may be in
+    #: it (m): the daemon's check of the demonstration on that tube (None: not checked).
+    collar_length_m: float | None = None
+    max_off_axis_in_collar_m: float = 0.004
 
 
 Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, PlanningOptions], "MotionPlan | Replay"]
 
 
 def plan_cvfd(demo, skill, task, model, q_start, options: PlanningOptions) -> MotionPlan:
+    if options.collar_length_m is not None:
+        check_straight_in_collar(skill, options.collar_length_m, options.max_off_axis_in_collar_m)
     return plan_task(model, q_start, skill, task.objects, options.rmrc, options.time_scaling, cell=options.cell,
                      panel=options.panel, turns_rad=options.slot_turns_rad, tilts_rad=options.grasp_tilts_rad,
                      tray=options.tray, pod_size_m=options.pod_size_m, collection=options.collection,

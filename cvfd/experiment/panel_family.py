@@ -21,7 +21,8 @@ import numpy as np
 
 from cvfd.cell_layout import CellLayout
 from cvfd.errors import ConfigError
-from cvfd.panel import PanelSpec, TubeSpec, panel_spec_from_dict, panel_spec_to_toml, read_panel_toml
+from cvfd.panel import (PanelSpec, TubeSpec, collar_footprint_height_m, min_collar_length_m, panel_spec_from_dict,
+                        panel_spec_to_toml, read_panel_toml)
 
 #: Draws tried for one valid panel before the family is declared unusable.
 MAX_DRAWS = 200
@@ -101,6 +102,8 @@ class PanelFamily:
 WORKING_BAND_M = {"x": (0.45, 0.68), "y": (-0.26, 0.26), "z": (0.12, 0.56)}
 #: Least horizontal clearance between a tube and a tray's footprint (m).
 TRAY_CLEARANCE_M = 0.03
+#: Drawn collars are at least this much longer than the shortest valid one (m).
+COLLAR_LENGTH_SPARE_M = 0.001
 
 
 def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
@@ -113,8 +116,8 @@ def _draw_tube(rng: np.random.Generator, family: PanelFamily, first_slot_height_
     angle = _uniform(rng, family.slot_angle_rad)
     collar = bore + 2 * _uniform(rng, family.collar_wall_m)
     collar = min(collar, outer - 0.01)
-    collar_length = collar / 2 * math.tan(angle) + 0.003 + _uniform(rng, family.collar_extra_m)
-    footprint = collar / math.cos(angle)
+    collar_length = min_collar_length_m(collar, angle) + COLLAR_LENGTH_SPARE_M + _uniform(rng, family.collar_extra_m)
+    footprint = collar_footprint_height_m(collar, angle)
     spacing = footprint + _uniform(rng, family.collar_gap_m)
     n_slots = int(rng.integers(family.n_slots[0], family.n_slots[1] + 1))
     # The lowest collar must stand clear of the tube's foot: its footprint's bottom above 0.

@@ -219,14 +219,18 @@ def trial_conditions(config: BenchConfig, seed: int) -> SimConditions:
                          pod_drop_probability=config.pod_drop_probability)
 
 
-def _grow_for_harvest(session, spec: PanelSpec, sid: SlotId, growth: float) -> None:
-    """The panel as a harvest job finds it when slot ``sid``'s turn comes: it harvests
+def planted_at_harvest(spec: PanelSpec, sid: SlotId) -> list[SlotId]:
+    """The slots holding a plant when a harvest job comes to slot ``sid``: it harvests
     bottom-up, so every slot lower than this one is empty, this one and those above it
-    hold grown plants."""
+    hold grown plants (what the daemon's store records then, and the simulated panel)."""
     z = spec.nominal_slot_pose(sid).translation[2]
-    for other in spec.slot_ids():
-        if spec.nominal_slot_pose(other).translation[2] >= z - 1e-9:
-            session.workcell.plant(other, growth)
+    return [other for other in spec.slot_ids() if spec.nominal_slot_pose(other).translation[2] >= z - 1e-9]
+
+
+def _grow_for_harvest(session, spec: PanelSpec, sid: SlotId, growth: float) -> None:
+    """The simulated panel as :func:`planted_at_harvest` says."""
+    for other in planted_at_harvest(spec, sid):
+        session.workcell.plant(other, growth)
 
 
 def axis_deviation_m(model: PandaModel, records, T_base_slot: pin.SE3, depth_m: float) -> float | None:
@@ -372,14 +376,16 @@ class Experiment:
             E = look.estimate.T_base_slot.inverse() * truth
             err_m, err_rad = float(np.linalg.norm(E.translation)), float(np.linalg.norm(pin.log3(E.rotation)))
         cell_model = self._cell_model(spec)
+        stems = self.cell.stems(task, planted_at_harvest(spec, sid) if task == "harvest" else ())
         panel = self.cell.panel_model(self.model, spec, sid,
-                                      look.estimate.T_base_slot if look.estimate is not None else None)
+                                      look.estimate.T_base_slot if look.estimate is not None else None, stems)
         options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
                                   tray=self.cell.tray_model(self.model, TRIAL_POD_CELL) if task == "transplant" else None,
                                   collection=self.cell.collection_tray_model(self.model) if task == "harvest" else None,
                                   pod_size_m=self.cell.pod_size_m,
                                   slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad,
-                                  other_ways_in=self.cell.ways_in)
+                                  other_ways_in=self.cell.ways_in, collar_length_m=spec.tube_of(sid).collar_length_m,
+                                  max_off_axis_in_collar_m=self.cell.max_off_axis_in_collar_m)
         for k, (method, planner) in enumerate((planners or self.planners).items()):
             session = first if (k == 0 and first is not None) else _session(spec, seed, self.config,
                                                                             conditions=conditions)
@@ -468,7 +474,7 @@ class Experiment:
                 return None, str(e)
         collar = spec.tube_of(sid).collar_outer_diameter_m / 2
         return look_into_slot(capture.frame, capture.T_base_cam, T_slot, self.cell.pod_seated_depth_m, collar,
-                              self.cell.pod_width_m, self.observe), None
+                              self.cell.pod_size_m, self.observe), None
 
     def _observe_and_recover(self, r: Trial, session, spec, sid, T_slot, look, motion, report,
                              options) -> TaskOutcome:

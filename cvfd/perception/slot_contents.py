@@ -4,16 +4,19 @@ rim, or an empty bore.
 The camera looks along the slot's axis from the slot's view pose. The depth image's
 points inside a probe cylinder about the axis (radius ``probe_radius_m``), expressed in
 the slot frame the task used (origin at the mouth's centre, z along the axis into the
-tube), fall into three bands along the axis:
+tube), fall into four bands along the axis:
 
-- **front**: more than ``seat_tolerance_m`` nearer than a seated pod's top: a pod
+- **hidden**: further out of the mouth than a pod is tall (and ``seat_tolerance_m``):
+  nothing that stands in the slot or on its rim reaches there; what is there (a
+  neighbour's leaf across the view) hides the slot;
+- **front**: from there to ``seat_tolerance_m`` nearer than a seated pod's top: a pod
   sticking out of the mouth or resting on the rim, or anything else in the way;
 - **seat**: within ``seat_tolerance_m`` of a seated pod's top (``seated_depth_m``
   inside the mouth);
 - **deep**: further in than that: the empty bore (the tube's far wall, or no return).
 
 A seated pod fills the probe at its seat; an empty bore shows only deep points; a pod
-on the rim shows front points. Beside the axis, what stands in front of the mouth is a
+on the rim shows front points; a probe mostly hidden is no verdict. Beside the axis, what stands in front of the mouth is a
 pod on the rim only where it reaches within half a pod's width of the collar's inside
 edge (``collar_radius_m - pod_width_m / 2`` of the axis): a pod resting on the collar
 has its centre over it, whereas a neighbour's leaf hanging past the mouth grazes the
@@ -149,29 +152,33 @@ def _pod_cluster(xy: np.ndarray, standing: np.ndarray, inside: np.ndarray, pod_w
 
 
 def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, seated_depth_m: float,
-                   collar_radius_m: float, pod_width_m: float, config: ContentsConfig = ContentsConfig()) -> SlotLook:
+                   collar_radius_m: float, pod_size_m: tuple[float, float],
+                   config: ContentsConfig = ContentsConfig()) -> SlotLook:
     """What ``frame`` shows in the slot at ``T_base_slot`` (the estimate the task used).
 
     ``T_base_cam``: the camera's pose at the capture (forward kinematics and the
     hand-eye calibration), OpenCV frame; ``seated_depth_m``: how deep a seated pod's top
     lies inside the mouth along the axis (m); ``collar_radius_m``: the collar's outer
     radius (m): a pod resting on the rim stands on the collar's face, within it (the
-    neighbouring collars and the tube lie further out); ``pod_width_m``: a pod's width
-    (m), how far from the collar's edge a pod on the rim reaches towards the axis at
-    least. See the module docstring."""
+    neighbouring collars and the tube lie further out); ``pod_size_m``: a pod's (width,
+    height) (m): how far from the collar's edge a pod on the rim reaches towards the
+    axis at least, and how far out of the mouth at most. See the module docstring."""
     c = config
+    pod_width_m, pod_height_m = pod_size_m
+    top_m = pod_height_m + c.seat_tolerance_m  # nothing of a pod in or on the slot is further out
     seat_lo, seat_hi = seated_depth_m - c.seat_tolerance_m, seated_depth_m + c.seat_tolerance_m
     p = _points_in_slot_frame(frame, T_base_cam, T_base_slot, max(collar_radius_m, c.probe_radius_m),
                               c.front_limit_m, 0.5)
     radial, z = np.hypot(p[:, 0], p[:, 1]), p[:, 2]
     zp = z[(radial <= c.probe_radius_m) & (z >= -c.front_limit_m)]
     n = int(len(zp))
-    bands = {"front": zp < seat_lo, "seat": (zp >= seat_lo) & (zp <= seat_hi), "deep": zp > seat_hi}
+    bands = {"hidden": zp < -top_m, "front": (zp >= -top_m) & (zp < seat_lo), "seat": (zp >= seat_lo) & (zp <= seat_hi),
+             "deep": zp > seat_hi}
     shares = {k: (float(m.sum()) / n if n else 0.0) for k, m in bands.items()}
     depth = {k: (float(np.median(zp[m])) if m.any() else None) for k, m in bands.items()}
     # In front of the mouth's plane, beside the axis too: a pod resting on the rim. The
     # collar's face (z = 0) is kept out by the tolerance.
-    standing = (radial <= collar_radius_m) & (z >= -c.front_limit_m) & (z < -c.seat_tolerance_m)
+    standing = (radial <= collar_radius_m) & (z >= -min(top_m, c.front_limit_m)) & (z < -c.seat_tolerance_m)
     reach_m = max(collar_radius_m - pod_width_m / 2, c.probe_radius_m)
     n_standing = int((standing & (radial <= reach_m)).sum())
     if n_standing >= c.min_points:
@@ -185,12 +192,17 @@ def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, 
         contents = SlotContents.SEATED
     elif n_standing >= c.min_points or (n >= c.min_points and shares["front"] >= c.front_share):
         contents = SlotContents.ON_RIM
-        near = standing if n_standing >= c.min_points else (radial <= c.probe_radius_m) & (z < seat_lo)
+        near = standing if n_standing >= c.min_points else (radial <= c.probe_radius_m) & (z >= -top_m) & (z < seat_lo)
         offset = (float(np.mean(p[near, 0])), float(np.mean(p[near, 1])))
         depth["standing"] = float(np.min(z[near]))
     elif n >= c.min_points and shares["deep"] >= c.empty_share:
         contents = SlotContents.EMPTY
     else:
         contents = SlotContents.UNOBSERVABLE
-        notes.append("no band dominates the probe: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
+        if shares["hidden"] >= max(shares.values()):
+            notes.append(f"the slot is hidden: {shares['hidden']:.0%} of the probe sees something "
+                         f"{-depth['hidden'] * 1e3:.0f} mm in front of the mouth, further out than a pod stands "
+                         "(a leaf across the view?)")
+        else:
+            notes.append("no band dominates the probe: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
     return SlotLook(contents, n, shares, depth, offset, tuple(notes))

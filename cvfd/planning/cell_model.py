@@ -70,11 +70,30 @@ def _cylinder(name: str, radius_m: float, length_m: float, T_base_centre: pin.SE
     return Obstacle(name, coal.Cylinder(radius_m, length_m), T_base_centre, float(np.hypot(radius_m, length_m / 2)))
 
 
-def panel_obstacles(spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: tuple = ()) -> list[Obstacle]:
+@dataclass(frozen=True)
+class Stems:
+    """The plants' stems standing out of slots' mouths: rigid to the hand (their leaves
+    are not, and are not obstacles). ``slot_ids``: the slots that may hold a plant
+    (tube, slot); ``out_m``: how far a stem stands out of the mouth along the slot axis
+    (m); ``diameter_m``: the stem's (m)."""
+
+    slot_ids: frozenset = frozenset()
+    out_m: float = 0.03
+    diameter_m: float = 0.008
+
+
+def panel_obstacles(spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: tuple = (),
+                    stems: Stems | None = None) -> list[Obstacle]:
     """Tubes and collars of ``spec`` with the panel at ``T_base_panel`` (default: the
-    spec's nominal pose); the collars of the slots in ``skip`` are left out."""
+    spec's nominal pose), and the ``stems`` standing out of their slots; the collars
+    and stems of the slots in ``skip`` are left out."""
     T_panel = spec.T_base_panel if T_base_panel is None else T_base_panel
     out = []
+    if stems is not None:
+        for i, j in sorted(set(stems.slot_ids) - {tuple(s) for s in skip}):
+            mid = T_panel * spec.T_panel_tube(i) * spec.tubes[i].T_tube_slot(j) * pin.SE3(
+                np.eye(3), np.array([0.0, 0.0, -stems.out_m / 2]))
+            out.append(_cylinder(f"tube{i}/slot{j}/stem", stems.diameter_m / 2, stems.out_m, mid))
     for i, tube in enumerate(spec.tubes):
         T_tube = T_panel * spec.T_panel_tube(i)
         centre = T_tube * pin.SE3(np.eye(3), np.array([0.0, 0.0, tube.length_m / 2]))

@@ -14,6 +14,7 @@ import statistics
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, Callable, TypeVar
 
 import numpy as np
 
@@ -29,9 +30,11 @@ REPEATS = 5
 DEMO_DURATION_S = 60.0
 RATE_HZ = 100.0
 
+T = TypeVar("T")
 
-def _median_time(fn, repeats: int = REPEATS) -> tuple[float, object]:
-    times, result = [], None
+
+def _median_time(fn: Callable[[], T], repeats: int = REPEATS) -> tuple[float, T]:
+    times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         result = fn()
@@ -69,7 +72,7 @@ def run_skill_bench(seed: int = 0, json_out: Path | None = None, config: CvfdCon
         check_trajectory(motion.trajectory, model.limits, model)
         check_times.append(time.perf_counter() - t1)
         durations.append(motion.trajectory.duration)
-    figures = {
+    figures: dict[str, Any] = {
         "segmentation": {
             "demo_duration_s": long_demo.duration, "samples": long_demo.n_samples, "rate_hz": RATE_HZ,
             "segments": seg.n_segments, "median_time_s": seg_s, "target_s": 0.5,

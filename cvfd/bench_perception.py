@@ -20,6 +20,7 @@ import json
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import pinocchio as pin
@@ -44,6 +45,11 @@ def _percentiles(values: list[float]) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
 
+def _still(T_base_cam: pin.SE3) -> Callable[[], pin.SE3]:
+    """The pose provider of a camera that stays at ``T_base_cam``."""
+    return lambda: T_base_cam
+
+
 def _register(cell, cam_cfg, rng: np.random.Generator, registration: PanelRegistrationConfig):
     """The cell's panel registered from rendered wide views: (registration or the
     refusal, seconds spent registering)."""
@@ -51,7 +57,7 @@ def _register(cell, cam_cfg, rng: np.random.Generator, registration: PanelRegist
 
     views = []
     for T_base_cam in panel_view_cameras(cell.spec, cam_cfg.intrinsics, registration):
-        camera = SimCamera(cell.world, lambda T=T_base_cam: T, pin.SE3.Identity(), cam_cfg,
+        camera = SimCamera(cell.world, _still(T_base_cam), pin.SE3.Identity(), cam_cfg,
                            rng=np.random.default_rng(int(rng.integers(1 << 31))))
         views.append((camera.capture(), T_base_cam))
     t0 = time.perf_counter()
@@ -65,10 +71,12 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
                          json_out: Path | None = None, progress: bool = True, segmenter=None,
                          conveyor_error: tuple[float, float] | None = None, register: bool = False,
                          registration: PanelRegistrationConfig = PanelRegistrationConfig(),
-                         specs: list | None = None) -> dict:
+                         specs: list | None = None, plants: float | None = None) -> dict:
     """``conveyor_error``: (m, deg) bounds of the panels' stopping error (None: the
     simulator's default); ``register``: register every panel first; ``specs``: the
-    panel specs the arrivals take in turn (None: the default panel)."""
+    panel specs the arrivals take in turn (None: the default panel); ``plants``: every
+    slot holds a plant of this growth (0..1), as a panel returning for its harvest:
+    only the registration is measured then (the slots are not looked into)."""
     from sim_backend.camera import SimCamera, SimCameraConfig
     from sim_backend.panel_world import PanelArrival
     from sim_backend.workcell import Workcell
@@ -77,18 +85,23 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
     cam_cfg = SimCameraConfig().with_noise_scale(noise_scale)
     segmenter = segmenter if segmenter is not None else ClassicalSegmenter()
     name = type(segmenter).__name__.replace("Segmenter", "").lower()
-    pos_err, axis_err, times, refusals, wrong = [], [], [], Counter(), 0
+    pos_err, axis_err, times, wrong = [], [], [], 0
+    refusals: Counter[str] = Counter()
     by_spec: dict[str, list[float]] = {}
     n_arrivals = -(-n_slots // SLOTS_PER_ARRIVAL)
     arrival = PanelArrival() if conveyor_error is None else PanelArrival(
         position_error_m=conveyor_error[0], yaw_error_rad=float(np.radians(conveyor_error[1])))
-    reg_pos_err, reg_yaw_err, reg_times, panel_refusals = [], [], [], Counter()
-    done, arrivals = 0, Counter()
+    reg_pos_err, reg_yaw_err, reg_times = [], [], []
+    panel_refusals: Counter[str] = Counter()
+    arrivals: Counter[str] = Counter()
+    done = 0
     for a in range(n_arrivals):
         cell = Workcell.build(specs[a % len(specs)] if specs else None, seed=int(rng.integers(1 << 31)),
                               arrival=arrival)
         spec = cell.spec
         arrivals[spec.name] += 1
+        if plants is not None:
+            cell.plant_all(plants)
         sids = spec.slot_ids()
         n_here = min(SLOTS_PER_ARRIVAL, n_slots - done)
         if register:
@@ -104,11 +117,14 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
             reg_pos_err.append(float(np.linalg.norm((reg.T_base_panel.act(centre) - cell.panel.T_base_panel.act(centre))[:2])))
             reg_yaw_err.append(float(abs(np.degrees(pin.log3(T_err.rotation)[2]))))
             spec = reg.registered_spec(spec)
+        if plants is not None:
+            done += n_here
+            continue
         for k in rng.choice(len(sids), size=n_here, replace=False):
             sid = sids[k]
             prior = slot_prior(spec, sid)
             T_base_cam = view_pose_camera(prior, view)
-            camera = SimCamera(cell.world, lambda T=T_base_cam: T, pin.SE3.Identity(), cam_cfg,
+            camera = SimCamera(cell.world, _still(T_base_cam), pin.SE3.Identity(), cam_cfg,
                                rng=np.random.default_rng(int(rng.integers(1 << 31))))
             frame = camera.capture()
             t0 = time.perf_counter()
@@ -135,11 +151,11 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
     if progress:
         print()
     lo, hi = wilson_interval(len(pos_err), done) if done else (0.0, 0.0)
-    result = {
-        "slots": done, "arrivals_by_panel": dict(arrivals),
+    result: dict[str, Any] = {
+        "slots": done if plants is None else 0, "arrivals_by_panel": dict(arrivals),
         "noise_scale": noise_scale, "view_distance_m": view.distance_m,
         "conveyor_error": {"position_m": arrival.position_error_m, "yaw_deg": float(np.degrees(arrival.yaw_error_rad))},
-        "registered": register,
+        "registered": register, "plants_growth": plants,
         "estimated": len(pos_err), "estimated_interval_95": [lo, hi],
         "refused": int(sum(refusals.values())), "refusal_reasons": dict(refusals),
         "silently_wrong": int(wrong),
@@ -151,10 +167,14 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
                                "time_s": _percentiles(reg_times)} if register else None,
     }
     p, ax, t = result["position_error_m"], result["axis_error_deg"], result["time_per_slot_s"]
-    print(f"perception ({name}), {done} slots on {len(specs) if specs else 1} panel spec(s), noise x{noise_scale:g}, view {view.distance_m:.2f} m, conveyor error "
-          f"±{arrival.position_error_m * 1e3:g} mm / ±{np.degrees(arrival.yaw_error_rad):g}°"
-          f"{', panels registered' if register else ''}: {len(pos_err)} estimated ({len(pos_err) / max(done, 1):.1%}, "
-          f"95 % [{lo:.1%}, {hi:.1%}]), {result['refused']} refused, {wrong} silently wrong (> 5 mm or 5°)")
+    where = (f"{len(specs) if specs else 1} panel spec(s), noise x{noise_scale:g}, conveyor error "
+             f"±{arrival.position_error_m * 1e3:g} mm / ±{np.degrees(arrival.yaw_error_rad):g}°")
+    if plants is not None:
+        print(f"perception: panel registration only, every slot holding a plant of growth {plants:g}; {where}")
+    else:
+        print(f"perception ({name}), {done} slots on {where}, view {view.distance_m:.2f} m"
+              f"{', panels registered' if register else ''}: {len(pos_err)} estimated ({len(pos_err) / max(done, 1):.1%}, "
+              f"95 % [{lo:.1%}, {hi:.1%}]), {result['refused']} refused, {wrong} silently wrong (> 5 mm or 5°)")
     if register and reg_times:
         rp, ry, rt = (result["panel_registration"][k] for k in ("centre_error_m", "yaw_error_deg", "time_s"))
         print(f"  panel registration: {len(reg_times)} panels, {sum(panel_refusals.values())} refused; centre error "
@@ -169,8 +189,9 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
         print(f"  axis error:     p50 {ax['p50']:.2f}°, p95 {ax['p95']:.2f}°, max {ax['max']:.2f}° (target p95 <= 2°)")
         for k, v in result["position_error_by_spec_m"].items():
             print(f"    {k}: p95 {v['p95'] * 1e3:.2f} mm over the slots of that spec")
-    print(f"  time per slot (rendering excluded): p50 {t['p50'] * 1e3:.1f} ms, p95 {t['p95'] * 1e3:.1f} ms "
-          "(target < 50 ms)")
+    if t:  # none where no slot was looked into (every panel refused, or holding plants)
+        print(f"  time per slot (rendering excluded): p50 {t['p50'] * 1e3:.1f} ms, p95 {t['p95'] * 1e3:.1f} ms "
+              "(target < 50 ms)")
     for reason, count in refusals.items():
         print(f"  refused {count}x: {reason}")
     if json_out:

@@ -209,7 +209,7 @@ def run_soak(out_dir: Path, cfg: SoakConfig = SoakConfig(), json_out: Path | Non
         daemon = subprocess.Popen([sys.executable, "-m", "cvfd", "--config", str(config), "run"],
                                   stdout=subprocess.DEVNULL, stderr=log)
     try:
-        status = None
+        status: dict | None = None
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and (status or {}).get("state") != "idle":
             if daemon.poll() is not None:

@@ -152,6 +152,7 @@ def cmd_calibrate_hand_eye(args) -> int:
     doc["acceptable"] = not problems
     doc["problems"] = problems
     if args.write:
+        assert config_path is not None, "--write without --config was refused above"
         backup = write_result(config_path, result, hand_eye, force=args.force, validate=load_config)
         doc["written"] = {"file": str(config_path), "backup": str(backup)}
     if args.json:

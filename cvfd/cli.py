@@ -12,6 +12,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -375,7 +376,8 @@ def cmd_bench(args) -> int:
                              conveyor_error=None if args.conveyor_error is None else
                              (args.conveyor_error[0] * 1e-3, args.conveyor_error[1]),
                              register=args.register, registration=cfg.panel_registration,
-                             specs=bench_panels(tuple(str(x) for x in args.panel), args.seed) if args.panel else None)
+                             specs=bench_panels(tuple(str(x) for x in args.panel), args.seed) if args.panel else None,
+                             plants=args.plants)
         return 0
     if args.what == "soak":
         from cvfd.bench_soak import SoakConfig, run_soak
@@ -441,12 +443,14 @@ def cmd_perceive(args) -> int:
             save_capture(out, name, frame)
             save_overlay(out, name, draw_overlay(frame, T_base_cam, text="refused"))
         raise PerceptionError(f"slot {sid}: no view gave a trustworthy estimate: " + " | ".join(look.refusals[-3:]))
+    assert frame is not None and look.view is not None, "look_at_slot estimates only from a view's frame"
     save_capture(out, name, frame, est.mask)
     overlay = draw_overlay(frame, T_base_cam, est.prompt_uv, est.mask, est.T_base_slot,
                            text=f"slot {sid}: quality {est.quality:.2f}, view {look.view.distance_m:.2f} m")
     save_overlay(out, name, overlay)
-    doc = {"slot": list(sid), "pose": pose_to_json(est.T_base_slot), "position_sigma_m": est.position_sigma_m,
-           "axis_sigma_rad": est.axis_sigma_rad, "quality": est.quality, "files": str(out / f"{name}_*.png")}
+    doc: dict[str, Any] = {"slot": list(sid), "pose": pose_to_json(est.T_base_slot),
+                           "position_sigma_m": est.position_sigma_m, "axis_sigma_rad": est.axis_sigma_rad,
+                           "quality": est.quality, "files": str(out / f"{name}_*.png")}
     if args.json:
         _print_json(doc)
     else:
@@ -581,6 +585,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="perception: panels stop up to MM mm (x and y) and DEG deg off (default: the simulator's)")
     b.add_argument("--register", action="store_true",
                    help="perception: register each panel from wide views first ([panel_registration])")
+    b.add_argument("--plants", type=float, default=None, metavar="GROWTH",
+                   help="perception, with --register: every slot holds a plant of this growth (0..1), as a panel "
+                        "returning for its harvest; only the registration is measured")
     b.add_argument("--requests", type=int, default=100_000, help="soak: requests in all (default 100000)")
     b.add_argument("--sessions", type=int, default=40, help="soak: concurrent client sessions (default 40)")
     b.add_argument("--settle", type=float, default=15.0, help="soak: idle time before the last reading (s)")

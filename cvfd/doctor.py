@@ -64,7 +64,8 @@ DEVICE_QUERY_TIMEOUT_S = 5.0
 #: Per libfranka release for the Panda (FER): the robot and gripper server versions it
 #: speaks and the robot system version it needs (Franka's compatibility matrix); 0.10
 #: and later are for the FR3.
-SERVER_VERSIONS = {(0, 7): (3, 3, "3.0.0"), (0, 8): (4, 3, "4.0.0"), (0, 9): (5, 3, "4.2.1")}
+SERVER_VERSIONS: dict[tuple[int, ...], tuple[int, int, str]] = {
+    (0, 7): (3, 3, "3.0.0"), (0, 8): (4, 3, "4.0.0"), (0, 9): (5, 3, "4.2.1")}
 #: panda-python's PyPI wheels bundle this libfranka; the file name says which.
 PANDA_PY_PYPI_LIBFRANKA = "0.9.2"
 _BUNDLED_LIBFRANKA = re.compile(r"libfranka[^/]*\.so\.(\d+\.\d+\.\d+)$")

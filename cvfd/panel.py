@@ -287,8 +287,8 @@ class PanelSpec:
     def placed_at(self, T_base_panel: pin.SE3) -> "PanelSpec":
         """This spec standing at ``T_base_panel`` (its position and its turn about z;
         a panel stands on the floor): e.g. where it was registered."""
-        return dataclasses.replace(self, position_m=tuple(float(v) for v in T_base_panel.translation),
-                                   yaw_rad=yaw_rad(T_base_panel.rotation))
+        x, y, z = (float(v) for v in T_base_panel.translation)
+        return dataclasses.replace(self, position_m=(x, y, z), yaw_rad=yaw_rad(T_base_panel.rotation))
 
     @property
     def centre_in_panel_m(self) -> np.ndarray:

@@ -92,7 +92,7 @@ def board_texture(board: BoardSpec, margin_squares: float = 1.0) -> PlanarTextur
     margin_px = int(round(margin_squares * TEXTURE_SQUARE_PX))
     image = board.image(TEXTURE_SQUARE_PX, margin_px).astype(np.float32) / np.float32(255.0)
     texel_m = board.square_m / TEXTURE_SQUARE_PX
-    albedo = PRINT_BLACK + (PRINT_WHITE - PRINT_BLACK) * image
+    albedo: np.ndarray = PRINT_BLACK + (PRINT_WHITE - PRINT_BLACK) * image
     albedo = cv2.GaussianBlur(albedo, (0, 0), IMAGE_BLUR_M / texel_m)
     return PlanarTexture(albedo.astype(np.float32), texel_m, (-margin_px * texel_m, -margin_px * texel_m))
 

@@ -293,12 +293,15 @@ def _build_scene(world: World, background_rgb: tuple[float, float, float]) -> _S
     """A RaycastingScene of every mesh of ``world`` (base frame); geometry ids are the
     order of ``render_meshes`` (checked, since the tables index by them)."""
     scene = o3d.t.geometry.RaycastingScene()
-    names, colours, textures = [], [], []
+    names: list[str] = []
+    colours, textures = [], []
     for name, mesh, colour in world.render_meshes():
         if len(mesh.faces) == 0:
             continue  # nothing to see; open3d refuses empty meshes
-        gid = scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                                  o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+        # open3d's stubs drop the defaults of Tensor's dtype and device (the array's, the CPU).
+        vertices = o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32))  # type: ignore[call-overload]
+        faces = o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32))  # type: ignore[call-overload]
+        gid = scene.add_triangles(vertices, faces)
         assert gid == len(names), "open3d geometry ids are expected to count from 0"
         names.append(name)
         colours.append(colour)
@@ -324,9 +327,10 @@ def _open3d_intrinsic_matrix(intrinsics: CameraIntrinsics) -> np.ndarray:
 def _cast(scene: _Scene, intrinsics: CameraIntrinsics, T_base_cam: pin.SE3) -> _Hits:
     """Cast one ray per pixel from camera pose ``T_base_cam`` (OpenCV camera frame)."""
     extrinsic = T_base_cam.inverse().homogeneous  # create_rays_pinhole wants world-to-camera
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(_open3d_intrinsic_matrix(intrinsics)), o3d.core.Tensor(extrinsic),
-        intrinsics.width, intrinsics.height)
+    # open3d's stubs drop the defaults of Tensor's dtype and device (the array's, the CPU).
+    K = o3d.core.Tensor(_open3d_intrinsic_matrix(intrinsics))  # type: ignore[call-overload]
+    T_cam_base = o3d.core.Tensor(extrinsic)  # type: ignore[call-overload]
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(K, T_cam_base, intrinsics.width, intrinsics.height)
     result = scene.scene.cast_rays(rays)
     t_hit = result["t_hit"].numpy()
     ids = result["geometry_ids"].numpy()
@@ -373,7 +377,7 @@ def _blob_mask(rng: np.random.Generator, shape: tuple[int, int], fraction: float
         return np.zeros(shape, dtype=bool)
     if fraction >= 1.0:
         return np.ones(shape, dtype=bool)
-    field_ = cv2.GaussianBlur(rng.random(shape, dtype=np.float32) - np.float32(0.5), (0, 0), sigma_px)
+    field_: np.ndarray = cv2.GaussianBlur(rng.random(shape, dtype=np.float32) - np.float32(0.5), (0, 0), sigma_px)
     field_ /= max(float(field_.std()), np.finfo(np.float32).tiny)  # smoothed sums are ~normal
     return field_ < ndtri(fraction)
 
@@ -414,7 +418,8 @@ def _apply_textures(scene: _Scene, hits: _Hits, levels: np.ndarray) -> None:
 
 def _noisy_depth(config: SimCameraConfig, depth_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(H, W) float32: ``depth_m`` plus stereo noise, quantised to ``depth_unit_m``."""
-    noisy = depth_m + config.depth_noise_std_m(depth_m).astype(np.float32) * _standard_normal(rng, depth_m.shape)
+    sigma = np.asarray(config.depth_noise_std_m(depth_m), dtype=np.float32)
+    noisy = depth_m + sigma * _standard_normal(rng, depth_m.shape)
     if config.depth_unit_m > 0.0:
         counts = np.clip(np.rint(noisy / np.float32(config.depth_unit_m)), 0, Z16_MAX_COUNT).astype(np.uint16)
         # Exactly what a z16 frame times its depth scale gives.

@@ -279,7 +279,7 @@ class Farmer:
         dt = 1.0 / rate_hz
         q = np.asarray(q_start, dtype=float)
         T = self.model.fk(q)
-        script = []
+        script: list[tuple] = []
         for stroke in strokes:
             q_path = self._stroke_joints(q, T, stroke.T_to, stroke.kind)
             qs = self._timed(q_path, T, stroke.T_to, dt)
@@ -316,6 +316,6 @@ class Farmer:
         q_all = np.vstack(q_rows)
         t = np.arange(len(q_all)) * dt
         return Demonstration(
-            t=t, T_w_tcp=[self.model.fk(qk) for qk in q_all], task=task, kind=kind, q=q_all,
+            t=t, T_w_tcp=tuple(self.model.fk(qk) for qk in q_all), task=task, kind=kind, q=q_all,
             gripper_width=np.concatenate(w_rows), metadata={"source": "sim_backend.farmer"},
         )

@@ -78,7 +78,7 @@ class CellPhysics:
         self.gripper.release_listeners.append(self._on_release)
 
     # -- plants move as one body ------------------------------------------------------
-    def _plant_parts(self, stem_name: str) -> list[str]:
+    def _plant_parts(self, stem_name: str) -> list[str | None]:
         for sid, plant in self.workcell.plants.items():
             if plant.stem_name == stem_name:
                 return [plant.foliage_name, self.workcell.pods_in_slots.get(sid)]
@@ -121,6 +121,7 @@ class CellPhysics:
             p = T_slot.actInv(bottom)
             if best is None or np.linalg.norm(p) < best[1]:
                 best = (sid, float(np.linalg.norm(p)), T_slot, p)
+        assert best is not None, "a panel spec has at least one tube of at least one slot"
         sid, _, T_slot, p_bottom = best
         tube = self.workcell.spec.tube_of(sid)
         axis_pod_in_slot = T_slot.rotation.T @ T_base_pod.rotation[:, 2]

@@ -670,7 +670,7 @@ class SimRobot:
         outcome = self._follow_stream(stream, t0)
         passed = stream[1 : outcome.at + 1]
         self._record(passed)
-        fault = None
+        fault: RobotFault | None = None
         if outcome.contacts:
             c = outcome.contacts[0]
             fault = ReflexError(
@@ -922,7 +922,7 @@ class SimRobot:
         held_log: list[HeldContact] = []
         bodies = self._bodies()
         paced = cfg.real_time_factor is not None
-        wall_period_s = dt / cfg.real_time_factor if paced else 0.0
+        wall_period_s = dt / cfg.real_time_factor if cfg.real_time_factor is not None else 0.0
         t0_wall = time.perf_counter()
 
         def stop(at: int, contacts: list[Contact], interrupted: bool = False) -> _FollowOutcome:

@@ -79,6 +79,7 @@ def check_board_plate(layout: "WorkcellLayout") -> WorldObject:
     from cvfd.calibration.target import BoardSpec
     from sim_backend.calibration_board import board_plate, sim_board_pose
 
+    assert layout.check_board is not None, "called only for a layout with a check board"
     board = BoardSpec.parse(layout.check_board)
     T_base_board = sim_board_pose(board, layout.check_board_centre_m, np.radians(layout.check_board_yaw_deg))
     return board_plate(board, T_base_board, layout.check_board_centre_m[2] - layout.table_top_z_m,

@@ -159,3 +159,12 @@ def test_bench_perception_on_random_panels_registers_each(tmp_path, capsys):
     assert figures["arrivals_by_panel"] == {"random-3-0": 1, "random-3-1": 1}
     assert figures["panel_registration"]["panels"] == 2 and figures["estimated"] + figures["refused"] == 10
     assert "on 2 panel spec(s)" in capsys.readouterr().out
+
+
+def test_bench_perception_registers_panels_holding_grown_plants(tmp_path, capsys):
+    out = tmp_path / "p.json"
+    assert main(["bench", "perception", "--slots", "5", "--register", "--plants", "1.0", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["plants_growth"] == 1.0 and figures["slots"] == 0 and figures["estimated"] == 0
+    assert figures["panel_registration"]["panels"] == 1
+    assert "registration only" in capsys.readouterr().out

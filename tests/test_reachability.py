@@ -107,3 +107,21 @@ def test_panel_check_command(tmp_path, taught, capsys):
     assert "no demonstration to check" in capsys.readouterr().err
     assert main(["--config", str(config), "panel", "check", "no-such-spec"]) == 3
     assert "unknown panel spec" in capsys.readouterr().err
+
+
+def test_the_text_map_of_several_demonstrations_leaves_a_shorter_tube_blank():
+    """Two demonstrations served the slots; tube 0 has fewer slots than tube 1: its
+    missing rows are blank, each served slot names its demonstration."""
+    from cvfd.daemon.task_planning import SlotReach
+    from cvfd.experiment.panel_family import random_panels
+
+    spec = next(s for s in random_panels(20, seed=1) if len({t.n_slots for t in s.tubes}) > 1)
+    reach = [SlotReach(sid, "harvest", 1 + (sid[1] % 2), sid != spec.slot_ids()[0], "the collar above")
+             for sid in spec.slot_ids()]
+    text = render_map(spec, reach)
+    assert "demonstrations 1, 2" in text and "#1" in text and "#2" in text and "--" in text
+    shortest = min(range(len(spec.tubes)), key=lambda i: spec.tubes[i].n_slots)
+    top = max(t.n_slots for t in spec.tubes) - 1
+    row = next(line for line in text.splitlines() if line.startswith(f"  {top:>4} "))
+    cell = row[7 + 8 * shortest: 7 + 8 * (shortest + 1)]
+    assert cell.strip() == "", row

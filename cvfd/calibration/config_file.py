@@ -83,7 +83,9 @@ def updated_text(text: str, T_hand_cam: pin.SE3, note: str, path: Path) -> str:
     i_quat = _find_key(lines, table, QUATERNION_KEY, path)
     for i, key, values, decimals in ((i_pos, POSITION_KEY, xyzquat[:3], POSITION_DECIMALS),
                                      (i_quat, QUATERNION_KEY, xyzquat[3:], QUATERNION_DECIMALS)):
-        indent = _key_line(key).match(lines[i]).group(1)
+        match = _key_line(key).match(lines[i])
+        assert match is not None, "_find_key returned a line that matches"
+        indent = match.group(1)
         newline = "\n" if lines[i].endswith("\n") else ""
         lines[i] = f"{indent}{key} = {_array(values, decimals)}{newline}"
     stamp = f"{STAMP_PREFIX} {note}\n"

@@ -263,6 +263,7 @@ class MethodResult:
     def to_json(self) -> dict:
         if self.T_hand_cam is None:
             return {"error": self.error}
+        assert self.residuals is not None, "a solved method has its residuals (both None only on failure)"
         return {"hand_eye": pose_to_json(self.T_hand_cam), "residuals": self.residuals.to_json()}
 
 
@@ -354,9 +355,10 @@ def calibrate_from_samples(samples: list[HandEyeSample], intrinsics: CameraIntri
             continue
         methods.append(MethodResult(name, T, residuals(samples, T, intrinsics, board)))
     chosen = next(m for m in methods if m.method == config.method)
-    spread = rotation_spread_rad([s.T_base_hand for s in samples])
+    assert chosen.T_hand_cam is not None and chosen.residuals is not None, "the chosen method's failure is raised"
+    s1, s2, s3 = (float(v) for v in rotation_spread_rad([s.T_base_hand for s in samples]))
     return HandEyeResult(chosen.method, chosen.T_hand_cam, chosen.residuals, tuple(methods), tuple(samples),
-                         tuple(skipped), T_hand_cam_configured, tuple(float(v) for v in spread))
+                         tuple(skipped), T_hand_cam_configured, (s1, s2, s3))
 
 
 # --------------------------------------------------------------------------- view poses
@@ -470,7 +472,8 @@ def collect_samples(robot: Robot, camera: Camera, model: PandaModel, board: Boar
                               "calibration again") from e
     T_base_board = first.T_base_hand * T_hand_cam_aim * first.observation.T_cam_board
     roll0 = camera_roll_on_board(first.observation.T_cam_board.inverse())
-    samples, skipped = [], []
+    samples: list[HandEyeSample] = []
+    skipped: list[str] = []
     for i, T_base_cam in enumerate(view_poses(T_base_board, board, config, roll0)):
         if len(samples) >= config.n_poses:
             break

@@ -201,7 +201,8 @@ class BoardDetector:
                 "its spec (squares, sizes, dictionary) matches the print")
         if self._cv_board.checkCharucoCornersCollinear(ids):
             raise PerceptionError(f"calibration board: the {n} corners found lie on one line; no pose from them")
-        board_points, image_points = self._cv_board.matchImagePoints(corners, ids)
+        # cv2's stubs take detectedCorners as a sequence of arrays only; ChArUco corners are one (N, 1, 2) array.
+        board_points, image_points = self._cv_board.matchImagePoints(corners, ids)  # type: ignore[call-overload]
         board_points = board_points.reshape(-1, 3).astype(np.float64)
         image_points = image_points.reshape(-1, 2).astype(np.float64)
         # IPPE: the closed-form pose of a plane (no initial guess), then Levenberg-Marquardt.

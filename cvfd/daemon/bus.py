@@ -349,7 +349,9 @@ class BusClient:
         replies = self._session.get(self.cfg.key("cmd", name), payload=data, timeout=timeout_s)
         for reply in replies:
             sample = reply.ok
-            raw = sample.payload.to_bytes() if sample is not None else reply.err.payload.to_bytes()
+            # zenoh's stubs type both ok and err optional; a reply without ok carries err.
+            raw = (sample.payload.to_bytes() if sample is not None
+                   else reply.err.payload.to_bytes())  # type: ignore[union-attr]
             try:
                 return json.loads(raw)
             except (ValueError, UnicodeDecodeError):

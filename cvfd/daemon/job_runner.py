@@ -26,7 +26,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from cvfd.daemon.job_start import JobStart
-from cvfd.daemon.machine import WorkstationMachine
+from cvfd.daemon.machine import JobProgress, WorkstationMachine
 from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
@@ -132,6 +132,13 @@ class JobRunner:
     def close(self) -> None:
         self.ahead.close()
 
+    @property
+    def _progress(self) -> JobProgress:
+        """The machine's running job: the steps run only in a job's states, where there is one."""
+        progress = self.machine.job
+        assert progress is not None, "a job step runs only while the machine has a job"
+        return progress
+
     def _cell_model(self, spec: PanelSpec, model: PandaModel | None) -> CellModel | None:
         cell = self.settings.cell
         if not cell.free_moves_in_joint_space or model is None:
@@ -198,7 +205,9 @@ class JobRunner:
         out = self.host.fire(self.machine.slot_started)
         if out is None:
             return
-        sid = parse_slot_key(self.machine.job.current)
+        current = self._progress.current
+        assert current is not None, "slot_started took the next slot"
+        sid = parse_slot_key(current)
         self.slot = SlotWork(job.panel_id, sid, job.kind, TaskTimer(self.devices.robot))
         self.host.publish_status()
 
@@ -215,17 +224,17 @@ class JobRunner:
             work.T_base_slot = record.pose if moved is None else moved * record.pose
             self.host.fire(self.machine.captured)
             return
-        reused = self._seen_from.pop(work.slot_id, None) if self.machine.job.view == 0 else None
+        reused = self._seen_from.pop(work.slot_id, None) if self._progress.view == 0 else None
         if reused is not None:  # this slot was estimated in an earlier slot's image
             work.estimate, work.seen_from = reused
             self.host.fire(self.machine.captured)
             return
         views = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))
-        view = views[min(self.machine.job.view, len(views) - 1)]
+        view = views[min(self._progress.view, len(views) - 1)]
         prior = slot_prior(job.spec, work.slot_id)
         try:
             with work.timer.robot("view_motion"), work.timer.wall("capture"):
-                work.capture = self._move_and_capture(prior, view, first_view=self.machine.job.view == 0)
+                work.capture = self._move_and_capture(prior, view, first_view=self._progress.view == 0)
         except CameraError as e:
             self.camera_timeouts += 1
             if self.camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:
@@ -243,7 +252,7 @@ class JobRunner:
         self.camera_timeouts = 0
         if self.settings.daemon.save_captures:
             folder = self.data_dir / "captures" / work.panel_id
-            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_view{self.machine.job.view}_{int(self.host.clock())}"
+            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_view{self._progress.view}_{int(self.host.clock())}"
             work.captures += [str(p) for p in save_capture(folder, name, work.capture.frame)]
         self.host.fire(self.machine.captured)
 
@@ -302,10 +311,11 @@ class JobRunner:
         """Estimate the job's remaining slots that this image shows near its centre, and
         keep the confident fits for when their turn comes (their own view move is saved)."""
         job, d = self.job, self.settings.daemon
+        assert job is not None
         frame, T_base_cam = work.capture.frame, work.capture.T_base_cam
         K = frame.intrinsics
         centre, half = np.array([K.cx, K.cy]), 0.5 * K.width
-        for key in self.machine.job.remaining:
+        for key in self._progress.remaining:
             sid = parse_slot_key(key)
             if sid in self._seen_from:
                 continue
@@ -431,6 +441,7 @@ class JobRunner:
                 report = None
             else:
                 if not recovering:
+                    assert work.task_id is not None, "begin_task set it above"
                     with self.host.locked_store() as store:
                         store.task_running(work.task_id)
                 t0 = work.timer.robot_now()
@@ -521,7 +532,7 @@ class JobRunner:
         if self.machine.state != "job_observing":
             return  # paused, aborted, e-stopped or faulted meanwhile: the machine decides
         work.outcomes.append(outcome)
-        progress = self.machine.job
+        progress = self._progress
         if outcome.recoverable and work.kind == TASK_TRANSPLANT and progress.pushes < self.machine.push_retries:
             try:
                 with work.timer.wall("planning"):
@@ -578,9 +589,11 @@ class JobRunner:
         if work.task_motion is None or work.pod_cell is None:
             raise PlanningError("no transplant motion to recover from")
         look = outcome.look
+        assert look is not None and look.pod_offset_m is not None, "called only for a recoverable outcome"
         top = look.depth_m.get("standing")
         if top is None:
             top = look.depth_m["front"]
+        assert top is not None, "a pod seen on the rim has the depth of what stands in the mouth"
         return plan_recovery(self.model, self.robot.state().q, work.task_motion, work.report, work.T_base_slot,
                              self.settings.cell.T_base_pod(work.pod_cell), top, look.pod_offset_m,
                              self.settings.planning, self.settings.time_scaling, cell=job.cell,

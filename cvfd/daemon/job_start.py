@@ -75,7 +75,7 @@ class JobStart:
             with self.host.locked_store() as store:
                 record = store.panel(job.panel_id)
             planted = record.pose if record is not None else None
-        unregistered = None
+        unregistered: CvfdError | None = None
         try:
             reg, _ = look_at_panel(r.robot, r.devices.camera, r.model, job.spec, rc, self.settings.planning,
                                    self.settings.time_scaling, cell=job.cell, T_expected_base_panel=planted)

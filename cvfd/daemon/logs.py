@@ -146,7 +146,7 @@ class RateLimitedLog:
         self._logged = 0
         self._suppressed: dict[str, int] = {}
 
-    def log(self, level: int, kind: str, msg: str, *args: object, exc_info: object = None) -> None:
+    def log(self, level: int, kind: str, msg: str, *args: object, exc_info: bool | BaseException | None = None) -> None:
         """Log ``msg % args`` at ``level``, or count it under ``kind`` if over the burst."""
         with self._lock:
             summary = self._roll()

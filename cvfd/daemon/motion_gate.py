@@ -15,7 +15,7 @@ from typing import Any
 
 from cvfd.errors import UserStopError
 from cvfd.hal.protocols import Robot
-from cvfd.hal.types import ExecutionResult, FaultKind, JointTrajectory
+from cvfd.hal.types import ExecutionResult, FaultKind, GuidingRecording, JointState, JointTrajectory, RobotMode
 
 
 class MotionGate:
@@ -36,6 +36,26 @@ class MotionGate:
             return self._robot.execute(trajectory)
         finally:
             self._executing.clear()
+
+    # The rest of the Robot protocol, spelled out so that a MotionGate is a Robot to the type checker.
+    def state(self) -> JointState:
+        return self._robot.state()
+
+    @property
+    def mode(self) -> RobotMode:
+        return self._robot.mode
+
+    def start_guiding(self) -> None:
+        self._robot.start_guiding()
+
+    def stop_guiding(self) -> GuidingRecording:
+        return self._robot.stop_guiding()
+
+    def stop(self) -> None:
+        self._robot.stop()
+
+    def recover(self) -> None:
+        self._robot.recover()
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._robot, name)

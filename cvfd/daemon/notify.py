@@ -44,7 +44,7 @@ class SystemdNotifier:
     def send(self, **fields: str) -> bool:
         """Send ``KEY=value`` lines in one datagram; True if sent. A missing or vanished
         socket is not an error for the daemon: it only means nobody listens."""
-        if self._socket is None:
+        if self._socket is None or self._address is None:  # both None together: no $NOTIFY_SOCKET
             return False
         message = "\n".join(f"{k}={v}" for k, v in fields.items()).encode()
         try:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass, field
+from typing import Any
 
 from cvfd.perception.slot_contents import SlotContents, SlotLook
 from cvfd.planning.execute import ExecutionReport
@@ -77,7 +78,7 @@ def hand_evidence(report: ExecutionReport) -> dict:
 
 
 def _evidence(report: ExecutionReport, look: SlotLook | None, look_error: str | None) -> dict:
-    out = {"hand": hand_evidence(report)}
+    out: dict[str, Any] = {"hand": hand_evidence(report)}
     if look is not None:
         out["look"] = look.evidence()
     if look_error:
@@ -115,8 +116,10 @@ def transplant_outcome(report: ExecutionReport, look: SlotLook | None, tolerance
         return TaskOutcome(Verdict.TOUCHED, "pod seen seated, but the robot felt a contact at the slot on the way "
                            "in: the pod may have scraped the rim (crooked or damaged); look at it", evidence, look)
     if look.contents is SlotContents.SEATED:
+        seat_m = look.depth_m["seat"]
+        assert seat_m is not None, "a seated verdict needs a share > 0 of the probe's points at the seat"
         return TaskOutcome(Verdict.SEATED, "pod seated (seen in the slot at "
-                           f"{look.depth_m['seat'] * 1e3:.0f} mm inside the mouth)", evidence, look)
+                           f"{seat_m * 1e3:.0f} mm inside the mouth)", evidence, look)
     if look.contents is SlotContents.ON_RIM:
         top = look.depth_m.get("standing", look.depth_m.get("front"))
         return TaskOutcome(Verdict.ON_RIM, f"pod not seated: something stands in the slot's mouth, its top "

@@ -126,7 +126,7 @@ def _parse_args(name: str, doc: dict) -> dict:
                 "job": _choice(name, "job", doc["job"], JOBS), "slots": parsed}
     if name == "teach_start":
         _fields(name, doc, ("task",), ("slot", "panel_id", "spec"))
-        args = {"task": _choice(name, "task", doc["task"], JOBS)}
+        args: dict[str, Any] = {"task": _choice(name, "task", doc["task"], JOBS)}
         if "slot" in doc:
             args["slot"] = _slot(f"{name}.slot", doc["slot"])
         if "panel_id" in doc:

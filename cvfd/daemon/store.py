@@ -410,6 +410,12 @@ def _to_json(value: Any, what: str) -> str:
         ) from None
 
 
+def _inserted_id(cur: sqlite3.Cursor) -> int:
+    """The id of the row the INSERT on ``cur`` just made."""
+    assert cur.lastrowid is not None, "sqlite sets lastrowid after an INSERT"
+    return int(cur.lastrowid)
+
+
 def _split_statements(script: str) -> list[str]:
     """SQL statements of a script, split where :func:`sqlite3.complete_statement` says
     a statement ends (so that trigger bodies stay whole)."""
@@ -611,8 +617,9 @@ class Store:
         )
         if not rows:
             return None
-        *head, pose_json = rows[0]
-        return PanelRecord(*head, pose=_pose_from_json(pose_json, f"registered pose of panel {panel_id}"))
+        id_, spec_name, arrived_at, released_at, pose_json = rows[0]
+        return PanelRecord(id_, spec_name, arrived_at, released_at,
+                           pose=_pose_from_json(pose_json, f"registered pose of panel {panel_id}"))
 
     def set_panel_pose(self, panel_id: str, T_base_panel: pin.SE3) -> None:
         """Record where the panel was registered (the reference of the slot poses
@@ -796,7 +803,7 @@ class Store:
                 "INSERT INTO demonstrations (kind, path, active, created_at) VALUES (?, ?, ?, ?)",
                 (kind, path, int(bool(activate)), self._clock()),
             )
-            return int(cur.lastrowid)
+            return _inserted_id(cur)
 
     def activate_demonstration(self, demonstration_id: int, alongside: bool = False) -> None:
         """Make a registered demonstration the active one of its kind, or with
@@ -878,7 +885,7 @@ class Store:
                 "VALUES (?, ?, ?, ?, ?, ?, ?)",
                 (panel_id, *slot_id, kind, demonstration_id, STATUS_INTENT, self._clock()),
             )
-            return int(cur.lastrowid)
+            return _inserted_id(cur)
 
     def task_running(self, task_id: int) -> None:
         """Mark a task in ``intent`` as ``running`` (the motion has started)."""
@@ -1056,7 +1063,7 @@ class Store:
                 "INSERT INTO events (at, kind, payload_json) VALUES (?, ?, ?)",
                 (self._clock(), kind, payload_json),
             )
-            return int(cur.lastrowid)
+            return _inserted_id(cur)
 
     def events(self, since_id: int = 0) -> list[EventRecord]:
         """Events with an id greater than ``since_id``, oldest first."""

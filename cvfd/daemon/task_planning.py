@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -142,7 +142,7 @@ class SlotReach:
                 "planning_s": self.planning_s}
 
 
-def reachability_map(spec: PanelSpec, skills: dict[str, Sequence[TaughtSkill]], settings: "WorkstationSettings",
+def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]], settings: "WorkstationSettings",
                      model: PandaModel | None = None, pod_cell: int = 0,
                      slots: Sequence[SlotId] | None = None) -> list[SlotReach]:
     """Plan every slot of ``spec`` (or ``slots``) at its nominal pose from the ready pose
@@ -201,8 +201,10 @@ def render_map(spec: PanelSpec, reach: list[SlotReach]) -> str:
             cells = []
             for i in range(len(spec.tubes)):
                 r = mine.get((i, j))
-                served_by = f"#{r.demonstration_id}" if several else "ok"
-                cells.append("" if r is None else served_by if r.plannable else "--")
+                if r is None:  # no such slot in this tube (or not mapped)
+                    cells.append("")
+                else:
+                    cells.append((f"#{r.demonstration_id}" if several else "ok") if r.plannable else "--")
             lines.append(f"  {j:>4} " + "".join(f"{c:>8}" for c in cells))
         for r in mine.values():
             if not r.plannable:

@@ -45,6 +45,7 @@ from cvfd.daemon.slot_work import TaskTimer, parse_slot_key, slot_key
 from cvfd.daemon.store import SLOT_EMPTY, SLOT_PLANTED, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
 from cvfd.errors import CommunicationError, CvfdError, DataError, PerceptionError
 from cvfd.hal.factory import Devices
+from cvfd.hal.protocols import Robot
 from cvfd.panel import PanelSpec, SlotId, load_panel_spec
 from cvfd.perception.look import look_at_slot
 from cvfd.perception.panel_registration import PanelRegistrationConfig
@@ -134,7 +135,7 @@ class Workstation:
         self._executing = threading.Event()  # a command stream is running (or starting)
         self.estop_seen = threading.Event()  # set by the e-stop hook, cleared by reset
         #: The robot as the worker moves it: nothing starts once an e-stop is accepted.
-        self.robot = MotionGate(devices.robot, self.estop_seen, self._executing)
+        self.robot: Robot = MotionGate(devices.robot, self.estop_seen, self._executing)
         self._resumed = threading.Condition()
         self._skills: dict[int, TaughtSkill] = {}
         #: What a bus command causes that may wait (the store): never on zenoh's thread.
@@ -853,7 +854,9 @@ class Workstation:
             objects = {"pod": cell.T_base_pod(pod_cell), "slot": T_slot}
         else:
             with self._store_lock:
-                T_slot = self.store.slot(teach.panel_id, teach.slot_id).pose
+                record = self.store.slot(teach.panel_id, teach.slot_id)
+            assert record is not None, "the session's start recorded every slot of the spec"
+            T_slot = record.pose
             objects = {"slot": T_slot, "tray": cell.T_base_collection_tray}
         teach.phase = "guiding"
         self.publish_status()

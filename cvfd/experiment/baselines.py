@@ -27,7 +27,7 @@ import pinocchio as pin
 from cvfd.errors import TransferError
 from cvfd.experiment.motion import PoseStretch, plan_pose_sequences
 from cvfd.planning.cell_model import CellModel
-from cvfd.hal.types import CONTROL_PERIOD_S, JointTrajectory
+from cvfd.hal.types import CONTROL_PERIOD_S, GraspResult, JointTrajectory
 from cvfd.planning.execute import ExecutionReport, GripperSettings, gripper_action
 from cvfd.planning.planner import MotionPlan, plan_joint_move, plan_task
 from cvfd.planning.robot_model import PandaModel
@@ -82,7 +82,8 @@ def _stretches(skill: Skill, n_samples: int) -> list[tuple[int, int, GripperActi
     """(first, last sample, action at the end, width, object) of each stretch between
     gripper events, from the skill's events and its phases' key poses."""
     by_index = {kp.sample_index: (kp, ph.object_name) for ph in skill.phases for kp in ph.key_poses}
-    out, first = [], 0
+    out: list[tuple[int, int, GripperAction | None, float | None, str]] = []
+    first = 0
     for e in skill.events:
         kp, obj = by_index.get(e.index, (None, skill.phases[0].object_name))
         out.append((first, e.index, e.action, kp.gripper_width_m if kp else None, obj))
@@ -115,7 +116,7 @@ def plan_replay(demo, skill, task, model, q_start, options: PlanningOptions) -> 
         raise TransferError("replay needs the demonstration's joint angles (a pose-only recording has none)")
     t0 = time.perf_counter()
     q = np.asarray(demo.q, dtype=float)
-    streams = []
+    streams: list[tuple[JointTrajectory, GripperAction | None, float | None]] = []
     if np.max(np.abs(q[0] - q_start)) > 1e-6:
         move = plan_joint_move(model, q_start, q[0], options.time_scaling, label="replay: to the recording's start")
         streams.append((JointTrajectory.from_trajectory(move), None, None))
@@ -144,7 +145,8 @@ def _slow_down(spline, t: np.ndarray, limits, margin: float = 0.95) -> float:
 
 def execute_replay(replay: Replay, robot, gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
     """Run a :class:`Replay` like :func:`cvfd.planning.execute.execute_motion` runs a plan."""
-    executed, grasps = 0.0, []
+    executed = 0.0
+    grasps: list[GraspResult] = []
     for k, (stream, action, width) in enumerate(replay.streams):
         result = robot.execute(stream)
         executed += result.executed_s

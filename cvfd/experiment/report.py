@@ -26,7 +26,7 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _stats(values: list[float]) -> dict | None:
+def _stats(values: list[float | None]) -> dict | None:
     v = [x for x in values if x is not None and math.isfinite(x)]
     if not v:
         return None

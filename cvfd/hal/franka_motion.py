@@ -80,7 +80,7 @@ def _position_violation(q: np.ndarray) -> tuple[int, RobotFault] | None:
 def _difference_violations(q: np.ndarray, speed_factor: float) -> list[tuple[int, RobotFault]]:
     padded = np.concatenate([np.repeat(q[:1], _REST_PADDING, axis=0), q, np.repeat(q[-1:], _REST_PADDING, axis=0)])
     rate_hz = 1.0 / CONTROL_PERIOD_S
-    found = []
+    found: list[tuple[int, RobotFault]] = []
     d = padded
     for order, (name, kind, unit, cap) in enumerate(_DIFFERENCES, start=1):
         d = np.diff(d, axis=0)

@@ -301,11 +301,13 @@ class RealSenseCamera:
 
     def _wait(self) -> rs.composite_frame | None:
         """The next frame set holding colour and depth, or None after ``frame_timeout_s``."""
+        stream = self._stream
+        assert stream is not None, "called only on a started stream (after _start_stream, or checked)"
         deadline = time.monotonic() + self._config.frame_timeout_s
         while True:
             remaining_ms = max(1, round((deadline - time.monotonic()) * MS_PER_S))
             try:
-                ok, frames = self._stream.pipeline.try_wait_for_frames(remaining_ms)
+                ok, frames = stream.pipeline.try_wait_for_frames(remaining_ms)
             except RuntimeError:
                 return None  # the device went away during the wait
             if not ok:
@@ -411,7 +413,7 @@ def open_realsense(config: RealSenseConfig, T_hand_cam: pin.SE3, *, list_devices
     not apply); ``sleep``: the pause between reconnect attempts (s). CameraError, saying
     what to check, if the camera is missing, ambiguous, or gives no frames."""
     if playback_path is not None:
-        source = _PlaybackSource(Path(playback_path))
+        source: _PlaybackSource | _DeviceSource = _PlaybackSource(Path(playback_path))
     else:
         context = None
         if list_devices is None:

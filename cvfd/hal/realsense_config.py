@@ -128,8 +128,8 @@ class RealSenseConfig:
                               "6, 15 or 30 Hz")
         check_number(_key("frame_timeout_s"), self.frame_timeout_s, 0.0, low_open=True)
         check_number(_key("reconnect_wait_s"), self.reconnect_wait_s, 0.0)
-        for key, low in (("settle_frames", 0), ("reconnect_attempts", 0), ("temporal_frames", 1)):
-            check_int(_key(key), getattr(self, key), low)
+        for key, low_count in (("settle_frames", 0), ("reconnect_attempts", 0), ("temporal_frames", 1)):
+            check_int(_key(key), getattr(self, key), low_count)
         check_int(_key("spatial_magnitude"), self.spatial_magnitude, *SPATIAL_MAGNITUDE_RANGE)
         check_int(_key("spatial_holes_fill"), self.spatial_holes_fill, *SPATIAL_HOLES_FILL_RANGE)
         check_int(_key("temporal_persistence"), self.temporal_persistence, *TEMPORAL_PERSISTENCE_RANGE)

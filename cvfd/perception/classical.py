@@ -260,7 +260,7 @@ def _pick_opening(deep: np.ndarray, prompt_uv: np.ndarray, r: float, cfg: Classi
     contains the prompt, or else the nearest one to it; returns its filled mask and a
     score in [0, 1]. Raises PerceptionError with the reason of the best candidate's
     rejection when none qualifies."""
-    img = deep.astype(np.uint8)
+    img: np.ndarray = deep.astype(np.uint8)
     if cfg.opening_px > 1:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.opening_px, cfg.opening_px))
         img = cv2.morphologyEx(img, cv2.MORPH_OPEN, kernel)

@@ -48,7 +48,7 @@ class Look:
 
     estimate: SlotEstimate | None
     frame: RgbdFrame | None = None
-    T_base_cam: object = None
+    T_base_cam: pin.SE3 | None = None
     view: ViewConfig | None = None
     refusals: list[str] = field(default_factory=list)
 
@@ -152,7 +152,7 @@ def capture_view(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPri
     q = robot.state().q
     move = planned
     reused = move is not None and move.view == view and np.max(np.abs(move.q_start - q)) <= START_TOLERANCE_RAD
-    if not reused:
+    if move is None or not reused:  # (reused implies a move)
         move = plan_view_move(model, q, prior, camera.T_hand_cam, view, planning, time_scaling, cell, require_clear)
     result = robot.execute(move.stream)
     if not result.completed:

@@ -375,7 +375,7 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
         # T maps the scene onto the nominal model: its inverse is the panel's motion.
         a, b = pin.SE3(T).inverse(), pin.SE3(T_best).inverse()
         turn = abs(pin.log3(a.rotation @ b.rotation.T)[2])
-        return np.linalg.norm(a.act(centre) - b.act(centre)) > step or turn > math.radians(3.0)
+        return bool(np.linalg.norm(a.act(centre) - b.act(centre)) > step or turn > math.radians(3.0))
 
     runner_up = max((fit for fit, T in results[1:] if far(T)), default=0.0)
     reg = PanelRegistration(T_base_panel, shift, yaw, float(ev.fitness), float(ev.inlier_rmse), len(fine.points),

@@ -320,6 +320,7 @@ def _build_model(segment_anything: Any, config: SamConfig) -> Any:
         # checkpoint=None: the weights are loaded by _read_state_dict, with cvfd's checks
         # and messages and onto the configured device.
         return segment_anything.sam_model_registry[config.model_type](checkpoint=None)
+    assert config.architecture is not None, "SamConfig requires an architecture with model_type 'custom'"
     return _build_custom(config.architecture)
 
 

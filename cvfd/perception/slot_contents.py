@@ -16,12 +16,13 @@ tube), fall into four bands along the axis:
 - **deep**: further in than that: the empty bore (the tube's far wall, or no return).
 
 A seated pod fills the probe at its seat; an empty bore shows only deep points; a pod
-on the rim shows front points; a probe mostly hidden is no verdict. Beside the axis, what stands in front of the mouth is a
-pod on the rim only where it reaches within half a pod's width of the collar's inside
-edge (``collar_radius_m - pod_width_m / 2`` of the axis): a pod resting on the collar
-has its centre over it, whereas a neighbour's leaf hanging past the mouth grazes the
-collar's outline from outside. Too few valid points (a depth hole, the view blocked
-at the camera) is :attr:`SlotContents.UNOBSERVABLE`, never a guess. A hand-eye error
+on the rim shows front points; a probe mostly hidden is no verdict. Beside the axis,
+what stands in front of the mouth is a pod on the rim only where it reaches within half
+a pod's width of the collar's inside edge (``collar_radius_m - pod_width_m / 2`` of the
+axis): a pod resting on the collar has its centre over it, whereas a neighbour's leaf
+hanging past the mouth grazes the collar's outline from outside. Too few valid points
+(a depth hole, the view blocked at the camera) is :attr:`SlotContents.UNOBSERVABLE`,
+never a guess. A hand-eye error
 moves the slot estimate and the probe alike when the camera looks from the same view
 pose as for the estimate, so the probe stays on the bore; what the probe sees of a
 pod beside the axis is real (the pod's offset from the bore is measured in the same
@@ -114,7 +115,8 @@ def _points_in_slot_frame(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pi
     to ``depth_far_m`` inside) projects; only that region is de-projected."""
     intr = frame.intrinsics
     T_cam_slot = T_base_cam.actInv(T_base_slot)
-    ring = np.array([[reach_m * np.cos(a), reach_m * np.sin(a), z] for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    angles = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    ring = np.array([[reach_m * np.cos(a), reach_m * np.sin(a), z] for a in angles
                      for z in (-front_m, 0.0, depth_far_m)])
     p_cam = ring @ T_cam_slot.rotation.T + T_cam_slot.translation
     p_cam = p_cam[p_cam[:, 2] > 1e-3]
@@ -200,8 +202,10 @@ def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, 
     else:
         contents = SlotContents.UNOBSERVABLE
         if shares["hidden"] >= max(shares.values()):
+            hidden_m = depth["hidden"]
+            assert hidden_m is not None, "n >= min_points >= 1 here, so the largest band has points"
             notes.append(f"the slot is hidden: {shares['hidden']:.0%} of the probe sees something "
-                         f"{-depth['hidden'] * 1e3:.0f} mm in front of the mouth, further out than a pod stands "
+                         f"{-hidden_m * 1e3:.0f} mm in front of the mouth, further out than a pod stands "
                          "(a leaf across the view?)")
         else:
             notes.append("no band dominates the probe: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))

@@ -143,7 +143,10 @@ def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: floa
 def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking). A hand open wider than
     ``settings.approach_width_m`` is narrowed to it first when the motion grasps."""
-    executed, grasps, releases, felt = 0.0, [], [], []
+    executed = 0.0
+    grasps: list[GraspResult] = []
+    releases: list[ReleaseRecord] = []
+    felt: list[str] = []
     first_action = next((st.action for st in motion.steps if st.action is not None), None)
     if first_action is GripperAction.GRASP and gripper.width() > settings.approach_width_m + 1e-4:
         gripper.move(settings.approach_width_m, settings.open_speed_m_s)

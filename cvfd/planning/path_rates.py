@@ -98,11 +98,11 @@ def derivative_bounds(spline: CubicSpline) -> PathDerivativeBounds:
 
 
 
-def rest_to_rest_duration(v: np.ndarray, a: np.ndarray, j: np.ndarray) -> np.ndarray:
+def rest_to_rest_duration(v: np.ndarray | float, a: np.ndarray | float, j: np.ndarray | float) -> np.ndarray:
     """Duration (s) of the time-optimal jerk-limited 1-DoF motion over a distance of 1
-    from rest to rest, under velocity ``v``, acceleration ``a``, jerk ``j`` (arrays
-    broadcast together; all > 0). The classical 7-phase profile in closed form (what
-    ruckig computes, without its discretisation), used to compare candidates fast."""
+    from rest to rest, under velocity ``v``, acceleration ``a``, jerk ``j`` (arrays or
+    scalars, broadcast together; all > 0). The classical 7-phase profile in closed form
+    (what ruckig computes, without its discretisation), used to compare candidates fast."""
     v, a, j = np.broadcast_arrays(np.asarray(v, float), np.asarray(a, float), np.asarray(j, float))
 
     def time_to_speed(w: np.ndarray) -> np.ndarray:
@@ -187,5 +187,6 @@ def path_rate_limits_many(
     T[feasible] = rest_to_rest_duration(V[feasible], A[feasible], J[feasible])
     best = np.argmin(T.reshape(len(T), -1), axis=1)
     still = ~np.any(moving, axis=1)  # nothing moves: the caps
-    return tuple(np.where(still, cap, X.reshape(len(X), -1)[np.arange(len(X)), best])
-                 for X, cap in zip((V, A, J), PATH_RATE_CAP))
+    V_best, A_best, J_best = (np.where(still, cap, X.reshape(len(X), -1)[np.arange(len(X)), best])
+                              for X, cap in zip((V, A, J), PATH_RATE_CAP))
+    return V_best, A_best, J_best

@@ -170,12 +170,13 @@ def plan_motion(
             hand_empty = True
         # Every motion at an object (the way in and the demonstrated screws), checked as
         # soon as it is planned: a refused pod's phase costs no slot phase.
-        for path in paths if model_here is not None else ():
-            contact = path_contact(model_here.holding(held if carrying[-1] else None), path.q)
-            if contact is not None:
-                raise ContactForeseenError(f"{path.label}: the demonstrated motion would bring {contact} into "
-                                           f"contact (cvfd's model of the {what}); this {wp.object_name} cannot be "
-                                           f"done with this demonstration", what)
+        if model_here is not None:
+            for path in paths:
+                contact = path_contact(model_here.holding(held if carrying[-1] else None), path.q)
+                if contact is not None:
+                    raise ContactForeseenError(f"{path.label}: the demonstrated motion would bring {contact} into "
+                                               f"contact (cvfd's model of the {what}); this {wp.object_name} cannot "
+                                               f"be done with this demonstration", what)
         steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
         steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = paths[-1].q[-1], wp.T_w_tcp
@@ -355,10 +356,10 @@ def plan_task(
             by_standoff[_refusal_kind(e)] += 1
     if len(why) == 1 and not by_standoff:
         raise why[0][2]
-    turn, tilt, e = why[0]
+    turn, tilt, error = why[0]
     others = Counter(_refusal_kind(e) for _, _, e in why[1:])
     summary = (f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
-               f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {e}. The others: "
+               f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {error}. The others: "
                + ", ".join(f"{n} {kind}" for kind, n in others.most_common()))
     if by_standoff:
         summary += (f". Another way in (checked against the panel where the estimate puts it; standoffs "
@@ -368,7 +369,7 @@ def plan_task(
     in_the_way = {r.what for _, _, r in why if isinstance(r, ContactForeseenError)}
     if "sapling tray" in in_the_way:  # what the caller can change: another pod
         raise ContactForeseenError(summary, "sapling tray")
-    raise ContactForeseenError(summary, e.what) if isinstance(e, ContactForeseenError) else type(e)(summary)
+    raise ContactForeseenError(summary, error.what) if isinstance(error, ContactForeseenError) else type(error)(summary)
 
 
 def refused_by_tray(error: Exception) -> bool:

@@ -40,9 +40,10 @@ def panda_description_files() -> tuple[Path, Path, Path]:
             f"the Python package {_ERD!r} is not installed; it carries the Panda's URDF. "
             "Run the README's set-up command."
         ) from e
-    urdf = Path(dist.locate_file(f"{_PANDA_DIR}/urdf/panda.urdf"))
-    srdf = Path(dist.locate_file(f"{_PANDA_DIR}/srdf/panda.srdf"))
-    share = Path(dist.locate_file("cmeel.prefix/share"))
+    # locate_file is typed as returning a SimplePath; an installed wheel's is a pathlib.Path.
+    urdf = Path(str(dist.locate_file(f"{_PANDA_DIR}/urdf/panda.urdf")))
+    srdf = Path(str(dist.locate_file(f"{_PANDA_DIR}/srdf/panda.srdf")))
+    share = Path(str(dist.locate_file("cmeel.prefix/share")))
     if not urdf.is_file():
         raise ConfigError(f"{_ERD} is installed but has no Panda URDF at {urdf}")
     return urdf, srdf, share

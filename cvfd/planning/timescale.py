@@ -648,6 +648,7 @@ def _plan_segment(
         duration, rates = min(options, key=lambda option: option[0])
         if fastest is None or duration < fastest[0]:
             fastest = (duration, _SegmentPlan(path, spline, rates, still=False))
+    assert fastest is not None, "TimeScalingConfig checks that parameterisations is not empty"
     return fastest[1]
 
 

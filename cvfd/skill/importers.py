@@ -263,8 +263,8 @@ def read_stacked_matrices_csv(path: str | os.PathLike) -> list[pin.SE3]:
 
 def _vector(path: Path, name: str, entry: dict[str, Any], key: str, size: int) -> list[float]:
     value = entry.get(key)
-    ok = isinstance(value, list) and len(value) == size
-    if not ok or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in value):
+    if not (isinstance(value, list) and len(value) == size
+            and all(not isinstance(x, bool) and isinstance(x, (int, float)) for x in value)):
         raise DemonstrationError(f"{path}: object {name!r}: '{key}' must be a list of {size} numbers, got {value!r}")
     return [float(x) for x in value]
 

@@ -9,14 +9,13 @@ key and the problem. ``config/cvfd.toml`` is the documented default.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from cvfd.calibration.drift import MountCheckConfig
 from cvfd.errors import ConfigError
-from cvfd.daemon.bus import BusConfig
-from cvfd.daemon.settings import CellConfig, DaemonConfig
+from cvfd.bus.transport import BusConfig
+from cvfd.daemon.settings import CellConfig, CvfdConfig, DaemonConfig
 from cvfd.hal.factory import HalConfig
 from cvfd.planning.execute import GripperSettings
 from cvfd.perception.panel_registration import PanelRegistrationConfig
@@ -27,33 +26,7 @@ from cvfd.planning.timescale import TimeScalingConfig
 from cvfd.skill.gripper_events import GripperEventConfig
 from cvfd.skill.roi import RoiConfig
 from cvfd.skill.segmentation import SegmentationConfig
-from cvfd.skill.skill import SkillConfig
 from cvfd.typed_config import build_section, read_toml
-
-
-@dataclass(frozen=True)
-class CvfdConfig:
-    skill: SkillConfig = field(default_factory=SkillConfig)
-    planning: RmrcConfig = field(default_factory=RmrcConfig)
-    time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
-    hal: HalConfig = field(default_factory=HalConfig)
-    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
-    daemon: DaemonConfig = field(default_factory=DaemonConfig)
-    cell: CellConfig = field(default_factory=CellConfig)
-    zenoh: BusConfig = field(default_factory=BusConfig)
-    gripper: GripperSettings = field(default_factory=GripperSettings)
-    observe: ContentsConfig = field(default_factory=ContentsConfig)
-    mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
-    panel_registration: PanelRegistrationConfig = field(default_factory=PanelRegistrationConfig)
-
-    def workstation_settings(self):
-        """The daemon's view of this configuration."""
-        from cvfd.daemon.workstation import WorkstationSettings
-
-        return WorkstationSettings(daemon=self.daemon, cell=self.cell, bus=self.zenoh, skill=self.skill,
-                                   planning=self.planning, time_scaling=self.time_scaling,
-                                   perception=self.perception, gripper=self.gripper, observe=self.observe,
-                                   mount_check=self.mount_check, panel_registration=self.panel_registration)
 
 
 #: TOML section -> (path of attributes in CvfdConfig, dataclass)
@@ -96,7 +69,18 @@ def load_config(path: str | Path | None = None) -> CvfdConfig:
             continue
         value = build_section(cls, doc[section], f"{path}: [{section}]")
         cfg = _replace_path(cfg, attrs, value)
+    _check_speed_cap(cfg, path)
     return cfg
+
+
+def _check_speed_cap(cfg: CvfdConfig, path: Path) -> None:
+    """One speed factor, one cap: on the Panda, motions planned faster than the driver
+    accepts would all be refused at the first move; say so when the file is read."""
+    planned, cap = cfg.time_scaling.speed_factor, cfg.hal.franka.max_speed_factor
+    if cfg.hal.robot == "franka" and planned > cap:
+        raise ConfigError(f"{path}: [time_scaling] speed_factor = {planned:g} is above [hal.franka] "
+                          f"max_speed_factor = {cap:g}: the driver would refuse every motion; lower the one "
+                          f"or raise the other")
 
 
 def _replace_path(obj: Any, attrs: tuple[str, ...], value: Any) -> Any:

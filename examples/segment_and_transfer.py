@@ -36,4 +36,4 @@ T_base_new_slot = pin.SE3(T_base_slot.rotation, T_base_slot.translation + np.arr
 plan = transfer(skill, TaskInstance({"pod": demo.task.objects["pod"], "slot": T_base_new_slot}))
 for wp in plan.waypoints:
     action = f", then {wp.action.value}" if wp.action is not None else ""
-    print(f"  key pose at {wp.object_name}: TCP at {np.round(wp.T_w_tcp.translation, 3)} m{action}")
+    print(f"  key pose at {wp.object_name}: TCP at {np.round(wp.T_base_tcp.translation, 3)} m{action}")

@@ -9,7 +9,7 @@ The protocol is docs/protocol.md: one query per command, each answered once, ok 
 import queue
 import sys
 
-from cvfd.daemon.bus import BusClient, BusConfig
+from cvfd.bus.transport import BusClient, BusConfig
 
 endpoint, prefix = sys.argv[1], (sys.argv[2] if len(sys.argv) > 2 else "cvf/sim/ws0")
 events: "queue.Queue[dict]" = queue.Queue()

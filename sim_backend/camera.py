@@ -4,9 +4,9 @@
 ray per colour pixel into an open3d ``RaycastingScene`` built from
 :meth:`sim_backend.world.World.render_meshes` (rebuilt only when ``World.version``
 changed), from the camera pose ``T_base_cam = pose_provider() * T_hand_cam_true``
-(the calibrated hand-eye ``T_hand_cam``, which is what cvfd is told, times the
-mount's error, identity unless set), and turns
-the hits into what a D415 with depth aligned to colour delivers:
+(the calibrated hand-eye ``T_hand_cam``, which is what cvfd is told, times the mount's
+error, identity unless set), and turns the hits into what a D415 with depth aligned to
+colour delivers:
 
 - **colour** (H, W, 3) uint8 RGB: each object's colour (or, on an object with a
   ``texture``, the print's albedo at the hit point), Lambertian shading with the light
@@ -18,17 +18,16 @@ the hits into what a D415 with depth aligned to colour delivers:
   the sensor's range, in a band of pixels on the far (occluded) side of depth
   discontinuities and in blobs on dark surfaces.
 
-Frames: the camera frame is OpenCV's (x right, y down, z forward), pixel centres at
-integer coordinates, exactly as :class:`cvfd.hal.types.CameraIntrinsics` says: the
-pixel ``(u, v)`` (column, row) sees along ``((u - cx) / fx, (v - cy) / fy, 1)``.
+Frames: the camera frame is OpenCV's (x right, y down, z forward), pixel centres at integer
+coordinates, as :class:`cvfd.hal.types.CameraIntrinsics` says: the pixel ``(u, v)`` (column,
+row) sees along ``((u - cx) / fx, (v - cy) / fy, 1)``.
 
 Noise and faults are seeded (:attr:`SimCameraConfig.seed`, or the ``rng`` given): the
 same world, poses and seed give the same frames. Faults (:class:`CameraFaults`: dropped
 frames, depth holes) are off by default and draw from their own random stream, so that
 switching them on does not change the noise of the frames that do arrive.
 
-Ground truth (:meth:`SimCamera.render_truth`: exact depth and the object seen at each
-pixel) is for tests and the judge only; cvfd gets :meth:`SimCamera.capture`.
+Ground truth (:meth:`SimCamera.render_truth`) is for tests and the judge; cvfd gets :meth:`SimCamera.capture`.
 """
 
 from __future__ import annotations
@@ -66,10 +65,9 @@ LUMA_WEIGHTS_RGB = np.array([0.2126, 0.7152, 0.0722])
 #: Stand-in for "infinitely far" where a ray hits nothing, for the edge-band filter.
 _FAR_AWAY_M = 1.0e6
 
-#: Quantiles of the standard normal distribution at 2**16 evenly spaced probabilities:
-#: indexing it with uniform 16-bit integers draws (tails cut at about 4.3 sigma) normal
-#: variates four times faster than ``Generator.standard_normal`` on this CPU, which
-#: matters at 0.9 million colour samples a frame.
+#: Quantiles of the standard normal distribution at 2**16 evenly spaced probabilities: indexing it
+#: with uniform 16-bit integers draws normal variates (tails cut at about 4.3 sigma) four times
+#: faster than ``Generator.standard_normal``, which matters at 0.9 million colour samples a frame.
 _NORMAL_TABLE_SIZE = 1 << 16
 _NORMAL_TABLE = ndtri((np.arange(_NORMAL_TABLE_SIZE) + 0.5) / _NORMAL_TABLE_SIZE).astype(np.float32)
 

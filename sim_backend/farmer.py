@@ -25,7 +25,7 @@ import numpy as np
 import pinocchio as pin
 from scipy.interpolate import CubicSpline
 
-from cvfd.cell_layout import CellLayout
+from cvfd.cell.layout import CellLayout
 from cvfd.hal.types import CONTROL_PERIOD_S, GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
@@ -80,7 +80,7 @@ class Layout:
                        pod_grip_below_top_m=self.pod_grip_below_top_m - dl)
 
     def slot_pose(self, y_m: float, z_m: float, yaw_rad: float = 0.0) -> pin.SE3:
-        """``T_w_slot`` of a slot of the panel at lateral ``y_m`` and height ``z_m``."""
+        """``T_base_slot`` of a slot of the panel at lateral ``y_m`` and height ``z_m``."""
         a = self.slot_angle_rad
         z_axis = np.array([np.cos(a), 0.0, -np.sin(a)])  # into the tube, away from the robot
         x_axis = np.array([0.0, 1.0, 0.0])
@@ -89,7 +89,7 @@ class Layout:
         return pin.SE3(yaw @ R, np.array([self.panel_x_m, y_m, z_m]))
 
     def pod_pose(self, dx_m: float = 0.0, dy_m: float = 0.0) -> pin.SE3:
-        """``T_w_pod`` of a pod in the sapling tray, offset in the tray's grid."""
+        """``T_base_pod`` of a pod in the sapling tray, offset in the tray's grid."""
         x, y, z = self.pod_tray_position_m
         return pin.SE3(np.eye(3), np.array([x + dx_m, y + dy_m, z]))
 
@@ -158,13 +158,13 @@ class Farmer:
         self._follower = ScrewFollower(self.model, RmrcConfig(max_step_m=0.005, max_step_rad=0.02))
 
     # ---------------------------------------------------------------------------------
-    def transplant_strokes(self, T_w_pod: pin.SE3, T_w_slot: pin.SE3) -> list[Stroke]:
+    def transplant_strokes(self, T_base_pod: pin.SE3, T_base_slot: pin.SE3) -> list[Stroke]:
         """Pick the pod, carry it, align with the slot axis, insert, let go, retract."""
         L = self.layout
-        above_pod = T_w_pod * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
-        grasp = T_w_pod * L.T_pod_tcp_grasp()
-        pre = T_w_slot * L.T_slot_tcp(-L.pre_insertion_m)
-        inserted = T_w_slot * L.T_slot_tcp(L.insertion_depth_m)
+        above_pod = T_base_pod * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
+        grasp = T_base_pod * L.T_pod_tcp_grasp()
+        pre = T_base_slot * L.T_slot_tcp(-L.pre_insertion_m)
+        inserted = T_base_slot * L.T_slot_tcp(L.insertion_depth_m)
         return [
             Stroke("free", above_pod),
             Stroke("straight", grasp, ("close", L.pod_width_m)),
@@ -174,12 +174,12 @@ class Farmer:
             Stroke("straight", pre),
         ]
 
-    def harvest_strokes(self, T_w_slot: pin.SE3, T_w_tray: pin.SE3) -> list[Stroke]:
+    def harvest_strokes(self, T_base_slot: pin.SE3, T_base_tray: pin.SE3) -> list[Stroke]:
         """Reach the stem at the slot, grip it, pull out along the axis, drop in the tray."""
         L = self.layout
-        pre = T_w_slot * L.T_slot_tcp(-L.pre_insertion_m)
-        at_stem = T_w_slot * L.T_slot_tcp(L.stem_grip_depth_m)
-        above_tray = T_w_tray * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
+        pre = T_base_slot * L.T_slot_tcp(-L.pre_insertion_m)
+        at_stem = T_base_slot * L.T_slot_tcp(L.stem_grip_depth_m)
+        above_tray = T_base_tray * _translate(0, 0, L.approach_height_m) * L.T_pod_tcp_grasp()
         return [
             Stroke("free", pre),
             Stroke("straight", at_stem, ("close", L.stem_width_m)),
@@ -187,15 +187,15 @@ class Farmer:
             Stroke("free", above_tray, ("open", L.open_width_m)),
         ]
 
-    def transplant(self, T_w_pod: pin.SE3, T_w_slot: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
+    def transplant(self, T_base_pod: pin.SE3, T_base_slot: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
         """A kinematic transplant demonstration at the farmer's rate (no world, no HAL)."""
-        task = TaskInstance({"pod": T_w_pod, "slot": T_w_slot})
-        return self._kinematic(q_start, self.transplant_strokes(T_w_pod, T_w_slot), task, TaskKind.TRANSPLANT)
+        task = TaskInstance({"pod": T_base_pod, "slot": T_base_slot})
+        return self._kinematic(q_start, self.transplant_strokes(T_base_pod, T_base_slot), task, TaskKind.TRANSPLANT)
 
-    def harvest(self, T_w_slot: pin.SE3, T_w_tray: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
+    def harvest(self, T_base_slot: pin.SE3, T_base_tray: pin.SE3, q_start: np.ndarray = Q_READY) -> Demonstration:
         """A kinematic harvest demonstration (no world, no HAL)."""
-        task = TaskInstance({"slot": T_w_slot, "tray": T_w_tray})
-        return self._kinematic(q_start, self.harvest_strokes(T_w_slot, T_w_tray), task, TaskKind.HARVEST)
+        task = TaskInstance({"slot": T_base_slot, "tray": T_base_tray})
+        return self._kinematic(q_start, self.harvest_strokes(T_base_slot, T_base_tray), task, TaskKind.HARVEST)
 
     def guide(self, robot, gripper, strokes: list[Stroke]) -> GuidingRecording:
         """Teach mode through the HAL: the farmer switches the (simulated) robot into
@@ -316,6 +316,6 @@ class Farmer:
         q_all = np.vstack(q_rows)
         t = np.arange(len(q_all)) * dt
         return Demonstration(
-            t=t, T_w_tcp=tuple(self.model.fk(qk) for qk in q_all), task=task, kind=kind, q=q_all,
+            t=t, T_base_tcp=tuple(self.model.fk(qk) for qk in q_all), task=task, kind=kind, q=q_all,
             gripper_width=np.concatenate(w_rows), metadata={"source": "sim_backend.farmer"},
         )

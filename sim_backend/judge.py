@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from cvfd.panel import SlotId
+from cvfd.cell.panel import SlotId
 from sim_backend.physics import CellPhysics
 from sim_backend.robot import ExecutionRecord
 

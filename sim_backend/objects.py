@@ -31,11 +31,11 @@ import pinocchio as pin
 import trimesh
 from trimesh.creation import box, cylinder, icosphere, revolve
 
-from cvfd.cell_layout import CellLayout
+from cvfd.cell.layout import CellLayout
 from cvfd.errors import DataError
 from sim_backend.world import World, WorldObject
 
-#: The furniture's sizes are cvfd's (one definition: cvfd.cell_layout); the simulated
+#: The furniture's sizes are cvfd's (one definition: cvfd.cell.layout); the simulated
 #: cell is built from them.
 _CELL = CellLayout()
 

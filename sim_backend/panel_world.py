@@ -1,6 +1,6 @@
 """The physical grow panel of the simulator: where it really stopped, what it really is.
 
-cvfd knows the panel only by its :class:`~cvfd.panel.PanelSpec` (the rough prior). The
+cvfd knows the panel only by its :class:`~cvfd.cell.panel.PanelSpec` (the rough prior). The
 panel that arrives here differs from it in two ways, as a real one does:
 
 - the conveyor's stopping error: the whole panel is shifted in the base's x and y and
@@ -28,7 +28,7 @@ import trimesh
 from trimesh.creation import annulus, box, cylinder
 
 from cvfd.errors import ConfigError, DataError
-from cvfd.panel import PanelSpec, SlotId, TubeSpec, slot_frame_in_tube, slot_name
+from cvfd.cell.panel import PanelSpec, SlotId, TubeSpec, slot_frame_in_tube, slot_name
 from sim_backend.world import World, WorldObject
 
 #: Segments around the tube (chord error 0.08 mm on a 75 mm tube).
@@ -103,7 +103,7 @@ class SlotTruth:
     T_tube_slot : pin.SE3
         True slot frame in its tube's (true) foot frame.
     pierce_height_m, angle_rad, azimuth_rad : float
-        The drawn parameters of :func:`cvfd.panel.slot_frame_in_tube` (m, rad, rad).
+        The drawn parameters of :func:`cvfd.cell.panel.slot_frame_in_tube` (m, rad, rad).
     """
 
     slot_id: SlotId

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from cvfd.panel import SlotId
+from cvfd.cell.panel import SlotId
 from sim_backend.objects import (
     POD_BOTTOM_WIDTH_M,
     POD_HEIGHT_M,

@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.hal.sim_conditions import SimConditions
-from cvfd.panel import PanelSpec, SlotId
+from cvfd.cell.panel import PanelSpec, SlotId
 from cvfd.hal.types import GuidingRecording
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.demonstration import Demonstration, TaskInstance, TaskKind

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from cvfd.cell_layout import CellLayout
+from cvfd.cell.layout import CellLayout
 from cvfd.errors import DataError
-from cvfd.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec, slot_name
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, PanelSpec, SlotId, load_panel_spec, slot_name
 from sim_backend.objects import (
     Plant,
     PlantShape,
@@ -52,7 +52,7 @@ from sim_backend.world import World, WorldObject
 @dataclass(frozen=True)
 class WorkcellLayout(CellLayout):
     """Where the fixed furniture stands, base frame (m): cvfd's
-    :class:`~cvfd.cell_layout.CellLayout` (the same numbers cvfd's ``[cell]`` defaults
+    :class:`~cvfd.cell.layout.CellLayout` (the same numbers cvfd's ``[cell]`` defaults
     have: one definition), and the check board.
 
     Attributes

@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.hal.types import RgbdFrame
-from cvfd.panel import SlotId
+from cvfd.cell.panel import SlotId
 from cvfd.perception.prior import slot_prior as prior_of
 from cvfd.perception.types import SlotEstimate, SlotObservation, SlotPrior
 from sim_backend.camera import SimCamera, SimCameraConfig

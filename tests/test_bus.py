@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from cvfd.daemon.bus import Bus, BusClient, BusConfig, BusError, zenoh_config
-from cvfd.daemon.protocol import Command, MAX_PAYLOAD_BYTES
+from cvfd.bus.transport import Bus, BusClient, BusConfig, BusError, zenoh_config
+from cvfd.bus.protocol import Command, MAX_PAYLOAD_BYTES
 from cvfd.errors import ConfigError, PlanningError
 
 PREFIX = "cvf/test/ws1"
@@ -298,7 +298,7 @@ def test_a_flood_of_refusals_is_counted_not_logged_line_by_line(caplog):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = BusConfig(prefix=PREFIX, listen=[endpoint], heartbeat_s=0.05, log_refusals_burst=5,
                     log_refusals_interval_s=1.0)
-    caplog.set_level("INFO", logger="cvfd.daemon.bus")
+    caplog.set_level("INFO", logger="cvfd.bus.transport")
     with Bus(cfg, Recorder()) as _bus, BusClient(BusConfig(prefix=PREFIX, listen=[], connect=[endpoint])) as client:
         assert wait_for(lambda: _try(client), 5.0)
         t0 = time.monotonic()
@@ -306,7 +306,7 @@ def test_a_flood_of_refusals_is_counted_not_logged_line_by_line(caplog):
             assert client.request("pause" if i % 2 else "nope", b"junk", timeout_s=2)["ok"] is False
         busy_s = time.monotonic() - t0
         time.sleep(1.3)  # the interval ends: the heartbeat reports the count
-    lines = [r.getMessage() for r in caplog.records if r.name == "cvfd.daemon.bus"]
+    lines = [r.getMessage() for r in caplog.records if r.name == "cvfd.bus.transport"]
     refused = [m for m in lines if m.startswith("bus: refused")]
     summaries = [m for m in lines if "not logged" in m]
     n_intervals = int(busy_s / 1.0) + 2
@@ -331,7 +331,7 @@ def test_zenoh_config_bounds_memory():
 
 _SERVER = """
 import sys, time
-from cvfd.daemon.bus import Bus, BusConfig
+from cvfd.bus.transport import Bus, BusConfig
 bus = Bus(BusConfig(prefix=sys.argv[1], listen=[sys.argv[2]]), lambda command: {})
 print("up", flush=True)
 sys.stdin.read()  # until the test closes our stdin

@@ -1,5 +1,5 @@
 """One definition of the cell's furniture: the simulator's world is built from the same
-:class:`~cvfd.cell_layout.CellLayout` whose boxes cvfd plans around, and its meshes fill
+:class:`~cvfd.cell.layout.CellLayout` whose boxes cvfd plans around, and its meshes fill
 exactly those boxes — for the shipped layout and for one commissioned differently."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from dataclasses import asdict, fields
 import numpy as np
 import pytest
 
-from cvfd.cell_layout import CellLayout
+from cvfd.cell.layout import CellLayout
 from cvfd.daemon.settings import CellConfig
 from cvfd.errors import ConfigError
 from cvfd.planning.robot_model import PandaModel

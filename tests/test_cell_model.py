@@ -10,7 +10,7 @@ import pytest
 
 from cvfd.daemon.settings import CellConfig
 from cvfd.errors import ConfigError, PlanningError
-from cvfd.panel import DEFAULT_PANEL_PATH, load_panel_spec
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
 from cvfd.planning.cell_model import CellModel, CollisionConfig, box, panel_obstacles, path_contact
 from cvfd.planning.planner import plan_motion
 from cvfd.planning.robot_model import Q_READY, PandaModel
@@ -126,7 +126,7 @@ def test_view_move_takes_the_clear_joint_line_or_refuses_before_moving():
     n0 = len(s.robot.executions)
     cap = capture_view(s.robot, s.camera, s.model, prior, ViewConfig(), cell=clear, require_clear=True)
     assert cap.frame.depth_m.shape == (480, 640) and len(s.robot.executions) == n0 + 1
-    from cvfd.experiment.upper_bound import go_ready
+    from cvfd.bench.upper_bound import go_ready
 
     go_ready(s, FAST)
     # a wall across the way: refused, and nothing moved
@@ -200,8 +200,8 @@ def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slo
     plan = plan_task(model, Q_READY, skill, objects, time_scaling=FAST, panel=post, turns_rad=turns)
     assert plan.turn_rad == pytest.approx(np.pi / 2)
     # Turned about the slot axis: the pod still goes in along it, to the same depth.
-    T_end_demo = T_slot.inverse() * plan_task(model, Q_READY, skill, objects, time_scaling=FAST).steps[-2].path.T_w_end
-    T_end = T_slot.inverse() * plan.steps[-2].path.T_w_end
+    T_end_demo = T_slot.inverse() * plan_task(model, Q_READY, skill, objects, time_scaling=FAST).steps[-2].path.T_base_end
+    T_end = T_slot.inverse() * plan.steps[-2].path.T_base_end
     p, p_demo = T_end.translation, T_end_demo.translation
     assert p[2] == pytest.approx(p_demo[2], abs=1e-9)  # the depth along the axis
     assert np.linalg.norm(p[:2]) == pytest.approx(np.linalg.norm(p_demo[:2]), abs=1e-9)  # off the axis as shown
@@ -343,7 +343,7 @@ def test_the_daemon_checks_a_task_against_the_stems_its_store_records(model, tmp
 
     from cvfd.daemon.job_runner import JobRunner
     from cvfd.daemon.store import SLOT_EMPTY, SLOT_HARVESTED, SLOT_NEEDS_ATTENTION, SLOT_PLANTED, Store
-    from cvfd.daemon.workstation import WorkstationSettings
+    from cvfd.daemon.settings import CvfdConfig
 
     store = Store(tmp_path / "cvfd.db")
     store.panel_arrived("P1", SPEC.name)
@@ -356,7 +356,7 @@ def test_the_daemon_checks_a_task_against_the_stems_its_store_records(model, tmp
     def locked_store():
         yield store
 
-    host = SimpleNamespace(settings=WorkstationSettings(), devices=None, model=model, robot=None, machine=None,
+    host = SimpleNamespace(settings=CvfdConfig(), devices=None, model=model, robot=None, machine=None,
                            segmenter=None, data_dir=tmp_path, locked_store=locked_store)
     runner = JobRunner(host)
     runner.new_job("P1", SPEC, "harvest", [])

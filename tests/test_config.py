@@ -109,7 +109,7 @@ def test_missing_config_file(tmp_path):
 
 def test_hal_section_builds_simulated_devices(tmp_path):
     from cvfd.hal import Camera, Gripper, Robot
-    from cvfd.cells import build_devices
+    from cvfd.wiring import build_devices
 
     cfg = load_config(DEFAULT_CONFIG_PATH)
     devices = build_devices(cfg.hal)
@@ -128,6 +128,9 @@ def test_hal_section_builds_simulated_devices(tmp_path):
     ("[hal]\nfranka = 3\n", r"\[hal\]\.franka: expected a table"),
     ("[hal.franka]\nrobot_adress = '172.16.0.2'\n", "unknown option.*robot_adress"),
     ("[hal.realsense]\nfps = 60\n", "fps"),
+    ("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n[hal.franka]\nrobot_ip = '172.16.0.2'\n"
+     "max_speed_factor = 0.3\n[hal.realsense]\nserial = '012345678901'\n[time_scaling]\nspeed_factor = 0.5\n",
+     r"speed_factor = 0.5 is above \[hal.franka\] max_speed_factor = 0.3"),
 ])
 def test_bad_hal_config(tmp_path, text, message):
     f = tmp_path / "c.toml"
@@ -163,7 +166,7 @@ def test_real_cell_without_a_robot_is_a_typed_error_naming_what_to_do(tmp_path):
     """Nothing listens on this machine's FCI port: the factory says so (no traceback)."""
     pytest.importorskip("panda_py")
     from cvfd.errors import CommunicationError
-    from cvfd.cells import build_devices
+    from cvfd.wiring import build_devices
 
     f = tmp_path / "c.toml"
     f.write_text("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n"

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 
-from cvfd.daemon.bus import BusClient, BusConfig, BusError
+from cvfd.bus.transport import BusClient, BusConfig, BusError
 from cvfd.daemon.store import Store
 
 PREFIX = "cvf/test/kill9"

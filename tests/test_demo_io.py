@@ -60,7 +60,7 @@ def joint_demo(model, task) -> Demonstration:
     q = np.array([Q_READY + JOINT_STEP * k * np.linspace(-1.0, 1.0, 7) for k in range(N_SAMPLES)])
     return Demonstration(
         t=T_START_S + SAMPLE_PERIOD_S * np.arange(N_SAMPLES),
-        T_w_tcp=tuple(model.fk(qk) for qk in q),
+        T_base_tcp=tuple(model.fk(qk) for qk in q),
         task=task,
         kind=TaskKind.TRANSPLANT,
         q=q,
@@ -73,7 +73,7 @@ def joint_demo(model, task) -> Demonstration:
 def pose_demo(joint_demo, task) -> Demonstration:
     return Demonstration(
         t=np.arange(N_SAMPLES) * SAMPLE_PERIOD_S,
-        T_w_tcp=joint_demo.T_w_tcp,
+        T_base_tcp=joint_demo.T_base_tcp,
         task=task,
         kind=TaskKind.HARVEST,
         metadata={"source": "tracker"},
@@ -88,7 +88,7 @@ def assert_poses_equal(a, b, tol=POSE_TOL):
 
 def assert_same_demo(read: Demonstration, original: Demonstration):
     np.testing.assert_array_equal(read.t, original.t)
-    assert_poses_equal(read.T_w_tcp, original.T_w_tcp)
+    assert_poses_equal(read.T_base_tcp, original.T_base_tcp)
     assert read.task.names == original.task.names
     assert_poses_equal(list(read.task.objects.values()), list(original.task.objects.values()))
     assert read.kind == original.kind
@@ -181,7 +181,7 @@ def test_plain_mcap_reader_sees_foxglove_channels(tmp_path, joint_demo):
     assert t0_ns == round(joint_demo.t[0] * 1e9)
     assert pose0["frame_id"] == "panda_link0"
     assert pose0["timestamp"] == {"sec": 0, "nsec": round(joint_demo.t[0] * 1e9)}
-    np.testing.assert_allclose([pose0["pose"]["position"][a] for a in "xyz"], joint_demo.T_w_tcp[0].translation)
+    np.testing.assert_allclose([pose0["pose"]["position"][a] for a in "xyz"], joint_demo.T_base_tcp[0].translation)
     tf = [m for _, m in by_topic["/tf"]]
     assert {m["child_frame_id"] for m in tf} == {"panda_hand_tcp", "pod", "slot"}
     assert {m["parent_frame_id"] for m in tf} == {"panda_link0"}
@@ -288,7 +288,7 @@ def test_invalid_samples_in_file_name_the_file(tmp_path, joint_demo):
 
 def _mutated_in_place(demo: Demonstration) -> Demonstration:
     broken = Demonstration(
-        t=demo.t.copy(), T_w_tcp=demo.T_w_tcp, task=demo.task, q=demo.q.copy(), metadata=dict(demo.metadata)
+        t=demo.t.copy(), T_base_tcp=demo.T_base_tcp, task=demo.task, q=demo.q.copy(), metadata=dict(demo.metadata)
     )
     broken.t[2] = broken.t[1]  # numpy arrays stay writable after validation
     return broken
@@ -298,8 +298,8 @@ def _mutated_in_place(demo: Demonstration) -> Demonstration:
     "make_bad, problem",
     [
         (_mutated_in_place, "strictly increase"),
-        (lambda d: Demonstration(t=d.t, T_w_tcp=d.T_w_tcp, task=d.task, metadata={"x": object()}), "JSON"),
-        (lambda d: Demonstration(t=d.t - 1.0, T_w_tcp=d.T_w_tcp, task=d.task), "negative"),
+        (lambda d: Demonstration(t=d.t, T_base_tcp=d.T_base_tcp, task=d.task, metadata={"x": object()}), "JSON"),
+        (lambda d: Demonstration(t=d.t - 1.0, T_base_tcp=d.T_base_tcp, task=d.task), "negative"),
     ],
 )
 def test_failed_write_leaves_old_file_intact(tmp_path, joint_demo, make_bad, problem):
@@ -375,7 +375,7 @@ def test_import_joint_csv_with_header(tmp_path, model, task):
     assert demo.n_samples == 4 and demo.kind == TaskKind.HARVEST and demo.metadata == {"who": "A"}
     np.testing.assert_allclose(demo.q[2], Q_READY + 2 * JOINT_STEP)
     np.testing.assert_allclose(demo.gripper_width, 0.04)
-    assert_poses_equal(demo.T_w_tcp, [model.fk(q) for q in demo.q])
+    assert_poses_equal(demo.T_base_tcp, [model.fk(q) for q in demo.q])
 
 
 def test_import_joint_csv_without_width(tmp_path, model, task):

@@ -12,14 +12,14 @@ TASK = TaskInstance({"pod": POSE})
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        (dict(t=[], T_w_tcp=[]), "at least 2 samples"),
-        (dict(t=[0.0], T_w_tcp=[POSE]), "at least 2 samples"),
-        (dict(t=[0.0, 0.0, 0.1], T_w_tcp=[POSE] * 3), "strictly increase"),
-        (dict(t=[0.0, np.nan], T_w_tcp=[POSE] * 2), "NaN"),
-        (dict(t=[0.0, 0.1], T_w_tcp=[POSE]), "1 TCP poses for 2"),
-        (dict(t=[0.0, 0.1], T_w_tcp=[POSE] * 2, q=np.zeros((2, 6))), "shape"),
-        (dict(t=[0.0, 0.1], T_w_tcp=[POSE] * 2, q=np.full((2, 7), np.nan)), "NaN"),
-        (dict(t=[0.0, 0.1], T_w_tcp=[POSE] * 2, gripper_width=[0.01, -0.01]), "finite and >= 0"),
+        (dict(t=[], T_base_tcp=[]), "at least 2 samples"),
+        (dict(t=[0.0], T_base_tcp=[POSE]), "at least 2 samples"),
+        (dict(t=[0.0, 0.0, 0.1], T_base_tcp=[POSE] * 3), "strictly increase"),
+        (dict(t=[0.0, np.nan], T_base_tcp=[POSE] * 2), "NaN"),
+        (dict(t=[0.0, 0.1], T_base_tcp=[POSE]), "1 TCP poses for 2"),
+        (dict(t=[0.0, 0.1], T_base_tcp=[POSE] * 2, q=np.zeros((2, 6))), "shape"),
+        (dict(t=[0.0, 0.1], T_base_tcp=[POSE] * 2, q=np.full((2, 7), np.nan)), "NaN"),
+        (dict(t=[0.0, 0.1], T_base_tcp=[POSE] * 2, gripper_width=[0.01, -0.01]), "finite and >= 0"),
     ],
 )
 def test_bad_demonstrations_are_refused(kwargs, message):

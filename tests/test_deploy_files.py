@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from cvfd.daemon.bus import Bus, BusClient, BusConfig, BusError, zenoh_config
+from cvfd.bus.transport import Bus, BusClient, BusConfig, BusError, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "systemd" / "cvfd.service"

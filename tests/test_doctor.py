@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from cvfd import doctor
+from cvfd.cli import doctor
 from cvfd.cli import build_parser, main
 from cvfd.config import DEFAULT_CONFIG_PATH, load_config
 from cvfd.hal.franka_config import FrankaConfig
@@ -179,7 +179,7 @@ def test_real_cell_example_loads_and_names_the_real_cell():
     assert cfg.zenoh.mode == "client" and cfg.zenoh.tls_root_ca and cfg.zenoh.tls_cert and cfg.zenoh.access_control_file
     assert all(e.startswith("tls/") for e in cfg.zenoh.router_endpoints)
     assert cfg.daemon.store_path.startswith("/var/lib/cvfd/") and cfg.daemon.data_dir == "/var/lib/cvfd"
-    assert cfg.time_scaling.speed_factor <= cfg.hal.franka.speed_factor
+    assert cfg.time_scaling.speed_factor <= cfg.hal.franka.max_speed_factor
 
 
 def test_real_cell_example_sets_every_key():

@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from cvfd.experiment.protocol import BenchConfig, Experiment, Trial
-from cvfd.experiment.report import render, summarise, wilson_interval, write_json
+from cvfd.bench.paper import BenchConfig, Experiment, Trial
+from cvfd.bench.report import render, summarise, wilson_interval, write_json
 from cvfd.errors import ConfigError
 
 
@@ -82,8 +82,8 @@ def test_every_method_runs_on_the_same_trials(small_run):
 
 
 def test_observed_against_judge_counts_silent_failures_and_false_alarms():
-    from cvfd.experiment.protocol import Trial
-    from cvfd.experiment.report import observed_against_judge
+    from cvfd.bench.paper import Trial
+    from cvfd.bench.report import observed_against_judge
 
     def trial(ok: bool, seen: bool, verdict: str, recovered: bool = False) -> Trial:
         return Trial("transplant", "cvfd", 0, 0, "P", (0, 0), "s", "s", ok, "success" if ok else "x",
@@ -111,7 +111,7 @@ def test_json_report_round_trips(small_run, tmp_path):
 def test_replay_and_rigid_reproduce_the_demonstration_on_its_own_instance():
     """On the task instance it was shown on, each baseline is the demonstration again:
     the farmer's transplant succeeds when replayed, and when moved by the identity."""
-    from cvfd.experiment.baselines import PlanningOptions, execute_replay, plan_replay, plan_rigid
+    from cvfd.bench.baselines import PlanningOptions, execute_replay, plan_replay, plan_rigid
     from cvfd.planning.execute import execute_motion
     from cvfd.planning.robot_model import Q_READY, PandaModel
     from cvfd.skill.skill import learn_skill
@@ -136,7 +136,7 @@ def test_replay_and_rigid_reproduce_the_demonstration_on_its_own_instance():
 
 
 def test_successful_cvfd_motion_is_kept_as_the_example(small_run, tmp_path):
-    from cvfd.experiment.report import plot_examples
+    from cvfd.bench.report import plot_examples
 
     exp, results = small_run
     if not any(r.method == "cvfd" and r.success for r in results):

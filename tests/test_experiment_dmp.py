@@ -1,4 +1,4 @@
-"""The Cartesian DMP baseline (cvfd.experiment.dmp) on the simulated farmer's demonstrations."""
+"""The Cartesian DMP baseline (cvfd.bench.dmp) on the simulated farmer's demonstrations."""
 
 import dataclasses
 
@@ -7,7 +7,7 @@ import pinocchio as pin
 import pytest
 
 from cvfd.errors import ConfigError, PlanningError, TransferError
-from cvfd.experiment.dmp import DmpConfig, _phase_of, dmp_stretches, plan_dmp
+from cvfd.bench.dmp import DmpConfig, _phase_of, dmp_stretches, plan_dmp
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.demonstration import TaskInstance
 from cvfd.skill.gripper_events import GripperAction, GripperEvent
@@ -24,7 +24,7 @@ def _distance(A: pin.SE3, B: pin.SE3) -> tuple[float, float]:
 
 def _moved(demo, name: str, task: TaskInstance, index: int) -> pin.SE3:
     """The demonstrated TCP pose at ``index`` moved with object ``name``."""
-    return task.objects[name] * demo.task.objects[name].inverse() * demo.T_w_tcp[index]
+    return task.objects[name] * demo.task.objects[name].inverse() * demo.T_base_tcp[index]
 
 
 @pytest.fixture(scope="module")
@@ -68,9 +68,9 @@ def test_stretches_end_at_the_events_and_follow_the_phases(transplant, new_task,
     cfg = DmpConfig()
     for prev, s in zip([None] + stretches[:-1], stretches):
         # Chained: each starts where the previous one ends; thinned to the step limits.
-        T0 = model.fk(Q_READY) if prev is None else prev.T_w_goal
+        T0 = model.fk(Q_READY) if prev is None else prev.T_base_goal
         assert _distance(s.poses[0], T0) == pytest.approx((0.0, 0.0), abs=1e-9)
-        assert _distance(s.poses[-1], s.T_w_goal) == pytest.approx((0.0, 0.0), abs=1e-9)
+        assert _distance(s.poses[-1], s.T_base_goal) == pytest.approx((0.0, 0.0), abs=1e-9)
         steps = [_distance(a, b) for a, b in zip(s.poses[:-2], s.poses[1:-1])]
         assert max(d for d, _ in steps) <= cfg.max_step_m + 1e-9
         assert max(a for _, a in steps) <= cfg.max_step_rad + 1e-6
@@ -82,18 +82,18 @@ def _taught_width(skill, action) -> float:
 
 def test_on_the_demonstrated_task_it_reproduces_the_demonstration(transplant, model):
     demo, skill = transplant
-    assert _distance(model.fk(Q_READY), demo.T_w_tcp[0])[0] < 1e-3  # the farmer starts at Q_READY
+    assert _distance(model.fk(Q_READY), demo.T_base_tcp[0])[0] < 1e-3  # the farmer starts at Q_READY
     plan = plan_dmp(demo, skill, demo.task, model, Q_READY)
     ends = [e.index for e in skill.events] + [demo.n_samples - 1]
     assert len(plan.steps) == len(ends)
     for step, idx in zip(plan.steps, ends):
-        d, a = _distance(model.fk(step.path.q[-1]), demo.T_w_tcp[idx])
+        d, a = _distance(model.fk(step.path.q[-1]), demo.T_base_tcp[idx])
         assert d < 2e-3 and a < np.radians(0.5)
     # The primitives (20 weights) follow the demonstrated path, not just its ends (about
     # 1 cm at worst, where the hand rests before moving off: a DMP smooths pauses).
     stretches = dmp_stretches(demo, skill, demo.task, model.fk(Q_READY))
     for s in stretches:
-        demo_P = np.array([T.translation for T in demo.T_w_tcp[s.first : s.last + 1]])
+        demo_P = np.array([T.translation for T in demo.T_base_tcp[s.first : s.last + 1]])
         worst = max(float(np.min(np.linalg.norm(demo_P - T.translation, axis=1))) for T in s.poses)
         assert worst < 0.015, (s.object_name, worst)
 
@@ -159,7 +159,7 @@ def test_n_weights_override_and_more_weights_track_closer(transplant, model):
     demo, skill = transplant
     def worst(n):
         s = dmp_stretches(demo, skill, demo.task, model.fk(Q_READY), DmpConfig(n_weights_per_dim=n))[1]
-        P = np.array([T.translation for T in demo.T_w_tcp[s.first : s.last + 1]])
+        P = np.array([T.translation for T in demo.T_base_tcp[s.first : s.last + 1]])
         return max(float(np.min(np.linalg.norm(P - T.translation, axis=1))) for T in s.poses)
     assert worst(40) < worst(8)
     with pytest.raises(ConfigError, match="n_weights_per_dim"):

@@ -11,7 +11,7 @@ import toppra
 import toppra.algorithm
 
 from cvfd.errors import PlanningError
-from cvfd.experiment.optimal import (
+from cvfd.bench.optimal import (
     SPLINE_BC,
     OptimalConfig,
     motion_optimal_duration,
@@ -38,7 +38,7 @@ def line(joint: int, d: float, m: int = 50, label: str = "line") -> JointPath:
     s = np.linspace(0.0, 1.0, m)
     q = np.zeros((m, 7))
     q[:, joint] = d * s
-    return JointPath(s=s, q=q, T_w_start=pin.SE3.Identity(), T_w_end=pin.SE3.Identity(), label=label)
+    return JointPath(s=s, q=q, T_base_start=pin.SE3.Identity(), T_base_end=pin.SE3.Identity(), label=label)
 
 
 def curved(label: str = "curve") -> JointPath:
@@ -47,7 +47,7 @@ def curved(label: str = "curve") -> JointPath:
     q = np.array(Q_READY, dtype=float) + np.outer(s, [0.4, 0.3, -0.2, 0.5, 0.1, -0.3, 0.8])
     q[:, 1] += 0.15 * np.sin(np.pi * s)
     q[:, 3] -= 0.1 * np.sin(2.0 * np.pi * s)
-    return JointPath(s=s, q=q, T_w_start=pin.SE3.Identity(), T_w_end=pin.SE3.Identity(), label=label)
+    return JointPath(s=s, q=q, T_base_start=pin.SE3.Identity(), T_base_end=pin.SE3.Identity(), label=label)
 
 
 def still_at_ready() -> JointPath:

@@ -34,10 +34,6 @@ from cvfd.hal.franka_errors import (
     reflex_names,
 )
 from cvfd.hal.franka_motion import (
-    FER_DDDQ_MAX,
-    FER_DDQ_MAX,
-    FER_DQ_MAX,
-    FER_Q_MAX,
     StreamPlayer,
     WidthSamples,
     check_trajectory,
@@ -45,6 +41,7 @@ from cvfd.hal.franka_motion import (
     driver_commands,
     resample_width,
 )
+from cvfd.hal.limits import PANDA_LIMITS
 from cvfd.hal.protocols import Gripper, Robot
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, GraspResult, JointTrajectory, RobotMode
 from cvfd.typed_config import build_section
@@ -261,13 +258,13 @@ def test_config_defaults_and_toml_lists_become_tuples():
     c = build_section(FrankaConfig, {"robot_ip": "172.16.0.2", "load_com_m": [0.0, 0.0, 0.05],
                                      "lower_torque_thresholds_nm": [10] * 7}, "hal.franka")
     assert c.load_com_m == (0.0, 0.0, 0.05) and c.lower_torque_thresholds_nm == (10.0,) * 7
-    assert c.driver == "panda-python" and c.speed_factor == 1.0
+    assert c.driver == "panda-python" and c.max_speed_factor == 1.0
 
 
 @pytest.mark.parametrize("options, key", [
     ({"driver": "libfranka"}, "driver"),
-    ({"speed_factor": 0.0}, "speed_factor"),
-    ({"speed_factor": 1.5}, "speed_factor"),
+    ({"max_speed_factor": 0.0}, "max_speed_factor"),
+    ({"max_speed_factor": 1.5}, "max_speed_factor"),
     ({"start_tolerance_rad": 0.2}, "start_tolerance_rad"),
     ({"load_mass_kg": 3.5}, "load_mass_kg"),
     ({"load_com_m": (0.0, 0.0)}, "load_com_m"),
@@ -403,17 +400,17 @@ def test_trajectory_within_limits_passes_and_start_is_checked():
 
 
 def test_limit_refusals_name_the_kind_joint_and_time():
-    over_position = min_jerk(Q_START, np.r_[Q_START[:5], FER_Q_MAX[5] + 0.1, Q_START[6]], 3.0)
+    over_position = min_jerk(Q_START, np.r_[Q_START[:5], PANDA_LIMITS.q_max[5] + 0.1, Q_START[6]], 3.0)
     assert check_trajectory(over_position, Q_START, 1e-3).kind == FaultKind.JOINT_POSITION_LIMIT.value
     # peak velocity of a quintic is 1.875 d / T: 1.2 x joint 1's limit
-    d = 1.2 * FER_DQ_MAX[0] * 1.0 / 1.875
+    d = 1.2 * PANDA_LIMITS.dq_max[0] * 1.0 / 1.875
     fast = min_jerk(Q_START, Q_START + np.r_[d, 0, 0, 0, 0, 0, 0], 1.0)
     fault = check_trajectory(fast, Q_START, 1e-3)
     assert fault.kind == FaultKind.JOINT_VELOCITY_LIMIT.value and "joint 1" in str(fault)
 
 
 def test_speed_factor_scales_the_limits():
-    d = 0.8 * FER_DQ_MAX[1] / 1.875 * 2.0  # 0.8 x joint 2's velocity limit, over 2 s
+    d = 0.8 * PANDA_LIMITS.dq_max[1] / 1.875 * 2.0  # 0.8 x joint 2's velocity limit, over 2 s
     traj = min_jerk(Q_START, Q_START + np.r_[0, d, 0, 0, 0, 0, 0], 2.0)
     assert check_trajectory(traj, Q_START, 1e-3, speed_factor=1.0) is None
     assert check_trajectory(traj, Q_START, 1e-3, speed_factor=0.5).kind == FaultKind.JOINT_VELOCITY_LIMIT.value
@@ -444,9 +441,9 @@ def test_command_stream_starts_at_the_robots_command_and_keeps_the_trajectory_af
     np.testing.assert_array_equal(cmd[200:], traj.q[200:])
     # the blend adds far less than the limits allow
     extra = cmd - traj.q
-    assert np.abs(np.diff(extra, axis=0)).max() / CONTROL_PERIOD_S < 0.01 * FER_DQ_MAX.min()
-    assert np.abs(np.diff(extra, 2, axis=0)).max() / CONTROL_PERIOD_S**2 < 0.02 * FER_DDQ_MAX.min()
-    assert np.abs(np.diff(extra, 3, axis=0)).max() / CONTROL_PERIOD_S**3 < 0.01 * FER_DDDQ_MAX.min()
+    assert np.abs(np.diff(extra, axis=0)).max() / CONTROL_PERIOD_S < 0.01 * PANDA_LIMITS.dq_max.min()
+    assert np.abs(np.diff(extra, 2, axis=0)).max() / CONTROL_PERIOD_S**2 < 0.02 * PANDA_LIMITS.ddq_max.min()
+    assert np.abs(np.diff(extra, 3, axis=0)).max() / CONTROL_PERIOD_S**3 < 0.01 * PANDA_LIMITS.dddq_max.min()
 
 
 def test_a_short_trajectory_blends_within_itself_or_is_refused():

@@ -73,14 +73,14 @@ def test_a_skill_that_holds_nothing_at_the_slot_is_not_limited():
 
 def test_the_daemon_and_the_bench_refuse_a_crooked_pull_before_planning():
     from cvfd.daemon.task_planning import plan_slot_task
-    from cvfd.daemon.workstation import WorkstationSettings
-    from cvfd.experiment.baselines import PlanningOptions, plan_cvfd
+    from cvfd.daemon.settings import CvfdConfig
+    from cvfd.bench.baselines import PlanningOptions, plan_cvfd
     from cvfd.planning.robot_model import Q_READY, PandaModel
     from cvfd.skill.demonstration import TaskInstance
 
     model, T_slot = PandaModel(), pin.SE3(pin.utils.rotate("y", np.radians(135)), np.array([0.55, 0.0, 0.3]))
     with pytest.raises(PlanningError, match="44 mm collar"):
-        plan_slot_task(model, Q_READY, harvest(0.0096), WorkstationSettings(), T_slot, None, None, None,
+        plan_slot_task(model, Q_READY, harvest(0.0096), CvfdConfig(), T_slot, None, None, None,
                        collar_length_m=0.0435)
     task = TaskInstance({"slot": T_slot, "tray": pin.SE3(np.eye(3), np.array([0.3, 0.4, 0.1]))})
     with pytest.raises(PlanningError, match="44 mm collar"):

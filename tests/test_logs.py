@@ -8,8 +8,8 @@ import re
 
 import pytest
 
-from cvfd.daemon import logs
-from cvfd.daemon.logs import JOURNAL, PLAIN, setup_logging, syslog_priority
+from cvfd import logs
+from cvfd.logs import JOURNAL, PLAIN, setup_logging, syslog_priority
 
 
 @pytest.fixture
@@ -53,14 +53,14 @@ def test_journal_format_and_priorities(stream):
     log.warning("slow")
     log.error("failed")
     log.critical("estop")
-    logging.getLogger("cvfd.daemon.bus").log(25, "between info and warning")
+    logging.getLogger("cvfd.bus.transport").log(25, "between info and warning")
     assert written(stream) == [
         "<7>cvfd.daemon: d",
         "<6>cvfd.daemon: ready",
         "<4>cvfd.daemon: slow",
         "<3>cvfd.daemon: failed",
         "<2>cvfd.daemon: estop",
-        "<6>cvfd.daemon.bus: between info and warning",
+        "<6>cvfd.bus.transport: between info and warning",
     ]
 
 
@@ -137,7 +137,7 @@ def test_bad_level():
 
 
 def test_rate_limited_log_logs_a_burst_then_counts_per_interval(caplog):
-    from cvfd.daemon.logs import RateLimitedLog
+    from cvfd.logs import RateLimitedLog
 
     now = [100.0]
     logger = logging.getLogger("cvfd.test.ratelimit")
@@ -161,7 +161,7 @@ def test_rate_limited_log_logs_a_burst_then_counts_per_interval(caplog):
 
 @pytest.mark.parametrize("kwargs", [{"burst": -1}, {"burst": 1.5}, {"interval_s": 0}])
 def test_rate_limited_log_checks_its_options(kwargs):
-    from cvfd.daemon.logs import RateLimitedLog
+    from cvfd.logs import RateLimitedLog
 
     with pytest.raises(ValueError):
         RateLimitedLog(logging.getLogger("x"), **kwargs)

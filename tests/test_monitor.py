@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from cvfd.daemon.bus import Bus, BusConfig, BusError
-from cvfd.daemon.monitor import (CLEAR_SCREEN, Health, Monitor, MonitorConfig, Row, StatusBoard,
+from cvfd.bus.transport import Bus, BusConfig, BusError
+from cvfd.cli.monitor import (CLEAR_SCREEN, Health, Monitor, MonitorConfig, Row, StatusBoard,
                                  add_arguments, config_from_args, display_width, format_duration, main,
                                  render, run_monitor)
 from cvfd.errors import ConfigError
@@ -561,8 +561,8 @@ def test_run_once_with_nothing_says_what_was_tried():
 def test_tls_options_reach_the_zenoh_configuration():
     import argparse
 
-    from cvfd.daemon.bus import zenoh_config_dict
-    from cvfd.daemon.monitor import add_arguments, config_from_args
+    from cvfd.bus.transport import zenoh_config_dict
+    from cvfd.cli.monitor import add_arguments, config_from_args
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)

@@ -53,7 +53,7 @@ def test_the_daemon_speaks_the_notify_protocol(tmp_path):
     from dataclasses import replace
 
     from cvfd.config import load_config
-    from cvfd.daemon.protocol import Command
+    from cvfd.bus.protocol import Command
     from cvfd.daemon.workstation import Workstation
     from cvfd.hal.factory import Devices
     from cvfd.perception.segmenters import build_segmenter
@@ -61,7 +61,7 @@ def test_the_daemon_speaks_the_notify_protocol(tmp_path):
 
     sock, path = _listener(tmp_path)
     cfg = load_config()
-    st = cfg.workstation_settings()
+    st = cfg
     st = replace(st, daemon=replace(st.daemon, store_path=str(tmp_path / "s.sqlite"), data_dir=str(tmp_path),
                                     watchdog_period_s=0.05))
     session = SimSession.build(seed=0)

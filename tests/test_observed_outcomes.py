@@ -147,7 +147,7 @@ def test_a_pod_dropped_on_the_way_is_seen_missing_not_planted(make_cell):
 
 
 def test_slot_clear_commands_are_validated(make_cell):
-    from cvfd.daemon.protocol import CLEARED, ProtocolError, parse_command
+    from cvfd.bus.protocol import CLEARED, ProtocolError, parse_command
     from cvfd.daemon.store import CLEARED_STATES
 
     assert tuple(CLEARED) == tuple(CLEARED_STATES)

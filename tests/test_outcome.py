@@ -177,7 +177,7 @@ def test_harvest_verdicts(cell):
 def close_panel():
     """Panel 17 of the bench's random family at seed 1: 63 mm tubes 78 mm apart, whose
     grown plants' leaves hang past the neighbouring slots' mouths."""
-    from cvfd.experiment.panel_family import random_panels
+    from cvfd.bench.panel_family import random_panels
 
     return random_panels(20, seed=1)[17]
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from cvfd.errors import ConfigError
-from cvfd.experiment.panel_family import PanelFamily, placement_problems, random_panel, random_panels
-from cvfd.experiment.protocol import BenchConfig, Experiment, Trial, bench_panels
-from cvfd.experiment.report import render, summarise
-from cvfd.panel import (DEFAULT_PANEL_PATH, load_panel_spec, panel_spec_from_dict, panel_spec_to_toml,
+from cvfd.bench.panel_family import PanelFamily, placement_problems, random_panel, random_panels
+from cvfd.bench.paper import BenchConfig, Experiment, Trial, bench_panels
+from cvfd.bench.report import render, summarise
+from cvfd.cell.panel import (DEFAULT_PANEL_PATH, load_panel_spec, panel_spec_from_dict, panel_spec_to_toml,
                         read_panel_toml)
 
 FAMILY = PanelFamily()
@@ -146,7 +146,7 @@ def test_a_low_flat_slot_is_seen_from_a_turned_view():
     wrist met its stop on the way to every upright view of slot (1, 0); turned by half a
     turn, the view is reached and the slot estimated."""
     from cvfd.config import load_config
-    from cvfd.experiment.protocol import _session
+    from cvfd.bench.paper import _session
     from cvfd.perception.look import look_at_slot
     from cvfd.perception.prior import ViewConfig, slot_prior
     from cvfd.perception.segmenters import build_segmenter

@@ -11,7 +11,7 @@ import pinocchio as pin
 import pytest
 
 from cvfd.errors import ConfigError
-from cvfd.panel import DEFAULT_PANEL_PATH, PANELS_DIR, load_panel_spec
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, PANELS_DIR, load_panel_spec
 from cvfd.perception.panel_registration import (PanelRegistrationConfig, PanelRegistrationError,
                                                 panel_model_points, panel_view_cameras, register_panel)
 from cvfd.perception.prior import slot_prior
@@ -45,7 +45,7 @@ def _views(wc: Workcell, spec=None, config=PanelRegistrationConfig(), seed: int 
 
 
 def _random(k: int):
-    from cvfd.experiment.panel_family import random_panels
+    from cvfd.bench.panel_family import random_panels
 
     return random_panels(k + 1, seed=1)[k]
 

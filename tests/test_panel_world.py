@@ -1,4 +1,4 @@
-"""The panel spec (cvfd.panel), the simulated panel (sim_backend.panel_world), the other
+"""The panel spec (cvfd.cell.panel), the simulated panel (sim_backend.panel_world), the other
 objects (sim_backend.objects) and the workcell that holds them (sim_backend.workcell)."""
 
 import copy
@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from cvfd.errors import ConfigError, DataError
-from cvfd.panel import (
+from cvfd.cell.panel import (
     DEFAULT_PANEL_PATH,
     PANELS_DIR,
     PanelSpec,

@@ -5,7 +5,7 @@ import pytest
 
 from cvfd.errors import ConfigError
 from cvfd.hal.types import CameraIntrinsics, RgbdFrame
-from cvfd.panel import load_panel_spec, DEFAULT_PANEL_PATH
+from cvfd.cell.panel import load_panel_spec, DEFAULT_PANEL_PATH
 from cvfd.perception.captures import depth_to_png16, draw_overlay, png16_to_depth, save_capture
 from cvfd.perception.prior import ViewConfig, slot_prior, view_pose_camera, view_pose_tcp
 

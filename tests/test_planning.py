@@ -27,7 +27,7 @@ def test_follow_keeps_the_screw_and_reaches_the_goal(panda):
     T1 = pin.SE3(pin.rpy.rpyToMatrix(0.3, 0.2, 0.5) @ T0.rotation, T0.translation + np.array([0.15, 0.2, -0.2]))
     path = follower.follow(Q_READY, T0, T1)
     for s, q in zip(path.s, path.q):
-        err = pin.log6(panda.fk(q).inverse() * path.T_w_planned(s)).vector
+        err = pin.log6(panda.fk(q).inverse() * path.T_base_planned(s)).vector
         assert np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(err[3:]) < 1e-3
     assert np.linalg.norm(pin.log6(panda.fk(path.q[-1]).inverse() * T1).vector[:3]) < 1e-4
 
@@ -56,11 +56,11 @@ def test_follow_near_a_singularity_halves_its_steps_and_keeps_the_tcp_on_the_scr
     nominal = cfg.max_step_m / 0.02
     assert np.diff(path.s).min() < 0.75 * nominal  # halved somewhere
     for k in range(len(path.s)):
-        err = pin.log6(panda.fk(path.q[k]).inverse() * path.T_w_planned(path.s[k])).vector
+        err = pin.log6(panda.fk(path.q[k]).inverse() * path.T_base_planned(path.s[k])).vector
         assert np.linalg.norm(err[:3]) <= cfg.tolerance_m and np.linalg.norm(err[3:]) <= cfg.tolerance_rad
     for k in range(len(path.s) - 1):
         q_mid = 0.5 * (path.q[k] + path.q[k + 1])
-        err = pin.log6(panda.fk(q_mid).inverse() * path.T_w_planned(0.5 * (path.s[k] + path.s[k + 1]))).vector
+        err = pin.log6(panda.fk(q_mid).inverse() * path.T_base_planned(0.5 * (path.s[k] + path.s[k + 1]))).vector
         assert np.linalg.norm(err[:3]) <= cfg.between_tolerance_m
         assert np.linalg.norm(err[3:]) <= cfg.between_tolerance_rad
 
@@ -105,7 +105,7 @@ def test_transferred_transplant_stays_on_screws_and_within_limits_at_1khz(panda,
     assert report.max_path_deviation_rad < np.radians(1.0)
     # Every key pose is reached to a tenth of a millimetre (insertion of 15 mm into 30 mm).
     for step, wp in zip(motion.steps, plan.waypoints):
-        assert np.linalg.norm(panda.fk(step.path.q[-1]).translation - wp.T_w_tcp.translation) < 2e-4
+        assert np.linalg.norm(panda.fk(step.path.q[-1]).translation - wp.T_base_tcp.translation) < 2e-4
     # Gripper actions ride on the right segments: grasp at the pod, release in the slot.
     acts = [(s.object_name, s.action.value) for s in motion.steps if s.action is not None]
     assert acts == [("pod", "grasp"), ("slot", "release")]
@@ -155,7 +155,7 @@ def test_pose_only_demonstration_still_plans(panda):
     farmer = Farmer(panda, seed=5)
     L = farmer.layout
     full = farmer.transplant(L.pod_pose(), L.slot_pose(0.0, 0.32))
-    poses_only = Demonstration(t=full.t, T_w_tcp=full.T_w_tcp, task=full.task, kind=full.kind)
+    poses_only = Demonstration(t=full.t, T_base_tcp=full.T_base_tcp, task=full.task, kind=full.kind)
     skill = learn_skill(poses_only)
     assert skill.events == () and {p.object_name for p in skill.phases} == {"pod", "slot"}
     plan = transfer(skill, TaskInstance({"pod": L.pod_pose(), "slot": L.slot_pose(-0.1, 0.4)}))

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from cvfd.daemon.protocol import MAX_PAYLOAD_BYTES, ProtocolError, error_reply, ok_reply, parse_command
+from cvfd.bus.protocol import MAX_PAYLOAD_BYTES, ProtocolError, error_reply, ok_reply, parse_command
 
 
 def test_valid_commands_parse():

@@ -14,8 +14,8 @@ from cvfd.config import load_config
 from cvfd.daemon.store import Store
 from cvfd.daemon.task_planning import TaughtSkill, reachability_map, render_map
 from cvfd.errors import PlanningError
-from cvfd.experiment.baselines import PlanningOptions, plan_cvfd
-from cvfd.panel import DEFAULT_PANEL_PATH, load_panel_spec
+from cvfd.bench.baselines import PlanningOptions, plan_cvfd
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.demo_io import read_demonstration
 from cvfd.skill.demonstration import TaskInstance
@@ -42,7 +42,7 @@ def far_panel():
 
 @pytest.fixture(scope="module")
 def far_map(far_panel, skill):
-    return reachability_map(far_panel, {"transplant": [TaughtSkill(7, skill)]}, CFG.workstation_settings(),
+    return reachability_map(far_panel, {"transplant": [TaughtSkill(7, skill)]}, CFG,
                             slots=SAMPLE)
 
 
@@ -50,7 +50,7 @@ def _bench_plans(spec, sid, skill, model) -> bool:
     """The bench's own construction of the same task (cvfd's planner, its options)."""
     cell = CFG.cell
     T = spec.nominal_slot_pose(sid)
-    options = PlanningOptions(rmrc=CFG.workstation_settings().planning, time_scaling=CFG.time_scaling,
+    options = PlanningOptions(rmrc=CFG.planning, time_scaling=CFG.time_scaling,
                               cell=cell.cell_model(model, spec), panel=cell.panel_model(model, spec, sid, T),
                               tray=cell.tray_model(model, 0), pod_size_m=cell.pod_size_m,
                               slot_turns_rad=cell.slot_turns_rad, grasp_tilts_rad=cell.grasp_tilts_rad)
@@ -94,7 +94,7 @@ def test_panel_check_command(tmp_path, taught, capsys):
     config.write_text(f'[daemon]\nstore_path = "{store_path}"\n')
     spec_file = tmp_path / "two.toml"
     spec = load_panel_spec(DEFAULT_PANEL_PATH)
-    from cvfd.panel import panel_spec_to_toml
+    from cvfd.cell.panel import panel_spec_to_toml
 
     small = dataclasses.replace(spec, name="two", tubes=spec.tubes[1:2])
     spec_file.write_text(panel_spec_to_toml(small))
@@ -113,7 +113,7 @@ def test_the_text_map_of_several_demonstrations_leaves_a_shorter_tube_blank():
     """Two demonstrations served the slots; tube 0 has fewer slots than tube 1: its
     missing rows are blank, each served slot names its demonstration."""
     from cvfd.daemon.task_planning import SlotReach
-    from cvfd.experiment.panel_family import random_panels
+    from cvfd.bench.panel_family import random_panels
 
     spec = next(s for s in random_panels(20, seed=1) if len({t.n_slots for t in s.tubes}) > 1)
     reach = [SlotReach(sid, "harvest", 1 + (sid[1] % 2), sid != spec.slot_ids()[0], "the collar above")

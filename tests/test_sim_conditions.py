@@ -13,7 +13,7 @@ import pytest
 
 from cvfd.config import load_config
 from cvfd.errors import ConfigError
-from cvfd.cells import build_devices
+from cvfd.wiring import build_devices
 from cvfd.hal.factory import HalConfig
 from cvfd.hal.sim_conditions import MAX_POD_POSITION_SIGMA_M, SimConditions
 from cvfd.hal.types import JointTrajectory
@@ -355,8 +355,8 @@ SINGLE_TUBE = ROOT / "config" / "panels" / "single_tube_35mm.toml"
 def test_sim_panel_puts_the_world_and_the_daemon_on_the_files_spec(tmp_path):
     from cvfd.cli import build_parser
     from cvfd.config import CvfdConfig
-    from cvfd.panel import load_panel_spec
-    from cvfd.sim_run import TEACH_SLOT, _panel_spec, _teach_slot
+    from cvfd.cell.panel import load_panel_spec
+    from cvfd.cli.sim import TEACH_SLOT, _panel_spec, _teach_slot
 
     assert build_parser().parse_args(["sim", "--panel", str(SINGLE_TUBE)]).panel == str(SINGLE_TUBE)
     config, name = _panel_spec(CvfdConfig(), SINGLE_TUBE)
@@ -380,7 +380,7 @@ def test_sim_on_a_single_tube_panel_end_to_end(tmp_path, capsys):
     daemon transplants and harvests another (about 15 s)."""
     import json
 
-    from cvfd.sim_run import run_sim
+    from cvfd.cli.sim import run_sim
 
     code = run_sim(tmp_path, seed=0, max_slots=1, panel=SINGLE_TUBE)
     out = capsys.readouterr().out

@@ -73,7 +73,7 @@ def test_finger_geometry_refuses_what_is_not_a_finger(kw):
 
 
 def test_bench_config_names_a_bad_finger_geometry():
-    from cvfd.experiment.protocol import BenchConfig
+    from cvfd.bench.paper import BenchConfig
 
     assert BenchConfig(finger_extra_m=(0.01, 0.0)).fingers == FingerGeometry(0.01, 0.0)
     with pytest.raises(ConfigError, match="extra_thickness_m"):

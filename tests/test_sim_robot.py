@@ -12,6 +12,7 @@ import pytest
 import trimesh
 
 from cvfd.errors import CommunicationError, ConfigError, DataError, GripperError, ReflexError, UserStopError
+from cvfd.hal.command_stream import first_violation
 from cvfd.hal.protocols import Gripper, Robot
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, JointTrajectory, RobotMode
 from cvfd.planning.limits import PANDA_LIMITS, JointLimits
@@ -21,7 +22,7 @@ from cvfd.planning.timescale import TimeScalingConfig, time_scale
 from sim_backend.clock import SimClock
 from sim_backend.faults import FaultInjection
 from sim_backend.gripper import SimGripper
-from sim_backend.robot import SimRobot, SimRobotConfig, first_limit_violation
+from sim_backend.robot import SimRobot, SimRobotConfig
 from sim_backend.world import World, WorldObject
 
 DT = CONTROL_PERIOD_S
@@ -161,7 +162,7 @@ def test_position_limit_and_tolerance():
     for factor, expected in ((1.0, None), (1.0 + 1e-4, FaultKind.JOINT_VELOCITY_LIMIT)):
         ramp = np.repeat(Q_READY[None], 10, axis=0)
         ramp[:, 4] += np.arange(10) * DT * PANDA_LIMITS.dq_max[4] * factor
-        found = first_limit_violation(ramp, only_velocity, 1.0 / DT)
+        found = first_violation(ramp, only_velocity, 1.0 / DT)
         assert (found and found.kind) == expected
 
 

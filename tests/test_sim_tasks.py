@@ -14,7 +14,7 @@ from cvfd.skill.gripper_events import GripperAction, detect_gripper_events
 from cvfd.skill.skill import learn_skill, transfer
 from sim_backend.judge import Failure, judge_harvest, judge_transplant
 from sim_backend.session import SimSession
-from cvfd.experiment.upper_bound import go_ready, transplant_panel
+from cvfd.bench.upper_bound import go_ready, transplant_panel
 
 TAUGHT = (1, 2)
 SPEED = TimeScalingConfig(speed_factor=0.5)
@@ -216,7 +216,7 @@ def test_full_job_through_zenoh_transplant_grow_harvest_store_agrees_with_judge(
 
     from cvfd.daemon.settings import CellConfig
     from cvfd.daemon.store import Store
-    from cvfd.sim_run import run_sim
+    from cvfd.cli.sim import run_sim
 
     code = run_sim(tmp_path, seed=0, max_slots=3)
     out = capsys.readouterr().out

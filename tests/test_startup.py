@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from cvfd.config import load_config
-from cvfd.daemon.bus import BusClient, BusConfig, BusError
+from cvfd.bus.transport import BusClient, BusConfig, BusError
 from cvfd.daemon.notify import SystemdNotifier
 from cvfd.daemon.store import Store
 from cvfd.daemon.workstation import Workstation
@@ -78,10 +78,10 @@ def held_start(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Store, "recover_interrupted", slow_recovery)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    st = load_config().workstation_settings()
+    st = load_config()
     st = replace(st, daemon=replace(st.daemon, store_path=str(tmp_path / "store.sqlite"), data_dir=str(tmp_path),
                                     watchdog_period_s=0.1, save_captures=False),
-                 bus=BusConfig(prefix=f"cvf/test/boot{os.getpid()}", listen=[endpoint], heartbeat_s=0.1))
+                 zenoh=BusConfig(prefix=f"cvf/test/boot{os.getpid()}", listen=[endpoint], heartbeat_s=0.1))
     session = SimSession.build(seed=0)
     notify = NotifySocket(tmp_path / "notify")
     ws = Workstation(st, Devices(session.robot, session.gripper, session.camera, session),
@@ -99,7 +99,7 @@ def held_start(tmp_path, monkeypatch):
     thread = threading.Thread(target=start, daemon=True)
     thread.start()
     assert entered.wait(30), "the start never reached the store's recovery"
-    client = BusClient(BusConfig(prefix=st.bus.prefix, listen=[], connect=[endpoint]))
+    client = BusClient(BusConfig(prefix=st.zenoh.prefix, listen=[], connect=[endpoint]))
     try:
         wait_until(lambda: _status(client).get("state") == "booting", 10, "the booting daemon's status")
         yield ws, client, notify, release, started, thread, session
@@ -150,9 +150,9 @@ def test_commands_wait_for_the_start_then_are_served(held_start):
 
 def test_a_failed_start_closes_what_it_opened(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    st = load_config().workstation_settings()
+    st = load_config()
     st = replace(st, daemon=replace(st.daemon, store_path=str(tmp_path / "store.sqlite"), data_dir=str(tmp_path)),
-                 bus=BusConfig(prefix="cvf/test/failstart", listen=[endpoint]))
+                 zenoh=BusConfig(prefix="cvf/test/failstart", listen=[endpoint]))
     session = SimSession.build(seed=0)
     blocker = socket.socket(socket.AF_INET, socket.SOCK_STREAM)  # the bus's port is taken
     blocker.bind(("127.0.0.1", int(endpoint.rsplit(":", 1)[1])))

@@ -15,14 +15,10 @@ from cvfd.planning.check import check_command_stream, check_trajectory, path_dev
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import Q_READY, PandaModel
-from cvfd.planning.timescale import (
-    TimeScalingConfig,
-    Trajectory,
-    derivative_bounds,
-    joint_spline,
-    rest_to_rest_duration,
-    time_scale,
-)
+from cvfd.planning.path_rates import derivative_bounds, rest_to_rest_duration
+from cvfd.planning.time_law import TimeLaw
+from cvfd.planning.timescale import TimeScalingConfig, joint_spline, time_scale
+from cvfd.planning.trajectory import Trajectory
 from cvfd.screw.batch import ScrewPath
 from cvfd.screw.sclerp import sclerp
 
@@ -109,6 +105,29 @@ def test_closed_form_duration_matches_ruckig():
         assert rest_to_rest_duration(v, a, j) == pytest.approx(out.duration, rel=1e-9)
 
 
+def test_a_compressed_time_law_is_the_same_law_run_faster():
+    """One law type for every law: ruckig's profile compressed by k reaches every s at
+    1/k of the time, with s_d, s_dd, s_ddd grown by k, k^2, k^3."""
+    otg, inp, out = Ruckig(1), InputParameter(1), RuckigTrajectory(1)
+    inp.current_position, inp.target_position = [0.0], [1.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [2.0], [10.0], [200.0]
+    assert otg.calculate(inp, out) == Result.Working
+    law = TimeLaw.from_ruckig(out)
+    assert law.duration == pytest.approx(out.duration)
+    k = 1.7
+    fast = law.compressed(k)
+    assert fast.duration == pytest.approx(law.duration / k) and fast.capped() is fast
+    tau = np.linspace(0.0, law.duration, 301)
+    slow_s, slow_sd, slow_sdd, slow_sddd = law.evaluate(tau)
+    s, sd, sdd, sddd = fast.evaluate(tau / k)
+    np.testing.assert_allclose(s, slow_s, atol=1e-12)
+    np.testing.assert_allclose(sd, k * slow_sd, atol=1e-9)
+    np.testing.assert_allclose(sdd[1:-1], k**2 * slow_sdd[1:-1], atol=1e-6)
+    np.testing.assert_allclose(fast.positions(tau / k), s, atol=1e-12)
+    assert np.max(np.abs(sddd)) == pytest.approx(k**3 * np.max(np.abs(slow_sddd)))
+    assert TimeLaw.still().positions(np.array([0.0, 1.0]))[0] == 1.0
+
+
 def test_derivative_bounds_are_the_dense_maxima(panda_model):
     path = chain(panda_model, 1, m=12)[0]
     spline = joint_spline(path)
@@ -124,12 +143,12 @@ def test_joint7_rotation_is_a_constant_screw(panda_model):
     """FK of the joint-7 path equals ScLERP between its ends: a valid screw reference."""
     s = np.linspace(0.0, 1.0, 11)
     path = joint7_path(panda_model, Q_READY, JOINT7_TURN, s)
-    screw = ScrewPath(path.T_w_start, path.T_w_end)  # the checker's closed form of T_w_planned
+    screw = ScrewPath(path.T_base_start, path.T_base_end)  # the checker's closed form of T_base_planned
     for sk, qk, p, quat in zip(s, path.q, screw.positions(s), screw.quaternions(s)):
         T = panda_model.fk(qk)
-        T_ref = sclerp(path.T_w_start, path.T_w_end, sk)
+        T_ref = sclerp(path.T_base_start, path.T_base_end, sk)
         assert np.linalg.norm(pin.log6(T_ref.inverse() * T).vector) < SCREW_TOLERANCE
-        T_planned = path.T_w_planned(sk)
+        T_planned = path.T_base_planned(sk)
         assert np.allclose(p, T_planned.translation, atol=1e-12)
         assert abs(quat @ pin.Quaternion(T_planned.rotation).coeffs()) == pytest.approx(1.0, abs=1e-12)
 

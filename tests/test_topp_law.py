@@ -12,13 +12,14 @@ import toppra.algorithm
 
 import cvfd.planning.timescale as timescale
 from cvfd.errors import PlanningError
-from cvfd.experiment.optimal import motion_optimal_duration
+from cvfd.bench.optimal import motion_optimal_duration
 from cvfd.planning.check import check_trajectory
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import Q_READY
-from cvfd.planning.timescale import TimeLaw, TimeScalingConfig, joint_spline, time_scale
-from cvfd.planning.topp_law import FixedLaw, even_grid, optimal_speeds, smoothed_law, smoothing_window, topp_law
+from cvfd.planning.time_law import TimeLaw
+from cvfd.planning.timescale import TimeScalingConfig, joint_spline, time_scale
+from cvfd.planning.topp_law import even_grid, optimal_speeds, smoothed_law, smoothing_window, topp_law
 
 SPEED_FACTOR = 0.5
 LIMITS = PANDA_LIMITS.scaled(SPEED_FACTOR, SPEED_FACTOR, SPEED_FACTOR)
@@ -35,10 +36,10 @@ def curved(m: int = 60) -> JointPath:
     q = np.array(Q_READY, dtype=float) + np.outer(u, [0.5, 0.3, -0.2, 0.6, 0.1, -0.4, 0.9])
     q[:, 1] += 0.2 * np.sin(np.pi * u)
     q[:, 3] -= 0.15 * np.sin(2.0 * np.pi * u)
-    return JointPath(s=s, q=q, T_w_start=pin.SE3.Identity(), T_w_end=pin.SE3.Identity(), label="curved")
+    return JointPath(s=s, q=q, T_base_start=pin.SE3.Identity(), T_base_end=pin.SE3.Identity(), label="curved")
 
 
-def _law(path: JointPath) -> tuple[FixedLaw, float]:
+def _law(path: JointPath) -> tuple[TimeLaw, float]:
     spline = joint_spline(path, "arc_length", LIMITS.dq_max)
     s, sd = optimal_speeds(spline, LIMITS.dq_max, LIMITS.ddq_max, GRIDPOINTS)
     window = smoothing_window(spline, s, sd, LIMITS.dddq_max, JERK_SHARE)
@@ -59,7 +60,6 @@ def test_even_grid_is_denser_where_the_joints_move_fast() -> None:
 
 def test_smoothed_law_is_continuous_from_rest_to_rest_and_never_backwards() -> None:
     law, window = _law(curved())
-    time_law = TimeLaw(law.duration, law.phase_start, law.s0, law.sd0, law.sdd0, law.jerk)
     # C2 at every phase boundary: the value each phase starts with is where the one
     # before it ends (the mid-phase jerk, not the rounded shifted breakpoints)
     h = np.diff(np.r_[law.phase_start, law.duration])[:-1]
@@ -67,7 +67,7 @@ def test_smoothed_law_is_continuous_from_rest_to_rest_and_never_backwards() -> N
     np.testing.assert_allclose(p + h * (v + h * (a / 2.0 + h * j / 6.0)), law.s0[1:], atol=1e-10)
     np.testing.assert_allclose(v + h * (a + h * j / 2.0), law.sd0[1:], atol=1e-8)
     np.testing.assert_allclose(a + h * j, law.sdd0[1:], atol=1e-6)
-    s, sd, sdd, _ = time_law.evaluate(np.linspace(0.0, law.duration, 20_001))
+    s, sd, sdd, _ = law.evaluate(np.linspace(0.0, law.duration, 20_001))
     assert s[0] == 0.0 and sd[0] == 0.0 and sdd[0] == 0.0
     end = law.phase_start[-1], law.duration
     last = law.s0[-1], law.sd0[-1], law.sdd0[-1], law.jerk[-1]
@@ -83,8 +83,7 @@ def test_smoothing_keeps_the_jerk_of_the_acceleration_jumps_within_its_share() -
     spline = joint_spline(path, "arc_length", LIMITS.dq_max)
     law, _ = _law(path)
     mid = 0.5 * (law.phase_start + np.r_[law.phase_start[1:], law.duration])
-    time_law = TimeLaw(law.duration, law.phase_start, law.s0, law.sd0, law.sdd0, law.jerk)
-    s_mid = time_law.positions(mid)
+    s_mid = law.positions(mid)
     # the s_ddd term of the chain rule, q' s_ddd, on every phase
     term = np.abs(spline(s_mid, 1) * law.jerk[:, None])
     assert np.max(term / LIMITS.dddq_max) <= JERK_SHARE * 1.05
@@ -94,9 +93,9 @@ def test_topp_law_candidate_is_near_the_optimum_and_within_the_limits() -> None:
     path = curved()
     config = TimeScalingConfig(speed_factor=SPEED_FACTOR)
     with_topp = time_scale([path], PANDA_LIMITS, config)
-    without = time_scale([path], PANDA_LIMITS, replace(config, topp_law=False, piecewise_velocity=True,
+    without = time_scale([path], PANDA_LIMITS, replace(config, topp_law=False,
                                                       parameterisations=("path", "arc_length")))
-    assert isinstance(with_topp.segments[0].rates, FixedLaw)
+    assert isinstance(with_topp.segments[0].rates, TimeLaw)
     report = check_trajectory(with_topp, PANDA_LIMITS.scaled(SPEED_FACTOR, SPEED_FACTOR, SPEED_FACTOR),
                               rate_hz=1.0 / CONTROL_PERIOD_S)
     assert report.ok, report.summary()
@@ -114,7 +113,7 @@ def test_a_law_broken_at_1khz_is_refused_and_the_single_law_kept(monkeypatch: py
     must be dropped, not stretched without end."""
     path = curved()
 
-    def broken(*args, **kwargs) -> FixedLaw:
+    def broken(*args, **kwargs) -> TimeLaw:
         law = topp_law(*args, **kwargs)
         s0 = law.s0.copy()
         s0[len(s0) // 2:] += 1e-3  # a step of the path parameter halfway
@@ -122,7 +121,7 @@ def test_a_law_broken_at_1khz_is_refused_and_the_single_law_kept(monkeypatch: py
 
     monkeypatch.setattr(timescale, "topp_law", broken)
     traj = time_scale([path], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
-    assert not isinstance(traj.segments[0].rates, FixedLaw)
+    assert not isinstance(traj.segments[0].rates, TimeLaw)
     assert check_trajectory(traj, PANDA_LIMITS.scaled(SPEED_FACTOR, SPEED_FACTOR, SPEED_FACTOR)).ok
 
 
@@ -134,7 +133,7 @@ def test_toppra_failure_is_a_planning_error(monkeypatch: pytest.MonkeyPatch) -> 
         optimal_speeds(spline, LIMITS.dq_max, LIMITS.ddq_max, GRIDPOINTS)
     # and the time scaling goes on without it
     traj = time_scale([path], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
-    assert not isinstance(traj.segments[0].rates, FixedLaw)
+    assert not isinstance(traj.segments[0].rates, TimeLaw)
 
 
 @pytest.mark.parametrize("options", [{"topp_gridpoints": 5}, {"topp_gridpoints": 20.5}, {"topp_jerk_share": 0.0},
@@ -147,15 +146,15 @@ def test_config_rejects_topp_options_that_cannot_work(options: dict) -> None:
 def test_a_straight_joint_line_keeps_the_single_law_without_asking_toppra(monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[int] = []
 
-    def counted(*args, **kwargs) -> FixedLaw:
+    def counted(*args, **kwargs) -> TimeLaw:
         calls.append(1)
         return topp_law(*args, **kwargs)
 
     monkeypatch.setattr(timescale, "topp_law", counted)
     s = np.linspace(0.0, 1.0, 30)
     q = np.array(Q_READY) + np.outer(s, [0.6, -0.3, 0.2, 0.5, -0.1, 0.4, 0.8])
-    line = JointPath(s=s, q=q, T_w_start=pin.SE3.Identity(), T_w_end=pin.SE3.Identity(), label="line")
+    line = JointPath(s=s, q=q, T_base_start=pin.SE3.Identity(), T_base_end=pin.SE3.Identity(), label="line")
     traj = time_scale([line], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
-    assert not calls and not isinstance(traj.segments[0].rates, FixedLaw)
+    assert not calls and not isinstance(traj.segments[0].rates, TimeLaw)
     time_scale([curved()], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
     assert calls  # a curve is worth it

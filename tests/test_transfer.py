@@ -25,7 +25,7 @@ def scoop(shared_data):
     traj = _stacked(d / "ee_trajectory.csv")
     objs = _stacked(d / "object_poses.csv")
     task = TaskInstance({"object1": objs[0], "object2": objs[1]})
-    demo = Demonstration(t=np.arange(len(traj)) * 0.1, T_w_tcp=traj, task=task)
+    demo = Demonstration(t=np.arange(len(traj)) * 0.1, T_base_tcp=traj, task=task)
     new = task.moved("object2", pin.SE3(np.eye(3), np.array([-0.1, 0.05, 0.1])))
     return demo, new, _stacked(d / "new_motion_plan.csv")
 
@@ -37,7 +37,7 @@ def test_reproduces_the_authors_plan_with_their_settings(scoop):
     assert [w.object_name for w in plan.waypoints] == ["object1"] * 3 + ["object2"] * 4
     for w, ref in zip(plan.waypoints, reference):
         # 1e-6: the reference file has 15 significant digits
-        assert np.linalg.norm(pin.log6(w.T_w_tcp.inverse() * ref).vector) < 1e-6
+        assert np.linalg.norm(pin.log6(w.T_base_tcp.inverse() * ref).vector) < 1e-6
 
 
 def test_default_settings_differ_from_the_reference_and_why(scoop):
@@ -60,18 +60,18 @@ def test_transfer_is_equivariant(scoop):
     T = pin.SE3(pin.exp3(rng.normal(size=3) * 0.3), rng.normal(size=3) * 0.1)
     moved = transfer(skill, demo.task.moved("object2", T))
     for a, b in zip(base.waypoints, moved.waypoints):
-        expected = T * a.T_w_tcp if a.object_name == "object2" else a.T_w_tcp
-        assert b.T_w_tcp.isApprox(expected, 1e-9)
+        expected = T * a.T_base_tcp if a.object_name == "object2" else a.T_base_tcp
+        assert b.T_base_tcp.isApprox(expected, 1e-9)
 
 
 def test_phases_follow_visit_order_not_listing_order(scoop):
     demo, new, _ = scoop
     reversed_task = TaskInstance({"object2": demo.task.objects["object2"], "object1": demo.task.objects["object1"]})
-    reversed_demo = Demonstration(t=demo.t, T_w_tcp=demo.T_w_tcp, task=reversed_task)
+    reversed_demo = Demonstration(t=demo.t, T_base_tcp=demo.T_base_tcp, task=reversed_task)
     plan_a = transfer(learn_skill(demo, AUTHORS), new)
     plan_b = transfer(learn_skill(reversed_demo, AUTHORS), new)
     for a, b in zip(plan_a.waypoints, plan_b.waypoints):
-        assert a.object_name == b.object_name and a.T_w_tcp.isApprox(b.T_w_tcp)
+        assert a.object_name == b.object_name and a.T_base_tcp.isApprox(b.T_base_tcp)
 
 
 def test_missing_object_and_far_objects_are_typed_errors(scoop):
@@ -81,7 +81,7 @@ def test_missing_object_and_far_objects_are_typed_errors(scoop):
         transfer(skill, TaskInstance({"object1": demo.task.objects["object1"]}))
     far = TaskInstance({n: pin.SE3(np.eye(3), np.array([5.0, 5.0, 5.0])) for n in demo.task.names})
     with pytest.raises(TransferError, match="region of interest"):
-        learn_skill(Demonstration(t=demo.t, T_w_tcp=demo.T_w_tcp, task=far))
+        learn_skill(Demonstration(t=demo.t, T_base_tcp=demo.T_base_tcp, task=far))
 
 
 def test_gripper_events_from_width_signal():
@@ -102,11 +102,11 @@ def test_a_tilted_grasp_keeps_the_tcp_path_and_turns_the_hand_about_its_closing_
     plan, tilted = transfer(skill, new), transfer(tilt_grasp(skill, angle), new)
     for w, t in zip(plan.waypoints, tilted.waypoints, strict=True):
         assert (t.object_name, t.action, t.enters_phase) == (w.object_name, w.action, w.enters_phase)
-        assert np.allclose(t.T_w_tcp.translation, w.T_w_tcp.translation, atol=1e-12)  # the TCP's path
+        assert np.allclose(t.T_base_tcp.translation, w.T_base_tcp.translation, atol=1e-12)  # the TCP's path
         # in the hand's own frame, about its y (closing) axis, by the angle; the
         # reference poses are orthonormal to 1e-7
-        rel = w.T_w_tcp.inverse() * t.T_w_tcp
+        rel = w.T_base_tcp.inverse() * t.T_base_tcp
         assert np.allclose(rel.rotation, pin.utils.rotate("y", angle), atol=1e-6)
     untilted = transfer(tilt_grasp(skill, 0.0), new)
-    assert all(np.allclose(a.T_w_tcp.homogeneous, b.T_w_tcp.homogeneous, atol=1e-12)
+    assert all(np.allclose(a.T_base_tcp.homogeneous, b.T_base_tcp.homogeneous, atol=1e-12)
                for a, b in zip(untilted.waypoints, plan.waypoints, strict=True))

@@ -13,7 +13,7 @@ import pytest
 from cvfd.config import load_config
 from cvfd.daemon.task_planning import plan_slot_task
 from cvfd.errors import ConfigError, FreeMoveBlockedError, PlanningError
-from cvfd.panel import DEFAULT_PANEL_PATH, load_panel_spec
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
 from cvfd.planning.planner import _approach_direction, _FreeMove
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.planning.sclerp_rmrc import ScrewFollower
@@ -42,7 +42,7 @@ def model():
 
 def _plan(model, skill, other_ways_in: bool, margin_m: float):
     cell = dataclasses.replace(CFG.cell, collision_margin_m=margin_m, other_ways_in=other_ways_in)
-    settings = dataclasses.replace(CFG.workstation_settings(), cell=cell)
+    settings = dataclasses.replace(CFG, cell=cell)
     T = SPEC.nominal_slot_pose(SLOT)
     return plan_slot_task(model, Q_READY, skill, settings, T, cell.cell_model(model, SPEC),
                           cell.panel_model(model, SPEC, SLOT, T), 0, list(range(1, cell.n_pod_cells)),
@@ -77,7 +77,7 @@ def test_a_standoff_goes_in_along_the_phases_first_screw(model, skill):
     assert direction is not None and abs(np.linalg.norm(direction) - 1.0) < 1e-9
     # The slot phase's first screw goes towards the slot's mouth: so does the line in.
     slot = SPEC.nominal_slot_pose(SLOT)
-    towards_mouth = slot.translation - plan.waypoints[n].T_w_tcp.translation
+    towards_mouth = slot.translation - plan.waypoints[n].T_base_tcp.translation
     assert float(direction @ towards_mouth) > 0.0
 
     class Blocking(_FreeMove):
@@ -90,10 +90,10 @@ def test_a_standoff_goes_in_along_the_phases_first_screw(model, skill):
                 raise FreeMoveBlockedError(f"{label}: blocked (test)")
             return path
 
-    follower = ScrewFollower(model, CFG.workstation_settings().planning)
+    follower = ScrewFollower(model, CFG.planning)
     q_pod = Q_READY
     T_from = model.fk(q_pod)
-    entry = plan.waypoints[n].T_w_tcp
+    entry = plan.waypoints[n].T_base_tcp
     T_near = pin.SE3(entry.rotation, entry.translation - 0.06 * direction)  # a start 60 mm back along the line
     q_near = follower.follow(Q_READY, T_from, T_near, label="to start").q[-1]
     move = Blocking(follower, None, None, None, True, "slot")

@@ -83,7 +83,7 @@ def test_dropped_frames_camera_silent_faults_then_recover_returns_to_idle(make_c
     assert health["camera"]["ok"] is False and health["camera"]["consecutive_timeouts"] == 3
     # nothing planted, no task begun, no pod taken for the interrupted slot
     assert slot_state(c, S1) == "empty" and store_tasks(c, S1) == []
-    assert c.ws.pod_cells_left()[0] == 0  # the first pod still there
+    assert c.ws.tray.cells_left()[0] == 0  # the first pod still there
     assert not c.of("task_result")
     assert all(r.kind == "execute" for r in c.session.robot.executions[n_exec:])  # only view moves
     # still faulted until the operator clears it
@@ -155,7 +155,7 @@ def test_a_pod_the_fingers_cannot_reach_is_left_and_the_next_one_planted(make_ce
     tasks = store_tasks(c, S1)
     assert [t.status for t in tasks] == ["succeeded"] and tasks[0].metrics["pod_cell"] == 1
     assert c.ws.store.value("sapling_tray_taken") == [1]
-    assert c.ws.pod_cells_left()[:2] == [0, 2]  # the pod left behind stays booked as there
+    assert c.ws.tray.cells_left()[:2] == [0, 2]  # the pod left behind stays booked as there
 
 
 def test_with_no_other_pod_to_try_the_slot_is_refused_with_the_reason(make_cell):
@@ -166,7 +166,7 @@ def test_with_no_other_pod_to_try_the_slot_is_refused_with_the_reason(make_cell)
     # Said in the farmer's terms first: which slot, with what.
     assert done["skipped"][key(S1)].startswith(
         f"not planned: slot ({S1[0]}, {S1[1]}) cannot be done with the active demonstration: "), done
-    assert store_tasks(c, S1) == [] and c.ws.pod_cells_left()[0] == 0  # no task begun, no pod taken
+    assert store_tasks(c, S1) == [] and c.ws.tray.cells_left()[0] == 0  # no task begun, no pod taken
 
 
 def test_failed_grasp_retries_with_next_pod_and_plants(make_cell):

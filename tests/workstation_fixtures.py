@@ -18,13 +18,13 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from cvfd.config import load_config
-from cvfd.daemon.bus import BusClient, BusConfig, BusError
-from cvfd.daemon.protocol import Command
+from cvfd.bus.transport import BusClient, BusConfig, BusError
+from cvfd.bus.protocol import Command
 from cvfd.daemon.workstation import Workstation
 from cvfd.hal.factory import Devices
 from cvfd.hal.sim_conditions import SimConditions
 from cvfd.perception.segmenters import build_segmenter
-from cvfd.cells.conveyor import SimTeacher
+from cvfd.wiring.conveyor import SimTeacher
 from sim_backend.faults import FaultInjection
 from sim_backend.session import SimSession
 
@@ -64,7 +64,7 @@ class Cell:
                  prefix: str = "cvf/test/ws", registration: dict | None = None, **daemon: Any):
         tmp = Path(tmp)
         tmp.mkdir(parents=True, exist_ok=True)
-        st = _CFG.workstation_settings()
+        st = _CFG
         daemon = {"watchdog_period_s": 0.1, "save_captures": False, **daemon}
         st = replace(st, daemon=replace(st.daemon, store_path=str(tmp / "store.sqlite"), data_dir=str(tmp), **daemon))
         if not mount_check:  # a cell without the fixed board
@@ -74,7 +74,7 @@ class Cell:
         self.endpoint: str | None = None
         if bus:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-            st = replace(st, bus=BusConfig(prefix=prefix, listen=[self.endpoint], heartbeat_s=0.1))
+            st = replace(st, zenoh=BusConfig(prefix=prefix, listen=[self.endpoint], heartbeat_s=0.1))
         self.settings = st
         self.session = SimSession.build(seed=seed, faults=faults, real_time_factor=real_time_factor,
                                         conditions=conditions)
@@ -161,7 +161,7 @@ class Cell:
     # -- bus -----------------------------------------------------------------------
     def client(self) -> BusClient:
         assert self.endpoint is not None, "the cell has no bus"
-        c = BusClient(BusConfig(prefix=self.settings.bus.prefix, listen=[], connect=[self.endpoint]))
+        c = BusClient(BusConfig(prefix=self.settings.zenoh.prefix, listen=[], connect=[self.endpoint]))
         self._clients.append(c)
 
         def reached() -> bool:

@@ -2,5 +2,5 @@
 
 A pipeline-side package: it sees the cell only through the HAL (joint states,
 images) and never imports the simulator. Entry point: ``cvfd calibrate hand-eye``
-(:mod:`cvfd.calibrate_cli`).
+(:mod:`cvfd.cli.calibrate`).
 """

@@ -421,7 +421,7 @@ class _Mover:
         path = ScrewFollower(self.model, self.planning).follow(q, self.model.fk(q), T_goal, label=label)
         if self.cell is not None:
             if self.cell.joint_line_contact(q, path.q[-1]) is None:
-                path = joint_line(q, path.q[-1], path.T_w_start, path.T_w_end, f"{label} (joint move)")
+                path = joint_line(q, path.q[-1], path.T_base_start, path.T_base_end, f"{label} (joint move)")
             else:
                 contact = path_contact(self.cell, path.q)
                 if contact is not None:

@@ -18,30 +18,28 @@ the camera), moved with the panel by how far its re-registration found it moved 
 from __future__ import annotations
 
 import threading
-from contextlib import AbstractContextManager
 from dataclasses import replace
-from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
+from cvfd.skill.demonstration import TaskKind
+from cvfd.daemon.job_host import JobHost
 from cvfd.daemon.job_start import JobStart
-from cvfd.daemon.machine import JobProgress, WorkstationMachine
+from cvfd.daemon.machine import JobProgress
 from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
 from cvfd.daemon.task_planning import TaughtSkill, plan_slot_task, plan_with_demonstrations
-from cvfd.daemon.store import SLOT_EMPTY, SLOT_HARVESTED, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
+from cvfd.daemon.store import SLOT_EMPTY, SLOT_HARVESTED, StoreError
 from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
-from cvfd.hal.factory import Devices
-from cvfd.hal.protocols import Robot
-from cvfd.panel import PanelSpec, SlotId
+from cvfd.cell.panel import PanelSpec, SlotId
 from cvfd.perception.captures import save_capture
 from cvfd.perception.look import capture_view, view_label
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_contents import SlotLook, look_into_slot
 from cvfd.perception.slot_fit import estimate_slot_pose
-from cvfd.perception.types import Segmenter, SlotObservation
+from cvfd.perception.types import SlotObservation
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion, may_be_holding
 from cvfd.planning.moves import ReadyMoveConfig, back_out
@@ -54,36 +52,6 @@ from cvfd.screw.se3 import pose_to_json
 NO_PLANT_STATES = (SLOT_EMPTY, SLOT_HARVESTED)
 
 
-class JobHost(Protocol):
-    """What the runner uses of the daemon around it."""
-
-    settings: Any  # WorkstationSettings
-    devices: Devices
-    model: PandaModel
-    segmenter: Segmenter
-    machine: WorkstationMachine
-    #: The robot behind the e-stop gate: every motion goes through it.
-    robot: Robot
-    data_dir: Path
-    estop_seen: threading.Event
-    closing: threading.Event
-
-    def fire(self, trigger: Callable[..., Any], *args: Any) -> Any: ...
-    def robot_fault(self, fault: Exception, holding: bool) -> None: ...
-    def device_fault(self, message: str) -> None: ...
-    def to_ready(self) -> float: ...
-    def run_to_ready(self) -> None: ...
-    def wait_runnable(self) -> str: ...
-    def pod_cells_left(self) -> list[int]: ...
-    def take_pod_cell(self, cell: int) -> None: ...
-    def locked_store(self) -> AbstractContextManager[Store]: ...
-    def publish_event(self, event: dict) -> None: ...
-    def publish_status(self) -> None: ...
-    def clock(self) -> float: ...
-    def slot_needs_attention(self, panel_id: str, slot_id: SlotId, kind: str, reason: str, task_id: int) -> None: ...
-    def mount_checked(self, reading: dict) -> None: ...
-    def panel_registered(self, panel_id: str, doc: dict) -> None: ...
-    def error(self, message: str) -> None: ...
 
 
 class JobRunner:
@@ -181,7 +149,7 @@ class JobRunner:
                 self.slot = None
                 if not job_checked:
                     job_checked = True
-                    if self.job is not None and not JobStart(self).run(self.job):
+                    if self.job is not None and not JobStart(self.host, self.place_job_panel).run(self.job):
                         continue
                 if self.abort_requested:
                     self.host.fire(m.abort)
@@ -214,7 +182,7 @@ class JobRunner:
     def _capture(self) -> None:
         work, job = self.slot, self.job
         assert work is not None and job is not None
-        if work.kind == TASK_HARVEST:
+        if work.kind == TaskKind.HARVEST:
             with self.host.locked_store() as store:
                 record = store.slot(work.panel_id, work.slot_id)
             if record is None or record.pose is None:
@@ -287,7 +255,7 @@ class JobRunner:
     def _segment(self) -> None:
         work, job = self.slot, self.job
         assert work is not None and job is not None
-        if work.kind == TASK_HARVEST:
+        if work.kind == TaskKind.HARVEST:
             self.host.fire(self.machine.segmented)
             return
         if work.estimate is None:
@@ -339,7 +307,7 @@ class JobRunner:
             with work.timer.robot("ready_motion"):
                 if not direct:
                     self.host.to_ready()
-                elif work.kind == TASK_HARVEST:
+                elif work.kind == TaskKind.HARVEST:
                     back_out(robot, self.model, self.settings.time_scaling, self.settings.planning)
         except PlanningError as e:
             self.host.fire(self.machine.plan_failed, f"no way back to the ready pose: {e}")
@@ -348,8 +316,8 @@ class JobRunner:
             self.host.robot_fault(e, holding=False)
             return
         left: list[int] = []
-        if work.kind == TASK_TRANSPLANT:
-            left = self.host.pod_cells_left()
+        if work.kind == TaskKind.TRANSPLANT:
+            left = self.host.tray.cells_left()
             cells: list[int | None] = [work.pod_cell] if work.pod_cell is not None else list(left)
             if not cells:
                 self.host.fire(self.machine.plan_failed, "the sapling tray is empty: refill it, then send tray_refilled")
@@ -373,7 +341,7 @@ class JobRunner:
                 self.host.robot_fault(e, holding=False)
                 return
             if cell is not None and work.pod_cell is None:
-                self.host.take_pod_cell(cell)  # taken before the grasp: never grasped twice
+                self.host.tray.take(cell)  # taken before the grasp: never grasped twice
                 work.pod_cell = cell
             break
         else:
@@ -525,7 +493,7 @@ class JobRunner:
         assert work is not None and job is not None and work.report is not None
         look, error = self._look_after_task(work, job)
         tolerance = self.settings.gripper.epsilon_inner_m
-        judge = transplant_outcome if work.kind == TASK_TRANSPLANT else harvest_outcome
+        judge = transplant_outcome if work.kind == TaskKind.TRANSPLANT else harvest_outcome
         # A contact felt in any of the task's motions (the first try, a recovery) counts.
         work.contacts_felt += [c for c in work.report.contacts_felt]
         outcome = judge(replace(work.report, contacts_felt=tuple(work.contacts_felt)), look, tolerance, error)
@@ -533,7 +501,7 @@ class JobRunner:
             return  # paused, aborted, e-stopped or faulted meanwhile: the machine decides
         work.outcomes.append(outcome)
         progress = self._progress
-        if outcome.recoverable and work.kind == TASK_TRANSPLANT and progress.pushes < self.machine.push_retries:
+        if outcome.recoverable and work.kind == TaskKind.TRANSPLANT and progress.pushes < self.machine.push_retries:
             try:
                 with work.timer.wall("planning"):
                     work.motion = self._plan_push(work, job, outcome)

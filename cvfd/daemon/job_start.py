@@ -12,29 +12,32 @@ the machine's trigger (an abort) or reported the robot's fault.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import pinocchio as pin
 
+from cvfd.skill.demonstration import TaskKind
 from cvfd.calibration.drift import check_mount
-from cvfd.daemon.store import TASK_HARVEST, TASK_TRANSPLANT
+from cvfd.daemon.job_host import JobHost
+
 from cvfd.errors import CvfdError, PlanningError, RobotFault
+from cvfd.cell.panel import PanelSpec
 from cvfd.perception.look import look_at_panel
 from cvfd.perception.panel_registration import PanelRegistration, PanelRegistrationError
 
 if TYPE_CHECKING:
-    from cvfd.daemon.job_runner import JobRunner
     from cvfd.daemon.slot_work import Job
 
 
 class JobStart:
-    """The start of ``runner``'s job (its host, settings, devices and models)."""
+    """The start of a job on ``host``; ``place_panel(job, spec)`` moves the job's panel
+    (its slots' priors and cell models) to where ``spec`` stands."""
 
-    def __init__(self, runner: JobRunner):
-        self.runner = runner
-        self.host = runner.host
-        self.settings = runner.settings
+    def __init__(self, host: JobHost, place_panel: Callable[[Job, PanelSpec], None]):
+        self.host = host
+        self.settings = host.settings
+        self._place_panel = place_panel
 
     def run(self, job: Job) -> bool:
         """Every step in order; False when the job must not go on."""
@@ -43,11 +46,11 @@ class JobStart:
     def check_mount(self, job: Job) -> bool:
         """Has the camera's mount moved since its calibration? False when the job must
         not go on (refused, or the check itself stopped the arm)."""
-        r, mc = self.runner, self.settings.mount_check
+        h, mc = self.host, self.settings.mount_check
         if not mc.enabled:
             return True
         try:
-            reading = check_mount(r.robot, r.devices.camera, r.model, mc, self.settings.planning,
+            reading = check_mount(h.robot, h.devices.camera, h.model, mc, self.settings.planning,
                                   self.settings.time_scaling, cell=job.cell)
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
@@ -59,7 +62,7 @@ class JobStart:
         self.host.mount_checked({**reading.to_json(), "message": message})
         if reading.level == "refuse":
             self.host.error(message)
-            self.host.fire(r.machine.abort)
+            self.host.fire(h.machine.abort)
             return False
         return True
 
@@ -67,27 +70,27 @@ class JobStart:
         """Where did the panel stop? Its slots' priors and the cell model follow the
         registration. False when the job must not go on (the panel refused, or the
         look stopped the arm)."""
-        r, rc = self.runner, self.settings.panel_registration
-        if not rc.enabled or (job.kind == TASK_HARVEST and not rc.at_harvest):
+        h, rc = self.host, self.settings.panel_registration
+        if not rc.enabled or (job.kind == TaskKind.HARVEST and not rc.at_harvest):
             return True
         planted = None
-        if job.kind == TASK_HARVEST:  # looked for where it was planted (its plants are not the panel)
+        if job.kind == TaskKind.HARVEST:  # looked for where it was planted (its plants are not the panel)
             with self.host.locked_store() as store:
                 record = store.panel(job.panel_id)
             planted = record.pose if record is not None else None
         unregistered: CvfdError | None = None
         try:
-            reg, _ = look_at_panel(r.robot, r.devices.camera, r.model, job.spec, rc, self.settings.planning,
+            reg, _ = look_at_panel(h.robot, h.devices.camera, h.model, job.spec, rc, self.settings.planning,
                                    self.settings.time_scaling, cell=job.cell, T_expected_base_panel=planted)
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
             return False
         except PanelRegistrationError as e:
-            if job.kind == TASK_TRANSPLANT:
+            if job.kind == TaskKind.TRANSPLANT:
                 message = f"panel {job.panel_id} refused: {e}"
                 self.host.panel_registered(job.panel_id, {"registered": False, "check": e.check, "message": message})
                 self.host.error(message)
-                self.host.fire(r.machine.abort)
+                self.host.fire(h.machine.abort)
                 return False
             unregistered = e  # a harvest: the slots' stored poses, as they are (the plants may hide the panel)
         except CvfdError as e:  # no view reachable, no frame: the slots' own fits remain (within 25 mm)
@@ -96,7 +99,7 @@ class JobStart:
             self.host.panel_registered(job.panel_id, {
                 "registered": False, "check": "unregistered",
                 "message": f"panel {job.panel_id} could not be registered ({unregistered}); its slots' priors are "
-                           f"{'the poses stored at planting' if job.kind == TASK_HARVEST else 'from its spec'}"})
+                           f"{'the poses stored at planting' if job.kind == TaskKind.HARVEST else 'from its spec'}"})
             return True
         self.host.panel_registered(job.panel_id, {"registered": True, **reg.to_json(),
                                                   **self._follow_panel(job, reg, planted)})
@@ -106,11 +109,11 @@ class JobStart:
         """The job's spec, cell models and (harvest) stored slot poses moved to where
         ``reg`` found the panel (``T_planted``: where it stood when its slots were
         estimated); what was done, for the event."""
-        if job.kind == TASK_TRANSPLANT:
+        if job.kind == TaskKind.TRANSPLANT:
             with self.host.locked_store() as store:
                 store.set_panel_pose(job.panel_id, reg.T_base_panel)
         spec = job.spec
-        self.runner.place_job_panel(job, reg.registered_spec(spec))
+        self._place_panel(job, reg.registered_spec(spec))
         if T_planted is None:
             return {}
         T_moved = reg.T_base_panel * T_planted.inverse()
@@ -129,6 +132,6 @@ class JobStart:
             return False
         except PlanningError as e:
             self.host.error(f"no way back to the ready pose before the job's first slot: {e}")
-            self.host.fire(self.runner.machine.abort)
+            self.host.fire(self.host.machine.abort)
             return False
         return True

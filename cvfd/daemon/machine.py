@@ -1,48 +1,17 @@
 """The workstation's state machine: one panel job at a time, slot by slot.
 
 :class:`WorkstationMachine` wraps a :class:`transitions.extensions.HierarchicalMachine`
-(``send_event=True``, no auto transitions, invalid triggers raise). States::
-
-    booting → idle ⇄ teaching
-              idle → job (ready → capturing → segmenting → planning → executing → observing → logging → ready …)
-              job / paused → idle (job_done, abort), → fault (robot_fault), → estopped (estop)
-    fault → idle (recovered);  estopped → idle (reset, explicit);  estop from EVERY state.
-
-A panel job (``panel_arrived(panel, slots)``) walks its slots one by one from
-``job_ready``: ``slot_started`` takes the next slot, then ``captured``, ``segmented``,
-``planned``, ``executed``, ``observed``, ``logged`` bring it back to ``job_ready``; ``job_done``
-releases the panel once no slot is left (``abort`` releases it early). Per-slot failure
-policy (issue 5):
-
-- ``perception_refused(reason)`` in capturing/segmenting: retake from the next view pose
-  (back to ``job_capturing``, :attr:`JobProgress.view` counts up) at most
-  ``max_retakes`` times per slot, then the slot is skipped with the reason.
-- ``plan_failed(reason)`` in planning: no motion reaches the slot (out of reach, a joint
-  limit, the trajectory check): the slot is skipped with the reason.
-- ``grasp_failed(reason)`` in executing: retry once with the next pod (back to
-  ``job_planning``), then the slot is skipped with the reason.
-- ``push_planned`` in observing: the task's outcome was seen to be recoverable (a pod on
-  the slot's rim) and a recovery motion is planned: back to ``job_executing`` at most
-  ``push_retries`` times per slot (the task goes on; its outcome is looked at again).
-- ``robot_fault`` stops the job (the panel is released with the slot in progress reported
-  as interrupted: its state is unknown), ``recovered`` leaves fault for idle.
-- ``pause`` only between motions: in executing it is queued (an internal transition that
-  sets a flag) and takes effect on ``executed`` / ``grasp_failed``; ``resume`` returns to
-  the step that was paused (a queued pause is cancelled by ``resume`` in executing).
-- ``estop`` in every state: the ``on_estop`` hooks run first, outside the lock, so the
-  daemon stops the robot whatever the machine was doing; then the state is estopped and
-  only ``reset`` leaves it.
-
-Every trigger method returns an :class:`Outcome` or raises :class:`StateError` (wrong
-state, or a guard said no) naming the state and the trigger; nothing is silently ignored.
-Listeners (``add_listener``) are called with ``(old, new, trigger)`` after every state
-change, outside the lock; a listener that raises is logged and does not stop the others.
-The validation of a trigger happens before the state changes (transitions does not roll
-back a state change when a later callback raises), and the callbacks run inside the
-machine only do bookkeeping that cannot fail.
+(``send_event=True``, no auto transitions, invalid triggers raise). States, triggers and the per-slot failure policy:
+docs/state-machine.md; besides, ``plan_failed(reason)`` in planning skips the slot, and retakes count in
+:attr:`JobProgress.view`. Every trigger method returns an :class:`Outcome` or raises :class:`StateError` (wrong
+state, or a guard said no) naming the state and the trigger; nothing is silently ignored. ``estop`` works in every
+state, its ``on_estop`` hooks first, outside the lock. Listeners (``add_listener``) get ``(old, new, trigger)`` after
+every state change, outside the lock; one that raises is logged and does not stop the others. A trigger is
+validated before the state changes; the callbacks inside the machine only do bookkeeping that cannot fail.
 
 ``python -m cvfd.daemon.machine [docs/state-machine.md]`` prints (or rewrites in that file)
 the mermaid diagram; ``tests/test_machine.py`` checks that the docs file is current.
+Design notes: docs/state-machine.md
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The daemon's own options: the ``[daemon]`` and ``[cell]`` sections of the configuration.
+"""The daemon's own options (the ``[daemon]`` and ``[cell]`` sections of the
+configuration) and :class:`CvfdConfig`, the whole configuration: one field per section.
 
 Units are in the names (``_m`` metres, ``_s`` seconds). The cell geometry is what cvfd
 knows of the workcell's furniture without looking: where the sapling tray's cells and
@@ -8,16 +9,27 @@ the collection tray are (measured once when the cell is commissioned).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 import pinocchio as pin
 
-from cvfd.cell_layout import CellLayout
+from cvfd.skill.demonstration import TaskKind
+from cvfd.calibration.drift import MountCheckConfig
+from cvfd.cell.layout import CellLayout
+from cvfd.bus.transport import BusConfig
 from cvfd.errors import ConfigError, DataError
-from cvfd.panel import PANELS_DIR
+from cvfd.hal.factory import HalConfig
+from cvfd.cell.panel import PANELS_DIR
+from cvfd.perception.panel_registration import PanelRegistrationConfig
+from cvfd.perception.segmenters import PerceptionConfig
+from cvfd.perception.slot_contents import ContentsConfig
+from cvfd.planning.execute import GripperSettings
+from cvfd.planning.sclerp_rmrc import RmrcConfig
+from cvfd.planning.timescale import TimeScalingConfig
+from cvfd.skill.skill import SkillConfig
 
 
 def _positive(where: str, **values: float) -> None:
@@ -136,7 +148,7 @@ def _angles_deg(name: str, angles, limit_deg: float, max_count: int) -> tuple[fl
 
 @dataclass(frozen=True)
 class CellConfig(CellLayout):
-    """The cell's furniture (:class:`cvfd.cell_layout.CellLayout`: the trays, their pods
+    """The cell's furniture (:class:`cvfd.cell.layout.CellLayout`: the trays, their pods
     and the table, base frame, m, z up) and how cvfd plans around it.
 
     Attributes
@@ -268,10 +280,10 @@ class CellConfig(CellLayout):
         """The stems (:class:`cvfd.planning.cell_model.Stems`) of the slots in ``planted``
         (those that may hold a plant) as a task of ``kind`` finds them: grown at a
         harvest, saplings at a transplant."""
-        from cvfd.daemon.store import TASK_HARVEST
+        
         from cvfd.planning.cell_model import Stems
 
-        out = self.grown_stem_out_m if kind == TASK_HARVEST else self.sapling_stem_out_m
+        out = self.grown_stem_out_m if kind == TaskKind.HARVEST else self.sapling_stem_out_m
         return Stems(frozenset(tuple(s) for s in planted), out, self.stem_diameter_m)
 
     def panel_model(self, model, spec, slot_id, T_base_slot: pin.SE3 | None, stems=None):
@@ -329,3 +341,24 @@ class CellConfig(CellLayout):
         from cvfd.planning.cell_model import box
 
         return [box(*b) for b in self.furniture_boxes()]
+
+
+@dataclass(frozen=True)
+class CvfdConfig:
+    """Everything cvfd is configured with: one field per section of the TOML file
+    (:func:`cvfd.config.load_config` maps the sections onto the fields; ``skill`` holds
+    ``[segmentation]``, ``[roi]`` and ``[gripper_events]``). The daemon, the bench and
+    the simulator's run read the same object."""
+
+    skill: SkillConfig = field(default_factory=SkillConfig)
+    planning: RmrcConfig = field(default_factory=RmrcConfig)
+    time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
+    hal: HalConfig = field(default_factory=HalConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    cell: CellConfig = field(default_factory=CellConfig)
+    zenoh: BusConfig = field(default_factory=BusConfig)
+    gripper: GripperSettings = field(default_factory=GripperSettings)
+    observe: ContentsConfig = field(default_factory=ContentsConfig)
+    mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
+    panel_registration: PanelRegistrationConfig = field(default_factory=PanelRegistrationConfig)

@@ -22,7 +22,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.hal.protocols import Robot
-from cvfd.panel import PanelSpec, SlotId
+from cvfd.cell.panel import PanelSpec, SlotId
 from cvfd.planning.cell_model import CellModel
 from cvfd.skill.skill import Skill
 from cvfd.daemon.task_planning import TaughtSkill

@@ -19,17 +19,18 @@ from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 import numpy as np
 import pinocchio as pin
 
-from cvfd.daemon.store import TASK_KINDS, TASK_TRANSPLANT
+from cvfd.skill.demonstration import TaskKind
+from cvfd.daemon.settings import CvfdConfig
+from cvfd.daemon.store import TASK_KINDS
 from cvfd.errors import DataError, PlanningError
-from cvfd.panel import PanelSpec, SlotId
+from cvfd.cell.panel import PanelSpec, SlotId
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.planner import MotionPlan, plan_task
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.held_path import check_straight_in_collar
 from cvfd.skill.skill import Skill, SkillConfig, learn_skill
 
-if TYPE_CHECKING:  # the workstation imports this module
-    from cvfd.daemon.workstation import WorkstationSettings
+if TYPE_CHECKING:
     from cvfd.skill.demonstration import Demonstration
 
 #: How much a radian of difference between two slots' axes counts against a
@@ -91,7 +92,7 @@ def plan_with_demonstrations(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3
     raise error
 
 
-def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, settings: "WorkstationSettings",
+def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, settings: CvfdConfig,
                    T_base_slot: pin.SE3, cell: CellModel | None, panel: CellModel | None,
                    pod_cell: int | None, cells_left: Sequence[int] = (), turns_rad: Sequence[float] | None = None,
                    first: tuple[float, float] | None = None, collar_length_m: float | None = None) -> MotionPlan:
@@ -142,7 +143,7 @@ class SlotReach:
                 "planning_s": self.planning_s}
 
 
-def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]], settings: "WorkstationSettings",
+def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]], settings: CvfdConfig,
                      model: PandaModel | None = None, pod_cell: int = 0,
                      slots: Sequence[SlotId] | None = None) -> list[SlotReach]:
     """Plan every slot of ``spec`` (or ``slots``) at its nominal pose from the ready pose
@@ -168,7 +169,7 @@ def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]
 
             def plan_one(t: TaughtSkill) -> MotionPlan:
                 return plan_slot_task(model, Q_READY, t.skill, settings, T, cell, panel,
-                                      pod_cell if kind == TASK_TRANSPLANT else None, full_tray,
+                                      pod_cell if kind == TaskKind.TRANSPLANT else None, full_tray,
                                       collar_length_m=spec.tube_of(sid).collar_length_m)
 
             t0 = time.perf_counter()

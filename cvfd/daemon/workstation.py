@@ -13,102 +13,50 @@ keeps stopping it until the running execution has returned (a stop that lands in
 instant before an execution starts would otherwise be lost).
 
 A panel job's steps, slot by slot, are :class:`~cvfd.daemon.job_runner.JobRunner`'s;
-this class is their host (:class:`~cvfd.daemon.job_runner.JobHost`): the store, the
+this class is their host (:class:`~cvfd.daemon.job_host.JobHost`): the store, the
 events, faults, the way to the ready pose.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-import numpy as np
 
-from cvfd.calibration.drift import MountCheckConfig
-from cvfd.daemon.bus import Bus, BusConfig
+from cvfd.bus.transport import Bus
+from cvfd.daemon.commands import WorkstationCommands
 from cvfd.daemon.job_runner import JobRunner
-from cvfd.daemon.task_planning import TaughtSkill, taught_skill
+from cvfd.daemon.task_planning import TaughtSkill
+from cvfd.daemon.teaching import Teacher, TeachSession, run_teach_session
 from cvfd.daemon.machine import StateError, WorkstationMachine
 from cvfd.daemon.motion_gate import MotionGate
 from cvfd.daemon.notify import SystemdNotifier
-from cvfd.daemon.protocol import Command
-from cvfd.daemon.settings import CellConfig, DaemonConfig
-from cvfd.daemon.slot_work import TaskTimer, parse_slot_key, slot_key
-from cvfd.daemon.store import SLOT_EMPTY, SLOT_PLANTED, TASK_HARVEST, TASK_TRANSPLANT, Store, StoreError
-from cvfd.errors import CommunicationError, CvfdError, DataError, PerceptionError
+from cvfd.daemon.sapling_tray import SaplingTray
+from cvfd.daemon.settings import CvfdConfig
+from cvfd.daemon.slot_work import parse_slot_key, slot_key
+from cvfd.daemon.store import Store, StoreError
+from cvfd.errors import CommunicationError, CvfdError
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
-from cvfd.panel import PanelSpec, SlotId, load_panel_spec
-from cvfd.perception.look import look_at_slot
-from cvfd.perception.panel_registration import PanelRegistrationConfig
-from cvfd.perception.prior import ViewConfig, slot_prior
-from cvfd.perception.segmenters import PerceptionConfig
-from cvfd.perception.slot_contents import ContentsConfig
+from cvfd.cell.panel import PanelSpec, SlotId, load_panel_spec
 from cvfd.perception.types import Segmenter
-from cvfd.planning.execute import GripperSettings
 from cvfd.planning.moves import move_to_ready
 from cvfd.planning.robot_model import PandaModel
-from cvfd.planning.sclerp_rmrc import RmrcConfig
-from cvfd.planning.timescale import TimeScalingConfig
-from cvfd.screw.se3 import pose_to_json
-from cvfd.skill.demo_io import read_demonstration, write_demonstration
-from cvfd.skill.demonstration import TaskInstance, TaskKind
-from cvfd.skill.skill import SkillConfig, learn_skill
-from cvfd.skill.teach import demonstration_from_recording
 
 log = logging.getLogger(__name__)
 
-#: Store key: the cells of the sapling tray whose pod was taken since its refill (a JSON list).
-TRAY_TAKEN = "sapling_tray_taken"
-#: What a store from before kept instead: the count of cells taken, in order.
-TRAY_NEXT_CELL = "sapling_tray_next_cell"
-
-#: ``teacher(kind, slot_id, pod_cell)``: moves the arm in guiding mode (the simulated
-#: farmer); None on a real cell, where a person guides the arm by hand.
-Teacher = Callable[[str, SlotId, "int | None"], None]
-
-
-@dataclass(frozen=True)
-class WorkstationSettings:
-    """Everything the daemon is configured with (the sections of the TOML file)."""
-
-    daemon: DaemonConfig = field(default_factory=DaemonConfig)
-    cell: CellConfig = field(default_factory=CellConfig)
-    bus: BusConfig = field(default_factory=BusConfig)
-    skill: SkillConfig = field(default_factory=SkillConfig)
-    planning: RmrcConfig = field(default_factory=RmrcConfig)
-    time_scaling: TimeScalingConfig = field(default_factory=TimeScalingConfig)
-    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
-    gripper: GripperSettings = field(default_factory=GripperSettings)
-    observe: ContentsConfig = field(default_factory=ContentsConfig)
-    mount_check: MountCheckConfig = field(default_factory=MountCheckConfig)
-    panel_registration: PanelRegistrationConfig = field(default_factory=PanelRegistrationConfig)
-
-
-@dataclass
-class _Teach:
-    kind: str
-    panel_id: str
-    spec_name: str
-    slot_id: SlotId
-    phase: str = "starting"
-    stop: threading.Event = field(default_factory=threading.Event)
-
-
-class Workstation:
+class Workstation(WorkstationCommands):
     """The daemon. ``start()`` opens the store (recovering interrupted tasks), the bus
     and the threads; ``close()`` stops them. Without a bus (``bus=False``) commands go
     to :meth:`handle_command` directly (tests, tools)."""
 
-    def __init__(self, settings: WorkstationSettings, devices: Devices, segmenter: Segmenter,
+    def __init__(self, settings: CvfdConfig, devices: Devices, segmenter: Segmenter,
                  model: PandaModel | None = None, *, teacher: Teacher | None = None,
                  notifier: SystemdNotifier | None = None, clock: Callable[[], float] = time.time):
         self.settings = settings
@@ -131,7 +79,7 @@ class Workstation:
         self.closing = threading.Event()
         self._up = threading.Event()  # start() is over: commands are served
         self._threads: list[threading.Thread] = []
-        self._teach: _Teach | None = None
+        self._teach: TeachSession | None = None
         self._executing = threading.Event()  # a command stream is running (or starting)
         self.estop_seen = threading.Event()  # set by the e-stop hook, cleared by reset
         #: The robot as the worker moves it: nothing starts once an e-stop is accepted.
@@ -153,6 +101,8 @@ class Workstation:
         self.panel_registration: dict | None = None
         #: Slots that need the farmer: (panel, "tube,slot") -> why (loaded at start).
         self._attention: dict[tuple[str, str], str] = {}
+        #: The sapling tray's pods, booked in the store.
+        self.tray = SaplingTray(self.locked_store, settings.cell.n_pod_cells)
         #: The panel job's steps, on the worker thread.
         self.jobs = JobRunner(self)
 
@@ -177,7 +127,7 @@ class Workstation:
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._store = Store(d.store_path, clock=self._clock, check_same_thread=False)
         if bus:
-            self._bus = Bus(self.settings.bus, self.handle_command, initial_status=self.status())
+            self._bus = Bus(self.settings.zenoh, self.handle_command, initial_status=self.status())
         with self._store_lock:
             interrupted = self.store.recover_interrupted()
             self._attention = {(r.panel_id, slot_key(r.slot_id)): r.note or "" for r in
@@ -261,218 +211,6 @@ class Workstation:
         """Call ``listener(event)`` for every event the daemon publishes (in-process tools)."""
         self._event_listeners.append(listener)
 
-    # ================================================================ commands
-    def handle_command(self, command: Command) -> dict:
-        """Answer one validated command (from the bus or a caller): a dict for the
-        ``ok`` reply, or a typed error (:class:`CvfdError`) for the error reply. Quick:
-        anything that moves the robot is queued for the worker."""
-        name, args = command.name, command.args
-        if name == "estop":
-            return self._estop(args.get("reason"), args.get("payload_problem"))
-        if not self._up.is_set() and name != "status":
-            # Nothing else while the store is being recovered: a command that waited for
-            # the store here would hold up zenoh's dispatch thread, and an e-stop behind it.
-            raise StateError(f"{name!r}: the daemon is starting up (opening the store, recovering interrupted "
-                             f"tasks); send it again once it is up", self.machine.state, name, ["estop", "status"])
-        if name == "status":
-            return {"status": self.status()}
-        if name == "health":
-            return self.health()
-        if name == "slot_registry":
-            return self._slot_registry(args["panel_id"])
-        if name == "panel_arrival":
-            return self._accept_panel(args)
-        if name == "pause":
-            out = self.machine.pause()
-            return {"state": out.dest, "note": out.note or "paused"}
-        if name == "resume":
-            out = self.machine.resume()
-            with self._resumed:
-                self._resumed.notify_all()
-            return {"state": out.dest, "note": out.note}
-        if name == "abort":
-            return self._abort()
-        if name == "reset":
-            return self._reset()
-        if name == "recover":
-            if self.machine.state != "fault":
-                raise StateError(f"'recover' is for the fault state; the workstation is {self.machine.state!r}",
-                                 self.machine.state, "recover")
-            self._work.put(("recover",))
-            return {"state": "fault", "note": "recovery queued: the robot's errors are cleared and it goes to ready"}
-        if name == "tray_refilled":
-            if self.machine.state != "idle":
-                raise StateError(f"refill the sapling tray while idle, between panels; the workstation is "
-                                 f"{self.machine.state!r}", self.machine.state, "tray_refilled")
-            with self._store_lock:
-                self.store.set_value(TRAY_TAKEN, [])
-                self.store.log_event("tray_refilled", {"cells": self.settings.cell.n_pod_cells})
-            return {"pods": self.settings.cell.n_pod_cells}
-        if name == "teach_start":
-            return self._accept_teach(args)
-        if name == "slot_clear":
-            return self._clear_slot(args)
-        if name == "teach_stop":
-            teach = self._teach
-            if teach is None or self.machine.state != "teaching":
-                raise StateError(f"no teach session is running (state {self.machine.state!r})",
-                                 self.machine.state, "teach_stop")
-            teach.stop.set()
-            return {"note": "teach session stopping: the demonstration is saved and activated "
-                            "(event demonstration_saved)"}
-        raise DataError(f"command {name!r} is not handled by this daemon")
-
-    def _spec(self, name: str) -> PanelSpec:
-        if name not in self._specs:
-            self._specs[name] = load_panel_spec(self.settings.daemon.panel_spec_path(name))
-        return self._specs[name]
-
-    def _taught(self, kind: str) -> tuple[TaughtSkill, ...]:
-        """The kind's active demonstrations, the newest first, each learned once."""
-        with self._store_lock:
-            records = self.store.active_demonstrations(kind)
-        if not records:
-            raise DataError(f"no active {kind} demonstration: teach one (cvfd teach {kind}) or activate a "
-                            f"registered one (cvfd demo activate ID)")
-        for record in records:
-            if record.id not in self._skills:
-                self._skills[record.id] = taught_skill(record.id, read_demonstration(record.path),
-                                                       self.settings.skill)
-        return tuple(self._skills[r.id] for r in records)
-
-    def _accept_panel(self, args: dict) -> dict:
-        panel_id, kind = args["panel_id"], args["job"]
-        if self.machine.state != "idle":
-            raise StateError(f"a panel can only arrive while idle; the workstation is {self.machine.state!r}",
-                             self.machine.state, "panel_arrived", self.machine.allowed_triggers())
-        spec = self._spec(args["spec"])
-        known = set(spec.slot_ids())
-        asked = spec.slot_ids() if args["slots"] == "all" else [tuple(s) for s in args["slots"]]
-        unknown = [list(s) for s in asked if s not in known]
-        if unknown:
-            raise DataError(f"panel_arrival: spec {spec.name!r} has no slot(s) {unknown[:10]}")
-        if kind == TASK_HARVEST and args["slots"] == "all":
-            asked = self._bottom_up(panel_id, asked)
-        taught = self._taught(kind)
-        with self._store_lock:
-            self.store.panel_arrived(panel_id, args["spec"])
-            states = {r.slot_id: r.state for r in self.store.slots(panel_id)}
-            for sid in spec.slot_ids():
-                if sid not in states:
-                    self.store.set_slot(panel_id, sid, SLOT_EMPTY)
-                    states[sid] = SLOT_EMPTY
-            needed = SLOT_EMPTY if kind == TASK_TRANSPLANT else SLOT_PLANTED
-            slots, excluded = [], {}
-            for sid in asked:
-                ok = self.store.can_transplant(panel_id, sid) if kind == TASK_TRANSPLANT else \
-                    self.store.can_harvest(panel_id, sid)
-                if ok:
-                    slots.append(sid)
-                elif states.get(sid) == needed:
-                    excluded[slot_key(sid)] = "slot has a task that is not finished"
-                else:
-                    excluded[slot_key(sid)] = f"slot is {states.get(sid)!r}; a {kind} needs {needed!r}"
-        with self.jobs.job_lock:
-            self.jobs.new_job(panel_id, spec, kind, taught)
-            try:
-                out = self.machine.panel_arrived(panel_id, [slot_key(s) for s in slots])
-            except CvfdError:
-                self.jobs.job = None
-                raise
-        self._work.put(("job",))
-        return {"state": out.dest, "panel_id": panel_id, "job": kind, "slots": [list(s) for s in slots],
-                "excluded": excluded, "demonstration_id": taught[0].demonstration_id,
-                "demonstration_ids": [t.demonstration_id for t in taught]}
-
-    def _bottom_up(self, panel_id: str, slots: list[SlotId]) -> list[SlotId]:
-        """Harvest order: lowest registered slot first, so that no plant is pulled out
-        through the foliage of one below it."""
-        with self._store_lock:
-            z = {r.slot_id: (r.pose.translation[2] if r.pose is not None else np.inf)
-                 for r in self.store.slots(panel_id)}
-        return sorted(slots, key=lambda s: z.get(s, np.inf))
-
-    def _accept_teach(self, args: dict) -> dict:
-        kind = args["task"]
-        missing = [k for k in ("slot", "panel_id", "spec") if k not in args]
-        if missing:
-            raise DataError(f"teach_start: give {missing}: the farmer teaches on a slot of the panel at the "
-                            "workstation, and cvfd records that slot")
-        spec = self._spec(args["spec"])
-        sid = tuple(args["slot"])
-        if sid not in set(spec.slot_ids()):
-            raise DataError(f"teach_start: spec {spec.name!r} has no slot {list(sid)}")
-        with self._store_lock:
-            record = self.store.slot(args["panel_id"], sid) if self.store.panel(args["panel_id"]) else None
-        state = record.state if record else SLOT_EMPTY
-        if kind == TASK_TRANSPLANT and state != SLOT_EMPTY:
-            raise DataError(f"teach_start: slot {list(sid)} of panel {args['panel_id']!r} is {state!r}; "
-                            "a transplant is taught on an empty slot")
-        if kind == TASK_HARVEST and (state != SLOT_PLANTED or record is None or record.pose is None):
-            raise DataError(f"teach_start: slot {list(sid)} of panel {args['panel_id']!r} is {state!r}; a harvest "
-                            "is taught on a planted slot whose pose cvfd registered")
-        out = self.machine.teach_start()
-        self._teach = _Teach(kind, args["panel_id"], args["spec"], sid)  # type: ignore[arg-type]
-        self._work.put(("teach",))
-        return {"state": out.dest, "note": f"teaching a {kind} on slot {list(sid)}: cvfd looks first, then "
-                                           "guiding mode; send teach_stop when done"}
-
-    def _abort(self) -> dict:
-        if self.jobs.task_running.is_set() and self.machine.state == "job_executing":
-            self.jobs.abort_requested = True
-            return {"state": self.machine.state, "note": "abort queued: the panel is released when this motion ends"}
-        out = self.machine.abort()
-        with self._resumed:
-            self._resumed.notify_all()
-        return {"state": out.dest, "note": out.note}
-
-    def _estop(self, reason: str | None, payload_problem: str | None) -> dict:
-        """Stop first (the machine's hook), then record who asked and why."""
-        out = self.machine.estop()
-        self._estop_reason = reason
-        text = f"e-stop ({reason})" if reason else "e-stop"
-        log.warning("%s: every motion stopped (was %s)%s", text, out.source,
-                    f"; payload: {payload_problem}" if payload_problem else "")
-        self._last_error = text
-        # Stored and published off this thread: the store may be busy (a long recovery at
-        # start-up), and the bus's dispatch thread must never wait for it.
-        event = {"event": "estop", "reason": reason, "payload_problem": payload_problem, "from_state": out.source}
-        try:
-            self._side_effects.submit(self.publish_event, event)
-        except RuntimeError:  # closed: the e-stop stands, its record is only logged
-            log.warning("e-stop event not stored: the daemon is closing (%s)", event)
-        reply = {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue",
-                 "reason": reason}
-        if payload_problem:
-            reply["payload_problem"] = payload_problem
-        return reply
-
-    def _reset(self) -> dict:
-        if self.machine.state != "estopped":
-            raise StateError(f"'reset' leaves the e-stop; the workstation is {self.machine.state!r}",
-                             self.machine.state, "reset", self.machine.allowed_triggers())
-        self.devices.robot.recover()  # raises (typed) while a user stop is still engaged
-        out = self.machine.reset()
-        self.estop_seen.clear()
-        self._work.put(("to_ready",))
-        return {"state": out.dest, "note": "e-stop reset; the arm returns to ready"}
-
-    def _clear_slot(self, args: dict) -> dict:
-        """The farmer mended a slot that needed attention (or whose state was unknown)."""
-        panel_id, sid, state = args["panel_id"], tuple(args["slot"]), args["state"]
-        progress = self.machine.job
-        if progress is not None and progress.panel == panel_id and progress.current == slot_key(sid):
-            raise StateError(f"slot {list(sid)} of panel {panel_id!r} is being worked on; clear it after the job",
-                             self.machine.state, "slot_clear")
-        note = f"cleared by the farmer: {args.get('note') or 'no note'}"
-        with self._store_lock:
-            record = self.store.clear_slot(panel_id, sid, state, note)  # typed StoreError if not clearable
-        self._attention.pop((panel_id, slot_key(sid)), None)
-        self.publish_event({"event": "slot_cleared", "panel_id": panel_id, "slot": list(sid), "state": state,
-                            "note": note})
-        self.publish_status()
-        return {"panel_id": panel_id, "slot": list(sid), "state": record.state, "note": record.note}
-
     def mount_checked(self, reading: dict) -> None:
         """The check of the camera's mount at a job's start (``level`` ok, alert, refuse
         or unchecked): kept in the status, published; past ``ok`` an alert."""
@@ -507,16 +245,6 @@ class Workstation:
                             "kind": kind, "task_id": task_id, "reason": reason,
                             "note": "look at the slot, mend it, then clear it (cvfd slot clear)"})
 
-    def _slot_registry(self, panel_id: str) -> dict:
-        with self._store_lock:
-            panel = self.store.panel(panel_id)
-            if panel is None:
-                raise DataError(f"unknown panel {panel_id!r}")
-            slots = self.store.slots(panel_id)
-        return {"panel_id": panel_id, "spec": panel.spec_name, "slots": [
-            {"slot": list(r.slot_id), "state": r.state, "quality": r.quality, "updated_at": r.updated_at,
-             "note": r.note, "pose": None if r.pose is None else pose_to_json(r.pose)} for r in slots]}
-
     def health(self) -> dict:
         robot_ok, robot_msg = True, "answering"
         try:
@@ -532,6 +260,12 @@ class Workstation:
                 "store": {"ok": integrity == ["ok"], "path": str(self.store.path), "detail": integrity[:3]},
                 "worker_alive": all(t.is_alive() for t in self._threads), "state": self.machine.state}
 
+    def spec(self, name: str) -> PanelSpec:
+        """The panel spec ``name`` (from ``[daemon] panels_dir``), read once."""
+        if name not in self._specs:
+            self._specs[name] = load_panel_spec(self.settings.daemon.panel_spec_path(name))
+        return self._specs[name]
+
     # ================================================================ status and events
     def status(self) -> dict:
         m = self.machine
@@ -539,7 +273,7 @@ class Workstation:
         self._seq += 1
         teach = self._teach
         return {
-            "workstation": self.settings.bus.prefix, "state": m.state, "since": self._state_since,
+            "workstation": self.settings.zenoh.prefix, "state": m.state, "since": self._state_since,
             "panel": job.panel if job else None, "job": self.jobs.job.kind if (job and self.jobs.job) else None,
             "slot": list(parse_slot_key(job.current)) if job and job.current else None,
             "progress": {"done": len(job.done), "skipped": len(job.skipped), "total": len(job.slots)} if job else None,
@@ -747,38 +481,6 @@ class Workstation:
         self.fire(self.machine.recovered)
 
     # ---------------------------------------------------------------- the panel job
-    def _taken_pod_cells(self) -> set[int]:
-        """The sapling tray's cells whose pod was taken since the last refill (store
-        lock held). A store from before the pods were chosen kept a count instead."""
-        n = self.settings.cell.n_pod_cells
-        taken = self.store.value(TRAY_TAKEN)
-        if taken is None:
-            return set(range(min(int(self.store.value(TRAY_NEXT_CELL, 0)), n)))
-        return {int(c) for c in taken if isinstance(c, int) and 0 <= c < n}
-
-    def pod_cells_left(self) -> list[int]:
-        """The sapling tray's cells that still hold a pod, in the tray's order."""
-        with self._store_lock:
-            taken = self._taken_pod_cells()
-        return [c for c in range(self.settings.cell.n_pod_cells) if c not in taken]
-
-    def take_pod_cell(self, cell: int) -> None:
-        """Book cell ``cell``'s pod as taken (before the grasp: after a crash a cell is
-        skipped, never grasped twice)."""
-        with self._store_lock:
-            taken = self._taken_pod_cells()
-            if cell in taken:
-                raise DataError(f"the pod of sapling-tray cell {cell} was already taken")
-            self.store.set_value(TRAY_TAKEN, sorted(taken | {int(cell)}))
-
-    def next_pod_cell(self) -> int | None:
-        """Take the first pod left in the tray (None when it is empty)."""
-        left = self.pod_cells_left()
-        if not left:
-            return None
-        self.take_pod_cell(left[0])
-        return left[0]
-
     def robot_fault(self, fault: Exception, holding: bool) -> None:
         """A reflex or a lost link stops the job; recover where it is safe (nothing in
         the hand, the robot clears its error, the way to ready is free), else wait for
@@ -809,7 +511,8 @@ class Workstation:
         assert teach is not None
         event = None
         try:
-            event = self._teach_session(teach)
+            taught, event = run_teach_session(self, teach)
+            self._skills[taught.demonstration_id] = taught
         except CvfdError as e:
             self.error(f"teaching failed: {e}")
             event = {"event": "teach_failed", "task": teach.kind, "reason": str(e)}
@@ -823,71 +526,3 @@ class Workstation:
         # Published once the daemon is idle again: whoever waits for it may send the next command.
         if event is not None:
             self.publish_event(event)
-
-    def _teach_session(self, teach: _Teach) -> dict:
-        robot, cell = self.robot, self.settings.cell
-        spec = self._spec(teach.spec_name)
-        with self._store_lock:
-            self.store.panel_arrived(teach.panel_id, teach.spec_name)
-            for sid in spec.slot_ids():
-                if self.store.slot(teach.panel_id, sid) is None:
-                    self.store.set_slot(teach.panel_id, sid, SLOT_EMPTY)
-        timer = TaskTimer(robot)
-        pod_cell = None
-        self.to_ready()
-        if teach.kind == TASK_TRANSPLANT:
-            teach.phase = "looking"
-            self.publish_status()
-            seen = look_at_slot(robot, self.devices.camera, self.model, slot_prior(spec, teach.slot_id),
-                                self.segmenter, ViewConfig(distance_m=self.settings.perception.view_distance_m),
-                                self.settings.planning, self.settings.time_scaling)
-            if seen.estimate is None:
-                raise PerceptionError(f"slot {list(teach.slot_id)} could not be seen: "
-                                      f"{seen.refusals[-1] if seen.refusals else 'no view'}")
-            T_slot = seen.estimate.T_base_slot
-            with self._store_lock:
-                self.store.set_slot(teach.panel_id, teach.slot_id, SLOT_EMPTY, T_slot, seen.estimate.quality)
-            self.to_ready()
-            pod_cell = self.next_pod_cell()
-            if pod_cell is None:
-                raise DataError("the sapling tray is empty: refill it, then send tray_refilled")
-            objects = {"pod": cell.T_base_pod(pod_cell), "slot": T_slot}
-        else:
-            with self._store_lock:
-                record = self.store.slot(teach.panel_id, teach.slot_id)
-            assert record is not None, "the session's start recorded every slot of the spec"
-            T_slot = record.pose
-            objects = {"slot": T_slot, "tray": cell.T_base_collection_tray}
-        teach.phase = "guiding"
-        self.publish_status()
-        robot.start_guiding()
-        if self.teacher is not None:
-            self.teacher(teach.kind, teach.slot_id, pod_cell)
-            teach.phase = "guided"
-            self.publish_status()
-        while not teach.stop.wait(0.05):
-            if self.machine.state != "teaching" or self.closing.is_set():
-                break
-        teach.phase = "saving"
-        recording = robot.stop_guiding()
-        if self.machine.state != "teaching" or self.closing.is_set():
-            raise DataError(f"teaching ended in state {self.machine.state!r}: the demonstration is discarded")
-        demo = demonstration_from_recording(
-            recording.t, recording.q, recording.gripper_width_m, self.model, TaskInstance(objects),
-            TaskKind(teach.kind), metadata={"source": "teach mode", "panel_id": teach.panel_id,
-                                            "slot": list(teach.slot_id)})
-        skill = learn_skill(demo, self.settings.skill)  # refuses a demonstration it cannot use
-        folder = self.data_dir / "demonstrations"
-        folder.mkdir(parents=True, exist_ok=True)
-        path = write_demonstration(demo, folder / f"{teach.kind}_{time.strftime('%Y%m%dT%H%M%S')}_{os.getpid()}.mcap")
-        with self._store_lock:
-            demo_id = self.store.register_demonstration(teach.kind, path, activate=True)
-            # The farmer's own task is a task on that slot like any other.
-            task_id = self.store.begin_task(teach.panel_id, teach.slot_id, teach.kind, demo_id)
-            self.store.finish_task(task_id, True, "taught by the farmer", timer.metrics(), [str(path)],
-                                   pose=T_slot)
-        self._skills[demo_id] = TaughtSkill(demo_id, skill, objects.get("slot"))
-        return ({"event": "demonstration_saved", "demonstration_id": demo_id, "task": teach.kind,
-                             "path": str(path), "duration_s": float(demo.duration),
-                             "segments": skill.segmentation.n_segments, "panel_id": teach.panel_id,
-                             "slot": list(teach.slot_id), "pod_cell": pod_cell})

@@ -2,7 +2,7 @@
 
 The pipeline talks to these protocols only; backends implement them: the simulated
 workstation (``sim_backend``) and the real Franka Panda, Franka Hand and RealSense D415
-(here). :func:`cvfd.cells.build_devices` builds the backends a configuration names.
+(here). :func:`cvfd.wiring.build_devices` builds the backends a configuration names.
 """
 
 from cvfd.hal.protocols import Camera, Gripper, Robot

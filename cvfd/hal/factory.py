@@ -2,7 +2,7 @@
 
 Two cells: ``sim`` everywhere (the simulated workstation), or the real one: ``franka``
 for the Panda and its hand, ``realsense`` for the wrist D415. Switching is a
-configuration change only (:func:`cvfd.cells.build_devices` builds either); the
+configuration change only (:func:`cvfd.wiring.build_devices` builds either); the
 drivers are imported when a real device is built, so a real cell's configuration can
 be checked on any machine. The HAL never imports the simulator.
 """
@@ -122,7 +122,7 @@ def connect_real_devices(config: HalConfig) -> Devices:
     """The real cell's Panda, Franka Hand and wrist D415 that ``config`` names,
     connected and ready; a device that cannot be reached raises a
     :class:`~cvfd.errors.CvfdError` saying which and why. (Both cells are built by
-    :func:`cvfd.cells.build_devices`.)"""
+    :func:`cvfd.wiring.build_devices`.)"""
     from cvfd.hal.franka import connect_franka
     from cvfd.hal.realsense import open_realsense
 

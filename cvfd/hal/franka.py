@@ -1,65 +1,18 @@
 """The real arm and hand: a Franka Emika Panda (FER) and its Franka Hand, through panda-python.
 
-Driver. The Panda's controller speaks the research-interface protocol of libfranka
-0.9.x (protocol version 5); Franka's own Python binding, pylibfranka, binds libfranka
->= 0.15 and serves only the newer FR3. ``panda-python`` (module ``panda_py``, PyPI
-wheel 1.1.1, Apache-2.0) bundles libfranka 0.9.2 in a manylinux wheel that installs
-without system libraries (``pip install 'cvfd[franka]'``). It binds libfranka's
-``Robot`` (motion generators, error recovery, collision behaviour, load), ``Gripper``
-and ``RobotState``, and adds C++ torque controllers with a 1 kHz state log (teaching
-mode) and the Desk web API. So cvfd uses it for the Panda. ``hal.franka.driver =
-"pylibfranka"`` is refused with a message saying it serves the FR3 only: an FR3
-backend would be a second small module on the same pure helpers
-(:mod:`cvfd.hal.franka_motion`, :mod:`cvfd.hal.franka_errors`).
+Driver ``panda_py`` (libfranka 0.9.2, ``pip install 'cvfd[franka]'``); ``hal.franka.driver = "pylibfranka"`` is
+refused (FR3 only). Trajectories (time-scaled, sampled every 1 ms) are streamed as they are, never re-timed. Before
+anything moves, the robot must be idle, the trajectory must start within ``start_tolerance_rad`` of the measured
+position (``START_MISMATCH``) and stay within ``max_speed_factor`` times the Panda's limits, else it is refused with
+the fault and the arm does not move. The GIL is held while a trajectory runs: keep other threads light
+(``hal.franka.realtime`` in production). :meth:`FrankaRobot.stop` from another thread brakes the arm to rest
+(``completed=False``, no fault); meanwhile :meth:`FrankaRobot.state` is the control loop's last state.
+:meth:`FrankaRobot.start_guiding` / :meth:`FrankaRobot.stop_guiding` teach (zero-torque, 1 kHz log, hand widths).
+:meth:`FrankaRobot.recover` raises :class:`~cvfd.errors.UserStopError` while the user stop is pressed and raises
+unless the arm ends idle. Driver errors are mapped by :mod:`cvfd.hal.franka_errors`; the hand's failures raise
+:class:`~cvfd.errors.GripperError`.
 
-Execution. cvfd's trajectories are already time-scaled and sampled every 1 ms, so
-they are streamed as they are, never re-timed: panda-python's own
-``move_to_joint_position`` re-plans waypoints with its own time-optimal generator
-(speed factor, blended corners), and it has no controller that takes a whole
-sampled array. What it offers for a precomputed stream is libfranka's joint-position
-motion generator, ``Robot.control_joint_position(callback)``: libfranka's C++ loop
-runs the robot's 1 kHz cycle and calls the callback for each command, and the
-robot's internal joint impedance controller tracks it (libfranka's rate limiter and
-100 Hz low-pass stay on as a last guard). All the work is done before the motion
-(:func:`~cvfd.hal.franka_motion.command_stream` and
-:func:`~cvfd.hal.franka_motion.driver_commands` build one ``JointPositions`` per
-tick); the callback (:class:`~cvfd.hal.franka_motion.StreamPlayer`) only looks up
-the command of the robot's elapsed time. Before anything moves, the robot must be
-idle, the trajectory must start within ``start_tolerance_rad`` of the measured
-position (``START_MISMATCH``) and stay within ``speed_factor`` times the Panda's
-limits, else it is refused with the fault and the arm does not move.
-
-panda-python keeps the GIL for the whole ``control_*`` call (its libfranka.cpp says
-so: releasing it per callback would add latency), so other Python threads of the
-daemon run only between callbacks while a trajectory runs; keep them light, and use
-a realtime kernel (``hal.franka.realtime``) in production. :meth:`FrankaRobot.stop`
-from another thread calls libfranka's ``Robot.stop()``, which preempts the motion;
-the arm brakes to rest and the execution reports ``completed=False`` without a
-fault (``Robot.stop()`` also holds the GIL while it waits for the controller's
-reply, so the loop may miss cycles while stopping; a stop reported as
-``communication_constraints_violation`` instead is then a CommunicationError). While a trajectory runs, :meth:`FrankaRobot.state` returns the state the
-control loop last received (libfranka forbids a second read meanwhile).
-
-Teaching. :meth:`FrankaRobot.start_guiding` enables panda-python's state log (one
-``RobotState`` per 1 kHz cycle, kept in C++) and its teaching mode (a zero-torque
-controller in its own C++ thread: the arm floats under gravity compensation). A
-thread reads the hand's width at ``gripper_sample_hz`` together with the robot's
-clock (the cached state's ``time``: the same clock as the log), and
-:meth:`FrankaRobot.stop_guiding` interpolates those widths onto the joint samples'
-times (:func:`~cvfd.hal.franka_motion.resample_width`). The arm's pilot buttons
-could start and stop teaching through panda-python's ``Desk.listen`` (events
-``check``, ``cross``, ``circle``, ...), which needs Desk's user name and password and
-the Pilot set to Desk mode; cvfd does not require them, so teaching starts and stops
-from cvfd's CLI.
-
-Recovery. :meth:`FrankaRobot.recover` reads libfranka's robot mode, not only the error
-flags: with the user stop pressed (``kUserStopped``) it raises
-:class:`~cvfd.errors.UserStopError` asking to release it; in ``kReflex``, ``kOther`` or
-with errors set it calls ``Robot.automatic_error_recovery()``; then it reads the mode
-again and raises unless the arm is idle.
-
-Errors from the driver are mapped by :mod:`cvfd.hal.franka_errors` (tested without a
-robot); the hand's failures raise :class:`~cvfd.errors.GripperError`.
+Design notes: docs/design/franka-backend.md
 """
 
 from __future__ import annotations
@@ -241,13 +194,13 @@ class FrankaRobot:
         c = self.config
         try:
             self._configure()
-            fault = check_trajectory(trajectory, q_now, c.start_tolerance_rad, c.speed_factor)
+            fault = check_trajectory(trajectory, q_now, c.start_tolerance_rad, c.max_speed_factor)
         except RobotFault as e:
             fault = e
         if fault is None:
             q_cmd = command_stream(trajectory, np.array(s.q_d, dtype=float), c.start_blend_s)
             blended = JointTrajectory(trajectory.times, q_cmd, trajectory.dq)
-            fault = check_trajectory(blended, q_cmd[0], c.start_tolerance_rad, c.speed_factor)
+            fault = check_trajectory(blended, q_cmd[0], c.start_tolerance_rad, c.max_speed_factor)
             if fault is not None:
                 fault = type(fault)(f"{fault} (after blending the start difference of "
                                     f"{np.abs(q_cmd[0] - trajectory.q[0]).max():.2g} rad out over "

@@ -64,11 +64,12 @@ class FrankaConfig:
         ``RealtimeConfig.kEnforce``; needs a PREEMPT_RT kernel and an rtprio limit).
         False (default): run at normal priority; a busy machine may then abort motions
         with ``communication_constraints_violation``.
-    speed_factor : float
-        Fraction in (0, 1] of the Panda's joint velocity, acceleration and jerk
-        limits a trajectory may use (default 1.0: the published limits). A trajectory
-        above it is refused before anything moves, never re-timed: time-scale the
-        plan within ``speed_factor`` times the limits.
+    max_speed_factor : float
+        The cap: the fraction in (0, 1] of the Panda's joint velocity, acceleration and
+        jerk limits a trajectory may use (default 1.0: the published limits). A
+        trajectory above it is refused before anything moves, never re-timed. Motions
+        are planned at ``[time_scaling] speed_factor``, which must not exceed it
+        (:func:`cvfd.config.load_config` refuses such a file).
     start_tolerance_rad : float
         Largest difference (rad, any joint) between a trajectory's first command and
         the arm's measured position; default 1e-3, at most 0.05. Within it the
@@ -108,7 +109,7 @@ class FrankaConfig:
     robot_ip: str = ""
     driver: str = "panda-python"
     realtime: bool = False
-    speed_factor: float = 1.0
+    max_speed_factor: float = 1.0
     start_tolerance_rad: float = 1e-3
     start_blend_s: float = 0.2
     joint_impedance_nm_per_rad: tuple = (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0)
@@ -130,7 +131,7 @@ class FrankaConfig:
                               "(panda-python for the Panda / FER)")
         if not isinstance(self.realtime, bool):
             raise ConfigError(f"hal.franka.realtime: expected true or false, got {self.realtime!r}")
-        _number("speed_factor", self.speed_factor, 0.0, 1.0, lo_open=True)
+        _number("max_speed_factor", self.max_speed_factor, 0.0, 1.0, lo_open=True)
         _number("start_tolerance_rad", self.start_tolerance_rad, 0.0, MAX_START_TOLERANCE_RAD)
         _number("start_blend_s", self.start_blend_s, 0.0, 10.0, lo_open=True)
         _number("load_mass_kg", self.load_mass_kg, 0.0, PANDA_PAYLOAD_KG)

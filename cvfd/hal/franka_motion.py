@@ -33,25 +33,8 @@ import numpy as np
 
 from cvfd.errors import DataError, ReflexError, RobotFault
 from cvfd.hal.limits import PANDA_LIMITS
+from cvfd.hal.command_stream import StreamViolation, first_violation
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, JointTrajectory
-
-ARM_DOF = 7
-#: FER joint limits per joint 1..7: position (rad), velocity (rad/s), acceleration
-#: (rad/s^2), jerk (rad/s^3): the planner's table.
-FER_Q_MIN, FER_Q_MAX = PANDA_LIMITS.q_min, PANDA_LIMITS.q_max
-FER_DQ_MAX, FER_DDQ_MAX, FER_DDDQ_MAX = PANDA_LIMITS.dq_max, PANDA_LIMITS.ddq_max, PANDA_LIMITS.dddq_max
-#: Relative slack on the dynamic limits and absolute slack on positions (rad), for
-#: float rounding only (no margin: the planner owns the margins).
-LIMIT_SLACK = 1e-6
-POSITION_SLACK_RAD = 1e-9
-#: Rest samples before and after the stream: a jerk stencil reaches three back.
-_REST_PADDING = 3
-_DIFFERENCES = (
-    ("velocity", FaultKind.JOINT_VELOCITY_LIMIT, "rad/s", FER_DQ_MAX),
-    ("acceleration", FaultKind.JOINT_ACCELERATION_DISCONTINUITY, "rad/s^2", FER_DDQ_MAX),
-    ("jerk", FaultKind.JOINT_JERK_DISCONTINUITY, "rad/s^3", FER_DDDQ_MAX),
-)
-
 
 def _start_mismatch(q0: np.ndarray, q_now: np.ndarray, tolerance_rad: float) -> RobotFault | None:
     err = np.abs(q0 - q_now)
@@ -63,42 +46,21 @@ def _start_mismatch(q0: np.ndarray, q_now: np.ndarray, tolerance_rad: float) -> 
         "rad); nothing moved. Plan it from the robot's current state().q.", kind=FaultKind.START_MISMATCH.value)
 
 
-def _position_violation(q: np.ndarray) -> tuple[int, RobotFault] | None:
-    outside = np.maximum(FER_Q_MIN - POSITION_SLACK_RAD - q, q - FER_Q_MAX - POSITION_SLACK_RAD)
-    bad = np.flatnonzero((outside > 0.0).any(axis=1))
-    if not len(bad):
-        return None
-    k = int(bad[0])
-    j = int(np.argmax(outside[k]))
-    limit = FER_Q_MIN[j] if q[k, j] < FER_Q_MIN[j] else FER_Q_MAX[j]
-    return k, ReflexError(
-        f"refused before moving: joint {j + 1} would be commanded to {q[k, j]:.4f} rad, beyond its limit "
-        f"{limit:.4f} rad, at t = {k * CONTROL_PERIOD_S:.3f} s of the trajectory. Plan inside the joint limits.",
-        kind=FaultKind.JOINT_POSITION_LIMIT.value)
-
-
-def _difference_violations(q: np.ndarray, speed_factor: float) -> list[tuple[int, RobotFault]]:
-    padded = np.concatenate([np.repeat(q[:1], _REST_PADDING, axis=0), q, np.repeat(q[-1:], _REST_PADDING, axis=0)])
-    rate_hz = 1.0 / CONTROL_PERIOD_S
-    found: list[tuple[int, RobotFault]] = []
-    d = padded
-    for order, (name, kind, unit, cap) in enumerate(_DIFFERENCES, start=1):
-        d = np.diff(d, axis=0)
-        value = d * rate_hz**order
-        ratio = np.abs(value) / (cap * speed_factor)
-        bad = np.flatnonzero((ratio > 1.0 + LIMIT_SLACK).any(axis=1))
-        if not len(bad):
-            continue
-        i = int(bad[0])
-        j = int(np.argmax(ratio[i]))
-        k = i + order - _REST_PADDING  # the newest command of the stencil
-        t = min(max(k, 0), len(q)) * CONTROL_PERIOD_S
-        end = " (the trajectory does not end at rest)" if k >= len(q) else ""
-        found.append((k, ReflexError(
-            f"refused before moving: joint {j + 1} {name} {abs(value[i, j]):.4g} {unit} at t = {t:.3f} s{end} "
-            f"exceeds {speed_factor:g} x the Panda's limit {cap[j]:g} {unit}. Time-scale the plan within the "
-            "limits (hal.franka.speed_factor scales them).", kind=kind.value)))
-    return found
+def _refusal(v: StreamViolation, speed_factor: float, n_commands: int) -> RobotFault:
+    """The Panda's refusal of a stream of ``n_commands`` that breaks a limit, in the
+    user's terms."""
+    t = min(max(v.command, 0), n_commands) * CONTROL_PERIOD_S
+    end = " (the trajectory does not end at rest)" if v.command >= n_commands else ""
+    if v.kind == FaultKind.JOINT_POSITION_LIMIT:
+        return ReflexError(
+            f"refused before moving: joint {v.joint + 1} would be commanded to {v.value:.4f} rad, beyond its limit "
+            f"{v.limit:.4f} rad, at t = {t:.3f} s of the trajectory. Plan inside the joint limits.",
+            kind=v.kind.value)
+    return ReflexError(
+        f"refused before moving: joint {v.joint + 1} {v.quantity} {abs(v.value):.4g} {v.unit} at t = {t:.3f} s"
+        f"{end} exceeds {speed_factor:g} x the Panda's limit {v.limit / speed_factor:g} {v.unit}. Time-scale "
+        "the plan within the limits ([time_scaling] speed_factor, at most [hal.franka] max_speed_factor).",
+        kind=v.kind.value)
 
 
 def check_trajectory(trajectory: JointTrajectory, q_now: np.ndarray, start_tolerance_rad: float,
@@ -114,11 +76,9 @@ def check_trajectory(trajectory: JointTrajectory, q_now: np.ndarray, start_toler
     mismatch = _start_mismatch(trajectory.q[0], np.asarray(q_now, dtype=float), start_tolerance_rad)
     if mismatch is not None:
         return mismatch
-    found = _difference_violations(trajectory.q, speed_factor)
-    position = _position_violation(trajectory.q)
-    if position is not None:
-        found.insert(0, position)
-    return min(found, key=lambda f: f[0])[1] if found else None
+    f = speed_factor
+    violation = first_violation(trajectory.q, PANDA_LIMITS.scaled(f, f, f), 1.0 / CONTROL_PERIOD_S)
+    return None if violation is None else _refusal(violation, f, len(trajectory.q))
 
 
 def _quintic_fade(n: int, blend_samples: int) -> np.ndarray:

@@ -1,64 +1,18 @@
 """The wrist RealSense D415 through pyrealsense2: :class:`RealSenseCamera` implements
 :class:`cvfd.hal.protocols.Camera`.
 
-:func:`open_realsense` picks the camera by serial number (refusing, with the serials
-that are attached, when the named one is missing or when none is named and several
-are attached), streams colour (RGB8) and depth (Z16) at ``width`` x ``height`` and
-``fps`` from :class:`~cvfd.hal.realsense_config.RealSenseConfig`, reads the colour
-stream's intrinsics and the depth sensor's depth scale from the device, and drops
-``settle_frames`` frame sets while auto-exposure settles.
+:func:`open_realsense` picks the camera by serial number (refusing, with the serials attached, when the named one is
+missing or none is named and several are attached) and streams colour (RGB8) and depth (Z16) as configured by
+:class:`~cvfd.hal.realsense_config.RealSenseConfig` (units and defaults there). :meth:`RealSenseCamera.capture`
+takes frames after the call, post-processes depth on its own grid (a fresh temporal filter per capture), then
+aligns it to colour: colour (H, W, 3) uint8 RGB, depth float32 metres from the device's depth scale (0 = no depth,
+never a surface), ``t_s`` the colour frame's timestamp in seconds, the colour intrinsics (pixel centres at integer
+coordinates, Brown-Conrady ``[k1, k2, p1, p2, k3]`` as they are). A failed wait reconnects up to
+``reconnect_attempts`` times, then raises :class:`~cvfd.errors.CameraError`: worst case a capture blocks
+``(1 + reconnect_attempts) * frame_timeout_s`` plus, per attempt, ``reconnect_wait_s`` and the settling frames.
+Tests and replays pass ``list_devices`` or ``playback_path`` (a recording that runs out of frames raises CameraError).
 
-The configuration controls which camera (``serial``), its mode (``width``, ``height``,
-``fps``), the frame timeout, the settling frames, the reconnect attempts and their
-pause, and each depth filter (on/off and its main parameters); see
-:class:`~cvfd.hal.realsense_config.RealSenseConfig` for units and defaults.
-
-One :meth:`RealSenseCamera.capture`, in this order:
-
-1. Frame sets already queued are dropped (live camera only), so that the frames are
-   taken after the call: the arm has just stopped at its view pose.
-2. Wait for a frame set (colour + depth, matched by librealsense's syncer) for at most
-   ``frame_timeout_s``. A failed wait restarts the pipeline up to
-   ``reconnect_attempts`` times, ``reconnect_wait_s`` apart, looking the camera up by
-   serial again each time (after a USB drop it re-enumerates as a new device; with no
-   serial configured, the serial of the camera first opened), and drops
-   ``settle_frames`` again; then :class:`~cvfd.errors.CameraError`, and the next
-   capture starts the same cycle (someone may have re-plugged the cable). Worst case a
-   capture blocks ``(1 + reconnect_attempts) * frame_timeout_s`` plus, per attempt,
-   ``reconnect_wait_s`` and the settling frames.
-3. Depth post-processing, on the depth frame in the depth sensor's own pixel grid:
-   [depth to disparity] -> spatial -> temporal -> [disparity to depth] -> hole filling
-   (each on or off in the config; the disparity pair with ``filter_in_disparity``).
-   The temporal filter runs over ``temporal_frames`` consecutive frame sets and starts
-   afresh at every capture, so that views from different poses are never blended.
-4. Align depth to colour (``rs.align``): each depth pixel is de-projected with the
-   depth intrinsics, moved by the device's depth-to-colour extrinsics and projected
-   with the colour intrinsics (distortion included); where several land on one colour
-   pixel the nearest wins; colour pixels that no depth pixel reaches get 0. librealsense
-   2.59's align also leaves thin lines of pixels at 0 (float rounding when it maps pixel
-   corners; 1 to 5 % of the pixels with identical depth and colour geometry in the
-   tests): treat 0 as "no depth", never as a surface.
-5. Units: Z16 counts times the device's depth scale (``get_depth_scale()``, not an
-   assumed 1 mm) give metres, float32, 0 = no depth; colour is copied out as
-   (H, W, 3) uint8 RGB; ``t_s`` is the colour frame's timestamp (librealsense's
-   milliseconds, the device clock mapped to the host's with global time on, the D400
-   default) in seconds.
-
-Filtering before aligning, as Intel recommends: the filters model the stereo
-matcher's output on its own grid (edge thresholds in disparity, holes where matching
-failed). Aligning first resamples that grid: it opens zero bands along occlusion
-shadows and the field-of-view border, which hole filling would then fill with
-invented depth, and its nearest-wins mapping creates steps that the spatial filter's
-edge test would take for object edges.
-
-Intrinsics: the colour stream's, pixel centres at integer coordinates (librealsense's
-projection, like OpenCV's); the Brown-Conrady family's coefficients
-``[k1, k2, p1, p2, k3]`` are passed on as they are.
-
-For tests and replays, :func:`open_realsense` takes ``list_devices`` (e.g. librealsense
-software devices, which a pipeline streams from through ``pipeline.set_device``) or
-``playback_path`` (a recording made with ``rs.recorder``, played back as fast as it is
-read, never restarted: a recording that runs out of frames raises CameraError).
+Design notes: docs/design/realsense-backend.md
 """
 
 from __future__ import annotations

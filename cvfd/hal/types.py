@@ -80,7 +80,7 @@ class JointTrajectory:
 
     @classmethod
     def from_trajectory(cls, trajectory, period_s: float = CONTROL_PERIOD_S) -> "JointTrajectory":
-        """Command stream of a :class:`cvfd.planning.timescale.Trajectory`."""
+        """Command stream of a :class:`cvfd.planning.trajectory.Trajectory`."""
         times, q, dq, _ = trajectory.sample_uniform(period_s)
         return cls(times=times, q=q, dq=dq, period_s=period_s)
 

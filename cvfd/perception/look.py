@@ -17,7 +17,7 @@ import pinocchio as pin
 from cvfd.errors import CameraError, PerceptionError, PlanningError
 from cvfd.hal.protocols import Camera, Robot
 from cvfd.hal.types import JointTrajectory, RgbdFrame
-from cvfd.panel import PanelSpec
+from cvfd.cell.panel import PanelSpec
 from cvfd.perception.panel_registration import (PanelRegistration, PanelRegistrationConfig,
                                                  panel_view_cameras, register_panel)
 from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_camera
@@ -119,7 +119,7 @@ def plan_camera_move(model: PandaModel, q: np.ndarray, T_base_cam: pin.SE3, T_ha
     if cell is not None:
         contact = cell.joint_line_contact(q, paths[0].q[-1])
         if contact is None:
-            paths[0] = joint_line(q, paths[0].q[-1], paths[0].T_w_start, paths[0].T_w_end, f"{label} (joint move)")
+            paths[0] = joint_line(q, paths[0].q[-1], paths[0].T_base_start, paths[0].T_base_end, f"{label} (joint move)")
         elif require_clear:
             raise PlanningError(f"{label}: the direct way is not clear ({contact})")
         for path in paths:  # the screws too: nothing moves into what cvfd knows is there

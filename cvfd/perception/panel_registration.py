@@ -21,7 +21,7 @@ holds too little of it, the depth does not fit the spec (wrong spec, nothing the
 two registrations a tube apart fit alike (ambiguous), or it stands further off than
 the workstation accepts.
 
-Frames: ``base`` (robot), ``panel`` (see :mod:`cvfd.panel`), ``cam`` (OpenCV: x right,
+Frames: ``base`` (robot), ``panel`` (see :mod:`cvfd.cell.panel`), ``cam`` (OpenCV: x right,
 y down, z forward). Units: m, rad.
 """
 
@@ -36,7 +36,7 @@ import pinocchio as pin
 
 from cvfd.errors import ConfigError, PerceptionError
 from cvfd.hal.types import CameraIntrinsics, RgbdFrame
-from cvfd.panel import PanelSpec, TubeSpec
+from cvfd.cell.panel import PanelSpec, TubeSpec
 from cvfd.perception.slot_fit import pixel_rays
 from cvfd.screw.se3 import yaw_rad
 from cvfd.typed_config import check_number

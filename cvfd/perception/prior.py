@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import ConfigError
-from cvfd.panel import PanelSpec, SlotId
+from cvfd.cell.panel import PanelSpec, SlotId
 from cvfd.perception.types import SlotPrior
 
 

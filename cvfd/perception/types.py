@@ -10,7 +10,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.hal.types import RgbdFrame
-from cvfd.panel import SlotId
+from cvfd.cell.panel import SlotId
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.errors import ConfigError
-from cvfd.panel import PanelSpec
+from cvfd.cell.panel import PanelSpec
 from cvfd.planning.robot_model import PandaModel
 
 #: Arm geometries not checked: the base and first link stand on the table.

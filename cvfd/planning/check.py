@@ -9,12 +9,12 @@ the joins of back-to-back segments (at rest, same angles) produce no spikes.
 
 With a robot model, the check also measures how far the TCP leaves the planned
 screws: for each sample, ``model.fk(q(t))`` against the segment's
-``T_w_planned(s(t))``, in position (m) and rotation angle (rad). The deviation is
+``T_base_planned(s(t))``, in position (m) and rotation angle (rad). The deviation is
 reported, not judged (:attr:`TrajectoryReport.ok` is about the limits): what is close
 enough depends on the task, so the caller decides.
 
 :func:`check_command_stream` checks any stream of position commands (a recording, a
-hand-made stream); :func:`check_trajectory` a :class:`~cvfd.planning.timescale.Trajectory`.
+hand-made stream); :func:`check_trajectory` a :class:`~cvfd.planning.trajectory.Trajectory`.
 """
 
 from __future__ import annotations
@@ -26,18 +26,16 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cvfd.errors import TrajectoryLimitError
+from cvfd.hal.command_stream import REST_PADDING, padded_differences
 from cvfd.planning.limits import CONTROL_PERIOD_S, JointLimits
 from cvfd.screw.batch import ScrewPath, quat_multiply
 
 if TYPE_CHECKING:
     from cvfd.planning.robot_model import PandaModel
-    from cvfd.planning.timescale import Trajectory
+    from cvfd.planning.trajectory import Trajectory
 
 #: Default command rate (Hz): the Panda's real-time interface.
 DEFAULT_RATE_HZ = 1.0 / CONTROL_PERIOD_S
-#: Rest samples added before and after the stream: a third difference reaches three
-#: samples back, and the robot holds still before and after the trajectory.
-_REST_PADDING = 3
 #: Quantities in the order of the per-segment ratio columns.
 QUANTITIES = ("velocity", "acceleration", "jerk")
 _UNITS = {"position": "rad", "velocity": "rad/s", "acceleration": "rad/s^2", "jerk": "rad/s^3"}
@@ -141,31 +139,10 @@ def finite_differences(q: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.nd
     return dq, ddq, dddq
 
 
-def _padded_differences(q: np.ndarray, rate_hz: float | None) -> list[np.ndarray]:
-    """Velocity, acceleration, jerk of the commands ``q`` (K, n) with the robot at rest
-    before and after (:data:`_REST_PADDING` copies of the end rows), each joint-major
-    (n, K + 2 P - 1 - i) for i = 0, 1, 2: reductions over time run on contiguous rows.
-    With ``rate_hz`` None: the bare differences (rad per period^i), unscaled."""
-    K, n = q.shape
-    padded = np.empty((n, K + 2 * _REST_PADDING))
-    padded[:, :_REST_PADDING] = q[:1].T
-    padded[:, _REST_PADDING : _REST_PADDING + K] = q.T
-    padded[:, _REST_PADDING + K :] = q[-1:].T
-    out = []
-    d = padded
-    for _ in QUANTITIES:
-        d = np.subtract(d[:, 1:], d[:, :-1])  # slicing: np.diff's overhead shows at this size
-        out.append(d)
-    if rate_hz is not None:
-        for i, d in enumerate(out):
-            d *= rate_hz ** (i + 1)
-    return out
-
-
 def _normalised_differences(q: np.ndarray, limits: JointLimits, rate_hz: float) -> list[np.ndarray]:
     """``|finite difference| / limit`` of velocity, acceleration, jerk, joint-major
-    (n, K') each (see :func:`_padded_differences`); scaled in place, one pass each."""
-    out = _padded_differences(q, None)
+    (n, K') each (see :func:`cvfd.hal.command_stream.padded_differences`); scaled in place, one pass each."""
+    out = padded_differences(q, None)
     for i, (d, cap) in enumerate(zip(out, _caps(limits))):
         np.abs(d, out=d)
         d *= (rate_hz ** (i + 1) / cap)[:, None]
@@ -187,7 +164,7 @@ def _stencil_centres(times: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.
     """Time of the middle of each velocity, acceleration and jerk stencil, given the
     command times (K,); the padding extends them by whole periods."""
     dt = 1.0 / rate_hz
-    pad = np.arange(1, _REST_PADDING + 1) * dt
+    pad = np.arange(1, REST_PADDING + 1) * dt
     t = np.concatenate([times[0] - pad[::-1], times, times[-1] + pad])
     return (t[1:] + t[:-1]) / 2.0, t[1:-1], (t[3:] + t[2:-1] + t[1:-2] + t[:-3]) / 4.0
 
@@ -336,7 +313,7 @@ def path_deviation(
     traj: "Trajectory", model: "PandaModel", times: np.ndarray, q: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """TCP distance from the planned screw at each time (K,): position (m) and rotation
-    angle (rad), each (K,); 0 on joint-space segments (``path.on_screw`` false). The planned pose is the segment's ``T_w_planned(s(t))``,
+    angle (rad), each (K,); 0 on joint-space segments (``path.on_screw`` false). The planned pose is the segment's ``T_base_planned(s(t))``,
     evaluated in closed form (:class:`cvfd.screw.batch.ScrewPath`, same formula)."""
     times = np.asarray(times, dtype=float)
     if q is None:
@@ -354,7 +331,7 @@ def path_deviation(
     for i in np.unique(idx):
         mask = idx == i
         seg = traj.segments[i].path
-        screw = ScrewPath(seg.T_w_start, seg.T_w_end)
+        screw = ScrewPath(seg.T_base_start, seg.T_base_end)
         p_plan[mask] = screw.positions(s[mask])
         quat_plan[mask] = screw.quaternions(s[mask])
     dev_m = np.linalg.norm(p_fk - p_plan, axis=1)

@@ -2,7 +2,7 @@
 
 A :class:`JointPath` is one constant-screw segment: joint waypoints ``q`` (M, 7) rad at
 path parameters ``s`` (M,) in [0, 1], such that the TCP pose at ``q[k]`` is (within the
-planner's tolerance) ``sclerp(T_w_start, T_w_end, s[k])``: the screw the segment must
+planner's tolerance) ``sclerp(T_base_start, T_base_end, s[k])``: the screw the segment must
 keep. ``s`` is the ScLERP parameter itself, so the planned pose for any ``s`` is known.
 """
 
@@ -26,19 +26,19 @@ class JointPath:
         Path parameter, strictly increasing, ``s[0] = 0``, ``s[-1] = 1``.
     q : ndarray (M, 7)
         Joint angles (rad) at each ``s``.
-    T_w_start, T_w_end : SE3
+    T_base_start, T_base_end : SE3
         TCP poses the screw carries one into the other (world = robot base).
     label : str
         What the segment is for, for people (``"approach pod"``, ``"insert"``...).
     on_screw : bool
-        The TCP follows the screw from ``T_w_start`` to ``T_w_end`` (False: a straight
+        The TCP follows the screw from ``T_base_start`` to ``T_base_end`` (False: a straight
         line in joint space between the two, for free-space moves only).
     """
 
     s: np.ndarray
     q: np.ndarray
-    T_w_start: pin.SE3
-    T_w_end: pin.SE3
+    T_base_start: pin.SE3
+    T_base_end: pin.SE3
     label: str = ""
     on_screw: bool = True
 
@@ -54,6 +54,6 @@ class JointPath:
         object.__setattr__(self, "s", s)
         object.__setattr__(self, "q", q)
 
-    def T_w_planned(self, s: float) -> pin.SE3:
+    def T_base_planned(self, s: float) -> pin.SE3:
         """The pose the TCP should have at path parameter ``s``."""
-        return self.T_w_start * pin.exp6(float(s) * pin.log6(self.T_w_start.inverse() * self.T_w_end))
+        return self.T_base_start * pin.exp6(float(s) * pin.log6(self.T_base_start.inverse() * self.T_base_end))

@@ -11,7 +11,7 @@ and the maxima of ``|q'|, |q''|, |q'''|`` (:class:`PathDerivativeBounds`), exact
 cubic spline (:func:`interval_maxima`, :func:`derivative_bounds`).
 :func:`path_rate_limits` splits the joint limits between the chain rule's terms;
 :func:`rest_to_rest_duration` is the closed-form duration it compares candidates by.
-Used by :mod:`cvfd.planning.timescale` and :mod:`cvfd.planning.piecewise_rates`.
+Used by :mod:`cvfd.planning.timescale`.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def interval_maxima(spline: CubicSpline) -> tuple[np.ndarray, np.ndarray, np.nda
 
 def derivative_bounds(spline: CubicSpline) -> PathDerivativeBounds:
     """Exact maxima of ``|q'|``, ``|q''|``, ``|q'''|`` of a cubic spline, per joint
-    (the largest of :func:`~cvfd.planning.piecewise_rates.interval_maxima`)."""
+    (the largest of :func:`interval_maxima`)."""
     d1, d2, d3 = interval_maxima(spline)
     return PathDerivativeBounds(d1.max(axis=0), d2.max(axis=0), d3.max(axis=0))
 

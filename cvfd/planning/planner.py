@@ -31,7 +31,8 @@ from cvfd.planning.check import TrajectoryReport, check_trajectory
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
-from cvfd.planning.timescale import TimeScalingConfig, Trajectory, time_scale
+from cvfd.planning.timescale import TimeScalingConfig, time_scale
+from cvfd.planning.trajectory import Trajectory
 from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.demonstration import TaskInstance
 from cvfd.skill.skill import Skill, TaskPlan, tilt_grasp, transfer
@@ -158,11 +159,11 @@ def plan_motion(
         model_here, what = checks.get(wp.object_name, (None, ""))
         move = _FreeMove(follower, cell, tray, held, hand_empty, wp.object_name)
         if not wp.enters_phase:
-            paths = [follower.follow(q, T_from, wp.T_w_tcp, label=label)]
+            paths = [follower.follow(q, T_from, wp.T_base_tcp, label=label)]
         elif ways_in is None:
-            paths = [move.checked(q, T_from, wp.T_w_tcp, label)]
+            paths = [move.checked(q, T_from, wp.T_base_tcp, label)]
         else:
-            paths = move.other_way_in(q, T_from, wp.T_w_tcp, label, model_here, _approach_direction(plan, n),
+            paths = move.other_way_in(q, T_from, wp.T_base_tcp, label, model_here, _approach_direction(plan, n),
                                       ways_in)
         if wp.action is GripperAction.GRASP:
             hand_empty = False
@@ -179,7 +180,7 @@ def plan_motion(
                                                f"be done with this demonstration", what)
         steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
         steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
-        q, T_from = paths[-1].q[-1], wp.T_w_tcp
+        q, T_from = paths[-1].q[-1], wp.T_base_tcp
     trajectory = time_scale([s.path for s in steps], model.limits, time_scaling)
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
@@ -266,7 +267,7 @@ def _approach_direction(plan: TaskPlan, n: int) -> np.ndarray | None:
     for wp in plan.waypoints[n + 1:]:
         if wp.enters_phase:
             break
-        d = wp.T_w_tcp.translation - entry.T_w_tcp.translation
+        d = wp.T_base_tcp.translation - entry.T_base_tcp.translation
         if np.linalg.norm(d) >= MIN_APPROACH_LINE_M:
             return d / np.linalg.norm(d)
     return None
@@ -290,7 +291,7 @@ def plan_task(
     collection: CellModel | None = None,
     other_ways_in: Sequence[float] | None = None,
 ) -> MotionPlan:
-    """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_w_obj``),
+    """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_base_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
     at each turn, each grasp tilt of ``tilts_rad`` (:func:`~cvfd.skill.skill.tilt_grasp`),
     in that order, until one plans.
@@ -385,7 +386,7 @@ def _held_pod(plan: TaskPlan, objects: dict[str, pin.SE3], pod_size_m: tuple[flo
     if pod_size_m is None or grasp is None or "pod" not in objects:
         return None
     width, height = pod_size_m
-    T_tcp_centre = grasp.T_w_tcp.actInv(objects["pod"]) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -height / 2]))
+    T_tcp_centre = grasp.T_base_tcp.actInv(objects["pod"]) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -height / 2]))
     return Obstacle("pod", coal.Box(width, width, height), T_tcp_centre, float(np.linalg.norm([width, width, height]) / 2))
 
 
@@ -404,12 +405,12 @@ def _refusal_kind(error: PlanningError) -> str:
     return "other: " + type(error).__name__
 
 
-def joint_line(q_from: np.ndarray, q_to: np.ndarray, T_w_start: pin.SE3, T_w_end: pin.SE3, label: str) -> JointPath:
+def joint_line(q_from: np.ndarray, q_to: np.ndarray, T_base_start: pin.SE3, T_base_end: pin.SE3, label: str) -> JointPath:
     """The straight joint-space line from ``q_from`` to ``q_to`` (7,) rad, sampled every
     :data:`JOINT_MOVE_STEP_RAD` on the joint that moves most; the TCP follows no screw."""
     n = max(2, int(np.ceil(np.abs(q_to - q_from).max() / JOINT_MOVE_STEP_RAD)) + 1)
     s = np.linspace(0.0, 1.0, n)
-    return JointPath(s=s, q=q_from + np.outer(s, q_to - q_from), T_w_start=T_w_start, T_w_end=T_w_end,
+    return JointPath(s=s, q=q_from + np.outer(s, q_to - q_from), T_base_start=T_base_start, T_base_end=T_base_end,
                      label=label, on_screw=False)
 
 

@@ -119,11 +119,11 @@ def plan_recovery(model: PandaModel, q_start: np.ndarray, task_motion: MotionPla
     release = next((st for st in reversed(task_motion.steps) if st.action is GripperAction.RELEASE), None)
     if grasp is None or release is None or not report.grasps or not report.releases:
         raise PlanningError("the task's motion has no grasp and release to recover from")
-    T_tcp_pod = grasp.path.T_w_end.actInv(T_base_pod_at_grasp)
-    released_depth = T_base_slot.actInv((release.path.T_w_end * T_tcp_pod).translation)[2]
+    T_tcp_pod = grasp.path.T_base_end.actInv(T_base_pod_at_grasp)
+    released_depth = T_base_slot.actInv((release.path.T_base_end * T_tcp_pod).translation)[2]
     dx, dy = (float(v) for v in pod_offset_m)
     T_slot_seen = _along_slot(T_base_slot, -dx, -dy, 0.0) * T_base_slot
     panel = panel_at(T_slot_seen) if panel_at is not None else None
-    return plan_push_in(model, q_start, T_base_slot, release.path.T_w_end, pod_top_depth_m, released_depth,
+    return plan_push_in(model, q_start, T_base_slot, release.path.T_base_end, pod_top_depth_m, released_depth,
                         (dx, dy), report.grasps[-1].width_m, report.releases[-1].target_m, rmrc, time_scaling,
                         config, cell=cell, panel=panel)

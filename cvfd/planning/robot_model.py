@@ -7,7 +7,7 @@ never through the network or a fixed path. The finger joints are locked
 the point between the fingertips, where the pod or stem is held.
 
 Jacobians are in the TCP's LOCAL frame (body twist ``[v, w]``, pinocchio's order),
-which matches ``log6(T_w_tcp^-1 T_w_goal)``, the body error the planner corrects.
+which matches ``log6(T_base_tcp^-1 T_base_goal)``, the body error the planner corrects.
 """
 
 from __future__ import annotations

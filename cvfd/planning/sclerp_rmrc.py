@@ -3,7 +3,7 @@
 From the current joint angles, each segment follows its constant screw to the next key
 pose: the screw is sampled at steps of at most ``max_step_m`` / ``max_step_rad``, and at
 each sample ``g(s) = g_i exp(s log(g_i^-1 g_f))`` the joint angles are corrected by
-damped least-squares steps on the body error ``log6(T_w_tcp(q)^-1 g(s))`` until the TCP
+damped least-squares steps on the body error ``log6(T_base_tcp(q)^-1 g(s))`` until the TCP
 is on the screw within ``tolerance_m`` / ``tolerance_rad``. The first correction at each
 sample is exactly the authors' resolved-motion-rate step (the pseudo-inverse applied
 to the screw increment); the following ones remove the drift that the pure rate scheme
@@ -156,10 +156,10 @@ class ScrewFollower:
         err = pin.log6(T.inverse() * T_goal).vector
         return q, float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:])), clamped
 
-    def follow(self, q_start: np.ndarray, T_w_start: pin.SE3, T_w_end: pin.SE3, label: str = "") -> JointPath:
-        """Joint path from ``q_start`` along the screw ``T_w_start -> T_w_end``.
+    def follow(self, q_start: np.ndarray, T_base_start: pin.SE3, T_base_end: pin.SE3, label: str = "") -> JointPath:
+        """Joint path from ``q_start`` along the screw ``T_base_start -> T_base_end``.
 
-        ``q_start`` (7,) rad should put the TCP at ``T_w_start``; it is corrected onto it
+        ``q_start`` (7,) rad should put the TCP at ``T_base_start``; it is corrected onto it
         first (within the tolerance) if it does not. Where a waypoint step cannot be
         followed, or the TCP would leave the screw between two waypoints by more than
         ``between_tolerance_m`` / ``between_tolerance_rad`` (the joints turn fast near
@@ -178,7 +178,7 @@ class ScrewFollower:
             raise PlanningError(f"start joint angles must be {self.model.nq} finite numbers")
         if not self.model.limits.within_position(q):
             raise JointLimitError(f"{label or 'segment'}: start configuration is outside the joint limits")
-        screw = _Screw(T_w_start, pin.log6(T_w_start.inverse() * T_w_end).vector, label or "segment")
+        screw = _Screw(T_base_start, pin.log6(T_base_start.inverse() * T_base_end).vector, label or "segment")
         dist, angle = float(np.linalg.norm(screw.xi[:3])), float(np.linalg.norm(screw.xi[3:]))
         ds_nominal = 1.0 / max(1, math.ceil(max(dist / cfg.max_step_m, angle / cfg.max_step_rad)))
         ds_min = ds_nominal / 2**cfg.max_halvings
@@ -201,7 +201,7 @@ class ScrewFollower:
                 ds *= 0.5
             else:
                 raise failure
-        return JointPath(s=np.array(s_values), q=np.array(qs), T_w_start=T_w_start, T_w_end=T_w_end, label=label)
+        return JointPath(s=np.array(s_values), q=np.array(qs), T_base_start=T_base_start, T_base_end=T_base_end, label=label)
 
     def _waypoint(self, q: np.ndarray, screw: "_Screw", s: float) -> tuple[np.ndarray, PlanningError | None]:
         """Joint angles from ``q`` that put the TCP on the screw at ``s``, or why not."""
@@ -235,11 +235,11 @@ class ScrewFollower:
 
 @dataclass(frozen=True)
 class _Screw:
-    """The constant screw a segment follows: ``T_w_start exp(s xi)`` for s in [0, 1]."""
+    """The constant screw a segment follows: ``T_base_start exp(s xi)`` for s in [0, 1]."""
 
-    T_w_start: pin.SE3
+    T_base_start: pin.SE3
     xi: np.ndarray
     label: str
 
     def at(self, s: float) -> pin.SE3:
-        return self.T_w_start * pin.exp6(s * self.xi)
+        return self.T_base_start * pin.exp6(s * self.xi)

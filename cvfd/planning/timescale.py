@@ -1,67 +1,26 @@
 """Time scaling of geometric joint paths along their path parameter (ruckig, 1 DoF).
 
-The geometric path is the point: the TCP must stay on each segment's screw, so the
-joints are never interpolated in time on their own. Each :class:`JointPath` becomes a
-C2 joint curve ``q(s)`` (a cubic spline through its waypoints, ``s`` being the ScLERP
-parameter itself) and only the *time law* ``s(t)`` is planned, by ruckig, as a 1-DoF
-state-to-state trajectory ``s: 0 -> 1`` from rest to rest (community edition, offline,
-no intermediate waypoints). Then, by the chain rule,
-
-    dq/dt    = q' s_d
-    d2q/dt2  = q' s_dd + q'' s_d^2
-    d3q/dt3  = q' s_ddd + 3 q'' s_d s_dd + q''' s_d^3
-
-with ``'`` the derivative along ``s`` and ``s_d, s_dd, s_ddd`` the time derivatives of
-``s``. Limits on ``s_d, s_dd, s_ddd`` (:class:`PathRateLimits`) are derived from the
-joint limits with these formulas and the exact maxima of ``|q'|, |q''|, |q'''|`` over
-the segment (:func:`path_rate_limits`); see the module's functions for the details.
-That bound holds in continuous time, everywhere. With ``config.tighten`` (default) each
-segment's time law is then compressed uniformly in time until its 1 kHz command stream
-(finite differences, what libfranka checks and what :mod:`cvfd.planning.check`
-verifies) reaches the safety margin; the commands then meet the limits, while the
-continuous-time jerk inside jerk phases shorter than a few control periods may exceed
-the jerk limit (up to about 1.3x seen at speed factor 1): that spike lasts less than
-the controller can see. ``tighten=False`` keeps the continuous-time guarantee, about
-5-10 % slower.
-
-Segments run back to back, each from rest to rest (with a rest of
-``config.join_dwell_periods`` control periods between them); durations are whole
-multiples of the control period (the time-optimal law slowed uniformly to the next
-one), so a 1 kHz command stream lands on every segment's end point exactly.
-
-One set of path rates per segment, from the worst ``q', q'', q'''`` on it, is slower
-than a time-optimal law where the joint motion per unit of ``s`` varies along the
-segment. Two remedies, each kept only where it is faster. Since ``s`` is only a
-parameter of the curve, each segment is time-scaled along each of
-``config.parameterisations`` of its waypoints (:func:`spline_knots`): the ScLERP
-parameter itself, and the joints' arc length in units of their velocity limits (which
-evens out ``|q'|`` along the segment). Both splines pass through the same waypoints;
-:meth:`Trajectory.sample_s` maps the spline's parameter back to the path's ``s``. And
-with ``config.piecewise_velocity`` each is also planned with rates that vary along it
-(:mod:`cvfd.planning.piecewise_rates`: pieces of the spline with their own maxima). The
-bounds themselves are in :mod:`cvfd.planning.path_rates`.
-
-The fastest remedy, on by default (``config.topp_law``): the time-optimal law under the
-velocity and acceleration limits (TOPP-RA, the ``toppra`` package), its path speed
-varying continuously along the curve, averaged over a few milliseconds so that its
-acceleration jumps meet the jerk limit (:mod:`cvfd.planning.topp_law`). It is a
-candidate like the others, measured and compressed at 1 kHz like them; the single law
-is always planned too, and is what remains if toppra fails.
-
-Limitations: every join is a stop; a piecewise law comes to zero path acceleration at
-each boundary between its pieces.
+Each :class:`JointPath` becomes a C2 joint curve ``q(s)`` (a cubic spline through its waypoints) and only the time
+law ``s(t)`` is planned, so the TCP stays on each segment's screw; path-rate limits come from the joint limits
+(:class:`PathRateLimits`, :func:`path_rate_limits`). With ``config.tighten`` (default) the 1 kHz commands meet the
+limits with the safety margin (the continuous-time jerk may exceed it in jerk phases shorter than a few control
+periods); ``tighten=False`` keeps the continuous-time guarantee. Segments run rest to rest (every join is a stop,
+``config.join_dwell_periods`` between them), each a whole number of control periods. Raises
+:class:`PlanningError` or :class:`TrajectoryLimitError` when no trajectory meets the limits.
 
 Typical use::
 
     traj = time_scale(paths, PANDA_LIMITS, TimeScalingConfig(speed_factor=0.5))
     times, q, dq, ddq = traj.sample_uniform()           # (K,), (K, 7) x 3
+
+Design notes: docs/design/time-scaling.md
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from ruckig import InputParameter, Ruckig, RuckigError
@@ -69,7 +28,7 @@ from ruckig import Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
 from cvfd.errors import PlanningError, TrajectoryLimitError
-from cvfd.planning.check import check_trajectory, peak_ratios  # check.py needs this module for typing only
+from cvfd.planning.check import check_trajectory, peak_ratios
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
 from cvfd.planning.path_rates import PATH_RATE_CAP as _PATH_RATE_CAP
@@ -80,18 +39,13 @@ from cvfd.planning.path_rates import (
     path_rate_limits,
     rest_to_rest_duration,
 )
-from cvfd.planning.piecewise_rates import RUCKIG_OK as _RUCKIG_OK
-from cvfd.planning.piecewise_rates import PiecewiseRates, piecewise_rates, plan_phases, ruckig_phases
-from cvfd.planning.topp_law import FixedLaw, topp_law
+from cvfd.planning.time_law import RUCKIG_OK, TIME_ROUNDING, TimeLaw
+from cvfd.planning.topp_law import topp_law
+from cvfd.planning.trajectory import LawSpec, TimedSegment, Trajectory
 
-#: What a segment's time law is planned from: path-rate limits (one set, or one per
-#: piece of the path), or the law itself (TOPP-RA's, smoothed).
-LawSpec = PathRateLimits | PiecewiseRates | FixedLaw
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
 #: made-up end derivatives.
 _SPLINE_BC = "not-a-knot"
-#: Relative slack when counting whole control periods in a duration (float rounding).
-_TIME_ROUNDING = 1e-9
 #: Share of the ScLERP parameter added to the arc-length parameter: keeps the knots
 #: strictly increasing where waypoints do not move the joints at all, and is too small
 #: to bend the curve anywhere else (a larger share would, where the joints move slowly).
@@ -162,11 +116,6 @@ class TimeScalingConfig:
         hardly matters (the law follows the curve, not its parameter): on 12 plans of
         the benchmark's slowest trials, adding ``"path"`` changed no motion's duration
         by more than 0.1 % and doubled the time scaling's cost.
-    piecewise_velocity : bool, default False
-        Also plan each segment with a path-velocity limit that varies along it
-        (:mod:`cvfd.planning.piecewise_rates`: each part of the curve as fast as its own
-        joint motion allows) and keep it where it is faster than one set of rates. The
-        TOPP-RA law is faster wherever this one is; an option for ``topp_law=False``.
     topp_law : bool, default True
         Also plan each segment with the time-optimal law under the velocity and
         acceleration limits (TOPP-RA), smoothed to the jerk limit
@@ -197,7 +146,6 @@ class TimeScalingConfig:
     join_dwell_periods: int = 2
     bound_grid: int = 12
     parameterisations: tuple = ("arc_length",)
-    piecewise_velocity: bool = False
     topp_law: bool = True
     topp_gridpoints: int = 100
     topp_jerk_share: float = 0.8
@@ -221,8 +169,6 @@ class TimeScalingConfig:
         object.__setattr__(self, "parameterisations", tuple(self.parameterisations))
         need(len(self.parameterisations) > 0 and set(self.parameterisations) <= set(PARAMETERISATIONS),
              f"parameterisations must be some of {list(PARAMETERISATIONS)}, got {list(self.parameterisations)}")
-        need(isinstance(self.piecewise_velocity, bool), f"piecewise_velocity must be true or false, got "
-             f"{self.piecewise_velocity!r}")
         need(isinstance(self.topp_law, bool), f"topp_law must be true or false, got {self.topp_law!r}")
         need(int(self.topp_gridpoints) == self.topp_gridpoints and self.topp_gridpoints >= 10,
              f"topp_gridpoints must be an integer >= 10, got {self.topp_gridpoints}")
@@ -259,79 +205,7 @@ def joint_spline(path: JointPath, parameterisation: str = "path", dq_max: np.nda
     return CubicSpline(spline_knots(path, parameterisation, dq_max), path.q, axis=0, bc_type=_SPLINE_BC)
 
 
-# --------------------------------------------------------------------------- time law
-
-
-@dataclass(frozen=True)
-class TimeLaw:
-    """``s(tau)`` of one segment, piecewise constant jerk, from rest at ``s = 0`` to rest
-    at ``s = 1``; ``tau`` (s) is the time since the segment started.
-
-    Attributes
-    ----------
-    duration : float
-        Seconds; 0 for a segment without motion.
-    phase_start : ndarray (P,)
-        Start time of each constant-jerk phase (s), increasing, first 0.
-    s0, sd0, sdd0 : ndarray (P,)
-        ``s`` (1), ``s_d`` (1/s), ``s_dd`` (1/s^2) at each phase start.
-    jerk : ndarray (P,)
-        ``s_ddd`` (1/s^3) during each phase.
-    """
-
-    duration: float
-    phase_start: np.ndarray
-    s0: np.ndarray
-    sd0: np.ndarray
-    sdd0: np.ndarray
-    jerk: np.ndarray
-
-    @staticmethod
-    def still() -> "TimeLaw":
-        """The law of a segment without motion: it is over (``s = 1``) at once."""
-        one = np.ones(1)
-        zero = np.zeros(1)
-        return TimeLaw(0.0, zero, one, zero, zero, zero)
-
-    @staticmethod
-    def from_ruckig(trajectory: RuckigTrajectory) -> "TimeLaw":
-        """Phases of ruckig's 1-DoF profile (its brake phases first, if any)."""
-        durations, j, a, v, p = ruckig_phases(trajectory)
-        starts = np.r_[0.0, np.cumsum(durations)[:-1]]
-        return TimeLaw(float(trajectory.duration), starts, np.array(p), np.array(v), np.array(a), np.array(j))
-
-    def slowed(self, c: float, duration: float) -> "TimeLaw":
-        """The law ``s(c tau)`` (``c`` in (0, 1]), which lasts ``duration`` (= the old
-        duration / c, given to keep it a whole number of control periods exactly)."""
-        return TimeLaw(
-            duration, self.phase_start / c, self.s0.copy(), self.sd0 * c, self.sdd0 * c**2, self.jerk * c**3
-        )
-
-    def positions(self, tau: np.ndarray) -> np.ndarray:
-        """``s`` alone at times ``tau`` (K,), (K,): the cheap path for command streams."""
-        tau = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration)
-        k = np.searchsorted(self.phase_start, tau, side="right") - 1
-        h = tau - self.phase_start[k]
-        s = self.s0[k] + h * (self.sd0[k] + h * (self.sdd0[k] / 2.0 + h * self.jerk[k] / 6.0))
-        s[tau >= self.duration] = 1.0
-        return np.clip(s, 0.0, 1.0)
-
-    def evaluate(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``s, s_d, s_dd, s_ddd`` at times ``tau`` (K,), each (K,). Before the start the
-        segment is at rest at ``s = 0``; from ``duration`` on, at rest at ``s = 1``."""
-        tau = np.asarray(tau, dtype=float)
-        k = np.clip(np.searchsorted(self.phase_start, tau, side="right") - 1, 0, len(self.phase_start) - 1)
-        h = tau - self.phase_start[k]
-        jk, ak, vk = self.jerk[k], self.sdd0[k], self.sd0[k]
-        s = self.s0[k] + h * (vk + h * (ak / 2.0 + h * jk / 6.0))
-        sd = vk + h * (ak + h * jk / 2.0)
-        sdd = ak + h * jk
-        sddd = jk.copy()
-        before, after = tau <= 0.0, tau >= self.duration
-        for arr, start_value, end_value in ((s, 0.0, 1.0), (sd, 0.0, 0.0), (sdd, 0.0, 0.0), (sddd, 0.0, 0.0)):
-            arr[before] = start_value
-            arr[after] = end_value
-        return np.clip(s, 0.0, 1.0), sd, sdd, sddd
+# --------------------------------------------------------------------------- time law planner
 
 
 class _TimeLawPlanner:
@@ -350,21 +224,15 @@ class _TimeLawPlanner:
         self._out = RuckigTrajectory(1)
 
     def plan(self, rates: LawSpec) -> TimeLaw:
-        """Time-optimal law under ``rates`` (a :class:`FixedLaw` as it is; for
-        :class:`PiecewiseRates`: piece by piece,
-        :func:`~cvfd.planning.piecewise_rates.plan_phases`), then slowed uniformly to the
-        next whole number of control periods (at least one).
+        """Time-optimal law under ``rates`` (a given :class:`TimeLaw` as it is), then
+        slowed uniformly to the next whole number of control periods (at least one).
 
         Uniform slowing ``s(c tau)``, ``c <= 1``, lowers every derivative, so the
         rates still hold. (ruckig's own discrete durations re-solve the profile for
         the rounded time, which fails numerically for very short, stiff laws.)
         """
-        if isinstance(rates, FixedLaw):
-            return self._rounded(TimeLaw(rates.duration, rates.phase_start, rates.s0, rates.sd0, rates.sdd0,
-                                         rates.jerk))
-        if isinstance(rates, PiecewiseRates):
-            starts, s0, sd0, sdd0, jerk, duration = plan_phases(rates)
-            return self._rounded(TimeLaw(duration, starts, s0, sd0, sdd0, jerk))
+        if isinstance(rates, TimeLaw):
+            return self._rounded(rates)
         self._inp.max_velocity = [rates.velocity]
         self._inp.max_acceleration = [rates.acceleration]
         self._inp.max_jerk = [rates.jerk]
@@ -372,170 +240,16 @@ class _TimeLawPlanner:
             result = self._otg.calculate(self._inp, self._out)
         except RuckigError as e:
             raise PlanningError(f"time scaling: ruckig failed for path rates {rates}: {e}") from e
-        if result not in _RUCKIG_OK:
+        if result not in RUCKIG_OK:
             raise PlanningError(f"time scaling: ruckig failed ({result}) for path rates {rates}")
         return self._rounded(TimeLaw.from_ruckig(self._out))
 
     def _rounded(self, law: TimeLaw) -> TimeLaw:
-        periods = max(1, math.ceil(law.duration / self._period - _TIME_ROUNDING))
+        periods = max(1, math.ceil(law.duration / self._period - TIME_ROUNDING))
         return law.slowed(law.duration / (periods * self._period), periods * self._period)
 
 
 # --------------------------------------------------------------------------- trajectory
-
-
-@dataclass(frozen=True)
-class TimedSegment:
-    """One path with its time law, placed on the trajectory's clock.
-
-    Attributes
-    ----------
-    start_time, duration : float
-        Seconds; the segment covers ``[start_time, start_time + duration]``.
-    path : JointPath
-        The geometric path it follows.
-    spline : CubicSpline
-        ``q(s)``: the C2 joint curve through the path's waypoints.
-    time_law : TimeLaw
-        ``s(tau)``, ``tau = t - start_time``.
-    rates : PathRateLimits or PiecewiseRates or FixedLaw
-        The limits the time law was planned under (one set, or per piece of the path),
-        or the law itself (TOPP-RA's, smoothed).
-    """
-
-    start_time: float
-    duration: float
-    path: JointPath
-    spline: CubicSpline = field(repr=False)
-    time_law: TimeLaw = field(repr=False)
-    rates: LawSpec
-
-    @property
-    def label(self) -> str:
-        return self.path.label
-
-    @property
-    def end_time(self) -> float:
-        return self.start_time + self.duration
-
-
-class Trajectory:
-    """Time-scaled joint trajectory: segments back to back, each from rest to rest
-    (possibly a few control periods of rest apart, see
-    :attr:`TimeScalingConfig.join_dwell_periods`).
-
-    Times ``t`` are seconds from the start of the first segment; joint arrays are
-    (7,) for one time and (K, 7) for K times, joint order 1..7, rad, rad/s, rad/s^2.
-    Before 0 the trajectory rests at its start, after :attr:`duration` at its end.
-    """
-
-    def __init__(self, segments: Sequence[TimedSegment]):
-        if not segments:
-            raise PlanningError("a trajectory needs at least one segment")
-        self.segments: list[TimedSegment] = list(segments)
-        self.segment_start_times = np.array([seg.start_time for seg in self.segments])
-        self.duration: float = self.segments[-1].end_time
-
-    def __repr__(self) -> str:
-        return f"Trajectory({len(self.segments)} segments, {self.duration:.3f} s)"
-
-    def locate(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Segment index (K,) and time within it ``tau`` (K,) for times (K,).
-
-        A time on a join belongs to the segment that starts there (both are at rest at
-        the same joint angles), a time in a rest between segments to the one before;
-        zero-duration segments own no time unless last.
-        """
-        times = np.asarray(times, dtype=float)
-        idx = np.searchsorted(self.segment_start_times, times, side="right") - 1
-        idx = np.clip(idx, 0, len(self.segments) - 1)
-        return idx, times - self.segment_start_times[idx]
-
-    def _groups(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[tuple[int, slice | np.ndarray]]]:
-        """:meth:`locate` plus, per segment that owns some of the times, which ones:
-        a slice when the times are sorted (command streams), else a mask."""
-        idx, tau = self.locate(times)
-        if len(idx) > 1 and np.all(idx[1:] >= idx[:-1]):
-            cuts = np.flatnonzero(np.diff(idx)) + 1
-            bounds = np.r_[0, cuts, len(idx)]
-            return idx, tau, [(int(idx[a]), slice(a, b)) for a, b in zip(bounds[:-1], bounds[1:])]
-        return idx, tau, [(int(i), idx == i) for i in np.unique(idx)]
-
-    def sample_s(self, t: float) -> tuple[int, float]:
-        """(segment index, path parameter ``s`` in [0, 1]) at time ``t``."""
-        idx, s = self.sample_s_many(np.array([t], dtype=float))
-        return int(idx[0]), float(s[0])
-
-    def sample_s_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised :meth:`sample_s`: segment indices (K,) and ``s`` (K,). The time
-        law runs along the spline's parameter; between two waypoints ``s`` is taken
-        linear in it (exact at the waypoints)."""
-        idx, tau, groups = self._groups(times)
-        s = np.empty(len(idx))
-        for i, which in groups:
-            seg = self.segments[i]
-            s[which] = np.interp(seg.time_law.positions(tau[which]), seg.spline.x, seg.path.s)
-        return idx, s
-
-    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Joint angles, velocities, accelerations at time ``t``, (7,) each."""
-        q, dq, ddq = self.sample_many(np.array([t], dtype=float))
-        return q[0], dq[0], ddq[0]
-
-    def sample_many(self, times: np.ndarray, order: int = 2) -> tuple[np.ndarray, ...]:
-        """Joint derivatives 0..``order`` (at most 3: jerk) at times (K,), each (K, 7)."""
-        idx, tau, groups = self._groups(times)
-        n = self.segments[0].path.q.shape[1]
-        out = tuple(np.empty((len(idx), n)) for _ in range(order + 1))
-        for i, which in groups:
-            seg = self.segments[i]
-            for k, value in enumerate(_joint_derivatives(seg.spline, *seg.time_law.evaluate(tau[which]), order)):
-                out[k][which] = value
-        return out
-
-    def positions(self, times: np.ndarray) -> np.ndarray:
-        """Joint angles (K, 7) at times (K,)."""
-        idx, tau, groups = self._groups(times)
-        q = np.empty((len(idx), self.segments[0].path.q.shape[1]))
-        for i, which in groups:
-            seg = self.segments[i]
-            q[which] = seg.spline(seg.time_law.positions(tau[which]))
-        return q
-
-    def uniform_times(self, dt: float = CONTROL_PERIOD_S) -> np.ndarray:
-        """``0, dt, 2 dt, ...`` up to and including the end (the last clipped to
-        :attr:`duration` if the duration is not a whole number of ``dt``), (K,)."""
-        n = math.ceil(self.duration / dt - _TIME_ROUNDING)
-        return np.minimum(np.arange(n + 1) * dt, self.duration)
-
-    def sample_uniform(
-        self, dt: float = CONTROL_PERIOD_S
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The command stream of a controller at period ``dt``: times (K,), joint
-        angles, velocities, accelerations (K, 7) each."""
-        times = self.uniform_times(dt)
-        q, dq, ddq = self.sample_many(times)
-        return times, q, dq, ddq
-
-
-
-def _joint_derivatives(
-    spline: CubicSpline, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray, sddd: np.ndarray, order: int
-) -> list[np.ndarray]:
-    """The chain rule: q, dq, ddq, dddq (K, n) from q(s) and s(t)'s derivatives (K,)."""
-    out = [spline(s)]
-    if order >= 1:
-        d1 = spline(s, 1)
-        out.append(d1 * sd[:, None])
-    if order >= 2:
-        d2 = spline(s, 2)
-        out.append(d1 * sdd[:, None] + d2 * (sd**2)[:, None])
-    if order >= 3:
-        d3 = spline(s, 3)
-        out.append(d1 * sddd[:, None] + 3.0 * d2 * (sd * sdd)[:, None] + d3 * (sd**3)[:, None])
-    return out
-
-
 # --------------------------------------------------------------------------- time_scale
 
 
@@ -653,14 +367,10 @@ def _plan_segment(
 
 
 def _optional_laws(path: JointPath, spline: CubicSpline, single: PathRateLimits, single_s: float,
-                   target: JointLimits, config: TimeScalingConfig) -> list[PiecewiseRates | FixedLaw]:
+                   target: JointLimits, config: TimeScalingConfig) -> list[TimeLaw]:
     """The laws the config asks for beside the single one (``single_s``: its duration),
     those that are worth planning and could be."""
-    laws: list[PiecewiseRates | FixedLaw] = []
-    if config.piecewise_velocity:
-        piecewise = piecewise_rates(spline, single, target.dq_max, target.ddq_max, target.dddq_max,
-                                    config.bound_grid)
-        laws += [] if piecewise is None else [piecewise]
+    laws: list[TimeLaw] = []
     if config.topp_law and single_s > TOPP_GAIN_FACTOR * _joint_travel_bound(path, target):
         try:
             laws.append(topp_law(spline, target.dq_max, target.ddq_max, target.dddq_max, config.topp_gridpoints,
@@ -679,7 +389,7 @@ def _joint_travel_bound(path: JointPath, target: JointLimits) -> float:
 
 def _law_duration(rates: LawSpec, planner: _TimeLawPlanner) -> float:
     """Duration (s) of the time law under ``rates``: closed form for one set of rates."""
-    if isinstance(rates, (PiecewiseRates, FixedLaw)):
+    if isinstance(rates, TimeLaw):
         return planner.plan(rates).duration
     return float(rest_to_rest_duration(rates.velocity, rates.acceleration, rates.jerk))
 

@@ -1,8 +1,7 @@
 """A segment's time law from the time-optimal one (TOPP-RA), smoothed to a jerk limit.
 
 :mod:`cvfd.planning.timescale` plans ``s(t)`` with path-rate limits that are constant
-over a segment, or over each of a few pieces of it (:mod:`cvfd.planning.piecewise_rates`).
-On a curved screw, where the joints' motion per unit of ``s`` changes all along the
+over a segment. On a curved screw, where the joints' motion per unit of ``s`` changes all along the
 segment, that leaves time on the table: 1.2-1.35x the time-optimal duration. Here the
 path speed varies continuously instead:
 
@@ -15,7 +14,7 @@ path speed varies continuously instead:
 2. A moving average of width ``w`` over time (a box filter, :func:`smoothed_law`) turns
    each jump ``da`` of the acceleration into a ramp of slope ``da / w``: the law then has
    piecewise constant jerk, exactly the layout of
-   :class:`~cvfd.planning.timescale.TimeLaw`, starts and ends at rest, and lasts ``w``
+   :class:`~cvfd.planning.time_law.TimeLaw`, starts and ends at rest, and lasts ``w``
    longer. ``w`` is chosen so that the largest jump, through the largest ``|q'|``,
    meets the joints' jerk limits (:func:`smoothing_window`). A moving average keeps
    ``s`` in [0, 1], ``s_d >= 0``, and ``|s_d|, |s_dd|`` within their range over the
@@ -31,8 +30,6 @@ Units: ``s`` is the spline's parameter (its knots span [0, 1]); time in seconds;
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import toppra
 import toppra.algorithm
@@ -42,6 +39,7 @@ from toppra.algorithm import ParameterizationReturnCode
 from toppra.exceptions import ToppraError
 
 from cvfd.errors import PlanningError
+from cvfd.planning.time_law import TimeLaw
 
 #: toppra's LP solver: pure Cython, no external dependency.
 _SOLVER = "seidel"
@@ -54,43 +52,6 @@ _GRID_BLEND = 1e-3
 _REST_SPEED_SQ = 1e-14
 #: Breakpoints of the smoothed law closer than this (s) are one.
 _TIME_EPS = 1e-12
-
-
-@dataclass(frozen=True)
-class FixedLaw:
-    """A time law given by its constant-jerk phases (the layout of
-    :class:`~cvfd.planning.timescale.TimeLaw`): what the time scaler plans with in place
-    of path-rate limits. :meth:`compressed` runs it ``k`` times faster.
-
-    Attributes
-    ----------
-    phase_start : ndarray (P,)
-        Start of each phase (s), increasing, first 0.
-    s0, sd0, sdd0 : ndarray (P,)
-        ``s``, ``s_d``, ``s_dd`` at each phase start.
-    jerk : ndarray (P,)
-        ``s_ddd`` during each phase.
-    duration : float
-        Seconds, from rest at ``s = 0`` to rest at ``s = 1``.
-    """
-
-    phase_start: np.ndarray
-    s0: np.ndarray
-    sd0: np.ndarray
-    sdd0: np.ndarray
-    jerk: np.ndarray
-    duration: float
-
-    def compressed(self, k: float) -> "FixedLaw":
-        """The law ``s(k t)`` (``k > 1`` faster): every joint velocity, acceleration and
-        jerk grows by ``k``, ``k^2``, ``k^3``."""
-        return FixedLaw(self.phase_start / k, self.s0, self.sd0 * k, self.sdd0 * k**2, self.jerk * k**3,
-                        self.duration / k)
-
-    def capped(self) -> "FixedLaw":
-        """Itself: the caps of :data:`~cvfd.planning.path_rates.PATH_RATE_CAP` keep ruckig
-        away from near-infinite path rates, and no ruckig profile is computed here."""
-        return self
 
 
 def even_grid(spline: CubicSpline, dq_max: np.ndarray, gridpoints: int) -> np.ndarray:
@@ -167,7 +128,7 @@ def smoothing_window(spline: CubicSpline, s: np.ndarray, sd: np.ndarray, dddq_ma
     return float(np.max(d1 * jumps[:, None] / (jerk_share * dddq_max)))
 
 
-def smoothed_law(s: np.ndarray, sd: np.ndarray, window_s: float) -> FixedLaw:
+def smoothed_law(s: np.ndarray, sd: np.ndarray, window_s: float) -> TimeLaw:
     """The law through gridpoint speeds ``sd`` (N,) at ``s`` (N,, from 0 to 1), constant
     path acceleration between gridpoints, averaged over a moving window of
     ``window_s`` seconds: ``s_w(t) = (1/w) int_{t-w}^{t} s(tau) dtau``, the raw law at
@@ -201,12 +162,12 @@ def smoothed_law(s: np.ndarray, sd: np.ndarray, window_s: float) -> FixedLaw:
     # The jerk from mid-phase: at a start t_k + w, (t_k + w) - w may round below t_k.
     middle = 0.5 * (starts + ends[1:])
     a_now, a_before = raw(middle)[0], raw(middle - w)[0]
-    return FixedLaw(starts, (i_now - i_before) / w, (p_now - p_before) / w, (v_now - v_before) / w,
-                    (a_now - a_before) / w, T + w)
+    return TimeLaw(T + w, starts, (i_now - i_before) / w, (p_now - p_before) / w, (v_now - v_before) / w,
+                   (a_now - a_before) / w)
 
 
 def topp_law(spline: CubicSpline, dq_max: np.ndarray, ddq_max: np.ndarray, dddq_max: np.ndarray,
-             gridpoints: int, jerk_share: float) -> FixedLaw:
+             gridpoints: int, jerk_share: float) -> TimeLaw:
     """The time-optimal law along ``spline`` under the velocity and acceleration limits
     (n,) on ``gridpoints`` parameters (:func:`optimal_speeds`), averaged over the window
     that keeps its acceleration jumps within ``jerk_share`` of the jerk limits ``dddq_max``

@@ -56,11 +56,11 @@ class ScrewPath:
     ``exp6`` call per sample (about 40x faster from Python for hundreds of samples).
     """
 
-    def __init__(self, T_w_start: pin.SE3, T_w_end: pin.SE3):
-        self.p0 = T_w_start.translation.copy()
-        R0 = T_w_start.rotation
+    def __init__(self, T_base_start: pin.SE3, T_base_end: pin.SE3):
+        self.p0 = T_base_start.translation.copy()
+        R0 = T_base_start.rotation
         self.L0 = quat_left_matrix(pin.Quaternion(R0).coeffs())
-        xi = pin.log6(T_w_start.inverse() * T_w_end).vector
+        xi = pin.log6(T_base_start.inverse() * T_base_end).vector
         v, w = xi[:3], xi[3:]
         self.theta = float(np.linalg.norm(w))
         if self.theta < ROTATION_EPS:

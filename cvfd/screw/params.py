@@ -98,8 +98,8 @@ def screw_of_twist(xi: pin.Motion | np.ndarray) -> ScrewParameters:
     )
 
 
-def screw_of_motion(T_w_start: pin.SE3, T_w_end: pin.SE3) -> ScrewParameters:
-    """Screw that carries ``T_w_start`` to ``T_w_end``, expressed in the world frame ``w``
-    (the spatial twist ``log6(T_w_end T_w_start^-1)``): the axis a person would draw
+def screw_of_motion(T_base_start: pin.SE3, T_base_end: pin.SE3) -> ScrewParameters:
+    """Screw that carries ``T_base_start`` to ``T_base_end``, expressed in the base frame
+    (the spatial twist ``log6(T_base_end T_base_start^-1)``): the axis a person would draw
     into the workcell."""
-    return screw_of_twist(pin.log6(T_w_end * T_w_start.inverse()))
+    return screw_of_twist(pin.log6(T_base_end * T_base_start.inverse()))

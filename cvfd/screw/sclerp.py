@@ -14,12 +14,12 @@ import numpy as np
 import pinocchio as pin
 
 
-def sclerp(T_w_start: pin.SE3, T_w_end: pin.SE3, t: float) -> pin.SE3:
+def sclerp(T_base_start: pin.SE3, T_base_end: pin.SE3, t: float) -> pin.SE3:
     """Pose at fraction ``t`` (0 gives start, 1 gives end) along the screw."""
-    return T_w_start * pin.exp6(t * pin.log6(T_w_start.inverse() * T_w_end))
+    return T_base_start * pin.exp6(t * pin.log6(T_base_start.inverse() * T_base_end))
 
 
-def sclerp_path(T_w_start: pin.SE3, T_w_end: pin.SE3, ts: Iterable[float]) -> list[pin.SE3]:
+def sclerp_path(T_base_start: pin.SE3, T_base_end: pin.SE3, ts: Iterable[float]) -> list[pin.SE3]:
     """Poses at each fraction of ``ts`` along the screw (one log6, one exp6 per pose)."""
-    xi = pin.log6(T_w_start.inverse() * T_w_end)
-    return [T_w_start * pin.exp6(float(t) * xi) for t in np.asarray(list(ts), dtype=float)]
+    xi = pin.log6(T_base_start.inverse() * T_base_end)
+    return [T_base_start * pin.exp6(float(t) * xi) for t in np.asarray(list(ts), dtype=float)]

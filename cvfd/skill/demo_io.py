@@ -48,124 +48,23 @@ from mcap.writer import Writer
 from cvfd.errors import DataError, DemonstrationError
 from cvfd.screw.se3 import pose_from_xyz_quat, pose_to_xyz_quat
 from cvfd.skill.demonstration import ARM_JOINTS, TCP_FRAME, Demonstration, TaskInstance, TaskKind
-
-#: Version of this layout; written to and checked in the metadata record.
-FORMAT_VERSION = "1"
-#: Robot base frame: the world frame of a demonstration.
-BASE_FRAME = "panda_link0"
-
-TOPIC_TCP_POSE = "/cvfd/tcp_pose"
-TOPIC_TF = "/tf"
-TOPIC_JOINT_STATES = "/cvfd/joint_states"
-TOPIC_GRIPPER = "/cvfd/gripper"
-TOPIC_TASK_INSTANCE = "/cvfd/task_instance"
-#: Channels without which a file is not a demonstration.
-REQUIRED_TOPICS = (TOPIC_TCP_POSE, TOPIC_TASK_INSTANCE)
-
-METADATA_RECORD = "cvfd.demonstration"
-
-NS_PER_S = 1_000_000_000
-#: First bytes of every MCAP file (the spec's magic).
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-#: Number of float joint angles / quaternion / position components.
-N_JOINTS = len(ARM_JOINTS)
-#: Permission bits of a newly created file (rw-r--r--).
-NEW_FILE_MODE = 0o644
-
-# --- JSON schemas --------------------------------------------------------------------
-# Foxglove's well-known schemas as it publishes them (title/type/properties); Foxglove
-# recognises them by schema name, other tools can read the JSON schema.
-
-_TIME_SCHEMA = {
-    "type": "object",
-    "title": "time",
-    "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": NS_PER_S - 1},
-    },
-}
-_VECTOR3_SCHEMA = {
-    "title": "foxglove.Vector3",
-    "type": "object",
-    "properties": {axis: {"type": "number"} for axis in "xyz"},
-}
-_QUATERNION_SCHEMA = {
-    "title": "foxglove.Quaternion",
-    "type": "object",
-    "properties": {axis: {"type": "number"} for axis in "xyzw"},
-}
-_POSE_SCHEMA = {
-    "title": "foxglove.Pose",
-    "type": "object",
-    "properties": {"position": _VECTOR3_SCHEMA, "orientation": _QUATERNION_SCHEMA},
-}
-_T_S_SCHEMA = {"type": "number", "description": "cvfd extension: sample time, float seconds (exact)"}
-
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.PoseInFrame": {
-        "title": "foxglove.PoseInFrame",
-        "description": "A timestamped pose for an object or reference frame in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME_SCHEMA,
-            "frame_id": {"type": "string"},
-            "pose": _POSE_SCHEMA,
-            "t_s": _T_S_SCHEMA,
-        },
-    },
-    "foxglove.FrameTransform": {
-        "title": "foxglove.FrameTransform",
-        "description": "A transform between two reference frames in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME_SCHEMA,
-            "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"},
-            "translation": _VECTOR3_SCHEMA,
-            "rotation": _QUATERNION_SCHEMA,
-        },
-    },
-    "cvfd.JointState": {
-        "title": "cvfd.JointState",
-        "description": "Panda arm joint angles (rad)",
-        "type": "object",
-        "properties": {
-            "timestamp": _TIME_SCHEMA,
-            "name": {"type": "array", "items": {"type": "string"}, "minItems": N_JOINTS, "maxItems": N_JOINTS},
-            "position": {"type": "array", "items": {"type": "number"}, "minItems": N_JOINTS, "maxItems": N_JOINTS},
-        },
-    },
-    "cvfd.GripperState": {
-        "title": "cvfd.GripperState",
-        "description": "Opening of the parallel-jaw gripper (m)",
-        "type": "object",
-        "properties": {"timestamp": _TIME_SCHEMA, "width_m": {"type": "number", "minimum": 0}},
-    },
-    "cvfd.TaskInstance": {
-        "title": "cvfd.TaskInstance",
-        "description": "Poses of the task objects in the robot base frame",
-        "type": "object",
-        "properties": {
-            "objects": {
-                "type": "array",
-                "items": {
-                    "type": "object",
-                    "properties": {"name": {"type": "string"}, "pose": _POSE_SCHEMA},
-                },
-            }
-        },
-    },
-}
-
-#: Schema name of each channel.
-CHANNEL_SCHEMAS = {
-    TOPIC_TCP_POSE: "foxglove.PoseInFrame",
-    TOPIC_TF: "foxglove.FrameTransform",
-    TOPIC_JOINT_STATES: "cvfd.JointState",
-    TOPIC_GRIPPER: "cvfd.GripperState",
-    TOPIC_TASK_INSTANCE: "cvfd.TaskInstance",
-}
-
+from cvfd.skill.mcap_layout import (
+    BASE_FRAME,
+    CHANNEL_SCHEMAS,
+    SCHEMAS,
+    FORMAT_VERSION,
+    MCAP_MAGIC,
+    METADATA_RECORD,
+    NEW_FILE_MODE,
+    NS_PER_S,
+    N_JOINTS,
+    REQUIRED_TOPICS,
+    TOPIC_GRIPPER,
+    TOPIC_JOINT_STATES,
+    TOPIC_TASK_INSTANCE,
+    TOPIC_TCP_POSE,
+    TOPIC_TF,
+)
 
 # --- encoding ------------------------------------------------------------------------
 
@@ -224,7 +123,7 @@ def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
     }
     for name, T in demo.task.objects.items():
         yield TOPIC_TF, t_ns[0], _transform_json(t_ns[0], name, T)
-    for k, T in enumerate(demo.T_w_tcp):
+    for k, T in enumerate(demo.T_base_tcp):
         stamp = _stamp(t_ns[k])
         yield TOPIC_TCP_POSE, t_ns[k], {
             "timestamp": stamp,
@@ -491,7 +390,7 @@ def _header(path: Path, raw: _RawFile) -> dict[str, str]:
 
 def _kind(path: Path, header: dict[str, str]) -> TaskKind:
     try:
-        return TaskKind(header.get("kind"))
+        return TaskKind(header.get("kind", ""))
     except ValueError:
         valid = ", ".join(k.value for k in TaskKind)
         raise DemonstrationError(f"{path}: unknown task kind {header.get('kind')!r} (expected one of {valid})") from None
@@ -615,7 +514,7 @@ def read_demonstration(path: str | os.PathLike) -> Demonstration:
     metadata = _user_metadata(path, header)
     try:
         return Demonstration(
-            t=t, T_w_tcp=tuple(poses), task=task, kind=kind, q=q, gripper_width=width, metadata=metadata
+            t=t, T_base_tcp=tuple(poses), task=task, kind=kind, q=q, gripper_width=width, metadata=metadata
         )
     except DemonstrationError as e:
         raise DemonstrationError(f"{path}: {e}") from e

@@ -6,7 +6,7 @@ of the Panda to ``panda_hand_tcp``). A demonstration imported from a motion trac
 has poses only: no joints and no gripper signal.
 
 Shapes and units: ``t`` (N,) s, strictly increasing; ``q`` (N, 7) rad or None;
-``gripper_width`` (N,) m or None; ``T_w_tcp`` N poses (SE3), world frame = robot base.
+``gripper_width`` (N,) m or None; ``T_base_tcp`` N poses (SE3), robot base frame.
 """
 
 from __future__ import annotations
@@ -38,7 +38,10 @@ class ArmKinematics(Protocol):
     def fk(self, q: np.ndarray) -> pin.SE3: ...
 
 
-class TaskKind(str, enum.Enum):
+class TaskKind(enum.StrEnum):
+    """What a demonstration shows and what a robot task does; the member is its value
+    wherever a string is expected (the store, JSON, messages)."""
+
     TRANSPLANT = "transplant"
     HARVEST = "harvest"
     OTHER = "other"
@@ -46,7 +49,7 @@ class TaskKind(str, enum.Enum):
 
 @dataclass(frozen=True)
 class TaskInstance:
-    """Poses of the task objects by name (``pod``, ``slot``, ``tray``, ...), world frame.
+    """Poses of the task objects by name (``pod``, ``slot``, ``tray``, ...), robot base frame.
 
     May be empty: a motion recorded without its objects can be segmented, not transferred."""
 
@@ -77,7 +80,7 @@ class Demonstration:
     """One demonstration; validated on construction (raises DemonstrationError)."""
 
     t: np.ndarray
-    T_w_tcp: tuple[pin.SE3, ...]
+    T_base_tcp: tuple[pin.SE3, ...]
     task: TaskInstance
     kind: TaskKind = TaskKind.OTHER
     q: np.ndarray | None = None
@@ -87,7 +90,7 @@ class Demonstration:
     def __post_init__(self) -> None:
         t = np.asarray(self.t, dtype=float)
         object.__setattr__(self, "t", t)
-        object.__setattr__(self, "T_w_tcp", tuple(self.T_w_tcp))
+        object.__setattr__(self, "T_base_tcp", tuple(self.T_base_tcp))
         n = len(t)
         if t.ndim != 1 or n < 2:
             raise DemonstrationError(f"a demonstration needs at least 2 samples, got {n}")
@@ -99,9 +102,9 @@ class Demonstration:
                 f"timestamps must strictly increase; sample {k + 1} (t = {t[k + 1]:.6f} s) "
                 f"does not come after sample {k} (t = {t[k]:.6f} s)"
             )
-        if len(self.T_w_tcp) != n:
-            raise DemonstrationError(f"{len(self.T_w_tcp)} TCP poses for {n} timestamps")
-        P, Q = poses_to_arrays(self.T_w_tcp)
+        if len(self.T_base_tcp) != n:
+            raise DemonstrationError(f"{len(self.T_base_tcp)} TCP poses for {n} timestamps")
+        P, Q = poses_to_arrays(self.T_base_tcp)
         if not (np.all(np.isfinite(P)) and np.all(np.isfinite(Q))):
             raise DemonstrationError("TCP poses contain NaN or infinity")
         if self.q is not None:
@@ -131,4 +134,4 @@ class Demonstration:
 
     def positions(self) -> np.ndarray:
         """TCP positions, shape (N, 3), metres."""
-        return np.array([T.translation for T in self.T_w_tcp])
+        return np.array([T.translation for T in self.T_base_tcp])

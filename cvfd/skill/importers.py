@@ -207,7 +207,7 @@ def import_joint_csv(
     width = _check_widths(table)
     poses = tuple(model.fk(qk) for qk in q)
     return _demonstration(
-        path, t=t, T_w_tcp=poses, task=task, kind=kind, q=q, gripper_width=width, metadata=dict(metadata or {})
+        path, t=t, T_base_tcp=poses, task=task, kind=kind, q=q, gripper_width=width, metadata=dict(metadata or {})
     )
 
 
@@ -233,7 +233,7 @@ def import_pose_csv(
             poses.append(pose_from_xyz_quat(xyzquat, "pose"))
         except DataError as e:
             raise DemonstrationError(f"{table.where(row)}: {e}") from e
-    return _demonstration(path, t=t, T_w_tcp=tuple(poses), task=task, kind=kind, metadata=dict(metadata or {}))
+    return _demonstration(path, t=t, T_base_tcp=tuple(poses), task=task, kind=kind, metadata=dict(metadata or {}))
 
 
 def read_stacked_matrices_csv(path: str | os.PathLike) -> list[pin.SE3]:

@@ -2,8 +2,8 @@
 
 A sphere around each task object; the key poses inside it carry the motion constraints
 that matter for that object (approach and grasp of the pod, pre-insertion and insertion
-into the slot). They are stored in the object's frame, ``T_obj_tcp = T_w_obj^-1
-T_w_tcp``; for a new task instance they become ``T'_w_obj T_obj_tcp``.
+into the slot). They are stored in the object's frame, ``T_obj_tcp = T_base_obj^-1
+T_base_tcp``; for a new task instance they become ``T'_w_obj T_obj_tcp``.
 
 Which key poses form an object's *phase*: the run of consecutive key poses inside the
 object's sphere around its closest approach (where the hand engages the object: the

@@ -2,46 +2,14 @@
 
 The demonstrated sequence of TCP poses becomes a sub-sequence of *key poses* such that
 between two consecutive key poses the motion is one constant screw: every intermediate
-sample lies within ``position_tolerance_m`` and ``rotation_tolerance`` (quaternion
-chordal distance) of the ScLERP path between them.
+sample lies within ``position_tolerance_m`` (Euclidean) and ``rotation_tolerance`` (quaternion
+chordal distance) of the ScLERP path between them (with the default ``boundary="last_inside"``;
+``"first_outside"`` reproduces the authors' plan, the segment before each key pose slightly outside).
+Samples listed in ``forced`` (gripper events) are always key poses; pauses and tremble under ``pause_position_m``
+and ``pause_rotation`` cannot create segments. The key poses do not depend on the world frame, but they do depend
+on the TCP: cvfd segments the poses of ``panda_hand_tcp``. :class:`DataError` on bad input or configuration.
 
-Which distance, which TCP, and why
-----------------------------------
-Distances are the Euclidean distance of positions and the chordal distance of unit
-quaternions (:mod:`cvfd.screw.distance`), measured from each sample to its nearest
-point on the screw path. Both are invariant under a change of world frame, and ScLERP
-is too, so the key poses do not depend on where the world frame is (tested).
-No distance on SE(3) is invariant on both sides: moving the TCP (right
-multiplication) changes the positions the tolerance is measured on, and the greedy
-boundaries shift. cvfd therefore segments the poses of ``panda_hand_tcp``, the point
-between the fingertips where the pod or the stem is held: it is the point whose motion
-the task constrains (insertion along the slot axis), so the tolerance is measured
-where it matters.
-
-Algorithm
----------
-1. Pauses and tremble: a sample is kept only if it moved more than ``pause_position_m``
-   or ``pause_rotation`` from the last kept sample; pauses, repeated tracker samples and
-   tremble while the hand rests collapse into one sample and cannot create segments.
-   Samples listed in ``forced`` (gripper events) are always kept and always key poses.
-2. Greedy growth (as the authors' kinlib): from key pose ``i`` the end ``j`` grows
-   while the screw ``i -> j`` fits every sample in between. The first end that does not
-   fit is found by exponential then binary search (each check is vectorised over the
-   samples; the fit check is monotone in ``j`` for all but contrived paths).
-3. Where the next key pose goes (``boundary``): ``"last_inside"`` (default) at the last
-   end that fits, so every segment is within the tolerance; ``"first_outside"`` at the
-   first end that does not fit, the authors' choice, which reproduces their reference
-   plan exactly (the segment before it is then slightly outside the tolerance).
-4. Corners (``refine_corners``): a greedy key pose lands up to a tolerance past the
-   place where the motion turned, onto the next screw, which tilts the axes of both
-   screws. Each interior key pose is moved to the sample that deviates most from the
-   screw spanning its two neighbours (where the motion turned, as in Douglas-Peucker)
-   if both screws still fit there, pass after pass until none moves (a corner depends
-   on where the neighbours are). The number of segments does not change.
-5. Nearest point (``nearest``): ``"pose"`` (default) finds each sample's nearest point on
-   the screw by position and rotation together, so rotations in place (where all points
-   of the path share one position) are judged correctly; ``"position"`` uses position
-   only, like the authors' code.
+Design notes: docs/design/segmentation.md
 """
 
 from __future__ import annotations
@@ -117,7 +85,7 @@ class Segmentation:
         Sample index (into the demonstration) of every key pose; the first is 0, the
         last is the final sample; strictly increasing.
     poses : tuple of SE3
-        ``T_w_tcp`` at each key pose.
+        ``T_base_tcp`` at each key pose.
     """
 
     indices: tuple[int, ...]
@@ -128,7 +96,7 @@ class Segmentation:
         return len(self.indices) - 1
 
     def screws(self) -> list[ScrewParameters]:
-        """The constant screw of each segment, in the world frame."""
+        """The constant screw of each segment, in the robot base frame."""
         return [screw_of_motion(a, b) for a, b in zip(self.poses[:-1], self.poses[1:])]
 
 
@@ -230,7 +198,7 @@ def segment_poses(
     config: SegmentationConfig = SegmentationConfig(),
     forced: Iterable[int] = (),
 ) -> Segmentation:
-    """Screw segmentation of a sequence of TCP poses ``T_w_tcp``.
+    """Screw segmentation of a sequence of TCP poses ``T_base_tcp``.
 
     Parameters
     ----------

@@ -66,12 +66,12 @@ class Skill:
 
 @dataclass(frozen=True)
 class PlanWaypoint:
-    """A key pose of the transferred plan, world frame.
+    """A key pose of the transferred plan, robot base frame.
 
     ``enters_phase``: the motion arriving here is free space (the first key pose of
     an object's phase); otherwise it is a constrained screw of the demonstration."""
 
-    T_w_tcp: pin.SE3
+    T_base_tcp: pin.SE3
     object_name: str
     sample_index: int
     enters_phase: bool
@@ -92,7 +92,7 @@ class TaskPlan:
                     "object": w.object_name,
                     "sample_index": w.sample_index,
                     "enters_phase": w.enters_phase,
-                    "pose": pose_to_json(w.T_w_tcp),
+                    "pose": pose_to_json(w.T_base_tcp),
                     "action": None if w.action is None else w.action.value,
                     "gripper_width_m": w.gripper_width_m,
                 }
@@ -117,7 +117,7 @@ def learn_skill(demo: Demonstration, config: SkillConfig = SkillConfig()) -> Ski
             "import it with --objects (the object poses it was shown on)"
         )
     events = detect_gripper_events(demo.gripper_width, config.gripper) if demo.gripper_width is not None else []
-    seg = segment_poses(demo.T_w_tcp, config.segmentation, forced=[e.index for e in events])
+    seg = segment_poses(demo.T_base_tcp, config.segmentation, forced=[e.index for e in events])
     keys = list(seg.poses)
     objects = demo.task.objects
     radii = roi_radii(keys, objects, config.roi)
@@ -140,7 +140,7 @@ def learn_skill(demo: Demonstration, config: SkillConfig = SkillConfig()) -> Ski
             )
     object_phases = []
     for p in phases:
-        T_w_obj_inv = objects[p.object_name].inverse()
+        T_base_obj_inv = objects[p.object_name].inverse()
         kps = []
         for m in p.members:
             idx = seg.indices[m]
@@ -148,7 +148,7 @@ def learn_skill(demo: Demonstration, config: SkillConfig = SkillConfig()) -> Ski
             kps.append(
                 TaughtKeyPose(
                     sample_index=idx,
-                    T_obj_tcp=T_w_obj_inv * seg.poses[m],
+                    T_obj_tcp=T_base_obj_inv * seg.poses[m],
                     action=None if ev is None else ev.action,
                     gripper_width_m=None if ev is None else ev.width_m,
                 )
@@ -173,11 +173,11 @@ def transfer(skill: Skill, task: TaskInstance) -> TaskPlan:
         )
     waypoints = []
     for phase in skill.phases:
-        T_w_obj = task.objects[phase.object_name]
+        T_base_obj = task.objects[phase.object_name]
         for n, kp in enumerate(phase.key_poses):
             waypoints.append(
                 PlanWaypoint(
-                    T_w_tcp=T_w_obj * kp.T_obj_tcp,
+                    T_base_tcp=T_base_obj * kp.T_obj_tcp,
                     object_name=phase.object_name,
                     sample_index=kp.sample_index,
                     enters_phase=(n == 0),
@@ -194,7 +194,7 @@ def tilt_grasp(skill: Skill, angle_rad: float) -> Skill:
 
     Parallel fingers hold a round pod or stem at any tilt in the plane of their pads, so
     the tilted skill moves every object along the same path as the demonstration: the
-    TCP point's path is unchanged, a held object's pose ``T_w_tcp' T_tcp'_obj`` too (it
+    TCP point's path is unchanged, a held object's pose ``T_base_tcp' T_tcp'_obj`` too (it
     is grasped tilted by ``-angle`` in the hand), and the screws keep their axes. Only
     the hand's body and the arm's joints differ: where the demonstrated attitude brings
     the hand onto a neighbouring collar, or a wrist joint to its limit, a tilted one may

@@ -50,7 +50,7 @@ def demonstration_from_recording(
     width = None if gripper_width_m is None else np.asarray(gripper_width_m, dtype=float)[keep]
     return Demonstration(
         t=t[keep] - t[0],
-        T_w_tcp=tuple(model.fk(qk) for qk in q[keep]),
+        T_base_tcp=tuple(model.fk(qk) for qk in q[keep]),
         task=task,
         kind=kind,
         q=q[keep],

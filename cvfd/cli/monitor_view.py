@@ -1,0 +1,419 @@
+"""``cvfd monitor``'s status model and its text view, pure (no Zenoh inside):
+:class:`StatusBoard` keeps the latest status of every workstation and gives
+:class:`Row` objects, :func:`render` makes them a plain-text table.
+
+Health of a row, first match wins:
+
+| health | when |
+| --- | --- |
+| ``GONE`` | the liveliness token was dropped (and no status came since) |
+| ``WAITING`` | seen (token) but no status yet, for less than ``stale_after_s`` |
+| ``SILENT`` | no status for more than ``stale_after_s`` |
+| ``ESTOP`` | state ``estopped`` |
+| ``FAULT`` | state ``fault`` |
+| ``ALERT`` | the status lists alerts |
+| ``OK`` | otherwise |
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import math
+import threading
+import time
+import unicodedata
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from cvfd.errors import ConfigError
+
+#: Longest text kept from a status field (before it is fitted into a column).
+MAX_TEXT = 200
+
+
+def _seconds(name: str, value: Any, lo: float, hi: float) -> float:
+    """``value`` as seconds in ``[lo, hi]``, else ConfigError (also the command's options)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not lo <= value <= hi:
+        raise ConfigError(f"monitor {name}: expected seconds in [{lo}, {hi}], got {value!r}")
+    return float(value)
+
+
+# --- model ----------------------------------------------------------------------------
+class Health(str, enum.Enum):
+    OK = "OK"
+    WAITING = "WAITING"
+    SILENT = "SILENT"
+    GONE = "GONE"
+    FAULT = "FAULT"
+    ESTOP = "ESTOP"
+    ALERT = "ALERT"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+@dataclass(frozen=True)
+class Row:
+    """One workstation as shown (output of :meth:`StatusBoard.rows`). Text fields are
+    display-ready: ``?`` for a missing or malformed field, ``-`` for an explicit null."""
+
+    prefix: str
+    health: Health
+    state: str
+    panel: str
+    job: str
+    slot: str
+    #: e.g. ``"3/19 (1 skipped)"``
+    progress: str
+    #: seconds in the current state (daemon clock, advanced by the age), None if unknown
+    time_in_state_s: float | None
+    last_error: str | None
+    alerts: tuple[str, ...]
+    pause_pending: bool
+    #: seconds since the last status arrived, None if none came yet
+    age_s: float | None
+    #: True: token present, False: token dropped, None: never seen a token
+    alive: bool | None
+    #: seconds since the token was dropped (only while ``alive`` is False)
+    gone_for_s: float | None = None
+
+
+def _clean(value: Any, limit: int = MAX_TEXT) -> str:
+    """Text safe for a terminal: no control characters (no escape sequences), bounded."""
+    s = value if isinstance(value, str) else str(value)
+    s = s[:limit]
+    return "".join(ch if ch.isprintable() else (" " if ch.isspace() else "?") for ch in s)
+
+
+def _text(status: dict, key: str) -> str:
+    if key not in status:
+        return "?"
+    v = status[key]
+    if v is None:
+        return "-"
+    if isinstance(v, str) and v:
+        return _clean(v)
+    return "?"
+
+
+def _int(v: Any) -> int | None:
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def _num(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def _slot(status: dict) -> str:
+    if "slot" not in status:
+        return "?"
+    v = status["slot"]
+    if v is None:
+        return "-"
+    if isinstance(v, (list, tuple)) and len(v) == 2 and all(_int(x) is not None for x in v):
+        return f"{v[0]},{v[1]}"
+    return "?"
+
+
+def _progress(status: dict) -> str:
+    if "progress" not in status:
+        return "?"
+    p = status["progress"]
+    if p is None:
+        return "-"
+    if not isinstance(p, dict):
+        return "?"
+    done, total, skipped = _int(p.get("done")), _int(p.get("total")), _int(p.get("skipped"))
+    if done is None or total is None:
+        return "?"
+    text = f"{done}/{total}"
+    if skipped:
+        text += f" ({skipped} skipped)"
+    return text
+
+
+def _last_error(status: dict) -> str | None:
+    v = status.get("last_error")
+    if v is None or v == "":
+        return None
+    return _clean(v) if isinstance(v, str) else "?"
+
+
+def _alerts(status: dict) -> tuple[str, ...]:
+    v = status.get("alerts")
+    if v is None:
+        return ()
+    if isinstance(v, str):
+        v = [v]
+    if not isinstance(v, (list, tuple)):
+        return ("? (alerts field is not a list)",)
+    return tuple(_clean(a) for a in v[:20] if a not in (None, ""))
+
+
+def _time_in_state(status: dict, received_at: float, now: float) -> float | None:
+    since = _num(status.get("since"))
+    if since is None:
+        return None
+    sent = _num(status.get("time"))
+    # the daemon's own clock for the part up to publishing (no clock skew), ours after
+    t = (sent - since) + (now - received_at) if sent is not None else now - since
+    return max(t, 0.0)
+
+
+@dataclass
+class _Entry:
+    first_seen: float
+    status: dict | None = None
+    received_at: float | None = None
+    alive: bool | None = None
+    alive_changed_at: float | None = None
+
+
+class StatusBoard:
+    """The latest known status of every workstation seen. Thread-safe; the methods may be
+    called from zenoh's callback threads while another thread reads :meth:`rows`.
+
+    All times are Unix seconds from the caller (``received_at``, ``at``, ``now``) so
+    that tests drive the clock."""
+
+    def __init__(self, stale_after_s: float = 5.0):
+        self.stale_after_s = _seconds("stale_after_s", stale_after_s, 0.01, 86400)
+        self._lock = threading.Lock()
+        self._entries: dict[str, _Entry] = {}
+        self._ignored = 0
+
+    @property
+    def ignored(self) -> int:
+        """How many payloads were not a JSON object (or came without a usable key)."""
+        with self._lock:
+            return self._ignored
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def prefixes(self) -> list[str]:
+        with self._lock:
+            return sorted(self._entries)
+
+    def _entry(self, prefix: str, at: float) -> _Entry:
+        e = self._entries.get(prefix)
+        if e is None:
+            e = self._entries[prefix] = _Entry(first_seen=at)
+        return e
+
+    def count_ignored(self) -> None:
+        with self._lock:
+            self._ignored += 1
+
+    def update(self, prefix: str, status: Any, received_at: float, *,
+               requested_at: float | None = None) -> bool:
+        """Record ``status`` (a dict) for workstation ``prefix``, received at
+        ``received_at``. Anything but a dict is counted in :attr:`ignored` and ignored.
+        ``requested_at``: for an answer to a get sent at that time; it is dropped when a
+        status arrived since (a get answer must not replace a newer publication).
+        Returns whether the status was recorded."""
+        if not isinstance(prefix, str) or not prefix or not isinstance(status, dict) \
+                or _num(received_at) is None:
+            self.count_ignored()
+            return False
+        with self._lock:
+            e = self._entry(prefix, received_at)
+            if requested_at is not None and e.received_at is not None and e.received_at >= requested_at:
+                return False
+            e.status = status
+            e.received_at = received_at
+            return True
+
+    def update_payload(self, prefix: str, payload: bytes, received_at: float, *,
+                       requested_at: float | None = None) -> bool:
+        """:meth:`update` from raw bytes; bytes that are not UTF-8 JSON are counted and ignored."""
+        try:
+            status = json.loads(bytes(payload))
+        except (ValueError, UnicodeDecodeError, TypeError, RecursionError):
+            self.count_ignored()
+            return False
+        return self.update(prefix, status, received_at, requested_at=requested_at)
+
+    def set_alive(self, prefix: str, alive: bool, at: float) -> None:
+        """The liveliness token of ``prefix`` appeared (True) or was dropped (False) at ``at``."""
+        if not isinstance(prefix, str) or not prefix or _num(at) is None:
+            self.count_ignored()
+            return
+        with self._lock:
+            e = self._entry(prefix, at)
+            e.alive = bool(alive)
+            e.alive_changed_at = at
+
+    def forget(self, prefix: str) -> None:
+        with self._lock:
+            self._entries.pop(prefix, None)
+
+    def rows(self, now: float) -> list[Row]:
+        """One :class:`Row` per workstation seen, sorted by prefix, as of ``now``."""
+        with self._lock:
+            items = sorted((p, _Entry(**vars(e))) for p, e in self._entries.items())
+        return [self._row(p, e, now) for p, e in items]
+
+    def _row(self, prefix: str, e: _Entry, now: float) -> Row:
+        st = e.status if e.status is not None else {}
+        has = e.status is not None
+        age = None if e.received_at is None else max(now - e.received_at, 0.0)
+        state = _text(st, "state") if has else "?"
+        gone = e.alive is False and (e.received_at is None or e.alive_changed_at is None
+                                     or e.received_at <= e.alive_changed_at)
+        alerts = _alerts(st)
+        if gone:
+            health = Health.GONE
+        elif not has:
+            health = Health.SILENT if now - e.first_seen > self.stale_after_s else Health.WAITING
+        elif age is not None and age > self.stale_after_s:
+            health = Health.SILENT
+        elif state == "estopped":
+            health = Health.ESTOP
+        elif state == "fault":
+            health = Health.FAULT
+        elif alerts:
+            health = Health.ALERT
+        else:
+            health = Health.OK
+        return Row(
+            prefix=_clean(prefix),
+            health=health,
+            state=state,
+            panel=_text(st, "panel") if has else "?",
+            job=_text(st, "job") if has else "?",
+            slot=_slot(st) if has else "?",
+            progress=_progress(st) if has else "?",
+            time_in_state_s=_time_in_state(st, e.received_at, now) if has and e.received_at is not None else None,
+            last_error=_last_error(st),
+            alerts=alerts,
+            pause_pending=st.get("pause_pending") is True,
+            age_s=age,
+            alive=e.alive,
+            gone_for_s=(max(now - e.alive_changed_at, 0.0) if e.alive is False and e.alive_changed_at is not None
+                        else None),
+        )
+
+
+# --- view -----------------------------------------------------------------------------
+_COLOURS = {
+    Health.OK: "\x1b[32m", Health.WAITING: "\x1b[36m", Health.SILENT: "\x1b[33m",
+    Health.GONE: "\x1b[31m", Health.FAULT: "\x1b[1;31m", Health.ESTOP: "\x1b[1;41;37m",
+    Health.ALERT: "\x1b[35m",
+}
+_RESET = "\x1b[0m"
+CLEAR_SCREEN = "\x1b[H\x1b[2J"
+
+
+def _char_width(ch: str) -> int:
+    if unicodedata.combining(ch):
+        return 0
+    return 2 if unicodedata.east_asian_width(ch) in ("W", "F") else 1
+
+
+def display_width(text: str) -> int:
+    """Terminal columns ``text`` takes (wide East-Asian characters count two)."""
+    return sum(_char_width(ch) for ch in text)
+
+
+def _fit(text: str, width: int, pad: bool = True) -> str:
+    """``text`` cut to ``width`` columns (ending in … when cut), padded with spaces."""
+    if width <= 0:
+        return ""
+    if display_width(text) <= width:
+        return text + " " * (width - display_width(text)) if pad else text
+    out, used = [], 0
+    for ch in text:
+        w = _char_width(ch)
+        if used + w > width - 1:
+            break
+        out.append(ch)
+        used += w
+    s = "".join(out) + "…"
+    used += 1
+    return s + " " * (width - used) if pad else s
+
+
+def format_duration(seconds: float | None) -> str:
+    """``42s``, ``5m03s``, ``2h05m``, ``3d04h``; ``?`` for None."""
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    s = int(max(seconds, 0.0))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    if s < 86400:
+        return f"{s // 3600}h{s % 3600 // 60:02d}m"
+    return f"{s // 86400}d{s % 86400 // 3600:02d}h"
+
+
+# (title, width); the workstation column is sized to the prefixes
+_COLUMNS = (("HEALTH", 7), ("WORKSTATION", 0), ("STATE", 14), ("PANEL", 8), ("JOB", 10), ("SLOT", 7),
+            ("PROGRESS", 16), ("IN STATE", 8))
+_WS_MIN, _WS_MAX = 11, 22
+_INDENT = " " * 8
+
+
+def render(rows: Sequence[Row], now: float, width: int = 100, *, color: bool = False,
+           ignored: int = 0, source: str | None = None) -> str:
+    """The rows as a plain-text table, every line at most ``width`` columns (long texts
+    end in …). ``color``: ANSI colours on the health column (escape codes do not count
+    towards the width). ``ignored``: unreadable payloads to mention; ``source``: what
+    is watched (shown in the header). Ends without a newline."""
+    width = max(int(width), 20)
+    counts: dict[Health, int] = {}
+    for r in rows:
+        counts[r.health] = counts.get(r.health, 0) + 1
+    summary = ", ".join(f"{n} {h.value}" for h in Health for n in [counts.get(h, 0)] if n)
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(now))
+    n = len(rows)
+    header = f"cvfd monitor  {stamp}  {n} workstation{'s' if n != 1 else ''}"
+    if summary:
+        header += f": {summary}"
+    lines = [_fit(header, width, pad=False)]
+    second = [f"watching {_clean(source)}"] if source else []
+    if ignored:
+        second.append(f"{ignored} unreadable payload{'s' if ignored != 1 else ''} ignored")
+    if second:
+        lines.append(_fit("; ".join(second), width, pad=False))
+
+    fixed = sum(w + 1 for t, w in _COLUMNS if w)
+    ws_w = max([_WS_MIN] + [display_width(r.prefix) for r in rows])
+    ws_w = max(min(ws_w, _WS_MAX, width - fixed), 8)
+    widths = [w or ws_w for _, w in _COLUMNS]
+
+    def line(cells: Sequence[str], health: Health | None = None) -> str:
+        parts = [_fit(c, w) for c, w in zip(cells, widths)]
+        text = _fit(" ".join(parts).rstrip(), width, pad=False)
+        if color and health is not None and text.startswith(parts[0]):
+            text = _COLOURS[health] + parts[0] + _RESET + text[len(parts[0]):]
+        return text
+
+    lines.append(line([t for t, _ in _COLUMNS]))
+    if not rows:
+        lines.append("(no workstation seen yet)")
+    for r in rows:
+        lines.append(line([r.health.value, r.prefix, r.state, r.panel, r.job, r.slot, r.progress,
+                           format_duration(r.time_in_state_s)], r.health))
+        notes = []
+        if r.health is Health.GONE:
+            notes.append(f"liveliness token dropped {format_duration(r.gone_for_s)} ago")
+        if r.age_s is not None and r.health in (Health.SILENT, Health.GONE):
+            notes.append(f"last status {format_duration(r.age_s)} ago")
+        elif r.age_s is None and r.health is not Health.GONE:
+            notes.append("no status received yet")
+        if r.pause_pending:
+            notes.append("pause pending")
+        if notes:
+            lines.append(_fit(_INDENT + "; ".join(notes), width, pad=False))
+        if r.last_error:
+            lines.append(_fit(f"{_INDENT}error: {r.last_error}", width, pad=False))
+        for a in r.alerts:
+            lines.append(_fit(f"{_INDENT}alert: {a}", width, pad=False))
+    return "\n".join(lines)

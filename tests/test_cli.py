@@ -1,6 +1,7 @@
 """The command line, end to end, in-process (cvfd.cli.main) on files in a temp folder."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +169,15 @@ def test_bench_perception_registers_panels_holding_grown_plants(tmp_path, capsys
     assert figures["plants_growth"] == 1.0 and figures["slots"] == 0 and figures["estimated"] == 0
     assert figures["panel_registration"]["panels"] == 1
     assert "registration only" in capsys.readouterr().out
+
+
+def test_bench_perception_on_a_panel_with_fewer_slots_than_an_arrival_looks_into(tmp_path):
+    """A three-slot panel: each arrival looks into at most its three slots, and more
+    panels arrive until the slots asked for are done (it raised before)."""
+    text = (Path(__file__).resolve().parents[1] / "config" / "panels" / "single_tube_35mm.toml").read_text()
+    spec = tmp_path / "three_slots.toml"
+    spec.write_text(text.replace("n_slots = 5", "n_slots = 3"))
+    out = tmp_path / "p.json"
+    assert main(["bench", "perception", "--panel", str(spec), "--slots", "4", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["estimated"] + figures["refused"] == 4 and sum(figures["arrivals_by_panel"].values()) == 2

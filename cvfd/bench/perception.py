@@ -88,22 +88,22 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
     pos_err, axis_err, times, wrong = [], [], [], 0
     refusals: Counter[str] = Counter()
     by_spec: dict[str, list[float]] = {}
-    n_arrivals = -(-n_slots // SLOTS_PER_ARRIVAL)
     arrival = PanelArrival() if conveyor_error is None else PanelArrival(
         position_error_m=conveyor_error[0], yaw_error_rad=float(np.radians(conveyor_error[1])))
     reg_pos_err, reg_yaw_err, reg_times = [], [], []
     panel_refusals: Counter[str] = Counter()
     arrivals: Counter[str] = Counter()
-    done = 0
-    for a in range(n_arrivals):
-        cell = Workcell.build(specs[a % len(specs)] if specs else None, seed=int(rng.integers(1 << 31)),
+    done = n_arrivals = 0
+    while done < n_slots:  # arrivals until the slots asked for are looked into (a small panel gives fewer)
+        cell = Workcell.build(specs[n_arrivals % len(specs)] if specs else None, seed=int(rng.integers(1 << 31)),
                               arrival=arrival)
+        n_arrivals += 1
         spec = cell.spec
         arrivals[spec.name] += 1
         if plants is not None:
             cell.plant_all(plants)
         sids = spec.slot_ids()
-        n_here = min(SLOTS_PER_ARRIVAL, n_slots - done)
+        n_here = min(SLOTS_PER_ARRIVAL, n_slots - done, len(sids))
         if register:
             reg, dt = _register(cell, cam_cfg, rng, registration)
             reg_times.append(dt)

@@ -44,10 +44,10 @@ def _views(wc: Workcell, spec=None, config=PanelRegistrationConfig(), seed: int 
     return out
 
 
-def _random(k: int):
+def _random(k: int, seed: int = 1):
     from cvfd.bench.panel_family import random_panels
 
-    return random_panels(k + 1, seed=1)[k]
+    return random_panels(k + 1, seed=seed)[k]
 
 
 @pytest.mark.parametrize("spec_file, dx_m, dy_m, yaw_deg, tol_m, tol_deg", [
@@ -56,11 +56,15 @@ def _random(k: int):
     (SINGLE, -0.05, 0.02, 8.0, 0.003, 3.0),
     ("random 3", 0.04, 0.03, -8.0, 0.002, 0.5),  # 4 mixed tubes: 25-38 mm slots at 36-60 deg
     ("random 9", -0.045, -0.02, 9.0, 0.002, 0.5),  # 3 tubes of 90 mm, 26 mm slots at 32 deg
+    # 2 tubes (90 and 75 mm), stopped nearly 50 mm too far back: the search must start
+    # that far back too (from the nominal depth ICP turned it 33 deg instead)
+    ("random 16 2", 0.0494, -0.0336, 2.2, 0.002, 0.5),
 ])
 def test_a_known_stopping_error_is_recovered_and_every_slot_prior_follows(spec_file, dx_m, dy_m, yaw_deg,
                                                                           tol_m, tol_deg):
     if isinstance(spec_file, str) and spec_file.startswith("random"):
-        spec_file = _random(int(spec_file.split()[1]))  # from the bench's panel family, seed 1
+        k, seed = (int(v) for v in (spec_file.split()[1:] + ["1"])[:2])
+        spec_file = _random(k, seed)  # from the bench's panel family (seed 1 unless given)
     wc = _stopped(spec_file, dx_m, dy_m, yaw_deg)
     reg = register_panel(_views(wc), wc.spec)
     assert np.allclose(reg.shift_m, [dx_m, dy_m], atol=tol_m), reg.to_json()

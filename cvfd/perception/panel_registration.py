@@ -11,8 +11,9 @@ tube's outer cylinder (less what its collars cover) and each collar's outer cyli
 and mouth face (less what lies inside its tube). The depth, in the base frame, is
 cropped to the box the panel can stand in and registered to the model placed at its
 nominal pose by open3d's point-to-plane ICP with a Tukey loss (foliage, pods and the
-tray edge are outliers), from several starts across ± one tube spacing and the yaw
-range (a row of alike tubes would otherwise register one tube off). The best start by
+tray edge are outliers), from several starts across the shift range (sideways in
+steps of half a tube spacing, so that a row of alike tubes does not register one tube
+off; towards and away from the robot in steps of half the range) and the yaw range. The best start by
 fitness is refined on a finer cloud; the result is projected onto the conveyor's
 freedom (a shift on the floor and a turn about the vertical).
 
@@ -55,6 +56,10 @@ FIT_DISTANCE_M = 0.008
 MIN_POINTS = 300
 #: With an expected pose, only depth points this close to the model there are used (m).
 NEAR_EXPECTED_M = 0.015
+#: Two registrations that put a slot's mouth further apart than this (m) are different
+#: answers (a tube off, a wide panel turned a few degrees); closer, either will do: the
+#: slot fit finds the slot from its prior within 25 mm.
+AMBIGUOUS_MOUTH_DISTANCE_M = 0.015
 #: Below this height (m, base z) the depth is the conveyor's surface, not the panel.
 FLOOR_CLEARANCE_M = 0.03
 
@@ -91,8 +96,9 @@ class PanelRegistrationConfig:
     max_rms_m : float
         Largest rms distance of those points to the model (m).
     ambiguity_margin : float
-        A second registration at least half a tube spacing or 3 deg away whose fitness
-        is within this of the best makes the panel ambiguous (refused).
+        A second registration that puts some slot's mouth more than
+        :data:`AMBIGUOUS_MOUTH_DISTANCE_M` from where the best one does, with a fitness
+        within this of the best, makes the panel ambiguous (refused).
     at_harvest : bool
         Register a returning panel too, starting from where it was registered when
         planted, and move its slots' stored poses with it (off by default: grown plants
@@ -350,14 +356,19 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
     if T_expected_base_panel is None:
         n_y = max(1, math.ceil(config.max_shift_m / step))
         yaws = np.linspace(-config.max_yaw_rad, config.max_yaw_rad, 3) if config.max_yaw_rad > 0 else [0.0]
-        starts = [_about_centre(centre, 0.0, float(dy), float(yaw)).inverse().homogeneous
-                  for dy in np.arange(-n_y, n_y + 1) * step for yaw in yaws]
+        # Along x (towards the robot) too: from the nominal depth a panel stopped 50 mm
+        # further back is beyond the coarse ICP's first correspondence distance.
+        dxs = np.array([-1.0, 0.0, 1.0]) * config.max_shift_m / 2
+        starts = [_about_centre(centre, float(dx), float(dy), float(yaw)).inverse().homogeneous
+                  for dx in dxs for dy in np.arange(-n_y, n_y + 1) * step for yaw in yaws]
     else:
         starts = [(T_nom * T_expected_base_panel.inverse()).homogeneous]
     results = []
     distances = COARSE_DISTANCES_M if T_expected_base_panel is None else COARSE_DISTANCES_M[1:]
     for T0 in starts:
-        T = _icp(coarse, coarse_model, T0, distances, 15)
+        # Each candidate as the conveyor could have stopped the panel (a floor motion):
+        # ICP's tilted answers are not panels, and must not make the best one look ambiguous.
+        T = _planar(pin.SE3(_icp(coarse, coarse_model, T0, distances, 15)).inverse()).inverse().homogeneous
         fit = o3d.pipelines.registration.evaluate_registration(coarse, coarse_model, FIT_DISTANCE_M, T).fitness
         results.append((fit, T))
     results.sort(key=lambda r: -r[0])
@@ -371,11 +382,15 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
     shift = (new_centre - centre)[:2]
     yaw = yaw_rad(moved.rotation)
 
+    mouths = np.array([T.translation for T in spec.nominal_slot_poses().values()])  # (S, 3) base frame
+
     def far(T: np.ndarray) -> bool:
         # T maps the scene onto the nominal model: its inverse is the panel's motion.
+        # Far: the two registrations put some slot's mouth further apart than the slot
+        # fit can be trusted to find it from (a tube off, or a turn of a wide panel).
         a, b = pin.SE3(T).inverse(), pin.SE3(T_best).inverse()
-        turn = abs(pin.log3(a.rotation @ b.rotation.T)[2])
-        return bool(np.linalg.norm(a.act(centre) - b.act(centre)) > step or turn > math.radians(3.0))
+        apart = (mouths @ a.rotation.T + a.translation) - (mouths @ b.rotation.T + b.translation)
+        return bool(np.max(np.linalg.norm(apart, axis=1)) > AMBIGUOUS_MOUTH_DISTANCE_M)
 
     runner_up = max((fit for fit, T in results[1:] if far(T)), default=0.0)
     reg = PanelRegistration(T_base_panel, shift, yaw, float(ev.fitness), float(ev.inlier_rmse), len(fine.points),

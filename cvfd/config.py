@@ -78,9 +78,11 @@ def _check_speed_cap(cfg: CvfdConfig, path: Path) -> None:
     accepts would all be refused at the first move; say so when the file is read."""
     planned, cap = cfg.time_scaling.speed_factor, cfg.hal.franka.max_speed_factor
     if cfg.hal.robot == "franka" and planned > cap:
-        raise ConfigError(f"{path}: [time_scaling] speed_factor = {planned:g} is above [hal.franka] "
-                          f"max_speed_factor = {cap:g}: the driver would refuse every motion; lower the one "
-                          f"or raise the other")
+        raise ConfigError(
+            f"{path}: [time_scaling] speed_factor = {planned:g} is above [hal.franka] "
+            f"max_speed_factor = {cap:g}: the driver would refuse every motion; lower the one "
+            f"or raise the other"
+        )
 
 
 def _replace_path(obj: Any, attrs: tuple[str, ...], value: Any) -> Any:

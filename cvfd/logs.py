@@ -85,8 +85,7 @@ def journal_stream_matches(stream: IO, environ: Mapping[str, str]) -> bool:
         return False
 
 
-def setup_logging(level: str | int = "INFO", stream: IO | None = None,
-                  environ: Mapping[str, str] | None = None) -> str:
+def setup_logging(level: str | int = "INFO", stream: IO | None = None, environ: Mapping[str, str] | None = None) -> str:
     """Send the root logger's records at ``level`` and above to ``stream`` (default
     stderr), in journald's format when systemd connected ``stream`` to the journal, else
     plain timestamped lines. Returns the format chosen, ``"journal"`` or ``"plain"``.
@@ -131,8 +130,13 @@ class RateLimitedLog:
     interval is over (at the next call, or at :meth:`flush_due`, which a periodic thread
     calls so that the count of the last burst is not held back). Thread-safe."""
 
-    def __init__(self, logger: logging.Logger, burst: int = 10, interval_s: float = 60.0,
-                 clock: Callable[[], float] | None = None):
+    def __init__(
+        self,
+        logger: logging.Logger,
+        burst: int = 10,
+        interval_s: float = 60.0,
+        clock: Callable[[], float] | None = None,
+    ):
         if isinstance(burst, bool) or not isinstance(burst, int) or burst < 0:
             raise ValueError(f"burst: expected a whole number >= 0, got {burst!r}")
         if not interval_s > 0:
@@ -177,5 +181,7 @@ class RateLimitedLog:
         if not n:
             return None
         by_kind = ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1])[:8])
-        return (f"{n} more like these not logged in the last {elapsed:.0f} s ({by_kind}); "
-                f"at most {self.burst} logged per {self.interval_s:g} s")
+        return (
+            f"{n} more like these not logged in the last {elapsed:.0f} s ({by_kind}); "
+            f"at most {self.burst} logged per {self.interval_s:g} s"
+        )

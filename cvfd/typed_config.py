@@ -58,8 +58,9 @@ def build_section(cls: type, table: dict, where: str) -> Any:
         raise ConfigError(f"{where}: {e}") from e
 
 
-def check_number(where: str, value: Any, low: float = -math.inf, high: float = math.inf, *,
-                 low_open: bool = False) -> float:
+def check_number(
+    where: str, value: Any, low: float = -math.inf, high: float = math.inf, *, low_open: bool = False
+) -> float:
     """``value`` as a float if it is a finite number (not a bool) in ``[low, high]``
     (``(low, high]`` with ``low_open``); else a ConfigError naming ``where`` (the key)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

@@ -29,7 +29,9 @@ motion = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=TimeSca
 
 report = motion.report  # the 1 kHz check of the command stream (plan_motion raises if it fails)
 print(f"{len(motion.steps)} motions, {motion.trajectory.duration:.2f} s, planned in {motion.planning_time_s:.2f} s")
-print(f"checked {report.n_samples} commands at {report.rate_hz:.0f} Hz: velocity {report.max_velocity_ratio:.2f}, "
-      f"acceleration {report.max_acceleration_ratio:.2f}, jerk {report.max_jerk_ratio:.2f} of the limits")
+print(
+    f"checked {report.n_samples} commands at {report.rate_hz:.0f} Hz: velocity {report.max_velocity_ratio:.2f}, "
+    f"acceleration {report.max_acceleration_ratio:.2f}, jerk {report.max_jerk_ratio:.2f} of the limits"
+)
 q_end = motion.trajectory.sample(motion.trajectory.duration)[0]
 print("the TCP ends at", np.round(model.fk(q_end).translation, 4), "m")

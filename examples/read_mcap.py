@@ -1,6 +1,6 @@
 """Read a demonstration file (MCAP): its samples, the task objects and the gripper.
 
-    python examples/read_mcap.py DEMO.mcap
+python examples/read_mcap.py DEMO.mcap
 """
 
 import sys

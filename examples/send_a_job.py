@@ -19,8 +19,9 @@ with BusClient(BusConfig(prefix=prefix, connect=[endpoint], listen=[])) as clien
     status = client.latest_status(timeout_s=5.0)
     print("workstation state:", None if status is None else status["state"])
 
-    reply = client.request("panel_arrival", {"panel_id": "P7", "spec": "default", "job": "transplant",
-                                             "slots": [[1, 1]]}, timeout_s=10.0)
+    reply = client.request(
+        "panel_arrival", {"panel_id": "P7", "spec": "default", "job": "transplant", "slots": [[1, 1]]}, timeout_s=10.0
+    )
     if not reply["ok"]:
         sys.exit(f"refused: {reply['error']['code']}: {reply['error']['message']}")
     print("accepted; slots", reply["slots"], "with demonstration", reply["demonstration_id"])

@@ -101,8 +101,13 @@ def board_texture(board: BoardSpec, margin_squares: float = 1.0) -> PlanarTextur
 DEFAULT_THICKNESS_M = 0.005
 
 
-def board_plate(board: BoardSpec, T_base_board: pin.SE3, thickness_m: float = DEFAULT_THICKNESS_M,
-                margin_squares: float = 1.0, name: str = BOARD_NAME) -> WorldObject:
+def board_plate(
+    board: BoardSpec,
+    T_base_board: pin.SE3,
+    thickness_m: float = DEFAULT_THICKNESS_M,
+    margin_squares: float = 1.0,
+    name: str = BOARD_NAME,
+) -> WorldObject:
     """The plate carrying ``board`` at ``T_base_board`` (its printed face towards the
     board frame's -z), ``margin_squares`` of white around the pattern; ``name``: the
     world object's name (the calibration board's by default)."""
@@ -111,8 +116,7 @@ def board_plate(board: BoardSpec, T_base_board: pin.SE3, thickness_m: float = DE
     m = margin_squares * board.square_m
     mesh = trimesh.creation.box(extents=(w + 2 * m, h + 2 * m, thickness_m))
     mesh.apply_translation((w / 2, h / 2, thickness_m / 2))
-    return WorldObject(name, BOARD_KIND, mesh, pin.SE3(T_base_board), PLATE_COLOUR, collides=True,
-                       texture=texture)
+    return WorldObject(name, BOARD_KIND, mesh, pin.SE3(T_base_board), PLATE_COLOUR, collides=True, texture=texture)
 
 
 #: Where the simulated cell's board lies: face up on a block standing on the table
@@ -132,8 +136,9 @@ def sim_board_pose(board: BoardSpec, centre_base_m=SIM_BOARD_CENTRE_M, yaw_rad: 
     return pin.SE3(face_up, np.asarray(centre_base_m, dtype=float) - face_up @ board.centre_board_m)
 
 
-def add_calibration_board(world: World, board: BoardSpec, T_base_board: pin.SE3 | None = None,
-                          thickness_m: float | None = None) -> pin.SE3:
+def add_calibration_board(
+    world: World, board: BoardSpec, T_base_board: pin.SE3 | None = None, thickness_m: float | None = None
+) -> pin.SE3:
     """Put ``board`` into ``world`` on a plate ``thickness_m`` thick (default: the
     :func:`sim_board_pose` on a block down to the table, ``SIM_BOARD_CENTRE_M``'s
     height); returns its ``T_base_board``. Ground truth of the simulation: cvfd finds

@@ -195,16 +195,22 @@ class SimCameraConfig:
 
     def __post_init__(self) -> None:
         positive = {
-            "width_px": self.width_px, "height_px": self.height_px, "fx_px": self.fx_px,
-            "fy_px": self.fy_px, "min_depth_m": self.min_depth_m,
-            "stereo_baseline_m": self.stereo_baseline_m, "stereo_focal_px": self.stereo_focal_px,
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "fx_px": self.fx_px,
+            "fy_px": self.fy_px,
+            "min_depth_m": self.min_depth_m,
+            "stereo_baseline_m": self.stereo_baseline_m,
+            "stereo_focal_px": self.stereo_focal_px,
             "dark_blob_sigma_px": self.dark_blob_sigma_px,
         }
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"camera config: {name} must be > 0, got {value!r}")
         if not self.max_depth_m > self.min_depth_m:
-            raise ConfigError(f"camera config: max_depth_m ({self.max_depth_m}) must exceed min_depth_m ({self.min_depth_m})")
+            raise ConfigError(
+                f"camera config: max_depth_m ({self.max_depth_m}) must exceed min_depth_m ({self.min_depth_m})"
+            )
         for name in ("subpixel_px", "depth_unit_m", "edge_min_jump_m", "color_noise_std"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"camera config: {name} must be >= 0, got {getattr(self, name)!r}")
@@ -214,7 +220,9 @@ class SimCameraConfig:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"camera config: {name} must be in [0, 1], got {getattr(self, name)!r}")
         if 0.0 < self.depth_unit_m and self.depth_unit_m * Z16_MAX_COUNT < self.max_depth_m:
-            raise ConfigError(f"camera config: depth_unit_m {self.depth_unit_m} cannot encode {self.max_depth_m} m in 16 bits")
+            raise ConfigError(
+                f"camera config: depth_unit_m {self.depth_unit_m} cannot encode {self.max_depth_m} m in 16 bits"
+            )
 
     def with_noise_scale(self, k: float) -> "SimCameraConfig":
         """This configuration with the depth noise (stereo subpixel error) and the colour
@@ -228,8 +236,9 @@ class SimCameraConfig:
     @property
     def intrinsics(self) -> CameraIntrinsics:
         """The colour (and aligned depth) stream's intrinsics, no distortion."""
-        return CameraIntrinsics(width=self.width_px, height=self.height_px, fx=self.fx_px, fy=self.fy_px,
-                                cx=self.cx_px, cy=self.cy_px)
+        return CameraIntrinsics(
+            width=self.width_px, height=self.height_px, fx=self.fx_px, fy=self.fy_px, cx=self.cx_px, cy=self.cy_px
+        )
 
     def depth_noise_std_m(self, z_m: np.ndarray | float) -> np.ndarray | float:
         """Standard deviation (m) of the stereo depth error at z-depth ``z_m`` (m), any
@@ -308,9 +317,13 @@ def _build_scene(world: World, background_rgb: tuple[float, float, float]) -> _S
             textures.append((gid, obj.texture, pin.SE3(obj.T_base_obj)))
     names.append("")
     colours.append(background_rgb)
-    return _Scene(scene=scene, version=world.version, names=np.array(names, dtype=object),
-                  albedo_rgb=np.clip(np.asarray(colours, dtype=np.float32).reshape(-1, 3), 0.0, 1.0),
-                  textures=tuple(textures))
+    return _Scene(
+        scene=scene,
+        version=world.version,
+        names=np.array(names, dtype=object),
+        albedo_rgb=np.clip(np.asarray(colours, dtype=np.float32).reshape(-1, 3), 0.0, 1.0),
+        textures=tuple(textures),
+    )
 
 
 def _open3d_intrinsic_matrix(intrinsics: CameraIntrinsics) -> np.ndarray:
@@ -336,8 +349,7 @@ def _cast(scene: _Scene, intrinsics: CameraIntrinsics, T_base_cam: pin.SE3) -> _
     # The ray directions are (x, y, 1) in the camera frame, so t_hit is the z-depth.
     depth = np.where(hit, t_hit, np.float32(0.0)).astype(np.float32, copy=False)
     index = np.where(hit, ids, scene.miss_index).astype(np.intp)
-    return _Hits(depth_m=depth, hit=hit, index=index, normals=result["primitive_normals"].numpy(),
-                 rays=rays.numpy())
+    return _Hits(depth_m=depth, hit=hit, index=index, normals=result["primitive_normals"].numpy(), rays=rays.numpy())
 
 
 def _inverse_ray_length(intrinsics: CameraIntrinsics) -> np.ndarray:
@@ -380,8 +392,14 @@ def _blob_mask(rng: np.random.Generator, shape: tuple[int, int], fraction: float
     return field_ < ndtri(fraction)
 
 
-def _render_color(scene: _Scene, hits: _Hits, inverse_ray_length: np.ndarray, ambient: float,
-                  rng: np.random.Generator | None, noise_std_levels: float) -> np.ndarray:
+def _render_color(
+    scene: _Scene,
+    hits: _Hits,
+    inverse_ray_length: np.ndarray,
+    ambient: float,
+    rng: np.random.Generator | None,
+    noise_std_levels: float,
+) -> np.ndarray:
     """(H, W, 3) uint8 RGB: albedo times Lambert with the light at the camera (the
     background colour, unshaded, where nothing was hit), plus Gaussian noise of
     ``noise_std_levels`` 8-bit levels per channel if ``rng`` is given."""
@@ -483,9 +501,16 @@ class SimCamera:
         :meth:`set_mount_error` (a mount knocked during a run).
     """
 
-    def __init__(self, world: World, pose_provider: Callable[[], pin.SE3], T_hand_cam: pin.SE3,
-                 config: SimCameraConfig = SimCameraConfig(), rng: np.random.Generator | None = None,
-                 clock: Callable[[], float] | None = None, mount_error: pin.SE3 | None = None) -> None:
+    def __init__(
+        self,
+        world: World,
+        pose_provider: Callable[[], pin.SE3],
+        T_hand_cam: pin.SE3,
+        config: SimCameraConfig = SimCameraConfig(),
+        rng: np.random.Generator | None = None,
+        clock: Callable[[], float] | None = None,
+        mount_error: pin.SE3 | None = None,
+    ) -> None:
         self._world = world
         self._pose_provider = pose_provider
         self._T_hand_cam = pin.SE3(T_hand_cam)
@@ -524,13 +549,16 @@ class SimCamera:
         Raises :class:`~cvfd.errors.CameraError` when a dropped frame is injected."""
         t_s = float(self._clock())
         if self._faults.drop_probability > 0.0 and self._fault_rng.random() < self._faults.drop_probability:
-            raise CameraError(f"camera: frame didn't arrive within {FRAME_TIMEOUT_MS} ms (timed out); "
-                              "retry the capture, and if it keeps happening check the camera's USB cable")
+            raise CameraError(
+                f"camera: frame didn't arrive within {FRAME_TIMEOUT_MS} ms (timed out); "
+                "retry the capture, and if it keeps happening check the camera's USB cable"
+            )
         scene = self._current_scene()
         hits = _cast(scene, self._intrinsics, self.pose())
         cfg = self._config
-        color = _render_color(scene, hits, self._inverse_ray_length, cfg.ambient, self._rng if cfg.noise else None,
-                              cfg.color_noise_std)
+        color = _render_color(
+            scene, hits, self._inverse_ray_length, cfg.ambient, self._rng if cfg.noise else None, cfg.color_noise_std
+        )
         if cfg.noise:
             depth = _noisy_depth(cfg, hits.depth_m, self._rng)
             missing = _dropout_mask(cfg, scene, hits, self._rng)

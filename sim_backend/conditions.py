@@ -61,8 +61,10 @@ def panel_arrival(c: SimConditions) -> PanelArrival:
 def mount_error_pose(c: SimConditions) -> pin.SE3:
     """``T_error``: the camera's true frame in its calibrated one (translation m and
     rotation vector deg of ``c``, both in the calibrated camera frame)."""
-    return pin.SE3(pin.exp3(np.radians(np.asarray(c.camera_mount_error_deg, dtype=float))),
-                   np.asarray(c.camera_mount_error_m, dtype=float))
+    return pin.SE3(
+        pin.exp3(np.radians(np.asarray(c.camera_mount_error_deg, dtype=float))),
+        np.asarray(c.camera_mount_error_m, dtype=float),
+    )
 
 
 @dataclass
@@ -143,8 +145,9 @@ class CellConditions:
         for name in doomed:
             self.gripper.lose(name, T_base_hand * held[name])
             # It was not in the hand after t_drop: it touched nothing as a held object.
-            record.held_contacts[:] = [h for h in record.held_contacts
-                                       if not (h.held_object == name and h.t_s > t_drop + 1e-9)]
+            record.held_contacts[:] = [
+                h for h in record.held_contacts if not (h.held_object == name and h.t_s > t_drop + 1e-9)
+            ]
             self.drops.append((t_drop, name))
         self._doomed.clear()
 

@@ -75,9 +75,13 @@ class Layout:
         pass between the tray's pods where the standard ones do."""
         dl = max(fingers.extra_length_m, 0.0)
         dt = max(fingers.extra_thickness_m, 0.0)
-        return replace(self, open_width_m=self.open_width_m - 2.0 * dt, insertion_depth_m=self.insertion_depth_m - dl,
-                       stem_grip_depth_m=self.stem_grip_depth_m - dl,
-                       pod_grip_below_top_m=self.pod_grip_below_top_m - dl)
+        return replace(
+            self,
+            open_width_m=self.open_width_m - 2.0 * dt,
+            insertion_depth_m=self.insertion_depth_m - dl,
+            stem_grip_depth_m=self.stem_grip_depth_m - dl,
+            pod_grip_below_top_m=self.pod_grip_below_top_m - dl,
+        )
 
     def slot_pose(self, y_m: float, z_m: float, yaw_rad: float = 0.0) -> pin.SE3:
         """``T_base_slot`` of a slot of the panel at lateral ``y_m`` and height ``z_m``."""
@@ -149,8 +153,13 @@ def _minimum_jerk(u: np.ndarray) -> np.ndarray:
 class Farmer:
     """Gives demonstrations on the kinematic Panda model."""
 
-    def __init__(self, model: PandaModel | None = None, layout: Layout = Layout(), style: FarmerStyle = FarmerStyle(),
-                 seed: int = 0):
+    def __init__(
+        self,
+        model: PandaModel | None = None,
+        layout: Layout = Layout(),
+        style: FarmerStyle = FarmerStyle(),
+        seed: int = 0,
+    ):
         self.model = model or PandaModel()
         self.layout = layout
         self.style = style
@@ -316,6 +325,11 @@ class Farmer:
         q_all = np.vstack(q_rows)
         t = np.arange(len(q_all)) * dt
         return Demonstration(
-            t=t, T_base_tcp=tuple(self.model.fk(qk) for qk in q_all), task=task, kind=kind, q=q_all,
-            gripper_width=np.concatenate(w_rows), metadata={"source": "sim_backend.farmer"},
+            t=t,
+            T_base_tcp=tuple(self.model.fk(qk) for qk in q_all),
+            task=task,
+            kind=kind,
+            q=q_all,
+            gripper_width=np.concatenate(w_rows),
+            metadata={"source": "sim_backend.farmer"},
         )

@@ -145,23 +145,41 @@ class FaultInjector:
         candidates: list[InjectedFault] = []
         t_end_s = t_start_s + duration_s
         if cfg.reflex_at_s is not None and not self._reflex_at_fired and cfg.reflex_at_s <= t_end_s:
-            candidates.append(InjectedFault(
-                max(0.0, cfg.reflex_at_s - t_start_s), cfg.reflex_kind,
-                f"injected {cfg.reflex_kind.value} reflex at t = {cfg.reflex_at_s:.3f} s", "reflex"))
+            candidates.append(
+                InjectedFault(
+                    max(0.0, cfg.reflex_at_s - t_start_s),
+                    cfg.reflex_kind,
+                    f"injected {cfg.reflex_kind.value} reflex at t = {cfg.reflex_at_s:.3f} s",
+                    "reflex",
+                )
+            )
         if cfg.comm_loss_at_s is not None and not self._comm_at_fired and cfg.comm_loss_at_s <= t_end_s:
-            candidates.append(InjectedFault(
-                max(0.0, cfg.comm_loss_at_s - t_start_s), FaultKind.COMMUNICATION,
-                f"injected loss of communication at t = {cfg.comm_loss_at_s:.3f} s", "comm"))
+            candidates.append(
+                InjectedFault(
+                    max(0.0, cfg.comm_loss_at_s - t_start_s),
+                    FaultKind.COMMUNICATION,
+                    f"injected loss of communication at t = {cfg.comm_loss_at_s:.3f} s",
+                    "comm",
+                )
+            )
         # Draw only for what is configured: a run without probabilistic faults consumes
         # nothing from the generator.
         if cfg.reflex_probability > 0.0 and self._rng_robot.random() < cfg.reflex_probability:
-            candidates.append(InjectedFault(
-                float(self._rng_robot.uniform(0.0, duration_s)), cfg.reflex_kind,
-                f"injected {cfg.reflex_kind.value} reflex (p = {cfg.reflex_probability:g} per execution)"))
+            candidates.append(
+                InjectedFault(
+                    float(self._rng_robot.uniform(0.0, duration_s)),
+                    cfg.reflex_kind,
+                    f"injected {cfg.reflex_kind.value} reflex (p = {cfg.reflex_probability:g} per execution)",
+                )
+            )
         if cfg.comm_loss_probability > 0.0 and self._rng_robot.random() < cfg.comm_loss_probability:
-            candidates.append(InjectedFault(
-                float(self._rng_robot.uniform(0.0, duration_s)), FaultKind.COMMUNICATION,
-                f"injected loss of communication (p = {cfg.comm_loss_probability:g} per execution)"))
+            candidates.append(
+                InjectedFault(
+                    float(self._rng_robot.uniform(0.0, duration_s)),
+                    FaultKind.COMMUNICATION,
+                    f"injected loss of communication (p = {cfg.comm_loss_probability:g} per execution)",
+                )
+            )
         if not candidates:
             return None
         fault = min(candidates, key=lambda c: c.after_s)

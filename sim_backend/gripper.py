@@ -134,10 +134,17 @@ class SimGripper:
             what = ", ".join(repr(o[0].name) for o in objects) or ", ".join(repr(n) for n in self._held)
             raise GripperError(
                 f"the fingers stopped at {stop * 1e3:.1f} mm on {what} before reaching {width_m * 1e3:.1f} mm; "
-                "use grasp() to hold an object.")
+                "use grasp() to hold an object."
+            )
 
-    def grasp(self, width_m: float, speed_m_s: float = 0.05, force_n: float = 20.0,
-              epsilon_inner_m: float = 0.005, epsilon_outer_m: float = 0.005) -> GraspResult:
+    def grasp(
+        self,
+        width_m: float,
+        speed_m_s: float = 0.05,
+        force_n: float = 20.0,
+        epsilon_inner_m: float = 0.005,
+        epsilon_outer_m: float = 0.005,
+    ) -> GraspResult:
         """Close until the fingers touch what lies between them (module doc)."""
         self._check_width(width_m)
         self._check_speed(speed_m_s)
@@ -200,7 +207,9 @@ class SimGripper:
 
     def _check_width(self, width_m: float) -> None:
         if not 0.0 <= width_m <= MAX_FINGER_WIDTH_M:
-            raise GripperError(f"gripper width must be in [0, {MAX_FINGER_WIDTH_M * 1e3:g}] mm, got {width_m * 1e3:.1f} mm")
+            raise GripperError(
+                f"gripper width must be in [0, {MAX_FINGER_WIDTH_M * 1e3:g}] mm, got {width_m * 1e3:.1f} mm"
+            )
 
     def _check_speed(self, speed_m_s: float) -> None:
         if not 0.0 < speed_m_s <= MAX_SPEED_M_S:
@@ -235,8 +244,9 @@ class SimGripper:
         for obj in self.robot.world.objects.values():
             if obj.kind not in self.graspable_kinds:
                 continue
-            extent = _extent_in_pads(obj, T_hand_base @ obj.T_base_obj.homogeneous, opening_m, self._fingers,
-                                     self._pad_planes)
+            extent = _extent_in_pads(
+                obj, T_hand_base @ obj.T_base_obj.homogeneous, opening_m, self._fingers, self._pad_planes
+            )
             if extent is not None:
                 out.append((obj, *extent))
         return out
@@ -254,8 +264,9 @@ class SimGripper:
             listener(self._held)
 
 
-def _extent_in_pads(obj: WorldObject, T_hand_obj: np.ndarray, opening_m: float, fingers: FingerGeometry,
-                    pad_planes) -> tuple[float, float] | None:
+def _extent_in_pads(
+    obj: WorldObject, T_hand_obj: np.ndarray, opening_m: float, fingers: FingerGeometry, pad_planes
+) -> tuple[float, float] | None:
     """``(y_lo, y_hi)`` (m, hand frame) of the part of ``obj``'s mesh inside the finger
     pad region of ``fingers`` (bounded by ``pad_planes``), if it lies within the opening
     ``opening_m``; None if no part of it is there, or it reaches past a finger (the
@@ -264,8 +275,7 @@ def _extent_in_pads(obj: WorldObject, T_hand_obj: np.ndarray, opening_m: float, 
     lo, hi = V.min(axis=0), V.max(axis=0)
     reach_y = opening_m / 2.0 + fingers.pad_thickness_m
     hx, (z_min, z_max) = fingers.pad_half_x_m, fingers.pad_z_range_m
-    if (hi[0] < -hx or lo[0] > hx or hi[2] < z_min or lo[2] > z_max
-            or hi[1] < -reach_y or lo[1] > reach_y):
+    if hi[0] < -hx or lo[0] > hx or hi[2] < z_min or lo[2] > z_max or hi[1] < -reach_y or lo[1] > reach_y:
         return None
     # Clip the surface to x >= -hx, x <= hx, z >= z_min, z <= z_max (each plane keeps
     # the side its normal points to); the clipped triangles' vertices bound the part

@@ -57,12 +57,16 @@ class FingerGeometry:
     extra_thickness_m: float = 0.0
 
     def __post_init__(self) -> None:
-        for name, extra, half in (("extra_length_m", self.extra_length_m, TIP_HALF_EXTENTS_M[2]),
-                                  ("extra_thickness_m", self.extra_thickness_m, TIP_HALF_EXTENTS_M[1])):
+        for name, extra, half in (
+            ("extra_length_m", self.extra_length_m, TIP_HALF_EXTENTS_M[2]),
+            ("extra_thickness_m", self.extra_thickness_m, TIP_HALF_EXTENTS_M[1]),
+        ):
             if not np.isfinite(extra) or 2.0 * half + extra < MIN_TIP_SIZE_M or abs(extra) > 0.05:
-                raise ValueError(f"finger geometry: {name} = {extra * 1e3:g} mm leaves a tip of "
-                                 f"{(2.0 * half + extra) * 1e3:g} mm; keep it within "
-                                 f"[{(MIN_TIP_SIZE_M - 2.0 * half) * 1e3:g}, 50] mm")
+                raise ValueError(
+                    f"finger geometry: {name} = {extra * 1e3:g} mm leaves a tip of "
+                    f"{(2.0 * half + extra) * 1e3:g} mm; keep it within "
+                    f"[{(MIN_TIP_SIZE_M - 2.0 * half) * 1e3:g}, 50] mm"
+                )
 
     @property
     def is_standard(self) -> bool:
@@ -100,14 +104,20 @@ class FingerGeometry:
             if model.frames[g.parentFrame].name not in FINGER_LINKS or not _is_tip(g):
                 continue
             side = float(np.sign(g.placement.translation[1]))  # outward, away from the other finger
-            centre = np.array([0.0, side * (TIP_CENTRE_Y_M + self.extra_thickness_m / 2.0),
-                               TIP_CENTRE_Z_M + self.extra_length_m / 2.0])
+            centre = np.array(
+                [
+                    0.0,
+                    side * (TIP_CENTRE_Y_M + self.extra_thickness_m / 2.0),
+                    TIP_CENTRE_Z_M + self.extra_length_m / 2.0,
+                ]
+            )
             g.geometry = coal.Box(*(2.0 * half))
             g.placement = pin.SE3(g.placement.rotation, centre)
             resized += 1
         if resized != len(FINGER_LINKS):
-            raise ValueError(f"finger geometry: found {resized} fingertip boxes in the URDF, expected "
-                             f"{len(FINGER_LINKS)}")
+            raise ValueError(
+                f"finger geometry: found {resized} fingertip boxes in the URDF, expected {len(FINGER_LINKS)}"
+            )
         return resized
 
 

@@ -67,15 +67,19 @@ def _contact_failures(records: list[ExecutionRecord], slot_prefix: str) -> list[
     out = []
     for rec in records:
         for c in rec.contacts:
-            out.append(Failure.FINGER_HIT_SLOT if "finger" in c.robot_part and ("collar" in c.world_object or "tube" in c.world_object)
-                       else Failure.ARM_HIT_CELL)
+            out.append(
+                Failure.FINGER_HIT_SLOT
+                if "finger" in c.robot_part and ("collar" in c.world_object or "tube" in c.world_object)
+                else Failure.ARM_HIT_CELL
+            )
         if rec.fault is not None and not rec.contacts:
             out.append(Failure.ROBOT_FAULT)
     return out
 
 
-def judge_transplant(physics: CellPhysics, slot_id: SlotId, pod: str, records: list[ExecutionRecord],
-                     config: JudgeConfig = JudgeConfig()) -> Verdict:
+def judge_transplant(
+    physics: CellPhysics, slot_id: SlotId, pod: str, records: list[ExecutionRecord], config: JudgeConfig = JudgeConfig()
+) -> Verdict:
     """Verdict on a transplant of ``pod`` into ``slot_id``; ``records``: the robot's
     executions during the task."""
     world = physics.workcell.world
@@ -115,8 +119,9 @@ def _caught_neighbours(physics: CellPhysics, T_base_hand: pin.SE3, own_stem: str
     return caught
 
 
-def judge_harvest(physics: CellPhysics, slot_id: SlotId, records: list[ExecutionRecord],
-                  config: JudgeConfig = JudgeConfig()) -> Verdict:
+def judge_harvest(
+    physics: CellPhysics, slot_id: SlotId, records: list[ExecutionRecord], config: JudgeConfig = JudgeConfig()
+) -> Verdict:
     """Verdict on harvesting the plant of ``slot_id``; ``records``: the robot's
     executions during the task."""
     wc = physics.workcell
@@ -148,8 +153,13 @@ def judge_harvest(physics: CellPhysics, slot_id: SlotId, records: list[Execution
     return Verdict(not failures, tuple(failures), details)
 
 
-def _pull_deviation(physics: CellPhysics, records: list[ExecutionRecord], T_base_slot: pin.SE3,
-                    T_hand_stem_at_grasp: pin.SE3, collar_length_m: float) -> float:
+def _pull_deviation(
+    physics: CellPhysics,
+    records: list[ExecutionRecord],
+    T_base_slot: pin.SE3,
+    T_hand_stem_at_grasp: pin.SE3,
+    collar_length_m: float,
+) -> float:
     """Largest distance (m) of the stem's origin (at the mouth when planted) from the
     slot axis while it is still within the collar, over the executions after the grasp;
     ``T_hand_stem_at_grasp``: the stem in the hand frame when the fingers closed."""

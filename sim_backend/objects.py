@@ -52,17 +52,23 @@ POD_SEATED_DEPTH_M = 0.02
 POD_COLOUR = (0.45, 0.30, 0.18)  # coir / peat
 
 
-def pod_mesh(top_width_m: float = POD_TOP_WIDTH_M, bottom_width_m: float = POD_BOTTOM_WIDTH_M,
-             height_m: float = POD_HEIGHT_M) -> trimesh.Trimesh:
+def pod_mesh(
+    top_width_m: float = POD_TOP_WIDTH_M, bottom_width_m: float = POD_BOTTOM_WIDTH_M, height_m: float = POD_HEIGHT_M
+) -> trimesh.Trimesh:
     """A square frustum in the pod frame: top face (``top_width_m`` square) at z = 0,
     bottom (``bottom_width_m``) at z = -``height_m``; sides along the frame's x and y."""
     if not 0.0 < bottom_width_m <= top_width_m or not height_m > 0.0:
-        raise DataError(f"pod: need 0 < bottom width <= top width and height > 0, got "
-                        f"{bottom_width_m}, {top_width_m}, {height_m}")
+        raise DataError(
+            f"pod: need 0 < bottom width <= top width and height > 0, got {bottom_width_m}, {top_width_m}, {height_m}"
+        )
     # A profile revolved in 4 sections is a square frustum; radii are half-diagonals.
     half_diagonal = 1.0 / math.sqrt(2.0)
-    profile = [[0.0, -height_m], [bottom_width_m * half_diagonal, -height_m],
-               [top_width_m * half_diagonal, 0.0], [0.0, 0.0]]
+    profile = [
+        [0.0, -height_m],
+        [bottom_width_m * half_diagonal, -height_m],
+        [top_width_m * half_diagonal, 0.0],
+        [0.0, 0.0],
+    ]
     mesh = revolve(profile, sections=4)
     # revolve puts the corners on the axes; turn by 45 deg to put the faces there.
     mesh.apply_transform(pin.SE3(pin.utils.rotate("z", math.pi / 4), np.zeros(3)).homogeneous)
@@ -153,8 +159,9 @@ class SaplingTray:
         if not self.pod_offsets_m:
             self.pod_offsets_m = [np.zeros(2) for _ in range(self.rows * self.cols)]
         if len(self.pod_offsets_m) != self.rows * self.cols:
-            raise DataError(f"sapling tray: pod_offsets_m has {len(self.pod_offsets_m)} cells, "
-                            f"expected {self.rows * self.cols}")
+            raise DataError(
+                f"sapling tray: pod_offsets_m has {len(self.pod_offsets_m)} cells, expected {self.rows * self.cols}"
+            )
 
     @property
     def n_cells(self) -> int:
@@ -168,8 +175,9 @@ class SaplingTray:
         """(3,) position of cell ``index``'s pod top in the tray frame (m)."""
         self._check(index)
         row, col = divmod(index, self.cols)
-        return np.array([(row - (self.rows - 1) / 2) * self.pitch_x_m,
-                         (col - (self.cols - 1) / 2) * self.pitch_y_m, 0.0])
+        return np.array(
+            [(row - (self.rows - 1) / 2) * self.pitch_x_m, (col - (self.cols - 1) / 2) * self.pitch_y_m, 0.0]
+        )
 
     def cell_pose(self, index: int) -> pin.SE3:
         """``T_base_pod`` of a pod sitting in the middle of cell ``index``'s pocket (what
@@ -245,8 +253,11 @@ class SaplingTray:
 
     def add_to_world(self, world: World) -> list[WorldObject]:
         """Add the tray (kind ``sapling_tray``) and a pod (kind ``pod``) per occupied cell."""
-        added = [world.add(WorldObject(self.name, "sapling_tray", self.mesh(), pin.SE3(self.T_base_tray),
-                                       SAPLING_TRAY_COLOUR))]
+        added = [
+            world.add(
+                WorldObject(self.name, "sapling_tray", self.mesh(), pin.SE3(self.T_base_tray), SAPLING_TRAY_COLOUR)
+            )
+        ]
         added += [world.add(make_pod(self.pod_name(i), T)) for i, T in self.pod_poses().items()]
         return added
 
@@ -258,8 +269,9 @@ COLLECTION_TRAY_COLOUR = (0.20, 0.35, 0.65)
 TABLE_COLOUR = (0.55, 0.50, 0.45)
 
 
-def collection_tray_mesh(extents_m: tuple[float, float, float],
-                         wall_m: float = COLLECTION_TRAY_WALL_M) -> trimesh.Trimesh:
+def collection_tray_mesh(
+    extents_m: tuple[float, float, float], wall_m: float = COLLECTION_TRAY_WALL_M
+) -> trimesh.Trimesh:
     """An open box, frame at the centre of its opening (z up): outer ``extents_m``
     (x, y, depth) in m, walls and floor ``wall_m`` thick."""
     ex, ey, depth = extents_m
@@ -273,15 +285,21 @@ def collection_tray_mesh(extents_m: tuple[float, float, float],
     return trimesh.boolean.difference([outer, inner], engine="manifold")
 
 
-def make_collection_tray(T_base_tray: pin.SE3, extents_m: tuple[float, float, float] = _CELL.collection_tray_extents_m,
-                         name: str = "collection_tray", wall_m: float = COLLECTION_TRAY_WALL_M) -> WorldObject:
+def make_collection_tray(
+    T_base_tray: pin.SE3,
+    extents_m: tuple[float, float, float] = _CELL.collection_tray_extents_m,
+    name: str = "collection_tray",
+    wall_m: float = COLLECTION_TRAY_WALL_M,
+) -> WorldObject:
     """The collection tray (kind ``tray``) at ``T_base_tray`` (centre of the opening)."""
-    return WorldObject(name, "tray", collection_tray_mesh(extents_m, wall_m), pin.SE3(T_base_tray),
-                       COLLECTION_TRAY_COLOUR)
+    return WorldObject(
+        name, "tray", collection_tray_mesh(extents_m, wall_m), pin.SE3(T_base_tray), COLLECTION_TRAY_COLOUR
+    )
 
 
-def make_table(T_base_table: pin.SE3, extents_m: tuple[float, float, float] = _CELL.table_extents_m,
-               name: str = "table") -> WorldObject:
+def make_table(
+    T_base_table: pin.SE3, extents_m: tuple[float, float, float] = _CELL.table_extents_m, name: str = "table"
+) -> WorldObject:
     """A table (kind ``table``): a box of ``extents_m`` (m) whose top face is centred at
     ``T_base_table``. The robot's base link stands on it: the collision reflex must
     skip the pair (base link, table)."""
@@ -366,12 +384,16 @@ def stem_mesh(growth: float, shape: PlantShape = PlantShape()) -> trimesh.Trimes
     ``+stem_root_depth_m`` (inside the mouth) out to the stem's tip at -length."""
     g = _check_growth(growth)
     tip = -_lerp(shape.stem_length_sapling_m, shape.stem_length_grown_m, g)
-    return cylinder(radius=shape.stem_diameter_m / 2, segment=[[0.0, 0.0, shape.stem_root_depth_m], [0.0, 0.0, tip]],
-                    sections=STEM_SECTIONS)
+    return cylinder(
+        radius=shape.stem_diameter_m / 2,
+        segment=[[0.0, 0.0, shape.stem_root_depth_m], [0.0, 0.0, tip]],
+        sections=STEM_SECTIONS,
+    )
 
 
-def foliage_mesh(growth: float, up_in_plant: np.ndarray, shape: PlantShape = PlantShape(),
-                 rng: np.random.Generator | None = None) -> trimesh.Trimesh:
+def foliage_mesh(
+    growth: float, up_in_plant: np.ndarray, shape: PlantShape = PlantShape(), rng: np.random.Generator | None = None
+) -> trimesh.Trimesh:
     """The foliage in the plant (slot) frame: the union of a flattened central lobe
     above the stem's tip and five side lobes (left, right, up, front, front-down),
     spread in the world's horizontal (``up_in_plant``: the base's z in the plant frame).
@@ -407,8 +429,14 @@ def foliage_mesh(growth: float, up_in_plant: np.ndarray, shape: PlantShape = Pla
     return trimesh.boolean.union(lobes, engine="manifold")
 
 
-def add_plant(world: World, T_base_slot: pin.SE3, growth: float, name: str = "plant",
-              shape: PlantShape = PlantShape(), rng: np.random.Generator | None = None) -> Plant:
+def add_plant(
+    world: World,
+    T_base_slot: pin.SE3,
+    growth: float,
+    name: str = "plant",
+    shape: PlantShape = PlantShape(),
+    rng: np.random.Generator | None = None,
+) -> Plant:
     """Add a plant growing out of the slot at ``T_base_slot``: ``{name}/stem`` (kind
     ``stem``, collides) and ``{name}/foliage`` (kind ``foliage``, does not collide: it
     bends), both in the plant frame = ``T_base_slot``. ``growth`` in [0, 1]."""
@@ -416,15 +444,17 @@ def add_plant(world: World, T_base_slot: pin.SE3, growth: float, name: str = "pl
     T = pin.SE3(T_base_slot)
     up = T.rotation.T @ np.array([0.0, 0.0, 1.0])
     stem = WorldObject(f"{name}/stem", "stem", stem_mesh(g, shape), T, STEM_COLOUR, collides=True)
-    foliage = WorldObject(f"{name}/foliage", "foliage", foliage_mesh(g, up, shape, rng), pin.SE3(T), FOLIAGE_COLOUR,
-                          collides=False)
+    foliage = WorldObject(
+        f"{name}/foliage", "foliage", foliage_mesh(g, up, shape, rng), pin.SE3(T), FOLIAGE_COLOUR, collides=False
+    )
     world.add(stem)
     world.add(foliage)
     return Plant(stem.name, foliage.name, g, pin.SE3(T))
 
 
-def regrow_plant(world: World, plant: Plant, growth: float, shape: PlantShape = PlantShape(),
-                 rng: np.random.Generator | None = None) -> Plant:
+def regrow_plant(
+    world: World, plant: Plant, growth: float, shape: PlantShape = PlantShape(), rng: np.random.Generator | None = None
+) -> Plant:
     """Replace ``plant``'s meshes by those of ``growth``, where its objects now are."""
     g = _check_growth(growth)
     stem, foliage = world.objects[plant.stem_name], world.objects[plant.foliage_name]
@@ -432,6 +462,7 @@ def regrow_plant(world: World, plant: Plant, growth: float, shape: PlantShape = 
     for old, mesh in ((stem, stem_mesh(g, shape)), (foliage, foliage_mesh(g, up, shape, rng))):
         world.remove(old.name)
         # A new object, so that no cached collision geometry of the old mesh survives.
-        world.add(WorldObject(old.name, old.kind, mesh, pin.SE3(old.T_base_obj), old.colour, old.collides,
-                              old.attached_to))
+        world.add(
+            WorldObject(old.name, old.kind, mesh, pin.SE3(old.T_base_obj), old.colour, old.collides, old.attached_to)
+        )
     return Plant(plant.stem_name, plant.foliage_name, g, plant.T_base_plant)

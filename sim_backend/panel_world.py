@@ -77,8 +77,14 @@ class PanelArrival:
     clip_sigmas: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("position_error_m", "yaw_error_rad", "tube_spacing_sigma_m", "slot_height_sigma_m",
-                     "slot_angle_sigma_rad", "slot_azimuth_sigma_rad"):
+        for name in (
+            "position_error_m",
+            "yaw_error_rad",
+            "tube_spacing_sigma_m",
+            "slot_height_sigma_m",
+            "slot_angle_sigma_rad",
+            "slot_azimuth_sigma_rad",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"panel arrival: {name} must be a finite number >= 0, got {value}")
@@ -201,8 +207,11 @@ def _hole_cutter(tube: TubeSpec, T_tube_slot: pin.SE3) -> trimesh.Trimesh:
     r_out = tube.outer_diameter_m / 2
     # From the mouth past the plane of the tube's axis (where the half-space clips it).
     reach = tube.collar_length_m + 2 * r_out / math.cos(slot_axis_angle_rad(T_tube_slot))
-    bore = cylinder(radius=tube.slot_diameter_m / 2, sections=SLOT_SECTIONS,
-                    segment=[[0.0, 0.0, -BOOLEAN_OVERLAP_M], [0.0, 0.0, reach]])
+    bore = cylinder(
+        radius=tube.slot_diameter_m / 2,
+        sections=SLOT_SECTIONS,
+        segment=[[0.0, 0.0, -BOOLEAN_OVERLAP_M], [0.0, 0.0, reach]],
+    )
     bore.apply_transform(T_tube_slot.homogeneous)
     # The tube's front half-space (x < 0), turned with the slot's azimuth.
     depth = r_out + BOOLEAN_OVERLAP_M
@@ -235,8 +244,11 @@ def collar_mesh(tube: TubeSpec, T_tube_slot: pin.SE3) -> trimesh.Trimesh:
     # cut away), near enough that it does not come out of the tube again.
     far = tube.collar_length_m + r_collar * math.tan(angle) + tube.wall_thickness_m
     outer = cylinder(radius=r_collar, segment=[[0.0, 0.0, 0.0], [0.0, 0.0, far]], sections=SLOT_SECTIONS)
-    bore = cylinder(radius=tube.slot_diameter_m / 2, sections=SLOT_SECTIONS,
-                    segment=[[0.0, 0.0, -BOOLEAN_OVERLAP_M], [0.0, 0.0, far + BOOLEAN_OVERLAP_M]])
+    bore = cylinder(
+        radius=tube.slot_diameter_m / 2,
+        sections=SLOT_SECTIONS,
+        segment=[[0.0, 0.0, -BOOLEAN_OVERLAP_M], [0.0, 0.0, far + BOOLEAN_OVERLAP_M]],
+    )
     solid = _tube_solid(tube, tube.outer_diameter_m / 2, BOOLEAN_OVERLAP_M)
     solid.apply_transform(T_tube_slot.inverse().homogeneous)
     return trimesh.boolean.difference([outer, bore, solid], engine="manifold")
@@ -257,12 +269,24 @@ def add_panel_to_world(world: World, truth: PanelTruth) -> list[WorldObject]:
     added = []
     for i, tube in enumerate(truth.spec.tubes):
         poses = [truth.slots[(i, j)].T_tube_slot for j in range(tube.n_slots)]
-        added.append(world.add(WorldObject(tube_name(i), "tube", tube_mesh(tube, poses),
-                                           pin.SE3(truth.T_base_tube[i]), TUBE_COLOUR)))
+        added.append(
+            world.add(
+                WorldObject(tube_name(i), "tube", tube_mesh(tube, poses), pin.SE3(truth.T_base_tube[i]), TUBE_COLOUR)
+            )
+        )
         for j in range(tube.n_slots):
             s = truth.slots[(i, j)]
-            added.append(world.add(WorldObject(collar_name((i, j)), "collar", collar_mesh(tube, s.T_tube_slot),
-                                               pin.SE3(s.T_base_slot), COLLAR_COLOUR)))
+            added.append(
+                world.add(
+                    WorldObject(
+                        collar_name((i, j)),
+                        "collar",
+                        collar_mesh(tube, s.T_tube_slot),
+                        pin.SE3(s.T_base_slot),
+                        COLLAR_COLOUR,
+                    )
+                )
+            )
     return added
 
 

@@ -131,11 +131,20 @@ class CellPhysics:
         clearance = r_bore - half_diagonal - self.rule.clearance_margin_m
         radial = float(np.hypot(p_bottom[0], p_bottom[1]))
         insertion = float(p_bottom[2])
-        check = {"slot": sid, "insertion_m": insertion, "axis_error_rad": axis_error,
-                 "radial_offset_m": radial, "clearance_m": clearance}
+        check = {
+            "slot": sid,
+            "insertion_m": insertion,
+            "axis_error_rad": axis_error,
+            "radial_offset_m": radial,
+            "clearance_m": clearance,
+        }
         self.pod_checks[pod] = check
         self.seated.pop(pod, None)
-        if insertion >= self.rule.min_insertion_m and axis_error <= self.rule.max_axis_error_rad and radial <= clearance:
+        if (
+            insertion >= self.rule.min_insertion_m
+            and axis_error <= self.rule.max_axis_error_rad
+            and radial <= clearance
+        ):
             world.move(pod, T_slot * T_slot_pod_seated())
             self.seated[pod] = sid
             check["rest"] = "seated"
@@ -202,8 +211,10 @@ class CellPhysics:
         p = T_tray.actInv(world.objects[stem].T_base_obj.translation)
         if abs(p[0]) < extents[0] / 2 and abs(p[1]) < extents[1] / 2 and p[2] > -extents[2]:
             floor = T_tray.translation[2] - extents[2]
-            lowest = min(world.objects[n].mesh.copy().apply_transform(world.objects[n].T_base_obj.homogeneous).bounds[0][2]
-                         for n in parts)
+            lowest = min(
+                world.objects[n].mesh.copy().apply_transform(world.objects[n].T_base_obj.homogeneous).bounds[0][2]
+                for n in parts
+            )
             drop = pin.SE3(np.eye(3), np.array([0.0, 0.0, floor - lowest]))
             for n in parts:
                 world.move(n, drop * world.objects[n].T_base_obj)

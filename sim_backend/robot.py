@@ -203,7 +203,9 @@ class SimRobot:
         if self._mode is RobotMode.OFFLINE:
             raise CommunicationError(
                 "no connection to the robot: its state is unknown. Check the network cable and "
-                "the robot's controller, then call recover().", kind=FaultKind.COMMUNICATION.value)
+                "the robot's controller, then call recover().",
+                kind=FaultKind.COMMUNICATION.value,
+            )
         return JointState(t_s=self.clock.now_s, q=self._q.copy(), dq=self._dq.copy(), mode=self._mode)
 
     def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
@@ -214,7 +216,8 @@ class SimRobot:
         if abs(trajectory.period_s - CONTROL_PERIOD_S) > 1e-12:
             raise DataError(
                 f"the Panda takes commands every {CONTROL_PERIOD_S * 1e3:g} ms; this trajectory is sampled every "
-                f"{trajectory.period_s * 1e3:g} ms. Resample it with JointTrajectory.from_trajectory().")
+                f"{trajectory.period_s * 1e3:g} ms. Resample it with JointTrajectory.from_trajectory()."
+            )
         t0 = self.clock.now_s
         refusal = self._refusal(trajectory)
         if refusal is not None:
@@ -283,7 +286,8 @@ class SimRobot:
             if self._user_stop_engaged:
                 raise UserStopError(
                     "the user stop is engaged: release it (turn the button) before recovering.",
-                    kind=FaultKind.USER_STOP.value)
+                    kind=FaultKind.USER_STOP.value,
+                )
             self._mode = RobotMode.IDLE
         elif self._mode is RobotMode.OFFLINE:
             self.clock.advance(self.faults.config.reconnect_s)
@@ -458,8 +462,9 @@ class SimRobot:
         """Held objects follow the hand (the collision checks' world snapshot stays valid)."""
         self._collision.move_held(self.world, T_base_hand, self._attached)
 
-    def _check(self, q: np.ndarray, t_s: float, bodies: Bodies,
-               held_log: list[HeldContact]) -> tuple[list[Contact], np.ndarray]:
+    def _check(
+        self, q: np.ndarray, t_s: float, bodies: Bodies, held_log: list[HeldContact]
+    ) -> tuple[list[Contact], np.ndarray]:
         """:meth:`ArmCollision.check` of the arm at ``q`` (and what it holds) in this
         robot's world, fingers at the width the gripper set: the robot's contacts
         (empty: free) and the joint radii (7,) m for the motion bound of the next check."""
@@ -478,27 +483,54 @@ class SimRobot:
         cfg = self.config
         bodies = self._collision.bodies(self.world, self._attached)
         outcome = self._stream.follow(
-            stream, t0_s, lambda q, t_s, held_log: self._check(q, t_s, bodies, held_log),
-            cfg.collision_check_period_s, cfg.max_motion_per_check_m, cfg.real_time_factor)
+            stream,
+            t0_s,
+            lambda q, t_s, held_log: self._check(q, t_s, bodies, held_log),
+            cfg.collision_check_period_s,
+            cfg.max_motion_per_check_m,
+            cfg.real_time_factor,
+        )
         self._q = stream[outcome.at].copy()
         self._move_attached(self._placements(self._q)[1])
         return outcome
 
-    def _finish(self, kind: str, t0_s: float, q_passed: np.ndarray, outcome: FollowOutcome,
-                completed: bool, fault: RobotFault | None) -> ExecutionResult:
+    def _finish(
+        self,
+        kind: str,
+        t0_s: float,
+        q_passed: np.ndarray,
+        outcome: FollowOutcome,
+        completed: bool,
+        fault: RobotFault | None,
+    ) -> ExecutionResult:
         """Advance the clock over what was executed, log it, and report."""
         executed_s = outcome.at * CONTROL_PERIOD_S
         if kind == "execute":
             self.clock.advance(executed_s)
         # (guide_along's clock advance happens in _record.)
-        self.executions.append(ExecutionRecord(
-            kind=kind, t_start_s=t0_s, t_end_s=self.clock.now_s, q=q_passed, contacts=outcome.contacts,
-            held_contacts=outcome.held_contacts, completed=completed, fault=fault,
-            stop_requested_at=outcome.stop_requested_at, stopped_at=outcome.at if outcome.interrupted else None))
+        self.executions.append(
+            ExecutionRecord(
+                kind=kind,
+                t_start_s=t0_s,
+                t_end_s=self.clock.now_s,
+                q=q_passed,
+                contacts=outcome.contacts,
+                held_contacts=outcome.held_contacts,
+                completed=completed,
+                fault=fault,
+                stop_requested_at=outcome.stop_requested_at,
+                stopped_at=outcome.at if outcome.interrupted else None,
+            )
+        )
         # What the real arm's contact detection reports: a held object pressing on the world.
         felt = min((h.t_s for h in outcome.held_contacts), default=None)
-        return ExecutionResult(completed=completed, executed_s=executed_s, q_end=self._q.copy(), fault=fault,
-                               contact_at_s=None if felt is None else max(felt - t0_s, 0.0))
+        return ExecutionResult(
+            completed=completed,
+            executed_s=executed_s,
+            q_end=self._q.copy(),
+            fault=fault,
+            contact_at_s=None if felt is None else max(felt - t0_s, 0.0),
+        )
 
     def _record(self, q_passed: np.ndarray) -> None:
         """Guiding: append the passed samples (and the finger width) and let their time pass."""

@@ -133,9 +133,7 @@ class _ArmGeometry:
     """The collision geometry of links 1-7, hand and fingers, on the full model."""
 
     def __init__(self, model: pin.Model, geom_model: pin.GeometryModel):
-        keep = [
-            g for g in geom_model.geometryObjects if model.frames[g.parentFrame].name not in STATIC_LINKS
-        ]
+        keep = [g for g in geom_model.geometryObjects if model.frames[g.parentFrame].name not in STATIC_LINKS]
         self.link_names = [model.frames[g.parentFrame].name for g in keep]
         self.geometries = [g.geometry for g in keep]
         self.joint_ids = sorted({int(g.parentJoint) for g in keep})  # joints whose placement is read
@@ -227,8 +225,12 @@ class ArmCollision:
 
     def _collide(self, snapshot: _WorldSnapshot, geometry, T: np.ndarray, w: int) -> bool:
         self._res.clear()
-        return coal.collide(geometry, _coal_transform(T), snapshot.geometries[w], snapshot.transforms[w],
-                            self._req, self._res) > 0
+        return (
+            coal.collide(
+                geometry, _coal_transform(T), snapshot.geometries[w], snapshot.transforms[w], self._req, self._res
+            )
+            > 0
+        )
 
     def bodies(self, world: World, attached: dict[str, np.ndarray]) -> Bodies:
         """What moves with the arm for the collision checks: the arm's geometry and the
@@ -251,8 +253,15 @@ class ArmCollision:
             T_hand_held=np.array([attached[n] for n in names]),
         )
 
-    def check(self, world: World, q: np.ndarray, finger_width_m: float, t_s: float, bodies: Bodies,
-              held_log: list[HeldContact]) -> tuple[list[Contact], np.ndarray]:
+    def check(
+        self,
+        world: World,
+        q: np.ndarray,
+        finger_width_m: float,
+        t_s: float,
+        bodies: Bodies,
+        held_log: list[HeldContact],
+    ) -> tuple[list[Contact], np.ndarray]:
         """Test the arm at ``q`` (fingers ``finger_width_m`` apart, and what it holds)
         against ``world``; log the held objects' contacts.
 
@@ -322,8 +331,9 @@ def commands_within_bound(travel: np.ndarray, radius: np.ndarray, bound_m: float
     return int(fits[-1]) + 1 if len(fits) else 0
 
 
-def step_within_bound(q_from: np.ndarray, q_to: np.ndarray, radius: np.ndarray,
-                      bound_m: float) -> tuple[np.ndarray, bool]:
+def step_within_bound(
+    q_from: np.ndarray, q_to: np.ndarray, radius: np.ndarray, bound_m: float
+) -> tuple[np.ndarray, bool]:
     """For a command that moves more than ``bound_m``: the next configuration to check
     on the straight joint-space way from ``q_from`` to ``q_to`` (7,) rad, at most
     ``bound_m`` further (``radius`` measured at ``q_from``), and whether it is ``q_to``."""

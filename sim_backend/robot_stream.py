@@ -64,8 +64,15 @@ class StreamFollower:
                 self._stop_requested_at = self.progress
             self.interrupt.set()
 
-    def follow(self, stream: np.ndarray, t0_s: float, check: CollisionCheck, check_period_s: float,
-               max_motion_m: float, real_time_factor: float | None) -> FollowOutcome:
+    def follow(
+        self,
+        stream: np.ndarray,
+        t0_s: float,
+        check: CollisionCheck,
+        check_period_s: float,
+        max_motion_m: float,
+        real_time_factor: float | None,
+    ) -> FollowOutcome:
         """:meth:`_follow` with the stop bookkeeping: a stop requested before this
         point is forgotten (the interrupt is cleared), one requested while the stream
         runs is booked on it (``FollowOutcome.stop_requested_at``)."""
@@ -82,8 +89,15 @@ class StreamFollower:
         outcome.stop_requested_at = self._stop_requested_at
         return outcome
 
-    def _follow(self, stream: np.ndarray, t0_s: float, check: CollisionCheck, check_period_s: float,
-                max_motion_m: float, real_time_factor: float | None) -> FollowOutcome:
+    def _follow(
+        self,
+        stream: np.ndarray,
+        t0_s: float,
+        check: CollisionCheck,
+        check_period_s: float,
+        max_motion_m: float,
+        real_time_factor: float | None,
+    ) -> FollowOutcome:
         """Move the arm through ``stream`` (n, 7), one sample per control period from
         its first (the arm is there), checked by ``check`` at the start, then at most
         every ``check_period_s`` and before any point may have moved ``max_motion_m``

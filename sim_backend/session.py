@@ -52,10 +52,17 @@ class SimSession:
     last_recording: GuidingRecording | None = None
 
     @classmethod
-    def build(cls, spec: PanelSpec | str | Path | None = None, seed: int = 0, faults: FaultInjection | None = None,
-              camera_config: SimCameraConfig = SimCameraConfig(), T_hand_cam: pin.SE3 = DEFAULT_T_HAND_CAM,
-              real_time_factor: float | None = None, fingers: FingerGeometry = FingerGeometry(),
-              conditions: SimConditions = SimConditions()) -> "SimSession":
+    def build(
+        cls,
+        spec: PanelSpec | str | Path | None = None,
+        seed: int = 0,
+        faults: FaultInjection | None = None,
+        camera_config: SimCameraConfig = SimCameraConfig(),
+        T_hand_cam: pin.SE3 = DEFAULT_T_HAND_CAM,
+        real_time_factor: float | None = None,
+        fingers: FingerGeometry = FingerGeometry(),
+        conditions: SimConditions = SimConditions(),
+    ) -> "SimSession":
         """``real_time_factor``: None runs the arm as fast as the computer can; r paces
         it to the wall clock at r times real speed (see :class:`SimRobotConfig`);
         ``fingers``: the fingertips' size against the Franka Hand's; ``T_hand_cam``: the
@@ -63,15 +70,27 @@ class SimSession:
         wrong in the cell (``[hal.sim]``; the defaults are a realistic cell: the
         conveyor's and the panels' errors, pods scattered in their pockets, nothing
         knocked, slipping or dropped)."""
-        workcell = Workcell.build(spec, seed=seed, arrival=panel_arrival(conditions),
-                                  pod_position_sigma_m=conditions.pod_position_sigma_m)
+        workcell = Workcell.build(
+            spec, seed=seed, arrival=panel_arrival(conditions), pod_position_sigma_m=conditions.pod_position_sigma_m
+        )
         clock = SimClock()
-        robot = SimRobot(workcell.world, clock, faults,
-                         SimRobotConfig(real_time_factor=real_time_factor, fingers=fingers), q_start=Q_READY)
+        robot = SimRobot(
+            workcell.world,
+            clock,
+            faults,
+            SimRobotConfig(real_time_factor=real_time_factor, fingers=fingers),
+            q_start=Q_READY,
+        )
         # Open as wide as the farmer opens it: wider, thicker tips would touch the tray's pods.
         gripper = SimGripper(robot, width_m=Layout().for_fingers(fingers).open_width_m)
-        camera = SimCamera(workcell.world, robot.T_base_hand, T_hand_cam, camera_config,
-                           rng=np.random.default_rng(seed + 1), clock=lambda: clock.now_s)
+        camera = SimCamera(
+            workcell.world,
+            robot.T_base_hand,
+            T_hand_cam,
+            camera_config,
+            rng=np.random.default_rng(seed + 1),
+            clock=lambda: clock.now_s,
+        )
         physics = CellPhysics(workcell, robot, gripper)
         # After the physics: a grasp is recorded before the pod slips, a drop settles.
         cell = CellConditions(conditions, seed, robot, gripper, camera)
@@ -97,8 +116,15 @@ class SimSession:
         rec = farmer.guide(self.robot, self.gripper, farmer.transplant_strokes(T_pod, T_slot))
         self.last_recording = rec
         task = TaskInstance({"pod": T_pod, "slot": T_slot})
-        return demonstration_from_recording(rec.t, rec.q, rec.gripper_width_m, self.model, task, TaskKind.TRANSPLANT,
-                                            metadata={"source": "sim teach", "slot": list(slot_id)})
+        return demonstration_from_recording(
+            rec.t,
+            rec.q,
+            rec.gripper_width_m,
+            self.model,
+            task,
+            TaskKind.TRANSPLANT,
+            metadata={"source": "sim teach", "slot": list(slot_id)},
+        )
 
     def teach_harvest(self, slot_id: SlotId, farmer: Farmer | None = None) -> Demonstration:
         """The simulated farmer harvests the plant of ``slot_id`` in teach mode."""
@@ -107,5 +133,12 @@ class SimSession:
         rec = farmer.guide(self.robot, self.gripper, farmer.harvest_strokes(T_slot, T_tray))
         self.last_recording = rec
         task = TaskInstance({"slot": T_slot, "tray": T_tray})
-        return demonstration_from_recording(rec.t, rec.q, rec.gripper_width_m, self.model, task, TaskKind.HARVEST,
-                                            metadata={"source": "sim teach", "slot": list(slot_id)})
+        return demonstration_from_recording(
+            rec.t,
+            rec.q,
+            rec.gripper_width_m,
+            self.model,
+            task,
+            TaskKind.HARVEST,
+            metadata={"source": "sim teach", "slot": list(slot_id)},
+        )

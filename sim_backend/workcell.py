@@ -82,8 +82,9 @@ def check_board_plate(layout: "WorkcellLayout") -> WorldObject:
     assert layout.check_board is not None, "called only for a layout with a check board"
     board = BoardSpec.parse(layout.check_board)
     T_base_board = sim_board_pose(board, layout.check_board_centre_m, np.radians(layout.check_board_yaw_deg))
-    return board_plate(board, T_base_board, layout.check_board_centre_m[2] - layout.table_top_z_m,
-                       name=CHECK_BOARD_NAME)
+    return board_plate(
+        board, T_base_board, layout.check_board_centre_m[2] - layout.table_top_z_m, name=CHECK_BOARD_NAME
+    )
 
 
 def _translation(p) -> pin.SE3:
@@ -130,9 +131,16 @@ class Workcell:
     plant_shape: PlantShape = field(default_factory=PlantShape)
 
     @classmethod
-    def build(cls, spec: PanelSpec | str | Path | None = None, *, seed: int = 0,
-              rng: np.random.Generator | None = None, arrival: PanelArrival = PanelArrival(),
-              layout: WorkcellLayout = WorkcellLayout(), pod_position_sigma_m: float = 0.0) -> Workcell:
+    def build(
+        cls,
+        spec: PanelSpec | str | Path | None = None,
+        *,
+        seed: int = 0,
+        rng: np.random.Generator | None = None,
+        arrival: PanelArrival = PanelArrival(),
+        layout: WorkcellLayout = WorkcellLayout(),
+        pod_position_sigma_m: float = 0.0,
+    ) -> Workcell:
         """A workcell with a fresh panel arrival of ``spec`` (a spec, a spec file, or
         None for ``config/panels/default.toml``), drawn from ``rng`` (default:
         ``np.random.default_rng(seed)``), and a full sapling tray whose pods sit in their
@@ -149,10 +157,15 @@ class Workcell:
         L = layout
         table_pose = _translation([L.table_centre_xy_m[0], L.table_centre_xy_m[1], L.table_top_z_m])
         world.add(make_table(table_pose, L.table_extents_m))
-        tray = SaplingTray(_translation(L.sapling_tray_position_m), rows=L.sapling_rows, cols=L.sapling_cols,
-                           pitch_x_m=L.sapling_pitch_x_m, pitch_y_m=L.sapling_pitch_y_m,
-                           base_height_m=L.sapling_tray_position_m[2] - L.table_top_z_m,
-                           rim_m=L.sapling_tray_rim_m)
+        tray = SaplingTray(
+            _translation(L.sapling_tray_position_m),
+            rows=L.sapling_rows,
+            cols=L.sapling_cols,
+            pitch_x_m=L.sapling_pitch_x_m,
+            pitch_y_m=L.sapling_pitch_y_m,
+            base_height_m=L.sapling_tray_position_m[2] - L.table_top_z_m,
+            rim_m=L.sapling_tray_rim_m,
+        )
         tray.scatter_pods(pod_rng, pod_position_sigma_m)
         tray.add_to_world(world)
         T_collect = _translation(L.collection_tray_position_m)
@@ -193,8 +206,9 @@ class Workcell:
         its tubes, collars, seated pods and plants. Returns the new truth."""
         old = self.panel
         slots = {sid: replace(st, T_base_slot=T_shift * st.T_base_slot) for sid, st in old.slots.items()}
-        self.panel = PanelTruth(old.spec, T_shift * old.T_base_panel, tuple(T_shift * T for T in old.T_base_tube),
-                                slots)
+        self.panel = PanelTruth(
+            old.spec, T_shift * old.T_base_panel, tuple(T_shift * T for T in old.T_base_tube), slots
+        )
         moving = [tube_name(i) for i in range(len(old.spec.tubes))]
         moving += [collar_name(sid) for sid in old.slots]
         moving += list(self.pods_in_slots.values())

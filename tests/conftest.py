@@ -33,7 +33,9 @@ def taught(tmp_path_factory):
     path, saved, cell = teach_demonstration(tmp_path_factory.mktemp("teach"))
     try:
         facts = {
-            "path": path, "saved": saved, "state": cell.ws.machine.state,
+            "path": path,
+            "saved": saved,
+            "state": cell.ws.machine.state,
             "grasp_calls": cell.session.robot.faults._grasp_calls,
             "tray_taken": cell.ws.store.value("sapling_tray_taken"),
             "tasks": cell.ws.store.tasks(PANEL),
@@ -63,5 +65,3 @@ def make_cell(tmp_path, taught):
     yield make
     for c in cells:
         c.close()
-
-

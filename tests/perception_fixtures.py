@@ -28,8 +28,13 @@ def slot_prior(workcell: Workcell, slot_id: SlotId) -> SlotPrior:
     return prior_of(workcell.spec, slot_id)
 
 
-def view_pose(T_base_slot: pin.SE3, distance_m: float = 0.25, offset_m: tuple[float, float] = (0.0, 0.0),
-              tilt_rad: tuple[float, float] = (0.0, 0.0), roll_rad: float = 0.0) -> pin.SE3:
+def view_pose(
+    T_base_slot: pin.SE3,
+    distance_m: float = 0.25,
+    offset_m: tuple[float, float] = (0.0, 0.0),
+    tilt_rad: tuple[float, float] = (0.0, 0.0),
+    roll_rad: float = 0.0,
+) -> pin.SE3:
     """``T_base_cam`` (OpenCV camera frame): on the axis of ``T_base_slot``,
     ``distance_m`` before its mouth, shifted by ``offset_m`` (slot x, y), then turned
     about its own centre: ``tilt_rad`` about the camera's x and y, ``roll_rad`` about
@@ -39,12 +44,22 @@ def view_pose(T_base_slot: pin.SE3, distance_m: float = 0.25, offset_m: tuple[fl
     return T_base_slot * shift * pin.SE3(turn, np.zeros(3))
 
 
-def random_view(T_base_slot: pin.SE3, rng: np.random.Generator, distance_m: tuple[float, float] = (0.2, 0.3),
-                offset_m: float = 0.005, tilt_rad: float = math.radians(3.0)) -> pin.SE3:
+def random_view(
+    T_base_slot: pin.SE3,
+    rng: np.random.Generator,
+    distance_m: tuple[float, float] = (0.2, 0.3),
+    offset_m: float = 0.005,
+    tilt_rad: float = math.radians(3.0),
+) -> pin.SE3:
     """A view pose drawn around the slot's axis: distance uniform in ``distance_m``,
     offset and tilt uniform in +-``offset_m`` and +-``tilt_rad`` per axis, any roll."""
-    return view_pose(T_base_slot, float(rng.uniform(*distance_m)), tuple(rng.uniform(-offset_m, offset_m, 2)),
-                     tuple(rng.uniform(-tilt_rad, tilt_rad, 2)), float(rng.uniform(-math.pi, math.pi)))
+    return view_pose(
+        T_base_slot,
+        float(rng.uniform(*distance_m)),
+        tuple(rng.uniform(-offset_m, offset_m, 2)),
+        tuple(rng.uniform(-tilt_rad, tilt_rad, 2)),
+        float(rng.uniform(-math.pi, math.pi)),
+    )
 
 
 @dataclass
@@ -58,8 +73,13 @@ class Viewer:
 
     def __post_init__(self) -> None:
         self.T_base_cam = pin.SE3.Identity()
-        self.camera = SimCamera(self.workcell.world, lambda: self.T_base_cam, pin.SE3.Identity(),
-                                SimCameraConfig(noise=self.noise), rng=np.random.default_rng(self.seed))
+        self.camera = SimCamera(
+            self.workcell.world,
+            lambda: self.T_base_cam,
+            pin.SE3.Identity(),
+            SimCameraConfig(noise=self.noise),
+            rng=np.random.default_rng(self.seed),
+        )
 
     def capture(self, T_base_cam: pin.SE3) -> RgbdFrame:
         self.T_base_cam = pin.SE3(T_base_cam)
@@ -67,8 +87,11 @@ class Viewer:
 
     def observe(self, slot_id: SlotId, T_base_cam: pin.SE3, prior: SlotPrior | None = None) -> SlotObservation:
         """The observation of ``slot_id`` from ``T_base_cam`` (prior: the spec's)."""
-        return SlotObservation(self.capture(T_base_cam), pin.SE3(T_base_cam),
-                               prior if prior is not None else slot_prior(self.workcell, slot_id))
+        return SlotObservation(
+            self.capture(T_base_cam),
+            pin.SE3(T_base_cam),
+            prior if prior is not None else slot_prior(self.workcell, slot_id),
+        )
 
 
 def pose_errors(estimate: SlotEstimate | pin.SE3, T_true: pin.SE3) -> tuple[float, float]:

@@ -18,8 +18,14 @@ class ScrewPiece:
     pause_s: float = 0.0
 
 
-def screw_demo(g0: pin.SE3, pieces: list[ScrewPiece], rate_hz: float = 100.0, noise_m: float = 0.0,
-               noise_rad: float = 0.0, seed: int = 0) -> tuple[np.ndarray, list[pin.SE3], list[int]]:
+def screw_demo(
+    g0: pin.SE3,
+    pieces: list[ScrewPiece],
+    rate_hz: float = 100.0,
+    noise_m: float = 0.0,
+    noise_rad: float = 0.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, list[pin.SE3], list[int]]:
     """Timestamps (N,), poses, and the sample index where each piece ends.
 
     Each piece follows a minimum-jerk time law, then the hand rests ``pause_s``.

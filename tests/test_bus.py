@@ -54,8 +54,7 @@ def bus_pair():
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     rec = Recorder()
-    bus = Bus(BusConfig(prefix=PREFIX, listen=[endpoint], heartbeat_s=0.1), rec,
-              initial_status={"state": "booting"})
+    bus = Bus(BusConfig(prefix=PREFIX, listen=[endpoint], heartbeat_s=0.1), rec, initial_status={"state": "booting"})
     client = None
     try:
         client = BusClient(BusConfig(prefix=PREFIX, listen=[], connect=[endpoint]))
@@ -83,25 +82,29 @@ def test_valid_command_reaches_handler(bus_pair):
     rtt = time.perf_counter() - t0
     assert reply == {"ok": True, "accepted": "panel_arrival"}
     last = rec.commands[-1]
-    assert last == Command("panel_arrival", {"panel_id": "P-1", "spec": "std", "job": "transplant",
-                                             "slots": [(0, 1), (2, 3)]})
+    assert last == Command(
+        "panel_arrival", {"panel_id": "P-1", "spec": "std", "job": "transplant", "slots": [(0, 1), (2, 3)]}
+    )
     assert rtt < 1.0
     # no payload at all = {}
     assert client.request("pause", b"", timeout_s=2)["ok"] is True
 
 
-@pytest.mark.parametrize("name,payload,code", [
-    ("pause", os.urandom(256) + b"\xff", "not_json"),
-    ("pause", b"{not json", "not_json"),
-    ("pause", b"[1, 2]", "not_object"),
-    ("panel_arrival", {"panel_id": "P-1"}, "missing_field"),
-    ("panel_arrival", {"panel_id": "P 1!", "spec": "s", "job": "transplant", "slots": "all"}, "bad_value"),
-    ("panel_arrival", {"panel_id": "P1", "spec": "s", "job": "dance", "slots": "all"}, "bad_value"),
-    ("pause", {"force": True}, "unknown_field"),
-    ("pause", b" " + b"x" * (MAX_PAYLOAD_BYTES + 10), "too_large"),
-    ("panel_arrival", os.urandom(200_000), "too_large"),
-    ("launch_missiles", {}, "unknown_command"),
-])
+@pytest.mark.parametrize(
+    "name,payload,code",
+    [
+        ("pause", os.urandom(256) + b"\xff", "not_json"),
+        ("pause", b"{not json", "not_json"),
+        ("pause", b"[1, 2]", "not_object"),
+        ("panel_arrival", {"panel_id": "P-1"}, "missing_field"),
+        ("panel_arrival", {"panel_id": "P 1!", "spec": "s", "job": "transplant", "slots": "all"}, "bad_value"),
+        ("panel_arrival", {"panel_id": "P1", "spec": "s", "job": "dance", "slots": "all"}, "bad_value"),
+        ("pause", {"force": True}, "unknown_field"),
+        ("pause", b" " + b"x" * (MAX_PAYLOAD_BYTES + 10), "too_large"),
+        ("panel_arrival", os.urandom(200_000), "too_large"),
+        ("launch_missiles", {}, "unknown_command"),
+    ],
+)
 def test_malformed_commands_get_error_replies(bus_pair, name, payload, code):
     bus, client, rec, _ = bus_pair
     n = len(rec.commands)
@@ -171,8 +174,12 @@ def test_late_joiner_gets_current_status(bus_pair):
     late = BusClient(BusConfig(prefix=PREFIX, listen=[], connect=[endpoint]))
     try:
         assert wait_for(lambda: late.latest_status(timeout_s=0.5) is not None, 5.0)
-        assert late.latest_status(timeout_s=1) == {"state": "executing", "panel": "P-7",
-                                                   "slot": [1, 2], "progress": 0.5}
+        assert late.latest_status(timeout_s=1) == {
+            "state": "executing",
+            "panel": "P-7",
+            "slot": [1, 2],
+            "progress": 0.5,
+        }
     finally:
         late.close()
 
@@ -212,13 +219,28 @@ def test_request_without_daemon_times_out():
         assert e.value.code == "timeout"
 
 
-@pytest.mark.parametrize("kwargs", [
-    {"prefix": ""}, {"prefix": "cvf/*/ws0"}, {"prefix": "cvf//ws0"}, {"prefix": "/cvf"},
-    {"prefix": "cvf/**"}, {"prefix": "a/$b"}, {"mode": "router"}, {"listen": "tcp/1.2.3.4:1"},
-    {"heartbeat_s": 0}, {"heartbeat_s": True}, {"tls_cert": "c.pem"}, {"mode": "client"},
-    {"prefix": "cvf/site0/ws0\n"}, {"prefix": "cvf/site 0/ws0"},
-    {"log_refusals_burst": -1}, {"log_refusals_burst": 2.5}, {"log_refusals_interval_s": 0.1},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"prefix": ""},
+        {"prefix": "cvf/*/ws0"},
+        {"prefix": "cvf//ws0"},
+        {"prefix": "/cvf"},
+        {"prefix": "cvf/**"},
+        {"prefix": "a/$b"},
+        {"mode": "router"},
+        {"listen": "tcp/1.2.3.4:1"},
+        {"heartbeat_s": 0},
+        {"heartbeat_s": True},
+        {"tls_cert": "c.pem"},
+        {"mode": "client"},
+        {"prefix": "cvf/site0/ws0\n"},
+        {"prefix": "cvf/site 0/ws0"},
+        {"log_refusals_burst": -1},
+        {"log_refusals_burst": 2.5},
+        {"log_refusals_interval_s": 0.1},
+    ],
+)
 def test_config_validation(kwargs):
     with pytest.raises(ConfigError):
         BusConfig(**kwargs)
@@ -247,9 +269,16 @@ def test_zenoh_config_tls_and_acl(tmp_path):
       subjects: [{id: "conveyor", cert_common_names: ["conveyor"]}],
       policies: [{rules: ["cmd"], subjects: ["conveyor"]}],
     }""")
-    cfg = zenoh_config(BusConfig(mode="client", router_endpoints=["tls/router.farm:7447"],
-                                 tls_root_ca="/etc/cvfd/ca.pem", tls_cert="/etc/cvfd/ws0.pem",
-                                 tls_key="/etc/cvfd/ws0.key", access_control_file=str(acl)))
+    cfg = zenoh_config(
+        BusConfig(
+            mode="client",
+            router_endpoints=["tls/router.farm:7447"],
+            tls_root_ca="/etc/cvfd/ca.pem",
+            tls_cert="/etc/cvfd/ws0.pem",
+            tls_key="/etc/cvfd/ws0.key",
+            access_control_file=str(acl),
+        )
+    )
     get = lambda k: json.loads(cfg.get_json(k))  # noqa: E731
     assert get("mode") == "client"
     assert get("connect/endpoints") == ["tls/router.farm:7447"]
@@ -274,14 +303,17 @@ def test_zenoh_config_bad_acl(tmp_path):
 
 
 # --- the e-stop over the bus (issue 14.1) and the refusal log (issue 14.7) ---------------
-@pytest.mark.parametrize("payload, problem", [
-    ({"reason": "operator"}, None),
-    (b"null", "not_object"),
-    (b"[]", "not_object"),
-    (b"\xff\xfe\xfd", "not_json"),
-    (b" " * (MAX_PAYLOAD_BYTES + 100), "too_large"),
-    (b'{"n": ' + b"1" * 5000 + b"}", "bad_value"),
-])
+@pytest.mark.parametrize(
+    "payload, problem",
+    [
+        ({"reason": "operator"}, None),
+        (b"null", "not_object"),
+        (b"[]", "not_object"),
+        (b"\xff\xfe\xfd", "not_json"),
+        (b" " * (MAX_PAYLOAD_BYTES + 100), "too_large"),
+        (b'{"n": ' + b"1" * 5000 + b"}", "bad_value"),
+    ],
+)
 def test_estop_with_any_payload_reaches_the_daemon(bus_pair, payload, problem):
     _, client, rec, _ = bus_pair
     reply = client.request("estop", payload, timeout_s=2)
@@ -296,8 +328,9 @@ def test_estop_with_any_payload_reaches_the_daemon(bus_pair, payload, problem):
 
 def test_a_flood_of_refusals_is_counted_not_logged_line_by_line(caplog):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = BusConfig(prefix=PREFIX, listen=[endpoint], heartbeat_s=0.05, log_refusals_burst=5,
-                    log_refusals_interval_s=1.0)
+    cfg = BusConfig(
+        prefix=PREFIX, listen=[endpoint], heartbeat_s=0.05, log_refusals_burst=5, log_refusals_interval_s=1.0
+    )
     caplog.set_level("INFO", logger="cvfd.bus.transport")
     with Bus(cfg, Recorder()) as _bus, BusClient(BusConfig(prefix=PREFIX, listen=[], connect=[endpoint])) as client:
         assert wait_for(lambda: _try(client), 5.0)
@@ -354,8 +387,9 @@ def test_new_sessions_sending_large_payloads_do_not_grow_the_daemon(tmp_path):
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     prefix = f"cvf/test/mem{os.getpid()}"
-    server = subprocess.Popen([sys.executable, "-c", _SERVER, prefix, endpoint], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
+    server = subprocess.Popen(
+        [sys.executable, "-c", _SERVER, prefix, endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert server.stdout.readline().strip() == "up"
         cfg = BusConfig(prefix=prefix, listen=[], connect=[endpoint])

@@ -15,10 +15,18 @@ from cvfd.errors import ConfigError
 from cvfd.planning.robot_model import PandaModel
 from sim_backend.workcell import Workcell, WorkcellLayout
 
-OTHER = dict(sapling_tray_position_m=(0.42, -0.33, 0.09), sapling_rows=5, sapling_cols=3, sapling_pitch_x_m=0.05,
-             sapling_pitch_y_m=0.07, sapling_tray_rim_m=0.03, collection_tray_position_m=(0.38, 0.40, 0.08),
-             collection_tray_extents_m=(0.26, 0.20, 0.08), collection_tray_wall_m=0.008,
-             table_centre_xy_m=(0.25, 0.05))
+OTHER = dict(
+    sapling_tray_position_m=(0.42, -0.33, 0.09),
+    sapling_rows=5,
+    sapling_cols=3,
+    sapling_pitch_x_m=0.05,
+    sapling_pitch_y_m=0.07,
+    sapling_tray_rim_m=0.03,
+    collection_tray_position_m=(0.38, 0.40, 0.08),
+    collection_tray_extents_m=(0.26, 0.20, 0.08),
+    collection_tray_wall_m=0.008,
+    table_centre_xy_m=(0.25, 0.05),
+)
 
 
 def _aabb(obj) -> tuple[np.ndarray, np.ndarray]:
@@ -40,8 +48,11 @@ def test_the_simulated_furniture_fills_the_boxes_cvfd_plans_around(changes):
     world = Workcell.build(seed=0, layout=layout).world
     objects = {o.name: o for o in world.objects.values()}
 
-    for name, box in [("table", cell.table_box()), ("collection_tray", cell.collection_tray_box()),
-                      ("sapling_tray", cell.sapling_tray_box(with_pods=False))]:
+    for name, box in [
+        ("table", cell.table_box()),
+        ("collection_tray", cell.collection_tray_box()),
+        ("sapling_tray", cell.sapling_tray_box(with_pods=False)),
+    ]:
         assert np.allclose(_aabb(objects[name]), _corners(box), atol=1e-6), name
     for c in range(cell.n_pod_cells):
         assert np.allclose(_aabb(objects[f"pod{c}"]), _corners(cell.pod_box(c)), atol=1e-6), c
@@ -71,15 +82,18 @@ def test_the_pod_phase_is_checked_against_the_tray_block_and_the_pods_left():
     assert in_order.held_may_touch == {"sapling_tray"}  # the held pod leaves its pocket
 
 
-@pytest.mark.parametrize("bad, match", [
-    (dict(pod_protrusion_m=0.05), "less than the pod's height"),
-    (dict(sapling_tray_position_m=(0.4, -0.35, 0.01)), "above the table"),
-    (dict(collection_tray_extents_m=(0.2, 0.0, 0.1)), "must be > 0"),
-    (dict(table_centre_xy_m=(0.3, 0.0, 0.0)), "expected 2 finite numbers"),
-    (dict(sapling_tray_rim_m=-0.01), "0..0.2 m"),
-    (dict(collection_tray_wall_m=0.15), "leaves the tray"),
-    (dict(collection_tray_wall_m=0.0), "collection_tray_wall_m"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(pod_protrusion_m=0.05), "less than the pod's height"),
+        (dict(sapling_tray_position_m=(0.4, -0.35, 0.01)), "above the table"),
+        (dict(collection_tray_extents_m=(0.2, 0.0, 0.1)), "must be > 0"),
+        (dict(table_centre_xy_m=(0.3, 0.0, 0.0)), "expected 2 finite numbers"),
+        (dict(sapling_tray_rim_m=-0.01), "0..0.2 m"),
+        (dict(collection_tray_wall_m=0.15), "leaves the tray"),
+        (dict(collection_tray_wall_m=0.0), "collection_tray_wall_m"),
+    ],
+)
 def test_a_layout_that_cannot_be_built_is_refused_with_the_key(bad, match):
     with pytest.raises(ConfigError, match=match):
         CellConfig(**bad)

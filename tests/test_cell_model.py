@@ -68,7 +68,8 @@ def test_cell_obstacles_are_where_the_cell_config_says():
     tray, collect, table = cell.obstacles()
     assert tray.T_base_obj.translation[2] + tray.geometry.halfSide[2] == pytest.approx(cell.sapling_tray_position_m[2])
     assert collect.T_base_obj.translation[2] + collect.geometry.halfSide[2] == pytest.approx(
-        cell.collection_tray_position_m[2])
+        cell.collection_tray_position_m[2]
+    )
     assert table.T_base_obj.translation[2] + table.geometry.halfSide[2] == pytest.approx(cell.table_top_z_m)
 
 
@@ -85,8 +86,7 @@ def test_free_moves_with_an_empty_hand_become_joint_lines_where_clear(model, cel
     skill, L = transplant_skill
     task = TaskInstance({"pod": CellConfig().T_base_pod(4), "slot": SPEC.nominal_slot_pose((0, 2))})
     screws = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST)
-    lines = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, cell=cell,
-                        check_path_deviation=True)
+    lines = plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, cell=cell, check_path_deviation=True)
     on_screw = [s.path.on_screw for s in lines.steps]
     assert on_screw[0] is False and all(on_screw[1:]), on_screw  # only the empty-hand free move
     assert np.allclose(lines.steps[0].path.q[-1], screws.steps[0].path.q[-1])  # the same end
@@ -103,7 +103,7 @@ def test_a_blocked_free_move_keeps_its_screw_or_is_refused(model, transplant_ski
     # (and in the carry's: the plan is the way to the pod alone)
     block = CellModel(model, [box("block", [0.388, -0.181, 0.446], [0.04] * 3)], CollisionConfig(margin_m=0.0))
     full = transfer(skill, task)
-    to_pod = replace(full, waypoints=full.waypoints[:next(n for n, w in enumerate(full.waypoints) if w.action)])
+    to_pod = replace(full, waypoints=full.waypoints[: next(n for n, w in enumerate(full.waypoints) if w.action)])
     plan = plan_motion(model, Q_READY, to_pod, time_scaling=FAST, cell=block)
     first = plan.steps[0]
     assert block.joint_line_contact(first.path.q[0], first.path.q[-1]) is not None  # it is in the line's way
@@ -131,8 +131,11 @@ def test_view_move_takes_the_clear_joint_line_or_refuses_before_moving():
     go_ready(s, FAST)
     # a wall across the way: refused, and nothing moved
     T_cam = cap.T_base_cam
-    wall = CellModel(s.model, [box("wall", (s.model.fk(s.robot.state().q).translation + T_cam.translation) / 2,
-                                   [0.02, 0.6, 0.6])], CollisionConfig(margin_m=0.0))
+    wall = CellModel(
+        s.model,
+        [box("wall", (s.model.fk(s.robot.state().q).translation + T_cam.translation) / 2, [0.02, 0.6, 0.6])],
+        CollisionConfig(margin_m=0.0),
+    )
     n1 = len(s.robot.executions)
     with pytest.raises(PlanningError, match="not clear"):
         capture_view(s.robot, s.camera, s.model, prior, ViewConfig(), cell=wall, require_clear=True)
@@ -143,8 +146,9 @@ def test_panel_pose_from_a_slot_estimate_recovers_the_stopping_error():
     from cvfd.planning.cell_model import panel_pose_from_slot
 
     sid = (2, 3)
-    assert np.allclose(panel_pose_from_slot(SPEC, sid, SPEC.nominal_slot_pose(sid)).homogeneous,
-                       SPEC.T_base_panel.homogeneous)
+    assert np.allclose(
+        panel_pose_from_slot(SPEC, sid, SPEC.nominal_slot_pose(sid)).homogeneous, SPEC.T_base_panel.homogeneous
+    )
     # the conveyor stopped 8 mm off in x, 5 mm in y and turned the panel by 1.5 deg
     error = pin.SE3(pin.utils.rotate("z", np.radians(1.5)), np.array([0.008, -0.005, 0.0]))
     moved = error * SPEC.T_base_panel
@@ -168,8 +172,9 @@ def test_a_task_whose_hand_would_touch_the_panel_is_refused_before_moving(model,
     # a small block where the hand is when it lets the pod go: the insertion runs into it
     at_release = next(s.path.q[-1] for s in plan.steps if s.action is not None and s.object_name == "slot")
     p_hand = model.fk_frame(at_release, "panda_hand").translation
-    blocked = CellModel(model, clear.obstacles + [box("block", p_hand, [0.02, 0.02, 0.02])],
-                        CollisionConfig(margin_m=0.0))
+    blocked = CellModel(
+        model, clear.obstacles + [box("block", p_hand, [0.02, 0.02, 0.02])], CollisionConfig(margin_m=0.0)
+    )
     with pytest.raises(PlanningError, match="would bring .* block"):
         plan_motion(model, Q_READY, transfer(skill, task), time_scaling=FAST, panel=blocked)
 
@@ -182,8 +187,9 @@ def _post_beside_the_finger(model, T_slot: pin.SE3) -> CellModel:
     from cvfd.planning.cell_model import Obstacle
 
     T_post = T_slot * pin.SE3(np.eye(3), np.array([0.03, 0.0, -0.013]))
-    return CellModel(model, [Obstacle("post", coal.Box(0.006, 0.006, 0.006), T_post, 0.006)],
-                     CollisionConfig(margin_m=0.0))
+    return CellModel(
+        model, [Obstacle("post", coal.Box(0.006, 0.006, 0.006), T_post, 0.006)], CollisionConfig(margin_m=0.0)
+    )
 
 
 def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slot_axis(model, transplant_skill):
@@ -200,7 +206,9 @@ def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slo
     plan = plan_task(model, Q_READY, skill, objects, time_scaling=FAST, panel=post, turns_rad=turns)
     assert plan.turn_rad == pytest.approx(np.pi / 2)
     # Turned about the slot axis: the pod still goes in along it, to the same depth.
-    T_end_demo = T_slot.inverse() * plan_task(model, Q_READY, skill, objects, time_scaling=FAST).steps[-2].path.T_base_end
+    T_end_demo = (
+        T_slot.inverse() * plan_task(model, Q_READY, skill, objects, time_scaling=FAST).steps[-2].path.T_base_end
+    )
     T_end = T_slot.inverse() * plan.steps[-2].path.T_base_end
     p, p_demo = T_end.translation, T_end_demo.translation
     assert p[2] == pytest.approx(p_demo[2], abs=1e-9)  # the depth along the axis
@@ -208,9 +216,15 @@ def test_a_task_blocked_at_its_demonstrated_roll_is_planned_turned_about_the_slo
     assert np.allclose(T_end.rotation[:, 2], T_end_demo.rotation[:, 2], atol=0.05)  # the hand's approach axis
     assert abs(float(T_end.rotation[:, 0] @ T_end_demo.rotation[:, 0])) < 0.05  # but turned a quarter
     # Every turn blocked: one error naming each.
-    blocked = CellModel(model, post.obstacles + _post_beside_the_finger(
-        model, T_slot * pin.SE3(pin.utils.rotate("z", np.pi / 2), np.zeros(3))).obstacles, post.config)
-    with pytest.raises(PlanningError, match=r"2 tried\). Turned \+0 deg, tilted \+0 deg: .*post.*The others: 1 would touch"):
+    blocked = CellModel(
+        model,
+        post.obstacles
+        + _post_beside_the_finger(model, T_slot * pin.SE3(pin.utils.rotate("z", np.pi / 2), np.zeros(3))).obstacles,
+        post.config,
+    )
+    with pytest.raises(
+        PlanningError, match=r"2 tried\). Turned \+0 deg, tilted \+0 deg: .*post.*The others: 1 would touch"
+    ):
         plan_task(model, Q_READY, skill, objects, time_scaling=FAST, panel=blocked, turns_rad=turns)
     with pytest.raises(PlanningError, match="no 'tray'"):
         plan_task(model, Q_READY, skill, objects, turn_object="tray")
@@ -258,19 +272,22 @@ def test_the_pods_left_in_the_tray_and_the_held_pod_are_checked(model, transplan
     pod_steps = [st for st in plan.steps if st.object_name == "pod"]
     assert pod_steps and all(path_contact(tray, st.path.q) is None for st in pod_steps)
     # a pod left where the fingers close (a pocket not emptied): refused before anything moves
-    in_the_way = CellModel(model, [box("stray pod", cell_cfg.T_base_pod(4).translation + [0.0, 0.016, -0.02],
-                                       [0.015, 0.015, 0.04])], CollisionConfig(margin_m=0.0))
+    in_the_way = CellModel(
+        model,
+        [box("stray pod", cell_cfg.T_base_pod(4).translation + [0.0, 0.016, -0.02], [0.015, 0.015, 0.04])],
+        CollisionConfig(margin_m=0.0),
+    )
     with pytest.raises(PlanningError, match="sapling tray"):
         plan_task(model, Q_READY, skill, objects, time_scaling=FAST, tray=in_the_way)
     # the held pod hangs below the fingers: a block the empty hand would pass over stops the pod
     lift = next(st for st in plan.steps if st.object_name == "slot" and not st.constrained)  # the carry
     T_mid = model.fk(lift.path.q[len(lift.path.q) // 2])
-    below = CellModel(model, [box("block", T_mid.translation + [0.0, 0.0, -0.06], [0.05, 0.05, 0.03])],
-                      CollisionConfig(margin_m=0.0))
+    below = CellModel(
+        model, [box("block", T_mid.translation + [0.0, 0.0, -0.06], [0.05, 0.05, 0.03])], CollisionConfig(margin_m=0.0)
+    )
     assert path_contact(below, lift.path.q) is None  # the arm alone clears it
     with pytest.raises(PlanningError, match="pod in the hand"):
         plan_task(model, Q_READY, skill, objects, time_scaling=FAST, cell=below, pod_size_m=cell_cfg.pod_size_m)
-
 
 
 @pytest.fixture(scope="module")
@@ -293,8 +310,9 @@ def test_a_harvest_whose_fingers_would_touch_the_collection_tray_is_refused(mode
         cell = CellConfig(collection_tray_extents_m=extents)
         objects = {"slot": SPEC.nominal_slot_pose((1, 2)), "tray": cell.T_base_collection_tray}
         if fits:  # the shipped tray: the open fingers go in
-            plan = plan_task(model, Q_READY, skill, objects, time_scaling=FAST,
-                             collection=cell.collection_tray_model(model))
+            plan = plan_task(
+                model, Q_READY, skill, objects, time_scaling=FAST, collection=cell.collection_tray_model(model)
+            )
             assert plan.steps[-1].object_name == "tray"
             continue
         with pytest.raises(ContactForeseenError, match="finger.*collection_tray/wall") as refused:
@@ -323,8 +341,10 @@ def test_the_stems_of_the_slots_that_may_hold_a_plant_are_in_the_task_check(mode
     by_name = {o.name: o for o in panel.obstacles}
     # The slot being worked keeps neither its collar nor its stem; the others' stems stand out.
     assert {"tube1/slot1/stem", "tube0/slot0/stem"} <= set(by_name) and "tube1/slot0/stem" not in by_name
-    assert not any(n.endswith("/stem") for n in {o.name for o in cfg.panel_model(
-        model, SPEC, sid, SPEC.nominal_slot_pose(sid)).obstacles})
+    assert not any(
+        n.endswith("/stem")
+        for n in {o.name for o in cfg.panel_model(model, SPEC, sid, SPEC.nominal_slot_pose(sid)).obstacles}
+    )
     stem = by_name["tube1/slot1/stem"]
     in_slot = SPEC.nominal_slot_pose((1, 1)).actInv(stem.T_base_obj)
     assert np.allclose(in_slot.translation, [0.0, 0.0, -cfg.grown_stem_out_m / 2], atol=1e-9)  # out of the mouth
@@ -347,8 +367,13 @@ def test_the_daemon_checks_a_task_against_the_stems_its_store_records(model, tmp
 
     store = Store(tmp_path / "cvfd.db")
     store.panel_arrived("P1", SPEC.name)
-    states = {(1, 1): SLOT_PLANTED, (1, 2): SLOT_HARVESTED, (2, 0): SLOT_NEEDS_ATTENTION, (0, 0): SLOT_EMPTY,
-              (1, 0): SLOT_PLANTED}
+    states = {
+        (1, 1): SLOT_PLANTED,
+        (1, 2): SLOT_HARVESTED,
+        (2, 0): SLOT_NEEDS_ATTENTION,
+        (0, 0): SLOT_EMPTY,
+        (1, 0): SLOT_PLANTED,
+    }
     for s, state in states.items():
         store.set_slot("P1", s, state)
 
@@ -356,8 +381,16 @@ def test_the_daemon_checks_a_task_against_the_stems_its_store_records(model, tmp
     def locked_store():
         yield store
 
-    host = SimpleNamespace(settings=CvfdConfig(), devices=None, model=model, robot=None, machine=None,
-                           segmenter=None, data_dir=tmp_path, locked_store=locked_store)
+    host = SimpleNamespace(
+        settings=CvfdConfig(),
+        devices=None,
+        model=model,
+        robot=None,
+        machine=None,
+        segmenter=None,
+        data_dir=tmp_path,
+        locked_store=locked_store,
+    )
     runner = JobRunner(host)
     runner.new_job("P1", SPEC, "harvest", [])
     panel = runner._panel_model(SPEC, (1, 0), SPEC.nominal_slot_pose((1, 0)), "harvest")

@@ -21,14 +21,31 @@ def files(tmp_path_factory, panda):
     rows = np.column_stack([demo.t, demo.q, demo.gripper_width])
     np.savetxt(d / "joints.csv", rows, delimiter=",", header="t,q1,q2,q3,q4,q5,q6,q7,width", comments="")
     write_task_instance_json(demo.task, d / "objects.json")
-    write_task_instance_json(TaskInstance({"pod": L.pod_pose(0.04, 0.0), "slot": L.slot_pose(0.1, 0.39)}), d / "new.json")
+    write_task_instance_json(
+        TaskInstance({"pod": L.pod_pose(0.04, 0.0), "slot": L.slot_pose(0.1, 0.39)}), d / "new.json"
+    )
     return d
 
 
 def test_import_segment_transfer_plan_plot(files, capsys):
     d = files
-    assert main(["demo", "import", "--joints", str(d / "joints.csv"), "--objects", str(d / "objects.json"),
-                 "--kind", "transplant", "-o", str(d / "demo.mcap")]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "import",
+                "--joints",
+                str(d / "joints.csv"),
+                "--objects",
+                str(d / "objects.json"),
+                "--kind",
+                "transplant",
+                "-o",
+                str(d / "demo.mcap"),
+            ]
+        )
+        == 0
+    )
     assert (d / "demo.mcap").is_file()
     capsys.readouterr()
     assert main(["demo", "segment", str(d / "demo.mcap"), "--json"]) == 0
@@ -39,7 +56,10 @@ def test_import_segment_transfer_plan_plot(files, capsys):
     assert main(["demo", "transfer", str(d / "demo.mcap"), "--objects", str(d / "new.json"), "--json"]) == 0
     plan = json.loads(capsys.readouterr().out)
     assert {w["object"] for w in plan["waypoints"]} == {"pod", "slot"}
-    assert main(["plan", str(d / "demo.mcap"), "--objects", str(d / "new.json"), "--json", "--csv", str(d / "traj.csv")]) == 0
+    assert (
+        main(["plan", str(d / "demo.mcap"), "--objects", str(d / "new.json"), "--json", "--csv", str(d / "traj.csv")])
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["motion"]["duration_s"] > 0 and "ok" in out["motion"]["check"]
     traj = np.loadtxt(d / "traj.csv", delimiter=",", skiprows=1)
@@ -67,7 +87,9 @@ def test_bad_files_give_one_line_errors(files, capsys):
     assert "bad.mcap" in err and err.startswith("cvfd: error:") and "Traceback" not in err
     assert main(["plan", str(files / "missing.mcap"), "--objects", str(files / "new.json")]) == EXIT_ERROR
     assert "missing.mcap" in capsys.readouterr().err
-    assert main(["plan", str(files / "demo.mcap"), "--objects", str(files / "new.json"), "--q-start", "1,2"]) == EXIT_ERROR
+    assert (
+        main(["plan", str(files / "demo.mcap"), "--objects", str(files / "new.json"), "--q-start", "1,2"]) == EXIT_ERROR
+    )
     assert "--q-start" in capsys.readouterr().err
 
 
@@ -121,8 +143,23 @@ def test_demo_list_show_activate_plot_from_the_store(files, tmp_path, capsys):
     store_path = tmp_path / "cvfd.sqlite"
     cfg = tmp_path / "c.toml"
     cfg.write_text(f'[daemon]\nstore_path = "{store_path}"\ndata_dir = "{tmp_path}"\n')
-    assert main(["demo", "import", "--joints", str(files / "joints.csv"), "--objects", str(files / "objects.json"),
-                 "--kind", "transplant", "-o", str(tmp_path / "d.mcap")]) == 0
+    assert (
+        main(
+            [
+                "demo",
+                "import",
+                "--joints",
+                str(files / "joints.csv"),
+                "--objects",
+                str(files / "objects.json"),
+                "--kind",
+                "transplant",
+                "-o",
+                str(tmp_path / "d.mcap"),
+            ]
+        )
+        == 0
+    )
     with Store(store_path) as store:
         first = store.register_demonstration("transplant", tmp_path / "d.mcap")
         second = store.register_demonstration("transplant", tmp_path / "d.mcap")
@@ -154,8 +191,27 @@ def test_bench_perception_on_random_panels_registers_each(tmp_path, capsys):
     """Random panels stopped off by up to 50 mm / 10 deg, registered first: the arrivals
     take the drawn specs in turn, and the figures say which."""
     out = tmp_path / "p.json"
-    assert main(["bench", "perception", "--panels", "random:2", "--seed", "3", "--slots", "10",
-                 "--conveyor-error", "50", "10", "--register", "--json", str(out)]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "perception",
+                "--panels",
+                "random:2",
+                "--seed",
+                "3",
+                "--slots",
+                "10",
+                "--conveyor-error",
+                "50",
+                "10",
+                "--register",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
     figures = json.loads(out.read_text())
     assert figures["arrivals_by_panel"] == {"random-3-0": 1, "random-3-1": 1}
     assert figures["panel_registration"]["panels"] == 2 and figures["estimated"] + figures["refused"] == 10

@@ -68,8 +68,11 @@ def test_shipped_file_and_code_defaults_agree_key_by_key():
     from cvfd.typed_config import read_toml
 
     doc = read_toml(DEFAULT_CONFIG_PATH, "configuration")
-    differing = [line for section, (_, cls) in _SECTIONS.items()
-                 for line in _defaults_differing_from(cls, doc.get(section, {}), f"[{section}]")]
+    differing = [
+        line
+        for section, (_, cls) in _SECTIONS.items()
+        for line in _defaults_differing_from(cls, doc.get(section, {}), f"[{section}]")
+    ]
     assert not differing, "\n".join(differing)
     assert load_config(DEFAULT_CONFIG_PATH) == CvfdConfig()
 
@@ -120,18 +123,23 @@ def test_hal_section_builds_simulated_devices(tmp_path):
     assert frame.depth_m.shape == (frame.intrinsics.height, frame.intrinsics.width)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[hal]\nrobot = 'kuka'\n", "no such backend"),
-    ("[hal]\nhand_eye_quaternion = [0, 0, 0, 2]\n", "unit norm"),
-    ("[hal]\nrobot = 'franka'\n", "mix the simulator and the real cell"),
-    ("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n", "robot_ip"),
-    ("[hal]\nfranka = 3\n", r"\[hal\]\.franka: expected a table"),
-    ("[hal.franka]\nrobot_adress = '172.16.0.2'\n", "unknown option.*robot_adress"),
-    ("[hal.realsense]\nfps = 60\n", "fps"),
-    ("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n[hal.franka]\nrobot_ip = '172.16.0.2'\n"
-     "max_speed_factor = 0.3\n[hal.realsense]\nserial = '012345678901'\n[time_scaling]\nspeed_factor = 0.5\n",
-     r"speed_factor = 0.5 is above \[hal.franka\] max_speed_factor = 0.3"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[hal]\nrobot = 'kuka'\n", "no such backend"),
+        ("[hal]\nhand_eye_quaternion = [0, 0, 0, 2]\n", "unit norm"),
+        ("[hal]\nrobot = 'franka'\n", "mix the simulator and the real cell"),
+        ("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n", "robot_ip"),
+        ("[hal]\nfranka = 3\n", r"\[hal\]\.franka: expected a table"),
+        ("[hal.franka]\nrobot_adress = '172.16.0.2'\n", "unknown option.*robot_adress"),
+        ("[hal.realsense]\nfps = 60\n", "fps"),
+        (
+            "[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n[hal.franka]\nrobot_ip = '172.16.0.2'\n"
+            "max_speed_factor = 0.3\n[hal.realsense]\nserial = '012345678901'\n[time_scaling]\nspeed_factor = 0.5\n",
+            r"speed_factor = 0.5 is above \[hal.franka\] max_speed_factor = 0.3",
+        ),
+    ],
+)
 def test_bad_hal_config(tmp_path, text, message):
     f = tmp_path / "c.toml"
     f.write_text(text)
@@ -141,8 +149,10 @@ def test_bad_hal_config(tmp_path, text, message):
 
 def test_real_cell_config_reads_its_device_tables_without_the_drivers(tmp_path):
     f = tmp_path / "c.toml"
-    f.write_text("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n"
-                 "[hal.franka]\nrobot_ip = '172.16.0.2'\n[hal.realsense]\nserial = '012345678901'\n")
+    f.write_text(
+        "[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n"
+        "[hal.franka]\nrobot_ip = '172.16.0.2'\n[hal.realsense]\nserial = '012345678901'\n"
+    )
     hal = load_config(f).hal
     assert hal.cell == "real"
     assert hal.franka.robot_ip == "172.16.0.2" and hal.realsense.serial == "012345678901"
@@ -169,7 +179,8 @@ def test_real_cell_without_a_robot_is_a_typed_error_naming_what_to_do(tmp_path):
     from cvfd.wiring import build_devices
 
     f = tmp_path / "c.toml"
-    f.write_text("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n"
-                 "[hal.franka]\nrobot_ip = '127.0.0.1'\n")
+    f.write_text(
+        "[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n[hal.franka]\nrobot_ip = '127.0.0.1'\n"
+    )
     with pytest.raises(CommunicationError, match="FCI"):
         build_devices(load_config(f).hal)

@@ -49,8 +49,12 @@ def _status(client):
 
 
 def _start(config: Path, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "cvfd", "--config", str(config), "run"],
-                            stdout=subprocess.DEVNULL, stderr=log.open("ab"), env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return subprocess.Popen(
+        [sys.executable, "-m", "cvfd", "--config", str(config), "run"],
+        stdout=subprocess.DEVNULL,
+        stderr=log.open("ab"),
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
 
 
 def _ok(reply: dict) -> dict:
@@ -80,16 +84,28 @@ heartbeat_s = 0.2
     client = BusClient(BusConfig(prefix=PREFIX, listen=[], connect=[endpoint]))
     try:
         _wait(lambda: _status(client).get("state") == "idle", 90, "the daemon to be idle", proc)
-        _ok(client.request("teach_start", {"task": "transplant", "panel_id": "P1", "spec": "default",
-                                           "slot": [1, 2]}, timeout_s=5))
+        _ok(
+            client.request(
+                "teach_start", {"task": "transplant", "panel_id": "P1", "spec": "default", "slot": [1, 2]}, timeout_s=5
+            )
+        )
         _wait(lambda: (_status(client).get("teach") or {}).get("phase") == "guided", 90, "the farmer", proc)
         _ok(client.request("teach_stop", timeout_s=5))
         _wait(lambda: _status(client).get("state") == "idle", 30, "the demonstration to be saved", proc)
 
-        _ok(client.request("panel_arrival", {"panel_id": "P1", "spec": "default", "job": "transplant",
-                                             "slots": [[0, 0], [0, 1], [0, 2]]}, timeout_s=5))
-        _wait(lambda: (lambda s: s.get("state") == "job_executing" and s.get("slot") == [0, 1])(_status(client)),
-              90, "the second transplant's motion", proc)
+        _ok(
+            client.request(
+                "panel_arrival",
+                {"panel_id": "P1", "spec": "default", "job": "transplant", "slots": [[0, 0], [0, 1], [0, 2]]},
+                timeout_s=5,
+            )
+        )
+        _wait(
+            lambda: (lambda s: s.get("state") == "job_executing" and s.get("slot") == [0, 1])(_status(client)),
+            90,
+            "the second transplant's motion",
+            proc,
+        )
         time.sleep(0.3)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
@@ -103,16 +119,25 @@ heartbeat_s = 0.2
             assert (0, 2) not in tasks
 
         proc = _start(config, log)
-        status = _wait(lambda: (lambda s: s if s.get("state") == "idle" else None)(_status(client)), 90,
-                       "the restarted daemon", proc)
+        status = _wait(
+            lambda: (lambda s: s if s.get("state") == "idle" else None)(_status(client)),
+            90,
+            "the restarted daemon",
+            proc,
+        )
         assert "interrupted" in (status.get("last_error") or "")
         with Store(store_path) as store:
             assert store.task(tasks[(0, 1)].id).status == "unknown"
             assert store.slot("P1", (0, 1)).state == "unknown"
             assert store.slot("P1", (0, 0)).state == "planted"
 
-        reply = _ok(client.request("panel_arrival", {"panel_id": "P1", "spec": "default", "job": "transplant",
-                                                     "slots": [[0, 0], [0, 1], [0, 2]]}, timeout_s=5))
+        reply = _ok(
+            client.request(
+                "panel_arrival",
+                {"panel_id": "P1", "spec": "default", "job": "transplant", "slots": [[0, 0], [0, 1], [0, 2]]},
+                timeout_s=5,
+            )
+        )
         assert reply["slots"] == [[0, 2]]
         assert "'unknown'" in reply["excluded"]["0,1"] and "'planted'" in reply["excluded"]["0,0"]
         _wait(lambda: _status(client).get("state") == "idle", 90, "the job to end", proc)

@@ -105,9 +105,7 @@ def raw_records(path: Path):
     with path.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        channels = {
-            ch.topic: (summary.schemas[ch.schema_id], ch.message_encoding) for ch in summary.channels.values()
-        }
+        channels = {ch.topic: (summary.schemas[ch.schema_id], ch.message_encoding) for ch in summary.channels.values()}
         messages = [(ch.topic, m.log_time, m.data) for _, ch, m in reader.iter_messages()]
         metadata = {r.name: dict(r.metadata) for r in reader.iter_metadata()}
     return channels, messages, metadata

@@ -26,7 +26,9 @@ def test_the_nearest_taught_slot_fits_best():
     assert [t.demonstration_id for t in by_fit([LOW, HIGH], _slot(0.55, 0.45))] == [1, 2]
     # The axis counts too: a slot as high, but 30 degrees steeper, fits less well.
     steep = demonstration_fit(HIGH, _slot(0.55, 0.50, 75.0))
-    assert steep == pytest.approx(0.2 * np.radians(30.0), abs=1e-6) and steep > demonstration_fit(HIGH, _slot(0.55, 0.5))
+    assert steep == pytest.approx(0.2 * np.radians(30.0), abs=1e-6) and steep > demonstration_fit(
+        HIGH, _slot(0.55, 0.5)
+    )
 
 
 def test_the_next_demonstration_plans_where_the_best_fitting_one_cannot():

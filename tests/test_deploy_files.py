@@ -29,11 +29,21 @@ ROUTER = ZDIR / "router.json5"
 PROD_TOML = ZDIR / "cvfd-production-bus.toml"
 MAKE_CERTS = ZDIR / "make-certs.sh"
 
-MESSAGES = {"put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
-            "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"}
+MESSAGES = {
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+}
 
 
 # --- the systemd unit ---------------------------------------------------------------------
+
 
 def parse_unit(text: str) -> dict[str, list[tuple[str, str]]]:
     """systemd's unit syntax: sections of ``Key=value`` lines, keys may repeat, ``#``/``;``
@@ -118,10 +128,20 @@ def test_unit_realtime_without_capabilities(unit):
 
 def test_unit_hardening(unit):
     s = "Service"
-    expected = {"ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes",
-                "NoNewPrivileges": "yes", "ProtectKernelTunables": "yes", "ProtectKernelModules": "yes",
-                "ProtectKernelLogs": "yes", "ProtectControlGroups": "yes", "LockPersonality": "yes",
-                "RestrictNamespaces": "yes", "RestrictSUIDSGID": "yes", "SystemCallArchitectures": "native"}
+    expected = {
+        "ProtectSystem": "strict",
+        "ProtectHome": "yes",
+        "PrivateTmp": "yes",
+        "NoNewPrivileges": "yes",
+        "ProtectKernelTunables": "yes",
+        "ProtectKernelModules": "yes",
+        "ProtectKernelLogs": "yes",
+        "ProtectControlGroups": "yes",
+        "LockPersonality": "yes",
+        "RestrictNamespaces": "yes",
+        "RestrictSUIDSGID": "yes",
+        "SystemCallArchitectures": "native",
+    }
     for key, value in expected.items():
         assert one(unit, s, key) == value, key
     families = " ".join(values(unit, s, "RestrictAddressFamilies")).split()
@@ -164,6 +184,7 @@ def test_unit_systemd_analyze_verify(tmp_path):
 
 # --- the zenoh files ----------------------------------------------------------------------
 
+
 def acl_value(path: Path) -> dict:
     """The access_control section as cvfd's daemon loads it (bus.zenoh_config)."""
     config = zenoh_config(BusConfig(access_control_file=str(path)))
@@ -182,8 +203,12 @@ def allowed(acl: dict, cn: str, flow: str, message: str, key: str) -> bool:
             continue
         for rid in policy["rules"]:
             r = rules[rid]
-            if (r["permission"] == "allow" and flow in r["flows"] and message in r["messages"]
-                    and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in r["key_exprs"])):
+            if (
+                r["permission"] == "allow"
+                and flow in r["flows"]
+                and message in r["messages"]
+                and any(zenoh.KeyExpr(k).includes(zenoh.KeyExpr(key)) for k in r["key_exprs"])
+            ):
                 return True
     return acl["default_permission"] == "allow"
 
@@ -223,15 +248,15 @@ ROUTER_CASES = [
     ("conveyor", "egress", "reply", f"{CMD}/estop", True),
     ("conveyor", "ingress", "declare_subscriber", "cvf/site0/ws0/status", True),
     ("conveyor", "egress", "put", "cvf/site0/ws0/events", True),
-    ("conveyor", "ingress", "put", "cvf/site0/ws0/status", False),       # cannot fake a status
-    ("conveyor", "ingress", "declare_queryable", f"{CMD}/*", False),     # cannot pose as a daemon
+    ("conveyor", "ingress", "put", "cvf/site0/ws0/status", False),  # cannot fake a status
+    ("conveyor", "ingress", "declare_queryable", f"{CMD}/*", False),  # cannot pose as a daemon
     ("farmer", "ingress", "query", f"{CMD}/status", True),
     ("farmer", "ingress", "query", f"{CMD}/health", True),
     ("farmer", "ingress", "query", f"{CMD}/slot_registry", True),
     ("farmer", "ingress", "query", "cvf/site0/ws0/status", True),
     ("farmer", "ingress", "query", f"{CMD}/pause", False),
     ("farmer", "ingress", "query", f"{CMD}/panel_arrival", False),
-    ("farmer", "ingress", "query", f"{CMD}/*", False),                   # no wildcard way round
+    ("farmer", "ingress", "query", f"{CMD}/*", False),  # no wildcard way round
     ("farmer", "ingress", "query", f"{CMD}/**", False),
     ("farmer", "egress", "reply", f"{CMD}/abort", False),
     ("farmer", "ingress", "declare_liveliness_subscriber", "cvf/site0/ws0/alive", True),
@@ -251,11 +276,11 @@ ROUTER_CASES = [
     ("ws0", "ingress", "liveliness_token", "cvf/site0/ws0/alive", True),
     ("ws0", "egress", "query", f"{CMD}/pause", True),
     ("ws0", "egress", "declare_subscriber", "cvf/site0/ws0/status", True),
-    ("ws0", "ingress", "put", "cvf/site0/ws1/status", False),            # only its own prefix
+    ("ws0", "ingress", "put", "cvf/site0/ws1/status", False),  # only its own prefix
     ("ws0", "ingress", "declare_queryable", "cvf/site0/ws1/cmd/*", False),
     ("ws0", "ingress", "query", "cvf/site0/ws1/cmd/pause", False),
     ("intruder", "ingress", "query", f"{CMD}/status", False),
-    ("conveyor", "ingress", "query", "@/**", False),                      # admin space
+    ("conveyor", "ingress", "query", "@/**", False),  # admin space
 ]
 
 
@@ -301,8 +326,7 @@ def test_production_sections_in_the_shipped_config_load(tmp_path):
     from cvfd.config import load_config
 
     text = (ROOT / "config" / "cvfd.toml").read_text()
-    kept = [block for block in re.split(r"(?m)^(?=\[)", text)
-            if not re.match(r"\[(zenoh|daemon)\]", block)]
+    kept = [block for block in re.split(r"(?m)^(?=\[)", text) if not re.match(r"\[(zenoh|daemon)\]", block)]
     path = tmp_path / "cvfd.toml"
     path.write_text("".join(kept) + "\n" + PROD_TOML.read_text())
     cfg = load_config(path)
@@ -311,6 +335,7 @@ def test_production_sections_in_the_shipped_config_load(tmp_path):
 
 
 # --- the whole bus over mutual TLS ----------------------------------------------------------
+
 
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -355,14 +380,24 @@ def certs(tmp_path_factory):
         pytest.skip("openssl (or bash) is not installed")
     out = tmp_path_factory.mktemp("tls")
     env = {**os.environ, "SAN": "DNS:localhost,IP:127.0.0.1"}
-    subprocess.run(["bash", str(MAKE_CERTS), str(out), "router", "ws0", "conveyor", "farmer", "intruder"],
-                   check=True, capture_output=True, env=env, timeout=120)
+    subprocess.run(
+        ["bash", str(MAKE_CERTS), str(out), "router", "ws0", "conveyor", "farmer", "intruder"],
+        check=True,
+        capture_output=True,
+        env=env,
+        timeout=120,
+    )
     return out
 
 
 def party(certs: Path, cn: str, **kw) -> BusConfig:
-    return BusConfig(prefix="cvf/site0/ws0", tls_root_ca=str(certs / "ca.pem"), tls_cert=str(certs / f"{cn}.pem"),
-                     tls_key=str(certs / f"{cn}.key"), **kw)
+    return BusConfig(
+        prefix="cvf/site0/ws0",
+        tls_root_ca=str(certs / "ca.pem"),
+        tls_cert=str(certs / f"{cn}.pem"),
+        tls_key=str(certs / f"{cn}.key"),
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -373,16 +408,24 @@ def farm(certs):
     port = free_port()
     rc = zenoh.Config.from_json5(ROUTER.read_text())
     rc.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
-    for key, name in (("root_ca_certificate", "ca.pem"), ("listen_certificate", "router.pem"),
-                      ("listen_private_key", "router.key")):
+    for key, name in (
+        ("root_ca_certificate", "ca.pem"),
+        ("listen_certificate", "router.pem"),
+        ("listen_private_key", "router.key"),
+    ):
         rc.insert_json5(f"transport/link/tls/{key}", json.dumps(str(certs / name)))
     rc.insert_json5("access_control", ACL.read_text())
     router = zenoh.open(rc)
     endpoint = f"tls/localhost:{port}"
     table = tomllib.loads(PROD_TOML.read_text())["zenoh"]
-    table.update(router_endpoints=[endpoint], heartbeat_s=0.1, tls_root_ca=str(certs / "ca.pem"),
-                 tls_cert=str(certs / "ws0.pem"), tls_key=str(certs / "ws0.key"),
-                 access_control_file=str(ACL_WS0))
+    table.update(
+        router_endpoints=[endpoint],
+        heartbeat_s=0.1,
+        tls_root_ca=str(certs / "ca.pem"),
+        tls_cert=str(certs / "ws0.pem"),
+        tls_key=str(certs / "ws0.key"),
+        access_control_file=str(ACL_WS0),
+    )
     handler = Handler()
     bus = None
     try:
@@ -404,16 +447,23 @@ def watch(client: BusClient, pattern: str = "cvf/*/*") -> dict[str, list]:
     seen: dict[str, list] = {"status": [], "events": [], "alive": []}
     session = client._session
     for name in ("status", "events"):
-        client._subs.append(session.declare_subscriber(
-            f"{pattern}/{name}", lambda s, name=name: seen[name].append(json.loads(s.payload.to_bytes()))))
-    client._subs.append(session.liveliness().declare_subscriber(
-        f"{pattern}/alive", lambda s: seen["alive"].append(str(s.key_expr)), history=True))
+        client._subs.append(
+            session.declare_subscriber(
+                f"{pattern}/{name}", lambda s, name=name: seen[name].append(json.loads(s.payload.to_bytes()))
+            )
+        )
+    client._subs.append(
+        session.liveliness().declare_subscriber(
+            f"{pattern}/alive", lambda s: seen["alive"].append(str(s.key_expr)), history=True
+        )
+    )
     return seen
 
 
 def alive_keys(client: BusClient) -> list[str]:
-    return [str(r.ok.key_expr) for r in client._session.liveliness().get("cvf/*/*/alive", timeout=2.0)
-            if r.ok is not None]
+    return [
+        str(r.ok.key_expr) for r in client._session.liveliness().get("cvf/*/*/alive", timeout=2.0) if r.ok is not None
+    ]
 
 
 @pytest.mark.slow
@@ -422,8 +472,9 @@ def test_mtls_conveyor_commands_and_watches(farm, certs):
         seen = watch(c)
         assert wait_for(lambda: request(c, "status", timeout_s=0.5) != "timeout", 10), "no session to the router"
         assert request(c, "pause") == {"ok": True, "done": "pause"}
-        assert request(c, "panel_arrival", {"panel_id": "P-1", "spec": "default", "job": "transplant",
-                                            "slots": "all"}) == {"ok": True, "done": "panel_arrival"}
+        assert request(
+            c, "panel_arrival", {"panel_id": "P-1", "spec": "default", "job": "transplant", "slots": "all"}
+        ) == {"ok": True, "done": "panel_arrival"}
         assert c.latest_status(timeout_s=2.0) == {"state": "idle"}
         assert wait_for(lambda: seen["status"], 3), "no status heartbeat reached the conveyor"
         farm["bus"].publish_event({"event": "for-conveyor"})
@@ -472,9 +523,11 @@ def test_mtls_peer_mode_daemon_enforces_the_router_acl(certs):
     """Without a router: the daemon listens and applies access_control.json5 itself."""
     port = free_port()
     handler = Handler()
-    daemon = party(certs, "ws0", mode="peer", listen=[f"tls/127.0.0.1:{port}"], heartbeat_s=0.1,
-                   access_control_file=str(ACL))
+    daemon = party(
+        certs, "ws0", mode="peer", listen=[f"tls/127.0.0.1:{port}"], heartbeat_s=0.1, access_control_file=str(ACL)
+    )
     with Bus(daemon, handler, initial_status={"state": "idle"}):
+
         def peer(cn):
             return BusClient(party(certs, cn, mode="peer", listen=[], connect=[f"tls/localhost:{port}"]))
 
@@ -491,7 +544,10 @@ def test_make_certs_documented_in_readme():
     readme = (ZDIR / "README.md").read_text()
     script = MAKE_CERTS.read_text()
     # the commands the README shows are the ones the script runs (the script is tested above)
-    for fragment in ("-newkey ec -pkeyopt ec_paramgen_curve:prime256v1", "extendedKeyUsage=serverAuth,clientAuth",
-                     "basicConstraints=critical,CA:TRUE"):
+    for fragment in (
+        "-newkey ec -pkeyopt ec_paramgen_curve:prime256v1",
+        "extendedKeyUsage=serverAuth,clientAuth",
+        "basicConstraints=critical,CA:TRUE",
+    ):
         assert fragment in readme and fragment in script, fragment
     assert re.search(r"zenohd -c \S*router\.json5", readme)

@@ -21,14 +21,21 @@ from cvfd.hal.realsense_config import RealSenseConfig
 
 REAL_CELL = DEFAULT_CONFIG_PATH.parent / "cvfd-real-cell.toml"
 #: ulimit -r and -l of a cell PC set up as docs/real-cell.md says.
-LIMITS = {doctor.resource.RLIMIT_RTPRIO: (99, 99),
-          doctor.resource.RLIMIT_MEMLOCK: (doctor.resource.RLIM_INFINITY, doctor.resource.RLIM_INFINITY)}
+LIMITS = {
+    doctor.resource.RLIMIT_RTPRIO: (99, 99),
+    doctor.resource.RLIMIT_MEMLOCK: (doctor.resource.RLIM_INFINITY, doctor.resource.RLIM_INFINITY),
+}
 #: The example's robot address: on a fake machine its ports are local sockets.
 ROBOT_IP = "172.16.0.2"
 NOT_RT = ("6.1.0-18-amd64", "#1 SMP PREEMPT_DYNAMIC Debian 6.1.76-1")
 RT = ("6.1.0-18-rt-amd64", "#1 SMP PREEMPT_RT Debian 6.1.76-1")
-D415 = {"name": "Intel RealSense D415", "serial": "012345678901", "usb": "3.2", "firmware": "5.16.0.1",
-        "recommended_firmware": "5.16.0.1"}
+D415 = {
+    "name": "Intel RealSense D415",
+    "serial": "012345678901",
+    "usb": "3.2",
+    "firmware": "5.16.0.1",
+    "recommended_firmware": "5.16.0.1",
+}
 
 
 # --- helpers ---------------------------------------------------------------------------
@@ -80,6 +87,7 @@ def fake_imports(present=("pinocchio", "open3d", "zenoh", "pyrealsense2", "panda
         if name not in present:
             raise ImportError(f"No module named {name!r}")
         return types.SimpleNamespace(__name__=name)
+
     return import_module
 
 
@@ -95,10 +103,18 @@ def fake_machine(root: Path, ports: dict[int, int] | None = None, **overrides) -
         return doctor.tcp_connect("127.0.0.1", ports.get(port, closed_port()), timeout_s)
 
     probes = doctor.Probes(
-        root=root, uname=lambda: RT, import_module=fake_imports(), dist_version=lambda name: "1.0",
-        dist_files=lambda name: ["panda_python.libs/libfranka-8f177c07.so.0.9.2"], connect=connect,
-        getrlimit=lambda which: LIMITS[which], euid=lambda: 1000, groups=lambda: ["cvfd", "realtime"],
-        realsense_devices=lambda: [dict(D415)], franka_handshake=lambda ip, t: {"robot": 5, "gripper": 3})
+        root=root,
+        uname=lambda: RT,
+        import_module=fake_imports(),
+        dist_version=lambda name: "1.0",
+        dist_files=lambda name: ["panda_python.libs/libfranka-8f177c07.so.0.9.2"],
+        connect=connect,
+        getrlimit=lambda which: LIMITS[which],
+        euid=lambda: 1000,
+        groups=lambda: ["cvfd", "realtime"],
+        realsense_devices=lambda: [dict(D415)],
+        franka_handshake=lambda ip, t: {"robot": 5, "gripper": 3},
+    )
     return replace(probes, **overrides)
 
 
@@ -197,17 +213,22 @@ def test_real_cell_example_sets_every_key():
 
 
 # --- real time on fake sysfs ---------------------------------------------------------------
-@pytest.mark.parametrize("realtime_file, uname, enforce, status", [
-    ("1", NOT_RT, True, "ok"),        # /sys/kernel/realtime is what libfranka reads
-    ("1", RT, True, "ok"),
-    (None, RT, True, "fail"),         # PREEMPT_RT in uname -v alone: libfranka still refuses
-    (None, RT, False, "warn"),
-    (None, NOT_RT, True, "fail"),     # hal.franka.realtime = true refuses to move
-    ("0", NOT_RT, False, "warn"),     # it moves, motions may abort
-])
+@pytest.mark.parametrize(
+    "realtime_file, uname, enforce, status",
+    [
+        ("1", NOT_RT, True, "ok"),  # /sys/kernel/realtime is what libfranka reads
+        ("1", RT, True, "ok"),
+        (None, RT, True, "fail"),  # PREEMPT_RT in uname -v alone: libfranka still refuses
+        (None, RT, False, "warn"),
+        (None, NOT_RT, True, "fail"),  # hal.franka.realtime = true refuses to move
+        ("0", NOT_RT, False, "warn"),  # it moves, motions may abort
+    ],
+)
 def test_kernel(tmp_path, realtime_file, uname, enforce, status):
     write_sys(tmp_path, realtime=realtime_file)
-    ctx, checks = doctor.run_checks(real_config(tmp_path, realtime=enforce), fake_machine(tmp_path, uname=lambda: uname))
+    ctx, checks = doctor.run_checks(
+        real_config(tmp_path, realtime=enforce), fake_machine(tmp_path, uname=lambda: uname)
+    )
     kernel = lines(checks, "kernel")
     assert kernel.status == status, kernel
     assert ("/sys/kernel/realtime" in kernel.found) == ("PREEMPT_RT" in uname[1] or status == "ok")
@@ -233,13 +254,16 @@ def test_governors_mixed_all_performance_or_absent(tmp_path):
     assert lines(doctor.run_checks(DEFAULT_CONFIG_PATH, fake_machine(mixed))[1], "cpu governor").status == "skip"
 
 
-@pytest.mark.parametrize("limit, euid, groups, enforce, status", [
-    (99, 1000, ["cvfd"], True, "ok"),
-    (doctor.resource.RLIM_INFINITY, 1000, [], True, "ok"),
-    (0, 0, ["root"], True, "ok"),                 # root may set any priority
-    (0, 1000, ["users"], False, "warn"),
-    (50, 1000, ["realtime"], True, "fail"),       # below libfranka's 99, and enforced
-])
+@pytest.mark.parametrize(
+    "limit, euid, groups, enforce, status",
+    [
+        (99, 1000, ["cvfd"], True, "ok"),
+        (doctor.resource.RLIM_INFINITY, 1000, [], True, "ok"),
+        (0, 0, ["root"], True, "ok"),  # root may set any priority
+        (0, 1000, ["users"], False, "warn"),
+        (50, 1000, ["realtime"], True, "fail"),  # below libfranka's 99, and enforced
+    ],
+)
 def test_rtprio(tmp_path, limit, euid, groups, enforce, status):
     rlimits = {**LIMITS, doctor.resource.RLIMIT_RTPRIO: (limit, limit)}
     probes = fake_machine(tmp_path, getrlimit=rlimits.__getitem__, euid=lambda: euid, groups=lambda: groups)
@@ -251,8 +275,9 @@ def test_rtprio(tmp_path, limit, euid, groups, enforce, status):
 
 # --- the robot through local sockets -----------------------------------------------------------
 def test_robot_ports_open_and_closed(tmp_path, listening):
-    write_routes(tmp_path, ("eth1", "172.16.0.0", "0.0.0.0", "255.255.255.0"),
-                 ("eth0", "0.0.0.0", "192.168.1.1", "0.0.0.0"))
+    write_routes(
+        tmp_path, ("eth1", "172.16.0.0", "0.0.0.0", "255.255.255.0"), ("eth0", "0.0.0.0", "192.168.1.1", "0.0.0.0")
+    )
     write_sys(tmp_path, speeds={"eth1": 1000})
     probes = fake_machine(tmp_path, ports={doctor.FCI_PORT: listening, doctor.DESK_PORT: listening})
     _, checks = doctor.run_checks(real_config(tmp_path), probes)
@@ -291,13 +316,19 @@ def test_route_through_a_gateway_or_none(tmp_path):
     assert missing.status == "fail" and "172.16.0.1/24" in missing.advice
 
 
-@pytest.mark.parametrize("handshake, status, words", [
-    ({"robot": 5, "gripper": 3}, "ok", "server version 5"),
-    ({"robot": 6, "gripper": 3}, "fail", "speaks 5"),
-    (RuntimeError("libfranka: Incompatible library version (Robot version: 6, Library version: 5)"), "fail",
-     "compatibility matrix"),
-    (TimeoutError("no answer within 5 s"), "fail", "FCI active"),
-])
+@pytest.mark.parametrize(
+    "handshake, status, words",
+    [
+        ({"robot": 5, "gripper": 3}, "ok", "server version 5"),
+        ({"robot": 6, "gripper": 3}, "fail", "speaks 5"),
+        (
+            RuntimeError("libfranka: Incompatible library version (Robot version: 6, Library version: 5)"),
+            "fail",
+            "compatibility matrix",
+        ),
+        (TimeoutError("no answer within 5 s"), "fail", "FCI active"),
+    ],
+)
 def test_robot_server_version(tmp_path, listening, handshake, status, words):
     def franka_handshake(ip, timeout_s):
         if isinstance(handshake, Exception):
@@ -320,20 +351,23 @@ def test_libfranka_version_from_the_bundled_library(tmp_path):
 def test_missing_driver_names_the_pip_command(tmp_path):
     probes = fake_machine(tmp_path, import_module=fake_imports(("pinocchio", "open3d", "zenoh", "pyrealsense2")))
     check = lines(doctor.run_checks(real_config(tmp_path), probes)[1], "package panda_py")
-    assert check.status == "fail" and '.[franka]' in check.advice
+    assert check.status == "fail" and ".[franka]" in check.advice
     sim = lines(doctor.run_checks(DEFAULT_CONFIG_PATH, probes)[1], "package panda_py")
     assert sim.status == "skip"
 
 
 # --- the camera ------------------------------------------------------------------------------------
-@pytest.mark.parametrize("devices, name, status, words", [
-    ([], "camera", "fail", "udev"),
-    ([dict(D415, serial="999")], "camera", "fail", "not among"),
-    ([dict(D415)], "camera", "ok", "D415"),
-    ([dict(D415, usb="2.1")], "camera usb", "fail", "USB 3"),
-    ([dict(D415, firmware="5.12.7.100")], "camera firmware", "warn", "recommends 5.16.0.1"),
-    ([dict(D415, firmware="5.17.0.9")], "camera firmware", "ok", "5.17.0.9"),
-])
+@pytest.mark.parametrize(
+    "devices, name, status, words",
+    [
+        ([], "camera", "fail", "udev"),
+        ([dict(D415, serial="999")], "camera", "fail", "not among"),
+        ([dict(D415)], "camera", "ok", "D415"),
+        ([dict(D415, usb="2.1")], "camera usb", "fail", "USB 3"),
+        ([dict(D415, firmware="5.12.7.100")], "camera firmware", "warn", "recommends 5.16.0.1"),
+        ([dict(D415, firmware="5.17.0.9")], "camera firmware", "ok", "5.17.0.9"),
+    ],
+)
 def test_camera(tmp_path, devices, name, status, words):
     probes = fake_machine(tmp_path, realsense_devices=lambda: devices)
     check = lines(doctor.run_checks(real_config(tmp_path), probes)[1], name)
@@ -364,8 +398,11 @@ def test_zenoh_files_and_router(tmp_path, listening):
     (tmp_path / "ca.pem").write_text("x")
     cfg = real_config(tmp_path)
     text = cfg.read_text().replace("tls/router.farm.local:7447", f"tcp/127.0.0.1:{listening}")
-    cfg.write_text(text.replace("[zenoh]\n", f'[zenoh]\ntls_root_ca = "{tmp_path}/ca.pem"\n'
-                                f'access_control_file = "{tmp_path}/acl.json5"\n'))
+    cfg.write_text(
+        text.replace(
+            "[zenoh]\n", f'[zenoh]\ntls_root_ca = "{tmp_path}/ca.pem"\naccess_control_file = "{tmp_path}/acl.json5"\n'
+        )
+    )
     _, checks = doctor.run_checks(cfg, fake_machine(tmp_path))
     assert lines(checks, "zenoh ca").status == "ok"
     acl = lines(checks, "zenoh acl")
@@ -403,12 +440,14 @@ def test_json_report_parses_and_counts(tmp_path, listening, capsys):
     assert {c["name"] for c in report["checks"] if c["status"] == "warn"} == {"hand-eye", "zenoh"}
 
 
-@pytest.mark.parametrize("memlock, status", [(64 * 1024, "warn"), (doctor.MEMLOCK_MIN_BYTES, "ok"),
-                                             (doctor.resource.RLIM_INFINITY, "ok")])
+@pytest.mark.parametrize(
+    "memlock, status", [(64 * 1024, "warn"), (doctor.MEMLOCK_MIN_BYTES, "ok"), (doctor.resource.RLIM_INFINITY, "ok")]
+)
 def test_memlock(tmp_path, memlock, status):
     rlimits = {**LIMITS, doctor.resource.RLIMIT_MEMLOCK: (memlock, memlock)}
-    check = lines(doctor.run_checks(real_config(tmp_path), fake_machine(tmp_path, getrlimit=rlimits.__getitem__))[1],
-                  "memlock")
+    check = lines(
+        doctor.run_checks(real_config(tmp_path), fake_machine(tmp_path, getrlimit=rlimits.__getitem__))[1], "memlock"
+    )
     assert check.status == status and (status == "ok" or "memlock unlimited" in check.advice)
 
 

@@ -54,8 +54,9 @@ def test_bench_config_is_checked():
 
 @pytest.fixture(scope="module")
 def small_run():
-    exp = Experiment(BenchConfig(demos=1, trials=2, tasks=("transplant",), methods=("cvfd", "replay", "rigid", "dmp"),
-                                 seed=3))
+    exp = Experiment(
+        BenchConfig(demos=1, trials=2, tasks=("transplant",), methods=("cvfd", "replay", "rigid", "dmp"), seed=3)
+    )
     return exp, exp.run()
 
 
@@ -86,14 +87,36 @@ def test_observed_against_judge_counts_silent_failures_and_false_alarms():
     from cvfd.bench.report import observed_against_judge
 
     def trial(ok: bool, seen: bool, verdict: str, recovered: bool = False) -> Trial:
-        return Trial("transplant", "cvfd", 0, 0, "P", (0, 0), "s", "s", ok, "success" if ok else "x",
-                     observed=verdict, observed_success=seen, recovered=recovered)
+        return Trial(
+            "transplant",
+            "cvfd",
+            0,
+            0,
+            "P",
+            (0, 0),
+            "s",
+            "s",
+            ok,
+            "success" if ok else "x",
+            observed=verdict,
+            observed_success=seen,
+            recovered=recovered,
+        )
 
-    rs = [trial(True, True, "seated")] * 5 + [trial(False, False, "on_rim")] * 3 + [trial(False, True, "seated")] + \
-        [trial(True, False, "unobservable")] + [trial(True, True, "seated", recovered=True)] * 2
+    rs = (
+        [trial(True, True, "seated")] * 5
+        + [trial(False, False, "on_rim")] * 3
+        + [trial(False, True, "seated")]
+        + [trial(True, False, "unobservable")]
+        + [trial(True, True, "seated", recovered=True)] * 2
+    )
     s = observed_against_judge(rs)
-    assert s["confusion"] == {"judge_ok_seen_ok": 7, "judge_ok_seen_failed": 1, "judge_failed_seen_ok": 1,
-                              "judge_failed_seen_failed": 3}
+    assert s["confusion"] == {
+        "judge_ok_seen_ok": 7,
+        "judge_ok_seen_failed": 1,
+        "judge_failed_seen_ok": 1,
+        "judge_failed_seen_failed": 3,
+    }
     assert s["silent_failures"] == 1 and s["false_alarms"] == 1 and s["false_alarm_rate"] == 1 / 8
     assert 0 < s["silent_rate_ci95"][0] < 0.25 < s["silent_rate_ci95"][1]
     assert s["verdicts"] == {"seated": 8, "on_rim": 3, "unobservable": 1}
@@ -126,8 +149,9 @@ def test_replay_and_rigid_reproduce_the_demonstration_on_its_own_instance():
         s = SimSession.build(seed=0)  # the same panel and tray
         n0 = len(s.robot.executions)
         if name == "replay":
-            report = execute_replay(plan_replay(demo, skill, demo.task, model, Q_READY, PlanningOptions()),
-                                    s.robot, s.gripper)
+            report = execute_replay(
+                plan_replay(demo, skill, demo.task, model, Q_READY, PlanningOptions()), s.robot, s.gripper
+            )
         else:
             motion = plan_rigid(demo, skill, demo.task, model, Q_READY, PlanningOptions())
             report = execute_motion(motion, s.robot, s.gripper)
@@ -149,8 +173,24 @@ def test_successful_cvfd_motion_is_kept_as_the_example(small_run, tmp_path):
 def test_segmenter_ablation_from_the_command_line(tmp_path, capsys):
     from cvfd.cli import main
 
-    assert main(["bench", "--ablation", "segmenter", "--tasks", "transplant", "--demos", "1", "--trials", "1",
-                 "--out", str(tmp_path)]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "--ablation",
+                "segmenter",
+                "--tasks",
+                "transplant",
+                "--demos",
+                "1",
+                "--trials",
+                "1",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "no SAM checkpoint configured" in out and "classical" in out
     doc = json.loads((tmp_path / "ablation_segmenter.json").read_text())

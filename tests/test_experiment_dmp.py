@@ -19,7 +19,9 @@ GRASP, RELEASE = GripperAction.GRASP, GripperAction.RELEASE
 
 def _distance(A: pin.SE3, B: pin.SE3) -> tuple[float, float]:
     """Translation (m) and rotation angle (rad) between two poses."""
-    return float(np.linalg.norm(A.translation - B.translation)), float(np.linalg.norm(pin.log3(A.rotation.T @ B.rotation)))
+    return float(np.linalg.norm(A.translation - B.translation)), float(
+        np.linalg.norm(pin.log3(A.rotation.T @ B.rotation))
+    )
 
 
 def _moved(demo, name: str, task: TaskInstance, index: int) -> pin.SE3:
@@ -101,8 +103,11 @@ def test_on_the_demonstrated_task_it_reproduces_the_demonstration(transplant, mo
 def test_on_a_new_task_each_stretch_ends_at_its_transferred_goal(transplant, new_task, new_plan, model):
     demo, skill = transplant
     grasp, release = (e.index for e in skill.events)
-    goals = [_moved(demo, "pod", new_task, grasp), _moved(demo, "slot", new_task, release),
-             _moved(demo, "slot", new_task, demo.n_samples - 1)]
+    goals = [
+        _moved(demo, "pod", new_task, grasp),
+        _moved(demo, "slot", new_task, release),
+        _moved(demo, "slot", new_task, demo.n_samples - 1),
+    ]
     assert [s.action for s in new_plan.steps] == [GRASP, RELEASE, None]
     assert [s.object_name for s in new_plan.steps] == ["pod", "slot", "slot"]
     assert [s.gripper_width_m for s in new_plan.steps][:2] == pytest.approx([0.015, 0.08], abs=1e-3)
@@ -132,8 +137,11 @@ def test_harvest_transfers_to_another_slot(farmer, model):
     grasp, release = (e.index for e in skill.events)
     assert [s.action for s in plan.steps] == [GRASP, RELEASE, None]
     assert [s.object_name for s in plan.steps] == ["slot", "tray", "tray"]
-    goals = [_moved(demo, "slot", task, grasp), _moved(demo, "tray", task, release),
-             _moved(demo, "tray", task, demo.n_samples - 1)]
+    goals = [
+        _moved(demo, "slot", task, grasp),
+        _moved(demo, "tray", task, release),
+        _moved(demo, "tray", task, demo.n_samples - 1),
+    ]
     for step, goal in zip(plan.steps, goals):
         d, a = _distance(model.fk(step.path.q[-1]), goal)
         assert d < 1e-3 and a < np.radians(0.5)
@@ -145,9 +153,13 @@ def test_stretch_object_rule_without_a_key_pose_at_the_end(transplant):
     last = demo.n_samples - 1
     assert _phase_of(skill, demo, last).object_name == "slot"  # rule 1: its key pose
     # Rule 2: no key pose there, but the end lies in the slot's ROI.
-    stripped = dataclasses.replace(skill, phases=tuple(
-        dataclasses.replace(ph, key_poses=tuple(kp for kp in ph.key_poses if kp.sample_index != last))
-        for ph in skill.phases))
+    stripped = dataclasses.replace(
+        skill,
+        phases=tuple(
+            dataclasses.replace(ph, key_poses=tuple(kp for kp in ph.key_poses if kp.sample_index != last))
+            for ph in skill.phases
+        ),
+    )
     assert _phase_of(stripped, demo, last).object_name == "slot"
     # Rule 3: outside every ROI: the object the hand dealt with last.
     tiny = dataclasses.replace(stripped, phases=tuple(dataclasses.replace(ph, radius_m=1e-4) for ph in stripped.phases))
@@ -157,16 +169,19 @@ def test_stretch_object_rule_without_a_key_pose_at_the_end(transplant):
 
 def test_n_weights_override_and_more_weights_track_closer(transplant, model):
     demo, skill = transplant
+
     def worst(n):
         s = dmp_stretches(demo, skill, demo.task, model.fk(Q_READY), DmpConfig(n_weights_per_dim=n))[1]
         P = np.array([T.translation for T in demo.T_base_tcp[s.first : s.last + 1]])
         return max(float(np.min(np.linalg.norm(P - T.translation, axis=1))) for T in s.poses)
+
     assert worst(40) < worst(8)
     with pytest.raises(ConfigError, match="n_weights_per_dim"):
         plan_dmp(demo, skill, demo.task, model, Q_READY, n_weights_per_dim=1)
 
 
 # -- bad input ---------------------------------------------------------------------------
+
 
 def test_demonstration_without_the_objects(transplant, new_task, model):
     demo, skill = transplant
@@ -198,20 +213,25 @@ def test_skill_of_another_demonstration(transplant, model):
 def test_unreachable_goal_is_a_planning_error(transplant, farmer, model):
     demo, skill = transplant
     slot = farmer.layout.slot_pose(0.0, 0.32)
-    far = TaskInstance({"pod": farmer.layout.pod_pose(), "slot": pin.SE3(slot.rotation, slot.translation + [1.5, 0, 0])})
+    far = TaskInstance(
+        {"pod": farmer.layout.pod_pose(), "slot": pin.SE3(slot.rotation, slot.translation + [1.5, 0, 0])}
+    )
     with pytest.raises(PlanningError):
         plan_dmp(demo, skill, far, model, Q_READY)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"n_weights_per_dim": 1}, "n_weights_per_dim"),
-    ({"n_weights_per_dim": 2.5}, "n_weights_per_dim"),
-    ({"dt": 0.0}, "dt"),
-    ({"max_step_m": -0.001}, "max_step_m"),
-    ({"max_step_rad": float("nan")}, "max_step_rad"),
-    ({"min_samples": 2}, "min_samples"),
-    ({"regularization": -1.0}, "regularization"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"n_weights_per_dim": 1}, "n_weights_per_dim"),
+        ({"n_weights_per_dim": 2.5}, "n_weights_per_dim"),
+        ({"dt": 0.0}, "dt"),
+        ({"max_step_m": -0.001}, "max_step_m"),
+        ({"max_step_rad": float("nan")}, "max_step_rad"),
+        ({"min_samples": 2}, "min_samples"),
+        ({"regularization": -1.0}, "regularization"),
+    ],
+)
 def test_config_validation(kwargs, match):
     with pytest.raises(ConfigError, match=match):
         DmpConfig(**kwargs)

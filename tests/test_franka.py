@@ -47,7 +47,7 @@ from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, GraspResult, JointTrajec
 from cvfd.typed_config import build_section
 
 Q_START = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
-REFLEX_MSG = 'libfranka: Move command aborted: motion aborted by reflex! [{}]\ncontrol_command_success_rate: 0.97'
+REFLEX_MSG = "libfranka: Move command aborted: motion aborted by reflex! [{}]\ncontrol_command_success_rate: 0.97"
 
 
 def min_jerk(q0, q1, duration_s: float) -> JointTrajectory:
@@ -96,9 +96,14 @@ class FakeJointPositions:
 
 
 def fake_state(q, mode="kIdle", errors=(), t_ms=0, q_d=None):
-    return SimpleNamespace(q=list(q), q_d=list(q if q_d is None else q_d), dq=[0.0] * 7,
-                           robot_mode=SimpleNamespace(name=mode), current_errors=FakeErrors(errors),
-                           time=FakeDuration(t_ms))
+    return SimpleNamespace(
+        q=list(q),
+        q_d=list(q if q_d is None else q_d),
+        dq=[0.0] * 7,
+        robot_mode=SimpleNamespace(name=mode),
+        current_errors=FakeErrors(errors),
+        time=FakeDuration(t_ms),
+    )
 
 
 class FakeRobot:
@@ -255,26 +260,32 @@ def make_robot(config=FrankaConfig(robot_ip="172.16.0.2"), q=Q_START, hand: Fake
 
 
 def test_config_defaults_and_toml_lists_become_tuples():
-    c = build_section(FrankaConfig, {"robot_ip": "172.16.0.2", "load_com_m": [0.0, 0.0, 0.05],
-                                     "lower_torque_thresholds_nm": [10] * 7}, "hal.franka")
+    c = build_section(
+        FrankaConfig,
+        {"robot_ip": "172.16.0.2", "load_com_m": [0.0, 0.0, 0.05], "lower_torque_thresholds_nm": [10] * 7},
+        "hal.franka",
+    )
     assert c.load_com_m == (0.0, 0.0, 0.05) and c.lower_torque_thresholds_nm == (10.0,) * 7
     assert c.driver == "panda-python" and c.max_speed_factor == 1.0
 
 
-@pytest.mark.parametrize("options, key", [
-    ({"driver": "libfranka"}, "driver"),
-    ({"max_speed_factor": 0.0}, "max_speed_factor"),
-    ({"max_speed_factor": 1.5}, "max_speed_factor"),
-    ({"start_tolerance_rad": 0.2}, "start_tolerance_rad"),
-    ({"load_mass_kg": 3.5}, "load_mass_kg"),
-    ({"load_com_m": (0.0, 0.0)}, "load_com_m"),
-    ({"lower_torque_thresholds_nm": (30.0,) * 7}, "lower_torque_thresholds_nm"),  # above the upper ones
-    ({"upper_force_thresholds_n": (20.0,) * 5}, "upper_force_thresholds_n"),
-    ({"load_inertia_kgm2": (1e-3, 1e-4, 0, 0, 1e-3, 0, 0, 0, 1e-3)}, "load_inertia_kgm2"),  # not symmetric
-    ({"gripper_sample_hz": 0.0}, "gripper_sample_hz"),
-    ({"joint_impedance_nm_per_rad": (20000.0,) * 7}, "joint_impedance_nm_per_rad"),
-    ({"realtime": "yes"}, "realtime"),
-])
+@pytest.mark.parametrize(
+    "options, key",
+    [
+        ({"driver": "libfranka"}, "driver"),
+        ({"max_speed_factor": 0.0}, "max_speed_factor"),
+        ({"max_speed_factor": 1.5}, "max_speed_factor"),
+        ({"start_tolerance_rad": 0.2}, "start_tolerance_rad"),
+        ({"load_mass_kg": 3.5}, "load_mass_kg"),
+        ({"load_com_m": (0.0, 0.0)}, "load_com_m"),
+        ({"lower_torque_thresholds_nm": (30.0,) * 7}, "lower_torque_thresholds_nm"),  # above the upper ones
+        ({"upper_force_thresholds_n": (20.0,) * 5}, "upper_force_thresholds_n"),
+        ({"load_inertia_kgm2": (1e-3, 1e-4, 0, 0, 1e-3, 0, 0, 0, 1e-3)}, "load_inertia_kgm2"),  # not symmetric
+        ({"gripper_sample_hz": 0.0}, "gripper_sample_hz"),
+        ({"joint_impedance_nm_per_rad": (20000.0,) * 7}, "joint_impedance_nm_per_rad"),
+        ({"realtime": "yes"}, "realtime"),
+    ],
+)
 def test_config_rejects_out_of_range_options_naming_the_key(options, key):
     with pytest.raises(ConfigError, match=key):
         FrankaConfig(robot_ip="172.16.0.2", **options)
@@ -307,19 +318,25 @@ def test_connect_needs_an_address():
 # ----------------------------------------------------------------------------- error mapping
 
 
-@pytest.mark.parametrize("reasons, kind, error", [
-    ('"joint_velocity_violation"', FaultKind.JOINT_VELOCITY_LIMIT, ReflexError),
-    ('"joint_motion_generator_position_limits_violation"', FaultKind.JOINT_POSITION_LIMIT, ReflexError),
-    ('"joint_motion_generator_velocity_discontinuity"', FaultKind.JOINT_ACCELERATION_DISCONTINUITY, ReflexError),
-    ('"joint_motion_generator_acceleration_discontinuity"', FaultKind.JOINT_JERK_DISCONTINUITY, ReflexError),
-    ('"cartesian_reflex"', FaultKind.COLLISION, ReflexError),
-    ('"joint_position_motion_generator_start_pose_invalid"', FaultKind.START_MISMATCH, ReflexError),
-    ('"communication_constraints_violation"', FaultKind.COMMUNICATION, CommunicationError),
-    # the cause before its consequence: a collision makes the velocity jump
-    ('"joint_velocity_violation", "joint_reflex"', FaultKind.COLLISION, ReflexError),
-    ('"joint_motion_generator_velocity_discontinuity", "communication_constraints_violation"',
-     FaultKind.COMMUNICATION, CommunicationError),
-])
+@pytest.mark.parametrize(
+    "reasons, kind, error",
+    [
+        ('"joint_velocity_violation"', FaultKind.JOINT_VELOCITY_LIMIT, ReflexError),
+        ('"joint_motion_generator_position_limits_violation"', FaultKind.JOINT_POSITION_LIMIT, ReflexError),
+        ('"joint_motion_generator_velocity_discontinuity"', FaultKind.JOINT_ACCELERATION_DISCONTINUITY, ReflexError),
+        ('"joint_motion_generator_acceleration_discontinuity"', FaultKind.JOINT_JERK_DISCONTINUITY, ReflexError),
+        ('"cartesian_reflex"', FaultKind.COLLISION, ReflexError),
+        ('"joint_position_motion_generator_start_pose_invalid"', FaultKind.START_MISMATCH, ReflexError),
+        ('"communication_constraints_violation"', FaultKind.COMMUNICATION, CommunicationError),
+        # the cause before its consequence: a collision makes the velocity jump
+        ('"joint_velocity_violation", "joint_reflex"', FaultKind.COLLISION, ReflexError),
+        (
+            '"joint_motion_generator_velocity_discontinuity", "communication_constraints_violation"',
+            FaultKind.COMMUNICATION,
+            CommunicationError,
+        ),
+    ],
+)
 def test_reflex_messages_map_to_the_kind_and_type(reasons, kind, error):
     fault = fault_from_exception(RuntimeError(REFLEX_MSG.format(reasons)), "1.234 s into the trajectory")
     assert type(fault) is error and fault.kind == kind.value
@@ -331,21 +348,39 @@ def test_reflex_with_a_reason_cvfd_does_not_name_keeps_the_reason():
     assert isinstance(fault, ReflexError) and fault.kind == "unknown" and "power_limit_violation" in str(fault)
 
 
-@pytest.mark.parametrize("message, error, kind", [
-    ("libfranka: Move command aborted: User Stop pressed!", UserStopError, FaultKind.USER_STOP),
-    ('libfranka: Move command rejected: command not possible in the current mode ("User stopped")!',
-     UserStopError, FaultKind.USER_STOP),
-    ('libfranka: Move command rejected: command not possible in the current mode ("Reflex")!',
-     ReflexError, FaultKind.NOT_READY),
-    ("libfranka: Automatic Error Recovery command rejected: manual error recovery required!",
-     ReflexError, FaultKind.NOT_READY),
-    ("libfranka: Connection timeout. Please check your network connection or settings.",
-     CommunicationError, FaultKind.COMMUNICATION),
-    ("libfranka: UDP receive: Timeout", CommunicationError, FaultKind.COMMUNICATION),
-    ("libfranka: server closed connection", CommunicationError, FaultKind.COMMUNICATION),
-    ("libfranka: Connection to FCI refused. Please install FCI feature or enable FCI mode in Desk.",
-     CommunicationError, FaultKind.COMMUNICATION),
-])
+@pytest.mark.parametrize(
+    "message, error, kind",
+    [
+        ("libfranka: Move command aborted: User Stop pressed!", UserStopError, FaultKind.USER_STOP),
+        (
+            'libfranka: Move command rejected: command not possible in the current mode ("User stopped")!',
+            UserStopError,
+            FaultKind.USER_STOP,
+        ),
+        (
+            'libfranka: Move command rejected: command not possible in the current mode ("Reflex")!',
+            ReflexError,
+            FaultKind.NOT_READY,
+        ),
+        (
+            "libfranka: Automatic Error Recovery command rejected: manual error recovery required!",
+            ReflexError,
+            FaultKind.NOT_READY,
+        ),
+        (
+            "libfranka: Connection timeout. Please check your network connection or settings.",
+            CommunicationError,
+            FaultKind.COMMUNICATION,
+        ),
+        ("libfranka: UDP receive: Timeout", CommunicationError, FaultKind.COMMUNICATION),
+        ("libfranka: server closed connection", CommunicationError, FaultKind.COMMUNICATION),
+        (
+            "libfranka: Connection to FCI refused. Please install FCI feature or enable FCI mode in Desk.",
+            CommunicationError,
+            FaultKind.COMMUNICATION,
+        ),
+    ],
+)
 def test_command_and_network_errors_map_to_typed_faults(message, error, kind):
     fault = fault_from_exception(RuntimeError(message))
     assert type(fault) is error and fault.kind == kind.value
@@ -491,8 +526,9 @@ def test_driver_commands_are_libfrankas_joint_positions():
 
 
 def test_configuration_reaches_the_driver():
-    config = FrankaConfig(robot_ip="172.16.0.2", upper_torque_thresholds_nm=(40.0,) * 7, load_mass_kg=0.12,
-                          load_com_m=(0.0, 0.05, 0.03))
+    config = FrankaConfig(
+        robot_ip="172.16.0.2", upper_torque_thresholds_nm=(40.0,) * 7, load_mass_kg=0.12, load_com_m=(0.0, 0.05, 0.03)
+    )
     robot, fake, _ = make_robot(config)
     assert isinstance(robot, Robot)
     assert fake.calls[:3] == ["set_collision_behavior", "set_joint_impedance", "set_load"]
@@ -659,14 +695,21 @@ def test_guiding_records_the_joint_log_and_the_hands_width_on_the_robots_clock()
 
 def test_thresholds_refused_at_connect_are_set_before_the_first_motion():
     fake = FakeRobot()
-    refusals = iter([RuntimeError('libfranka: Set Collision Behavior command rejected: command not possible in '
-                                  'the current mode ("Reflex")!')])
+    refusals = iter(
+        [
+            RuntimeError(
+                "libfranka: Set Collision Behavior command rejected: command not possible in "
+                'the current mode ("Reflex")!'
+            )
+        ]
+    )
 
     def set_collision_behavior(*args):
         error = next(refusals, None)
         if error is not None:
             raise error
         fake.calls.append("set_collision_behavior")
+
     fake.set_collision_behavior = set_collision_behavior
     robot = FrankaRobot(FakePanda(fake), FrankaConfig(robot_ip="172.16.0.2"), FakeJointPositions)
     assert "set_collision_behavior" not in fake.calls
@@ -681,6 +724,7 @@ def test_a_reflex_while_teaching_keeps_what_was_recorded(caplog):
 
     def raise_error():
         raise RuntimeError(REFLEX_MSG.format('"joint_position_limits_violation"'))
+
     panda.raise_error = raise_error
     rec = robot.stop_guiding()
     assert rec.q.shape == (2, 7) and rec.gripper_width_m is None
@@ -712,8 +756,12 @@ def test_grasp_reports_held_only_when_libfranka_and_the_hand_agree():
 def test_hand_refuses_bad_input_before_commanding_and_maps_failures():
     hand = FakeHand()
     gripper = FrankaGripper(hand)
-    for call in (lambda: gripper.move(0.1), lambda: gripper.move(0.02, speed_m_s=0.5),
-                 lambda: gripper.grasp(0.02, force_n=200.0), lambda: gripper.grasp(0.02, epsilon_inner_m=-1e-3)):
+    for call in (
+        lambda: gripper.move(0.1),
+        lambda: gripper.move(0.02, speed_m_s=0.5),
+        lambda: gripper.grasp(0.02, force_n=200.0),
+        lambda: gripper.grasp(0.02, epsilon_inner_m=-1e-3),
+    ):
         with pytest.raises(GripperError):
             call()
     assert hand.calls == []

@@ -66,9 +66,16 @@ def _calibrate(T_hand_cam_true: pin.SE3, T_hand_cam_configured: pin.SE3, board_k
     session = SimSession.build(seed=3, T_hand_cam=T_hand_cam_true)
     T_board = add_calibration_board(session.workcell.world, BOARD)
     cell = CellModel(session.model, panel_obstacles(session.workcell.spec) + CellConfig().obstacles())
-    return calibrate_hand_eye(session.robot, CameraWithoutHandEye(session.camera), session.model, BOARD,
-                              T_hand_cam_configured, SIM, cell=cell,
-                              T_base_board_expected=T_board if board_known else None)
+    return calibrate_hand_eye(
+        session.robot,
+        CameraWithoutHandEye(session.camera),
+        session.model,
+        BOARD,
+        T_hand_cam_configured,
+        SIM,
+        cell=cell,
+        T_base_board_expected=T_board if board_known else None,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -181,8 +188,17 @@ def test_board_texture_is_the_print():
     s = BOARD.square_m
     # OpenCV's pattern: the first square (top left) black, its right neighbour white with
     # a marker, whose white border ring lies just inside the square's edge.
-    on, rgb = tex.albedo_at(np.array([[s / 2, s / 2, 0.0], [1.5 * s, 0.06 * s, 0.0], [-0.5 * s, s, 0.0],
-                                      [s / 2, s / 2, 0.003], [-5 * s, 0.0, 0.0]]))
+    on, rgb = tex.albedo_at(
+        np.array(
+            [
+                [s / 2, s / 2, 0.0],
+                [1.5 * s, 0.06 * s, 0.0],
+                [-0.5 * s, s, 0.0],
+                [s / 2, s / 2, 0.003],
+                [-5 * s, 0.0, 0.0],
+            ]
+        )
+    )
     assert on.tolist() == [True, True, True, False, False]
     assert rgb[0, 0] == pytest.approx(PRINT_BLACK, abs=0.01)
     assert rgb[1, 0] == pytest.approx(PRINT_WHITE, abs=0.01) and rgb[2, 0] == pytest.approx(PRINT_WHITE, abs=0.01)
@@ -230,7 +246,7 @@ def test_write_refuses_a_residual_above_the_threshold(config_file, right_config)
 
 def test_write_refuses_a_hal_table_without_the_keys(tmp_path):
     path = tmp_path / "partial.toml"
-    text = "[hal]\nrobot = \"sim\"\nhand_eye_position_m = [0.06, 0.0, 0.04]\n"
+    text = '[hal]\nrobot = "sim"\nhand_eye_position_m = [0.06, 0.0, 0.04]\n'
     path.write_text(text)
     with pytest.raises(ConfigError, match="hand_eye_quaternion"):
         write_hand_eye(path, DEFAULT_T_HAND_CAM, "test")
@@ -250,8 +266,10 @@ def test_failed_validation_leaves_the_file(config_file):
 
 
 def test_cli_on_the_simulator_finds_a_mounting_error_and_writes_it(config_file, capsys):
-    assert main(["calibrate", "hand-eye", "--config", str(config_file), "--sim-mount-error", "5,2", "--json",
-                 "--write"]) == 0
+    assert (
+        main(["calibrate", "hand-eye", "--config", str(config_file), "--sim-mount-error", "5,2", "--json", "--write"])
+        == 0
+    )
     doc = json.loads(capsys.readouterr().out)
     assert doc["acceptable"] and doc["n_poses"] == 12 and set(doc["methods"]) >= set(RELIABLE)
     assert doc["change_from_configured"]["translation_mm"] == pytest.approx(5.0, abs=1.0)

@@ -25,20 +25,29 @@ def _at(x_m: float, z_m: float) -> pin.SE3:
 
 def harvest(end_of_pull_x_m: float) -> Skill:
     """Grip the stem, pull out 80 mm ending ``end_of_pull_x_m`` beside the axis, then up."""
-    keys = (TaughtKeyPose(10, _at(0.0, -0.08)), TaughtKeyPose(20, _at(0.0, GRIP_M), GripperAction.GRASP, 0.008),
-            TaughtKeyPose(30, _at(end_of_pull_x_m, -0.08)), TaughtKeyPose(40, _at(0.2, -0.15)))
+    keys = (
+        TaughtKeyPose(10, _at(0.0, -0.08)),
+        TaughtKeyPose(20, _at(0.0, GRIP_M), GripperAction.GRASP, 0.008),
+        TaughtKeyPose(30, _at(end_of_pull_x_m, -0.08)),
+        TaughtKeyPose(40, _at(0.2, -0.15)),
+    )
     seg = Segmentation(indices=(0, 10, 20, 30, 40), poses=(pin.SE3.Identity(),) * 5)
-    return Skill(TaskKind.HARVEST, (ObjectPhase("slot", 0.3, keys),), seg,
-                 (GripperEvent(20, GripperAction.GRASP, 0.008),))
+    return Skill(
+        TaskKind.HARVEST, (ObjectPhase("slot", 0.3, keys),), seg, (GripperEvent(20, GripperAction.GRASP, 0.008),)
+    )
 
 
 def transplant(start_of_push_x_m: float) -> Skill:
     """From 80 mm out (``start_of_push_x_m`` beside the axis) push the pod in, let go, back."""
-    keys = (TaughtKeyPose(10, _at(start_of_push_x_m, -0.08)),
-            TaughtKeyPose(20, _at(0.0, GRIP_M), GripperAction.RELEASE, 0.08), TaughtKeyPose(30, _at(0.0, -0.08)))
+    keys = (
+        TaughtKeyPose(10, _at(start_of_push_x_m, -0.08)),
+        TaughtKeyPose(20, _at(0.0, GRIP_M), GripperAction.RELEASE, 0.08),
+        TaughtKeyPose(30, _at(0.0, -0.08)),
+    )
     seg = Segmentation(indices=(0, 10, 20, 30), poses=(pin.SE3.Identity(),) * 4)
-    return Skill(TaskKind.TRANSPLANT, (ObjectPhase("slot", 0.3, keys),), seg,
-                 (GripperEvent(20, GripperAction.RELEASE, 0.08),))
+    return Skill(
+        TaskKind.TRANSPLANT, (ObjectPhase("slot", 0.3, keys),), seg, (GripperEvent(20, GripperAction.RELEASE, 0.08),)
+    )
 
 
 def test_a_straight_pull_keeps_the_held_point_on_the_axis_until_its_end():
@@ -80,8 +89,7 @@ def test_the_daemon_and_the_bench_refuse_a_crooked_pull_before_planning():
 
     model, T_slot = PandaModel(), pin.SE3(pin.utils.rotate("y", np.radians(135)), np.array([0.55, 0.0, 0.3]))
     with pytest.raises(PlanningError, match="44 mm collar"):
-        plan_slot_task(model, Q_READY, harvest(0.0096), CvfdConfig(), T_slot, None, None, None,
-                       collar_length_m=0.0435)
+        plan_slot_task(model, Q_READY, harvest(0.0096), CvfdConfig(), T_slot, None, None, None, collar_length_m=0.0435)
     task = TaskInstance({"slot": T_slot, "tray": pin.SE3(np.eye(3), np.array([0.3, 0.4, 0.1]))})
     with pytest.raises(PlanningError, match="44 mm collar"):
         plan_cvfd(None, harvest(0.0096), task, model, Q_READY, PlanningOptions(collar_length_m=0.0435))

@@ -15,14 +15,32 @@ SIM = REPO / "sim_backend"
 #: daemon; the bus below it (the monitor and the conveyor use it without the daemon);
 #: the cell's description (panel spec, furniture) and SE(3) math at the bottom, with the
 #: errors, the typed-config helpers and the log setup that every layer may use.
-LAYERS = ["__main__", "cli", "bench", "wiring", "config", "daemon", "bus", "calibration", "perception", "planning",
-          "skill", "hal", "cell", "screw", "logs", "typed_config", "errors", "__init__"]
+LAYERS = [
+    "__main__",
+    "cli",
+    "bench",
+    "wiring",
+    "config",
+    "daemon",
+    "bus",
+    "calibration",
+    "perception",
+    "planning",
+    "skill",
+    "hal",
+    "cell",
+    "screw",
+    "logs",
+    "typed_config",
+    "errors",
+    "__init__",
+]
 #: The layers whose code runs in the pipeline: none may import the simulator.
-NO_SIMULATOR = set(LAYERS[LAYERS.index("config"):])
+NO_SIMULATOR = set(LAYERS[LAYERS.index("config") :])
 #: What the simulator may import of cvfd: the pipeline below the daemon, the cell's
 #: description, the HAL's types and the errors (never the daemon, the bus, the wiring,
 #: the bench or the entry points).
-SIM_MAY_IMPORT = set(LAYERS[LAYERS.index("calibration"):])
+SIM_MAY_IMPORT = set(LAYERS[LAYERS.index("calibration") :])
 
 
 def _module(path: Path) -> str:
@@ -103,8 +121,11 @@ def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 
 
 def test_every_package_and_module_of_cvfd_has_a_layer():
-    names = {p.name if p.is_dir() else p.stem for p in ROOT.iterdir() if p.suffix == ".py" or
-             (p.is_dir() and (p / "__init__.py").exists())}
+    names = {
+        p.name if p.is_dir() else p.stem
+        for p in ROOT.iterdir()
+        if p.suffix == ".py" or (p.is_dir() and (p / "__init__.py").exists())
+    }
     assert names - set(LAYERS) == set(), "add the new package to LAYERS (and to the README's layout)"
 
 

@@ -151,8 +151,11 @@ def test_rate_limited_log_logs_a_burst_then_counts_per_interval(caplog):
     now[0] += 10.0
     limited.flush_due()
     summary = caplog.records[-1].getMessage()
-    assert summary.startswith("47 more like these not logged in the last 10 s") and "bad_value 24" in summary \
-        and "not_json 23" in summary, summary
+    assert (
+        summary.startswith("47 more like these not logged in the last 10 s")
+        and "bad_value 24" in summary
+        and "not_json 23" in summary
+    ), summary
     limited.flush_due()  # counted once
     assert len(caplog.records) == 4
     limited.log(logging.WARNING, "x", "refused again")  # a new interval: in full

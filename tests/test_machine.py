@@ -51,8 +51,14 @@ def test_full_job_over_three_slots_and_listeners_see_every_transition():
         for trig in ("captured", "segmented", "planned", "executed", "observed", "logged"):
             states.append(m.state)
             getattr(m, trig)()
-    assert states[:6] == ["job_capturing", "job_segmenting", "job_planning", "job_executing",
-                          "job_observing", "job_logging"]
+    assert states[:6] == [
+        "job_capturing",
+        "job_segmenting",
+        "job_planning",
+        "job_executing",
+        "job_observing",
+        "job_logging",
+    ]
     assert m.job.done == ["s1", "s2", "s3"] and m.job.remaining == []
     out = m.job_done()
     assert m.state == "idle" and m.job is None
@@ -98,7 +104,9 @@ def test_zero_retakes_skips_at_first_refusal():
 
 def test_planning_failure_skips_the_slot_with_its_reason():
     m, _ = _in_job(slots=["a", "b"])
-    m.slot_started(); m.captured(); m.segmented()
+    m.slot_started()
+    m.captured()
+    m.segmented()
     out = m.plan_failed("joint 4 at its limit")
     assert m.state == "job_ready" and "joint 4 at its limit" in m.job.skipped["a"]
     assert "skipped" in out.note and m.counters["slots_skipped"] == 1
@@ -108,7 +116,10 @@ def test_planning_failure_skips_the_slot_with_its_reason():
 
 def test_grasp_failure_retries_once_with_next_pod_then_skips():
     m, _ = _in_job(slots=["s1", "s2"])
-    m.slot_started(); m.captured(); m.segmented(); m.planned()
+    m.slot_started()
+    m.captured()
+    m.segmented()
+    m.planned()
     out = m.grasp_failed("pod slipped")
     assert m.state == "job_planning" and m.job.grasp_attempts == 1 and "next pod" in out.note
     m.planned()
@@ -122,7 +133,10 @@ def test_grasp_failure_retries_once_with_next_pod_then_skips():
 
 def test_robot_fault_stops_job_then_recovered_to_idle():
     m, seen = _in_job()
-    m.slot_started(); m.captured(); m.segmented(); m.planned()
+    m.slot_started()
+    m.captured()
+    m.segmented()
+    m.planned()
     out = m.robot_fault("reflex")
     assert m.state == "fault" and m.job is None
     rep = out.report
@@ -181,9 +195,15 @@ def test_estop_from_every_state_and_only_reset_leaves(state):
         if trig in ("reset", "estop"):
             continue
         with pytest.raises(StateError) as err:
-            getattr(m, trig)(*(["P", ["s"]] if trig == "panel_arrived" else
-                               ["why"] if trig in ("perception_refused", "plan_failed", "grasp_failed",
-                                                   "push_planned") else []))
+            getattr(m, trig)(
+                *(
+                    ["P", ["s"]]
+                    if trig == "panel_arrived"
+                    else ["why"]
+                    if trig in ("perception_refused", "plan_failed", "grasp_failed", "push_planned")
+                    else []
+                )
+            )
         assert err.value.state == "estopped" and err.value.trigger == trig
     m.estop()  # still accepted
     assert m.state == "estopped"
@@ -210,7 +230,10 @@ def test_estop_reports_every_reachable_state():
 
 def test_pause_during_executing_takes_effect_after_executed():
     m, seen = _in_job()
-    m.slot_started(); m.captured(); m.segmented(); m.planned()
+    m.slot_started()
+    m.captured()
+    m.segmented()
+    m.planned()
     n = len(seen)
     out = m.pause()
     assert m.state == "job_executing" and m.pause_pending and "queued" in out.note
@@ -231,8 +254,11 @@ def test_pause_during_executing_takes_effect_after_executed():
     m.resume()
     assert m.state == "job_capturing"
     # a queued pause can be cancelled by resume; resume without a queued pause is refused
-    m.captured(); m.segmented(); m.planned()
-    m.pause(); m.resume()
+    m.captured()
+    m.segmented()
+    m.planned()
+    m.pause()
+    m.resume()
     assert not m.pause_pending
     with pytest.raises(StateError, match="no pause is queued"):
         m.resume()
@@ -242,7 +268,11 @@ def test_pause_during_executing_takes_effect_after_executed():
 
 def test_an_observed_recoverable_outcome_executes_a_recovery_then_looks_again():
     m, _ = _in_job(slots=["s1", "s2"], push_retries=1)
-    m.slot_started(); m.captured(); m.segmented(); m.planned(); m.executed()
+    m.slot_started()
+    m.captured()
+    m.segmented()
+    m.planned()
+    m.executed()
     assert m.state == "job_observing"
     out = m.push_planned("pod on the rim")
     assert m.state == "job_executing" and m.job.pushes == 1 and "pod on the rim" in out.note
@@ -250,8 +280,13 @@ def test_an_observed_recoverable_outcome_executes_a_recovery_then_looks_again():
     assert m.state == "job_observing"
     with pytest.raises(StateError, match="has had its 1 recovery motion"):  # once per slot
         m.push_planned("still on the rim")
-    m.observed(); m.logged()
-    m.slot_started(); m.captured(); m.segmented(); m.planned(); m.executed()
+    m.observed()
+    m.logged()
+    m.slot_started()
+    m.captured()
+    m.segmented()
+    m.planned()
+    m.executed()
     m.push_planned("a fresh slot gets its own retry")
     assert m.counters["push_retries"] == 2
     # paused while looking: resume looks again
@@ -264,7 +299,10 @@ def test_an_observed_recoverable_outcome_executes_a_recovery_then_looks_again():
 
 def test_pause_queued_then_grasp_failure_pauses_and_resume_retries():
     m, _ = _in_job()
-    m.slot_started(); m.captured(); m.segmented(); m.planned()
+    m.slot_started()
+    m.captured()
+    m.segmented()
+    m.planned()
     m.pause()
     m.grasp_failed("slipped")
     assert m.state == "paused"
@@ -275,7 +313,8 @@ def test_pause_queued_then_grasp_failure_pauses_and_resume_retries():
 def test_abort_releases_panel_with_remaining_slots():
     m, seen = _in_job()
     _walk_slot(m)
-    m.slot_started(); m.captured()
+    m.slot_started()
+    m.captured()
     out = m.abort()
     assert m.state == "idle" and m.job is None
     rep = out.report
@@ -365,5 +404,5 @@ def test_docs_contain_the_current_diagram():
         assert state in diagram
     assert DOCS.is_file(), f"{DOCS} is missing"
     assert docs_block(diagram) in DOCS.read_text(encoding="utf-8"), (
-        "docs/state-machine.md is out of date: run "
-        "`python -m cvfd.daemon.machine docs/state-machine.md`")
+        "docs/state-machine.md is out of date: run `python -m cvfd.daemon.machine docs/state-machine.md`"
+    )

@@ -14,20 +14,41 @@ import time
 import pytest
 
 from cvfd.bus.transport import Bus, BusConfig, BusError
-from cvfd.cli.monitor import (CLEAR_SCREEN, Health, Monitor, MonitorConfig, Row, StatusBoard,
-                                 add_arguments, config_from_args, display_width, format_duration, main,
-                                 render, run_monitor)
+from cvfd.cli.monitor import (
+    CLEAR_SCREEN,
+    Health,
+    Monitor,
+    MonitorConfig,
+    Row,
+    StatusBoard,
+    add_arguments,
+    config_from_args,
+    display_width,
+    format_duration,
+    main,
+    render,
+    run_monitor,
+)
 from cvfd.errors import ConfigError
 
 T0 = 1_765_570_000.0
 ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 FULL = {
-    "workstation": "cvf/site0/ws0", "state": "job_executing", "since": T0,
-    "panel": "P1", "job": "transplant", "slot": [1, 2],
-    "progress": {"done": 3, "skipped": 1, "total": 19}, "last_error": "grasp failed on slot 1,1",
+    "workstation": "cvf/site0/ws0",
+    "state": "job_executing",
+    "since": T0,
+    "panel": "P1",
+    "job": "transplant",
+    "slot": [1, 2],
+    "progress": {"done": 3, "skipped": 1, "total": 19},
+    "last_error": "grasp failed on slot 1,1",
     "counts": {"slots_done": 10, "slots_skipped": 2, "faults": 0, "estops": 0},
-    "pause_pending": False, "alerts": [], "time": T0 + 1.2, "uptime_s": 12.5, "seq": 42,
+    "pause_pending": False,
+    "alerts": [],
+    "time": T0 + 1.2,
+    "uptime_s": 12.5,
+    "seq": 42,
 }
 
 
@@ -77,16 +98,19 @@ def test_time_in_state_robust_to_clock_skew():
     assert row(b, "cvf/a/d", T0).time_in_state_s == pytest.approx(30.0)
 
 
-@pytest.mark.parametrize("status,health", [
-    ({"state": "idle"}, Health.OK),
-    ({"state": "fault"}, Health.FAULT),
-    ({"state": "estopped"}, Health.ESTOP),
-    ({"state": "estopped", "alerts": ["x"]}, Health.ESTOP),
-    ({"state": "fault", "alerts": ["in fault for 320 s (alert after 300 s)"]}, Health.FAULT),
-    ({"state": "idle", "alerts": ["in fault for 320 s (alert after 300 s)"]}, Health.ALERT),
-    ({"state": "idle", "alerts": []}, Health.OK),
-    ({}, Health.OK),
-])
+@pytest.mark.parametrize(
+    "status,health",
+    [
+        ({"state": "idle"}, Health.OK),
+        ({"state": "fault"}, Health.FAULT),
+        ({"state": "estopped"}, Health.ESTOP),
+        ({"state": "estopped", "alerts": ["x"]}, Health.ESTOP),
+        ({"state": "fault", "alerts": ["in fault for 320 s (alert after 300 s)"]}, Health.FAULT),
+        ({"state": "idle", "alerts": ["in fault for 320 s (alert after 300 s)"]}, Health.ALERT),
+        ({"state": "idle", "alerts": []}, Health.OK),
+        ({}, Health.OK),
+    ],
+)
 def test_health_from_state_and_alerts(status, health):
     b = StatusBoard()
     b.update("cvf/s/w", status, T0)
@@ -134,10 +158,21 @@ def test_token_without_status_waits_then_silent():
     assert row(b, "cvf/s/x", T0).health is Health.GONE
 
 
-@pytest.mark.parametrize("payload", [
-    b"", b"\xff\xfe", b"{not json", b"[1, 2]", b"null", b'"idle"', b"42", b"true",
-    b"[" * 100_000 + b"]" * 100_000, b"{" + b'"a":' * 10,
-])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\xff\xfe",
+        b"{not json",
+        b"[1, 2]",
+        b"null",
+        b'"idle"',
+        b"42",
+        b"true",
+        b"[" * 100_000 + b"]" * 100_000,
+        b"{" + b'"a":' * 10,
+    ],
+)
 def test_garbage_payloads_counted_and_ignored(payload):
     b = StatusBoard()
     assert b.update_payload("cvf/s/w", payload, T0) is False
@@ -158,9 +193,21 @@ def test_garbage_does_not_replace_good_status():
 
 def test_wrong_types_show_question_marks():
     b = StatusBoard()
-    bad = {"state": 5, "panel": ["P1"], "job": {"x": 1}, "slot": [1], "since": "yesterday",
-           "progress": {"done": "3", "total": 19}, "last_error": 42, "alerts": {"a": 1},
-           "pause_pending": "yes", "time": None, "counts": "many", "seq": "x", "extra": object.__name__}
+    bad = {
+        "state": 5,
+        "panel": ["P1"],
+        "job": {"x": 1},
+        "slot": [1],
+        "since": "yesterday",
+        "progress": {"done": "3", "total": 19},
+        "last_error": 42,
+        "alerts": {"a": 1},
+        "pause_pending": "yes",
+        "time": None,
+        "counts": "many",
+        "seq": "x",
+        "extra": object.__name__,
+    }
     b.update("cvf/s/w", bad, T0)
     r = row(b, "cvf/s/w", T0)
     assert (r.state, r.panel, r.job, r.slot, r.progress) == ("?", "?", "?", "?", "?")
@@ -170,13 +217,25 @@ def test_wrong_types_show_question_marks():
     render(b.rows(T0), T0)
 
 
-@pytest.mark.parametrize("field_,value,text", [
-    ("slot", [True, 2], "?"), ("slot", [1, 2, 3], "?"), ("slot", "1,2", "?"), ("slot", None, "-"),
-    ("slot", [0, 9999], "0,9999"), ("progress", {"done": True, "total": 2}, "?"),
-    ("progress", {"done": 2, "total": 2}, "2/2"), ("progress", {"done": 2, "total": 2, "skipped": "1"}, "2/2"),
-    ("progress", [1, 2], "?"), ("progress", None, "-"), ("panel", None, "-"), ("panel", "", "?"),
-    ("panel", 7, "?"), ("job", "harvest", "harvest"),
-])
+@pytest.mark.parametrize(
+    "field_,value,text",
+    [
+        ("slot", [True, 2], "?"),
+        ("slot", [1, 2, 3], "?"),
+        ("slot", "1,2", "?"),
+        ("slot", None, "-"),
+        ("slot", [0, 9999], "0,9999"),
+        ("progress", {"done": True, "total": 2}, "?"),
+        ("progress", {"done": 2, "total": 2}, "2/2"),
+        ("progress", {"done": 2, "total": 2, "skipped": "1"}, "2/2"),
+        ("progress", [1, 2], "?"),
+        ("progress", None, "-"),
+        ("panel", None, "-"),
+        ("panel", "", "?"),
+        ("panel", 7, "?"),
+        ("job", "harvest", "harvest"),
+    ],
+)
 def test_field_formats(field_, value, text):
     b = StatusBoard()
     b.update("cvf/s/w", {"state": "idle", field_: value}, T0)
@@ -195,8 +254,11 @@ def test_missing_fields_and_non_finite_numbers():
 
 def test_terminal_escapes_in_payload_are_neutralized():
     b = StatusBoard()
-    b.update("cvf/s/w", {"state": "\x1b[2Jidle", "panel": "P\n1", "last_error": "bad\x07\x1b]0;owned\x07",
-                         "alerts": ["\x1b[31mred"]}, T0)
+    b.update(
+        "cvf/s/w",
+        {"state": "\x1b[2Jidle", "panel": "P\n1", "last_error": "bad\x07\x1b]0;owned\x07", "alerts": ["\x1b[31mred"]},
+        T0,
+    )
     r = row(b, "cvf/s/w", T0)
     text = render(b.rows(T0), T0)
     for s in (r.state, r.panel, r.last_error, *r.alerts, text):
@@ -217,8 +279,9 @@ def test_rows_sorted_by_prefix():
     for p in ("cvf/site1/ws0", "cvf/site0/ws10", "cvf/site0/ws2", "cvf/site0/ws1"):
         b.update(p, {"state": "idle"}, T0)
     b.set_alive("cvf/a/ws", True, T0)
-    assert [r.prefix for r in b.rows(T0)] == sorted(["cvf/site1/ws0", "cvf/site0/ws10", "cvf/site0/ws2",
-                                                      "cvf/site0/ws1", "cvf/a/ws"])
+    assert [r.prefix for r in b.rows(T0)] == sorted(
+        ["cvf/site1/ws0", "cvf/site0/ws10", "cvf/site0/ws2", "cvf/site0/ws1", "cvf/a/ws"]
+    )
     assert b.prefixes() == [r.prefix for r in b.rows(T0)]
 
 
@@ -270,8 +333,12 @@ def test_board_rejects_bad_stale_after():
 # --- render ---------------------------------------------------------------------------
 def _board() -> StatusBoard:
     b = StatusBoard(stale_after_s=5.0)
-    full = dict(FULL, last_error="perception refused: " + "segment mask too small " * 20,
-                alerts=["in fault for 320 s (alert after 300 s)"], pause_pending=True)
+    full = dict(
+        FULL,
+        last_error="perception refused: " + "segment mask too small " * 20,
+        alerts=["in fault for 320 s (alert after 300 s)"],
+        pause_pending=True,
+    )
     b.update("cvf/site0/ws0", full, T0 + 1.5)
     b.update("cvf/site0/ws1", {"state": "fault", "since": T0 - 400}, T0 - 10)
     b.update("cvf/site0/ws2", {"state": "estopped"}, T0 + 2)
@@ -284,8 +351,14 @@ def _board() -> StatusBoard:
 def test_render_fits_width(width):
     b = _board()
     for color in (False, True):
-        text = render(b.rows(T0 + 2), T0 + 2, width=width, color=color, ignored=3,
-                      source="cvf/** via tcp/127.0.0.1:7447, tcp/10.0.0.1:7447")
+        text = render(
+            b.rows(T0 + 2),
+            T0 + 2,
+            width=width,
+            color=color,
+            ignored=3,
+            source="cvf/** via tcp/127.0.0.1:7447, tcp/10.0.0.1:7447",
+        )
         for line in text.splitlines():
             assert display_width(ANSI.sub("", line)) <= width, line
 
@@ -329,15 +402,39 @@ def test_render_empty():
     assert "0 workstations" in text and "(no workstation seen yet)" in text
 
 
-@pytest.mark.parametrize("s,text", [(None, "?"), (float("nan"), "?"), (0, "0s"), (59.9, "59s"), (61, "1m01s"),
-                                    (3600 * 2 + 300, "2h05m"), (86400 * 3 + 3600 * 4, "3d04h"), (-3, "0s")])
+@pytest.mark.parametrize(
+    "s,text",
+    [
+        (None, "?"),
+        (float("nan"), "?"),
+        (0, "0s"),
+        (59.9, "59s"),
+        (61, "1m01s"),
+        (3600 * 2 + 300, "2h05m"),
+        (86400 * 3 + 3600 * 4, "3d04h"),
+        (-3, "0s"),
+    ],
+)
 def test_format_duration(s, text):
     assert format_duration(s) == text
 
 
 # --- configuration and options ----------------------------------------------------------
-@pytest.mark.parametrize("endpoint", ["nonsense", "foo/bar", "tcp/127.0.0.1", "tcp/127.0.0.1:99999",
-                                      "tcp/127.0.0.1:0", "tcp/:7447", "", 5, None, "tcp/a b:1"])
+@pytest.mark.parametrize(
+    "endpoint",
+    [
+        "nonsense",
+        "foo/bar",
+        "tcp/127.0.0.1",
+        "tcp/127.0.0.1:99999",
+        "tcp/127.0.0.1:0",
+        "tcp/:7447",
+        "",
+        5,
+        None,
+        "tcp/a b:1",
+    ],
+)
 def test_bad_endpoint_is_config_error(endpoint):
     with pytest.raises(ConfigError, match="endpoint"):
         MonitorConfig(connect=[endpoint])
@@ -356,15 +453,22 @@ def test_bad_key_is_config_error(key):
 
 
 def test_good_config():
-    c = MonitorConfig(key_expr=["cvf/site0/ws0/status", "cvf/**", "cvf/site1/*/alive", "cvf/**"],
-                      connect=["tcp/127.0.0.1:7447", "tcp/[::1]:7448", "tls/router.farm:7447"])
+    c = MonitorConfig(
+        key_expr=["cvf/site0/ws0/status", "cvf/**", "cvf/site1/*/alive", "cvf/**"],
+        connect=["tcp/127.0.0.1:7447", "tcp/[::1]:7448", "tls/router.farm:7447"],
+    )
     assert c.keys == ("cvf/**",)  # the others are inside cvf/**
     assert MonitorConfig(key_expr=["cvf/a/b/status", "cvf/c/*"]).keys == ("cvf/a/b", "cvf/c/*")
     assert MonitorConfig().keys == ("cvf/**",) and MonitorConfig().endpoints == ("tcp/127.0.0.1:7447",)
     bc = c.bus_config()
     assert bc.listen == [] and bc.connect == list(c.endpoints)
-    for bad in (dict(stale_after_s=0), dict(stale_after_s=True), dict(mode="router"),
-                dict(tls_cert="c.pem"), dict(query_timeout_s=0)):
+    for bad in (
+        dict(stale_after_s=0),
+        dict(stale_after_s=True),
+        dict(mode="router"),
+        dict(tls_cert="c.pem"),
+        dict(query_timeout_s=0),
+    ):
         with pytest.raises(ConfigError):
             MonitorConfig(**bad)
 
@@ -372,9 +476,25 @@ def test_good_config():
 def test_arguments_to_config():
     p = argparse.ArgumentParser()
     add_arguments(p)
-    args = p.parse_args(["--connect", "tcp/127.0.0.1:1000", "--connect", "tcp/127.0.0.1:1001",
-                         "--key", "cvf/test/**", "--key", "cvf/other/ws", "--once", "--interval", "0.5",
-                         "--stale-after", "2", "--color", "never"])
+    args = p.parse_args(
+        [
+            "--connect",
+            "tcp/127.0.0.1:1000",
+            "--connect",
+            "tcp/127.0.0.1:1001",
+            "--key",
+            "cvf/test/**",
+            "--key",
+            "cvf/other/ws",
+            "--once",
+            "--interval",
+            "0.5",
+            "--stale-after",
+            "2",
+            "--color",
+            "never",
+        ]
+    )
     c = config_from_args(args)
     assert c.endpoints == ("tcp/127.0.0.1:1000", "tcp/127.0.0.1:1001")
     assert c.keys == ("cvf/test/**", "cvf/other/ws") and c.stale_after_s == 2.0
@@ -474,9 +594,17 @@ def two_buses():
             buses.append(Bus(BusConfig(prefix=f"cvf/test/{name}", listen=[endpoint], heartbeat_s=0.1), h))
             endpoints.append(endpoint)
         buses[0].publish_status({"workstation": "cvf/test/wsA", "state": "idle", "since": time.time()})
-        buses[1].publish_status({"workstation": "cvf/test/wsB", "state": "job_executing", "panel": "P7",
-                                 "job": "harvest", "slot": [0, 3], "progress": {"done": 1, "total": 4},
-                                 "since": time.time()})
+        buses[1].publish_status(
+            {
+                "workstation": "cvf/test/wsB",
+                "state": "job_executing",
+                "panel": "P7",
+                "job": "harvest",
+                "slot": [0, 3],
+                "progress": {"done": 1, "total": 4},
+                "since": time.time(),
+            }
+        )
         yield buses, endpoints, handlers
     finally:
         for b in buses:
@@ -486,11 +614,13 @@ def two_buses():
 def test_monitor_sees_both_workstations_and_one_going(two_buses):
     buses, endpoints, handlers = two_buses
     with Monitor(MonitorConfig(key_expr="cvf/test/**", connect=endpoints, stale_after_s=1.0)) as mon:
+
         def states():
             return {r.prefix: (r.health, r.state) for r in mon.rows()}
 
-        assert wait_for(lambda: states() == {"cvf/test/wsA": (Health.OK, "idle"),
-                                             "cvf/test/wsB": (Health.OK, "job_executing")}, 3.0), states()
+        assert wait_for(
+            lambda: states() == {"cvf/test/wsA": (Health.OK, "idle"), "cvf/test/wsB": (Health.OK, "job_executing")}, 3.0
+        ), states()
         rb = next(r for r in mon.rows() if r.prefix == "cvf/test/wsB")
         assert (rb.panel, rb.job, rb.slot, rb.progress, rb.alive) == ("P7", "harvest", "0,3", "1/4", True)
         buses[0].publish_status({"state": "fault", "last_error": "reflex: cartesian_reflex"})
@@ -507,11 +637,15 @@ def test_late_joiner_gets_status_without_waiting_for_heartbeat():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     handler = Commands()
     # a heartbeat far beyond the test: only the monitor's get can bring the status
-    with Bus(BusConfig(prefix="cvf/test/late", listen=[endpoint], heartbeat_s=60), handler,
-             initial_status={"state": "teaching", "panel": None}):
+    with Bus(
+        BusConfig(prefix="cvf/test/late", listen=[endpoint], heartbeat_s=60),
+        handler,
+        initial_status={"state": "teaching", "panel": None},
+    ):
         with Monitor(MonitorConfig(key_expr="cvf/**", connect=[endpoint], stale_after_s=30)) as mon:
-            assert wait_for(lambda: [(r.prefix, r.state) for r in mon.rows()] == [("cvf/test/late", "teaching")],
-                            3.0), mon.rows()
+            assert wait_for(
+                lambda: [(r.prefix, r.state) for r in mon.rows()] == [("cvf/test/late", "teaching")], 3.0
+            ), mon.rows()
             assert mon.rows()[0].panel == "-"
     assert handler.names == []
 
@@ -520,8 +654,11 @@ def test_monitor_counts_garbage_published_on_a_status_key():
     import zenoh
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with Bus(BusConfig(prefix="cvf/test/ws", listen=[endpoint], heartbeat_s=0.1), Commands(),
-             initial_status={"state": "idle"}) as bus:
+    with Bus(
+        BusConfig(prefix="cvf/test/ws", listen=[endpoint], heartbeat_s=0.1),
+        Commands(),
+        initial_status={"state": "idle"},
+    ) as bus:
         with Monitor(MonitorConfig(key_expr="cvf/test/*", connect=[endpoint])) as mon:
             # the row may come from the token or the get before the subscription reaches the
             # daemon: wait for a published (not queried) status first
@@ -549,8 +686,9 @@ def test_run_once_with_nothing_says_what_was_tried():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out, err = io.StringIO(), io.StringIO()
     t0 = time.monotonic()
-    rc = run_monitor(MonitorConfig(key_expr="cvf/test/**", connect=[endpoint], stale_after_s=0.2),
-                     once=True, out=out, err=err)
+    rc = run_monitor(
+        MonitorConfig(key_expr="cvf/test/**", connect=[endpoint], stale_after_s=0.2), once=True, out=out, err=err
+    )
     assert rc == 1
     assert time.monotonic() - t0 < 3.0
     assert "0 workstations" in out.getvalue()
@@ -566,8 +704,18 @@ def test_tls_options_reach_the_zenoh_configuration():
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
-    args = parser.parse_args(["--connect", "tls/router.farm.local:7447", "--tls-root-ca", "/etc/cvfd/tls/ca.pem",
-                              "--tls-cert", "/etc/cvfd/tls/farmer.pem", "--tls-key", "/etc/cvfd/tls/farmer.key"])
+    args = parser.parse_args(
+        [
+            "--connect",
+            "tls/router.farm.local:7447",
+            "--tls-root-ca",
+            "/etc/cvfd/tls/ca.pem",
+            "--tls-cert",
+            "/etc/cvfd/tls/farmer.pem",
+            "--tls-key",
+            "/etc/cvfd/tls/farmer.key",
+        ]
+    )
     doc = zenoh_config_dict(config_from_args(args).bus_config())
     tls = doc["transport"]["link"]["tls"]
     assert tls["root_ca_certificate"] == "/etc/cvfd/tls/ca.pem"

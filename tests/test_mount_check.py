@@ -23,8 +23,17 @@ def test_levels_follow_the_thresholds():
     assert far.level == "refuse" and abs(far.error_deg - 1.2) < 1e-6 and "cvfd calibrate hand-eye" in far.message(mc)
 
 
-@pytest.mark.parametrize("bad", [{"board": "6x5"}, {"board_centre_m": [0.3, 0.1]}, {"alert_m": 0.0},
-                                 {"refuse_deg": 0.1}, {"view_distance_m": 0.1}, {"board_yaw_deg": 400.0}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"board": "6x5"},
+        {"board_centre_m": [0.3, 0.1]},
+        {"alert_m": 0.0},
+        {"refuse_deg": 0.1},
+        {"view_distance_m": 0.1},
+        {"board_yaw_deg": 400.0},
+    ],
+)
 def test_config_is_checked(bad):
     with pytest.raises(ConfigError):
         MountCheckConfig(**bad)
@@ -34,22 +43,29 @@ def test_the_shipped_board_is_the_simulated_cells():
     from sim_backend.workcell import WorkcellLayout
 
     mc, layout = MountCheckConfig(), WorkcellLayout()
-    assert (mc.board, mc.board_centre_m, mc.board_yaw_deg) == (layout.check_board, layout.check_board_centre_m,
-                                                                layout.check_board_yaw_deg)
+    assert (mc.board, mc.board_centre_m, mc.board_yaw_deg) == (
+        layout.check_board,
+        layout.check_board_centre_m,
+        layout.check_board_yaw_deg,
+    )
 
 
-@pytest.mark.parametrize("error_m, error_deg, level", [
-    ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "ok"),
-    ((0.0, 0.0, 0.0), (0.0, 0.45, 0.0), "alert"),
-    ((0.004, 0.003, 0.0), (0.0, 1.5, 0.0), "refuse"),
-])
+@pytest.mark.parametrize(
+    "error_m, error_deg, level",
+    [
+        ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), "ok"),
+        ((0.0, 0.0, 0.0), (0.0, 0.45, 0.0), "alert"),
+        ((0.004, 0.003, 0.0), (0.0, 1.5, 0.0), "refuse"),
+    ],
+)
 def test_a_knocked_camera_is_found_on_the_simulated_cell(error_m, error_deg, level):
     from cvfd.config import load_config
     from sim_backend.session import SimSession
 
     cfg = load_config()
-    s = SimSession.build(seed=0, conditions=SimConditions(camera_mount_error_m=error_m,
-                                                          camera_mount_error_deg=error_deg))
+    s = SimSession.build(
+        seed=0, conditions=SimConditions(camera_mount_error_m=error_m, camera_mount_error_deg=error_deg)
+    )
     reading = check_mount(s.robot, s.camera, s.model, cfg.mount_check, cfg.planning, cfg.time_scaling)
     assert reading.level == level, reading.to_json()
     assert reading.corners == cfg.mount_check.board_spec.n_corners

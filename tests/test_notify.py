@@ -62,11 +62,20 @@ def test_the_daemon_speaks_the_notify_protocol(tmp_path):
     sock, path = _listener(tmp_path)
     cfg = load_config()
     st = cfg
-    st = replace(st, daemon=replace(st.daemon, store_path=str(tmp_path / "s.sqlite"), data_dir=str(tmp_path),
-                                    watchdog_period_s=0.05))
+    st = replace(
+        st,
+        daemon=replace(
+            st.daemon, store_path=str(tmp_path / "s.sqlite"), data_dir=str(tmp_path), watchdog_period_s=0.05
+        ),
+    )
     session = SimSession.build(seed=0)
-    ws = Workstation(st, Devices(session.robot, session.gripper, session.camera, session), build_segmenter(),
-                     session.model, notifier=SystemdNotifier({"NOTIFY_SOCKET": path}))
+    ws = Workstation(
+        st,
+        Devices(session.robot, session.gripper, session.camera, session),
+        build_segmenter(),
+        session.model,
+        notifier=SystemdNotifier({"NOTIFY_SOCKET": path}),
+    )
     messages: list[bytes] = []
 
     def receive_until(pred, n_max=200):

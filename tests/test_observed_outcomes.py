@@ -25,8 +25,9 @@ S1, S2, S3 = GOOD_SLOTS
 #: after the mount check at the job's start passed: every pod after that is let go beside
 #: the bore of a 30 mm slot and comes to rest on its rim.
 KNOCK_M, KNOCK_DEG = (0.004, 0.003, 0.0), (0.0, 1.5, 0.0)
-KNOCKED = SimConditions(camera_mount_error_m=KNOCK_M, camera_mount_error_deg=KNOCK_DEG,
-                        camera_mount_error_after_grasps=1)
+KNOCKED = SimConditions(
+    camera_mount_error_m=KNOCK_M, camera_mount_error_deg=KNOCK_DEG, camera_mount_error_after_grasps=1
+)
 
 
 def seated_where(cell) -> dict:
@@ -104,9 +105,14 @@ def test_the_mount_check_refuses_a_job_with_a_knocked_camera_and_alerts_on_a_sma
 def test_without_a_push_a_pod_on_the_rim_needs_attention_and_is_never_planted_into(make_cell):
     # knocked from the start, in a cell without the fixed board that would have caught it
     # and without the panel's registration (whose two views the knock makes disagree)
-    c = make_cell(conditions=replace(KNOCKED, camera_mount_error_after_grasps=0), mount_check=False, push_retries=0,
-                  registration={"enabled": False},
-                  bus=True, prefix=f"cvf/test/na{os.getpid()}")
+    c = make_cell(
+        conditions=replace(KNOCKED, camera_mount_error_after_grasps=0),
+        mount_check=False,
+        push_retries=0,
+        registration={"enabled": False},
+        bus=True,
+        prefix=f"cvf/test/na{os.getpid()}",
+    )
     _, done = c.run_panel([S1], timeout_s=120)
     (result,) = c.of("task_result")
     assert result["verdict"] == "on_rim" and not result["succeeded"] and result["needs_attention"]
@@ -129,8 +135,11 @@ def test_without_a_push_a_pod_on_the_rim_needs_attention_and_is_never_planted_in
     assert refused["ok"] is False and "only a slot that" in refused["error"]["message"]
     waiting = client.request("status", {}, timeout_s=5)["status"]["needs_attention"]  # S2 went on the rim too
     assert waiting == len(c.ws.store.slots_needing_attention()) >= 1
-    reply = client.request("slot_clear", {"panel_id": PANEL, "slot": list(S1), "state": "planted",
-                                          "note": "pushed the pod in by hand"}, timeout_s=5)
+    reply = client.request(
+        "slot_clear",
+        {"panel_id": PANEL, "slot": list(S1), "state": "planted", "note": "pushed the pod in by hand"},
+        timeout_s=5,
+    )
     assert reply["ok"] is True and reply["state"] == "planted", reply
     assert c.ws.store.slot(PANEL, S1).state == "planted" and "by hand" in c.ws.store.slot(PANEL, S1).note
     assert client.request("status", {}, timeout_s=5)["status"]["needs_attention"] == waiting - 1
@@ -153,10 +162,12 @@ def test_slot_clear_commands_are_validated(make_cell):
     assert tuple(CLEARED) == tuple(CLEARED_STATES)
     ok = parse_command("slot_clear", b'{"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": "pod\\nremoved"}')
     assert ok.args == {"panel_id": "P1", "slot": (1, 2), "state": "empty", "note": "pod removed"}
-    for bad in (b'{"panel_id": "P1", "slot": [1, 2], "state": "needs_attention"}',
-                b'{"panel_id": "P1", "slot": [1, 2]}',
-                b'{"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": ""}',
-                b'{"panel_id": "P1", "slot": [1], "state": "empty"}'):
+    for bad in (
+        b'{"panel_id": "P1", "slot": [1, 2], "state": "needs_attention"}',
+        b'{"panel_id": "P1", "slot": [1, 2]}',
+        b'{"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": ""}',
+        b'{"panel_id": "P1", "slot": [1], "state": "empty"}',
+    ):
         with pytest.raises(ProtocolError):
             parse_command("slot_clear", bad)
     c = make_cell()

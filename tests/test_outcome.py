@@ -29,8 +29,9 @@ def cell():
     return wc, camera, pose
 
 
-def look(cell, sid, pod_pose_in_slot: pin.SE3 | None = None, T_slot_error: pin.SE3 = pin.SE3.Identity(),
-         hole: bool = False):
+def look(
+    cell, sid, pod_pose_in_slot: pin.SE3 | None = None, T_slot_error: pin.SE3 = pin.SE3.Identity(), hole: bool = False
+):
     """Render the slot from its view pose (with a pod at ``pod_pose_in_slot``, slot frame)
     and look into it; the slot estimate is the truth moved by ``T_slot_error``."""
     wc, camera, pose = cell
@@ -57,7 +58,7 @@ def with_a_leaf_across(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.S
     from cvfd.perception.slot_fit import pixel_rays
 
     intr = frame.intrinsics
-    vv, uu = np.mgrid[0:intr.height, 0:intr.width]
+    vv, uu = np.mgrid[0 : intr.height, 0 : intr.width]
     rays = pixel_rays(intr, np.column_stack([uu.ravel(), vv.ravel()]))
     T_slot_cam = T_base_slot.actInv(T_base_cam)
     d_slot, o_slot = rays @ T_slot_cam.rotation.T, T_slot_cam.translation
@@ -80,8 +81,14 @@ def test_a_leaf_further_out_than_a_pod_stands_hides_the_slot_and_is_no_verdict(c
     assert hidden.contents is SlotContents.UNOBSERVABLE and hidden.shares["hidden"] > 0.9, hidden
     assert "hidden" in hidden.notes[0] and "70 mm in front" in hidden.notes[0], hidden.notes
     # A leaf nearer than a pod stands is what a pod on the rim would show: not hidden.
-    near = look_into_slot(with_a_leaf_across(camera.capture(), pose[0], T_slot, 0.03), pose[0], T_slot,
-                          POD_SEATED_DEPTH_M, collar, POD_SIZE)
+    near = look_into_slot(
+        with_a_leaf_across(camera.capture(), pose[0], T_slot, 0.03),
+        pose[0],
+        T_slot,
+        POD_SEATED_DEPTH_M,
+        collar,
+        POD_SIZE,
+    )
     assert near.contents is SlotContents.ON_RIM
 
 
@@ -144,12 +151,14 @@ def test_transplant_verdicts(cell):
     assert transplant_outcome(report(), empty, EPS).verdict is Verdict.MISSING
     dropped = transplant_outcome(report(before=0.0005), empty, EPS)
     assert dropped.verdict is Verdict.DROPPED and "before letting go" in dropped.reason
-    touched = ExecutionReport(True, 6, 4.0, None, (GraspResult(True, POD_WIDTH),),
-                              (ReleaseRecord(POD_WIDTH, 0.035, 0.035),), ("slot",))
+    touched = ExecutionReport(
+        True, 6, 4.0, None, (GraspResult(True, POD_WIDTH),), (ReleaseRecord(POD_WIDTH, 0.035, 0.035),), ("slot",)
+    )
     out = transplant_outcome(touched, seated, EPS)  # seen seated, but felt scraping the rim on the way in
     assert out.verdict is Verdict.TOUCHED and not out.success and out.evidence["hand"]["contacts_felt"] == ["slot"]
-    at_the_tray = ExecutionReport(True, 6, 4.0, None, (GraspResult(True, POD_WIDTH),),
-                                  (ReleaseRecord(POD_WIDTH, 0.035, 0.035),), ("pod",))
+    at_the_tray = ExecutionReport(
+        True, 6, 4.0, None, (GraspResult(True, POD_WIDTH),), (ReleaseRecord(POD_WIDTH, 0.035, 0.035),), ("pod",)
+    )
     assert transplant_outcome(at_the_tray, seated, EPS).verdict is Verdict.SEATED  # lifting it from its pocket
     stuck = transplant_outcome(report(after=POD_WIDTH), seated, EPS)  # the fingers did not open
     assert stuck.verdict is Verdict.STILL_HELD and not stuck.success
@@ -202,7 +211,9 @@ def test_a_neighbours_leaves_beside_an_empty_mouth_are_not_a_pod_on_the_rim(clos
         finally:
             if pod_pose_in_slot is not None:
                 wc.world.remove("probe_pod")
-        return look_into_slot(frame, pose[0], wc.slot_pose(sid), POD_SEATED_DEPTH_M, collar, (pod_width_m, POD_HEIGHT_M))
+        return look_into_slot(
+            frame, pose[0], wc.slot_pose(sid), POD_SEATED_DEPTH_M, collar, (pod_width_m, POD_HEIGHT_M)
+        )
 
     empty = seen()
     assert empty.contents is SlotContents.EMPTY, empty

@@ -12,8 +12,13 @@ from cvfd.errors import ConfigError
 from cvfd.bench.panel_family import PanelFamily, placement_problems, random_panel, random_panels
 from cvfd.bench.paper import BenchConfig, Experiment, Trial, bench_panels
 from cvfd.bench.report import render, summarise
-from cvfd.cell.panel import (DEFAULT_PANEL_PATH, load_panel_spec, panel_spec_from_dict, panel_spec_to_toml,
-                        read_panel_toml)
+from cvfd.cell.panel import (
+    DEFAULT_PANEL_PATH,
+    load_panel_spec,
+    panel_spec_from_dict,
+    panel_spec_to_toml,
+    read_panel_toml,
+)
 
 FAMILY = PanelFamily()
 
@@ -57,12 +62,15 @@ def test_draws_are_reproducible_by_seed():
     assert [s.name for s in random_panels(2, seed=4)] == ["random-4-0", "random-4-1"]
 
 
-@pytest.mark.parametrize("key, value, named", [
-    ("slot_spacing_m", 0.01, "slot_spacing_m"),
-    ("collar_length_m", 0.001, "collar_length_m"),
-    ("slot_angle_rad", 1.5, "slot_angle_rad"),
-    ("collar_outer_diameter_m", 0.2, "collar_outer_diameter_m"),
-])
+@pytest.mark.parametrize(
+    "key, value, named",
+    [
+        ("slot_spacing_m", 0.01, "slot_spacing_m"),
+        ("collar_length_m", 0.001, "collar_length_m"),
+        ("slot_angle_rad", 1.5, "slot_angle_rad"),
+        ("collar_outer_diameter_m", 0.2, "collar_outer_diameter_m"),
+    ],
+)
 def test_a_spoilt_draw_is_refused_by_the_loader_naming_the_key(drawn, key, value, named):
     doc = read_panel_toml(panel_spec_to_toml(drawn[0]))
     doc["tubes"][0][key] = value
@@ -99,8 +107,14 @@ def test_the_report_splits_panels_and_refusals():
     def trial(panel, ok, reason):
         return Trial("harvest", "cvfd", 0, 0, panel, (0, 1), "30 mm / 45 deg", "30 mm / 45 deg", ok, reason)
 
-    s = summarise([trial("p1", True, "success"), trial("p1", False, "not planned: slot (0, 1) out of reach"),
-                   trial("p2", False, "stem not pulled out"), trial("p2", True, "success")])["harvest"]["cvfd"]
+    s = summarise(
+        [
+            trial("p1", True, "success"),
+            trial("p1", False, "not planned: slot (0, 1) out of reach"),
+            trial("p2", False, "stem not pulled out"),
+            trial("p2", True, "success"),
+        ]
+    )["harvest"]["cvfd"]
     assert s["by_panel"]["p1"]["successes"] == 1 and s["by_panel"]["p1"]["refused"] == 1
     assert s["by_panel"]["p2"]["refused"] == 0 and s["by_panel"]["p2"]["ci95"][1] <= 1.0
     assert s["refused"] == 1 and s["failed_after_moving"] == 1
@@ -110,12 +124,18 @@ def test_the_report_splits_panels_and_refusals():
 
 @pytest.mark.slow
 def test_a_bench_on_a_random_panel_taught_anywhere_runs():
-    exp = Experiment(BenchConfig(panels=("random:1",), demo_tube=None, demos=1, trials=1, tasks=("transplant",),
-                                 methods=("cvfd",), seed=2))
+    exp = Experiment(
+        BenchConfig(
+            panels=("random:1",), demo_tube=None, demos=1, trials=1, tasks=("transplant",), methods=("cvfd",), seed=2
+        )
+    )
     [result] = exp.run()
     assert result.panel == "random-2-0"
-    assert result.observed is not None and result.observed != "not attempted" or result.reason.startswith(
-        ("not planned", "slot not seen"))
+    assert (
+        result.observed is not None
+        and result.observed != "not attempted"
+        or result.reason.startswith(("not planned", "slot not seen"))
+    )
     assert exp.demonstrations[0]["panel"] == "random-2-0"
 
 
@@ -127,8 +147,9 @@ def test_a_demonstration_set_is_cvfds_alone():
 
 @pytest.mark.slow
 def test_a_demonstration_set_plans_the_same_trials_with_every_demonstration():
-    base = dict(panels=("random:1",), demo_tube=None, demos=2, trials=1, tasks=("transplant",), methods=("cvfd",),
-                seed=3)
+    base = dict(
+        panels=("random:1",), demo_tube=None, demos=2, trials=1, tasks=("transplant",), methods=("cvfd",), seed=3
+    )
     alone = Experiment(BenchConfig(**base))
     together = Experiment(BenchConfig(**base, demo_set=True))
     a, b = alone.run(), together.run()
@@ -156,8 +177,16 @@ def test_a_low_flat_slot_is_seen_from_a_turned_view():
     spec = random_panels(10, seed=1)[9]
     session = _session(spec, 5, BenchConfig())
     model = PandaModel()
-    look = look_at_slot(session.robot, session.camera, model, slot_prior(spec, (1, 0)), build_segmenter(),
-                        ViewConfig(), time_scaling=cfg.time_scaling, cell=cfg.cell.cell_model(model, spec))
+    look = look_at_slot(
+        session.robot,
+        session.camera,
+        model,
+        slot_prior(spec, (1, 0)),
+        build_segmenter(),
+        ViewConfig(),
+        time_scaling=cfg.time_scaling,
+        cell=cfg.cell.cell_model(model, spec),
+    )
     assert look.estimate is not None, look.refusals
     assert abs(look.view.roll_rad) == pytest.approx(np.pi)
     assert all("joint(s) [4] at their limit" in r for r in look.refusals)

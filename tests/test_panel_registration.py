@@ -12,8 +12,13 @@ import pytest
 
 from cvfd.errors import ConfigError
 from cvfd.cell.panel import DEFAULT_PANEL_PATH, PANELS_DIR, load_panel_spec
-from cvfd.perception.panel_registration import (PanelRegistrationConfig, PanelRegistrationError,
-                                                panel_model_points, panel_view_cameras, register_panel)
+from cvfd.perception.panel_registration import (
+    PanelRegistrationConfig,
+    PanelRegistrationError,
+    panel_model_points,
+    panel_view_cameras,
+    register_panel,
+)
 from cvfd.perception.prior import slot_prior
 from sim_backend.camera import SimCamera, SimCameraConfig
 from sim_backend.panel_world import PanelArrival
@@ -50,18 +55,22 @@ def _random(k: int, seed: int = 1):
     return random_panels(k + 1, seed=seed)[k]
 
 
-@pytest.mark.parametrize("spec_file, dx_m, dy_m, yaw_deg, tol_m, tol_deg", [
-    (DEFAULT, 0.045, -0.048, 9.0, 0.002, 0.4),
-    (DEFAULT, -0.03, 0.05, -10.0, 0.002, 0.4),
-    (SINGLE, -0.05, 0.02, 8.0, 0.003, 3.0),
-    ("random 3", 0.04, 0.03, -8.0, 0.002, 0.5),  # 4 mixed tubes: 25-38 mm slots at 36-60 deg
-    ("random 9", -0.045, -0.02, 9.0, 0.002, 0.5),  # 3 tubes of 90 mm, 26 mm slots at 32 deg
-    # 2 tubes (90 and 75 mm), stopped nearly 50 mm too far back: the search must start
-    # that far back too (from the nominal depth ICP turned it 33 deg instead)
-    ("random 16 2", 0.0494, -0.0336, 2.2, 0.002, 0.5),
-])
-def test_a_known_stopping_error_is_recovered_and_every_slot_prior_follows(spec_file, dx_m, dy_m, yaw_deg,
-                                                                          tol_m, tol_deg):
+@pytest.mark.parametrize(
+    "spec_file, dx_m, dy_m, yaw_deg, tol_m, tol_deg",
+    [
+        (DEFAULT, 0.045, -0.048, 9.0, 0.002, 0.4),
+        (DEFAULT, -0.03, 0.05, -10.0, 0.002, 0.4),
+        (SINGLE, -0.05, 0.02, 8.0, 0.003, 3.0),
+        ("random 3", 0.04, 0.03, -8.0, 0.002, 0.5),  # 4 mixed tubes: 25-38 mm slots at 36-60 deg
+        ("random 9", -0.045, -0.02, 9.0, 0.002, 0.5),  # 3 tubes of 90 mm, 26 mm slots at 32 deg
+        # 2 tubes (90 and 75 mm), stopped nearly 50 mm too far back: the search must start
+        # that far back too (from the nominal depth ICP turned it 33 deg instead)
+        ("random 16 2", 0.0494, -0.0336, 2.2, 0.002, 0.5),
+    ],
+)
+def test_a_known_stopping_error_is_recovered_and_every_slot_prior_follows(
+    spec_file, dx_m, dy_m, yaw_deg, tol_m, tol_deg
+):
     if isinstance(spec_file, str) and spec_file.startswith("random"):
         k, seed = (int(v) for v in (spec_file.split()[1:] + ["1"])[:2])
         spec_file = _random(k, seed)  # from the bench's panel family (seed 1 unless given)
@@ -116,14 +125,25 @@ def test_the_model_is_the_visible_surface_only():
         for j in range(tube.n_slots):
             T = tube.T_tube_slot(j)
             q = (local - T.translation) @ T.rotation
-            inside = (np.hypot(q[:, 0], q[:, 1]) < tube.collar_outer_diameter_m / 2 - 1e-3) & \
-                     (np.hypot(q[:, 0], q[:, 1]) > tube.slot_diameter_m / 2 + 1e-3) & (q[:, 2] > 1e-3) & \
-                     (q[:, 2] < tube.collar_length_m - 1e-3)
+            inside = (
+                (np.hypot(q[:, 0], q[:, 1]) < tube.collar_outer_diameter_m / 2 - 1e-3)
+                & (np.hypot(q[:, 0], q[:, 1]) > tube.slot_diameter_m / 2 + 1e-3)
+                & (q[:, 2] > 1e-3)
+                & (q[:, 2] < tube.collar_length_m - 1e-3)
+            )
             assert not np.any(inside)
 
 
-@pytest.mark.parametrize("key, value", [("view_distance_m", 0.1), ("max_shift_m", -0.01), ("max_yaw_deg", 45.0),
-                                        ("min_fitness", 1.5), ("redock_deadband_m", float("nan"))])
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("view_distance_m", 0.1),
+        ("max_shift_m", -0.01),
+        ("max_yaw_deg", 45.0),
+        ("min_fitness", 1.5),
+        ("redock_deadband_m", float("nan")),
+    ],
+)
 def test_bad_registration_settings_are_refused_with_the_key_named(key, value):
     with pytest.raises(ConfigError, match=f"panel_registration.{key}"):
         PanelRegistrationConfig(**{key: value})
@@ -137,8 +157,12 @@ def test_a_returning_panel_with_grown_plants_registers_from_where_it_was_planted
     planted = register_panel(_views(wc), wc.spec)
     wc.plant_all(growth=0.3)
     c = pin.SE3(np.eye(3), wc.panel.T_base_panel.act(wc.spec.centre_in_panel_m))
-    redock = pin.SE3(np.eye(3), np.array([0.004, -0.003, 0.0])) * c * \
-        pin.SE3(pin.utils.rotate("z", math.radians(0.5)), np.zeros(3)) * c.inverse()
+    redock = (
+        pin.SE3(np.eye(3), np.array([0.004, -0.003, 0.0]))
+        * c
+        * pin.SE3(pin.utils.rotate("z", math.radians(0.5)), np.zeros(3))
+        * c.inverse()
+    )
     wc.redock(redock)
     returned = register_panel(_views(wc, seed=1), wc.spec, T_expected_base_panel=planted.T_base_panel)
     T_moved = returned.T_base_panel * planted.T_base_panel.inverse()

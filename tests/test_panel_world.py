@@ -72,8 +72,12 @@ def panel_world(truth):
 def _scene(meshes):
     """open3d ray-casting scene of trimesh meshes; returns the scene and geometry ids."""
     scene = o3d.t.geometry.RaycastingScene()
-    ids = [scene.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
-                               o3d.core.Tensor(np.asarray(m.faces, np.uint32))) for m in meshes]
+    ids = [
+        scene.add_triangles(
+            o3d.core.Tensor(np.asarray(m.vertices, np.float32)), o3d.core.Tensor(np.asarray(m.faces, np.uint32))
+        )
+        for m in meshes
+    ]
     return scene, ids
 
 
@@ -114,6 +118,7 @@ def _set(path, value):
         for k in path[:-1]:
             node = node[k]
         node[path[-1]] = value
+
     return fn
 
 
@@ -123,6 +128,7 @@ def _delete(path):
         for k in path[:-1]:
             node = node[k]
         del node[path[-1]]
+
     return fn
 
 
@@ -228,7 +234,9 @@ def test_nominal_slot_poses_follow_the_spec(spec):
         # Into the tube: away from the robot (+x) and down, at the slot angle.
         assert z == pytest.approx([math.cos(a), 0.0, -math.sin(a)], abs=1e-12)
         assert T.rotation[:, 0] == pytest.approx([0.0, 1.0, 0.0], abs=1e-12)
-        assert T.translation[2] == pytest.approx(spec.position_m[2] + tube.first_slot_height_m + j * tube.slot_spacing_m)
+        assert T.translation[2] == pytest.approx(
+            spec.position_m[2] + tube.first_slot_height_m + j * tube.slot_spacing_m
+        )
         assert T.translation[1] == pytest.approx(spec.position_m[1] + i * spec.tube_spacing_m)
         # The mouth is the collar length before the axis meets the tube's outer surface.
         pierce = T.translation + tube.collar_length_m * z
@@ -316,8 +324,7 @@ def test_panel_meshes_are_watertight_and_within_budget(panel_world, spec):
 
 
 def test_the_slot_hole_really_exists(panel_world, truth, spec):
-    scene, ids = _scene([o.mesh.copy().apply_transform(o.T_base_obj.homogeneous)
-                         for o in panel_world.objects.values()])
+    scene, ids = _scene([o.mesh.copy().apply_transform(o.T_base_obj.homogeneous) for o in panel_world.objects.values()])
     names = list(panel_world.objects)
     for (i, j), s in truth.slots.items():
         tube = spec.tubes[i]
@@ -325,8 +332,9 @@ def test_the_slot_hole_really_exists(panel_world, truth, spec):
         axis, ex, ey = T.rotation[:, 2], T.rotation[:, 0], T.rotation[:, 1]
         r_bore = tube.slot_diameter_m / 2
         back_off = 0.1
-        offsets = [np.zeros(3)] + [0.8 * r_bore * (math.cos(p) * ex + math.sin(p) * ey)
-                                   for p in np.linspace(0, 2 * math.pi, 8, endpoint=False)]
+        offsets = [np.zeros(3)] + [
+            0.8 * r_bore * (math.cos(p) * ex + math.sin(p) * ey) for p in np.linspace(0, 2 * math.pi, 8, endpoint=False)
+        ]
         origins = np.array([T.translation - back_off * axis + o for o in offsets])
         t_hit, gid = _cast(scene, origins, np.tile(axis, (len(origins), 1)))
         T_base_tube = truth.T_base_tube[i]
@@ -390,8 +398,14 @@ def test_collars_collide_with_a_box_at_the_rim_not_in_the_bore(panel_world, trut
         def hits(p_slot, geom, T_obj):
             T_box = T_slot * pin.SE3(np.eye(3), np.asarray(p_slot, float))
             req, res = coal.CollisionRequest(), coal.CollisionResult()
-            coal.collide(box, coal.Transform3s(T_box.rotation, T_box.translation),
-                         geom, coal.Transform3s(T_obj.rotation, T_obj.translation), req, res)
+            coal.collide(
+                box,
+                coal.Transform3s(T_box.rotation, T_box.translation),
+                geom,
+                coal.Transform3s(T_obj.rotation, T_obj.translation),
+                req,
+                res,
+            )
             return res.isCollision()
 
         inside = [0.0, 0.0, 0.01]
@@ -428,8 +442,10 @@ def _rim_rays_first_kind(world, T_slot, r_bore, viewpoint):
     names = list(world.objects)
     scene, ids = _scene([o.mesh.copy().apply_transform(o.T_base_obj.homogeneous) for o in world.objects.values()])
     ex, ey = T_slot.rotation[:, 0], T_slot.rotation[:, 1]
-    targets = [T_slot.translation] + [T_slot.translation + r_bore * (math.cos(p) * ex + math.sin(p) * ey)
-                                      for p in np.linspace(0, 2 * math.pi, 8, endpoint=False)]
+    targets = [T_slot.translation] + [
+        T_slot.translation + r_bore * (math.cos(p) * ex + math.sin(p) * ey)
+        for p in np.linspace(0, 2 * math.pi, 8, endpoint=False)
+    ]
     kinds = []
     for target in targets:
         d = target - viewpoint
@@ -441,9 +457,11 @@ def _rim_rays_first_kind(world, T_slot, r_bore, viewpoint):
 def _viewpoints(T_slot):
     axis = T_slot.rotation[:, 2]
     p = T_slot.translation
-    return {"along the axis": p - 0.3 * axis,
-            "level in front": p + np.array([-0.3, 0.0, 0.0]),
-            "from above in front": p + np.array([-0.25, 0.05, 0.2])}
+    return {
+        "along the axis": p - 0.3 * axis,
+        "level in front": p + np.array([-0.3, 0.0, 0.0]),
+        "from above in front": p + np.array([-0.25, 0.05, 0.2]),
+    }
 
 
 def test_grown_plants_hide_the_slot_from_the_front(planted):
@@ -519,8 +537,14 @@ def test_pods_sit_in_their_tray_cells_without_touching_it():
         pod = wc.world.objects[f"pod{i}"]
         assert np.allclose(pod.T_base_obj.homogeneous, T.homogeneous)
         res = coal.CollisionResult()
-        coal.collide(pod.coal_geometry(), coal.Transform3s(T.rotation, T.translation), tray.coal_geometry(),
-                     coal.Transform3s(tray.T_base_obj.rotation, tray.T_base_obj.translation), req, res)
+        coal.collide(
+            pod.coal_geometry(),
+            coal.Transform3s(T.rotation, T.translation),
+            tray.coal_geometry(),
+            coal.Transform3s(tray.T_base_obj.rotation, tray.T_base_obj.translation),
+            req,
+            res,
+        )
         assert not res.isCollision(), i
 
 

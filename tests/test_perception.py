@@ -39,8 +39,9 @@ EXACT_POSITION_M, EXACT_AXIS_RAD = 0.0005, math.radians(0.5)
 SILENT_POSITION_M, SILENT_AXIS_RAD = 0.005, math.radians(5.0)
 
 #: A view a little off the prior's axis: offset (m), tilt (rad), roll (rad).
-OFF_AXIS_VIEW = dict(distance_m=0.25, offset_m=(0.003, -0.002), tilt_rad=(math.radians(2.0), math.radians(-1.5)),
-                     roll_rad=0.7)
+OFF_AXIS_VIEW = dict(
+    distance_m=0.25, offset_m=(0.003, -0.002), tilt_rad=(math.radians(2.0), math.radians(-1.5)), roll_rad=0.7
+)
 
 
 @pytest.fixture(scope="module")
@@ -129,11 +130,13 @@ def test_noisy_estimates_meet_the_targets_on_a_seeded_set():
                 seconds.append(time.perf_counter() - start)
             errors.append(pose_errors(est, cell.slot_pose(slot_id)))
     position, axis = np.array(errors).T
-    print(f"\nslot pose, D415 noise, {len(errors)} estimates, {len(refused)} refused: position mm median "
-          f"{np.median(position) * 1e3:.3f} p95 {np.percentile(position, 95) * 1e3:.3f} max {position.max() * 1e3:.3f}; "
-          f"axis deg median {math.degrees(np.median(axis)):.3f} p95 {math.degrees(np.percentile(axis, 95)):.3f} "
-          f"max {math.degrees(axis.max()):.3f}; time per slot ms median {np.median(seconds) * 1e3:.1f} "
-          f"max {max(seconds) * 1e3:.1f} (rendering excluded; informational)")
+    print(
+        f"\nslot pose, D415 noise, {len(errors)} estimates, {len(refused)} refused: position mm median "
+        f"{np.median(position) * 1e3:.3f} p95 {np.percentile(position, 95) * 1e3:.3f} max {position.max() * 1e3:.3f}; "
+        f"axis deg median {math.degrees(np.median(axis)):.3f} p95 {math.degrees(np.percentile(axis, 95)):.3f} "
+        f"max {math.degrees(axis.max()):.3f}; time per slot ms median {np.median(seconds) * 1e3:.1f} "
+        f"max {max(seconds) * 1e3:.1f} (rendering excluded; informational)"
+    )
     assert len(refused) <= 1, refused  # refusing is allowed, not refusing everything
     assert position.max() < TARGET_POSITION_M and axis.max() < TARGET_AXIS_RAD
 
@@ -190,8 +193,9 @@ def test_a_far_off_prompt_on_the_collar_face_still_finds_this_slot(cell, noisy_v
 def test_all_zero_depth_is_a_perception_error(cell, noisy_viewer):
     obs = noisy_viewer.observe((1, 1), _view(cell, (1, 1)))
     frame = obs.frame
-    blind = SlotObservation(RgbdFrame(frame.t_s, frame.color, np.zeros_like(frame.depth_m), frame.intrinsics),
-                            obs.T_base_cam, obs.prior)
+    blind = SlotObservation(
+        RgbdFrame(frame.t_s, frame.color, np.zeros_like(frame.depth_m), frame.intrinsics), obs.T_base_cam, obs.prior
+    )
     with pytest.raises(PerceptionError, match="no depth"):
         estimate_slot_pose(blind, ClassicalSegmenter())
 

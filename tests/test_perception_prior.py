@@ -76,7 +76,9 @@ def test_turned_views_come_after_every_upright_one_and_turn_about_the_optical_ax
     views = view_candidates(ViewConfig(distance_m=0.25))
     rolls = [v.roll_rad for v in views]
     first_turned = next(k for k, r in enumerate(rolls) if r != 0.0)
-    assert all(r == 0.0 for r in rolls[:first_turned]) and all(abs(r) == pytest.approx(np.pi) for r in rolls[first_turned:])
+    assert all(r == 0.0 for r in rolls[:first_turned]) and all(
+        abs(r) == pytest.approx(np.pi) for r in rolls[first_turned:]
+    )
     assert len(views) == 2 * first_turned
     prior = slot_prior(load_panel_spec(DEFAULT_PANEL_PATH), (1, 2))
     upright, turned = view_pose_camera(prior, views[0]), view_pose_camera(prior, views[first_turned])

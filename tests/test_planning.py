@@ -85,8 +85,13 @@ def test_follow_near_a_singularity_without_halving_is_refused_not_a_path_off_the
 
 
 def test_rmrc_config_rejects_what_cannot_work():
-    for bad in ({"between_tolerance_m": 0.0}, {"singular_value": -1.0}, {"max_halvings": -1},
-                {"max_halvings": 11}, {"max_corrections": 0}):
+    for bad in (
+        {"between_tolerance_m": 0.0},
+        {"singular_value": -1.0},
+        {"max_halvings": -1},
+        {"max_halvings": 11},
+        {"max_corrections": 0},
+    ):
         with pytest.raises(ValueError, match="RmrcConfig"):
             RmrcConfig(**bad)
 

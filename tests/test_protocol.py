@@ -7,31 +7,42 @@ from cvfd.bus.protocol import MAX_PAYLOAD_BYTES, ProtocolError, error_reply, ok_
 
 
 def test_valid_commands_parse():
-    c = parse_command("panel_arrival", json.dumps({"panel_id": "P-0042", "spec": "default", "job": "transplant",
-                                                   "slots": [[0, 1], [2, 3]]}).encode())
+    c = parse_command(
+        "panel_arrival",
+        json.dumps({"panel_id": "P-0042", "spec": "default", "job": "transplant", "slots": [[0, 1], [2, 3]]}).encode(),
+    )
     assert c.args == {"panel_id": "P-0042", "spec": "default", "job": "transplant", "slots": [(0, 1), (2, 3)]}
-    assert parse_command("panel_arrival", b'{"panel_id":"a","spec":"s","job":"harvest","slots":"all"}').args["slots"] == "all"
+    assert (
+        parse_command("panel_arrival", b'{"panel_id":"a","spec":"s","job":"harvest","slots":"all"}').args["slots"]
+        == "all"
+    )
     assert parse_command("estop", b"").name == "estop"
-    assert parse_command("teach_start", b'{"task": "harvest", "slot": [1, 2]}').args == {"task": "harvest", "slot": (1, 2)}
+    assert parse_command("teach_start", b'{"task": "harvest", "slot": [1, 2]}').args == {
+        "task": "harvest",
+        "slot": (1, 2),
+    }
 
 
-@pytest.mark.parametrize("name, payload, code", [
-    ("panel_arrival", b"\xff\xfe\x00garbage", "not_json"),
-    ("panel_arrival", b"[1, 2]", "not_object"),
-    ("panel_arrival", b'{"panel_id": "a"}', "missing_field"),
-    ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":"all","speed":9}', "unknown_field"),
-    ("panel_arrival", b'{"panel_id":"a b; drop","spec":"s","job":"transplant","slots":"all"}', "bad_value"),
-    ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"plant","slots":"all"}', "bad_value"),
-    ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[[0,-1]]}', "bad_value"),
-    ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[[0,1],[0,1]]}', "bad_value"),
-    ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[[true,1]]}', "bad_value"),
-    ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[]}', "bad_value"),
-    ("pause", b'{"now": true}', "unknown_field"),
-    ("selfdestruct", b"{}", "unknown_command"),
-    ("panel_arrival", b" " * (MAX_PAYLOAD_BYTES + 1), "too_large"),
-    ("panel_arrival", b"[" * 100_000, "too_large"),
-    ("status", b"[" * 50_000, "not_json"),
-])
+@pytest.mark.parametrize(
+    "name, payload, code",
+    [
+        ("panel_arrival", b"\xff\xfe\x00garbage", "not_json"),
+        ("panel_arrival", b"[1, 2]", "not_object"),
+        ("panel_arrival", b'{"panel_id": "a"}', "missing_field"),
+        ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":"all","speed":9}', "unknown_field"),
+        ("panel_arrival", b'{"panel_id":"a b; drop","spec":"s","job":"transplant","slots":"all"}', "bad_value"),
+        ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"plant","slots":"all"}', "bad_value"),
+        ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[[0,-1]]}', "bad_value"),
+        ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[[0,1],[0,1]]}', "bad_value"),
+        ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[[true,1]]}', "bad_value"),
+        ("panel_arrival", b'{"panel_id":"a","spec":"s","job":"transplant","slots":[]}', "bad_value"),
+        ("pause", b'{"now": true}', "unknown_field"),
+        ("selfdestruct", b"{}", "unknown_command"),
+        ("panel_arrival", b" " * (MAX_PAYLOAD_BYTES + 1), "too_large"),
+        ("panel_arrival", b"[" * 100_000, "too_large"),
+        ("status", b"[" * 50_000, "not_json"),
+    ],
+)
 def test_bad_commands_are_typed_errors(name, payload, code):
     with pytest.raises(ProtocolError) as e:
         parse_command(name, payload)
@@ -56,22 +67,25 @@ def test_ok_reply_is_json():
 
 
 # --- the e-stop is never refused (issue 14.1) ------------------------------------------
-@pytest.mark.parametrize("payload, reason, problem", [
-    (b"", None, None),
-    (b"{}", None, None),
-    (b'{"reason": "operator"}', "operator", None),
-    (b'{"reason": "light curtain\\n\\u0000broken"}', "light curtain  broken", None),
-    (json.dumps({"reason": "r" * 1000}).encode(), "r" * 200, None),
-    (b"null", None, "not_object"),
-    (b"[]", None, "not_object"),
-    (b"\xff\xfe\x00 not utf-8", None, "not_json"),
-    (b" " * (MAX_PAYLOAD_BYTES + 1), None, "too_large"),
-    (b'{"n": ' + b"9" * 5000 + b"}", None, "bad_value"),
-    (b'{"reason": 42}', None, "reason must be a string"),
-    (b'{"reason": "operator", "force": true}', "operator", "unknown field(s) ['force']"),
-    (b"[" * 100_000, None, "too_large"),
-    (b"{" * 20_000, None, "not_json"),
-])
+@pytest.mark.parametrize(
+    "payload, reason, problem",
+    [
+        (b"", None, None),
+        (b"{}", None, None),
+        (b'{"reason": "operator"}', "operator", None),
+        (b'{"reason": "light curtain\\n\\u0000broken"}', "light curtain  broken", None),
+        (json.dumps({"reason": "r" * 1000}).encode(), "r" * 200, None),
+        (b"null", None, "not_object"),
+        (b"[]", None, "not_object"),
+        (b"\xff\xfe\x00 not utf-8", None, "not_json"),
+        (b" " * (MAX_PAYLOAD_BYTES + 1), None, "too_large"),
+        (b'{"n": ' + b"9" * 5000 + b"}", None, "bad_value"),
+        (b'{"reason": 42}', None, "reason must be a string"),
+        (b'{"reason": "operator", "force": true}', "operator", "unknown field(s) ['force']"),
+        (b"[" * 100_000, None, "too_large"),
+        (b"{" * 20_000, None, "not_json"),
+    ],
+)
 def test_estop_is_never_refused_whatever_its_payload(payload, reason, problem):
     command = parse_command("estop", payload)
     assert command.name == "estop"
@@ -90,13 +104,16 @@ def test_estop_with_random_bytes_is_always_an_estop():
 
 
 # --- numbers Python cannot convert, and NaN (issue 14.4) --------------------------------
-@pytest.mark.parametrize("payload", [
-    b'{"panel_id": ' + b"1" * 4301 + b', "spec": "s", "job": "transplant", "slots": "all"}',
-    b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[' + b"7" * 5000 + b', 1]]}',
-    b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[1.' + b"5" * 5000 + b', 1]]}',
-    b'{"panel_id": NaN, "spec": "s", "job": "transplant", "slots": "all"}',
-    b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[Infinity, 1]]}',
-])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b'{"panel_id": ' + b"1" * 4301 + b', "spec": "s", "job": "transplant", "slots": "all"}',
+        b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[' + b"7" * 5000 + b", 1]]}",
+        b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[1.' + b"5" * 5000 + b", 1]]}",
+        b'{"panel_id": NaN, "spec": "s", "job": "transplant", "slots": "all"}',
+        b'{"panel_id": "P1", "spec": "s", "job": "transplant", "slots": [[Infinity, 1]]}',
+    ],
+)
 def test_huge_numbers_and_nan_are_bad_values(payload):
     with pytest.raises(ProtocolError) as e:
         parse_command("panel_arrival", payload)
@@ -108,14 +125,22 @@ def _arrival(panel_id: object, spec: object = "default") -> bytes:
     return json.dumps({"panel_id": panel_id, "spec": spec, "job": "transplant", "slots": "all"}).encode()
 
 
-@pytest.mark.parametrize("panel_id", [
-    "NL1\n", "NL1\r\n", "\nNL1", "NL1 ", "",
-    "P\u0421",        # Cyrillic capital ES, looks like C
-    "P\uff11",        # fullwidth digit one
-    "P\u0661",        # Arabic-Indic digit one (str.isdigit() is true)
-    "caf\u00e9", "P1\u200b",  # accented letter, zero-width space
-    "x" * 65,
-])
+@pytest.mark.parametrize(
+    "panel_id",
+    [
+        "NL1\n",
+        "NL1\r\n",
+        "\nNL1",
+        "NL1 ",
+        "",
+        "P\u0421",  # Cyrillic capital ES, looks like C
+        "P\uff11",  # fullwidth digit one
+        "P\u0661",  # Arabic-Indic digit one (str.isdigit() is true)
+        "caf\u00e9",
+        "P1\u200b",  # accented letter, zero-width space
+        "x" * 65,
+    ],
+)
 def test_identifiers_outside_the_pattern_are_refused(panel_id):
     for payload in (_arrival(panel_id), _arrival("P1", spec=panel_id)):
         with pytest.raises(ProtocolError) as e:

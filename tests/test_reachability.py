@@ -42,18 +42,23 @@ def far_panel():
 
 @pytest.fixture(scope="module")
 def far_map(far_panel, skill):
-    return reachability_map(far_panel, {"transplant": [TaughtSkill(7, skill)]}, CFG,
-                            slots=SAMPLE)
+    return reachability_map(far_panel, {"transplant": [TaughtSkill(7, skill)]}, CFG, slots=SAMPLE)
 
 
 def _bench_plans(spec, sid, skill, model) -> bool:
     """The bench's own construction of the same task (cvfd's planner, its options)."""
     cell = CFG.cell
     T = spec.nominal_slot_pose(sid)
-    options = PlanningOptions(rmrc=CFG.planning, time_scaling=CFG.time_scaling,
-                              cell=cell.cell_model(model, spec), panel=cell.panel_model(model, spec, sid, T),
-                              tray=cell.tray_model(model, 0), pod_size_m=cell.pod_size_m,
-                              slot_turns_rad=cell.slot_turns_rad, grasp_tilts_rad=cell.grasp_tilts_rad)
+    options = PlanningOptions(
+        rmrc=CFG.planning,
+        time_scaling=CFG.time_scaling,
+        cell=cell.cell_model(model, spec),
+        panel=cell.panel_model(model, spec, sid, T),
+        tray=cell.tray_model(model, 0),
+        pod_size_m=cell.pod_size_m,
+        slot_turns_rad=cell.slot_turns_rad,
+        grasp_tilts_rad=cell.grasp_tilts_rad,
+    )
     try:
         plan_cvfd(None, skill, TaskInstance({"pod": cell.T_base_pod(0), "slot": T}), model, Q_READY, options)
     except PlanningError:
@@ -116,12 +121,14 @@ def test_the_text_map_of_several_demonstrations_leaves_a_shorter_tube_blank():
     from cvfd.bench.panel_family import random_panels
 
     spec = next(s for s in random_panels(20, seed=1) if len({t.n_slots for t in s.tubes}) > 1)
-    reach = [SlotReach(sid, "harvest", 1 + (sid[1] % 2), sid != spec.slot_ids()[0], "the collar above")
-             for sid in spec.slot_ids()]
+    reach = [
+        SlotReach(sid, "harvest", 1 + (sid[1] % 2), sid != spec.slot_ids()[0], "the collar above")
+        for sid in spec.slot_ids()
+    ]
     text = render_map(spec, reach)
     assert "demonstrations 1, 2" in text and "#1" in text and "#2" in text and "--" in text
     shortest = min(range(len(spec.tubes)), key=lambda i: spec.tubes[i].n_slots)
     top = max(t.n_slots for t in spec.tubes) - 1
     row = next(line for line in text.splitlines() if line.startswith(f"  {top:>4} "))
-    cell = row[7 + 8 * shortest: 7 + 8 * (shortest + 1)]
+    cell = row[7 + 8 * shortest : 7 + 8 * (shortest + 1)]
     assert cell.strip() == "", row

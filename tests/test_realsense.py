@@ -38,8 +38,14 @@ NO_DISTORTION = (0.0, 0.0, 0.0, 0.0, 0.0)
 _UIDS = itertools.count(100)
 
 #: Every filter off, one settle frame, no reconnecting: what a test switches on, it names.
-PLAIN = dict(settle_frames=1, spatial_filter=False, temporal_filter=False, hole_filling=False,
-             reconnect_attempts=0, frame_timeout_s=0.5)
+PLAIN = dict(
+    settle_frames=1,
+    spatial_filter=False,
+    temporal_filter=False,
+    hole_filling=False,
+    reconnect_attempts=0,
+    frame_timeout_s=0.5,
+)
 
 
 def _rs_intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, coeffs=NO_DISTORTION):
@@ -61,8 +67,14 @@ class SyntheticD415:
     """A software device streaming ``depth_counts(n)`` (H, W) uint16 and ``color(n)``
     (H, W, 3) uint8 RGB for frame set ``n``; timestamps ``n / FPS`` s."""
 
-    def __init__(self, serial="000000000001", depth_units_m=0.001, color_intrinsics=None, depth_intrinsics=None,
-                 translation_color_depth_m=(0.0, 0.0, 0.0)):
+    def __init__(
+        self,
+        serial="000000000001",
+        depth_units_m=0.001,
+        color_intrinsics=None,
+        depth_intrinsics=None,
+        translation_color_depth_m=(0.0, 0.0, 0.0),
+    ):
         self.serial = serial
         self.depth_units_m = depth_units_m
         dev = self.device = rs.software_device()
@@ -71,9 +83,11 @@ class SyntheticD415:
         self.depth_sensor = dev.add_sensor("Stereo Module")
         self.color_sensor = dev.add_sensor("RGB Camera")
         self.depth_profile = self.depth_sensor.add_video_stream(
-            _video_stream(rs.stream.depth, rs.format.z16, 2, depth_intrinsics or _rs_intrinsics()))
+            _video_stream(rs.stream.depth, rs.format.z16, 2, depth_intrinsics or _rs_intrinsics())
+        )
         self.color_profile = self.color_sensor.add_video_stream(
-            _video_stream(rs.stream.color, rs.format.rgb8, 3, color_intrinsics or _rs_intrinsics()))
+            _video_stream(rs.stream.color, rs.format.rgb8, 3, color_intrinsics or _rs_intrinsics())
+        )
         self.depth_sensor.add_read_only_option(rs.option.depth_units, depth_units_m)
         self.depth_sensor.add_read_only_option(rs.option.stereo_baseline, D415_BASELINE_MM)
         extrinsics = rs.extrinsics()
@@ -98,8 +112,10 @@ class SyntheticD415:
         """One frame set, now."""
         with self._lock:
             n, self.n = self.n, self.n + 1
-            for sensor, profile, pixels, bpp in ((self.depth_sensor, self.depth_profile, self.depth_counts(n), 2),
-                                                 (self.color_sensor, self.color_profile, self.color(n), 3)):
+            for sensor, profile, pixels, bpp in (
+                (self.depth_sensor, self.depth_profile, self.depth_counts(n), 2),
+                (self.color_sensor, self.color_profile, self.color(n), 3),
+            ):
                 f = rs.software_video_frame()
                 f.pixels, f.bpp, f.stride = np.ascontiguousarray(pixels), bpp, W * bpp
                 f.timestamp, f.frame_number = n * 1000.0 / FPS, n
@@ -157,8 +173,12 @@ def open_camera():
         devices = devices if isinstance(devices, list) else [devices]
         for d in devices:
             d.resume()
-        cam = open_realsense(RealSenseConfig(**{**PLAIN, **options}), pin.SE3.Identity(),
-                             list_devices=lambda: [d.device for d in devices], sleep=sleep)
+        cam = open_realsense(
+            RealSenseConfig(**{**PLAIN, **options}),
+            pin.SE3.Identity(),
+            list_devices=lambda: [d.device for d in devices],
+            sleep=sleep,
+        )
         opened.append(cam)
         return cam
 
@@ -172,8 +192,11 @@ def open_camera():
 
 def test_intrinsics_depth_scale_and_hand_eye_come_through(make_device):
     coeffs = (0.12, -0.25, 0.001, -0.002, 0.09)
-    d = make_device(depth_units_m=0.0001, color_intrinsics=_rs_intrinsics(612.5, 611.25, 318.5, 241.75, coeffs),
-                    depth_intrinsics=_rs_intrinsics(430.0, 430.0, 322.0, 236.0))
+    d = make_device(
+        depth_units_m=0.0001,
+        color_intrinsics=_rs_intrinsics(612.5, 611.25, 318.5, 241.75, coeffs),
+        depth_intrinsics=_rs_intrinsics(430.0, 430.0, 322.0, 236.0),
+    )
     d.resume()
     T_hand_cam = pin.SE3(pin.utils.rpyToMatrix(0.1, -0.2, 0.3), np.array([0.06, 0.01, 0.04]))
     with open_realsense(RealSenseConfig(**PLAIN), T_hand_cam, list_devices=lambda: [d.device]) as cam:
@@ -206,7 +229,7 @@ def _covered(depth_m: np.ndarray) -> float:
 def test_identity_alignment_returns_depth_in_metres_colour_and_time(make_device, open_camera, depth_units_m):
     d = make_device(depth_units_m=depth_units_m)
     counts = np.full((H, W), 5000, np.uint16)
-    counts[:, W // 2:] = 8000
+    counts[:, W // 2 :] = 8000
     counts[100:110, 200:220] = 0  # no depth there
     d.depth_counts = lambda n: counts
     cam = open_camera(d)
@@ -236,16 +259,16 @@ def test_alignment_moves_a_depth_edge_by_the_extrinsic_shift(make_device, open_c
     z_near, z_far = 0.5, 1.0
     d = make_device(translation_color_depth_m=(tx_m, 0.0, 0.0))
     counts = np.full((H, W), round(z_near / 0.001), np.uint16)
-    counts[:, W // 2:] = round(z_far / 0.001)
+    counts[:, W // 2 :] = round(z_far / 0.001)
     d.depth_counts = lambda n: counts
-    band = open_camera(d).capture().depth_m[H // 2 - 40:H // 2 + 40]
+    band = open_camera(d).capture().depth_m[H // 2 - 40 : H // 2 + 40]
     shift_near, shift_far = FX * tx_m / z_near, FX * tx_m / z_far
     edge_near = W / 2 + shift_near  # where the near plane's right border lands
     edge_far = W / 2 + shift_far  # where the far plane's left border lands
     margin = 1.5
 
     def columns(lo, hi):
-        return band[:, int(np.ceil(lo + margin)):int(np.floor(hi - margin)) + 1]
+        return band[:, int(np.ceil(lo + margin)) : int(np.floor(hi - margin)) + 1]
 
     def assert_region(lo, hi, z):
         region = columns(lo, hi)
@@ -317,7 +340,7 @@ def test_spatial_filter_smooths_a_plane_and_keeps_its_edge(make_device, open_cam
     patch = np.s_[100:380, 40:280]
     assert np.std(_seen(on[patch])) < 0.5 * np.std(_seen(off[patch]))
     assert np.mean(_seen(on[patch])) == pytest.approx(1.0, abs=mean_tolerance_m)
-    band = on[H // 2 - 20:H // 2 + 20]  # the 0.2 m step stays a step: no smoothing across it
+    band = on[H // 2 - 20 : H // 2 + 20]  # the 0.2 m step stays a step: no smoothing across it
     assert np.all(np.abs(_seen(band[:, 300:318]) - 1.0) < 0.01) and np.all(np.abs(_seen(band[:, 322:340]) - 1.2) < 0.01)
 
 
@@ -368,9 +391,12 @@ def test_after_a_usb_drop_the_pipeline_restarts_and_the_next_frame_arrives(make_
         d.resume()  # back, now beside another camera: the one first opened is the one taken
         return [other.device, d.device]
 
-    cam = open_realsense(RealSenseConfig(**{**PLAIN, "reconnect_attempts": 3, "reconnect_wait_s": 1.5,
-                                            "frame_timeout_s": 0.3}),
-                         pin.SE3.Identity(), list_devices=list_devices, sleep=waits.append)
+    cam = open_realsense(
+        RealSenseConfig(**{**PLAIN, "reconnect_attempts": 3, "reconnect_wait_s": 1.5, "frame_timeout_s": 0.3}),
+        pin.SE3.Identity(),
+        list_devices=list_devices,
+        sleep=waits.append,
+    )
     try:
         d.pause()
         frame = cam.capture()
@@ -407,10 +433,13 @@ def test_the_serial_picks_the_camera_among_several(make_device, open_camera):
     _assert_plane(frame.depth_m, 1.234)
 
 
-@pytest.mark.parametrize("serial, message", [
-    ("333333333333", r"RealSense 333333333333 .* is not attached \(attached: \['111111111111', '222222222222'\]\)"),
-    ("", r"2 RealSense cameras are attached \(\['111111111111', '222222222222'\]\); set hal.realsense.serial"),
-])
+@pytest.mark.parametrize(
+    "serial, message",
+    [
+        ("333333333333", r"RealSense 333333333333 .* is not attached \(attached: \['111111111111', '222222222222'\]\)"),
+        ("", r"2 RealSense cameras are attached \(\['111111111111', '222222222222'\]\); set hal.realsense.serial"),
+    ],
+)
 def test_a_missing_or_ambiguous_camera_is_refused(make_device, open_camera, serial, message):
     devices = [make_device(serial="111111111111"), make_device(serial="222222222222")]
     with pytest.raises(CameraError, match=message):
@@ -471,14 +500,17 @@ def test_a_missing_recording_is_refused(tmp_path):
 # ---------------------------------------------------------------------- configuration
 
 
-@pytest.mark.parametrize("table, key", [
-    ({"frame_timeout_s": 0.0}, "frame_timeout_s"),
-    ({"temporal_frames": 0}, "temporal_frames"),
-    ({"spatial_smooth_alpha": 2.0}, "spatial_smooth_alpha"),
-    ({"temporal_persistence": 9}, "temporal_persistence"),
-    ({"hole_filling_mode": "nearest"}, "hole_filling_mode"),
-    ({"reconnect_attempts": -1}, "reconnect_attempts"),
-])
+@pytest.mark.parametrize(
+    "table, key",
+    [
+        ({"frame_timeout_s": 0.0}, "frame_timeout_s"),
+        ({"temporal_frames": 0}, "temporal_frames"),
+        ({"spatial_smooth_alpha": 2.0}, "spatial_smooth_alpha"),
+        ({"temporal_persistence": 9}, "temporal_persistence"),
+        ({"hole_filling_mode": "nearest"}, "hole_filling_mode"),
+        ({"reconnect_attempts": -1}, "reconnect_attempts"),
+    ],
+)
 def test_bad_realsense_options_are_refused_by_name(table, key):
     with pytest.raises(ConfigError, match=key):
         build_section(RealSenseConfig, table, "hal.realsense")

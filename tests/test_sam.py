@@ -25,8 +25,14 @@ pytest.importorskip("segment_anything", reason="the SAM segmenter needs the 'sam
 from cvfd.errors import ConfigError, PerceptionError  # noqa: E402
 from cvfd.hal.types import RgbdFrame  # noqa: E402
 from cvfd.perception.classical import ClassicalSegmenter  # noqa: E402
-from cvfd.perception.sam import (SamArchitecture, SamConfig, SamSegmenter, _build_custom, _piece_under,  # noqa: E402
-                                 load_sam)
+from cvfd.perception.sam import (  # noqa: E402
+    SamArchitecture,
+    SamConfig,
+    SamSegmenter,
+    _build_custom,
+    _piece_under,
+    load_sam,
+)
 from cvfd.perception.types import SegmentationResult, Segmenter  # noqa: E402
 from perception_fixtures import Viewer, assert_segmenter_contract, slot_prior, view_pose  # noqa: E402
 from sim_backend.panel_world import collar_name  # noqa: E402
@@ -35,9 +41,21 @@ from sim_backend.workcell import Workcell  # noqa: E402
 #: A SAM of the real family, small enough for a test: 64-wide, 2-block ViT on a 256 px
 #: input (the predictor resizes a 640x480 image to 256x192 and pads it), a 32-wide
 #: decoder. About 220k parameters, a 0.9 MB state dict.
-TINY = SamArchitecture(image_size=256, patch_size=16, encoder_embed_dim=64, encoder_depth=2, encoder_num_heads=4,
-                       encoder_global_attn_indexes=(1,), encoder_window_size=8, prompt_embed_dim=32, mask_in_chans=8,
-                       decoder_depth=2, decoder_num_heads=2, decoder_mlp_dim=64, iou_head_hidden_dim=32)
+TINY = SamArchitecture(
+    image_size=256,
+    patch_size=16,
+    encoder_embed_dim=64,
+    encoder_depth=2,
+    encoder_num_heads=4,
+    encoder_global_attn_indexes=(1,),
+    encoder_window_size=8,
+    prompt_embed_dim=32,
+    mask_in_chans=8,
+    decoder_depth=2,
+    decoder_num_heads=2,
+    decoder_mlp_dim=64,
+    iou_head_hidden_dim=32,
+)
 #: The same with another width: its state dict must not load into TINY.
 OTHER = SamArchitecture(**{**TINY.__dict__, "encoder_embed_dim": 32})
 #: Random weights predict random IoUs and masks: judge nothing but the prompt pixel.
@@ -87,8 +105,15 @@ class KnownMasks:
     def set_image(self, image, image_format="RGB"):
         self.images.append(image)
 
-    def predict(self, point_coords=None, point_labels=None, box=None, mask_input=None, multimask_output=True,
-                return_logits=False):
+    def predict(
+        self,
+        point_coords=None,
+        point_labels=None,
+        box=None,
+        mask_input=None,
+        multimask_output=True,
+        return_logits=False,
+    ):
         self.prompts.append((np.asarray(point_coords), np.asarray(point_labels), multimask_output))
         return self.masks.copy(), self.scores.copy(), np.zeros((len(self.masks), 64, 64), np.float32)
 
@@ -114,8 +139,10 @@ def _known(masks, scores, **config) -> tuple[SamSegmenter, KnownMasks]:
 
 def test_the_module_imports_without_torch():
     """Importing cvfd.perception.sam (and the rest of perception) loads no torch."""
-    code = ("import sys, cvfd.perception.sam, cvfd.perception.slot_fit; "
-            "assert 'torch' not in sys.modules and 'segment_anything' not in sys.modules, 'imported'")
+    code = (
+        "import sys, cvfd.perception.sam, cvfd.perception.slot_fit; "
+        "assert 'torch' not in sys.modules and 'segment_anything' not in sys.modules, 'imported'"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
 
@@ -148,11 +175,14 @@ def test_tiny_model_loads_and_runs_the_real_predictor(tiny_checkpoint, scene):
 
     segmenter.predictor.set_image(frame.color)
     embedded = time.perf_counter()
-    masks, scores, low_res = segmenter.predictor.predict(point_coords=uv[None], point_labels=np.array([1]),
-                                                         multimask_output=True)
+    masks, scores, low_res = segmenter.predictor.predict(
+        point_coords=uv[None], point_labels=np.array([1]), multimask_output=True
+    )
     predicted = time.perf_counter()
-    print(f"\ntiny SAM: {n_params} parameters, {tiny_checkpoint.stat().st_size / 1e6:.2f} MB; load "
-          f"{loaded - start:.3f} s, set_image {embedded - loaded:.3f} s, predict {(predicted - embedded) * 1e3:.1f} ms")
+    print(
+        f"\ntiny SAM: {n_params} parameters, {tiny_checkpoint.stat().st_size / 1e6:.2f} MB; load "
+        f"{loaded - start:.3f} s, set_image {embedded - loaded:.3f} s, predict {(predicted - embedded) * 1e3:.1f} ms"
+    )
     assert masks.shape == (3, 480, 640) and masks.dtype == bool and scores.shape == (3,)
     assert low_res.shape == (3, 4 * TINY.image_embedding_size, 4 * TINY.image_embedding_size)
 
@@ -261,8 +291,9 @@ def test_the_mask_is_the_piece_under_the_prompt_holes_filled():
     assert np.array_equal(result.mask, opening)
 
 
-@pytest.mark.parametrize("case", ["none under the prompt", "too big", "too small", "not round", "low score", "none",
-                                  "wrong shape"])
+@pytest.mark.parametrize(
+    "case", ["none under the prompt", "too big", "too small", "not round", "low score", "none", "wrong shape"]
+)
 def test_no_plausible_mask_is_a_perception_error_saying_why(case):
     prompt, r = np.array([320.0, 240.0]), 30.0
     masks, scores, why = {

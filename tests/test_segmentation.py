@@ -47,7 +47,9 @@ def test_every_segment_is_within_tolerance():
     for i, j in zip(seg.indices[:-1], seg.indices[1:]):
         if j - i < 2:
             continue
-        _, dp, dr = ScrewPath(poses[i], poses[j]).nearest(P[i + 1 : j], Q[i + 1 : j], cfg.position_tolerance_m, cfg.rotation_tolerance)
+        _, dp, dr = ScrewPath(poses[i], poses[j]).nearest(
+            P[i + 1 : j], Q[i + 1 : j], cfg.position_tolerance_m, cfg.rotation_tolerance
+        )
         assert dp.max() <= cfg.position_tolerance_m + 1e-9
         assert dr.max() <= cfg.rotation_tolerance + 1e-9
 
@@ -58,6 +60,7 @@ def test_without_corner_refinement_axes_tilt():
     _, poses, _ = screw_demo(G0, pieces, noise_m=0.001, noise_rad=np.radians(0.1), seed=0)
     greedy = segment_poses(poses, SegmentationConfig(refine_corners=False))
     refined = segment_poses(poses)
+
     def err(s):
         return max(_axis_error_deg(s.poses[k], s.poses[k + 1], p.xi) for k, p in enumerate(pieces))
 
@@ -91,7 +94,9 @@ def _recorded(shared_data, name):
     return [pin.XYZQUATToSE3(np.r_[r[1:4], r[4:8] / np.linalg.norm(r[4:8])]) for r in rows]
 
 
-@pytest.mark.parametrize("name", ["Trial1_coffee_kettle_ref_top.csv", "Trial1_translation.csv", "Trial2_coffee_kettle_ref_CoM.csv"])
+@pytest.mark.parametrize(
+    "name", ["Trial1_coffee_kettle_ref_top.csv", "Trial1_translation.csv", "Trial2_coffee_kettle_ref_CoM.csv"]
+)
 def test_recorded_motion_segmentation_is_frame_invariant(shared_data, name):
     poses = _recorded(shared_data, name)
     base = segment_poses(poses)

@@ -41,8 +41,14 @@ def _in_camera_frame(x: float, y: float, z: float, R: np.ndarray | None = None) 
     return T_BASE_CAM * pin.SE3(np.eye(3) if R is None else R, np.array([x, y, z]))
 
 
-def _facing_box(name: str, z_front_m: float, size_m: tuple[float, float] = (4.0, 4.0), thickness_m: float = 0.02,
-                colour=WHITE, centre_xy_m: tuple[float, float] = (0.0, 0.0)) -> WorldObject:
+def _facing_box(
+    name: str,
+    z_front_m: float,
+    size_m: tuple[float, float] = (4.0, 4.0),
+    thickness_m: float = 0.02,
+    colour=WHITE,
+    centre_xy_m: tuple[float, float] = (0.0, 0.0),
+) -> WorldObject:
     """A box whose front face is the plane z = z_front_m of the camera frame."""
     mesh = trimesh.creation.box((size_m[0], size_m[1], thickness_m))
     return WorldObject(name, "wall", mesh, _in_camera_frame(*centre_xy_m, z_front_m + thickness_m / 2), colour)
@@ -112,8 +118,13 @@ def test_depth_of_a_tilted_plane_follows_the_pixel_centre_convention():
     # per column, so a half-pixel error in the ray convention would show 500 times over.
     tilt = np.radians(35.0)
     R = pin.utils.rotate("y", tilt)
-    wall = WorldObject("wall", "wall", trimesh.creation.box((3.0, 3.0, 0.02)), _in_camera_frame(0.0, 0.0, 0.6, R) *
-                       pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.01])), WHITE)
+    wall = WorldObject(
+        "wall",
+        "wall",
+        trimesh.creation.box((3.0, 3.0, 0.02)),
+        _in_camera_frame(0.0, 0.0, 0.6, R) * pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.01])),
+        WHITE,
+    )
     cam = _camera(_world(wall))
     depth = cam.capture().depth_m
     # Front face: normal n (camera frame) through the point (0, 0, 0.6): n . X = n . p.
@@ -132,8 +143,14 @@ def test_box_edges_appear_at_the_pixels_cameraintrinsics_projects_to():
     u_left, u_right, v_top, v_bottom = 300.25, 340.75, 220.25, 260.75
     x0, x1 = (u_left - k.cx) * z / k.fx, (u_right - k.cx) * z / k.fx
     y0, y1 = (v_top - k.cy) * z / k.fy, (v_bottom - k.cy) * z / k.fy
-    marker = _facing_box("marker", z, size_m=(x1 - x0, y1 - y0), thickness_m=0.05, colour=GREY,
-                         centre_xy_m=((x0 + x1) / 2, (y0 + y1) / 2))
+    marker = _facing_box(
+        "marker",
+        z,
+        size_m=(x1 - x0, y1 - y0),
+        thickness_m=0.05,
+        colour=GREY,
+        centre_xy_m=((x0 + x1) / 2, (y0 + y1) / 2),
+    )
     world = _world(_facing_box("back", 0.7), marker)
     cam = _camera(world)
     # The marker's corner, a base-frame point, projects where the intrinsics say.

@@ -117,8 +117,10 @@ def test_every_hal_sim_option_is_checked_and_an_unknown_one_refused(tmp_path):
     with pytest.raises(ConfigError, match="unknown option"):
         load_config(bad)
     good = tmp_path / "g.toml"
-    good.write_text("[hal.sim]\ncamera_mount_error_m = [0.01, 0, -0.005]\ncamera_mount_error_deg = [0, 3, 0]\n"
-                    "camera_mount_error_after_grasps = 4\npod_drop_probability = 1\ngrasp_slip_sigma_m = 0.002\n")
+    good.write_text(
+        "[hal.sim]\ncamera_mount_error_m = [0.01, 0, -0.005]\ncamera_mount_error_deg = [0, 3, 0]\n"
+        "camera_mount_error_after_grasps = 4\npod_drop_probability = 1\ngrasp_slip_sigma_m = 0.002\n"
+    )
     c = load_config(good).hal.sim
     assert c.camera_mount_error_m == (0.01, 0.0, -0.005) and c.camera_mount_error_after_grasps == 4
     assert c.pod_drop_probability == 1.0 and c.has_mount_error
@@ -197,9 +199,14 @@ def test_pods_are_scattered_inside_their_pockets(sigma_m):
         nominal = tray.cell_pose(i)
         assert np.allclose((nominal.inverse() * T).translation, [*offsets[i], 0.0])
         res = coal.CollisionResult()
-        coal.collide(wc.world.objects[tray.pod_name(i)].coal_geometry(), coal.Transform3s(T.rotation, T.translation),
-                     tray_obj.coal_geometry(), coal.Transform3s(tray_obj.T_base_obj.rotation,
-                                                                tray_obj.T_base_obj.translation), req, res)
+        coal.collide(
+            wc.world.objects[tray.pod_name(i)].coal_geometry(),
+            coal.Transform3s(T.rotation, T.translation),
+            tray_obj.coal_geometry(),
+            coal.Transform3s(tray_obj.T_base_obj.rotation, tray_obj.T_base_obj.translation),
+            req,
+            res,
+        )
         assert not res.isCollision(), i
     again = Workcell.build(seed=2, pod_position_sigma_m=sigma_m)
     assert np.array_equal(offsets, np.array(again.sapling_tray.pod_offsets_m))
@@ -218,15 +225,16 @@ def test_a_dropped_pod_falls_to_the_table_and_the_fingers_close():
     record = s.robot.executions[-1]
     assert s.gripper.held_objects() == () and s.workcell.world.objects[pod].attached_to is None
     assert s.gripper.width() == pytest.approx(0.0, abs=1e-6)  # what cvfd can see
-    (t_drop, name), = s.conditions.drops
+    ((t_drop, name),) = s.conditions.drops
     assert name == pod and record.t_start_s <= t_drop <= record.t_end_s
     T = s.workcell.world.objects[pod].T_base_obj
     assert s.physics.pod_checks[pod]["rest"] == "fell"
     assert T.translation[2] == pytest.approx(s.workcell.layout.table_top_z_m + POD_HEIGHT_M)
     assert np.allclose(T.rotation[:, 2], [0.0, 0.0, 1.0])  # upright
     # below where it was when it slipped out: on the hand's path
-    centres = np.array([(s.robot.hand_pose_at(q) * T_HAND_POD).act(np.array([0.0, 0.0, -POD_HEIGHT_M / 2]))
-                        for q in record.q[::10]])
+    centres = np.array(
+        [(s.robot.hand_pose_at(q) * T_HAND_POD).act(np.array([0.0, 0.0, -POD_HEIGHT_M / 2])) for q in record.q[::10]]
+    )
     assert np.min(np.linalg.norm(centres[:, :2] - T.translation[:2], axis=1)) < 0.003
     verdict = judge_transplant(s.physics, SLOT, pod, s.robot.executions[n0:])
     assert Failure.POD_NOT_INSERTED in verdict.failures
@@ -268,12 +276,15 @@ def _pod_at_slot(session, sid, bottom_in_slot, tilt_rad: float = 0.0) -> pin.SE3
     return session.workcell.slot_pose(sid) * pin.SE3(R, top)
 
 
-@pytest.mark.parametrize("name, bottom, tilt_deg", [
-    ("off centre, just in", (0.009, 0.0, 0.003), 0.0),
-    ("off centre, in front of the mouth", (0.0, -0.010, -0.020), 0.0),
-    ("on the axis, not deep enough", (0.0, 0.0, 0.004), 0.0),
-    ("deep but tilted", (0.002, 0.0, 0.015), 15.0),
-])
+@pytest.mark.parametrize(
+    "name, bottom, tilt_deg",
+    [
+        ("off centre, just in", (0.009, 0.0, 0.003), 0.0),
+        ("off centre, in front of the mouth", (0.0, -0.010, -0.020), 0.0),
+        ("on the axis, not deep enough", (0.0, 0.0, 0.004), 0.0),
+        ("deep but tilted", (0.002, 0.0, 0.015), 15.0),
+    ],
+)
 def test_a_pod_let_go_at_a_slot_mouth_but_not_seated_rests_on_the_rim(session, name, bottom, tilt_deg):
     pod = session.pod_name(5)
     n0 = len(session.robot.executions)

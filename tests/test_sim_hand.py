@@ -31,8 +31,10 @@ def robot_with(fingers: FingerGeometry, *objects) -> SimRobot:
 @pytest.mark.parametrize("extra_length_m", [0.0, 0.010, -0.005])
 def test_fingertip_length_moves_where_the_fingers_touch_a_box_below(model, extra_length_m):
     # The box's top is 3 cm beyond the TCP; the standard tips reach 9.5 mm beyond it.
-    robot = robot_with(FingerGeometry(extra_length_m=extra_length_m),
-                       box_object("box", (0.12, 0.12, 0.04), at_tcp(model, (0.0, 0.0, 0.05))))
+    robot = robot_with(
+        FingerGeometry(extra_length_m=extra_length_m),
+        box_object("box", (0.12, 0.12, 0.04), at_tcp(model, (0.0, 0.0, 0.05))),
+    )
     result = robot.execute(planned(model, Q_READY, (0.0, 0.0, -0.10)))
     assert result.fault is not None and result.fault.kind == FaultKind.COLLISION.value
     drop_m = T_ready_tcp(model).translation[2] - robot.T_base_tcp().translation[2]
@@ -47,8 +49,10 @@ def test_a_thicker_fingertip_hits_a_post_the_standard_one_passes(model):
     sweep = planned(model, Q_READY, T_ready_tcp(model).rotation @ np.array([0.06, 0.0, 0.0]))
     outcome = {}
     for extra in (0.0, 0.005):
-        robot = robot_with(FingerGeometry(extra_thickness_m=extra),
-                           box_object("post", (0.002, 0.002, 0.007), at_tcp(model, (0.03, post_y_m, 0.0))))
+        robot = robot_with(
+            FingerGeometry(extra_thickness_m=extra),
+            box_object("post", (0.002, 0.002, 0.007), at_tcp(model, (0.03, post_y_m, 0.0))),
+        )
         outcome[extra] = robot.execute(sweep)
     assert outcome[0.0].completed, outcome[0.0].fault
     assert outcome[0.005].fault is not None and "post" in str(outcome[0.005].fault)
@@ -65,8 +69,15 @@ def test_longer_pads_grasp_a_pod_beyond_the_standard_fingertips(model):
     assert held == {0.0: False, 0.010: True}
 
 
-@pytest.mark.parametrize("kw", [{"extra_thickness_m": -0.013}, {"extra_length_m": -0.016},
-                                {"extra_length_m": float("nan")}, {"extra_length_m": 0.2}])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"extra_thickness_m": -0.013},
+        {"extra_length_m": -0.016},
+        {"extra_length_m": float("nan")},
+        {"extra_length_m": 0.2},
+    ],
+)
 def test_finger_geometry_refuses_what_is_not_a_finger(kw):
     with pytest.raises(ValueError, match="finger geometry"):
         FingerGeometry(**kw)

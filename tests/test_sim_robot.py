@@ -157,8 +157,9 @@ def test_position_limit_and_tolerance():
     assert result.fault.kind == FaultKind.JOINT_POSITION_LIMIT.value
     assert result.q_end[0] <= PANDA_LIMITS.q_max[0]
     # Exactly at a limit is accepted, above it is not (no safety margin).
-    only_velocity = JointLimits(PANDA_LIMITS.q_min, PANDA_LIMITS.q_max, PANDA_LIMITS.dq_max,
-                                np.full(7, np.inf), np.full(7, np.inf))
+    only_velocity = JointLimits(
+        PANDA_LIMITS.q_min, PANDA_LIMITS.q_max, PANDA_LIMITS.dq_max, np.full(7, np.inf), np.full(7, np.inf)
+    )
     for factor, expected in ((1.0, None), (1.0 + 1e-4, FaultKind.JOINT_VELOCITY_LIMIT)):
         ramp = np.repeat(Q_READY[None], 10, axis=0)
         ramp[:, 4] += np.arange(10) * DT * PANDA_LIMITS.dq_max[4] * factor
@@ -247,8 +248,10 @@ def test_a_thin_collar_is_not_skipped_at_full_speed(model):
     world_plate = ("collar", (0.001, 0.02, 0.007), at_tcp(model, (0.015, 0.0476, 0.0055)))
     sweep = planned(model, Q_READY, T_ready_tcp(model).rotation @ np.array([0.06, 0.0, 0.0]), speed_factor=1.0)
     outcomes = {}
-    for name, config in (("default", SimRobotConfig()),
-                         ("coarse", SimRobotConfig(collision_check_period_s=0.2, max_motion_per_check_m=1.0))):
+    for name, config in (
+        ("default", SimRobotConfig()),
+        ("coarse", SimRobotConfig(collision_check_period_s=0.2, max_motion_per_check_m=1.0)),
+    ):
         world = World()
         world.add(box_object(*world_plate))
         robot = SimRobot(world, config=config)
@@ -285,8 +288,11 @@ def test_grasp_holds_a_pod_between_the_fingers_and_it_moves_with_the_hand(model)
     result = robot.execute(traj)
     assert result.completed, result.fault
     np.testing.assert_allclose(
-        world.objects["pod0"].T_base_obj.translation, (robot.T_base_hand() * T_hand_pod).translation, atol=1e-12)
-    assert world.objects["pod0"].T_base_obj.translation[2] == pytest.approx(T_ready_tcp(model).translation[2] + 0.1, abs=1e-3)
+        world.objects["pod0"].T_base_obj.translation, (robot.T_base_hand() * T_hand_pod).translation, atol=1e-12
+    )
+    assert world.objects["pod0"].T_base_obj.translation[2] == pytest.approx(
+        T_ready_tcp(model).translation[2] + 0.1, abs=1e-3
+    )
     # Release: detached, left where it is.
     before = world.objects["pod0"].T_base_obj.copy()
     gripper.move(0.08)
@@ -297,8 +303,11 @@ def test_grasp_holds_a_pod_between_the_fingers_and_it_moves_with_the_hand(model)
     assert np.allclose(world.objects["pod0"].T_base_obj.homogeneous, before.homogeneous)
 
 
-@pytest.mark.parametrize("offset", [(0.0, 0.06, 0.0), (0.03, 0.0, 0.0), (0.0, 0.0, -0.05)],
-                         ids=["beside-the-fingers", "in-front-of-the-pads", "below-the-fingertips"])
+@pytest.mark.parametrize(
+    "offset",
+    [(0.0, 0.06, 0.0), (0.03, 0.0, 0.0), (0.0, 0.0, -0.05)],
+    ids=["beside-the-fingers", "in-front-of-the-pads", "below-the-fingertips"],
+)
 def test_grasp_does_not_hold_a_pod_that_is_not_between_the_fingers(model, offset):
     world, robot, gripper = pod_world(model, offset)
     result = gripper.grasp(0.015, epsilon_inner_m=0.002, epsilon_outer_m=0.002)
@@ -440,8 +449,13 @@ def test_simulation_runs_faster_than_real_time(model):
     world = World()
     # Clutter near the path: a wall of 60 small boxes beside the arm's way.
     for i in range(60):
-        world.add(box_object(f"b{i}", (0.02, 0.02, 0.02),
-                             pin.SE3(np.eye(3), np.array([0.55, -0.3 + 0.01 * i, 0.2 + 0.005 * (i % 7)]))))
+        world.add(
+            box_object(
+                f"b{i}",
+                (0.02, 0.02, 0.02),
+                pin.SE3(np.eye(3), np.array([0.55, -0.3 + 0.01 * i, 0.2 + 0.005 * (i % 7)])),
+            )
+        )
     robot = SimRobot(world)
     traj = planned(model, Q_READY, (0.1, 0.1, -0.2), speed_factor=0.1)
     start = time.perf_counter()
@@ -531,8 +545,9 @@ def test_paced_stop_during_a_motion_stops_within_one_command(how):
         assert isinstance(result.fault, UserStopError) and robot.mode is RobotMode.USER_STOP
 
 
-@pytest.mark.parametrize("config", [SimRobotConfig(), SimRobotConfig(collision_check_period_s=0.01)],
-                         ids=["2ms-checks", "10ms-checks"])
+@pytest.mark.parametrize(
+    "config", [SimRobotConfig(), SimRobotConfig(collision_check_period_s=0.01)], ids=["2ms-checks", "10ms-checks"]
+)
 def test_unpaced_stop_from_another_thread_stops_within_one_command(config):
     # Unpaced, the loop runs ahead of any clock and checks several commands per step
     # (up to 10 with 10 ms checks): the arm must still stop at most one command past

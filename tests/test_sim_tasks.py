@@ -79,8 +79,12 @@ def test_judge_rejects_bad_executions_with_reasons(taught, name, T_slot_wrong):
     skill = learn_skill(demo)
     sid = (1, 1)
     wrong = session.workcell.slot_pose(sid) * T_slot_wrong  # a slot pose that is off, in the slot's frame
-    motion = plan_motion(session.model, session.robot.state().q,
-                         transfer(skill, TaskInstance({"pod": session.pod_pose(1), "slot": wrong})), time_scaling=SPEED)
+    motion = plan_motion(
+        session.model,
+        session.robot.state().q,
+        transfer(skill, TaskInstance({"pod": session.pod_pose(1), "slot": wrong})),
+        time_scaling=SPEED,
+    )
     n0 = len(session.robot.executions)
     execute_motion(motion, session.robot, session.gripper)
     verdict = judge_transplant(session.physics, sid, session.pod_name(1), session.robot.executions[n0:])
@@ -96,14 +100,20 @@ def test_a_hand_open_wide_approaches_a_grasp_with_the_modelled_opening(taught):
     _, demo, _, _ = taught
     session = SimSession.build(seed=0)
     session.gripper.move(session.gripper.max_width_m)
-    motion = plan_motion(session.model, session.robot.state().q,
-                         transfer(learn_skill(demo), TaskInstance({"pod": session.pod_pose(1),
-                                                                   "slot": session.workcell.slot_pose((1, 1))})),
-                         time_scaling=SPEED)
+    motion = plan_motion(
+        session.model,
+        session.robot.state().q,
+        transfer(
+            learn_skill(demo), TaskInstance({"pod": session.pod_pose(1), "slot": session.workcell.slot_pose((1, 1))})
+        ),
+        time_scaling=SPEED,
+    )
     log: list[tuple[str, float]] = []
     move, execute = session.gripper.move, session.robot.execute
     session.gripper.move = lambda width_m, *a, **k: (log.append(("move", width_m)), move(width_m, *a, **k))[1]
-    session.robot.execute = lambda trajectory: (log.append(("execute", session.gripper.width())), execute(trajectory))[1]
+    session.robot.execute = lambda trajectory: (log.append(("execute", session.gripper.width())), execute(trajectory))[
+        1
+    ]
     settings = GripperSettings()
     report = execute_motion(motion, session.robot, session.gripper, settings)
     assert report.completed
@@ -168,8 +178,13 @@ def test_slot_rim_in_the_depth_image_lies_where_the_truth_says(noise):
     session = SimSession.build(seed=3)
     sid = (1, 2)
     T_base_cam = session.workcell.slot_pose(sid) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -0.25]))
-    camera = SimCamera(session.workcell.world, lambda: T_base_cam, pin.SE3.Identity(),
-                       SimCameraConfig(noise=noise), rng=np.random.default_rng(0))
+    camera = SimCamera(
+        session.workcell.world,
+        lambda: T_base_cam,
+        pin.SE3.Identity(),
+        SimCameraConfig(noise=noise),
+        rng=np.random.default_rng(0),
+    )
     depth = camera.capture().depth_m
     (u_out, z_out), (u_in, z_in) = (_rim_pixels(session, camera, sid, T_base_cam, d) for d in (0.002, -0.002))
     outside = depth[u_out[:, 1], u_out[:, 0]]
@@ -286,8 +301,11 @@ def test_a_steep_slot_blocked_at_the_demonstrated_grasp_is_done_with_the_hand_ti
     session = SimSession.build(seed=3)
     spec, T_slot = session.workcell.spec, session.workcell.slot_pose(sid)
     objects = {"pod": session.pod_pose(0), "slot": T_slot}
-    panel = CellModel(session.model, panel_obstacles(spec, session.workcell.panel.T_base_panel, skip=(sid,)),
-                      CollisionConfig(margin_m=0.005))
+    panel = CellModel(
+        session.model,
+        panel_obstacles(spec, session.workcell.panel.T_base_panel, skip=(sid,)),
+        CollisionConfig(margin_m=0.005),
+    )
     q0 = session.robot.state().q
     with pytest.raises(PlanningError, match="collar"):
         plan_task(session.model, q0, skill, objects, time_scaling=SPEED, panel=panel)

@@ -79,14 +79,26 @@ def held_start(tmp_path, monkeypatch):
     monkeypatch.setattr(Store, "recover_interrupted", slow_recovery)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     st = load_config()
-    st = replace(st, daemon=replace(st.daemon, store_path=str(tmp_path / "store.sqlite"), data_dir=str(tmp_path),
-                                    watchdog_period_s=0.1, save_captures=False),
-                 zenoh=BusConfig(prefix=f"cvf/test/boot{os.getpid()}", listen=[endpoint], heartbeat_s=0.1))
+    st = replace(
+        st,
+        daemon=replace(
+            st.daemon,
+            store_path=str(tmp_path / "store.sqlite"),
+            data_dir=str(tmp_path),
+            watchdog_period_s=0.1,
+            save_captures=False,
+        ),
+        zenoh=BusConfig(prefix=f"cvf/test/boot{os.getpid()}", listen=[endpoint], heartbeat_s=0.1),
+    )
     session = SimSession.build(seed=0)
     notify = NotifySocket(tmp_path / "notify")
-    ws = Workstation(st, Devices(session.robot, session.gripper, session.camera, session),
-                     build_segmenter(load_config().perception), session.model,
-                     notifier=SystemdNotifier({"NOTIFY_SOCKET": notify.path}))
+    ws = Workstation(
+        st,
+        Devices(session.robot, session.gripper, session.camera, session),
+        build_segmenter(load_config().perception),
+        session.model,
+        notifier=SystemdNotifier({"NOTIFY_SOCKET": notify.path}),
+    )
     started: dict = {}
 
     def start() -> None:
@@ -117,12 +129,18 @@ def test_estop_while_booting_ends_up_estopped_and_ready(held_start):
     reply = client.request("estop", {"reason": "boot test"}, timeout_s=5)
     assert reply["ok"] is True and reply["state"] == "estopped" and reply["reason"] == "boot test", reply
     # nothing else is taken while the daemon starts, and the refusal says why
-    for name, payload in [("panel_arrival", {"panel_id": "P1", "spec": "default", "job": "transplant",
-                                             "slots": "all"}), ("reset", {}), ("health", {}),
-                          ("teach_start", {"task": "transplant"}), ("slot_registry", {"panel_id": "P1"})]:
+    for name, payload in [
+        ("panel_arrival", {"panel_id": "P1", "spec": "default", "job": "transplant", "slots": "all"}),
+        ("reset", {}),
+        ("health", {}),
+        ("teach_start", {"task": "transplant"}),
+        ("slot_registry", {"panel_id": "P1"}),
+    ]:
         r = client.request(name, payload, timeout_s=5)
-        assert r["ok"] is False and r["error"]["code"] == "StateError" and "starting up" in r["error"]["message"], \
-            (name, r)
+        assert r["ok"] is False and r["error"]["code"] == "StateError" and "starting up" in r["error"]["message"], (
+            name,
+            r,
+        )
     release.set()
     thread.join(30)
     assert started.get("ok") is True, started.get("error")
@@ -151,14 +169,21 @@ def test_commands_wait_for_the_start_then_are_served(held_start):
 def test_a_failed_start_closes_what_it_opened(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     st = load_config()
-    st = replace(st, daemon=replace(st.daemon, store_path=str(tmp_path / "store.sqlite"), data_dir=str(tmp_path)),
-                 zenoh=BusConfig(prefix="cvf/test/failstart", listen=[endpoint]))
+    st = replace(
+        st,
+        daemon=replace(st.daemon, store_path=str(tmp_path / "store.sqlite"), data_dir=str(tmp_path)),
+        zenoh=BusConfig(prefix="cvf/test/failstart", listen=[endpoint]),
+    )
     session = SimSession.build(seed=0)
     blocker = socket.socket(socket.AF_INET, socket.SOCK_STREAM)  # the bus's port is taken
     blocker.bind(("127.0.0.1", int(endpoint.rsplit(":", 1)[1])))
     blocker.listen(1)
-    ws = Workstation(st, Devices(session.robot, session.gripper, session.camera, session),
-                     build_segmenter(load_config().perception), session.model)
+    ws = Workstation(
+        st,
+        Devices(session.robot, session.gripper, session.camera, session),
+        build_segmenter(load_config().perception),
+        session.model,
+    )
     try:
         with pytest.raises(BusError):
             ws.start()
@@ -205,10 +230,14 @@ heartbeat_s = 0.2
     # daemon's session opens, at the very start of its boot.
     client = BusClient(BusConfig(prefix=prefix, listen=[client_endpoint]))
     log = tmp_path / "daemon.log"
-    proc = subprocess.Popen([sys.executable, "-m", "cvfd", "--config", str(config), "run"],
-                            stdout=subprocess.DEVNULL, stderr=log.open("wb"),
-                            env={**os.environ, "PYTHONUNBUFFERED": "1", "NOTIFY_SOCKET": notify.path})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cvfd", "--config", str(config), "run"],
+        stdout=subprocess.DEVNULL,
+        stderr=log.open("wb"),
+        env={**os.environ, "PYTHONUNBUFFERED": "1", "NOTIFY_SOCKET": notify.path},
+    )
     try:
+
         def booting() -> bool:
             assert proc.poll() is None, log.read_text()[-2000:]
             return _status(client).get("state") == "booting"
@@ -220,8 +249,9 @@ heartbeat_s = 0.2
         wait_until(notify.ready, 60, "READY=1 from the e-stopped daemon")
         wait_until(lambda: "daemon up (estopped)" in log.read_text(), 10, "the 'daemon up' log line")
         assert _status(client).get("state") == "estopped"
-        r = client.request("panel_arrival", {"panel_id": "P2", "spec": "default", "job": "transplant",
-                                             "slots": "all"}, timeout_s=5)
+        r = client.request(
+            "panel_arrival", {"panel_id": "P2", "spec": "default", "job": "transplant", "slots": "all"}, timeout_s=5
+        )
         assert r["ok"] is False and r["error"]["code"] == "StateError"
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)

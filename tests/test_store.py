@@ -256,11 +256,18 @@ def test_kill_minus_9_mid_task(db):
         s.log_event("panel_arrived", {"panel": PANEL})
 
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]))
-    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(db), str(demo)],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    child = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(db), str(demo)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         line = child.stdout.readline()
-        assert line.startswith("ready"), f"child failed: {line!r} {child.stderr.read() if child.poll() is not None else ''}"
+        assert line.startswith("ready"), (
+            f"child failed: {line!r} {child.stderr.read() if child.poll() is not None else ''}"
+        )
         task_id = int(line.split()[1])
         child.send_signal(signal.SIGKILL)
         assert child.wait(timeout=CHILD_READY_TIMEOUT_S) == -signal.SIGKILL
@@ -331,10 +338,15 @@ def _version_2_store(path: Path) -> None:
     conn.execute("INSERT INTO panels VALUES ('P-old', 'default', 1.0, NULL)")
     for tube, slot, state in ((0, 0, "planted"), (0, 1, "unknown"), (0, 2, "empty")):
         conn.execute("INSERT INTO slots VALUES ('P-old', ?, ?, ?, NULL, 0.5, 2.0)", (tube, slot, state))
-        conn.execute("INSERT INTO slot_history (panel_id, tube, slot, state, pose_json, at, task_id) "
-                     "VALUES ('P-old', ?, ?, ?, NULL, 2.0, NULL)", (tube, slot, state))
-    conn.execute("INSERT INTO tasks (panel_id, tube, slot, kind, demonstration_id, status, intent_at, finished_at, "
-                 "outcome_reason) VALUES ('P-old', 0, 0, 'transplant', NULL, 'succeeded', 1.5, 2.0, 'success')")
+        conn.execute(
+            "INSERT INTO slot_history (panel_id, tube, slot, state, pose_json, at, task_id) "
+            "VALUES ('P-old', ?, ?, ?, NULL, 2.0, NULL)",
+            (tube, slot, state),
+        )
+    conn.execute(
+        "INSERT INTO tasks (panel_id, tube, slot, kind, demonstration_id, status, intent_at, finished_at, "
+        "outcome_reason) VALUES ('P-old', 0, 0, 'transplant', NULL, 'succeeded', 1.5, 2.0, 'success')"
+    )
     conn.close()
 
 
@@ -346,7 +358,10 @@ def test_version_2_store_is_migrated_keeping_every_record(db):
         assert s.conn.execute("PRAGMA foreign_key_check").fetchall() == []
         assert s.conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1  # back on after the migration
         assert {r.slot_id: (r.state, r.quality, r.note) for r in s.slots("P-old")} == {
-            (0, 0): ("planted", 0.5, None), (0, 1): ("unknown", 0.5, None), (0, 2): ("empty", 0.5, None)}
+            (0, 0): ("planted", 0.5, None),
+            (0, 1): ("unknown", 0.5, None),
+            (0, 2): ("empty", 0.5, None),
+        }
         assert [h.state for h in s.slot_history("P-old", (0, 0))] == ["planted"]
         (task,) = s.tasks("P-old")
         assert task.status == "succeeded" and task.observation is None
@@ -359,8 +374,15 @@ def test_version_2_store_is_migrated_keeping_every_record(db):
 def test_a_failed_outcome_needs_attention_and_is_never_planted_into(store):
     task = store.begin_task(PANEL, SLOT, "transplant", None)
     observed = {"verdict": "on_rim", "look": {"shares": {"front": 0.7}}, "captures": ["a_color.png"]}
-    store.finish_task(task, False, "pod on the rim", {"wall_s": 1.0}, ["a_color.png"],
-                      attention="pod on the rim after one push", observation=observed)
+    store.finish_task(
+        task,
+        False,
+        "pod on the rim",
+        {"wall_s": 1.0},
+        ["a_color.png"],
+        attention="pod on the rim after one push",
+        observation=observed,
+    )
     record = store.slot(PANEL, SLOT)
     assert record.state == "needs_attention" and record.note == "pod on the rim after one push"
     assert record.pose is not None  # the estimate is kept for the farmer

@@ -154,8 +154,14 @@ def test_joint7_rotation_is_a_constant_screw(panda_model):
 
 
 def test_config_validation():
-    for bad in ({"speed_factor": 0.0}, {"speed_factor": 1.5}, {"safety_margin": 0.0}, {"max_retries": -1},
-                {"parameterisations": ()}, {"parameterisations": ("path", "time")}):
+    for bad in (
+        {"speed_factor": 0.0},
+        {"speed_factor": 1.5},
+        {"safety_margin": 0.0},
+        {"max_retries": -1},
+        {"parameterisations": ()},
+        {"parameterisations": ("path", "time")},
+    ):
         with pytest.raises(ValueError):
             TimeScalingConfig(**bad)
 

@@ -93,11 +93,13 @@ def test_topp_law_candidate_is_near_the_optimum_and_within_the_limits() -> None:
     path = curved()
     config = TimeScalingConfig(speed_factor=SPEED_FACTOR)
     with_topp = time_scale([path], PANDA_LIMITS, config)
-    without = time_scale([path], PANDA_LIMITS, replace(config, topp_law=False,
-                                                      parameterisations=("path", "arc_length")))
+    without = time_scale(
+        [path], PANDA_LIMITS, replace(config, topp_law=False, parameterisations=("path", "arc_length"))
+    )
     assert isinstance(with_topp.segments[0].rates, TimeLaw)
-    report = check_trajectory(with_topp, PANDA_LIMITS.scaled(SPEED_FACTOR, SPEED_FACTOR, SPEED_FACTOR),
-                              rate_hz=1.0 / CONTROL_PERIOD_S)
+    report = check_trajectory(
+        with_topp, PANDA_LIMITS.scaled(SPEED_FACTOR, SPEED_FACTOR, SPEED_FACTOR), rate_hz=1.0 / CONTROL_PERIOD_S
+    )
     assert report.ok, report.summary()
     optimum = motion_optimal_duration(with_topp, PANDA_LIMITS, SPEED_FACTOR)
     # the 0.95 margin alone costs 1 / sqrt(0.95) = 1.026 where acceleration bounds the law
@@ -116,7 +118,7 @@ def test_a_law_broken_at_1khz_is_refused_and_the_single_law_kept(monkeypatch: py
     def broken(*args, **kwargs) -> TimeLaw:
         law = topp_law(*args, **kwargs)
         s0 = law.s0.copy()
-        s0[len(s0) // 2:] += 1e-3  # a step of the path parameter halfway
+        s0[len(s0) // 2 :] += 1e-3  # a step of the path parameter halfway
         return replace(law, s0=s0)
 
     monkeypatch.setattr(timescale, "topp_law", broken)
@@ -136,8 +138,16 @@ def test_toppra_failure_is_a_planning_error(monkeypatch: pytest.MonkeyPatch) -> 
     assert not isinstance(traj.segments[0].rates, TimeLaw)
 
 
-@pytest.mark.parametrize("options", [{"topp_gridpoints": 5}, {"topp_gridpoints": 20.5}, {"topp_jerk_share": 0.0},
-                                     {"topp_jerk_share": 1.5}, {"topp_law": "yes"}])
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"topp_gridpoints": 5},
+        {"topp_gridpoints": 20.5},
+        {"topp_jerk_share": 0.0},
+        {"topp_jerk_share": 1.5},
+        {"topp_law": "yes"},
+    ],
+)
 def test_config_rejects_topp_options_that_cannot_work(options: dict) -> None:
     with pytest.raises(ValueError, match="topp"):
         TimeScalingConfig(**options)

@@ -10,8 +10,11 @@ from cvfd.skill.skill import SkillConfig, learn_skill, tilt_grasp, transfer
 
 #: The authors' settings (kinlib / MATLAB): 15 mm, boundary at the first sample outside
 #: the tolerance, nearest point on the screw by position only, no corner refinement.
-AUTHORS = SkillConfig(segmentation=SegmentationConfig(position_tolerance_m=0.015, boundary="first_outside",
-                                                      nearest="position", refine_corners=False))
+AUTHORS = SkillConfig(
+    segmentation=SegmentationConfig(
+        position_tolerance_m=0.015, boundary="first_outside", nearest="position", refine_corners=False
+    )
+)
 
 
 def _stacked(path):
@@ -85,7 +88,13 @@ def test_missing_object_and_far_objects_are_typed_errors(scoop):
 
 
 def test_gripper_events_from_width_signal():
-    w = np.r_[np.full(50, 0.08), np.linspace(0.08, 0.015, 30), np.full(100, 0.015), np.linspace(0.015, 0.08, 20), np.full(30, 0.08)]
+    w = np.r_[
+        np.full(50, 0.08),
+        np.linspace(0.08, 0.015, 30),
+        np.full(100, 0.015),
+        np.linspace(0.015, 0.08, 20),
+        np.full(30, 0.08),
+    ]
     w = w + np.random.default_rng(0).normal(0, 2e-5, len(w))
     ev = detect_gripper_events(w)
     assert [e.action for e in ev] == [GripperAction.GRASP, GripperAction.RELEASE]
@@ -108,5 +117,7 @@ def test_a_tilted_grasp_keeps_the_tcp_path_and_turns_the_hand_about_its_closing_
         rel = w.T_base_tcp.inverse() * t.T_base_tcp
         assert np.allclose(rel.rotation, pin.utils.rotate("y", angle), atol=1e-6)
     untilted = transfer(tilt_grasp(skill, 0.0), new)
-    assert all(np.allclose(a.T_base_tcp.homogeneous, b.T_base_tcp.homogeneous, atol=1e-12)
-               for a, b in zip(untilted.waypoints, plan.waypoints, strict=True))
+    assert all(
+        np.allclose(a.T_base_tcp.homogeneous, b.T_base_tcp.homogeneous, atol=1e-12)
+        for a, b in zip(untilted.waypoints, plan.waypoints, strict=True)
+    )

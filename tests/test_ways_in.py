@@ -44,9 +44,18 @@ def _plan(model, skill, other_ways_in: bool, margin_m: float):
     cell = dataclasses.replace(CFG.cell, collision_margin_m=margin_m, other_ways_in=other_ways_in)
     settings = dataclasses.replace(CFG, cell=cell)
     T = SPEC.nominal_slot_pose(SLOT)
-    return plan_slot_task(model, Q_READY, skill, settings, T, cell.cell_model(model, SPEC),
-                          cell.panel_model(model, SPEC, SLOT, T), 0, list(range(1, cell.n_pod_cells)),
-                          turns_rad=(0.0,))
+    return plan_slot_task(
+        model,
+        Q_READY,
+        skill,
+        settings,
+        T,
+        cell.cell_model(model, SPEC),
+        cell.panel_model(model, SPEC, SLOT, T),
+        0,
+        list(range(1, cell.n_pod_cells)),
+        turns_rad=(0.0,),
+    )
 
 
 @pytest.mark.slow

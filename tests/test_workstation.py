@@ -108,8 +108,13 @@ def test_depth_hole_at_slot_retakes_then_skips_and_job_continues(make_cell):
     c.session.camera.set_faults(CameraFaults(depth_holes=((centre, 0.03),)))
     max_retakes = c.settings.daemon.max_retakes
     seen_retakes: list[int] = []
-    c.on_state(lambda o, n, t: seen_retakes.append(c.ws.machine.counters["retakes"])
-               if (n == "job_ready" and o.startswith("job_")) else None)
+    c.on_state(
+        lambda o, n, t: (
+            seen_retakes.append(c.ws.machine.counters["retakes"])
+            if (n == "job_ready" and o.startswith("job_"))
+            else None
+        )
+    )
     _, done = c.run_panel([S1, S2])
     assert done["ended_by"] == "job_done" and done["completed"]
     assert list(done["skipped"]) == [key(S1)]
@@ -165,7 +170,8 @@ def test_with_no_other_pod_to_try_the_slot_is_refused_with_the_reason(make_cell)
     assert done["done"] == [] and "sapling tray" in done["skipped"][key(S1)], done
     # Said in the farmer's terms first: which slot, with what.
     assert done["skipped"][key(S1)].startswith(
-        f"not planned: slot ({S1[0]}, {S1[1]}) cannot be done with the active demonstration: "), done
+        f"not planned: slot ({S1[0]}, {S1[1]}) cannot be done with the active demonstration: "
+    ), done
     assert store_tasks(c, S1) == [] and c.ws.tray.cells_left()[0] == 0  # no task begun, no pod taken
 
 
@@ -241,21 +247,55 @@ MALFORMED = [
     ("random bytes", "panel_arrival", os.urandom(512) + b"\xff\xfe", "not_json", None),
     ("wrong json", "panel_arrival", b'{"panel_id": "P1", "spec": ', "not_json", None),
     ("json array", "panel_arrival", b'[{"panel_id": "P1"}]', "not_object", None),
-    ("unknown spec", "panel_arrival", {"panel_id": "P1", "spec": "nope", "job": "transplant", "slots": "all"},
-     "DataError", "unknown panel spec"),
-    ("unknown slot", "panel_arrival", {"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": [[9, 9]]},
-     "DataError", "has no slot"),
-    ("huge payload", "panel_arrival",
-     json.dumps({"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": "all", "x": "y" * 70_000}).encode(),
-     "too_large", None),
-    ("panel_id not a string", "panel_arrival", {"panel_id": 12, "spec": SPEC, "job": "transplant", "slots": "all"},
-     "bad_value", None),
-    ("slot not integers", "panel_arrival", {"panel_id": "P1", "spec": SPEC, "job": "transplant",
-                                            "slots": [[1, "1"]]}, "bad_value", None),
-    ("slots not a list", "panel_arrival", {"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": 3},
-     "bad_value", None),
-    ("unknown job", "panel_arrival", {"panel_id": "P1", "spec": SPEC, "job": "dance", "slots": "all"},
-     "bad_value", None),
+    (
+        "unknown spec",
+        "panel_arrival",
+        {"panel_id": "P1", "spec": "nope", "job": "transplant", "slots": "all"},
+        "DataError",
+        "unknown panel spec",
+    ),
+    (
+        "unknown slot",
+        "panel_arrival",
+        {"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": [[9, 9]]},
+        "DataError",
+        "has no slot",
+    ),
+    (
+        "huge payload",
+        "panel_arrival",
+        json.dumps({"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": "all", "x": "y" * 70_000}).encode(),
+        "too_large",
+        None,
+    ),
+    (
+        "panel_id not a string",
+        "panel_arrival",
+        {"panel_id": 12, "spec": SPEC, "job": "transplant", "slots": "all"},
+        "bad_value",
+        None,
+    ),
+    (
+        "slot not integers",
+        "panel_arrival",
+        {"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": [[1, "1"]]},
+        "bad_value",
+        None,
+    ),
+    (
+        "slots not a list",
+        "panel_arrival",
+        {"panel_id": "P1", "spec": SPEC, "job": "transplant", "slots": 3},
+        "bad_value",
+        None,
+    ),
+    (
+        "unknown job",
+        "panel_arrival",
+        {"panel_id": "P1", "spec": SPEC, "job": "dance", "slots": "all"},
+        "bad_value",
+        None,
+    ),
     ("unknown field", "pause", {"force": True}, "unknown_field", None),
     ("missing field", "slot_registry", {}, "missing_field", None),
     ("unknown panel", "slot_registry", {"panel_id": "NOPE"}, "DataError", "unknown panel"),
@@ -291,8 +331,16 @@ def test_flood_of_requests_over_bus_all_answered_status_keeps_flowing(bus_cell):
     heard: list[float] = []
     client.subscribe_status(lambda s: heard.append(time.monotonic()))
     wait_until(lambda: len(heard) >= 2, 5.0, "status heartbeats before the flood")
-    mixed = [("status", {}), ("status", b"\x00garbage"), ("nope", {}), ("panel_arrival", b"null"),
-             ("status", {}), ("pause", {"x": 1}), ("panel_arrival", {"panel_id": "P1"}), ("health", b"[]")]
+    mixed = [
+        ("status", {}),
+        ("status", b"\x00garbage"),
+        ("nope", {}),
+        ("panel_arrival", b"null"),
+        ("status", {}),
+        ("pause", {"x": 1}),
+        ("panel_arrival", {"panel_id": "P1"}),
+        ("health", b"[]"),
+    ]
     bad: list = []
     lock = threading.Lock()
     counted = [0]
@@ -303,8 +351,11 @@ def test_flood_of_requests_over_bus_all_answered_status_keeps_flowing(bus_cell):
             valid = name == "status" and payload == {}
             try:
                 r = client.request(name, payload, timeout_s=10)
-                good = (r.get("ok") is True and r["status"]["state"] == "idle") if valid else \
-                    (r.get("ok") is False and bool(r["error"]["code"]))
+                good = (
+                    (r.get("ok") is True and r["status"]["state"] == "idle")
+                    if valid
+                    else (r.get("ok") is False and bool(r["error"]["code"]))
+                )
             except Exception as e:  # noqa: BLE001
                 r, good = repr(e), False
             with lock:
@@ -365,18 +416,34 @@ def test_teach_over_bus_saves_demonstration(make_cell):
     c = make_cell(demo_path=None, teacher=True, bus=True, prefix=f"cvf/test/te{os.getpid()}")
     client = c.client()
     # the daemon needs the slot, the panel and its spec, and says which are missing
-    _ok_false(client.request("teach_start", {"task": "transplant", "slot": [1, 4]}, timeout_s=5),
-              "DataError", "panel_id")
-    _ok_false(client.request("panel_arrival", {"panel_id": PANEL, "spec": SPEC, "job": "transplant",
-                                               "slots": [list(S1)]}, timeout_s=5),
-              "DataError", "no active transplant demonstration")
-    reply = client.request("teach_start", {"task": "transplant", "panel_id": PANEL, "spec": SPEC,
-                                           "slot": list(TEACH_SLOT)}, timeout_s=5)
+    _ok_false(
+        client.request("teach_start", {"task": "transplant", "slot": [1, 4]}, timeout_s=5), "DataError", "panel_id"
+    )
+    _ok_false(
+        client.request(
+            "panel_arrival", {"panel_id": PANEL, "spec": SPEC, "job": "transplant", "slots": [list(S1)]}, timeout_s=5
+        ),
+        "DataError",
+        "no active transplant demonstration",
+    )
+    reply = client.request(
+        "teach_start", {"task": "transplant", "panel_id": PANEL, "spec": SPEC, "slot": list(TEACH_SLOT)}, timeout_s=5
+    )
     assert reply["ok"] is True and reply["state"] == "teaching", reply
-    _ok_false(client.request("panel_arrival", {"panel_id": PANEL, "spec": SPEC, "job": "transplant",
-                                               "slots": [list(S1)]}, timeout_s=5), "StateError")
-    wait_until(lambda: (client.latest_status(timeout_s=1) or {}).get("teach", {}) and
-               client.latest_status(timeout_s=1)["teach"]["phase"] == "guided", 30, "the farmer's guiding")
+    _ok_false(
+        client.request(
+            "panel_arrival", {"panel_id": PANEL, "spec": SPEC, "job": "transplant", "slots": [list(S1)]}, timeout_s=5
+        ),
+        "StateError",
+    )
+    wait_until(
+        lambda: (
+            (client.latest_status(timeout_s=1) or {}).get("teach", {})
+            and client.latest_status(timeout_s=1)["teach"]["phase"] == "guided"
+        ),
+        30,
+        "the farmer's guiding",
+    )
     assert client.request("teach_stop", {}, timeout_s=5)["ok"] is True
     saved = c.wait_event("demonstration_saved", 30)
     assert saved["slot"] == list(TEACH_SLOT) and saved["pod_cell"] == 0
@@ -391,8 +458,11 @@ def test_estop_over_bus_stops_motion_within_one_cycle(make_cell):
     client = c.client()
     c.pace_task_motions(1.0)  # the task motion at real speed; the rest as fast as possible
     c.arrive([S1, S2])
-    wait_until(lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
-               30, "the task motion to start")
+    wait_until(
+        lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
+        30,
+        "the task motion to start",
+    )
     n_before = len(c.session.robot.executions)
     time.sleep(0.5)
     assert c.session.robot.mode is RobotMode.MOVING
@@ -418,9 +488,15 @@ def test_estop_over_bus_stops_motion_within_one_cycle(make_cell):
     assert c.ws.machine.state == "estopped"
     # only reset (and estop, status, health) while e-stopped
     arrival = {"panel_id": "P2", "spec": SPEC, "job": "transplant", "slots": [list(S3)]}
-    for name, payload in [("panel_arrival", arrival), ("pause", {}), ("resume", {}), ("abort", {}),
-                          ("recover", {}), ("teach_stop", {}),
-                          ("teach_start", {"task": "transplant"})]:
+    for name, payload in [
+        ("panel_arrival", arrival),
+        ("pause", {}),
+        ("resume", {}),
+        ("abort", {}),
+        ("recover", {}),
+        ("teach_stop", {}),
+        ("teach_start", {"task": "transplant"}),
+    ]:
         r = client.request(name, payload, timeout_s=5)
         assert r["ok"] is False and r["error"]["code"] in ("StateError", "DataError"), (name, r)
         if name != "teach_start":
@@ -441,13 +517,19 @@ def test_estop_with_a_bad_payload_still_stops_the_motion(make_cell):
     c = make_cell(bus=True, prefix=f"cvf/test/eb{os.getpid()}")
     client = c.client()
     c.pace_task_motions(1.0)
-    rounds = [(S1, {"reason": "operator"}, "operator", None), (S2, b"\xff\xfe not utf-8", None, "not_json"),
-              (S3, b'{"reason": ' + b"9" * 5000 + b"}", None, "bad_value")]
+    rounds = [
+        (S1, {"reason": "operator"}, "operator", None),
+        (S2, b"\xff\xfe not utf-8", None, "not_json"),
+        (S3, b'{"reason": ' + b"9" * 5000 + b"}", None, "bad_value"),
+    ]
     for slot, payload, reason, problem in rounds:
         since = c.mark()
         c.arrive([slot])
-        wait_until(lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
-                   30, f"the task motion at {slot}")
+        wait_until(
+            lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
+            30,
+            f"the task motion at {slot}",
+        )
         n_before = len(c.session.robot.executions)
         time.sleep(0.3)
         reply = client.request("estop", payload, timeout_s=5)
@@ -475,8 +557,11 @@ def estopped_during_slow_stop(make_cell):
     c.ws.machine.add_estop_hook(lambda: time.sleep(0.3))  # runs after the daemon's own hook
     c.pace_task_motions(1.0)
     c.arrive([S1, S2])
-    wait_until(lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
-               30, "the task motion to start")
+    wait_until(
+        lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
+        30,
+        "the task motion to start",
+    )
     time.sleep(0.3)
     n_before = len(c.session.robot.executions)
     reply = c.cmd("estop")
@@ -496,8 +581,9 @@ def test_estop_task_reason_names_the_estop(estopped_during_slow_stop):
 def test_estop_no_motion_after_the_estop_even_with_slow_hooks(estopped_during_slow_stop):
     c, n_before, _ = estopped_during_slow_stop
     after = c.session.robot.executions[n_before:]
-    assert len(after) == 1 and not after[0].completed, \
+    assert len(after) == 1 and not after[0].completed, (
         f"{len(after) - 1} motion(s) after the e-stop: {[(r.t_start_s, r.t_end_s, r.completed) for r in after]}"
+    )
     assert not c.of("fault")
     assert c.of("panel_done")[0]["ended_by"] == "estop"
 
@@ -524,9 +610,8 @@ def test_estop_just_before_a_view_motion_starts_stops_it(make_cell):
     c.wait_event("panel_done", 20)
     time.sleep(0.3)
     assert at and c.ws.machine.state == "estopped"
-    after = robot.executions[at[0]:]
-    moved = [(r.t_start_s, r.t_end_s) for r in after if r.completed or
-             (r.stop_requested_at is None and len(r.q) > 1)]
+    after = robot.executions[at[0] :]
+    moved = [(r.t_start_s, r.t_end_s) for r in after if r.completed or (r.stop_requested_at is None and len(r.q) > 1)]
     assert not moved, f"the arm moved after the e-stop was accepted: {moved}"
 
 
@@ -535,8 +620,11 @@ def test_pause_during_motion_is_queued_then_resume_completes(make_cell):
     c = make_cell()
     c.pace_task_motions(10.0)
     c.arrive([S1, S2])
-    wait_until(lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
-               30, "the first task motion")
+    wait_until(
+        lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
+        30,
+        "the first task motion",
+    )
     reply = c.cmd("pause")
     assert reply["state"] == "job_executing" and "queued" in reply["note"], reply
     assert c.ws.status()["pause_pending"] is True
@@ -561,8 +649,11 @@ def test_abort_during_motion_releases_panel_with_not_started_slots(make_cell):
     c = make_cell()
     c.pace_task_motions(10.0)
     c.arrive([S1, S2, S3])
-    wait_until(lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
-               30, "the first task motion")
+    wait_until(
+        lambda: c.ws.machine.state == "job_executing" and c.session.robot.mode is RobotMode.MOVING,
+        30,
+        "the first task motion",
+    )
     reply = c.cmd("abort")
     assert reply["state"] == "job_executing" and "queued" in reply["note"], reply
     done = c.wait_event("panel_done", 30)

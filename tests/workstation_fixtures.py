@@ -58,10 +58,22 @@ def wait_until(pred: Callable[[], Any], timeout_s: float, what: str, period_s: f
 class Cell:
     """A fresh simulated session with a started Workstation (close it!)."""
 
-    def __init__(self, tmp: Path, *, faults: FaultInjection | None = None, demo_path: str | None = None,
-                 conditions: SimConditions = SimConditions(), seed: int = 0, mount_check: bool = True,
-                 bus: bool = False, teacher: bool = False, real_time_factor: float | None = None,
-                 prefix: str = "cvf/test/ws", registration: dict | None = None, **daemon: Any):
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        faults: FaultInjection | None = None,
+        demo_path: str | None = None,
+        conditions: SimConditions = SimConditions(),
+        seed: int = 0,
+        mount_check: bool = True,
+        bus: bool = False,
+        teacher: bool = False,
+        real_time_factor: float | None = None,
+        prefix: str = "cvf/test/ws",
+        registration: dict | None = None,
+        **daemon: Any,
+    ):
         tmp = Path(tmp)
         tmp.mkdir(parents=True, exist_ok=True)
         st = _CFG
@@ -76,14 +88,16 @@ class Cell:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             st = replace(st, zenoh=BusConfig(prefix=prefix, listen=[self.endpoint], heartbeat_s=0.1))
         self.settings = st
-        self.session = SimSession.build(seed=seed, faults=faults, real_time_factor=real_time_factor,
-                                        conditions=conditions)
+        self.session = SimSession.build(
+            seed=seed, faults=faults, real_time_factor=real_time_factor, conditions=conditions
+        )
         s = self.session
         self.devices = Devices(s.robot, s.gripper, s.camera, s)
         self.events: list[dict] = []
         self._cond = threading.Condition()
-        self.ws = Workstation(st, self.devices, build_segmenter(_CFG.perception), s.model,
-                              teacher=SimTeacher(s) if teacher else None)
+        self.ws = Workstation(
+            st, self.devices, build_segmenter(_CFG.perception), s.model, teacher=SimTeacher(s) if teacher else None
+        )
         self.ws.add_event_listener(self._on_event)
         self._clients: list[BusClient] = []
         self.ws.start(bus=bus)
@@ -95,8 +109,9 @@ class Cell:
         return self.ws.handle_command(Command(name, args))
 
     def arrive(self, slots: Iterable, panel_id: str = PANEL) -> dict:
-        return self.cmd("panel_arrival", panel_id=panel_id, spec=SPEC, job="transplant",
-                        slots=[tuple(s) for s in slots])
+        return self.cmd(
+            "panel_arrival", panel_id=panel_id, spec=SPEC, job="transplant", slots=[tuple(s) for s in slots]
+        )
 
     def _on_event(self, event: dict) -> None:
         with self._cond:
@@ -112,8 +127,9 @@ class Cell:
         with self._cond:
             return len(self.events)
 
-    def wait_event(self, kind: str, timeout_s: float = 20.0, match: Callable[[dict], bool] = lambda e: True,
-                   since: int = 0) -> dict:
+    def wait_event(
+        self, kind: str, timeout_s: float = 20.0, match: Callable[[dict], bool] = lambda e: True, since: int = 0
+    ) -> dict:
         """The first event ``kind`` (from the ``since``-th on) that ``match``es."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
@@ -125,13 +141,16 @@ class Cell:
                 if left <= 0:
                     raise AssertionError(
                         f"no {kind!r} event within {timeout_s:.0f} s; state {self.ws.machine.state!r}, "
-                        f"events {[e.get('event') for e in self.events]}, last_error {self.ws.status()['last_error']!r}")
+                        f"events {[e.get('event') for e in self.events]}, last_error {self.ws.status()['last_error']!r}"
+                    )
                 self._cond.wait(min(left, 0.1))
 
     def wait_state(self, *states: str, timeout_s: float = 20.0) -> str:
-        return wait_until(lambda: self.ws.machine.state if self.ws.machine.state in states else None, timeout_s,
-                          f"state in {states} (now {self.ws.machine.state!r}, last_error "
-                          f"{self.ws.status()['last_error']!r})")
+        return wait_until(
+            lambda: self.ws.machine.state if self.ws.machine.state in states else None,
+            timeout_s,
+            f"state in {states} (now {self.ws.machine.state!r}, last_error {self.ws.status()['last_error']!r})",
+        )
 
     def run_panel(self, slots: Iterable, panel_id: str = PANEL, timeout_s: float = 30.0) -> tuple[dict, dict]:
         since = self.mark()
@@ -186,10 +205,14 @@ def teach_demonstration(tmp: Path, timeout_s: float = 60.0) -> tuple[str, dict, 
     cell = Cell(tmp, teacher=True)
     try:
         cell.cmd("teach_start", task="transplant", panel_id=PANEL, spec=SPEC, slot=TEACH_SLOT)
-        wait_until(lambda: (cell.ws.status()["teach"] or {}).get("phase") == "guided"
-                   or cell.ws.machine.state != "teaching", timeout_s, "the farmer's guiding to end")
-        assert cell.ws.machine.state == "teaching", \
+        wait_until(
+            lambda: (cell.ws.status()["teach"] or {}).get("phase") == "guided" or cell.ws.machine.state != "teaching",
+            timeout_s,
+            "the farmer's guiding to end",
+        )
+        assert cell.ws.machine.state == "teaching", (
             f"teaching ended early: {cell.of('teach_failed')} {cell.ws.status()['last_error']}"
+        )
         cell.cmd("teach_stop")
         saved = cell.wait_event("demonstration_saved", timeout_s)
         cell.wait_state("idle", timeout_s=10.0)

@@ -72,10 +72,22 @@ Planner = Callable[[Demonstration, Skill, TaskInstance, PandaModel, np.ndarray, 
 def plan_cvfd(demo, skill, task, model, q_start, options: PlanningOptions) -> MotionPlan:
     if options.collar_length_m is not None:
         check_straight_in_collar(skill, options.collar_length_m, options.max_off_axis_in_collar_m)
-    return plan_task(model, q_start, skill, task.objects, options.rmrc, options.time_scaling, cell=options.cell,
-                     panel=options.panel, turns_rad=options.slot_turns_rad, tilts_rad=options.grasp_tilts_rad,
-                     tray=options.tray, pod_size_m=options.pod_size_m, collection=options.collection,
-                     other_ways_in=options.other_ways_in)
+    return plan_task(
+        model,
+        q_start,
+        skill,
+        task.objects,
+        options.rmrc,
+        options.time_scaling,
+        cell=options.cell,
+        panel=options.panel,
+        turns_rad=options.slot_turns_rad,
+        tilts_rad=options.grasp_tilts_rad,
+        tray=options.tray,
+        pod_size_m=options.pod_size_m,
+        collection=options.collection,
+        other_ways_in=options.other_ways_in,
+    )
 
 
 def _stretches(skill: Skill, n_samples: int) -> list[tuple[int, int, GripperAction | None, float | None, str]]:
@@ -121,14 +133,23 @@ def plan_replay(demo, skill, task, model, q_start, options: PlanningOptions) -> 
         move = plan_joint_move(model, q_start, q[0], options.time_scaling, label="replay: to the recording's start")
         streams.append((JointTrajectory.from_trajectory(move), None, None))
     spline = CubicSpline(demo.t, q, axis=0)
-    slow = _slow_down(spline, demo.t, model.limits.scaled(options.time_scaling.speed_factor,
-                                                          options.time_scaling.speed_factor,
-                                                          options.time_scaling.speed_factor))
+    slow = _slow_down(
+        spline,
+        demo.t,
+        model.limits.scaled(
+            options.time_scaling.speed_factor, options.time_scaling.speed_factor, options.time_scaling.speed_factor
+        ),
+    )
     for first, last, action, width, _ in _stretches(skill, len(q)):
         n = int(round((demo.t[last] - demo.t[first]) * slow / CONTROL_PERIOD_S))
         times = demo.t[first] + np.arange(n + 1) * CONTROL_PERIOD_S / slow
-        streams.append((JointTrajectory(times=(times - times[0]) * slow, q=spline(times),
-                                        dq=spline(times, 1) / slow), action, width))
+        streams.append(
+            (
+                JointTrajectory(times=(times - times[0]) * slow, q=spline(times), dq=spline(times, 1) / slow),
+                action,
+                width,
+            )
+        )
     return Replay(tuple(streams), time.perf_counter() - t0)
 
 
@@ -137,9 +158,11 @@ def _slow_down(spline, t: np.ndarray, limits, margin: float = 0.95) -> float:
     resampling keeps within ``margin`` of the limits: the farmer's recording is, but the
     100 Hz demonstration file re-interpolated can overshoot an acceleration a little."""
     times = np.arange(t[0], t[-1], CONTROL_PERIOD_S)
-    ratio = max(np.max(np.abs(spline(times, 1)) / limits.dq_max),
-                np.sqrt(np.max(np.abs(spline(times, 2)) / limits.ddq_max)),
-                np.cbrt(np.max(np.abs(np.diff(spline(times, 2), axis=0)) / CONTROL_PERIOD_S / limits.dddq_max)))
+    ratio = max(
+        np.max(np.abs(spline(times, 1)) / limits.dq_max),
+        np.sqrt(np.max(np.abs(spline(times, 2)) / limits.ddq_max)),
+        np.cbrt(np.max(np.abs(np.diff(spline(times, 2), axis=0)) / CONTROL_PERIOD_S / limits.dddq_max)),
+    )
     return max(1.0, float(ratio) / margin)
 
 
@@ -177,9 +200,10 @@ def plan_rigid(demo, skill, task, model, q_start, options: PlanningOptions) -> M
     G = task.objects["slot"] * demo.task.objects["slot"].inverse()
     stretches = []
     for first, last, action, width, obj in _stretches(skill, demo.n_samples):
-        poses = [G * T for T in demo.T_base_tcp[first:last + 1]]
-        stretches.append(PoseStretch(tuple(_subsample(poses, options.pose_step_m, options.pose_step_rad)), obj,
-                                     action, width))
+        poses = [G * T for T in demo.T_base_tcp[first : last + 1]]
+        stretches.append(
+            PoseStretch(tuple(_subsample(poses, options.pose_step_m, options.pose_step_rad)), obj, action, width)
+        )
     return plan_pose_sequences(model, q_start, stretches, options.rmrc, options.time_scaling, label="rigid")
 
 

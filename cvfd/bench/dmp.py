@@ -91,18 +91,28 @@ class DmpConfig:
                 raise ConfigError(f"DMP baseline: {what}")
 
         n = self.n_weights_per_dim
-        need(isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 2,
-             f"n_weights_per_dim must be an integer >= 2, got {n!r}")
-        need(np.isfinite(self.dt) and 0.0 < self.dt <= 0.1,
-             f"dt must be in (0, 0.1] (normalised time; the stretch lasts 1), got {self.dt}")
+        need(
+            isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n >= 2,
+            f"n_weights_per_dim must be an integer >= 2, got {n!r}",
+        )
+        need(
+            np.isfinite(self.dt) and 0.0 < self.dt <= 0.1,
+            f"dt must be in (0, 0.1] (normalised time; the stretch lasts 1), got {self.dt}",
+        )
         need(np.isfinite(self.max_step_m) and self.max_step_m > 0.0, f"max_step_m must be > 0, got {self.max_step_m}")
-        need(np.isfinite(self.max_step_rad) and self.max_step_rad > 0.0,
-             f"max_step_rad must be > 0, got {self.max_step_rad}")
+        need(
+            np.isfinite(self.max_step_rad) and self.max_step_rad > 0.0,
+            f"max_step_rad must be > 0, got {self.max_step_rad}",
+        )
         m = self.min_samples
-        need(isinstance(m, (int, np.integer)) and not isinstance(m, bool) and m >= 3,
-             f"min_samples must be an integer >= 3, got {m!r}")
-        need(np.isfinite(self.regularization) and self.regularization >= 0.0,
-             f"regularization must be >= 0, got {self.regularization}")
+        need(
+            isinstance(m, (int, np.integer)) and not isinstance(m, bool) and m >= 3,
+            f"min_samples must be an integer >= 3, got {m!r}",
+        )
+        need(
+            np.isfinite(self.regularization) and self.regularization >= 0.0,
+            f"regularization must be >= 0, got {self.regularization}",
+        )
 
 
 @dataclass(frozen=True)
@@ -128,6 +138,7 @@ class DmpStretch:
 
 
 # -- pose conversions (scalar-first quaternions, as movement_primitives wants) -----------
+
 
 def _to_pqs(poses) -> np.ndarray:
     """(N, 7) ``[x, y, z, qw, qx, qy, qz]`` with sign-continuous quaternions."""
@@ -176,14 +187,17 @@ def _thinned(Y: np.ndarray, max_step_m: float, max_step_rad: float) -> list[pin.
 
 # -- which object each stretch belongs to ----------------------------------------------------
 
+
 def _phase_of(skill: Skill, demo: Demonstration, index: int) -> ObjectPhase:
     """The stretch rule of the module doc: key pose at ``index``, else ROI, else last engaged."""
     for phase in skill.phases:
         if any(kp.sample_index == index for kp in phase.key_poses):
             return phase
     p = demo.T_base_tcp[index].translation
-    inside = [(float(np.linalg.norm(p - demo.task.objects[ph.object_name].translation)), n, ph)
-              for n, ph in enumerate(skill.phases)]
+    inside = [
+        (float(np.linalg.norm(p - demo.task.objects[ph.object_name].translation)), n, ph)
+        for n, ph in enumerate(skill.phases)
+    ]
     inside = [c for c in inside if c[0] <= c[2].radius_m]
     if inside:
         return min(inside, key=lambda c: (c[0], c[1]))[2]
@@ -195,8 +209,10 @@ def _phase_of(skill: Skill, demo: Demonstration, index: int) -> ObjectPhase:
 
 def _check_inputs(demo: Demonstration, skill: Skill, task: TaskInstance) -> None:
     if not skill.phases:
-        raise TransferError("the skill has no object phases, so no stretch can be tied to an object; "
-                            "learn it again from a demonstration with its task objects")
+        raise TransferError(
+            "the skill has no object phases, so no stretch can be tied to an object; "
+            "learn it again from a demonstration with its task objects"
+        )
     needed = skill.object_names
     lacking = [n for n in needed if n not in demo.task.objects]
     if lacking:
@@ -211,8 +227,10 @@ def _check_inputs(demo: Demonstration, skill: Skill, task: TaskInstance) -> None
             f"the new task instance has no pose for {missing}; the skill needs {needed}, got {task.names}"
         )
     n = demo.n_samples
-    bad = sorted({e.index for e in skill.events if not 0 <= e.index < n}
-                 | {kp.sample_index for ph in skill.phases for kp in ph.key_poses if not 0 <= kp.sample_index < n})
+    bad = sorted(
+        {e.index for e in skill.events if not 0 <= e.index < n}
+        | {kp.sample_index for ph in skill.phases for kp in ph.key_poses if not 0 <= kp.sample_index < n}
+    )
     if bad:
         raise TransferError(
             f"the skill refers to samples {bad[:5]} but the demonstration has {n} samples (0..{n - 1}); "
@@ -222,8 +240,10 @@ def _check_inputs(demo: Demonstration, skill: Skill, task: TaskInstance) -> None
 
 # -- the baseline ----------------------------------------------------------------------
 
-def dmp_stretches(demo: Demonstration, skill: Skill, task: TaskInstance, T_base_start: pin.SE3,
-                  config: DmpConfig = DmpConfig()) -> list[DmpStretch]:
+
+def dmp_stretches(
+    demo: Demonstration, skill: Skill, task: TaskInstance, T_base_start: pin.SE3, config: DmpConfig = DmpConfig()
+) -> list[DmpStretch]:
     """The DMP rollouts of every stretch (see the module doc), from TCP pose ``T_base_start``.
 
     Raises
@@ -242,8 +262,9 @@ def dmp_stretches(demo: Demonstration, skill: Skill, task: TaskInstance, T_base_
     if not ends or ends[-1] != n - 1:
         ends.append(n - 1)
     event_at = {e.index: e for e in events}
-    key_width = {kp.sample_index: kp.gripper_width_m for ph in skill.phases for kp in ph.key_poses
-                 if kp.action is not None}
+    key_width = {
+        kp.sample_index: kp.gripper_width_m for ph in skill.phases for kp in ph.key_poses if kp.action is not None
+    }
     t = demo.t
     out: list[DmpStretch] = []
     first, T_from = 0, T_base_start
@@ -261,8 +282,8 @@ def dmp_stretches(demo: Demonstration, skill: Skill, task: TaskInstance, T_base_
         name = phase.object_name
         T_goal = task.objects[name] * demo.task.objects[name].inverse() * demo.T_base_tcp[last]
 
-        Y = _to_pqs(demo.T_base_tcp[first:last + 1])
-        tn = (t[first:last + 1] - t[first]) / (t[last] - t[first])
+        Y = _to_pqs(demo.T_base_tcp[first : last + 1])
+        tn = (t[first : last + 1] - t[first]) / (t[last] - t[first])
         dmp = CartesianDMP(execution_time=1.0, dt=config.dt, n_weights_per_dim=int(config.n_weights_per_dim))
         dmp.imitate(tn, Y, regularization_coefficient=config.regularization)
         start, goal = _to_pqs([T_from])[0], _to_pqs([T_goal])[0]
@@ -272,8 +293,10 @@ def dmp_stretches(demo: Demonstration, skill: Skill, task: TaskInstance, T_base_
         dmp.configure(start_y=start, goal_y=goal)
         _, Yr = dmp.open_loop()
         if not np.all(np.isfinite(Yr)):
-            raise TransferError(f"DMP stretch {k} ({name}): the rollout diverged; try fewer weights "
-                                "(DmpConfig.n_weights_per_dim) or some regularization")
+            raise TransferError(
+                f"DMP stretch {k} ({name}): the rollout diverged; try fewer weights "
+                "(DmpConfig.n_weights_per_dim) or some regularization"
+            )
         poses = _thinned(Yr, config.max_step_m, config.max_step_rad)
         poses[0] = T_from
         res_m, res_rad = _distance(poses[-1], T_goal)
@@ -284,15 +307,35 @@ def dmp_stretches(demo: Demonstration, skill: Skill, task: TaskInstance, T_base_
         width = None
         if ev is not None:
             width = key_width.get(last, ev.width_m)
-        out.append(DmpStretch(first, last, name, None if ev is None else ev.action, width, T_from, T_goal,
-                              tuple(poses), res_m, res_rad))
+        out.append(
+            DmpStretch(
+                first,
+                last,
+                name,
+                None if ev is None else ev.action,
+                width,
+                T_from,
+                T_goal,
+                tuple(poses),
+                res_m,
+                res_rad,
+            )
+        )
         first, T_from = last, T_goal
     return out
 
 
-def plan_dmp(demo: Demonstration, skill: Skill, task: TaskInstance, model: PandaModel, q_start: np.ndarray,
-             rmrc: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
-             n_weights_per_dim: int | None = None, config: DmpConfig = DmpConfig()) -> MotionPlan:
+def plan_dmp(
+    demo: Demonstration,
+    skill: Skill,
+    task: TaskInstance,
+    model: PandaModel,
+    q_start: np.ndarray,
+    rmrc: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    n_weights_per_dim: int | None = None,
+    config: DmpConfig = DmpConfig(),
+) -> MotionPlan:
     """The Cartesian DMP baseline's motion for ``task`` from joint angles ``q_start``
     (7,) rad: one step per stretch (see the module doc), each ending at rest where its
     gripper action (``PlannedStep.action``) is due. ``n_weights_per_dim``, if given,
@@ -312,5 +355,6 @@ def plan_dmp(demo: Demonstration, skill: Skill, task: TaskInstance, model: Panda
         config = dataclasses.replace(config, n_weights_per_dim=n_weights_per_dim)
     q_start = np.asarray(q_start, dtype=float)
     stretches = dmp_stretches(demo, skill, task, model.fk(q_start), config)
-    return plan_pose_sequences(model, q_start, [s.to_pose_stretch() for s in stretches], rmrc, time_scaling,
-                               label="dmp")
+    return plan_pose_sequences(
+        model, q_start, [s.to_pose_stretch() for s in stretches], rmrc, time_scaling, label="dmp"
+    )

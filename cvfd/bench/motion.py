@@ -37,9 +37,14 @@ class PoseStretch:
     gripper_width_m: float | None = None
 
 
-def plan_pose_sequences(model: PandaModel, q_start: np.ndarray, stretches: list[PoseStretch],
-                        rmrc: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                        label: str = "baseline") -> MotionPlan:
+def plan_pose_sequences(
+    model: PandaModel,
+    q_start: np.ndarray,
+    stretches: list[PoseStretch],
+    rmrc: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    label: str = "baseline",
+) -> MotionPlan:
     """Follow every stretch from joint angles ``q_start`` (7,) rad: from the robot's
     current TCP pose to the stretch's first pose, then pose to pose. Raises
     :class:`PlanningError` if a pose cannot be reached or a limit is broken."""
@@ -66,8 +71,14 @@ def plan_pose_sequences(model: PandaModel, q_start: np.ndarray, stretches: list[
         if len(q_all) < 2:
             q_all, travel = np.vstack([q_all, q_all]), np.array([0.0, 1.0])
         s = travel / travel[-1] if travel[-1] > 0 else np.linspace(0.0, 1.0, len(q_all))
-        joint_path = JointPath(s=s, q=q_all, T_base_start=model.fk(q_all[0]), T_base_end=model.fk(q_all[-1]),
-                               label=f"{label} {n} ({stretch.object_name})", on_screw=False)
+        joint_path = JointPath(
+            s=s,
+            q=q_all,
+            T_base_start=model.fk(q_all[0]),
+            T_base_end=model.fk(q_all[-1]),
+            label=f"{label} {n} ({stretch.object_name})",
+            on_screw=False,
+        )
         steps.append(PlannedStep(joint_path, True, stretch.object_name, stretch.action, stretch.gripper_width_m))
     trajectory = time_scale([st.path for st in steps], model.limits, time_scaling)
     report = check_trajectory(trajectory, model.limits)

@@ -66,8 +66,9 @@ class OptimalConfig:
             raise ValueError(f"optimal: gridpoints must be an integer >= 2, got {self.gridpoints}")
 
 
-def time_optimal_duration(path: JointPath, limits: JointLimits, gridpoints: int | None = None,
-                          knots: np.ndarray | None = None) -> float:
+def time_optimal_duration(
+    path: JointPath, limits: JointLimits, gridpoints: int | None = None, knots: np.ndarray | None = None
+) -> float:
     """Time-optimal rest-to-rest duration (s) along ``path`` under ``limits``.
 
     Parameters
@@ -102,9 +103,7 @@ def time_optimal_duration(path: JointPath, limits: JointLimits, gridpoints: int 
     q = path.q
     n = q.shape[1]
     if len(limits.dq_max) != n or len(limits.ddq_max) != n:
-        raise PlanningError(
-            f"time-optimal reference: path {name!r} has {n} joints, the limits {len(limits.dq_max)}"
-        )
+        raise PlanningError(f"time-optimal reference: path {name!r} has {n} joints, the limits {len(limits.dq_max)}")
     offset = q - q[0]
     if np.max(np.abs(offset)) <= STILL_TOLERANCE_RAD:
         return 0.0

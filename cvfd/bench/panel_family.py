@@ -21,8 +21,15 @@ import numpy as np
 
 from cvfd.cell.layout import CellLayout
 from cvfd.errors import ConfigError
-from cvfd.cell.panel import (PanelSpec, TubeSpec, collar_footprint_height_m, min_collar_length_m, panel_spec_from_dict,
-                        panel_spec_to_toml, read_panel_toml)
+from cvfd.cell.panel import (
+    PanelSpec,
+    TubeSpec,
+    collar_footprint_height_m,
+    min_collar_length_m,
+    panel_spec_from_dict,
+    panel_spec_to_toml,
+    read_panel_toml,
+)
 
 #: Draws tried for one valid panel before the family is declared unusable.
 MAX_DRAWS = 200
@@ -81,20 +88,32 @@ class PanelFamily:
     yaw_rad: tuple[float, float] = (math.radians(-10.0), math.radians(10.0))
 
     def __post_init__(self) -> None:
-        for name in ("n_tubes", "slot_diameter_m", "slot_angle_rad", "collar_wall_m", "collar_extra_m",
-                     "n_slots", "first_slot_height_m", "collar_gap_m", "tube_gap_m", "headroom_m",
-                     "mouth_distance_m", "lateral_offset_m", "yaw_rad"):
+        for name in (
+            "n_tubes",
+            "slot_diameter_m",
+            "slot_angle_rad",
+            "collar_wall_m",
+            "collar_extra_m",
+            "n_slots",
+            "first_slot_height_m",
+            "collar_gap_m",
+            "tube_gap_m",
+            "headroom_m",
+            "mouth_distance_m",
+            "lateral_offset_m",
+            "yaw_rad",
+        ):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-                raise ConfigError(f"panel family: {name} must be a finite (low, high) with low <= high, "
-                                  f"got {(lo, hi)}")
+                raise ConfigError(f"panel family: {name} must be a finite (low, high) with low <= high, got {(lo, hi)}")
         if self.n_tubes[0] < 1 or self.n_slots[0] < 1:
             raise ConfigError("panel family: n_tubes and n_slots start at 1")
         if not self.tube_outer_diameters_m or min(self.tube_outer_diameters_m) <= 2 * self.slot_diameter_m[1] / 2:
             raise ConfigError("panel family: every pipe must be wider than the widest slot")
         if not 0.0 <= self.mixed_tube_probability <= 1.0:
-            raise ConfigError(f"panel family: mixed_tube_probability must be in [0, 1], "
-                              f"got {self.mixed_tube_probability}")
+            raise ConfigError(
+                f"panel family: mixed_tube_probability must be in [0, 1], got {self.mixed_tube_probability}"
+            )
 
 
 #: Where a slot's mouth may be for the arm and its wrist camera (base frame, m): the
@@ -124,10 +143,18 @@ def _draw_tube(rng: np.random.Generator, family: PanelFamily, first_slot_height_
     first = max(first_slot_height_m, collar_length * math.sin(angle) + footprint / 2 + 0.01)
     highest = first + (n_slots - 1) * spacing
     top = max(highest + collar / 2, highest - collar_length * math.sin(angle) + footprint / 2)
-    return TubeSpec(outer_diameter_m=outer, wall_thickness_m=0.003, length_m=top + _uniform(rng, family.headroom_m),
-                    slot_diameter_m=bore, slot_angle_rad=angle, slot_spacing_m=spacing,
-                    first_slot_height_m=first, n_slots=n_slots, collar_length_m=collar_length,
-                    collar_outer_diameter_m=collar)
+    return TubeSpec(
+        outer_diameter_m=outer,
+        wall_thickness_m=0.003,
+        length_m=top + _uniform(rng, family.headroom_m),
+        slot_diameter_m=bore,
+        slot_angle_rad=angle,
+        slot_spacing_m=spacing,
+        first_slot_height_m=first,
+        n_slots=n_slots,
+        collar_length_m=collar_length,
+        collar_outer_diameter_m=collar,
+    )
 
 
 def _draw(rng: np.random.Generator, family: PanelFamily, name: str) -> PanelSpec:
@@ -147,8 +174,13 @@ def _draw(rng: np.random.Generator, family: PanelFamily, name: str) -> PanelSpec
     middle = np.array([_uniform(rng, family.mouth_distance_m) + reach_out, _uniform(rng, family.lateral_offset_m)])
     turn = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
     origin = middle - turn @ np.array([0.0, half_row])
-    return PanelSpec(name=name, tubes=tuple(tubes), tube_spacing_m=spacing,
-                     position_m=(float(origin[0]), float(origin[1]), 0.0), yaw_rad=yaw)
+    return PanelSpec(
+        name=name,
+        tubes=tuple(tubes),
+        tube_spacing_m=spacing,
+        position_m=(float(origin[0]), float(origin[1]), 0.0),
+        yaw_rad=yaw,
+    )
 
 
 def placement_problems(spec: PanelSpec, layout: CellLayout = CellLayout()) -> list[str]:
@@ -159,12 +191,22 @@ def placement_problems(spec: PanelSpec, layout: CellLayout = CellLayout()) -> li
         for k, axis in enumerate("xyz"):
             lo, hi = WORKING_BAND_M[axis]
             if not lo <= T.translation[k] <= hi:
-                problems.append(f"slot {sid}'s mouth at {axis} = {T.translation[k]:.3f} m is outside the arm's "
-                                f"working band [{lo}, {hi}] m")
-    trays = [("sapling tray", np.asarray(layout.sapling_tray_position_m[:2]),
-              np.asarray(layout.sapling_tray_footprint_m) / 2),
-             ("collection tray", np.asarray(layout.collection_tray_position_m[:2]),
-              np.asarray(layout.collection_tray_extents_m[:2]) / 2)]
+                problems.append(
+                    f"slot {sid}'s mouth at {axis} = {T.translation[k]:.3f} m is outside the arm's "
+                    f"working band [{lo}, {hi}] m"
+                )
+    trays = [
+        (
+            "sapling tray",
+            np.asarray(layout.sapling_tray_position_m[:2]),
+            np.asarray(layout.sapling_tray_footprint_m) / 2,
+        ),
+        (
+            "collection tray",
+            np.asarray(layout.collection_tray_position_m[:2]),
+            np.asarray(layout.collection_tray_extents_m[:2]) / 2,
+        ),
+    ]
     for i, tube in enumerate(spec.tubes):
         foot = (spec.T_base_panel * spec.T_panel_tube(i)).translation[:2]
         for name, centre, half in trays:
@@ -174,8 +216,12 @@ def placement_problems(spec: PanelSpec, layout: CellLayout = CellLayout()) -> li
     return problems
 
 
-def random_panel(rng: np.random.Generator, family: PanelFamily = PanelFamily(), name: str = "random",
-                 layout: CellLayout = CellLayout()) -> PanelSpec:
+def random_panel(
+    rng: np.random.Generator,
+    family: PanelFamily = PanelFamily(),
+    name: str = "random",
+    layout: CellLayout = CellLayout(),
+) -> PanelSpec:
     """One valid panel spec drawn from ``family``: it passes the file loader's checks
     (written as TOML and read back) and :func:`placement_problems`. Raises
     :class:`~cvfd.errors.ConfigError` when :data:`MAX_DRAWS` draws give none."""

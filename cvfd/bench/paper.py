@@ -99,15 +99,18 @@ class BenchConfig:
             raise ConfigError(f"bench: need at least 1 demonstration and 1 trial, got {self.demos}, {self.trials}")
         unknown = [t for t in self.tasks if t not in TASKS] + [m for m in self.methods if m not in METHODS]
         if unknown:
-            raise ConfigError(f"bench: unknown task(s) or method(s) {unknown}; tasks {list(TASKS)}, methods "
-                              f"{list(METHODS)}")
+            raise ConfigError(
+                f"bench: unknown task(s) or method(s) {unknown}; tasks {list(TASKS)}, methods {list(METHODS)}"
+            )
         if self.demo_set and tuple(self.methods) != ("cvfd",):
             raise ConfigError(f"bench: a demonstration set is cvfd's alone (--methods cvfd), got {list(self.methods)}")
         if not 0.0 <= self.noise_scale <= 10.0:
             raise ConfigError(f"bench: noise scale must be 0..10, got {self.noise_scale}")
-        SimConditions(camera_mount_error_m=(self.mount_error_m, 0.0, 0.0),  # checks the bounds
-                      camera_mount_error_deg=(self.mount_error_deg, 0.0, 0.0),
-                      pod_drop_probability=self.pod_drop_probability)
+        SimConditions(
+            camera_mount_error_m=(self.mount_error_m, 0.0, 0.0),  # checks the bounds
+            camera_mount_error_deg=(self.mount_error_deg, 0.0, 0.0),
+            pod_drop_probability=self.pod_drop_probability,
+        )
         try:
             self.fingers
         except ValueError as e:
@@ -159,6 +162,7 @@ RANDOM_PANELS = "random:"
 def _with_demonstrations(taught: list[TaughtSkill]):
     """cvfd's planner over a set of demonstrations: the one taught nearest to the
     trial's slot first, then the others (the daemon's choice)."""
+
     def planner(demo, skill, task, model, q_start, options):
         def plan_one(t: TaughtSkill):
             return plan_cvfd(demo, t.skill, task, model, q_start, options)
@@ -177,7 +181,7 @@ def bench_panels(entries: tuple[str, ...], seed: int) -> list[PanelSpec]:
     specs: list[PanelSpec] = []
     for entry in entries or (str(DEFAULT_PANEL_PATH),):
         if entry.startswith(RANDOM_PANELS):
-            count = entry[len(RANDOM_PANELS):]
+            count = entry[len(RANDOM_PANELS) :]
             if not count.isdigit() or int(count) < 1:
                 raise ConfigError(f"bench: {entry!r}: expected random:N with N a whole number >= 1")
             specs += random_panels(int(count), seed)
@@ -191,15 +195,25 @@ def tube_label(spec: PanelSpec, tube_index: int) -> str:
     return f"{t.slot_diameter_m * 1e3:.0f} mm / {np.degrees(t.slot_angle_rad):.0f} deg"
 
 
-def _session(spec: PanelSpec, seed: int, config: BenchConfig, noise_scale: float | None = None,
-             conditions: SimConditions = SimConditions()):
+def _session(
+    spec: PanelSpec,
+    seed: int,
+    config: BenchConfig,
+    noise_scale: float | None = None,
+    conditions: SimConditions = SimConditions(),
+):
     """A fresh simulated cell for ``config``'s experiment (its noise unless ``noise_scale``)."""
     from sim_backend.camera import SimCameraConfig
     from sim_backend.session import SimSession
 
     k = config.noise_scale if noise_scale is None else noise_scale
-    return SimSession.build(spec, seed=seed, camera_config=SimCameraConfig().with_noise_scale(k),
-                            fingers=config.fingers, conditions=conditions)
+    return SimSession.build(
+        spec,
+        seed=seed,
+        camera_config=SimCameraConfig().with_noise_scale(k),
+        fingers=config.fingers,
+        conditions=conditions,
+    )
 
 
 def _random_direction(rng: np.random.Generator) -> np.ndarray:
@@ -213,9 +227,11 @@ def trial_conditions(config: BenchConfig, seed: int) -> SimConditions:
     rng = np.random.default_rng([seed, 15])
     m = _random_direction(rng) * rng.uniform(0.0, config.mount_error_m)
     r = _random_direction(rng) * rng.uniform(0.0, config.mount_error_deg)
-    return SimConditions(camera_mount_error_m=tuple(float(v) for v in m),
-                         camera_mount_error_deg=tuple(float(v) for v in r),
-                         pod_drop_probability=config.pod_drop_probability)
+    return SimConditions(
+        camera_mount_error_m=tuple(float(v) for v in m),
+        camera_mount_error_deg=tuple(float(v) for v in r),
+        pod_drop_probability=config.pod_drop_probability,
+    )
 
 
 def planted_at_harvest(spec: PanelSpec, sid: SlotId) -> list[SlotId]:
@@ -249,11 +265,18 @@ def axis_deviation_m(model: PandaModel, records, T_base_slot: pin.SE3, depth_m: 
 class Experiment:
     """Runs :class:`BenchConfig`; ``progress(done, total, trial)`` after each method run."""
 
-    def __init__(self, config: BenchConfig, time_scaling: TimeScalingConfig | None = None,
-                 skill_config: SkillConfig = SkillConfig(), cell: CellConfig = CellConfig(),
-                 gripper: GripperSettings = GripperSettings(), perception=None,
-                 progress: Callable[[int, int, Trial], None] | None = None,
-                 observe: ContentsConfig = ContentsConfig(), push_retries: int = 1):
+    def __init__(
+        self,
+        config: BenchConfig,
+        time_scaling: TimeScalingConfig | None = None,
+        skill_config: SkillConfig = SkillConfig(),
+        cell: CellConfig = CellConfig(),
+        gripper: GripperSettings = GripperSettings(),
+        perception=None,
+        progress: Callable[[int, int, Trial], None] | None = None,
+        observe: ContentsConfig = ContentsConfig(),
+        push_retries: int = 1,
+    ):
         self.config = config
         self.time_scaling = time_scaling or TimeScalingConfig()
         self.skill_config = skill_config
@@ -267,8 +290,10 @@ class Experiment:
         self.planners = {k: v for k, v in planners().items() if k in config.methods}
         missing = [m for m in config.methods if m not in self.planners]
         if missing:
-            raise ConfigError(f"bench: method(s) {missing} are not available here (the DMP baseline needs the "
-                              "movement-primitives package)")
+            raise ConfigError(
+                f"bench: method(s) {missing} are not available here (the DMP baseline needs the "
+                "movement-primitives package)"
+            )
         self.specs = bench_panels(config.panels, config.seed)
         self._cells: dict[PanelSpec, object] = {}
         self.results: list[Trial] = []
@@ -299,8 +324,9 @@ class Experiment:
                 # The farmer's demonstrations of the panel, all active: every trial is
                 # planned with the one taught nearest to its slot first, as in the daemon.
                 taught = [self._teach(task, spec, d, seed) for d, seed in enumerate(seeds)]
-                chosen = [TaughtSkill(d, skill, demo.task.objects.get("slot")) for d, (demo, skill, _, _) in
-                          enumerate(taught)]
+                chosen = [
+                    TaughtSkill(d, skill, demo.task.objects.get("slot")) for d, (demo, skill, _, _) in enumerate(taught)
+                ]
                 planner = _with_demonstrations(chosen)
                 for d, (seed, (demo, skill, slot, rng)) in enumerate(zip(seeds, taught)):
                     for m in range(cfg.trials):
@@ -310,8 +336,16 @@ class Experiment:
     # ----------------------------------------------------------------------------------
     def _look(self, session, spec: PanelSpec, sid: SlotId):
         """Look at the slot; returns (look, whether the arm is back at the ready pose)."""
-        look = look_at_slot(session.robot, session.camera, self.model, slot_prior(spec, sid), self.segmenter,
-                            ViewConfig(), time_scaling=self.time_scaling, cell=self._cell_model(spec))
+        look = look_at_slot(
+            session.robot,
+            session.camera,
+            self.model,
+            slot_prior(spec, sid),
+            self.segmenter,
+            ViewConfig(),
+            time_scaling=self.time_scaling,
+            cell=self._cell_model(spec),
+        )
         try:
             move_to_ready(session.robot, self.model, self.time_scaling)
         except CvfdError:
@@ -356,9 +390,17 @@ class Experiment:
             raise CvfdError(f"bench: no slot {where} {spec.name!r} could be taught (seed {seed}): {'; '.join(why)}")
         demo = replace(demo, task=TaskInstance(objects))
         skill = learn_skill(demo, self.skill_config)
-        self.demonstrations.append({"task": task, "demo": d, "panel": spec.name, "slot": list(taught),
-                                    "tube_spec": tube_label(spec, taught[0]), "duration_s": float(demo.duration),
-                                    "segments": skill.segmentation.n_segments})
+        self.demonstrations.append(
+            {
+                "task": task,
+                "demo": d,
+                "panel": spec.name,
+                "slot": list(taught),
+                "tube_spec": tube_label(spec, taught[0]),
+                "duration_s": float(demo.duration),
+                "segments": skill.segmentation.n_segments,
+            }
+        )
         return demo, skill, taught, rng
 
     def _trial(self, task, spec, d, m, demo, skill, taught, seed, rng, planners=None) -> None:
@@ -369,27 +411,51 @@ class Experiment:
         look, at_ready = self._look(first, spec, sid)
         if not at_ready:  # the next method's fresh copy of the same world starts at ready
             first = None
-        truth = _session(spec, seed, self.config, 0.0).workcell.slot_pose(sid) if first is None else first.workcell.slot_pose(sid)
+        truth = (
+            _session(spec, seed, self.config, 0.0).workcell.slot_pose(sid)
+            if first is None
+            else first.workcell.slot_pose(sid)
+        )
         err_m = err_rad = None
         if look.estimate is not None:
             E = look.estimate.T_base_slot.inverse() * truth
             err_m, err_rad = float(np.linalg.norm(E.translation)), float(np.linalg.norm(pin.log3(E.rotation)))
         cell_model = self._cell_model(spec)
         stems = self.cell.stems(task, planted_at_harvest(spec, sid) if task == "harvest" else ())
-        panel = self.cell.panel_model(self.model, spec, sid,
-                                      look.estimate.T_base_slot if look.estimate is not None else None, stems)
-        options = PlanningOptions(time_scaling=self.time_scaling, cell=cell_model, panel=panel,
-                                  tray=self.cell.tray_model(self.model, TRIAL_POD_CELL) if task == "transplant" else None,
-                                  collection=self.cell.collection_tray_model(self.model) if task == "harvest" else None,
-                                  pod_size_m=self.cell.pod_size_m,
-                                  slot_turns_rad=self.cell.slot_turns_rad, grasp_tilts_rad=self.cell.grasp_tilts_rad,
-                                  other_ways_in=self.cell.ways_in, collar_length_m=spec.tube_of(sid).collar_length_m,
-                                  max_off_axis_in_collar_m=self.cell.max_off_axis_in_collar_m)
+        panel = self.cell.panel_model(
+            self.model, spec, sid, look.estimate.T_base_slot if look.estimate is not None else None, stems
+        )
+        options = PlanningOptions(
+            time_scaling=self.time_scaling,
+            cell=cell_model,
+            panel=panel,
+            tray=self.cell.tray_model(self.model, TRIAL_POD_CELL) if task == "transplant" else None,
+            collection=self.cell.collection_tray_model(self.model) if task == "harvest" else None,
+            pod_size_m=self.cell.pod_size_m,
+            slot_turns_rad=self.cell.slot_turns_rad,
+            grasp_tilts_rad=self.cell.grasp_tilts_rad,
+            other_ways_in=self.cell.ways_in,
+            collar_length_m=spec.tube_of(sid).collar_length_m,
+            max_off_axis_in_collar_m=self.cell.max_off_axis_in_collar_m,
+        )
         for k, (method, planner) in enumerate((planners or self.planners).items()):
-            session = first if (k == 0 and first is not None) else _session(spec, seed, self.config,
-                                                                            conditions=conditions)
-            result = Trial(task, method, d, m, spec.name, sid, tube_label(spec, sid[0]), tube_label(spec, taught[0]),
-                           False, "", err_m, err_rad)
+            session = (
+                first if (k == 0 and first is not None) else _session(spec, seed, self.config, conditions=conditions)
+            )
+            result = Trial(
+                task,
+                method,
+                d,
+                m,
+                spec.name,
+                sid,
+                tube_label(spec, sid[0]),
+                tube_label(spec, taught[0]),
+                False,
+                "",
+                err_m,
+                err_rad,
+            )
             self._run_method(result, session, spec, sid, demo, skill, planner, options, look, growth)
             self.results.append(result)
             if self.progress is not None:
@@ -440,43 +506,64 @@ class Experiment:
         if r.task == "harvest":  # the stem's root, while it is still in the collar (the judge measures it)
             r.axis_deviation_m = verdict.details.get("pull_deviation_m")
         else:  # the TCP (on the held pod's axis) as it enters the collar
-            r.axis_deviation_m = axis_deviation_m(self.model, records, session.workcell.slot_pose(sid),
-                                                  spec.tube_of(sid).collar_length_m)
+            r.axis_deviation_m = axis_deviation_m(
+                self.model, records, session.workcell.slot_pose(sid), spec.tube_of(sid).collar_length_m
+            )
         if r.method == "cvfd" and r.success:
             self.examples.setdefault(r.task, motion)
         if r.method == "cvfd":
             try:
                 from cvfd.bench.optimal import optimality_ratio
 
-                r.optimal_ratio = float(optimality_ratio(motion.trajectory, self.model.limits,
-                                                         self.time_scaling.speed_factor))
+                r.optimal_ratio = float(
+                    optimality_ratio(motion.trajectory, self.model.limits, self.time_scaling.speed_factor)
+                )
             except ImportError:
                 pass
             except CvfdError as e:
                 r.optimal_ratio = None
                 r.reason += f" (no time-optimal bound: {e})"
 
-
     # ----------------------------------------------------------------------------------
     def _look_after(self, session, spec: PanelSpec, sid: SlotId, T_slot: pin.SE3, look, cell):
         """The daemon's look at the outcome: from the view the estimate came from."""
         view = look.view or ViewConfig()
         try:
-            capture = capture_view(session.robot, session.camera, self.model, slot_prior(spec, sid), view,
-                                   time_scaling=self.time_scaling, cell=cell)
+            capture = capture_view(
+                session.robot,
+                session.camera,
+                self.model,
+                slot_prior(spec, sid),
+                view,
+                time_scaling=self.time_scaling,
+                cell=cell,
+            )
         except CvfdError:
             try:  # as the daemon does: from the ready pose, the usual way
                 move_to_ready(session.robot, self.model, self.time_scaling, cell=cell)
-                capture = capture_view(session.robot, session.camera, self.model, slot_prior(spec, sid), view,
-                                       time_scaling=self.time_scaling, cell=cell)
+                capture = capture_view(
+                    session.robot,
+                    session.camera,
+                    self.model,
+                    slot_prior(spec, sid),
+                    view,
+                    time_scaling=self.time_scaling,
+                    cell=cell,
+                )
             except CvfdError as e:
                 return None, str(e)
         collar = spec.tube_of(sid).collar_outer_diameter_m / 2
-        return look_into_slot(capture.frame, capture.T_base_cam, T_slot, self.cell.pod_seated_depth_m, collar,
-                              self.cell.pod_size_m, self.observe), None
+        return look_into_slot(
+            capture.frame,
+            capture.T_base_cam,
+            T_slot,
+            self.cell.pod_seated_depth_m,
+            collar,
+            self.cell.pod_size_m,
+            self.observe,
+        ), None
 
-    def _observe_and_recover(self, r: Trial, session, spec, sid, T_slot, look, motion, report,
-                             options) -> TaskOutcome:
+    def _observe_and_recover(self, r: Trial, session, spec, sid, T_slot, look, motion, report, options) -> TaskOutcome:
         judge = transplant_outcome if r.task == "transplant" else harvest_outcome
         tolerance = self.gripper.epsilon_inner_m
         seen, error = self._look_after(session, spec, sid, T_slot, look, options.cell)
@@ -487,10 +574,19 @@ class Experiment:
                 break
             top = seen.depth_m.get("standing") or seen.depth_m["front"]
             try:
-                push = plan_recovery(self.model, session.robot.state().q, motion, report, T_slot,
-                                     self.cell.T_base_pod(TRIAL_POD_CELL), top, seen.pod_offset_m,
-                                     time_scaling=self.time_scaling, cell=options.cell,
-                                     panel_at=lambda T: self.cell.panel_model(self.model, spec, sid, T))
+                push = plan_recovery(
+                    self.model,
+                    session.robot.state().q,
+                    motion,
+                    report,
+                    T_slot,
+                    self.cell.T_base_pod(TRIAL_POD_CELL),
+                    top,
+                    seen.pod_offset_m,
+                    time_scaling=self.time_scaling,
+                    cell=options.cell,
+                    panel_at=lambda T: self.cell.panel_model(self.model, spec, sid, T),
+                )
             except CvfdError:
                 break
             r.recovered = True

@@ -57,8 +57,13 @@ def _register(cell, cam_cfg, rng: np.random.Generator, registration: PanelRegist
 
     views = []
     for T_base_cam in panel_view_cameras(cell.spec, cam_cfg.intrinsics, registration):
-        camera = SimCamera(cell.world, _still(T_base_cam), pin.SE3.Identity(), cam_cfg,
-                           rng=np.random.default_rng(int(rng.integers(1 << 31))))
+        camera = SimCamera(
+            cell.world,
+            _still(T_base_cam),
+            pin.SE3.Identity(),
+            cam_cfg,
+            rng=np.random.default_rng(int(rng.integers(1 << 31))),
+        )
         views.append((camera.capture(), T_base_cam))
     t0 = time.perf_counter()
     try:
@@ -67,11 +72,20 @@ def _register(cell, cam_cfg, rng: np.random.Generator, registration: PanelRegist
         return e, time.perf_counter() - t0
 
 
-def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 1.0, view: ViewConfig = ViewConfig(),
-                         json_out: Path | None = None, progress: bool = True, segmenter=None,
-                         conveyor_error: tuple[float, float] | None = None, register: bool = False,
-                         registration: PanelRegistrationConfig = PanelRegistrationConfig(),
-                         specs: list | None = None, plants: float | None = None) -> dict:
+def run_perception_bench(
+    n_slots: int = 60,
+    seed: int = 0,
+    noise_scale: float = 1.0,
+    view: ViewConfig = ViewConfig(),
+    json_out: Path | None = None,
+    progress: bool = True,
+    segmenter=None,
+    conveyor_error: tuple[float, float] | None = None,
+    register: bool = False,
+    registration: PanelRegistrationConfig = PanelRegistrationConfig(),
+    specs: list | None = None,
+    plants: float | None = None,
+) -> dict:
     """``conveyor_error``: (m, deg) bounds of the panels' stopping error (None: the
     simulator's default); ``register``: register every panel first; ``specs``: the
     panel specs the arrivals take in turn (None: the default panel); ``plants``: every
@@ -88,15 +102,19 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
     pos_err, axis_err, times, wrong = [], [], [], 0
     refusals: Counter[str] = Counter()
     by_spec: dict[str, list[float]] = {}
-    arrival = PanelArrival() if conveyor_error is None else PanelArrival(
-        position_error_m=conveyor_error[0], yaw_error_rad=float(np.radians(conveyor_error[1])))
+    arrival = (
+        PanelArrival()
+        if conveyor_error is None
+        else PanelArrival(position_error_m=conveyor_error[0], yaw_error_rad=float(np.radians(conveyor_error[1])))
+    )
     reg_pos_err, reg_yaw_err, reg_times = [], [], []
     panel_refusals: Counter[str] = Counter()
     arrivals: Counter[str] = Counter()
     done = n_arrivals = 0
     while done < n_slots:  # arrivals until the slots asked for are looked into (a small panel gives fewer)
-        cell = Workcell.build(specs[n_arrivals % len(specs)] if specs else None, seed=int(rng.integers(1 << 31)),
-                              arrival=arrival)
+        cell = Workcell.build(
+            specs[n_arrivals % len(specs)] if specs else None, seed=int(rng.integers(1 << 31)), arrival=arrival
+        )
         n_arrivals += 1
         spec = cell.spec
         arrivals[spec.name] += 1
@@ -114,7 +132,9 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
                 continue
             T_err = reg.T_base_panel.inverse() * cell.panel.T_base_panel
             centre = spec.centre_in_panel_m
-            reg_pos_err.append(float(np.linalg.norm((reg.T_base_panel.act(centre) - cell.panel.T_base_panel.act(centre))[:2])))
+            reg_pos_err.append(
+                float(np.linalg.norm((reg.T_base_panel.act(centre) - cell.panel.T_base_panel.act(centre))[:2]))
+            )
             reg_yaw_err.append(float(abs(np.degrees(pin.log3(T_err.rotation)[2]))))
             spec = reg.registered_spec(spec)
         if plants is not None:
@@ -124,8 +144,13 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
             sid = sids[k]
             prior = slot_prior(spec, sid)
             T_base_cam = view_pose_camera(prior, view)
-            camera = SimCamera(cell.world, _still(T_base_cam), pin.SE3.Identity(), cam_cfg,
-                               rng=np.random.default_rng(int(rng.integers(1 << 31))))
+            camera = SimCamera(
+                cell.world,
+                _still(T_base_cam),
+                pin.SE3.Identity(),
+                cam_cfg,
+                rng=np.random.default_rng(int(rng.integers(1 << 31))),
+            )
             frame = camera.capture()
             t0 = time.perf_counter()
             try:
@@ -152,46 +177,72 @@ def run_perception_bench(n_slots: int = 60, seed: int = 0, noise_scale: float = 
         print()
     lo, hi = wilson_interval(len(pos_err), done) if done else (0.0, 0.0)
     result: dict[str, Any] = {
-        "slots": done if plants is None else 0, "arrivals_by_panel": dict(arrivals),
-        "noise_scale": noise_scale, "view_distance_m": view.distance_m,
+        "slots": done if plants is None else 0,
+        "arrivals_by_panel": dict(arrivals),
+        "noise_scale": noise_scale,
+        "view_distance_m": view.distance_m,
         "conveyor_error": {"position_m": arrival.position_error_m, "yaw_deg": float(np.degrees(arrival.yaw_error_rad))},
-        "registered": register, "plants_growth": plants,
-        "estimated": len(pos_err), "estimated_interval_95": [lo, hi],
-        "refused": int(sum(refusals.values())), "refusal_reasons": dict(refusals),
+        "registered": register,
+        "plants_growth": plants,
+        "estimated": len(pos_err),
+        "estimated_interval_95": [lo, hi],
+        "refused": int(sum(refusals.values())),
+        "refusal_reasons": dict(refusals),
         "silently_wrong": int(wrong),
-        "position_error_m": _percentiles(pos_err), "axis_error_deg": _percentiles(list(np.degrees(axis_err))),
+        "position_error_m": _percentiles(pos_err),
+        "axis_error_deg": _percentiles(list(np.degrees(axis_err))),
         "time_per_slot_s": _percentiles(times),
         "position_error_by_spec_m": {k: _percentiles(v) for k, v in by_spec.items()},
-        "panel_registration": {"panels": len(reg_times), "refused": dict(panel_refusals),
-                               "centre_error_m": _percentiles(reg_pos_err), "yaw_error_deg": _percentiles(reg_yaw_err),
-                               "time_s": _percentiles(reg_times)} if register else None,
+        "panel_registration": {
+            "panels": len(reg_times),
+            "refused": dict(panel_refusals),
+            "centre_error_m": _percentiles(reg_pos_err),
+            "yaw_error_deg": _percentiles(reg_yaw_err),
+            "time_s": _percentiles(reg_times),
+        }
+        if register
+        else None,
     }
     p, ax, t = result["position_error_m"], result["axis_error_deg"], result["time_per_slot_s"]
-    where = (f"{len(specs) if specs else 1} panel spec(s), noise x{noise_scale:g}, conveyor error "
-             f"±{arrival.position_error_m * 1e3:g} mm / ±{np.degrees(arrival.yaw_error_rad):g}°")
+    where = (
+        f"{len(specs) if specs else 1} panel spec(s), noise x{noise_scale:g}, conveyor error "
+        f"±{arrival.position_error_m * 1e3:g} mm / ±{np.degrees(arrival.yaw_error_rad):g}°"
+    )
     if plants is not None:
         print(f"perception: panel registration only, every slot holding a plant of growth {plants:g}; {where}")
     else:
-        print(f"perception ({name}), {done} slots on {where}, view {view.distance_m:.2f} m"
-              f"{', panels registered' if register else ''}: {len(pos_err)} estimated ({len(pos_err) / max(done, 1):.1%}, "
-              f"95 % [{lo:.1%}, {hi:.1%}]), {result['refused']} refused, {wrong} silently wrong (> 5 mm or 5°)")
+        print(
+            f"perception ({name}), {done} slots on {where}, view {view.distance_m:.2f} m"
+            f"{', panels registered' if register else ''}: {len(pos_err)} estimated ({len(pos_err) / max(done, 1):.1%}, "
+            f"95 % [{lo:.1%}, {hi:.1%}]), {result['refused']} refused, {wrong} silently wrong (> 5 mm or 5°)"
+        )
     if register and reg_times:
         rp, ry, rt = (result["panel_registration"][k] for k in ("centre_error_m", "yaw_error_deg", "time_s"))
-        print(f"  panel registration: {len(reg_times)} panels, {sum(panel_refusals.values())} refused; centre error "
-              + (f"p50 {rp['p50'] * 1e3:.2f} mm, p95 {rp['p95'] * 1e3:.2f} mm, max {rp['max'] * 1e3:.2f} mm; yaw error "
-                 f"p95 {ry['p95']:.3f}°, max {ry['max']:.3f}°; " if rp else "")
-              + f"time p50 {rt['p50']:.2f} s, max {rt['max']:.2f} s (rendering excluded)")
+        print(
+            f"  panel registration: {len(reg_times)} panels, {sum(panel_refusals.values())} refused; centre error "
+            + (
+                f"p50 {rp['p50'] * 1e3:.2f} mm, p95 {rp['p95'] * 1e3:.2f} mm, max {rp['max'] * 1e3:.2f} mm; yaw error "
+                f"p95 {ry['p95']:.3f}°, max {ry['max']:.3f}°; "
+                if rp
+                else ""
+            )
+            + f"time p50 {rt['p50']:.2f} s, max {rt['max']:.2f} s (rendering excluded)"
+        )
         for reason, count in panel_refusals.items():
             print(f"  panel refused {count}x: {reason}")
     if p:
-        print(f"  position error: p50 {p['p50'] * 1e3:.2f} mm, p95 {p['p95'] * 1e3:.2f} mm, max {p['max'] * 1e3:.2f} mm "
-              "(target p95 <= 2 mm)")
+        print(
+            f"  position error: p50 {p['p50'] * 1e3:.2f} mm, p95 {p['p95'] * 1e3:.2f} mm, max {p['max'] * 1e3:.2f} mm "
+            "(target p95 <= 2 mm)"
+        )
         print(f"  axis error:     p50 {ax['p50']:.2f}°, p95 {ax['p95']:.2f}°, max {ax['max']:.2f}° (target p95 <= 2°)")
         for k, v in result["position_error_by_spec_m"].items():
             print(f"    {k}: p95 {v['p95'] * 1e3:.2f} mm over the slots of that spec")
     if t:  # none where no slot was looked into (every panel refused, or holding plants)
-        print(f"  time per slot (rendering excluded): p50 {t['p50'] * 1e3:.1f} ms, p95 {t['p95'] * 1e3:.1f} ms "
-              "(target < 50 ms)")
+        print(
+            f"  time per slot (rendering excluded): p50 {t['p50'] * 1e3:.1f} ms, p95 {t['p95'] * 1e3:.1f} ms "
+            "(target < 50 ms)"
+        )
     for reason, count in refusals.items():
         print(f"  refused {count}x: {reason}")
     if json_out:

@@ -42,7 +42,9 @@ def _sphere(ax, centre: np.ndarray, radius: float, colour) -> None:
         centre[0] + radius * np.cos(u) * np.sin(v),
         centre[1] + radius * np.sin(u) * np.sin(v),
         centre[2] + radius * np.cos(v),
-        color=colour, linewidth=0.3, alpha=0.35,
+        color=colour,
+        linewidth=0.3,
+        alpha=0.35,
     )
 
 
@@ -53,8 +55,9 @@ def _equal_axes(ax, points: np.ndarray) -> None:
         setter(c - half, c + half)
 
 
-def plot_demonstration(demo: Demonstration, skill: Skill, out: str | Path, plan: TaskPlan | None = None,
-                       title: str = "") -> Path:
+def plot_demonstration(
+    demo: Demonstration, skill: Skill, out: str | Path, plan: TaskPlan | None = None, title: str = ""
+) -> Path:
     """3-D picture of the demonstrated TCP path coloured by screw segment, the key poses,
     the task objects with their regions of interest, and optionally a transferred plan."""
     plt = _pyplot()
@@ -64,7 +67,9 @@ def plot_demonstration(demo: Demonstration, skill: Skill, out: str | Path, plan:
     ax = fig.add_subplot(111, projection="3d")
     colours = plt.cm.tab10(np.arange(seg.n_segments) % 10)
     for k, (i, j) in enumerate(zip(seg.indices[:-1], seg.indices[1:])):
-        ax.plot(*P[i : j + 1].T, color=colours[k], linewidth=1.6, label=f"segment {k}" if seg.n_segments <= 12 else None)
+        ax.plot(
+            *P[i : j + 1].T, color=colours[k], linewidth=1.6, label=f"segment {k}" if seg.n_segments <= 12 else None
+        )
     K = np.array([T.translation for T in seg.poses])
     ax.scatter(*K.T, color="black", s=18, depthshade=False, label="key poses")
     for e in skill.events:
@@ -90,8 +95,9 @@ def plot_demonstration(demo: Demonstration, skill: Skill, out: str | Path, plan:
     return _save(plt, fig, out)
 
 
-def plot_trajectory(times: np.ndarray, q: np.ndarray, dq: np.ndarray, dq_max: np.ndarray, out: str | Path,
-                    title: str = "") -> Path:
+def plot_trajectory(
+    times: np.ndarray, q: np.ndarray, dq: np.ndarray, dq_max: np.ndarray, out: str | Path, title: str = ""
+) -> Path:
     """Joint angles and velocities (as a fraction of their limits) over time."""
     plt = _pyplot()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)

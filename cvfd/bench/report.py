@@ -47,28 +47,45 @@ def summarise(results: list[Trial]) -> dict:
         rows = []
         for d in sorted({(r.panel, r.demo) for r in rs}):
             mine = [r for r in rs if (r.panel, r.demo) == d]
-            rows.append({"panel": d[0], "demo": d[1] + 1, "trials": len(mine), "successes": sum(r.success for r in mine)})
+            rows.append(
+                {"panel": d[0], "demo": d[1] + 1, "trials": len(mine), "successes": sum(r.success for r in mine)}
+            )
         by_spec = {}
         for spec in sorted({r.tube_spec for r in rs}):
             mine = [r for r in rs if r.tube_spec == spec]
-            by_spec[spec] = {"trials": len(mine), "successes": sum(r.success for r in mine),
-                             "demonstrated_spec": any(r.tube_spec == r.demo_tube_spec for r in mine)}
+            by_spec[spec] = {
+                "trials": len(mine),
+                "successes": sum(r.success for r in mine),
+                "demonstrated_spec": any(r.tube_spec == r.demo_tube_spec for r in mine),
+            }
         reasons = Counter(reason for r in rs if not r.success for reason in _reasons(r.reason))
         by_panel = {}
         for panel in dict.fromkeys(r.panel for r in rs):
             mine = [r for r in rs if r.panel == panel]
             n_ok = sum(r.success for r in mine)
-            by_panel[panel] = {"trials": len(mine), "successes": n_ok, "ci95": list(wilson_interval(n_ok, len(mine))),
-                               "refused": sum(refused_before_moving(r) for r in mine)}
+            by_panel[panel] = {
+                "trials": len(mine),
+                "successes": n_ok,
+                "ci95": list(wilson_interval(n_ok, len(mine))),
+                "refused": sum(refused_before_moving(r) for r in mine),
+            }
         refused = sum(refused_before_moving(r) for r in rs)
         out.setdefault(task, {})[method] = {
-            "trials": len(rs), "successes": ok, "rate": ok / len(rs), "ci95": [lo, hi], "rows": rows,
-            "by_tube_spec": by_spec, "by_panel": by_panel, "failure_reasons": dict(reasons.most_common()),
-            "refused": refused, "failed_after_moving": len(rs) - ok - refused,
+            "trials": len(rs),
+            "successes": ok,
+            "rate": ok / len(rs),
+            "ci95": [lo, hi],
+            "rows": rows,
+            "by_tube_spec": by_spec,
+            "by_panel": by_panel,
+            "failure_reasons": dict(reasons.most_common()),
+            "refused": refused,
+            "failed_after_moving": len(rs) - ok - refused,
             "slot_error_m": _stats([r.slot_error_m for r in rs]),
             "slot_error_rad": _stats([r.slot_error_rad for r in rs]),
             "axis_deviation_m": _stats([r.axis_deviation_m for r in rs]),
-            "planning_s": _stats([r.planning_s for r in rs]), "motion_s": _stats([r.motion_s for r in rs]),
+            "planning_s": _stats([r.planning_s for r in rs]),
+            "motion_s": _stats([r.motion_s for r in rs]),
             "optimal_ratio": _stats([r.optimal_ratio for r in rs]),
         }
         if method == "cvfd":
@@ -87,13 +104,20 @@ def observed_against_judge(rs: list[Trial]) -> dict:
     silent, alarms = sum(true_failed), sum(not seen for seen in true_ok)
     recovered = [r for r in rs if r.recovered]
     return {
-        "confusion": {"judge_ok_seen_ok": sum(true_ok), "judge_ok_seen_failed": alarms,
-                      "judge_failed_seen_ok": silent, "judge_failed_seen_failed": len(true_failed) - silent},
-        "silent_failures": silent, "silent_rate_ci95": list(wilson_interval(silent, len(true_failed))),
-        "false_alarms": alarms, "false_alarm_rate": alarms / len(true_ok) if true_ok else 0.0,
+        "confusion": {
+            "judge_ok_seen_ok": sum(true_ok),
+            "judge_ok_seen_failed": alarms,
+            "judge_failed_seen_ok": silent,
+            "judge_failed_seen_failed": len(true_failed) - silent,
+        },
+        "silent_failures": silent,
+        "silent_rate_ci95": list(wilson_interval(silent, len(true_failed))),
+        "false_alarms": alarms,
+        "false_alarm_rate": alarms / len(true_ok) if true_ok else 0.0,
         "false_alarm_ci95": list(wilson_interval(alarms, len(true_ok))),
         "verdicts": dict(Counter(r.observed or "none" for r in rs).most_common()),
-        "recovered": len(recovered), "recovered_then_succeeded": sum(r.success for r in recovered),
+        "recovered": len(recovered),
+        "recovered_then_succeeded": sum(r.success for r in recovered),
         "recovered_then_seen_ok": sum(bool(r.observed_success) for r in recovered),
     }
 
@@ -126,50 +150,77 @@ def render(summary: dict) -> str:
         for method, s in methods.items():
             for row in s["rows"]:
                 lines.append(f"  {method:<8} {row['demo']:>4} {row['trials']:>6} {row['successes']:>9}  {row['panel']}")
-        lines.append(f"  {'method':<8} {'success':>14} {'95% CI':>15}  {'axis dev p50/p95':>18}  "
-                     f"{'plan p50':>9} {'motion p50':>10} {'vs optimal':>10}")
+        lines.append(
+            f"  {'method':<8} {'success':>14} {'95% CI':>15}  {'axis dev p50/p95':>18}  "
+            f"{'plan p50':>9} {'motion p50':>10} {'vs optimal':>10}"
+        )
         for method, s in methods.items():
             lo, hi = s["ci95"]
             ratio = "-" if s["optimal_ratio"] is None else f"{s['optimal_ratio']['p50']:.2f}x"
             plan = "-" if s["planning_s"] is None else f"{s['planning_s']['p50'] * 1e3:.0f} ms"
             motion = "-" if s["motion_s"] is None else f"{s['motion_s']['p50']:.1f} s"
-            lines.append(f"  {method:<8} {s['successes']:>4}/{s['trials']:<4} {100 * s['rate']:5.1f}% "
-                         f"[{100 * lo:5.1f}, {100 * hi:5.1f}]%  {_fmt(s['axis_deviation_m'], 1e3, 'mm'):>18}  "
-                         f"{plan:>9} {motion:>10} {ratio:>10}")
+            lines.append(
+                f"  {method:<8} {s['successes']:>4}/{s['trials']:<4} {100 * s['rate']:5.1f}% "
+                f"[{100 * lo:5.1f}, {100 * hi:5.1f}]%  {_fmt(s['axis_deviation_m'], 1e3, 'mm'):>18}  "
+                f"{plan:>9} {motion:>10} {ratio:>10}"
+            )
         for method, s in methods.items():
-            specs = ", ".join(f"{k}{' (demo)' if v['demonstrated_spec'] else ''}: {v['successes']}/{v['trials']}"
-                              for k, v in s["by_tube_spec"].items())
+            specs = ", ".join(
+                f"{k}{' (demo)' if v['demonstrated_spec'] else ''}: {v['successes']}/{v['trials']}"
+                for k, v in s["by_tube_spec"].items()
+            )
             lines.append(f"  {method:<8} by tube spec: {specs}")
             if len(s["by_panel"]) > 1:
-                lines.append(f"  {method:<8} by panel: " + ", ".join(
-                    f"{k}: {v['successes']}/{v['trials']}" + (f" ({v['refused']} refused)" if v["refused"] else "")
-                    for k, v in s["by_panel"].items()))
+                lines.append(
+                    f"  {method:<8} by panel: "
+                    + ", ".join(
+                        f"{k}: {v['successes']}/{v['trials']}" + (f" ({v['refused']} refused)" if v["refused"] else "")
+                        for k, v in s["by_panel"].items()
+                    )
+                )
             if s["trials"] > s["successes"]:
-                lines.append(f"  {'':<8} not successful: {s['refused']} refused before moving, "
-                             f"{s['failed_after_moving']} failed after moving")
+                lines.append(
+                    f"  {'':<8} not successful: {s['refused']} refused before moving, "
+                    f"{s['failed_after_moving']} failed after moving"
+                )
             if s["failure_reasons"]:
                 lines.append(f"  {'':<8} failures: " + "; ".join(f"{n} x {k}" for k, n in s["failure_reasons"].items()))
         seen = methods.get("cvfd", {}).get("observed")
         if seen:
             c = seen["confusion"]
-            lines.append(f"  cvfd observed vs judge: {c['judge_ok_seen_ok']} ok/ok, {c['judge_failed_seen_failed']} "
-                         f"failed/failed, {seen['silent_failures']} silent failure(s) (judge failed, cvfd saw ok; "
-                         f"95% CI of their rate [{100 * seen['silent_rate_ci95'][0]:.1f}, "
-                         f"{100 * seen['silent_rate_ci95'][1]:.1f}]%), {seen['false_alarms']} false alarm(s) "
-                         f"({100 * seen['false_alarm_rate']:.1f}% [{100 * seen['false_alarm_ci95'][0]:.1f}, "
-                         f"{100 * seen['false_alarm_ci95'][1]:.1f}]%)")
-            lines.append("  cvfd verdicts: " + ", ".join(f"{n} {v}" for v, n in seen["verdicts"].items())
-                         + (f"; {seen['recovered']} recovery motion(s), {seen['recovered_then_succeeded']} then "
-                            f"succeeded (judge), {seen['recovered_then_seen_ok']} seen ok" if seen["recovered"] else ""))
+            lines.append(
+                f"  cvfd observed vs judge: {c['judge_ok_seen_ok']} ok/ok, {c['judge_failed_seen_failed']} "
+                f"failed/failed, {seen['silent_failures']} silent failure(s) (judge failed, cvfd saw ok; "
+                f"95% CI of their rate [{100 * seen['silent_rate_ci95'][0]:.1f}, "
+                f"{100 * seen['silent_rate_ci95'][1]:.1f}]%), {seen['false_alarms']} false alarm(s) "
+                f"({100 * seen['false_alarm_rate']:.1f}% [{100 * seen['false_alarm_ci95'][0]:.1f}, "
+                f"{100 * seen['false_alarm_ci95'][1]:.1f}]%)"
+            )
+            lines.append(
+                "  cvfd verdicts: "
+                + ", ".join(f"{n} {v}" for v, n in seen["verdicts"].items())
+                + (
+                    f"; {seen['recovered']} recovery motion(s), {seen['recovered_then_succeeded']} then "
+                    f"succeeded (judge), {seen['recovered_then_seen_ok']} seen ok"
+                    if seen["recovered"]
+                    else ""
+                )
+            )
         first = next(iter(methods.values()))
-        lines.append(f"  slot pose error (perception) p50 / p95: {_fmt(first['slot_error_m'], 1e3, 'mm')}, "
-                     f"{_fmt(first['slot_error_rad'], 180 / math.pi, 'deg')}")
+        lines.append(
+            f"  slot pose error (perception) p50 / p95: {_fmt(first['slot_error_m'], 1e3, 'mm')}, "
+            f"{_fmt(first['slot_error_rad'], 180 / math.pi, 'deg')}"
+        )
     return "\n".join(lines)
 
 
 def write_json(path: Path, config: dict, summary: dict, results: list[Trial], demonstrations: list[dict]) -> Path:
-    doc = {"config": config, "summary": summary, "demonstrations": demonstrations,
-           "trials": [r.to_json() for r in results]}
+    doc = {
+        "config": config,
+        "summary": summary,
+        "demonstrations": demonstrations,
+        "trials": [r.to_json() for r in results],
+    }
     path = Path(path)
     path.write_text(json.dumps(doc, indent=2, default=str))
     return path
@@ -193,8 +244,10 @@ def plot(summary: dict, results: list[Trial], folder: Path) -> list[Path]:
         specs = sorted({k for s in methods.values() for k in s["by_tube_spec"]})
         width = 0.8 / max(len(methods), 1)
         for i, (method, s) in enumerate(methods.items()):
-            rates = [s["by_tube_spec"].get(k, {}).get("successes", 0) / max(s["by_tube_spec"].get(k, {}).get("trials", 0), 1)
-                     for k in specs]
+            rates = [
+                s["by_tube_spec"].get(k, {}).get("successes", 0) / max(s["by_tube_spec"].get(k, {}).get("trials", 0), 1)
+                for k in specs
+            ]
             ax.bar(np.arange(len(specs)) + i * width, rates, width, label=method)
         ax.set_xticks(np.arange(len(specs)) + 0.4 - width / 2, specs, rotation=15)
         ax.set_ylim(0, 1.05)
@@ -230,15 +283,25 @@ def plot_examples(examples: dict, dq_max: np.ndarray, folder: Path) -> list[Path
     out = []
     for task, motion in examples.items():
         times, q, dq, _ = motion.trajectory.sample_uniform()
-        out.append(plot_trajectory(times, q, dq, dq_max, Path(folder) / f"example_{task}.png",
-                                   title=f"cvfd, {task}: one trial's trajectory"))
+        out.append(
+            plot_trajectory(
+                times,
+                q,
+                dq,
+                dq_max,
+                Path(folder) / f"example_{task}.png",
+                title=f"cvfd, {task}: one trial's trajectory",
+            )
+        )
     return out
 
 
 def render_ablation(name: str, rows: list[tuple[str, dict]]) -> str:
     """A table of cvfd's rates (and slot-pose errors) for each setting of one factor."""
-    lines = [f"\nablation: {name}", f"  {name:<14} {'task':<11} {'success':>9} {'rate [95% CI]':>22} "
-                                    f"{'slot error p50/p95':>20}  failures"]
+    lines = [
+        f"\nablation: {name}",
+        f"  {name:<14} {'task':<11} {'success':>9} {'rate [95% CI]':>22} {'slot error p50/p95':>20}  failures",
+    ]
     for setting, summary in rows:
         for task, methods in summary.items():
             s = methods.get("cvfd")
@@ -246,7 +309,9 @@ def render_ablation(name: str, rows: list[tuple[str, dict]]) -> str:
                 continue
             lo, hi = s["ci95"]
             failures = ", ".join(f"{n} {reason}" for reason, n in s["failure_reasons"].items()) or "-"
-            lines.append(f"  {setting:<14} {task:<11} {s['successes']:>4}/{s['trials']:<4} "
-                         f"{100 * s['rate']:6.1f}% [{100 * lo:5.1f}, {100 * hi:5.1f}]  "
-                         f"{_fmt(s['slot_error_m'], 1e3, 'mm'):>20}  {failures}")
+            lines.append(
+                f"  {setting:<14} {task:<11} {s['successes']:>4}/{s['trials']:<4} "
+                f"{100 * s['rate']:6.1f}% [{100 * lo:5.1f}, {100 * hi:5.1f}]  "
+                f"{_fmt(s['slot_error_m'], 1e3, 'mm'):>20}  {failures}"
+            )
     return "\n".join(lines)

@@ -52,9 +52,14 @@ def run_skill_bench(seed: int = 0, json_out: Path | None = None, config: CvfdCon
     for attempt in range(3):  # the pace does not scale exactly: stretch until near 60 s
         long_demo = Farmer(model, style=style, seed=seed).transplant(L.pod_pose(), L.slot_pose(0.0, 0.32))
         k = long_demo.duration / DEMO_DURATION_S
-        style = replace(style, speed_m_s=style.speed_m_s * k, angular_speed_rad_s=style.angular_speed_rad_s * k,
-                        pause_s=style.pause_s / k, gripper_pause_s=style.gripper_pause_s / k,
-                        gripper_motion_s=style.gripper_motion_s / k)
+        style = replace(
+            style,
+            speed_m_s=style.speed_m_s * k,
+            angular_speed_rad_s=style.angular_speed_rad_s * k,
+            pause_s=style.pause_s / k,
+            gripper_pause_s=style.gripper_pause_s / k,
+            gripper_motion_s=style.gripper_motion_s / k,
+        )
     seg_s, seg = _median_time(lambda: segment_poses(long_demo.T_base_tcp, config.skill.segmentation))
 
     demo = Farmer(model, seed=seed).transplant(L.pod_pose(), L.slot_pose(0.0, 0.32))
@@ -74,13 +79,19 @@ def run_skill_bench(seed: int = 0, json_out: Path | None = None, config: CvfdCon
         durations.append(motion.trajectory.duration)
     figures: dict[str, Any] = {
         "segmentation": {
-            "demo_duration_s": long_demo.duration, "samples": long_demo.n_samples, "rate_hz": RATE_HZ,
-            "segments": seg.n_segments, "median_time_s": seg_s, "target_s": 0.5,
+            "demo_duration_s": long_demo.duration,
+            "samples": long_demo.n_samples,
+            "rate_hz": RATE_HZ,
+            "segments": seg.n_segments,
+            "median_time_s": seg_s,
+            "target_s": 0.5,
         },
         "learn_skill_median_s": learn_s,
         "planning": {
             "what": "transfer + ScLERP-RMRC + ruckig time-scaling + 1 kHz limits check, full transplant",
-            "median_time_s": statistics.median(plan_times), "max_time_s": max(plan_times), "target_s": 0.1,
+            "median_time_s": statistics.median(plan_times),
+            "max_time_s": max(plan_times),
+            "target_s": 0.1,
             "check_with_path_deviation_median_s": statistics.median(check_times),
         },
         "trajectory": {
@@ -91,13 +102,21 @@ def run_skill_bench(seed: int = 0, json_out: Path | None = None, config: CvfdCon
         },
     }
     s, p, t = figures["segmentation"], figures["planning"], figures["trajectory"]
-    print(f"segmentation: {s['demo_duration_s']:.1f} s demonstration, {s['samples']} samples at {RATE_HZ:.0f} Hz, "
-          f"{s['segments']} segments: {s['median_time_s'] * 1e3:.0f} ms (median of {REPEATS}; target < 500 ms)")
-    print(f"planning, full transplant to a new slot: {p['median_time_s'] * 1e3:.1f} ms median, "
-          f"{p['max_time_s'] * 1e3:.1f} ms max over {REPEATS} slots (target < 100 ms)")
-    print(f"1 kHz check incl. TCP deviation from the screws: {p['check_with_path_deviation_median_s'] * 1e3:.1f} ms median")
-    print(f"trajectory at speed factor {t['speed_factor']}: {t['median_trajectory_duration_s']:.2f} s median vs "
-          f"demonstration {t['demo_duration_s']:.2f} s (ratio {t['ratio_to_demo']:.2f})")
+    print(
+        f"segmentation: {s['demo_duration_s']:.1f} s demonstration, {s['samples']} samples at {RATE_HZ:.0f} Hz, "
+        f"{s['segments']} segments: {s['median_time_s'] * 1e3:.0f} ms (median of {REPEATS}; target < 500 ms)"
+    )
+    print(
+        f"planning, full transplant to a new slot: {p['median_time_s'] * 1e3:.1f} ms median, "
+        f"{p['max_time_s'] * 1e3:.1f} ms max over {REPEATS} slots (target < 100 ms)"
+    )
+    print(
+        f"1 kHz check incl. TCP deviation from the screws: {p['check_with_path_deviation_median_s'] * 1e3:.1f} ms median"
+    )
+    print(
+        f"trajectory at speed factor {t['speed_factor']}: {t['median_trajectory_duration_s']:.2f} s median vs "
+        f"demonstration {t['demo_duration_s']:.2f} s (ratio {t['ratio_to_demo']:.2f})"
+    )
     if json_out:
         Path(json_out).write_text(json.dumps(figures, indent=2))
     return 0

@@ -61,12 +61,24 @@ class SoakConfig:
 
 
 #: (share, what): the mix of requests; see :func:`_request`.
-MIX = ((0.28, "status"), (0.08, "health"), (0.05, "refused_by_state"), (0.34, "junk_json"),
-       (0.12, "random_bytes"), (0.125, "over_command_limit"), (0.005, "over_transport_limit"))
+MIX = (
+    (0.28, "status"),
+    (0.08, "health"),
+    (0.05, "refused_by_state"),
+    (0.34, "junk_json"),
+    (0.12, "random_bytes"),
+    (0.125, "over_command_limit"),
+    (0.005, "over_transport_limit"),
+)
 COMMANDS = ("panel_arrival", "pause", "teach_start", "slot_registry", "reset", "no_such_command")
 #: Valid commands an idle daemon refuses (they reach its handler, not only the parser).
-REFUSED_WHEN_IDLE = (("pause", b"{}"), ("resume", b"{}"), ("reset", b"{}"), ("teach_stop", b""),
-                     ("slot_registry", b'{"panel_id": "no-such-panel"}'))
+REFUSED_WHEN_IDLE = (
+    ("pause", b"{}"),
+    ("resume", b"{}"),
+    ("reset", b"{}"),
+    ("teach_stop", b""),
+    ("slot_registry", b'{"panel_id": "no-such-panel"}'),
+)
 
 
 def _request(rng: random.Random, transport_limit: int) -> tuple[str, str, bytes]:
@@ -98,8 +110,9 @@ def _outcome(reply) -> str:
     return "ok" if doc.get("ok") else doc["error"]["code"]
 
 
-def _load_process(endpoint: str, prefix: str, cfg: SoakConfig, index: int, transport_limit: int,
-                  results: "multiprocessing.Queue") -> None:
+def _load_process(
+    endpoint: str, prefix: str, cfg: SoakConfig, index: int, transport_limit: int, results: "multiprocessing.Queue"
+) -> None:
     """One load process: ``cfg.sessions / cfg.processes`` threads, each with its own
     session, reopened ``cfg.rounds`` times. Puts a Counter of outcomes by kind."""
     import zenoh
@@ -112,9 +125,16 @@ def _load_process(endpoint: str, prefix: str, cfg: SoakConfig, index: int, trans
     def session_slot(slot: int) -> None:
         rng = random.Random(cfg.seed * 1_000_003 + index * 1000 + slot)
         for _ in range(cfg.rounds):
-            conf = zenoh.Config.from_json5(json.dumps({
-                "mode": "peer", "connect": {"endpoints": [endpoint]}, "listen": {"endpoints": []},
-                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}))
+            conf = zenoh.Config.from_json5(
+                json.dumps(
+                    {
+                        "mode": "peer",
+                        "connect": {"endpoints": [endpoint]},
+                        "listen": {"endpoints": []},
+                        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                    }
+                )
+            )
             session = zenoh.open(conf)
             try:
                 for _ in range(per_session_round):
@@ -200,14 +220,17 @@ def run_soak(out_dir: Path, cfg: SoakConfig = SoakConfig(), json_out: Path | Non
     endpoint, prefix = f"tcp/127.0.0.1:{_free_port()}", f"cvf/soak/ws{os.getpid()}"
     transport_limit = BusConfig().max_message_bytes
     config = out_dir / "cvfd-soak.toml"
-    config.write_text(f'[daemon]\nstore_path = "{out_dir / "cvfd.sqlite"}"\ndata_dir = "{out_dir}"\n'
-                      f'save_captures = false\n[zenoh]\nprefix = "{prefix}"\nlisten = ["{endpoint}"]\n')
+    config.write_text(
+        f'[daemon]\nstore_path = "{out_dir / "cvfd.sqlite"}"\ndata_dir = "{out_dir}"\n'
+        f'save_captures = false\n[zenoh]\nprefix = "{prefix}"\nlisten = ["{endpoint}"]\n'
+    )
     log_path = out_dir / "daemon.log"
     if (out_dir / "cvfd.sqlite").exists():
         (out_dir / "cvfd.sqlite").unlink()
     with log_path.open("wb") as log:
-        daemon = subprocess.Popen([sys.executable, "-m", "cvfd", "--config", str(config), "run"],
-                                  stdout=subprocess.DEVNULL, stderr=log)
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "cvfd", "--config", str(config), "run"], stdout=subprocess.DEVNULL, stderr=log
+        )
     try:
         status: dict | None = None
         deadline = time.monotonic() + 120
@@ -220,16 +243,21 @@ def run_soak(out_dir: Path, cfg: SoakConfig = SoakConfig(), json_out: Path | Non
         time.sleep(2.0)
         before = rss_mb(daemon.pid)
         log_before = log_path.stat().st_size
-        print(f"cvfd bench soak: {cfg.requests} requests from {cfg.sessions} concurrent sessions "
-              f"({cfg.sessions * cfg.rounds} new sessions, {cfg.processes} processes) against cvfd run "
-              f"(pid {daemon.pid}); daemon idle at {before:.1f} MB", flush=True)
+        print(
+            f"cvfd bench soak: {cfg.requests} requests from {cfg.sessions} concurrent sessions "
+            f"({cfg.sessions * cfg.rounds} new sessions, {cfg.processes} processes) against cvfd run "
+            f"(pid {daemon.pid}); daemon idle at {before:.1f} MB",
+            flush=True,
+        )
         sampler = _Sampler(daemon.pid, cfg.sample_s)
         sampler.start()
         ctx = multiprocessing.get_context("spawn")
         results = ctx.Queue()
         t0 = time.monotonic()
-        loads = [ctx.Process(target=_load_process, args=(endpoint, prefix, cfg, k, transport_limit, results))
-                 for k in range(cfg.processes)]
+        loads = [
+            ctx.Process(target=_load_process, args=(endpoint, prefix, cfg, k, transport_limit, results))
+            for k in range(cfg.processes)
+        ]
         for p in loads:
             p.start()
         counts: Counter = Counter()
@@ -254,20 +282,33 @@ def run_soak(out_dir: Path, cfg: SoakConfig = SoakConfig(), json_out: Path | Non
     grown = after - before
     passed = grown <= cfg.bound_mb and answering and daemon.returncode == 0
     figures = {
-        "config": asdict(cfg), "transport_limit_bytes": transport_limit, "rss_before_mb": round(before, 1),
-        "rss_peak_mb": round(max(sampler.peak_mb, before, after), 1), "rss_after_mb": round(after, 1),
-        "grown_mb": round(grown, 1), "within_bound": grown <= cfg.bound_mb, "answering_after": answering,
-        "clean_stop": daemon.returncode == 0, "requests_sent": sent, "flood_s": round(flood_s, 1),
-        "requests_per_s": round(sent / flood_s, 1), "outcomes": dict(sorted(counts.items())),
-        "daemon_log_bytes_during_flood": log_grew, "rss_samples": sampler.samples,
+        "config": asdict(cfg),
+        "transport_limit_bytes": transport_limit,
+        "rss_before_mb": round(before, 1),
+        "rss_peak_mb": round(max(sampler.peak_mb, before, after), 1),
+        "rss_after_mb": round(after, 1),
+        "grown_mb": round(grown, 1),
+        "within_bound": grown <= cfg.bound_mb,
+        "answering_after": answering,
+        "clean_stop": daemon.returncode == 0,
+        "requests_sent": sent,
+        "flood_s": round(flood_s, 1),
+        "requests_per_s": round(sent / flood_s, 1),
+        "outcomes": dict(sorted(counts.items())),
+        "daemon_log_bytes_during_flood": log_grew,
+        "rss_samples": sampler.samples,
     }
-    print(f"daemon RSS: before {before:.1f} MB, peak {figures['rss_peak_mb']:.1f} MB, after {cfg.settle_s:g} s "
-          f"idle {after:.1f} MB: {grown:+.1f} MB (bound +{cfg.bound_mb:g} MB): "
-          f"{'within' if grown <= cfg.bound_mb else 'OVER'}")
-    print(f"requests: {sent} in {flood_s:.1f} s ({sent / flood_s:.0f}/s), {counts['sessions opened']} sessions "
-          f"opened; the daemon {'still answers' if answering else 'DOES NOT ANSWER'}, stopped "
-          f"{'cleanly' if daemon.returncode == 0 else f'with status {daemon.returncode}'}; its log grew by "
-          f"{log_grew / 1024:.1f} KiB")
+    print(
+        f"daemon RSS: before {before:.1f} MB, peak {figures['rss_peak_mb']:.1f} MB, after {cfg.settle_s:g} s "
+        f"idle {after:.1f} MB: {grown:+.1f} MB (bound +{cfg.bound_mb:g} MB): "
+        f"{'within' if grown <= cfg.bound_mb else 'OVER'}"
+    )
+    print(
+        f"requests: {sent} in {flood_s:.1f} s ({sent / flood_s:.0f}/s), {counts['sessions opened']} sessions "
+        f"opened; the daemon {'still answers' if answering else 'DOES NOT ANSWER'}, stopped "
+        f"{'cleanly' if daemon.returncode == 0 else f'with status {daemon.returncode}'}; its log grew by "
+        f"{log_grew / 1024:.1f} KiB"
+    )
     for outcome, n in sorted(counts.items(), key=lambda kv: -kv[1]):
         if outcome != "sessions opened":
             print(f"  {n:>7}  {outcome}")

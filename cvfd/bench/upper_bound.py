@@ -53,9 +53,14 @@ def go_ready(session: SimSession, speed: TimeScalingConfig) -> None:
         raise RuntimeError(f"could not return to the ready pose: {e}") from e
 
 
-def transplant_panel(seed: int = 0, taught_slot: SlotId = (1, 2), slots: list[SlotId] | None = None,
-                     speed: TimeScalingConfig = TimeScalingConfig(speed_factor=0.5), cell: CellConfig = CellConfig(),
-                     verbose: bool = False) -> PanelRun:
+def transplant_panel(
+    seed: int = 0,
+    taught_slot: SlotId = (1, 2),
+    slots: list[SlotId] | None = None,
+    speed: TimeScalingConfig = TimeScalingConfig(speed_factor=0.5),
+    cell: CellConfig = CellConfig(),
+    verbose: bool = False,
+) -> PanelRun:
     t0 = time.perf_counter()
     session = SimSession.build(seed=seed)
     spec = session.workcell.spec
@@ -76,9 +81,17 @@ def transplant_panel(seed: int = 0, taught_slot: SlotId = (1, 2), slots: list[Sl
         pod = session.pod_name(k)
         T_slot = session.workcell.slot_pose(sid)
         try:
-            motion = plan_task(session.model, session.robot.state().q, skill, {"pod": session.pod_pose(k), "slot": T_slot},
-                               time_scaling=speed, cell=cell_model, panel=cell.panel_model(session.model, spec, sid, T_slot),
-                               turns_rad=cell.slot_turns_rad, tilts_rad=cell.grasp_tilts_rad)
+            motion = plan_task(
+                session.model,
+                session.robot.state().q,
+                skill,
+                {"pod": session.pod_pose(k), "slot": T_slot},
+                time_scaling=speed,
+                cell=cell_model,
+                panel=cell.panel_model(session.model, spec, sid, T_slot),
+                turns_rad=cell.slot_turns_rad,
+                tilts_rad=cell.grasp_tilts_rad,
+            )
         except PlanningError as e:
             run.unreachable[sid] = str(e)
             continue
@@ -106,8 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     run = transplant_panel(seed=args.seed, verbose=True)
     n = len(run.verdicts) + len(run.unreachable)
     print(f"upper bound (true slot poses), default panel, taught on slot {run.taught_slot}:")
-    print(f"  {run.successes}/{len(run.verdicts)} executed transplants succeeded; "
-          f"{len(run.unreachable)} of {n} slots unreachable")
+    print(
+        f"  {run.successes}/{len(run.verdicts)} executed transplants succeeded; "
+        f"{len(run.unreachable)} of {n} slots unreachable"
+    )
     for reason, count in Counter(v for v in run.verdicts.values() if v != "success").items():
         print(f"  failed: {count} x {reason}")
     for why in run.operator_resets:

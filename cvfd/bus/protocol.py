@@ -73,7 +73,9 @@ class Command:
 def _fields(name: str, doc: dict, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> None:
     unknown = sorted(set(doc) - set(required) - set(optional))
     if unknown:
-        raise ProtocolError("unknown_field", f"{name}: unknown field(s) {unknown}; expected {list(required + optional)}")
+        raise ProtocolError(
+            "unknown_field", f"{name}: unknown field(s) {unknown}; expected {list(required + optional)}"
+        )
     missing = [k for k in required if k not in doc]
     if missing:
         raise ProtocolError("missing_field", f"{name}: missing field(s) {missing}")
@@ -81,8 +83,10 @@ def _fields(name: str, doc: dict, required: tuple[str, ...], optional: tuple[str
 
 def _string(name: str, key: str, value: Any, pattern: re.Pattern) -> str:
     if not isinstance(value, str) or not pattern.fullmatch(value):
-        raise ProtocolError("bad_value", f"{name}.{key}: expected 1-64 characters of letters, digits, '.', '_' or '-', "
-                                         f"got {str(value)[:80]!r}")
+        raise ProtocolError(
+            "bad_value",
+            f"{name}.{key}: expected 1-64 characters of letters, digits, '.', '_' or '-', got {str(value)[:80]!r}",
+        )
     return value
 
 
@@ -93,11 +97,15 @@ def _choice(name: str, key: str, value: Any, choices: tuple[str, ...]) -> str:
 
 
 def _slot(name: str, value: Any) -> tuple[int, int]:
-    ok = (isinstance(value, list) and len(value) == 2
-          and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INDEX for v in value))
+    ok = (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INDEX for v in value)
+    )
     if not ok:
-        raise ProtocolError("bad_value", f"{name}: a slot is [tube, slot], two integers 0..{MAX_INDEX - 1}, "
-                                         f"got {str(value)[:80]!r}")
+        raise ProtocolError(
+            "bad_value", f"{name}: a slot is [tube, slot], two integers 0..{MAX_INDEX - 1}, got {str(value)[:80]!r}"
+        )
     return value[0], value[1]
 
 
@@ -120,10 +128,13 @@ def _parse_args(name: str, doc: dict) -> dict:
             if len(set(parsed)) != len(parsed):
                 raise ProtocolError("bad_value", f"{name}.slots: a slot is listed twice")
         else:
-            raise ProtocolError("bad_value", f"{name}.slots: expected \"all\" or a list of 1..{MAX_SLOTS} [tube, slot]")
-        return {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
-                "spec": _string(name, "spec", doc["spec"], SPEC_NAME),
-                "job": _choice(name, "job", doc["job"], JOBS), "slots": parsed}
+            raise ProtocolError("bad_value", f'{name}.slots: expected "all" or a list of 1..{MAX_SLOTS} [tube, slot]')
+        return {
+            "panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
+            "spec": _string(name, "spec", doc["spec"], SPEC_NAME),
+            "job": _choice(name, "job", doc["job"], JOBS),
+            "slots": parsed,
+        }
     if name == "teach_start":
         _fields(name, doc, ("task",), ("slot", "panel_id", "spec"))
         args: dict[str, Any] = {"task": _choice(name, "task", doc["task"], JOBS)}
@@ -139,8 +150,11 @@ def _parse_args(name: str, doc: dict) -> dict:
         return {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID)}
     if name == "slot_clear":
         _fields(name, doc, ("panel_id", "slot", "state"), ("note",))
-        args = {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
-                "slot": _slot(f"{name}.slot", doc["slot"]), "state": _choice(name, "state", doc["state"], CLEARED)}
+        args = {
+            "panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
+            "slot": _slot(f"{name}.slot", doc["slot"]),
+            "state": _choice(name, "state", doc["state"], CLEARED),
+        }
         if "note" in doc:
             note = doc["note"]
             if not isinstance(note, str) or not note.strip() or len(note) > MAX_REASON_CHARS:
@@ -156,9 +170,12 @@ COMMANDS = frozenset(NO_FIELDS) | {ESTOP, "panel_arrival", "teach_start", "slot_
 def _bounded(convert: Callable[[str], Any]) -> Callable[[str], Any]:
     def parse(text: str) -> Any:
         if len(text) > MAX_NUMBER_DIGITS + 8:  # sign, point, exponent
-            raise ProtocolError("bad_value", f"a number of {len(text)} characters; numbers in commands have at "
-                                             f"most {MAX_NUMBER_DIGITS} digits")
+            raise ProtocolError(
+                "bad_value",
+                f"a number of {len(text)} characters; numbers in commands have at most {MAX_NUMBER_DIGITS} digits",
+            )
         return convert(text)
+
     return parse
 
 
@@ -174,8 +191,9 @@ def _object(name: str, payload: bytes | bytearray | memoryview | None) -> dict:
     if not raw.strip():
         return {}
     try:
-        doc = json.loads(raw.decode("utf-8"), parse_int=_bounded(int), parse_float=_bounded(float),
-                         parse_constant=_not_json_constant)
+        doc = json.loads(
+            raw.decode("utf-8"), parse_int=_bounded(int), parse_float=_bounded(float), parse_constant=_not_json_constant
+        )
     except ProtocolError as e:
         raise ProtocolError(e.code, f"{name}: {e}") from None
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:

@@ -100,23 +100,29 @@ class BusConfig:
             raise ConfigError("zenoh.prefix: expected a non-empty key expression such as 'cvf/site0/ws0'")
         bad = [c for c in self.prefix.split("/") if not _CHUNK.fullmatch(c)]
         if bad:
-            raise ConfigError(f"zenoh.prefix {self.prefix!r}: chunks must be non-empty and free of "
-                              f"'*', '$', '?', '#' and white space (bad: {bad})")
+            raise ConfigError(
+                f"zenoh.prefix {self.prefix!r}: chunks must be non-empty and free of "
+                f"'*', '$', '?', '#' and white space (bad: {bad})"
+            )
         if self.mode not in MODES:
             raise ConfigError(f"zenoh.mode: expected one of {list(MODES)}, got {self.mode!r}")
         for name in ("listen", "connect", "router_endpoints"):
             value = getattr(self, name)
             if not isinstance(value, (list, tuple)) or not all(isinstance(e, str) and "/" in e for e in value):
-                raise ConfigError(f"zenoh.{name}: expected a list of endpoints such as 'tcp/127.0.0.1:7447', "
-                                  f"got {value!r}")
+                raise ConfigError(
+                    f"zenoh.{name}: expected a list of endpoints such as 'tcp/127.0.0.1:7447', got {value!r}"
+                )
         for name in ("tls_root_ca", "tls_cert", "tls_key", "access_control_file"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, (str, Path)) or not str(value)):
                 raise ConfigError(f"zenoh.{name}: expected a file path, got {value!r}")
         if (self.tls_cert is None) != (self.tls_key is None):
             raise ConfigError("zenoh.tls_cert and zenoh.tls_key: give both or neither")
-        if (isinstance(self.heartbeat_s, bool) or not isinstance(self.heartbeat_s, (int, float))
-                or not 0.01 <= self.heartbeat_s <= 3600):
+        if (
+            isinstance(self.heartbeat_s, bool)
+            or not isinstance(self.heartbeat_s, (int, float))
+            or not 0.01 <= self.heartbeat_s <= 3600
+        ):
             raise ConfigError(f"zenoh.heartbeat_s: expected seconds in [0.01, 3600], got {self.heartbeat_s!r}")
         check_int("zenoh.max_message_bytes", self.max_message_bytes, MIN_MESSAGE_BYTES, MAX_MESSAGE_BYTES)
         check_int("zenoh.log_refusals_burst", self.log_refusals_burst, 0, 10_000)
@@ -144,8 +150,12 @@ def zenoh_config_dict(cfg: BusConfig) -> dict[str, Any]:
     if cfg.tls_root_ca:
         tls["root_ca_certificate"] = str(cfg.tls_root_ca)
     if cfg.tls_cert and cfg.tls_key:
-        tls.update(listen_certificate=str(cfg.tls_cert), listen_private_key=str(cfg.tls_key),
-                   connect_certificate=str(cfg.tls_cert), connect_private_key=str(cfg.tls_key))
+        tls.update(
+            listen_certificate=str(cfg.tls_cert),
+            listen_private_key=str(cfg.tls_key),
+            connect_certificate=str(cfg.tls_cert),
+            connect_private_key=str(cfg.tls_key),
+        )
         if cfg.tls_root_ca:
             tls["enable_mtls"] = True
     if tls:
@@ -169,8 +179,9 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         try:
             config.insert_json5("access_control", text)
         except (zenoh.ZError, ValueError, TypeError) as e:
-            raise ConfigError(f"zenoh.access_control_file {str(path)!r}: not a valid access_control "
-                              f"section ({e})") from None
+            raise ConfigError(
+                f"zenoh.access_control_file {str(path)!r}: not a valid access_control section ({e})"
+            ) from None
     return config
 
 
@@ -178,8 +189,10 @@ def _open(cfg: BusConfig) -> zenoh.Session:
     try:
         return zenoh.open(zenoh_config(cfg))
     except zenoh.ZError as e:
-        raise BusError(f"cannot open the zenoh session ({cfg.mode}, listen {cfg.listen}, "
-                       f"connect {cfg.router_endpoints + cfg.connect}): {e}") from None
+        raise BusError(
+            f"cannot open the zenoh session ({cfg.mode}, listen {cfg.listen}, "
+            f"connect {cfg.router_endpoints + cfg.connect}): {e}"
+        ) from None
 
 
 def _drop(query: zenoh.Query) -> None:
@@ -199,8 +212,7 @@ class Bus:
     """The daemon side. ``handler(command) -> dict`` must be quick (it runs on zenoh's
     dispatch thread); the dict is sent back as ``{"ok": true, **answer}``."""
 
-    def __init__(self, cfg: BusConfig, handler: Callable[[Command], dict],
-                 initial_status: dict | None = None):
+    def __init__(self, cfg: BusConfig, handler: Callable[[Command], dict], initial_status: dict | None = None):
         self.cfg = cfg
         self._handler = handler
         self._lock = threading.Lock()
@@ -249,12 +261,12 @@ class Bus:
             self._refusals.log(logging.WARNING, e.code, "bus: refused %s: %s: %s", key[:200], e.code, e)
             reply = error_reply(e)
         except CvfdError as e:
-            self._refusals.log(logging.WARNING, type(e).__name__, "bus: %s failed: %s: %s", key[:200],
-                               type(e).__name__, e)
+            self._refusals.log(
+                logging.WARNING, type(e).__name__, "bus: %s failed: %s: %s", key[:200], type(e).__name__, e
+            )
             reply = error_reply(e)
         except Exception as e:  # noqa: BLE001 - nothing may escape the callback
-            self._refusals.log(logging.ERROR, "internal", "bus: internal error answering %s", key[:200],
-                               exc_info=True)
+            self._refusals.log(logging.ERROR, "internal", "bus: internal error answering %s", key[:200], exc_info=True)
             reply = error_reply(_InternalError(f"internal error ({type(e).__name__}); see the daemon log"))
         query.reply(query.key_expr, reply, encoding=zenoh.Encoding.APPLICATION_JSON)
 
@@ -350,8 +362,7 @@ class BusClient:
         for reply in replies:
             sample = reply.ok
             # zenoh's stubs type both ok and err optional; a reply without ok carries err.
-            raw = (sample.payload.to_bytes() if sample is not None
-                   else reply.err.payload.to_bytes())  # type: ignore[union-attr]
+            raw = sample.payload.to_bytes() if sample is not None else reply.err.payload.to_bytes()  # type: ignore[union-attr]
             try:
                 return json.loads(raw)
             except (ValueError, UnicodeDecodeError):

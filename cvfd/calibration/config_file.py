@@ -74,15 +74,19 @@ def updated_text(text: str, T_hand_cam: pin.SE3, note: str, path: Path) -> str:
     hal = old.get("hal")
     missing = [k for k in (POSITION_KEY, QUATERNION_KEY) if not isinstance(hal, dict) or k not in hal]
     if missing:
-        raise ConfigError(f"{path}: the [hal] table has no {' or '.join(missing)}; add them (as in "
-                          "config/cvfd.toml) so that the calibration has a place to go, then run it again")
+        raise ConfigError(
+            f"{path}: the [hal] table has no {' or '.join(missing)}; add them (as in "
+            "config/cvfd.toml) so that the calibration has a place to go, then run it again"
+        )
     lines = text.splitlines(keepends=True)
     table = _hal_lines(lines, path)
     xyzquat = pose_to_xyz_quat(T_hand_cam)
     i_pos = _find_key(lines, table, POSITION_KEY, path)
     i_quat = _find_key(lines, table, QUATERNION_KEY, path)
-    for i, key, values, decimals in ((i_pos, POSITION_KEY, xyzquat[:3], POSITION_DECIMALS),
-                                     (i_quat, QUATERNION_KEY, xyzquat[3:], QUATERNION_DECIMALS)):
+    for i, key, values, decimals in (
+        (i_pos, POSITION_KEY, xyzquat[:3], POSITION_DECIMALS),
+        (i_quat, QUATERNION_KEY, xyzquat[3:], QUATERNION_DECIMALS),
+    ):
         match = _key_line(key).match(lines[i])
         assert match is not None, "_find_key returned a line that matches"
         indent = match.group(1)
@@ -102,15 +106,21 @@ def _check_only_hand_eye_changed(old: dict, new_text: str, xyzquat: np.ndarray, 
     try:
         new = tomllib.loads(new_text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: the hand-eye values could not be replaced line by line (is one of them "
-                          f"written over several lines?): {e}; edit them by hand") from e
+        raise ConfigError(
+            f"{path}: the hand-eye values could not be replaced line by line (is one of them "
+            f"written over several lines?): {e}; edit them by hand"
+        ) from e
     new_hal, old_hal = dict(new.get("hal", {})), dict(old["hal"])
-    ok = (np.allclose(new_hal.pop(POSITION_KEY), xyzquat[:3], atol=10.0 ** -POSITION_DECIMALS)
-          and np.allclose(new_hal.pop(QUATERNION_KEY), xyzquat[3:], atol=10.0 ** -QUATERNION_DECIMALS))
+    ok = np.allclose(new_hal.pop(POSITION_KEY), xyzquat[:3], atol=10.0**-POSITION_DECIMALS) and np.allclose(
+        new_hal.pop(QUATERNION_KEY), xyzquat[3:], atol=10.0**-QUATERNION_DECIMALS
+    )
     old_hal.pop(POSITION_KEY)
     old_hal.pop(QUATERNION_KEY)
-    if not ok or new_hal != old_hal or {k: v for k, v in new.items() if k != "hal"} != \
-            {k: v for k, v in old.items() if k != "hal"}:
+    if (
+        not ok
+        or new_hal != old_hal
+        or {k: v for k, v in new.items() if k != "hal"} != {k: v for k, v in old.items() if k != "hal"}
+    ):
         raise ConfigError(f"{path}: replacing the hand-eye lines would change other settings; edit them by hand")
 
 
@@ -124,8 +134,13 @@ def _backup_path(path: Path, now: dt.datetime) -> Path:
     return candidate
 
 
-def write_hand_eye(path: str | Path, T_hand_cam: pin.SE3, note: str,
-                   validate: Callable[[Path], object] | None = None, now: dt.datetime | None = None) -> Path:
+def write_hand_eye(
+    path: str | Path,
+    T_hand_cam: pin.SE3,
+    note: str,
+    validate: Callable[[Path], object] | None = None,
+    now: dt.datetime | None = None,
+) -> Path:
     """Set the ``[hal]`` hand-eye of the configuration file ``path`` to ``T_hand_cam``
     with the stamp ``note`` (see the module's description); returns the backup's path.
 
@@ -175,21 +190,32 @@ def _fsync_folder(folder: Path) -> None:
 def stamp_note(result, now: dt.datetime) -> str:
     """The stamp comment's text for a :class:`~cvfd.calibration.hand_eye.HandEyeResult`."""
     r = result.residuals
-    return (f"{now.strftime('%Y-%m-%d %H:%M')} UTC by cvfd calibrate hand-eye: {result.method}, "
-            f"{result.n_poses} views, board spread {r.translation_rms_m * 1e3:.2f} mm / "
-            f"{np.degrees(r.rotation_rms_rad):.3f} deg RMS, reprojection {r.reprojection_rms_px:.2f} px RMS")
+    return (
+        f"{now.strftime('%Y-%m-%d %H:%M')} UTC by cvfd calibrate hand-eye: {result.method}, "
+        f"{result.n_poses} views, board spread {r.translation_rms_m * 1e3:.2f} mm / "
+        f"{np.degrees(r.rotation_rms_rad):.3f} deg RMS, reprojection {r.reprojection_rms_px:.2f} px RMS"
+    )
 
 
-def write_result(path: str | Path, result, config, force: bool = False,
-                 validate: Callable[[Path], object] | None = None, now: dt.datetime | None = None) -> Path:
+def write_result(
+    path: str | Path,
+    result,
+    config,
+    force: bool = False,
+    validate: Callable[[Path], object] | None = None,
+    now: dt.datetime | None = None,
+) -> Path:
     """Write a :class:`~cvfd.calibration.hand_eye.HandEyeResult` into ``path``'s
     ``[hal]`` table (:func:`write_hand_eye`), unless its residuals are above
     ``config``'s (a :class:`~cvfd.calibration.hand_eye.HandEyeConfig`) limits: then
     :class:`DataError` and nothing is written, unless ``force``. Returns the backup."""
     problems = result.problems(config)
     if problems and not force:
-        raise DataError("hand-eye: not written, the result is not good enough: " + "; ".join(problems) +
-                        ". Check that the board is flat and fixed and its spec matches the print, then calibrate "
-                        "again (or write it anyway with --force)")
+        raise DataError(
+            "hand-eye: not written, the result is not good enough: "
+            + "; ".join(problems)
+            + ". Check that the board is flat and fixed and its spec matches the print, then calibrate "
+            "again (or write it anyway with --force)"
+        )
     now = now or dt.datetime.now(dt.timezone.utc)
     return write_hand_eye(path, result.T_hand_cam, stamp_note(result, now), validate, now)

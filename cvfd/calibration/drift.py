@@ -71,8 +71,11 @@ class MountCheckConfig:
     def __post_init__(self) -> None:
         self.board_spec  # parses, or a ConfigError naming the problem
         c = self.board_centre_m
-        if not (isinstance(c, (list, tuple)) and len(c) == 3 and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in c)):
+        if not (
+            isinstance(c, (list, tuple))
+            and len(c) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in c)
+        ):
             raise ConfigError(f"mount_check.board_centre_m: expected [x, y, z] in m, got {c!r}")
         object.__setattr__(self, "board_centre_m", tuple(float(v) for v in c))
         check_number("mount_check.board_yaw_deg", self.board_yaw_deg, -180.0, 180.0)
@@ -114,24 +117,33 @@ class MountReading:
     reprojection_rms_px: float
 
     def to_json(self) -> dict:
-        return {"error_mm": round(self.error_m * 1e3, 3), "error_deg": round(self.error_deg, 3),
-                "level": self.level, "corners": self.corners,
-                "reprojection_rms_px": round(self.reprojection_rms_px, 3),
-                "board_position_m": [round(float(v), 5) for v in self.T_base_board.translation]}
+        return {
+            "error_mm": round(self.error_m * 1e3, 3),
+            "error_deg": round(self.error_deg, 3),
+            "level": self.level,
+            "corners": self.corners,
+            "reprojection_rms_px": round(self.reprojection_rms_px, 3),
+            "board_position_m": [round(float(v), 5) for v in self.T_base_board.translation],
+        }
 
     def message(self, config: MountCheckConfig) -> str:
-        words = (f"the fixed board is found {self.error_m * 1e3:.1f} mm and {self.error_deg:.2f} deg from where it "
-                 f"was commissioned")
+        words = (
+            f"the fixed board is found {self.error_m * 1e3:.1f} mm and {self.error_deg:.2f} deg from where it "
+            f"was commissioned"
+        )
         if self.level == "ok":
             return f"camera mount checked: {words}"
         limit = (config.refuse_m, config.refuse_deg) if self.level == "refuse" else (config.alert_m, config.alert_deg)
         action = "no job starts until it is recalibrated" if self.level == "refuse" else "slot estimates are off"
-        return (f"the camera's mount has moved since its calibration: {words} (limit {limit[0] * 1e3:g} mm / "
-                f"{limit[1]:g} deg); {action}: re-seat the camera, then re-run `cvfd calibrate hand-eye`")
+        return (
+            f"the camera's mount has moved since its calibration: {words} (limit {limit[0] * 1e3:g} mm / "
+            f"{limit[1]:g} deg); {action}: re-seat the camera, then re-run `cvfd calibrate hand-eye`"
+        )
 
 
-def judge_board_pose(T_base_board_measured: pin.SE3, config: MountCheckConfig, corners: int = 0,
-                     rms_px: float = 0.0) -> MountReading:
+def judge_board_pose(
+    T_base_board_measured: pin.SE3, config: MountCheckConfig, corners: int = 0, rms_px: float = 0.0
+) -> MountReading:
     """The error of a measured board pose against the commissioned one, and its level."""
     E = config.T_base_board.inverse() * T_base_board_measured
     error_m = float(np.linalg.norm(E.translation))
@@ -144,15 +156,29 @@ def judge_board_pose(T_base_board_measured: pin.SE3, config: MountCheckConfig, c
     return MountReading(T_base_board_measured, error_m, error_deg, level, corners, rms_px)
 
 
-def check_mount(robot: Robot, camera: Camera, model: PandaModel, config: MountCheckConfig,
-                planning: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                cell: CellModel | None = None) -> MountReading:
+def check_mount(
+    robot: Robot,
+    camera: Camera,
+    model: PandaModel,
+    config: MountCheckConfig,
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+) -> MountReading:
     """Move the camera over the fixed board, find it, judge its pose (see the module
     docstring). Raises :class:`PlanningError` (the view cannot be reached, before
     anything moves), :class:`~cvfd.errors.PerceptionError` (the board is not found), the
     robot's fault or a :class:`~cvfd.errors.CameraError`."""
-    stream = plan_camera_move(model, robot.state().q, config.T_base_cam_view, camera.T_hand_cam,
-                              "to the fixed board", planning, time_scaling, cell)
+    stream = plan_camera_move(
+        model,
+        robot.state().q,
+        config.T_base_cam_view,
+        camera.T_hand_cam,
+        "to the fixed board",
+        planning,
+        time_scaling,
+        cell,
+    )
     result = robot.execute(stream)
     if not result.completed:
         if isinstance(result.fault, (RobotFault, CvfdError)):

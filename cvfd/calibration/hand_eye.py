@@ -121,17 +121,25 @@ class HandEyeConfig:
         if self.candidate_rounds < 1:
             raise ConfigError(f"hand-eye: candidate_rounds must be >= 1, got {self.candidate_rounds}")
         if not 0.16 <= self.distance_m <= 1.5:
-            raise ConfigError(f"hand-eye: distance_m must be within 0.16..1.5 m (the D415's range), "
-                              f"got {self.distance_m}")
+            raise ConfigError(
+                f"hand-eye: distance_m must be within 0.16..1.5 m (the D415's range), got {self.distance_m}"
+            )
         if not 0.0 < self.tilt_min_rad <= self.tilt_max_rad <= math.radians(60.0):
-            raise ConfigError("hand-eye: tilts must satisfy 0 < tilt_min_rad <= tilt_max_rad <= 60 deg, got "
-                              f"{math.degrees(self.tilt_min_rad):.1f}, {math.degrees(self.tilt_max_rad):.1f} deg")
+            raise ConfigError(
+                "hand-eye: tilts must satisfy 0 < tilt_min_rad <= tilt_max_rad <= 60 deg, got "
+                f"{math.degrees(self.tilt_min_rad):.1f}, {math.degrees(self.tilt_max_rad):.1f} deg"
+            )
         if not 0.0 <= self.roll_rad <= math.pi / 2:
             raise ConfigError(f"hand-eye: roll_rad must be within 0..90 deg, got {math.degrees(self.roll_rad):.1f}")
         if self.method not in HAND_EYE_METHODS:
             raise ConfigError(f"hand-eye: method {self.method!r} unknown; use one of {list(HAND_EYE_METHODS)}")
-        for name in ("min_rotation_spread_rad", "max_translation_spread_m", "max_rotation_spread_rad",
-                     "max_reprojection_px", "settle_s"):
+        for name in (
+            "min_rotation_spread_rad",
+            "max_translation_spread_m",
+            "max_rotation_spread_rad",
+            "max_reprojection_px",
+            "settle_s",
+        ):
             if not getattr(self, name) >= 0.0:
                 raise ConfigError(f"hand-eye: {name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -169,7 +177,8 @@ def check_rotation_spread(samples: list[HandEyeSample], min_spread_rad: float) -
             f"hand-eye: the {len(samples)} views are degenerate: the hand's rotations spread "
             f"{math.degrees(spread[0]):.1f} deg about one axis but only {math.degrees(spread[1]):.2f} deg about "
             f"any other (at least {math.degrees(min_spread_rad):.1f} deg needed); tilt the camera in "
-            "several directions, not about one axis")
+            "several directions, not about one axis"
+        )
 
 
 # --------------------------------------------------------------------------- solving
@@ -195,11 +204,15 @@ class HandEyeResiduals:
     T_base_board: pin.SE3
 
     def to_json(self) -> dict:
-        return {"translation_rms_mm": self.translation_rms_m * 1e3, "translation_max_mm": self.translation_max_m * 1e3,
-                "rotation_rms_deg": math.degrees(self.rotation_rms_rad),
-                "rotation_max_deg": math.degrees(self.rotation_max_rad),
-                "reprojection_rms_px": self.reprojection_rms_px, "reprojection_max_px": self.reprojection_max_px,
-                "T_base_board": pose_to_json(self.T_base_board)}
+        return {
+            "translation_rms_mm": self.translation_rms_m * 1e3,
+            "translation_max_mm": self.translation_max_m * 1e3,
+            "rotation_rms_deg": math.degrees(self.rotation_rms_rad),
+            "rotation_max_deg": math.degrees(self.rotation_max_rad),
+            "reprojection_rms_px": self.reprojection_rms_px,
+            "reprojection_max_px": self.reprojection_max_px,
+            "T_base_board": pose_to_json(self.T_base_board),
+        }
 
 
 def solve_hand_eye(samples: list[HandEyeSample], method: str) -> pin.SE3:
@@ -215,8 +228,9 @@ def solve_hand_eye(samples: list[HandEyeSample], method: str) -> pin.SE3:
     try:
         R, t = cv2.calibrateHandEye(R_hand, t_hand, R_board, t_board, method=HAND_EYE_METHODS[method])
     except cv2.error as e:
-        raise DataError(f"hand-eye: the {method} method found no solution for these views "
-                        f"({str(e).strip().splitlines()[-1]})") from e
+        raise DataError(
+            f"hand-eye: the {method} method found no solution for these views ({str(e).strip().splitlines()[-1]})"
+        ) from e
     R = np.asarray(R, dtype=float)
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise DataError(f"hand-eye: the {method} method found no solution for these views")
@@ -230,8 +244,9 @@ def _mean_rotation(rotations: list[np.ndarray]) -> np.ndarray:
     return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
 
 
-def residuals(samples: list[HandEyeSample], T_hand_cam: pin.SE3, intrinsics: CameraIntrinsics,
-              board: BoardSpec) -> HandEyeResiduals:
+def residuals(
+    samples: list[HandEyeSample], T_hand_cam: pin.SE3, intrinsics: CameraIntrinsics, board: BoardSpec
+) -> HandEyeResiduals:
     """:class:`HandEyeResiduals` of ``T_hand_cam`` over the views."""
     T_boards = [s.T_base_hand * T_hand_cam * s.observation.T_cam_board for s in samples]
     centres = np.array([T.act(board.centre_board_m) for T in T_boards])
@@ -246,8 +261,15 @@ def residuals(samples: list[HandEyeSample], T_hand_cam: pin.SE3, intrinsics: Cam
         uv = project_points(intrinsics, T_cam_board, s.observation.board_points_m)
         errors.append(np.linalg.norm(uv - s.observation.image_points_px, axis=1))
     e = np.concatenate(errors)
-    return HandEyeResiduals(float(np.sqrt(np.mean(d ** 2))), float(d.max()), float(np.sqrt(np.mean(angles ** 2))),
-                            float(angles.max()), float(np.sqrt(np.mean(e ** 2))), float(e.max()), T_base_board)
+    return HandEyeResiduals(
+        float(np.sqrt(np.mean(d**2))),
+        float(d.max()),
+        float(np.sqrt(np.mean(angles**2))),
+        float(angles.max()),
+        float(np.sqrt(np.mean(e**2))),
+        float(e.max()),
+        T_base_board,
+    )
 
 
 @dataclass(frozen=True)
@@ -297,11 +319,15 @@ class HandEyeResult:
         """Why the result is not good enough to write (empty: it is)."""
         r, out = self.residuals, []
         if r.translation_rms_m > config.max_translation_spread_m:
-            out.append(f"board translation spread {r.translation_rms_m * 1e3:.2f} mm RMS > "
-                       f"{config.max_translation_spread_m * 1e3:.2f} mm")
+            out.append(
+                f"board translation spread {r.translation_rms_m * 1e3:.2f} mm RMS > "
+                f"{config.max_translation_spread_m * 1e3:.2f} mm"
+            )
         if r.rotation_rms_rad > config.max_rotation_spread_rad:
-            out.append(f"board rotation spread {math.degrees(r.rotation_rms_rad):.3f} deg RMS > "
-                       f"{math.degrees(config.max_rotation_spread_rad):.3f} deg")
+            out.append(
+                f"board rotation spread {math.degrees(r.rotation_rms_rad):.3f} deg RMS > "
+                f"{math.degrees(config.max_rotation_spread_rad):.3f} deg"
+            )
         if r.reprojection_rms_px > config.max_reprojection_px:
             out.append(f"reprojection {r.reprojection_rms_px:.2f} px RMS > {config.max_reprojection_px:.2f} px")
         return out
@@ -317,8 +343,9 @@ class HandEyeResult:
             "single_view_reprojection_rms_px": [s.observation.reprojection_rms_px for s in self.samples],
             "corners_per_view": [s.observation.n_corners for s in self.samples],
             "skipped": list(self.skipped),
-            "change_from_configured": None if change is None else
-            {"translation_mm": change[0] * 1e3, "rotation_deg": math.degrees(change[1])},
+            "change_from_configured": None
+            if change is None
+            else {"translation_mm": change[0] * 1e3, "rotation_deg": math.degrees(change[1])},
             "methods": {m.method: m.to_json() for m in self.methods},
             "elapsed_s": self.elapsed_s,
         }
@@ -326,13 +353,20 @@ class HandEyeResult:
 
 def pose_difference(T_a: pin.SE3, T_b: pin.SE3) -> tuple[float, float]:
     """Translation (m) and rotation angle (rad) between two poses."""
-    return (float(np.linalg.norm(T_a.translation - T_b.translation)),
-            float(np.linalg.norm(pin.log3(T_a.rotation.T @ T_b.rotation))))
+    return (
+        float(np.linalg.norm(T_a.translation - T_b.translation)),
+        float(np.linalg.norm(pin.log3(T_a.rotation.T @ T_b.rotation))),
+    )
 
 
-def calibrate_from_samples(samples: list[HandEyeSample], intrinsics: CameraIntrinsics, board: BoardSpec,
-                           config: HandEyeConfig = HandEyeConfig(), skipped: tuple[str, ...] = (),
-                           T_hand_cam_configured: pin.SE3 | None = None) -> HandEyeResult:
+def calibrate_from_samples(
+    samples: list[HandEyeSample],
+    intrinsics: CameraIntrinsics,
+    board: BoardSpec,
+    config: HandEyeConfig = HandEyeConfig(),
+    skipped: tuple[str, ...] = (),
+    T_hand_cam_configured: pin.SE3 | None = None,
+) -> HandEyeResult:
     """Solve every method on the views, keep ``config.method``'s result.
 
     Raises :class:`PerceptionError` if fewer than ``config.min_poses`` views,
@@ -342,7 +376,8 @@ def calibrate_from_samples(samples: list[HandEyeSample], intrinsics: CameraIntri
         raise PerceptionError(
             f"hand-eye: the board was seen from {len(samples)} view(s), at least {config.min_poses} are needed"
             f"{why}. Check that the board lies where the camera can see it from about {config.distance_m:.2f} m "
-            "with the arm tilted around it, then run the calibration again")
+            "with the arm tilted around it, then run the calibration again"
+        )
     check_rotation_spread(samples, config.min_rotation_spread_rad)
     methods = []
     for name in HAND_EYE_METHODS:
@@ -357,15 +392,24 @@ def calibrate_from_samples(samples: list[HandEyeSample], intrinsics: CameraIntri
     chosen = next(m for m in methods if m.method == config.method)
     assert chosen.T_hand_cam is not None and chosen.residuals is not None, "the chosen method's failure is raised"
     s1, s2, s3 = (float(v) for v in rotation_spread_rad([s.T_base_hand for s in samples]))
-    return HandEyeResult(chosen.method, chosen.T_hand_cam, chosen.residuals, tuple(methods), tuple(samples),
-                         tuple(skipped), T_hand_cam_configured, (s1, s2, s3))
+    return HandEyeResult(
+        chosen.method,
+        chosen.T_hand_cam,
+        chosen.residuals,
+        tuple(methods),
+        tuple(samples),
+        tuple(skipped),
+        T_hand_cam_configured,
+        (s1, s2, s3),
+    )
 
 
 # --------------------------------------------------------------------------- view poses
 
 
-def view_poses(T_base_board: pin.SE3, board: BoardSpec, config: HandEyeConfig = HandEyeConfig(),
-               roll0_rad: float = 0.0) -> list[pin.SE3]:
+def view_poses(
+    T_base_board: pin.SE3, board: BoardSpec, config: HandEyeConfig = HandEyeConfig(), roll0_rad: float = 0.0
+) -> list[pin.SE3]:
     """Camera poses ``T_base_cam`` (OpenCV frame) looking at the board's centre from
     ``config.distance_m``: first straight along the board's normal, then
     ``config.candidate_rounds`` rounds of ``n_poses - 1`` tilted ones, their tilt
@@ -434,8 +478,9 @@ class _Mover:
             raise PlanningError(f"the move to {label} was stopped before it ended")
 
 
-def _capture(robot: Robot, camera: Camera, model: PandaModel, detector: BoardDetector,
-             settle_s: float) -> HandEyeSample:
+def _capture(
+    robot: Robot, camera: Camera, model: PandaModel, detector: BoardDetector, settle_s: float
+) -> HandEyeSample:
     if settle_s > 0.0:
         time.sleep(settle_s)
     frame = camera.capture()
@@ -443,11 +488,19 @@ def _capture(robot: Robot, camera: Camera, model: PandaModel, detector: BoardDet
     return HandEyeSample(q, model.fk_frame(q, HAND_FRAME), detector.detect(frame.color))
 
 
-def collect_samples(robot: Robot, camera: Camera, model: PandaModel, board: BoardSpec, T_hand_cam_aim: pin.SE3,
-                    config: HandEyeConfig = HandEyeConfig(), planning: RmrcConfig = RmrcConfig(),
-                    time_scaling: TimeScalingConfig = TimeScalingConfig(), cell: CellModel | None = None,
-                    T_base_board_expected: pin.SE3 | None = None,
-                    progress=None) -> tuple[list[HandEyeSample], list[str]]:
+def collect_samples(
+    robot: Robot,
+    camera: Camera,
+    model: PandaModel,
+    board: BoardSpec,
+    T_hand_cam_aim: pin.SE3,
+    config: HandEyeConfig = HandEyeConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+    T_base_board_expected: pin.SE3 | None = None,
+    progress=None,
+) -> tuple[list[HandEyeSample], list[str]]:
     """Move the camera around the board and take the views (see the module's steps 1-3).
 
     ``T_hand_cam_aim``: the configured hand-eye, used only to aim the camera.
@@ -467,9 +520,11 @@ def collect_samples(robot: Robot, camera: Camera, model: PandaModel, board: Boar
     try:
         first = _capture(robot, camera, model, detector, config.settle_s)
     except PerceptionError as e:
-        raise PerceptionError(f"hand-eye: the board is not in view at the start ({e}); guide the arm so that the "
-                              f"camera sees the whole board from about {config.distance_m:.2f} m, then run the "
-                              "calibration again") from e
+        raise PerceptionError(
+            f"hand-eye: the board is not in view at the start ({e}); guide the arm so that the "
+            f"camera sees the whole board from about {config.distance_m:.2f} m, then run the "
+            "calibration again"
+        ) from e
     T_base_board = first.T_base_hand * T_hand_cam_aim * first.observation.T_cam_board
     roll0 = camera_roll_on_board(first.observation.T_cam_board.inverse())
     samples: list[HandEyeSample] = []
@@ -490,15 +545,35 @@ def collect_samples(robot: Robot, camera: Camera, model: PandaModel, board: Boar
     return samples, skipped
 
 
-def calibrate_hand_eye(robot: Robot, camera: Camera, model: PandaModel, board: BoardSpec, T_hand_cam_aim: pin.SE3,
-                       config: HandEyeConfig = HandEyeConfig(), planning: RmrcConfig = RmrcConfig(),
-                       time_scaling: TimeScalingConfig = TimeScalingConfig(), cell: CellModel | None = None,
-                       T_base_board_expected: pin.SE3 | None = None, progress=None) -> HandEyeResult:
+def calibrate_hand_eye(
+    robot: Robot,
+    camera: Camera,
+    model: PandaModel,
+    board: BoardSpec,
+    T_hand_cam_aim: pin.SE3,
+    config: HandEyeConfig = HandEyeConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+    T_base_board_expected: pin.SE3 | None = None,
+    progress=None,
+) -> HandEyeResult:
     """The whole calibration: :func:`collect_samples`, then :func:`calibrate_from_samples`.
     ``T_hand_cam_aim`` (the configured hand-eye) aims the camera and is reported as the
     value the result changes; it never enters the solution."""
     t0 = time.perf_counter()
-    samples, skipped = collect_samples(robot, camera, model, board, T_hand_cam_aim, config, planning, time_scaling,
-                                       cell, T_base_board_expected, progress)
+    samples, skipped = collect_samples(
+        robot,
+        camera,
+        model,
+        board,
+        T_hand_cam_aim,
+        config,
+        planning,
+        time_scaling,
+        cell,
+        T_base_board_expected,
+        progress,
+    )
     result = calibrate_from_samples(samples, camera.intrinsics, board, config, tuple(skipped), T_hand_cam_aim)
     return replace(result, elapsed_s=time.perf_counter() - t0)

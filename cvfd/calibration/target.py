@@ -64,16 +64,20 @@ class BoardSpec:
         if not 0.0 < self.square_m <= 1.0:
             raise ConfigError(f"board: square_m must be in (0, 1] m, got {self.square_m!r}")
         if not 0.0 < self.marker_m < self.square_m:
-            raise ConfigError(f"board: marker_m must be > 0 and smaller than square_m ({self.square_m} m), "
-                              f"got {self.marker_m!r}")
+            raise ConfigError(
+                f"board: marker_m must be > 0 and smaller than square_m ({self.square_m} m), got {self.marker_m!r}"
+            )
         if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
-            raise ConfigError(f"board: unknown ArUco dictionary {self.dictionary!r}; use a cv2.aruco DICT_* name "
-                              "such as DICT_4X4_50")
+            raise ConfigError(
+                f"board: unknown ArUco dictionary {self.dictionary!r}; use a cv2.aruco DICT_* name such as DICT_4X4_50"
+            )
         markers = (self.squares_x * self.squares_y) // 2
         size = self._dictionary().bytesList.shape[0]
         if markers > size:
-            raise ConfigError(f"board: {self.squares_x}x{self.squares_y} squares need {markers} markers, "
-                              f"{self.dictionary} has {size}; use a larger dictionary")
+            raise ConfigError(
+                f"board: {self.squares_x}x{self.squares_y} squares need {markers} markers, "
+                f"{self.dictionary} has {size}; use a larger dictionary"
+            )
 
     @classmethod
     def parse(cls, text: str) -> "BoardSpec":
@@ -84,8 +88,9 @@ class BoardSpec:
             cols, rows = (int(v) for v in parts[0].lower().split("x"))
             square, marker = float(parts[1]), float(parts[2])
         except (ValueError, IndexError) as e:
-            raise ConfigError(f"board {text!r}: expected COLSxROWS,SQUARE_M,MARKER_M[,DICTIONARY], "
-                              "e.g. 7x5,0.030,0.022,DICT_4X4_50") from e
+            raise ConfigError(
+                f"board {text!r}: expected COLSxROWS,SQUARE_M,MARKER_M[,DICTIONARY], e.g. 7x5,0.030,0.022,DICT_4X4_50"
+            ) from e
         if len(parts) > 4:
             raise ConfigError(f"board {text!r}: too many fields; expected COLSxROWS,SQUARE_M,MARKER_M[,DICTIONARY]")
         return cls(cols, rows, square, marker, *parts[3:4])
@@ -98,8 +103,9 @@ class BoardSpec:
 
     def cv_board(self) -> cv2.aruco.CharucoBoard:
         """The OpenCV board object."""
-        return cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_m, self.marker_m,
-                                      self._dictionary())
+        return cv2.aruco.CharucoBoard(
+            (self.squares_x, self.squares_y), self.square_m, self.marker_m, self._dictionary()
+        )
 
     @property
     def size_m(self) -> tuple[float, float]:
@@ -158,9 +164,13 @@ def project_points(intrinsics: CameraIntrinsics, T_cam_board: pin.SE3, board_poi
     """(N, 2) pixels ``[u, v]`` of board points (N, 3) m seen with ``T_cam_board``,
     with the intrinsics' distortion."""
     rvec, _ = cv2.Rodrigues(T_cam_board.rotation)
-    uv, _ = cv2.projectPoints(np.asarray(board_points_m, dtype=np.float64).reshape(-1, 1, 3), rvec,
-                              T_cam_board.translation.reshape(3, 1), intrinsics.K,
-                              np.asarray(intrinsics.distortion, dtype=np.float64))
+    uv, _ = cv2.projectPoints(
+        np.asarray(board_points_m, dtype=np.float64).reshape(-1, 1, 3),
+        rvec,
+        T_cam_board.translation.reshape(3, 1),
+        intrinsics.K,
+        np.asarray(intrinsics.distortion, dtype=np.float64),
+    )
     return uv.reshape(-1, 2)
 
 
@@ -169,8 +179,10 @@ class BoardDetector:
 
     def __init__(self, board: BoardSpec, intrinsics: CameraIntrinsics, min_corners: int = DEFAULT_MIN_CORNERS):
         if min_corners < 4 or min_corners > board.n_corners:
-            raise ConfigError(f"board detection: min_corners must be within 4..{board.n_corners} (the board's "
-                              f"inner corners), got {min_corners}")
+            raise ConfigError(
+                f"board detection: min_corners must be within 4..{board.n_corners} (the board's "
+                f"inner corners), got {min_corners}"
+            )
         self.board = board
         self.intrinsics = intrinsics
         self.min_corners = min_corners
@@ -188,8 +200,9 @@ class BoardDetector:
         if fewer than ``min_corners`` corners are found, or they all lie on a line."""
         color = np.asarray(color)
         if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-            raise PerceptionError(f"board detection: expected an (H, W, 3) uint8 RGB image, got {color.shape} "
-                                  f"{color.dtype}")
+            raise PerceptionError(
+                f"board detection: expected an (H, W, 3) uint8 RGB image, got {color.shape} {color.dtype}"
+            )
         grey = cv2.cvtColor(color, cv2.COLOR_RGB2GRAY)
         corners, ids, _, marker_ids = self._detector.detectBoard(grey)
         n = 0 if ids is None else len(ids)
@@ -198,7 +211,8 @@ class BoardDetector:
             raise PerceptionError(
                 f"calibration board {self.board}: {n} corner(s) found ({markers} marker(s)), at least "
                 f"{self.min_corners} needed; check that the whole board is in view, evenly lit, flat, and that "
-                "its spec (squares, sizes, dictionary) matches the print")
+                "its spec (squares, sizes, dictionary) matches the print"
+            )
         if self._cv_board.checkCharucoCornersCollinear(ids):
             raise PerceptionError(f"calibration board: the {n} corners found lie on one line; no pose from them")
         # cv2's stubs take detectedCorners as a sequence of arrays only; ChArUco corners are one (N, 1, 2) array.
@@ -206,13 +220,14 @@ class BoardDetector:
         board_points = board_points.reshape(-1, 3).astype(np.float64)
         image_points = image_points.reshape(-1, 2).astype(np.float64)
         # IPPE: the closed-form pose of a plane (no initial guess), then Levenberg-Marquardt.
-        ok, rvec, tvec = cv2.solvePnP(board_points, image_points, self.intrinsics.K, self._distortion,
-                                      flags=cv2.SOLVEPNP_IPPE)
+        ok, rvec, tvec = cv2.solvePnP(
+            board_points, image_points, self.intrinsics.K, self._distortion, flags=cv2.SOLVEPNP_IPPE
+        )
         if not ok:
             raise PerceptionError("calibration board: no pose fits the corners found (PnP failed)")
         rvec, tvec = cv2.solvePnPRefineLM(board_points, image_points, self.intrinsics.K, self._distortion, rvec, tvec)
         R, _ = cv2.Rodrigues(rvec)
         T_cam_board = pin.SE3(R, tvec.reshape(3))
         residual = project_points(self.intrinsics, T_cam_board, board_points) - image_points
-        rms = float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
+        rms = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
         return BoardObservation(T_cam_board, image_points, board_points, rms)

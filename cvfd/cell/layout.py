@@ -73,15 +73,24 @@ class CellLayout:
     collection_tray_wall_m: float = 0.005
 
     def __post_init__(self) -> None:
-        for name, n in (("table_centre_xy_m", 2), ("table_extents_m", 3), ("sapling_tray_position_m", 3),
-                        ("collection_tray_position_m", 3), ("collection_tray_extents_m", 3)):
+        for name, n in (
+            ("table_centre_xy_m", 2),
+            ("table_extents_m", 3),
+            ("sapling_tray_position_m", 3),
+            ("collection_tray_position_m", 3),
+            ("collection_tray_extents_m", 3),
+        ):
             object.__setattr__(self, name, _vector(name, getattr(self, name), n))
         for name in ("sapling_rows", "sapling_cols"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
                 raise ConfigError(f"cell.{name}: expected an integer 1..100, got {v!r}")
-        for name, low, high in (("sapling_pitch_x_m", 0.0, 1.0), ("sapling_pitch_y_m", 0.0, 1.0),
-                                ("pod_width_m", 0.0, 0.2), ("pod_height_m", 0.0, 0.2)):
+        for name, low, high in (
+            ("sapling_pitch_x_m", 0.0, 1.0),
+            ("sapling_pitch_y_m", 0.0, 1.0),
+            ("pod_width_m", 0.0, 0.2),
+            ("pod_height_m", 0.0, 0.2),
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not low < v <= high:
                 raise ConfigError(f"cell.{name}: expected ({low:g}, {high:g}] m, got {v!r}")
@@ -92,15 +101,25 @@ class CellLayout:
         if min(self.table_extents_m) <= 0.0 or min(self.collection_tray_extents_m) <= 0.0:
             raise ConfigError("cell.table_extents_m and cell.collection_tray_extents_m: sizes must be > 0 m")
         w, (ex, ey, depth) = self.collection_tray_wall_m, self.collection_tray_extents_m
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not (0.0 < w and 2 * w < min(ex, ey) and w < depth):
-            raise ConfigError(f"cell.collection_tray_wall_m: expected a thickness > 0 m that leaves the tray "
-                              f"({ex:g} x {ey:g} x {depth:g} m) an opening, got {w!r}")
+        if (
+            isinstance(w, bool)
+            or not isinstance(w, (int, float))
+            or not (0.0 < w and 2 * w < min(ex, ey) and w < depth)
+        ):
+            raise ConfigError(
+                f"cell.collection_tray_wall_m: expected a thickness > 0 m that leaves the tray "
+                f"({ex:g} x {ey:g} x {depth:g} m) an opening, got {w!r}"
+            )
         if self.pod_protrusion_m >= self.pod_height_m:
-            raise ConfigError(f"cell.pod_protrusion_m ({self.pod_protrusion_m} m) must be less than the pod's "
-                              f"height ({self.pod_height_m} m): the pods stand in pockets of the tray")
+            raise ConfigError(
+                f"cell.pod_protrusion_m ({self.pod_protrusion_m} m) must be less than the pod's "
+                f"height ({self.pod_height_m} m): the pods stand in pockets of the tray"
+            )
         if self.sapling_tray_position_m[2] - self.pod_protrusion_m <= self.table_top_z_m:
-            raise ConfigError("cell.sapling_tray_position_m: the tray's top (the pods' tops less pod_protrusion_m) "
-                              "must be above the table's top")
+            raise ConfigError(
+                "cell.sapling_tray_position_m: the tray's top (the pods' tops less pod_protrusion_m) "
+                "must be above the table's top"
+            )
 
     # -------------------------------------------------------------- the sapling tray
     @property
@@ -112,8 +131,13 @@ class CellLayout:
         if isinstance(cell, bool) or not isinstance(cell, (int, np.integer)) or not 0 <= cell < self.n_pod_cells:
             raise DataError(f"the sapling tray has cells 0..{self.n_pod_cells - 1}, not {cell!r}")
         row, col = divmod(int(cell), self.sapling_cols)
-        return np.array([(row - (self.sapling_rows - 1) / 2) * self.sapling_pitch_x_m,
-                         (col - (self.sapling_cols - 1) / 2) * self.sapling_pitch_y_m, 0.0])
+        return np.array(
+            [
+                (row - (self.sapling_rows - 1) / 2) * self.sapling_pitch_x_m,
+                (col - (self.sapling_cols - 1) / 2) * self.sapling_pitch_y_m,
+                0.0,
+            ]
+        )
 
     def pod_top_m(self, cell: int) -> np.ndarray:
         """(3,) the top of the pod in cell ``cell`` as commissioned (its middle)."""
@@ -126,8 +150,10 @@ class CellLayout:
     @property
     def sapling_tray_footprint_m(self) -> tuple[float, float]:
         """The tray block's size along x and y (m)."""
-        return (self.sapling_rows * self.sapling_pitch_x_m + 2 * self.sapling_tray_rim_m,
-                self.sapling_cols * self.sapling_pitch_y_m + 2 * self.sapling_tray_rim_m)
+        return (
+            self.sapling_rows * self.sapling_pitch_x_m + 2 * self.sapling_tray_rim_m,
+            self.sapling_cols * self.sapling_pitch_y_m + 2 * self.sapling_tray_rim_m,
+        )
 
     def sapling_tray_box(self, with_pods: bool = True) -> Box:
         """The tray block from the table up: to its pods' tops (``with_pods``: the pods
@@ -135,15 +161,19 @@ class CellLayout:
         top = self.sapling_tray_position_m[2] if with_pods else self.sapling_tray_top_z_m
         ex, ey = self.sapling_tray_footprint_m
         height = top - self.table_top_z_m
-        centre = np.array([self.sapling_tray_position_m[0], self.sapling_tray_position_m[1],
-                           self.table_top_z_m + height / 2])
+        centre = np.array(
+            [self.sapling_tray_position_m[0], self.sapling_tray_position_m[1], self.table_top_z_m + height / 2]
+        )
         return "sapling_tray", centre, np.array([ex, ey, height])
 
     def pod_box(self, cell: int) -> Box:
         """The pod in cell ``cell`` where it was commissioned: its widest, full height."""
         top = self.pod_top_m(cell)
-        return (f"pod in tray cell {cell}", top - np.array([0.0, 0.0, self.pod_height_m / 2]),
-                np.array([self.pod_width_m, self.pod_width_m, self.pod_height_m]))
+        return (
+            f"pod in tray cell {cell}",
+            top - np.array([0.0, 0.0, self.pod_height_m / 2]),
+            np.array([self.pod_width_m, self.pod_width_m, self.pod_height_m]),
+        )
 
     # ---------------------------------------------------------- the collection tray
     def collection_tray_box(self) -> Box:
@@ -158,17 +188,22 @@ class CellLayout:
         (cx, cy, top), (ex, ey, depth) = self.collection_tray_position_m, self.collection_tray_extents_m
         w = self.collection_tray_wall_m
         wall_z, wall_h = top - (depth - w) / 2, depth - w  # the walls stand on the floor
-        return [("collection_tray/floor", np.array([cx, cy, top - depth + w / 2]), np.array([ex, ey, w])),
-                ("collection_tray/wall -x", np.array([cx - (ex - w) / 2, cy, wall_z]), np.array([w, ey, wall_h])),
-                ("collection_tray/wall +x", np.array([cx + (ex - w) / 2, cy, wall_z]), np.array([w, ey, wall_h])),
-                ("collection_tray/wall -y", np.array([cx, cy - (ey - w) / 2, wall_z]), np.array([ex - 2 * w, w, wall_h])),
-                ("collection_tray/wall +y", np.array([cx, cy + (ey - w) / 2, wall_z]), np.array([ex - 2 * w, w, wall_h]))]
+        return [
+            ("collection_tray/floor", np.array([cx, cy, top - depth + w / 2]), np.array([ex, ey, w])),
+            ("collection_tray/wall -x", np.array([cx - (ex - w) / 2, cy, wall_z]), np.array([w, ey, wall_h])),
+            ("collection_tray/wall +x", np.array([cx + (ex - w) / 2, cy, wall_z]), np.array([w, ey, wall_h])),
+            ("collection_tray/wall -y", np.array([cx, cy - (ey - w) / 2, wall_z]), np.array([ex - 2 * w, w, wall_h])),
+            ("collection_tray/wall +y", np.array([cx, cy + (ey - w) / 2, wall_z]), np.array([ex - 2 * w, w, wall_h])),
+        ]
 
     def table_box(self) -> Box:
         """The table, its top at ``table_top_z_m``."""
         e = np.asarray(self.table_extents_m)
-        return ("table", np.array([self.table_centre_xy_m[0], self.table_centre_xy_m[1], self.table_top_z_m - e[2] / 2]),
-                e)
+        return (
+            "table",
+            np.array([self.table_centre_xy_m[0], self.table_centre_xy_m[1], self.table_top_z_m - e[2] / 2]),
+            e,
+        )
 
     def furniture_boxes(self) -> list[Box]:
         """The trays (the sapling tray with its pods) and the table."""

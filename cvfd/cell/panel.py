@@ -139,18 +139,18 @@ class TubeSpec:
         if not self.outer_diameter_m > 0.0:
             raise ConfigError(f"outer_diameter_m must be > 0 m, got {self.outer_diameter_m}")
         if not 0.0 < self.wall_thickness_m < r_out:
-            raise ConfigError(
-                f"wall_thickness_m must be in (0, outer radius {r_out}) m, got {self.wall_thickness_m}")
+            raise ConfigError(f"wall_thickness_m must be in (0, outer radius {r_out}) m, got {self.wall_thickness_m}")
         if not self.slot_diameter_m > 0.0:
             raise ConfigError(f"slot_diameter_m must be > 0 m, got {self.slot_diameter_m}")
         if not self.slot_diameter_m < self.collar_outer_diameter_m < self.outer_diameter_m:
             raise ConfigError(
                 f"collar_outer_diameter_m must lie between slot_diameter_m ({self.slot_diameter_m}) and "
-                f"outer_diameter_m ({self.outer_diameter_m}), got {self.collar_outer_diameter_m}")
+                f"outer_diameter_m ({self.outer_diameter_m}), got {self.collar_outer_diameter_m}"
+            )
         if not 0.0 <= self.slot_angle_rad <= MAX_SLOT_ANGLE_RAD:
             raise ConfigError(
-                f"slot_angle_rad must be in [0, {MAX_SLOT_ANGLE_RAD:.4f}] rad (0 to 80 deg), "
-                f"got {self.slot_angle_rad}")
+                f"slot_angle_rad must be in [0, {MAX_SLOT_ANGLE_RAD:.4f}] rad (0 to 80 deg), got {self.slot_angle_rad}"
+            )
         if self.n_slots < 1:
             raise ConfigError(f"n_slots must be >= 1, got {self.n_slots}")
         min_length = self.min_collar_length_m
@@ -158,24 +158,30 @@ class TubeSpec:
             raise ConfigError(
                 f"collar_length_m {self.collar_length_m} m is too short for a {self.collar_outer_diameter_m} m "
                 f"collar at {math.degrees(self.slot_angle_rad):.1f} deg: the tube would cover the mouth's "
-                f"upper rim; use at least {min_length:.4f} m")
+                f"upper rim; use at least {min_length:.4f} m"
+            )
         footprint = self.collar_footprint_height_m
         if self.n_slots > 1 and not self.slot_spacing_m >= footprint + MIN_COLLAR_GAP_M:
             raise ConfigError(
                 f"slot_spacing_m {self.slot_spacing_m} m: neighbouring collars ({footprint:.4f} m high on the "
                 f"tube) would overlap; use at least {footprint + MIN_COLLAR_GAP_M:.4f} m, a thinner collar or "
-                f"a flatter slot angle")
+                f"a flatter slot angle"
+            )
         bottom = self.pierce_height_m(0) - footprint / 2
         if not bottom > 0.0:
             raise ConfigError(
                 f"first_slot_height_m {self.first_slot_height_m} m: the lowest collar would reach below the "
-                f"tube's foot (by {-bottom:.4f} m)")
-        top = max(self.pierce_height_m(self.n_slots - 1) + footprint / 2,
-                  self.mouth_height_m(self.n_slots - 1) + self.collar_outer_diameter_m / 2)
+                f"tube's foot (by {-bottom:.4f} m)"
+            )
+        top = max(
+            self.pierce_height_m(self.n_slots - 1) + footprint / 2,
+            self.mouth_height_m(self.n_slots - 1) + self.collar_outer_diameter_m / 2,
+        )
         if not top < self.length_m:
             raise ConfigError(
                 f"length_m {self.length_m} m: the highest collar reaches {top:.4f} m; make the tube longer "
-                f"or lower the slots")
+                f"or lower the slots"
+            )
 
     # Derived geometry ------------------------------------------------------------------
     @property
@@ -217,8 +223,7 @@ def collar_footprint_height_m(collar_outer_diameter_m: float, slot_angle_rad: fl
     return collar_outer_diameter_m / math.cos(slot_angle_rad)
 
 
-def slot_frame_in_tube(tube: TubeSpec, pierce_height_m: float, angle_rad: float,
-                       azimuth_rad: float = 0.0) -> pin.SE3:
+def slot_frame_in_tube(tube: TubeSpec, pierce_height_m: float, angle_rad: float, azimuth_rad: float = 0.0) -> pin.SE3:
     """``T_tube_slot`` of a slot whose axis pierces the tube's outer surface at height
     ``pierce_height_m`` (m) with its axis ``angle_rad`` below the horizontal; the whole
     slot turned by ``azimuth_rad`` about the tube's axis (0 = facing the robot).
@@ -277,7 +282,8 @@ class PanelSpec:
             if not self.tube_spacing_m >= least:
                 raise ConfigError(
                     f"tube_spacing_m {self.tube_spacing_m} m: tubes {i} and {i + 1} would touch; "
-                    f"use at least {least:.4f} m")
+                    f"use at least {least:.4f} m"
+                )
 
     @property
     def T_base_panel(self) -> pin.SE3:
@@ -361,8 +367,11 @@ def _pose_from_table(table: Any, where: str) -> tuple[tuple[float, float, float]
         raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(_POSE_KEYS)}")
     table = _degrees_to_radians(table, where)
     position = table.get("position_m")
-    if (not isinstance(position, list) or len(position) != 3
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in position)):
+    if (
+        not isinstance(position, list)
+        or len(position) != 3
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in position)
+    ):
         raise ConfigError(f"{where}.position_m: expected [x, y, z] in metres, got {position!r}")
     yaw = table.get("yaw_rad", 0.0)
     if isinstance(yaw, bool) or not isinstance(yaw, (int, float)):
@@ -411,8 +420,7 @@ def panel_spec_from_dict(doc: dict, where: str = "panel spec") -> PanelSpec:
     if isinstance(spacing, bool) or not isinstance(spacing, (int, float)):
         raise ConfigError(f"{where}.tube_spacing_m: {spacing!r} is not a number")
     try:
-        return PanelSpec(name=name, tubes=tuple(tubes), tube_spacing_m=float(spacing),
-                         position_m=position, yaw_rad=yaw)
+        return PanelSpec(name=name, tubes=tuple(tubes), tube_spacing_m=float(spacing), position_m=position, yaw_rad=yaw)
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from e
 
@@ -434,15 +442,21 @@ def panel_spec_to_toml(spec: PanelSpec) -> str:
     """``spec`` as the text of a panel spec file that :func:`load_panel_spec` reads
     back to an equal spec: every tube written out in full, angles in radians (floats
     as Python writes them, so nothing is lost on the way)."""
+
     def value(v: object) -> str:
         if isinstance(v, str):
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
         return repr(v)
 
-    lines = ["# A panel spec written by cvfd (cvfd/cell/panel.py documents the format).",
-             f"name = {value(spec.name)}", f"tube_spacing_m = {value(spec.tube_spacing_m)}", "",
-             "[pose]", f"position_m = [{', '.join(value(v) for v in spec.position_m)}]",
-             f"yaw_rad = {value(spec.yaw_rad)}"]
+    lines = [
+        "# A panel spec written by cvfd (cvfd/cell/panel.py documents the format).",
+        f"name = {value(spec.name)}",
+        f"tube_spacing_m = {value(spec.tube_spacing_m)}",
+        "",
+        "[pose]",
+        f"position_m = [{', '.join(value(v) for v in spec.position_m)}]",
+        f"yaw_rad = {value(spec.yaw_rad)}",
+    ]
     for tube in spec.tubes:
         lines += ["", "[[tubes]]"]
         lines += [f"{f.name} = {value(getattr(tube, f.name))}" for f in dataclasses.fields(TubeSpec)]

@@ -34,31 +34,51 @@ def cmd_bench_paper(args) -> int:
 
     cfg = load_args_config(args)
     panels = tuple(str(p) for p in args.panel or ())
-    bench = BenchConfig(panels=panels, demo_tube=_demo_tube(args.demo_tube, panels),
-                        demos=args.demos, trials=args.trials,
-                        seed=args.seed, tasks=tuple(args.tasks.split(",")), methods=tuple(args.methods.split(",")),
-                        noise_scale=args.noise_scale,
-                        mount_error_m=args.mount_error[0] * 1e-3, mount_error_deg=args.mount_error[1],
-                        pod_drop_probability=args.pod_drop, demo_set=args.demo_set)
+    bench = BenchConfig(
+        panels=panels,
+        demo_tube=_demo_tube(args.demo_tube, panels),
+        demos=args.demos,
+        trials=args.trials,
+        seed=args.seed,
+        tasks=tuple(args.tasks.split(",")),
+        methods=tuple(args.methods.split(",")),
+        noise_scale=args.noise_scale,
+        mount_error_m=args.mount_error[0] * 1e-3,
+        mount_error_deg=args.mount_error[1],
+        pod_drop_probability=args.pod_drop,
+        demo_set=args.demo_set,
+    )
     t0 = time.perf_counter()
 
     def progress(done: int, total: int, trial) -> None:
         width = 30
         bar = "#" * int(width * done / total)
         mark = "ok" if trial.success else trial.reason[:50]
-        _sys.stderr.write(f"\r[{bar:<{width}}] {done}/{total} {time.perf_counter() - t0:5.0f} s  "
-                          f"{trial.task} {trial.method:<6} slot {trial.slot}: {mark:<50}")
+        _sys.stderr.write(
+            f"\r[{bar:<{width}}] {done}/{total} {time.perf_counter() - t0:5.0f} s  "
+            f"{trial.task} {trial.method:<6} slot {trial.slot}: {mark:<50}"
+        )
         _sys.stderr.flush()
 
     if args.ablation:
         return _bench_ablation(args, cfg, bench, progress)
-    exp = Experiment(bench, time_scaling=cfg.time_scaling, skill_config=cfg.skill, cell=cfg.cell,
-                     gripper=cfg.gripper, perception=cfg.perception, progress=progress, observe=cfg.observe,
-                     push_retries=cfg.daemon.push_retries)
-    print(f"cvfd bench: {len(bench.tasks)} task(s) x {bench.demos} demonstration(s) x {bench.trials} trial(s) x "
-          f"{len(exp.planners)} method(s) = {exp.total} runs (seed {bench.seed}, noise x{bench.noise_scale:g}; "
-          f"camera mount off by up to {bench.mount_error_m * 1e3:g} mm / {bench.mount_error_deg:g} deg, pod drop "
-          f"probability {bench.pod_drop_probability:g})")
+    exp = Experiment(
+        bench,
+        time_scaling=cfg.time_scaling,
+        skill_config=cfg.skill,
+        cell=cfg.cell,
+        gripper=cfg.gripper,
+        perception=cfg.perception,
+        progress=progress,
+        observe=cfg.observe,
+        push_retries=cfg.daemon.push_retries,
+    )
+    print(
+        f"cvfd bench: {len(bench.tasks)} task(s) x {bench.demos} demonstration(s) x {bench.trials} trial(s) x "
+        f"{len(exp.planners)} method(s) = {exp.total} runs (seed {bench.seed}, noise x{bench.noise_scale:g}; "
+        f"camera mount off by up to {bench.mount_error_m * 1e3:g} mm / {bench.mount_error_deg:g} deg, pod drop "
+        f"probability {bench.pod_drop_probability:g})"
+    )
     out = Path(args.out or "out/bench")
     out.mkdir(parents=True, exist_ok=True)
     if any(p.startswith(RANDOM_PANELS) for p in panels):  # for the record: the drawn specs as files
@@ -71,8 +91,10 @@ def cmd_bench_paper(args) -> int:
     print(render(summary))
     json_path = write_json(args.json or out / "bench.json", asdict(bench), summary, results, exp.demonstrations)
     pictures = plot(summary, results, out) + plot_examples(exp.examples, exp.model.limits.dq_max, out)
-    print(f"\n{len(results)} runs in {time.perf_counter() - t0:.0f} s; JSON {json_path}; pictures "
-          + ", ".join(str(p) for p in pictures))
+    print(
+        f"\n{len(results)} runs in {time.perf_counter() - t0:.0f} s; JSON {json_path}; pictures "
+        + ", ".join(str(p) for p in pictures)
+    )
     return 0
 
 
@@ -108,8 +130,15 @@ def _bench_ablation(args, cfg, bench, progress) -> int:
             print("segmenter ablation: no SAM checkpoint configured ([perception] sam_checkpoint): classical only")
     rows, doc = [], {}
     for name, b, perception in settings:
-        exp = Experiment(b, time_scaling=cfg.time_scaling, skill_config=cfg.skill, cell=cfg.cell,
-                         gripper=cfg.gripper, perception=perception, progress=progress)
+        exp = Experiment(
+            b,
+            time_scaling=cfg.time_scaling,
+            skill_config=cfg.skill,
+            cell=cfg.cell,
+            gripper=cfg.gripper,
+            perception=perception,
+            progress=progress,
+        )
         try:
             summary = summarise(exp.run())
         except CvfdError as e:  # e.g. no demonstration could be given with this hand
@@ -140,14 +169,21 @@ def cmd_bench(args) -> int:
         from cvfd.perception.segmenters import build_segmenter
 
         cfg = load_args_config(args)
-        run_perception_bench(n_slots=args.slots, seed=args.seed, noise_scale=args.noise_scale,
-                             view=ViewConfig(distance_m=args.view_distance), json_out=args.json,
-                             segmenter=build_segmenter(cfg.perception),
-                             conveyor_error=None if args.conveyor_error is None else
-                             (args.conveyor_error[0] * 1e-3, args.conveyor_error[1]),
-                             register=args.register, registration=cfg.panel_registration,
-                             specs=bench_panels(tuple(str(x) for x in args.panel), args.seed) if args.panel else None,
-                             plants=args.plants)
+        run_perception_bench(
+            n_slots=args.slots,
+            seed=args.seed,
+            noise_scale=args.noise_scale,
+            view=ViewConfig(distance_m=args.view_distance),
+            json_out=args.json,
+            segmenter=build_segmenter(cfg.perception),
+            conveyor_error=None
+            if args.conveyor_error is None
+            else (args.conveyor_error[0] * 1e-3, args.conveyor_error[1]),
+            register=args.register,
+            registration=cfg.panel_registration,
+            specs=bench_panels(tuple(str(x) for x in args.panel), args.seed) if args.panel else None,
+            plants=args.plants,
+        )
         return 0
     if args.what == "soak":
         from cvfd.bench.soak import SoakConfig, run_soak
@@ -161,8 +197,11 @@ def cmd_bench(args) -> int:
 
         cfg = load_args_config(args)
         # At the Franka's limits: the full velocity, acceleration and jerk, the hand's fastest fingers.
-        cfg = replace(cfg, time_scaling=replace(cfg.time_scaling, speed_factor=1.0),
-                      gripper=replace(cfg.gripper, grasp_speed_m_s=0.1, open_speed_m_s=0.1))
+        cfg = replace(
+            cfg,
+            time_scaling=replace(cfg.time_scaling, speed_factor=1.0),
+            gripper=replace(cfg.gripper, grasp_speed_m_s=0.1, open_speed_m_s=0.1),
+        )
         print("cvfd bench throughput: cvfd sim at the Franka's limits (speed factor 1.0, fingers at 0.1 m/s)")
         return run_sim(out_dir=Path(args.out or "out/bench_throughput"), seed=args.seed, config=cfg)
     from cvfd.bench.skill import run_skill_bench
@@ -172,48 +211,90 @@ def cmd_bench(args) -> int:
 
 def add_bench_command(sub: argparse._SubParsersAction) -> None:
     """The ``bench`` subcommand and its options."""
-    b = sub.add_parser("bench", help="the paper's experiment against the baselines (default); or skill speed, "
-                       "perception accuracy, the cell's throughput",
-                       description="paper (default): every method (cvfd, replay, rigid transfer, DMP) on the same "
-                       "trials of transplanting and harvesting, each a fresh panel arrival seen through the D415; "
-                       "the paper's table, rates with 95%% intervals, failure reasons, JSON and pictures. "
-                       "skill: segmentation and planning speed, trajectory durations. perception: "
-                       "slot-pose errors against the simulator's truth over many panels and slots, and time per slot. "
-                       "soak: the daemon's memory under a flood of mixed requests from many new client sessions.")
+    b = sub.add_parser(
+        "bench",
+        help="the paper's experiment against the baselines (default); or skill speed, "
+        "perception accuracy, the cell's throughput",
+        description="paper (default): every method (cvfd, replay, rigid transfer, DMP) on the same "
+        "trials of transplanting and harvesting, each a fresh panel arrival seen through the D415; "
+        "the paper's table, rates with 95%% intervals, failure reasons, JSON and pictures. "
+        "skill: segmentation and planning speed, trajectory durations. perception: "
+        "slot-pose errors against the simulator's truth over many panels and slots, and time per slot. "
+        "soak: the daemon's memory under a flood of mixed requests from many new client sessions.",
+    )
     b.add_argument("what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak"], default="paper")
     b.add_argument("--out", default=None, help="paper / throughput: the folder for JSON, pictures, the run's store")
-    b.add_argument("--panel", "--panels", action="append", metavar="FILE|random:N",
-                   help="paper, perception: panel spec file(s), or random:N for N panels drawn from the panel "
-                        "family with --seed (default: the default panel)")
-    b.add_argument("--demo-tube", default=None, metavar="K|any",
-                   help="paper: teach on a random slot of tube K, or of any tube (default: 1 on spec files, any "
-                        "on random panels)")
+    b.add_argument(
+        "--panel",
+        "--panels",
+        action="append",
+        metavar="FILE|random:N",
+        help="paper, perception: panel spec file(s), or random:N for N panels drawn from the panel "
+        "family with --seed (default: the default panel)",
+    )
+    b.add_argument(
+        "--demo-tube",
+        default=None,
+        metavar="K|any",
+        help="paper: teach on a random slot of tube K, or of any tube (default: 1 on spec files, any on random panels)",
+    )
     b.add_argument("--demos", type=int, default=2, help="paper: demonstrations per task and panel (default 2)")
-    b.add_argument("--demo-set", action="store_true",
-                   help="paper: a panel's demonstrations are all active together, each trial planned with the one "
-                        "taught nearest to its slot first (cvfd alone; the same trials as without)")
+    b.add_argument(
+        "--demo-set",
+        action="store_true",
+        help="paper: a panel's demonstrations are all active together, each trial planned with the one "
+        "taught nearest to its slot first (cvfd alone; the same trials as without)",
+    )
     b.add_argument("--trials", type=int, default=4, help="paper: trials per demonstration (default 4)")
     b.add_argument("--tasks", default="transplant,harvest", help="paper: tasks, comma-separated")
     b.add_argument("--methods", default="cvfd,replay,rigid,dmp", help="paper: methods, comma-separated")
-    b.add_argument("--ablation", choices=["noise", "segmenter", "fingers"],
-                   help="paper: cvfd alone on the same trials with the D415 noise x0, x1, x2, x4, each segmenter, "
-                        "or longer / shorter / thicker / thinner fingertips on the simulated hand")
+    b.add_argument(
+        "--ablation",
+        choices=["noise", "segmenter", "fingers"],
+        help="paper: cvfd alone on the same trials with the D415 noise x0, x1, x2, x4, each segmenter, "
+        "or longer / shorter / thicker / thinner fingertips on the simulated hand",
+    )
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--slots", type=int, default=60, help="perception: number of slots (default 60)")
     b.add_argument("--noise-scale", type=float, default=1.0, help="perception: D415 noise x this (0: exact images)")
-    b.add_argument("--mount-error", type=float, nargs=2, default=(0.0, 0.0), metavar=("MM", "DEG"),
-                   help="paper: each trial's camera knocked off its calibration (after teaching) by a random direction "
-                        "and up to MM mm and DEG deg")
-    b.add_argument("--pod-drop", type=float, default=0.0, metavar="P",
-                   help="paper: chance that a carried pod falls out of the fingers on the way")
+    b.add_argument(
+        "--mount-error",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("MM", "DEG"),
+        help="paper: each trial's camera knocked off its calibration (after teaching) by a random direction "
+        "and up to MM mm and DEG deg",
+    )
+    b.add_argument(
+        "--pod-drop",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="paper: chance that a carried pod falls out of the fingers on the way",
+    )
     b.add_argument("--view-distance", type=float, default=0.25, help="perception: camera to slot mouth (m)")
-    b.add_argument("--conveyor-error", type=float, nargs=2, default=None, metavar=("MM", "DEG"),
-                   help="perception: panels stop up to MM mm (x and y) and DEG deg off (default: the simulator's)")
-    b.add_argument("--register", action="store_true",
-                   help="perception: register each panel from wide views first ([panel_registration])")
-    b.add_argument("--plants", type=float, default=None, metavar="GROWTH",
-                   help="perception, with --register: every slot holds a plant of this growth (0..1), as a panel "
-                        "returning for its harvest; only the registration is measured")
+    b.add_argument(
+        "--conveyor-error",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("MM", "DEG"),
+        help="perception: panels stop up to MM mm (x and y) and DEG deg off (default: the simulator's)",
+    )
+    b.add_argument(
+        "--register",
+        action="store_true",
+        help="perception: register each panel from wide views first ([panel_registration])",
+    )
+    b.add_argument(
+        "--plants",
+        type=float,
+        default=None,
+        metavar="GROWTH",
+        help="perception, with --register: every slot holds a plant of this growth (0..1), as a panel "
+        "returning for its harvest; only the registration is measured",
+    )
     b.add_argument("--requests", type=int, default=100_000, help="soak: requests in all (default 100000)")
     b.add_argument("--sessions", type=int, default=40, help="soak: concurrent client sessions (default 40)")
     b.add_argument("--settle", type=float, default=15.0, help="soak: idle time before the last reading (s)")

@@ -32,9 +32,15 @@ def cmd_run(args) -> int:
         signal.signal(sig, lambda *_: stop.set())
     ws = build_workstation(cfg)
     ws.start()  # closes what it opened and raises if it fails: no half-started daemon
-    log.info("cvfd daemon up (%s): prefix %s, listening on %s, store %s, speed factor %g (log format %s)",
-             ws.machine.state, cfg.zenoh.prefix, cfg.zenoh.listen or cfg.zenoh.router_endpoints,
-             cfg.daemon.store_path, cfg.time_scaling.speed_factor, fmt)
+    log.info(
+        "cvfd daemon up (%s): prefix %s, listening on %s, store %s, speed factor %g (log format %s)",
+        ws.machine.state,
+        cfg.zenoh.prefix,
+        cfg.zenoh.listen or cfg.zenoh.router_endpoints,
+        cfg.daemon.store_path,
+        cfg.time_scaling.speed_factor,
+        fmt,
+    )
     try:
         while not stop.wait(0.5):
             pass
@@ -50,9 +56,16 @@ def _client(args):
 
     cfg = load_config(args.config)
     endpoints = list(args.connect or []) or list(cfg.zenoh.listen) + list(cfg.zenoh.router_endpoints)
-    return BusClient(BusConfig(prefix=cfg.zenoh.prefix, listen=[], connect=endpoints,
-                               tls_root_ca=cfg.zenoh.tls_root_ca, tls_cert=cfg.zenoh.tls_cert,
-                               tls_key=cfg.zenoh.tls_key))
+    return BusClient(
+        BusConfig(
+            prefix=cfg.zenoh.prefix,
+            listen=[],
+            connect=endpoints,
+            tls_root_ca=cfg.zenoh.tls_root_ca,
+            tls_cert=cfg.zenoh.tls_cert,
+            tls_key=cfg.zenoh.tls_key,
+        )
+    )
 
 
 def cmd_teach(args) -> int:
@@ -61,8 +74,11 @@ def cmd_teach(args) -> int:
     events: list[dict] = []
     with _client(args) as client:
         client.subscribe_events(events.append)
-        reply = client.request("teach_start", {"task": args.task, "panel_id": args.panel, "spec": args.spec,
-                                               "slot": list(slot)}, timeout_s=5.0)
+        reply = client.request(
+            "teach_start",
+            {"task": args.task, "panel_id": args.panel, "spec": args.spec, "slot": list(slot)},
+            timeout_s=5.0,
+        )
         if not reply.get("ok"):
             raise DataError(f"the daemon refused teach_start: {reply['error']['message']}")
         print(f"teach mode: {reply.get('note', '')}")
@@ -82,8 +98,10 @@ def cmd_teach(args) -> int:
                 e = done[0]
                 if e["event"] == "teach_failed":
                     raise DataError(f"teaching failed: {e.get('reason')}")
-                print(f"demonstration {e['demonstration_id']} saved and active: {e['path']} "
-                      f"({e['duration_s']:.1f} s, {e['segments']} screw segments)")
+                print(
+                    f"demonstration {e['demonstration_id']} saved and active: {e['path']} "
+                    f"({e['duration_s']:.1f} s, {e['segments']} screw segments)"
+                )
                 return 0
             time.sleep(0.1)
     raise DataError(f"no demonstration_saved event within {args.timeout:.0f} s")
@@ -133,9 +151,11 @@ def cmd_demo_show(args) -> int:
     skill = learn_skill(demo, load_config(args.config).skill)
     ok = sum(t.status == "succeeded" for t in tasks)
     print(f"demonstration {record.id}: {record.kind}{' (active)' if record.active else ''}, {record.path}")
-    print(f"  {demo.n_samples} samples over {demo.duration:.1f} s; objects {demo.task.names}; "
-          f"{skill.segmentation.n_segments} screw segments; gripper "
-          + ", ".join(f"{e.action.value}@{demo.t[e.index]:.1f}s" for e in skill.events))
+    print(
+        f"  {demo.n_samples} samples over {demo.duration:.1f} s; objects {demo.task.names}; "
+        f"{skill.segmentation.n_segments} screw segments; gripper "
+        + ", ".join(f"{e.action.value}@{demo.t[e.index]:.1f}s" for e in skill.events)
+    )
     print(f"  used by {len(tasks)} task(s), {ok} succeeded")
     return 0
 
@@ -149,8 +169,10 @@ def cmd_demo_activate(args) -> int:
     if len(active) == 1:
         print(f"demonstration {args.id} is now the active {kind} demonstration")
     else:
-        print(f"the active {kind} demonstrations are now {', '.join(str(i) for i in active)}: each slot is "
-              "planned with the one taught nearest to it first")
+        print(
+            f"the active {kind} demonstrations are now {', '.join(str(i) for i in active)}: each slot is "
+            "planned with the one taught nearest to it first"
+        )
     return 0
 
 
@@ -202,8 +224,10 @@ def cmd_panel_check(args) -> int:
     if args.kind:
         chosen = [r for r in chosen if r.kind == args.kind]
     if not chosen:
-        raise DataError("no demonstration to check: teach one (cvfd teach transplant|harvest), or name one with "
-                        "--demo ID (cvfd demo list)")
+        raise DataError(
+            "no demonstration to check: teach one (cvfd teach transplant|harvest), or name one with "
+            "--demo ID (cvfd demo list)"
+        )
     skills: dict[str, list[TaughtSkill]] = {}
     for r in chosen:
         skills.setdefault(r.kind, []).append(taught_skill(r.id, read_demonstration(r.path), cfg.skill))
@@ -226,8 +250,10 @@ def cmd_slot_list(args) -> int:
     with _client(args) as client:
         reply = _reply(client.request("slot_registry", {"panel_id": args.panel}, timeout_s=5.0), "slot_registry")
     slots = [s for s in reply["slots"] if not args.attention or s["state"] == "needs_attention"]
-    print(f"panel {reply['panel_id']} ({reply['spec']}): {len(reply['slots'])} slot(s)"
-          + (f", {len(slots)} need attention" if args.attention else ""))
+    print(
+        f"panel {reply['panel_id']} ({reply['spec']}): {len(reply['slots'])} slot(s)"
+        + (f", {len(slots)} need attention" if args.attention else "")
+    )
     for s in slots:
         quality = "" if s["quality"] is None else f"{s['quality']:.2f}"
         print(f"  {s['slot'][0]},{s['slot'][1]:<4} {s['state']:<16} {quality:>5}  {s.get('note') or ''}")
@@ -241,8 +267,10 @@ def cmd_slot_clear(args) -> int:
         payload["note"] = args.note
     with _client(args) as client:
         reply = _reply(client.request("slot_clear", payload, timeout_s=5.0), "slot_clear")
-    print(f"slot {reply['slot'][0]},{reply['slot'][1]} of panel {reply['panel_id']} is now {reply['state']} "
-          f"({reply['note']})")
+    print(
+        f"slot {reply['slot'][0]},{reply['slot'][1]} of panel {reply['panel_id']} is now {reply['state']} "
+        f"({reply['note']})"
+    )
     return 0
 
 
@@ -255,15 +283,21 @@ def cmd_monitor(args) -> int:
 def add_commands(sub, demo_sub) -> None:
     """Add ``run``, ``teach``, ``monitor``, ``slot list|clear``, ``panel check`` to the top-level
     subparsers and ``list``, ``show``, ``activate`` to ``cvfd demo``."""
-    r = sub.add_parser("run", help="the workstation daemon (foreground; systemd runs it as a service)",
-                       description="Serves the conveyor and the farmer over Zenoh: panel jobs, teach mode, "
-                       "status. Logs to stderr (journald's format under systemd). Stops on SIGTERM/SIGINT.")
+    r = sub.add_parser(
+        "run",
+        help="the workstation daemon (foreground; systemd runs it as a service)",
+        description="Serves the conveyor and the farmer over Zenoh: panel jobs, teach mode, "
+        "status. Logs to stderr (journald's format under systemd). Stops on SIGTERM/SIGINT.",
+    )
     r.add_argument("--verbose", action="store_true", help="debug logging")
     r.set_defaults(func=cmd_run)
 
-    t = sub.add_parser("teach", help="teach a task through the running daemon (guiding mode)",
-                       description="cvfd first looks at the slot (transplant), then switches the arm to guiding; "
-                       "the farmer shows the task; the demonstration is saved and becomes the active one.")
+    t = sub.add_parser(
+        "teach",
+        help="teach a task through the running daemon (guiding mode)",
+        description="cvfd first looks at the slot (transplant), then switches the arm to guiding; "
+        "the farmer shows the task; the demonstration is saved and becomes the active one.",
+    )
     t.add_argument("task", choices=["transplant", "harvest"])
     t.add_argument("--panel", required=True, help="id of the panel at the workstation")
     t.add_argument("--spec", default="default", help="its panel spec name (default: default)")
@@ -279,10 +313,13 @@ def add_commands(sub, demo_sub) -> None:
     add_arguments(m)
     m.set_defaults(func=cmd_monitor)
 
-    sl = sub.add_parser("slot", help="the slots of a panel through the running daemon: list them, clear one "
-                        "that needs attention", description="A task whose outcome cvfd saw fail (a pod on the rim, "
-                        "a slot not emptied, nothing to see) leaves its slot needing attention: no task begins "
-                        "on it until the farmer has looked, mended it and said what it now is.")
+    sl = sub.add_parser(
+        "slot",
+        help="the slots of a panel through the running daemon: list them, clear one that needs attention",
+        description="A task whose outcome cvfd saw fail (a pod on the rim, "
+        "a slot not emptied, nothing to see) leaves its slot needing attention: no task begins "
+        "on it until the farmer has looked, mended it and said what it now is.",
+    )
     slsub = sl.add_subparsers(dest="slot_command", required=True, metavar="ACTION")
     ls = slsub.add_parser("list", help="every slot of a panel: state, fit quality, note")
     ls.add_argument("--panel", required=True, help="panel id")
@@ -292,23 +329,33 @@ def add_commands(sub, demo_sub) -> None:
     cl = slsub.add_parser("clear", help="after mending a slot: say what it now is")
     cl.add_argument("--panel", required=True, help="panel id")
     cl.add_argument("--slot", required=True, help="TUBE,SLOT")
-    cl.add_argument("--state", required=True, choices=["empty", "planted", "harvested"],
-                    help="what the slot now is: empty (pod taken out), planted (pod pushed into its seat), "
-                         "harvested")
+    cl.add_argument(
+        "--state",
+        required=True,
+        choices=["empty", "planted", "harvested"],
+        help="what the slot now is: empty (pod taken out), planted (pod pushed into its seat), harvested",
+    )
     cl.add_argument("--note", help="what was found and done (kept in the slot's history)")
     cl.add_argument("--connect", action="append", help="daemon endpoint (default: the config's)")
     cl.set_defaults(func=cmd_slot_clear)
 
     pn = sub.add_parser("panel", help="what the demonstrations can do on a panel spec, before the panel arrives")
     pnsub = pn.add_subparsers(dest="panel_command", required=True, metavar="ACTION")
-    pk = pnsub.add_parser("check", help="reachability map: which slots the active demonstrations serve",
-                          description="Plans every slot of SPEC at its nominal pose from the ready pose with "
-                          "the active transplant and harvest demonstrations (or the ones named; several of a kind: "
-                          "the one taught nearest to the slot first), exactly as a job plans them, and prints the map with each refusal's reason. Exit 1 if any slot is not "
-                          "served: teach a second demonstration nearer to those slots.")
+    pk = pnsub.add_parser(
+        "check",
+        help="reachability map: which slots the active demonstrations serve",
+        description="Plans every slot of SPEC at its nominal pose from the ready pose with "
+        "the active transplant and harvest demonstrations (or the ones named; several of a kind: "
+        "the one taught nearest to the slot first), exactly as a job plans them, and prints the map with each refusal's reason. Exit 1 if any slot is not "
+        "served: teach a second demonstration nearer to those slots.",
+    )
     pk.add_argument("spec", help="panel spec file, or a name the daemon resolves ([daemon] panels_dir)")
-    pk.add_argument("--demo", type=int, action="append", help="check this registered demonstration instead of "
-                    "the active ones (repeatable)")
+    pk.add_argument(
+        "--demo",
+        type=int,
+        action="append",
+        help="check this registered demonstration instead of the active ones (repeatable)",
+    )
     pk.add_argument("--kind", choices=["transplant", "harvest"], help="only this task kind")
     pk.add_argument("--json", action="store_true", help="machine-readable map")
     pk.set_defaults(func=cmd_panel_check)
@@ -321,9 +368,12 @@ def add_commands(sub, demo_sub) -> None:
     dsh.set_defaults(func=cmd_demo_show)
     da = demo_sub.add_parser("activate", help="make a registered demonstration the active one of its kind")
     da.add_argument("id", type=int)
-    da.add_argument("--alongside", action="store_true",
-                    help="keep the kind's other active demonstrations: a job plans each slot with the one taught "
-                         "nearest to it first, then the others (e.g. one taught high, one low)")
+    da.add_argument(
+        "--alongside",
+        action="store_true",
+        help="keep the kind's other active demonstrations: a job plans each slot with the one taught "
+        "nearest to it first, then the others (e.g. one taught high, one low)",
+    )
     da.set_defaults(func=cmd_demo_activate)
     dd = demo_sub.add_parser("deactivate", help="take a demonstration out of the active ones (it stays registered)")
     dd.add_argument("id", type=int)

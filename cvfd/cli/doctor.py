@@ -27,16 +27,62 @@ import resource  # noqa: F401 - cvfd.cli.doctor.resource, as before the split (t
 from pathlib import Path
 from typing import Callable
 
-from cvfd.cli.doctor_cell import (DEVICE_QUERY_TIMEOUT_S, FREE_SPACE_MIN_BYTES, ZENOH_FILE_ADVICE, ZENOH_FILES,
-                                  check_camera, check_config, check_hand_eye, check_speed, check_store, check_zenoh)
-from cvfd.cli.doctor_host import (DRIVERS, MEMLOCK_MIN_BYTES, PACKAGES, PANDA_PY_PYPI_LIBFRANKA, PYTHON_MIN,
-                                  SERVER_VERSIONS, check_governor, check_kernel, check_libfranka, check_memlock,
-                                  check_packages, check_python, check_rtprio, check_segmenter)
-from cvfd.cli.doctor_probes import (CONNECT_TIMEOUT_S, DOCS, INSTALL_FRANKA, STATUSES, Check, Context, Probes, Status,
-                                    describe_realsense, franka_handshake, query_realsense, tcp_connect)
-from cvfd.cli.doctor_robot import (DESK_PORT, FCI_PORT, HAND_PORT, HANDSHAKE_TIMEOUT_S, LINK_SPEED_MIN_MBPS,
-                                   RTT_GOOD_S, RTT_MAX_S, RTT_SAMPLES, check_robot_latency, check_robot_ports,
-                                   check_robot_route, check_robot_version)
+from cvfd.cli.doctor_cell import (
+    DEVICE_QUERY_TIMEOUT_S,
+    FREE_SPACE_MIN_BYTES,
+    ZENOH_FILE_ADVICE,
+    ZENOH_FILES,
+    check_camera,
+    check_config,
+    check_hand_eye,
+    check_speed,
+    check_store,
+    check_zenoh,
+)
+from cvfd.cli.doctor_host import (
+    DRIVERS,
+    MEMLOCK_MIN_BYTES,
+    PACKAGES,
+    PANDA_PY_PYPI_LIBFRANKA,
+    PYTHON_MIN,
+    SERVER_VERSIONS,
+    check_governor,
+    check_kernel,
+    check_libfranka,
+    check_memlock,
+    check_packages,
+    check_python,
+    check_rtprio,
+    check_segmenter,
+)
+from cvfd.cli.doctor_probes import (
+    CONNECT_TIMEOUT_S,
+    DOCS,
+    INSTALL_FRANKA,
+    STATUSES,
+    Check,
+    Context,
+    Probes,
+    Status,
+    describe_realsense,
+    franka_handshake,
+    query_realsense,
+    tcp_connect,
+)
+from cvfd.cli.doctor_robot import (
+    DESK_PORT,
+    FCI_PORT,
+    HAND_PORT,
+    HANDSHAKE_TIMEOUT_S,
+    LINK_SPEED_MIN_MBPS,
+    RTT_GOOD_S,
+    RTT_MAX_S,
+    RTT_SAMPLES,
+    check_robot_latency,
+    check_robot_ports,
+    check_robot_route,
+    check_robot_version,
+)
 
 #: Width of the name column of the text report (longer names push their line).
 NAME_WIDTH = 20
@@ -44,10 +90,24 @@ NAME_WIDTH = 20
 
 #: The checks, in the order they are reported; the first loads the configuration.
 CHECKS: tuple[Callable[[Context], list[Check]], ...] = (
-    check_config, check_python, check_packages, check_libfranka, check_segmenter,
-    check_kernel, check_rtprio, check_memlock, check_governor,
-    check_robot_ports, check_robot_latency, check_robot_route, check_robot_version,
-    check_camera, check_hand_eye, check_speed, check_store, check_zenoh,
+    check_config,
+    check_python,
+    check_packages,
+    check_libfranka,
+    check_segmenter,
+    check_kernel,
+    check_rtprio,
+    check_memlock,
+    check_governor,
+    check_robot_ports,
+    check_robot_latency,
+    check_robot_route,
+    check_robot_version,
+    check_camera,
+    check_hand_eye,
+    check_speed,
+    check_store,
+    check_zenoh,
 )
 
 
@@ -60,8 +120,14 @@ def run_checks(config_path: str | Path | None = None, probes: Probes | None = No
         try:
             checks += fn(ctx)
         except Exception as e:  # noqa: BLE001 - the doctor reports, it never crashes
-            checks.append(Check(name, "fail", f"the check itself failed: {type(e).__name__}: {e}",
-                                "report this to cvfd's maintainers with the line above"))
+            checks.append(
+                Check(
+                    name,
+                    "fail",
+                    f"the check itself failed: {type(e).__name__}: {e}",
+                    "report this to cvfd's maintainers with the line above",
+                )
+            )
     return ctx, checks
 
 
@@ -72,8 +138,13 @@ def exit_status(checks: list[Check]) -> int:
 
 def report_json(ctx: Context, checks: list[Check]) -> dict:
     counts = {s: sum(c.status == s for c in checks) for s in STATUSES}
-    return {"config": str(ctx.config_path) if ctx.config_path else None, "cell": ctx.cell,
-            "checks": [dataclasses.asdict(c) for c in checks], "counts": counts, "ok": exit_status(checks) == 0}
+    return {
+        "config": str(ctx.config_path) if ctx.config_path else None,
+        "cell": ctx.cell,
+        "checks": [dataclasses.asdict(c) for c in checks],
+        "counts": counts,
+        "ok": exit_status(checks) == 0,
+    }
 
 
 def report_text(ctx: Context, checks: list[Check]) -> str:
@@ -104,13 +175,61 @@ def cmd_doctor(args) -> int:
 
 
 #: The public names, as before the split (the check modules' re-exported).
-__all__ = ["Status", "STATUSES", "CONNECT_TIMEOUT_S", "FCI_PORT", "HAND_PORT", "DESK_PORT", "RTT_SAMPLES",
-           "RTT_GOOD_S", "RTT_MAX_S", "LINK_SPEED_MIN_MBPS", "HANDSHAKE_TIMEOUT_S", "DEVICE_QUERY_TIMEOUT_S",
-           "SERVER_VERSIONS", "PANDA_PY_PYPI_LIBFRANKA", "MEMLOCK_MIN_BYTES", "FREE_SPACE_MIN_BYTES", "PYTHON_MIN",
-           "NAME_WIDTH", "INSTALL_FRANKA", "DOCS", "Check", "tcp_connect", "describe_realsense", "query_realsense",
-           "franka_handshake", "Probes", "Context", "check_config", "check_speed", "check_hand_eye", "check_python",
-           "PACKAGES", "DRIVERS", "check_packages", "check_libfranka", "check_segmenter", "check_kernel",
-           "check_rtprio", "check_memlock", "check_governor", "check_robot_ports", "check_robot_latency",
-           "check_robot_route", "check_robot_version", "check_camera", "check_store", "check_zenoh", "ZENOH_FILES",
-           "ZENOH_FILE_ADVICE", "CHECKS", "run_checks", "exit_status", "report_json", "report_text", "main",
-           "cmd_doctor"]
+__all__ = [
+    "Status",
+    "STATUSES",
+    "CONNECT_TIMEOUT_S",
+    "FCI_PORT",
+    "HAND_PORT",
+    "DESK_PORT",
+    "RTT_SAMPLES",
+    "RTT_GOOD_S",
+    "RTT_MAX_S",
+    "LINK_SPEED_MIN_MBPS",
+    "HANDSHAKE_TIMEOUT_S",
+    "DEVICE_QUERY_TIMEOUT_S",
+    "SERVER_VERSIONS",
+    "PANDA_PY_PYPI_LIBFRANKA",
+    "MEMLOCK_MIN_BYTES",
+    "FREE_SPACE_MIN_BYTES",
+    "PYTHON_MIN",
+    "NAME_WIDTH",
+    "INSTALL_FRANKA",
+    "DOCS",
+    "Check",
+    "tcp_connect",
+    "describe_realsense",
+    "query_realsense",
+    "franka_handshake",
+    "Probes",
+    "Context",
+    "check_config",
+    "check_speed",
+    "check_hand_eye",
+    "check_python",
+    "PACKAGES",
+    "DRIVERS",
+    "check_packages",
+    "check_libfranka",
+    "check_segmenter",
+    "check_kernel",
+    "check_rtprio",
+    "check_memlock",
+    "check_governor",
+    "check_robot_ports",
+    "check_robot_latency",
+    "check_robot_route",
+    "check_robot_version",
+    "check_camera",
+    "check_store",
+    "check_zenoh",
+    "ZENOH_FILES",
+    "ZENOH_FILE_ADVICE",
+    "CHECKS",
+    "run_checks",
+    "exit_status",
+    "report_json",
+    "report_text",
+    "main",
+    "cmd_doctor",
+]

@@ -25,15 +25,27 @@ def check_config(ctx: Context) -> list[Check]:
     try:
         ctx.config = load_config(ctx.config_path)
     except CvfdError as e:
-        return [Check("config", "fail", f"{shown} does not load: {e}", "fix the file; cvfd config check FILE "
-                      "names each bad key")]
+        return [
+            Check(
+                "config",
+                "fail",
+                f"{shown} does not load: {e}",
+                "fix the file; cvfd config check FILE names each bad key",
+            )
+        ]
     hal = ctx.config.hal
     note = ""
     if ctx.config_path is None and ctx.probes.path("/etc/cvfd/cvfd.toml").is_file():
         note = "the service reads /etc/cvfd/cvfd.toml: cvfd doctor --config /etc/cvfd/cvfd.toml"
     what = {"sim": "the simulated workstation", "real": "the real cell"}[hal.cell]
-    return [Check("config", "ok", f"{shown} loads: {what} (robot {hal.robot}, gripper {hal.gripper}, "
-                  f"camera {hal.camera})", note)]
+    return [
+        Check(
+            "config",
+            "ok",
+            f"{shown} loads: {what} (robot {hal.robot}, gripper {hal.gripper}, camera {hal.camera})",
+            note,
+        )
+    ]
 
 
 def check_speed(ctx: Context) -> list[Check]:
@@ -42,8 +54,14 @@ def check_speed(ctx: Context) -> list[Check]:
     planned, ceiling = ctx.config.time_scaling.speed_factor, ctx.config.hal.franka.max_speed_factor
     found = f"motions planned at {planned:g} of the Panda's limits, the driver's ceiling {ceiling:g}"
     if planned > ceiling:
-        return [Check("speed", "fail", found + ": every trajectory would be refused",
-                      "[time_scaling] speed_factor at or below [hal.franka] max_speed_factor")]
+        return [
+            Check(
+                "speed",
+                "fail",
+                found + ": every trajectory would be refused",
+                "[time_scaling] speed_factor at or below [hal.franka] max_speed_factor",
+            )
+        ]
     return [Check("speed", "ok", found)]
 
 
@@ -55,9 +73,14 @@ def check_hand_eye(ctx: Context) -> list[Check]:
     hal, default = ctx.config.hal, HalConfig()
     found = f"camera at {list(hal.hand_eye_position_m)} m in panda_hand"
     if (hal.hand_eye_position_m, hal.hand_eye_quaternion) == (default.hand_eye_position_m, default.hand_eye_quaternion):
-        return [Check("hand-eye", "warn", found + ": the shipped default, not this cell's",
-                      f"calibrate: cvfd calibrate hand-eye --config {ctx.config_path or 'FILE'} --write "
-                      f"({DOCS}, section 6)")]
+        return [
+            Check(
+                "hand-eye",
+                "warn",
+                found + ": the shipped default, not this cell's",
+                f"calibrate: cvfd calibrate hand-eye --config {ctx.config_path or 'FILE'} --write ({DOCS}, section 6)",
+            )
+        ]
     return [Check("hand-eye", "ok", found)]
 
 
@@ -73,23 +96,47 @@ def check_camera(ctx: Context) -> list[Check]:
     except TimeoutError as e:
         return [Check("camera", "fail", str(e), "a camera stuck in a bad state: replug it (or power-cycle the hub)")]
     if not devices:
-        return [Check("camera", "fail", "librealsense sees no camera",
-                      "plug the D415 into a USB 3 port; install librealsense's udev rules "
-                      "(99-realsense-libusb.rules) and replug; lsusb -d 8086:0ad3 should list it")]
+        return [
+            Check(
+                "camera",
+                "fail",
+                "librealsense sees no camera",
+                "plug the D415 into a USB 3 port; install librealsense's udev rules "
+                "(99-realsense-libusb.rules) and replug; lsusb -d 8086:0ad3 should list it",
+            )
+        ]
     listed = ", ".join(f"{d.get('name', '?')} {d.get('serial', '?')}" for d in devices)
     if serial:
         chosen = next((d for d in devices if d.get("serial") == serial), None)
         if chosen is None:
-            return [Check("camera", "fail", f"serial {serial} is not among: {listed}",
-                          "set hal.realsense.serial to the wrist camera's serial (rs-enumerate-devices -s)")]
+            return [
+                Check(
+                    "camera",
+                    "fail",
+                    f"serial {serial} is not among: {listed}",
+                    "set hal.realsense.serial to the wrist camera's serial (rs-enumerate-devices -s)",
+                )
+            ]
     elif len(devices) > 1:
-        return [Check("camera", "fail", f"{len(devices)} cameras and no serial configured: {listed}",
-                      "set hal.realsense.serial to the wrist camera's")]
+        return [
+            Check(
+                "camera",
+                "fail",
+                f"{len(devices)} cameras and no serial configured: {listed}",
+                "set hal.realsense.serial to the wrist camera's",
+            )
+        ]
     else:
         chosen = devices[0]
     name = chosen.get("name", "?")
-    lines = [Check("camera", "ok" if "D415" in name else "warn", f"{name}, serial {chosen.get('serial', '?')}",
-                   "" if "D415" in name else "cvfd's noise model and depth settings are the D415's")]
+    lines = [
+        Check(
+            "camera",
+            "ok" if "D415" in name else "warn",
+            f"{name}, serial {chosen.get('serial', '?')}",
+            "" if "D415" in name else "cvfd's noise model and depth settings are the D415's",
+        )
+    ]
     lines += _camera_usb(chosen) + _camera_firmware(chosen)
     return lines
 
@@ -100,8 +147,14 @@ def _camera_usb(dev: dict[str, str]) -> list[Check]:
         return [Check("camera usb", "skip", "the camera does not report its USB type")]
     if usb.startswith("3"):
         return [Check("camera usb", "ok", f"USB {usb}")]
-    return [Check("camera usb", "fail", f"USB {usb}: USB 2 cuts the D415's modes and frame rates",
-                  "use a USB 3 port (blue) and a USB 3 cable, no hub")]
+    return [
+        Check(
+            "camera usb",
+            "fail",
+            f"USB {usb}: USB 2 cuts the D415's modes and frame rates",
+            "use a USB 3 port (blue) and a USB 3 cable, no hub",
+        )
+    ]
 
 
 def _camera_firmware(dev: dict[str, str]) -> list[Check]:
@@ -111,8 +164,14 @@ def _camera_firmware(dev: dict[str, str]) -> list[Check]:
     if recommended is None:
         return [Check("camera firmware", "ok", f"firmware {fw} (no recommendation from librealsense)")]
     if _version_tuple(fw) < _version_tuple(recommended):
-        return [Check("camera firmware", "warn", f"firmware {fw}, librealsense recommends {recommended}",
-                      "update it (realsense-viewer, or rs-fw-update with the image for this librealsense)")]
+        return [
+            Check(
+                "camera firmware",
+                "warn",
+                f"firmware {fw}, librealsense recommends {recommended}",
+                "update it (realsense-viewer, or rs-fw-update with the image for this librealsense)",
+            )
+        ]
     return [Check("camera firmware", "ok", f"firmware {fw} (recommended {recommended})")]
 
 
@@ -135,15 +194,27 @@ def check_store(ctx: Context) -> list[Check]:
     for name, folder in (("store", Path(d.store_path).parent), ("data dir", Path(d.data_dir))):
         ok, found = _writable(folder)
         if not ok:
-            lines.append(Check(name, "fail" if ctx.real else "warn", found + " (not writable by this user)",
-                               "the service's StateDirectory=cvfd makes /var/lib/cvfd for user cvfd: run the doctor "
-                               f"as the service would ({DOCS}, section 5) or fix the ownership"))
+            lines.append(
+                Check(
+                    name,
+                    "fail" if ctx.real else "warn",
+                    found + " (not writable by this user)",
+                    "the service's StateDirectory=cvfd makes /var/lib/cvfd for user cvfd: run the doctor "
+                    f"as the service would ({DOCS}, section 5) or fix the ownership",
+                )
+            )
             continue
         existing = folder if folder.exists() else next(p for p in folder.parents if p.exists())
         free = shutil.disk_usage(existing).free
         status: Status = "ok" if free >= FREE_SPACE_MIN_BYTES else "warn"
-        lines.append(Check(name, status, f"{found}, {free / 2**30:.1f} GiB free",
-                           "" if status == "ok" else "captures fill the disk: free some space"))
+        lines.append(
+            Check(
+                name,
+                status,
+                f"{found}, {free / 2**30:.1f} GiB free",
+                "" if status == "ok" else "captures fill the disk: free some space",
+            )
+        )
     return lines
 
 
@@ -164,18 +235,26 @@ def check_zenoh(ctx: Context) -> list[Check]:
                 f.read(1)
             lines.append(Check(f"zenoh {short}", "ok", f"zenoh.{key} {path} readable"))
         except OSError as e:
-            lines.append(Check(f"zenoh {short}", "fail", f"zenoh.{key} {path}: {e.strerror or e}",
-                               ZENOH_FILE_ADVICE[key]))
+            lines.append(
+                Check(f"zenoh {short}", "fail", f"zenoh.{key} {path}: {e.strerror or e}", ZENOH_FILE_ADVICE[key])
+            )
     if any(c.status == "fail" for c in lines):
         lines.append(Check("zenoh", "skip", "not built: a file above is missing"))
         return lines + [_router(ctx, endpoint, bus.mode == "client") for endpoint in bus.router_endpoints]
     try:
         zenoh_config(bus)
         summary = f"{bus.mode}, prefix {bus.prefix}, " + (
-            "mutual TLS" if bus.tls_root_ca and bus.tls_cert else "TLS" if bus.tls_root_ca else "no TLS")
+            "mutual TLS" if bus.tls_root_ca and bus.tls_cert else "TLS" if bus.tls_root_ca else "no TLS"
+        )
         if ctx.real and not bus.tls_root_ca:
-            lines.append(Check("zenoh", "warn", summary, "production: a client of the farm router over mutual TLS "
-                               "(config/zenoh/cvfd-production-bus.toml)"))
+            lines.append(
+                Check(
+                    "zenoh",
+                    "warn",
+                    summary,
+                    "production: a client of the farm router over mutual TLS (config/zenoh/cvfd-production-bus.toml)",
+                )
+            )
         else:
             lines.append(Check("zenoh", "ok", summary))
     except CvfdError as e:
@@ -187,9 +266,12 @@ def check_zenoh(ctx: Context) -> list[Check]:
 #: The files of the [zenoh] section, and their short names in the report.
 ZENOH_FILES = {"tls_root_ca": "ca", "tls_cert": "cert", "tls_key": "key", "access_control_file": "acl"}
 _CERTIFICATES = "make and install it as in config/zenoh/README.md (certificates 0644, the key root:cvfd 0640)"
-ZENOH_FILE_ADVICE = {"tls_root_ca": _CERTIFICATES, "tls_cert": _CERTIFICATES, "tls_key": _CERTIFICATES,
-                     "access_control_file": "copy config/zenoh/access_control_ws0.json5 there "
-                                            "(config/zenoh/README.md, the workstation)"}
+ZENOH_FILE_ADVICE = {
+    "tls_root_ca": _CERTIFICATES,
+    "tls_cert": _CERTIFICATES,
+    "tls_key": _CERTIFICATES,
+    "access_control_file": "copy config/zenoh/access_control_ws0.json5 there (config/zenoh/README.md, the workstation)",
+}
 
 
 def _router(ctx: Context, endpoint: str, needed: bool) -> Check:
@@ -202,6 +284,12 @@ def _router(ctx: Context, endpoint: str, needed: bool) -> Check:
     seconds, error = _try_connect(ctx, host, port)
     if seconds is not None:
         return Check(name, "ok", f"{endpoint} accepts TCP in {seconds * 1e3:.2f} ms")
-    return Check(name, "fail" if needed else "warn", f"{endpoint}: {error}",
-                 "is the router (zenohd) running and this name resolvable from here? "
-                 "a client-mode daemon cannot open its session without it" if needed else "")
+    return Check(
+        name,
+        "fail" if needed else "warn",
+        f"{endpoint}: {error}",
+        "is the router (zenohd) running and this name resolvable from here? "
+        "a client-mode daemon cannot open its session without it"
+        if needed
+        else "",
+    )

@@ -126,9 +126,13 @@ def describe_realsense(dev: Any) -> dict[str, str]:
     recommended_firmware."""
     import pyrealsense2 as rs
 
-    fields = {"name": rs.camera_info.name, "serial": rs.camera_info.serial_number,
-              "usb": rs.camera_info.usb_type_descriptor, "firmware": rs.camera_info.firmware_version,
-              "recommended_firmware": rs.camera_info.recommended_firmware_version}
+    fields = {
+        "name": rs.camera_info.name,
+        "serial": rs.camera_info.serial_number,
+        "usb": rs.camera_info.usb_type_descriptor,
+        "firmware": rs.camera_info.firmware_version,
+        "recommended_firmware": rs.camera_info.recommended_firmware_version,
+    }
     return {key: dev.get_info(info) for key, info in fields.items() if dev.supports(info)}
 
 
@@ -159,8 +163,9 @@ def franka_handshake(robot_ip: str, timeout_s: float) -> dict:
     process (killed after ``timeout_s``); RuntimeError with libfranka's message (e.g. an
     incompatible version) when the connect fails, TimeoutError when it hangs."""
     try:
-        run = subprocess.run([sys.executable, "-c", _HANDSHAKE, robot_ip], capture_output=True, text=True,
-                             timeout=timeout_s)
+        run = subprocess.run(
+            [sys.executable, "-c", _HANDSHAKE, robot_ip], capture_output=True, text=True, timeout=timeout_s
+        )
     except subprocess.TimeoutExpired:
         raise TimeoutError(f"the libfranka connect to {robot_ip} did not finish within {timeout_s:g} s") from None
     if run.returncode != 0:

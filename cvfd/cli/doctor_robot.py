@@ -38,9 +38,11 @@ def check_robot_ports(ctx: Context) -> list[Check]:
         return [Check("robot", "skip", "the simulator has no robot to reach")]
     lines = []
     answered = {}
-    for name, port, role in (("robot fci", FCI_PORT, "libfranka's command port"),
-                             ("robot hand", HAND_PORT, "the Franka Hand's command port"),
-                             ("robot desk", DESK_PORT, "Desk (https)")):
+    for name, port, role in (
+        ("robot fci", FCI_PORT, "libfranka's command port"),
+        ("robot hand", HAND_PORT, "the Franka Hand's command port"),
+        ("robot desk", DESK_PORT, "Desk (https)"),
+    ):
         seconds, error = _try_connect(ctx, ip, port)
         answered[port] = seconds is not None
         if seconds is not None:
@@ -50,17 +52,23 @@ def check_robot_ports(ctx: Context) -> list[Check]:
     ctx.facts["robot_ports"] = answered
     fci, hand, desk = (lines[0], lines[1], lines[2])
     if not answered[FCI_PORT]:
-        advice = ("Desk answers but FCI does not: unlock the brakes and activate FCI in Desk" if answered[DESK_PORT]
-                  else f"nothing answers at {ip}: cable to the Control box's LAN port, this PC's static address in "
-                  f"its subnet (172.16.0.x/24), hal.franka.robot_ip as set in Desk ({DOCS})")
+        advice = (
+            "Desk answers but FCI does not: unlock the brakes and activate FCI in Desk"
+            if answered[DESK_PORT]
+            else f"nothing answers at {ip}: cable to the Control box's LAN port, this PC's static address in "
+            f"its subnet (172.16.0.x/24), hal.franka.robot_ip as set in Desk ({DOCS})"
+        )
         lines[0] = dataclasses.replace(fci, advice=advice)
     if not answered[HAND_PORT]:
-        lines[1] = dataclasses.replace(hand, advice="is the Franka Hand mounted and enabled in Desk "
-                                       "(Settings, End effector)?")
+        lines[1] = dataclasses.replace(
+            hand, advice="is the Franka Hand mounted and enabled in Desk (Settings, End effector)?"
+        )
     if not answered[DESK_PORT]:
-        lines[2] = dataclasses.replace(desk, status="warn",
-                                       advice="Desk is where FCI is activated and the brakes unlocked: "
-                                       f"open https://{ip} from this PC")
+        lines[2] = dataclasses.replace(
+            desk,
+            status="warn",
+            advice=f"Desk is where FCI is activated and the brakes unlocked: open https://{ip} from this PC",
+        )
     return lines
 
 
@@ -77,17 +85,29 @@ def check_robot_latency(ctx: Context) -> list[Check]:
     for _ in range(RTT_SAMPLES):
         seconds, error = _try_connect(ctx, ip, port)
         if seconds is None:
-            return [Check("robot latency", "warn", f"a connect to {ip}:{port} failed midway: {error}",
-                          "a flaky link: check the cable and that no switch sits between PC and Control")]
+            return [
+                Check(
+                    "robot latency",
+                    "warn",
+                    f"a connect to {ip}:{port} failed midway: {error}",
+                    "a flaky link: check the cable and that no switch sits between PC and Control",
+                )
+            ]
         samples.append(seconds)
     median, worst = statistics.median(samples), max(samples)
     found = f"TCP connect to {ip}:{port}: median {median * 1e3:.3f} ms, worst {worst * 1e3:.3f} ms of {RTT_SAMPLES}"
     if worst <= RTT_GOOD_S:
         return [Check("robot latency", "ok", found)]
     status: Status = "warn" if median <= RTT_MAX_S else "fail"
-    return [Check("robot latency", status, found + ": libfranka's cycle is 1 ms",
-                  "a direct cable on a dedicated NIC (no switch, no Wi-Fi, no USB adapter); measure with "
-                  "panda-py's examples/communication_test.py")]
+    return [
+        Check(
+            "robot latency",
+            status,
+            found + ": libfranka's cycle is 1 ms",
+            "a direct cable on a dedicated NIC (no switch, no Wi-Fi, no USB adapter); measure with "
+            "panda-py's examples/communication_test.py",
+        )
+    ]
 
 
 def _routes(ctx: Context) -> list[tuple[str, int, int, int]]:
@@ -110,12 +130,24 @@ def check_robot_route(ctx: Context) -> list[Check]:
     try:
         target = int(ipaddress.IPv4Address(ip))
     except ipaddress.AddressValueError:
-        return [Check("robot route", "skip", f"hal.franka.robot_ip {ip!r} is a name, not an IPv4 address",
-                      "give the controller's address (e.g. 172.16.0.2): no name lookup on the control path")]
+        return [
+            Check(
+                "robot route",
+                "skip",
+                f"hal.franka.robot_ip {ip!r} is a name, not an IPv4 address",
+                "give the controller's address (e.g. 172.16.0.2): no name lookup on the control path",
+            )
+        ]
     routes = [r for r in _routes(ctx) if target & r[3] == r[1]]
     if not routes:
-        return [Check("robot route", "fail", f"no route to {ip}",
-                      "give this PC's dedicated NIC a static address in the controller's subnet, e.g. 172.16.0.1/24")]
+        return [
+            Check(
+                "robot route",
+                "fail",
+                f"no route to {ip}",
+                "give this PC's dedicated NIC a static address in the controller's subnet, e.g. 172.16.0.1/24",
+            )
+        ]
     iface, _, gateway, mask = max(routes, key=lambda r: bin(r[3]).count("1"))
     via = f" via {ipaddress.IPv4Address(gateway)}" if gateway else ""
     found = f"{ip} on {iface}{via}"
@@ -130,8 +162,14 @@ def check_robot_route(ctx: Context) -> list[Check]:
     if speed is not None and speed < LINK_SPEED_MIN_MBPS:
         problems.append(f"link below {LINK_SPEED_MIN_MBPS} Mb/s")
     if problems:
-        return [Check("robot route", "warn", found + ": " + "; ".join(problems),
-                      "libfranka wants a dedicated gigabit NIC cabled straight to the Control box")]
+        return [
+            Check(
+                "robot route",
+                "warn",
+                found + ": " + "; ".join(problems),
+                "libfranka wants a dedicated gigabit NIC cabled straight to the Control box",
+            )
+        ]
     return [Check("robot route", "ok", found)]
 
 
@@ -156,19 +194,40 @@ def check_robot_version(ctx: Context) -> list[Check]:
     try:
         versions = ctx.probes.franka_handshake(ip, HANDSHAKE_TIMEOUT_S)
     except TimeoutError as e:
-        return [Check("robot version", "fail", f"libfranka {ctx.facts.get('libfranka', '?')}: {e}",
-                      "the port accepts TCP but no Franka controller answers libfranka's Connect: is "
-                      f"{ip} the controller (not a proxy or another host, see robot route)? is FCI active in Desk?")]
+        return [
+            Check(
+                "robot version",
+                "fail",
+                f"libfranka {ctx.facts.get('libfranka', '?')}: {e}",
+                "the port accepts TCP but no Franka controller answers libfranka's Connect: is "
+                f"{ip} the controller (not a proxy or another host, see robot route)? is FCI active in Desk?",
+            )
+        ]
     except RuntimeError as e:
         incompatible = "incompatible" in str(e).lower()
-        return [Check("robot version", "fail", f"libfranka {ctx.facts.get('libfranka', '?')} cannot connect: {e}",
-                      "the robot's system version needs another libfranka (Franka's compatibility matrix; "
-                      "panda-python's release page has wheels per libfranka)" if incompatible else
-                      "is another program (the cvfd service, Desk's apps) connected? stop it and retry")]
-    found = (f"robot server version {versions.get('robot')}, "
-             f"gripper {versions.get('gripper', versions.get('gripper_error'))}")
+        return [
+            Check(
+                "robot version",
+                "fail",
+                f"libfranka {ctx.facts.get('libfranka', '?')} cannot connect: {e}",
+                "the robot's system version needs another libfranka (Franka's compatibility matrix; "
+                "panda-python's release page has wheels per libfranka)"
+                if incompatible
+                else "is another program (the cvfd service, Desk's apps) connected? stop it and retry",
+            )
+        ]
+    found = (
+        f"robot server version {versions.get('robot')}, "
+        f"gripper {versions.get('gripper', versions.get('gripper_error'))}"
+    )
     expected = ctx.facts.get("server_versions")
     if expected and versions.get("robot") != expected[0]:
-        return [Check("robot version", "fail", found + f"; libfranka {ctx.facts['libfranka']} speaks {expected[0]}",
-                      "install the panda-python build for the robot's system version")]
+        return [
+            Check(
+                "robot version",
+                "fail",
+                found + f"; libfranka {ctx.facts['libfranka']} speaks {expected[0]}",
+                "install the panda-python build for the robot's system version",
+            )
+        ]
     return [Check("robot version", "ok", found)]

@@ -19,6 +19,7 @@ from cvfd.cli.args import EXIT_ERROR, load_args_config, parse_slot, print_json
 from cvfd.errors import CvfdError
 from cvfd.screw.se3 import pose_to_json
 
+
 # --- demo --------------------------------------------------------------------------
 def cmd_demo_import(args) -> int:
     from cvfd.skill.demo_io import write_demonstration
@@ -35,8 +36,10 @@ def cmd_demo_import(args) -> int:
     else:
         demo = import_pose_csv(args.poses, task, kind, meta)
     out = write_demonstration(demo, args.output)
-    print(f"wrote {out}: {demo.n_samples} samples over {demo.duration:.2f} s, "
-          f"{'joints' if demo.q is not None else 'poses only'}, objects {task.names or 'none'}")
+    print(
+        f"wrote {out}: {demo.n_samples} samples over {demo.duration:.2f} s, "
+        f"{'joints' if demo.q is not None else 'poses only'}, objects {task.names or 'none'}"
+    )
     return 0
 
 
@@ -53,7 +56,11 @@ def _segmentation_json(demo, skill) -> dict:
         ],
         "gripper_events": [e.to_json() for e in skill.events],
         "phases": [
-            {"object": p.object_name, "roi_radius_m": p.radius_m, "key_pose_indices": [k.sample_index for k in p.key_poses]}
+            {
+                "object": p.object_name,
+                "roi_radius_m": p.radius_m,
+                "key_pose_indices": [k.sample_index for k in p.key_poses],
+            }
             for p in skill.phases
         ],
     }
@@ -86,9 +93,11 @@ def cmd_demo_segment(args) -> int:
     for s in doc["segments"]:
         sc = s["screw"]
         pitch = "inf" if sc["pitch_m_per_rad"] is None else f"{sc['pitch_m_per_rad']:.4f}"
-        print(f"  samples {s['from_index']:5d} -> {s['to_index']:5d}: {sc['kind']:<11} "
-              f"angle {np.degrees(sc['angle_rad']):6.1f} deg, along axis {sc['translation_m'] * 1e3:7.1f} mm, "
-              f"pitch {pitch} m/rad")
+        print(
+            f"  samples {s['from_index']:5d} -> {s['to_index']:5d}: {sc['kind']:<11} "
+            f"angle {np.degrees(sc['angle_rad']):6.1f} deg, along axis {sc['translation_m'] * 1e3:7.1f} mm, "
+            f"pitch {pitch} m/rad"
+        )
     for e in doc["gripper_events"]:
         print(f"  {e['action']} at sample {e['index']} (width {e['width_m'] * 1e3:.1f} mm)")
     for p in doc["phases"]:
@@ -170,8 +179,9 @@ def cmd_plan(args) -> int:
     demo = read_demonstration(args.demo)
     task_plan = transfer(_learn(args, demo, need_objects=True), read_task_instance_json(args.objects))
     model = PandaModel()
-    motion = plan_motion(model, _parse_q(args.q_start), task_plan, cfg.planning, cfg.time_scaling,
-                         check_path_deviation=True)
+    motion = plan_motion(
+        model, _parse_q(args.q_start), task_plan, cfg.planning, cfg.time_scaling, check_path_deviation=True
+    )
     summary = motion.summary()
     if args.csv:
         times, q, dq, _ = motion.trajectory.sample_uniform()
@@ -182,8 +192,10 @@ def cmd_plan(args) -> int:
     if args.json:
         print_json({"plan": task_plan.to_json(), "motion": summary})
         return 0
-    print(f"planned {summary['segments']} segments ({summary['constrained_segments']} keep demonstrated screws), "
-          f"{summary['waypoints']} joint waypoints in {summary['planning_time_s'] * 1e3:.1f} ms")
+    print(
+        f"planned {summary['segments']} segments ({summary['constrained_segments']} keep demonstrated screws), "
+        f"{summary['waypoints']} joint waypoints in {summary['planning_time_s'] * 1e3:.1f} ms"
+    )
     print(f"trajectory: {summary['duration_s']:.2f} s (demonstration {demo.duration:.2f} s)")
     print(f"check at 1 kHz: {summary['check']}")
     for a in summary["gripper_actions"]:
@@ -204,11 +216,15 @@ def cmd_config_check(args) -> int:
         load_panel_spec(cfg.hal.sim_panel_spec)
     given = "speed_factor" in read_toml(args.file, "configuration").get("time_scaling", {})
     print(f"{args.file}: ok")
-    print(f"  SPEED FACTOR {cfg.time_scaling.speed_factor:g}: motions use {cfg.time_scaling.speed_factor:.0%} of the "
-          f"Panda's velocity, acceleration and jerk limits ([time_scaling] speed_factor"
-          f"{'' if given else ', not set in this file: the default'})")
-    print(f"  backends: robot {cfg.hal.robot}, gripper {cfg.hal.gripper}, camera {cfg.hal.camera}; "
-          f"segmenter {cfg.perception.segmenter}")
+    print(
+        f"  SPEED FACTOR {cfg.time_scaling.speed_factor:g}: motions use {cfg.time_scaling.speed_factor:.0%} of the "
+        f"Panda's velocity, acceleration and jerk limits ([time_scaling] speed_factor"
+        f"{'' if given else ', not set in this file: the default'})"
+    )
+    print(
+        f"  backends: robot {cfg.hal.robot}, gripper {cfg.hal.gripper}, camera {cfg.hal.camera}; "
+        f"segmenter {cfg.perception.segmenter}"
+    )
     return 0
 
 
@@ -222,9 +238,15 @@ def cmd_sim(args) -> int:
     import logging
 
     logging.getLogger("cvfd").setLevel(logging.WARNING)  # the run prints its own progress
-    return run_sim(out_dir=Path(args.out), seed=args.seed, config=load_args_config(args), max_slots=args.slots,
-                   keep_store=args.keep_store, real_time_factor=args.real_time_factor,
-                   panel=Path(args.panel) if args.panel else None)
+    return run_sim(
+        out_dir=Path(args.out),
+        seed=args.seed,
+        config=load_args_config(args),
+        max_slots=args.slots,
+        keep_store=args.keep_store,
+        real_time_factor=args.real_time_factor,
+        panel=Path(args.panel) if args.panel else None,
+    )
 
 
 def cmd_perceive(args) -> int:
@@ -250,8 +272,16 @@ def cmd_perceive(args) -> int:
         raise DataError(f"--slot {args.slot}: panel {spec.name!r} has slots {spec.slot_ids()}")
     model = PandaModel()
     distance = args.view_distance if args.view_distance is not None else cfg.perception.view_distance_m
-    look = look_at_slot(devices.robot, devices.camera, model, slot_prior(spec, sid), build_segmenter(cfg.perception),
-                        ViewConfig(distance_m=distance), cfg.planning, cfg.time_scaling)
+    look = look_at_slot(
+        devices.robot,
+        devices.camera,
+        model,
+        slot_prior(spec, sid),
+        build_segmenter(cfg.perception),
+        ViewConfig(distance_m=distance),
+        cfg.planning,
+        cfg.time_scaling,
+    )
     out = Path(args.out)
     name = f"slot{sid[0]}_{sid[1]}"
     est, frame, T_base_cam = look.estimate, look.frame, look.T_base_cam
@@ -262,19 +292,32 @@ def cmd_perceive(args) -> int:
         raise PerceptionError(f"slot {sid}: no view gave a trustworthy estimate: " + " | ".join(look.refusals[-3:]))
     assert frame is not None and look.view is not None, "look_at_slot estimates only from a view's frame"
     save_capture(out, name, frame, est.mask)
-    overlay = draw_overlay(frame, T_base_cam, est.prompt_uv, est.mask, est.T_base_slot,
-                           text=f"slot {sid}: quality {est.quality:.2f}, view {look.view.distance_m:.2f} m")
+    overlay = draw_overlay(
+        frame,
+        T_base_cam,
+        est.prompt_uv,
+        est.mask,
+        est.T_base_slot,
+        text=f"slot {sid}: quality {est.quality:.2f}, view {look.view.distance_m:.2f} m",
+    )
     save_overlay(out, name, overlay)
-    doc: dict[str, Any] = {"slot": list(sid), "pose": pose_to_json(est.T_base_slot),
-                           "position_sigma_m": est.position_sigma_m, "axis_sigma_rad": est.axis_sigma_rad,
-                           "quality": est.quality, "files": str(out / f"{name}_*.png")}
+    doc: dict[str, Any] = {
+        "slot": list(sid),
+        "pose": pose_to_json(est.T_base_slot),
+        "position_sigma_m": est.position_sigma_m,
+        "axis_sigma_rad": est.axis_sigma_rad,
+        "quality": est.quality,
+        "files": str(out / f"{name}_*.png"),
+    }
     if args.json:
         print_json(doc)
     else:
         p = np.round(doc["pose"]["position"], 4).tolist()
-        print(f"slot {sid}: position {p} m, axis {np.round(est.T_base_slot.rotation[:, 2], 4).tolist()}, "
-              f"sigma {est.position_sigma_m * 1e3:.2f} mm / {np.degrees(est.axis_sigma_rad):.2f} deg, "
-              f"quality {est.quality:.2f}; pictures in {out}/{name}_*.png")
+        print(
+            f"slot {sid}: position {p} m, axis {np.round(est.T_base_slot.rotation[:, 2], 4).tolist()}, "
+            f"sigma {est.position_sigma_m * 1e3:.2f} mm / {np.degrees(est.axis_sigma_rad):.2f} deg, "
+            f"quality {est.quality:.2f}; pictures in {out}/{name}_*.png"
+        )
     return 0
 
 
@@ -295,30 +338,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, help="configuration TOML (default: config/cvfd.toml)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    s = sub.add_parser("sim", help="the daemon on the simulated workstation, a conveyor over Zenoh (the main job)",
-                       description="Starts the daemon on the simulated workstation and a simulated conveyor that "
-                       "talks to it over Zenoh. The simulated farmer teaches both tasks (if the store has no "
-                       "demonstrations), the daemon transplants every reachable slot of a panel, the plants grow, the "
-                       "panel comes back and the daemon harvests them. Prints a row per task as it goes, then a "
-                       "per-slot table (estimated vs. true slot pose, plan and motion time, outcome and the judge's "
-                       "verdict) and a summary; exits 1 if anything failed unexpectedly.")
+    s = sub.add_parser(
+        "sim",
+        help="the daemon on the simulated workstation, a conveyor over Zenoh (the main job)",
+        description="Starts the daemon on the simulated workstation and a simulated conveyor that "
+        "talks to it over Zenoh. The simulated farmer teaches both tasks (if the store has no "
+        "demonstrations), the daemon transplants every reachable slot of a panel, the plants grow, the "
+        "panel comes back and the daemon harvests them. Prints a row per task as it goes, then a "
+        "per-slot table (estimated vs. true slot pose, plan and motion time, outcome and the judge's "
+        "verdict) and a summary; exits 1 if anything failed unexpectedly.",
+    )
     s.add_argument("--out", default="out/sim", help="output folder: store, demonstrations, captures, summary.json")
     s.add_argument("--slots", type=int, default=0, help="at most this many slots per job (default: all)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--keep-store", action="store_true",
-                   help="keep the store of the last run (its demonstrations are reused; default: start afresh)")
-    s.add_argument("--real-time-factor", type=float, default=0.0,
-                   help="pace the simulated arm to the wall clock (1.0: real speed; default 0: as fast as possible)")
-    s.add_argument("--panel", metavar="FILE", default=None,
-                   help="panel spec file the conveyor brings (default: the config's hal.sim_panel_spec, else "
-                   "config/panels/default.toml); the daemon reads it from the file's folder, by the file's name")
+    s.add_argument(
+        "--keep-store",
+        action="store_true",
+        help="keep the store of the last run (its demonstrations are reused; default: start afresh)",
+    )
+    s.add_argument(
+        "--real-time-factor",
+        type=float,
+        default=0.0,
+        help="pace the simulated arm to the wall clock (1.0: real speed; default 0: as fast as possible)",
+    )
+    s.add_argument(
+        "--panel",
+        metavar="FILE",
+        default=None,
+        help="panel spec file the conveyor brings (default: the config's hal.sim_panel_spec, else "
+        "config/panels/default.toml); the daemon reads it from the file's folder, by the file's name",
+    )
     s.set_defaults(func=cmd_sim)
 
     d = sub.add_parser("demo", help="import, inspect, segment, transfer and plot demonstrations")
     dsub = d.add_subparsers(dest="demo_command", required=True, metavar="ACTION")
-    di = dsub.add_parser("import", help="make a demonstration file from CSV",
-                         description="CSV of joints: t,q1..q7[,width] (s, rad, m). CSV of poses: "
-                         "t,x,y,z,qx,qy,qz,qw (s, m, unit quaternion), e.g. from a motion tracker.")
+    di = dsub.add_parser(
+        "import",
+        help="make a demonstration file from CSV",
+        description="CSV of joints: t,q1..q7[,width] (s, rad, m). CSV of poses: "
+        "t,x,y,z,qx,qy,qz,qw (s, m, unit quaternion), e.g. from a motion tracker.",
+    )
     src = di.add_mutually_exclusive_group(required=True)
     src.add_argument("--joints", type=Path, help="CSV of joint samples")
     src.add_argument("--poses", type=Path, help="CSV of TCP poses")
@@ -347,9 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("-o", "--output", type=Path, required=True)
     dm.set_defaults(func=cmd_demo_simulate)
 
-    pl = sub.add_parser("plan", help="joint trajectory for a new task instance, checked at 1 kHz",
-                        description="Transfer the demonstration to the new object poses, follow each screw "
-                        "with ScLERP-RMRC, time-scale with ruckig and check every limit at 1 kHz.")
+    pl = sub.add_parser(
+        "plan",
+        help="joint trajectory for a new task instance, checked at 1 kHz",
+        description="Transfer the demonstration to the new object poses, follow each screw "
+        "with ScLERP-RMRC, time-scale with ruckig and check every limit at 1 kHz.",
+    )
     pl.add_argument("demo", type=Path)
     pl.add_argument("--objects", type=Path, required=True, help="task instance JSON of the new instance")
     pl.add_argument("--q-start", help="start joint angles, 7 comma-separated values in rad (default: ready pose)")
@@ -367,9 +430,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_bench_command(sub)
 
-    pc = sub.add_parser("perceive", help="look at a slot and estimate its pose (simulated workstation)",
-                        description="Moves the wrist camera to the slot's view pose, takes one RGB-D image, "
-                        "estimates the slot pose and writes colour, depth (16-bit mm), mask and overlay PNGs.")
+    pc = sub.add_parser(
+        "perceive",
+        help="look at a slot and estimate its pose (simulated workstation)",
+        description="Moves the wrist camera to the slot's view pose, takes one RGB-D image, "
+        "estimates the slot pose and writes colour, depth (16-bit mm), mask and overlay PNGs.",
+    )
     pc.add_argument("--slot", default="1,2", help="TUBE,SLOT (default 1,2)")
     pc.add_argument("--seed", type=int, default=0, help="the simulated panel arrival")
     pc.add_argument("--view-distance", type=float, default=None, help="camera to slot mouth (m; default: config)")
@@ -379,8 +445,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from cvfd.cli.doctor import cmd_doctor
 
-    dr = sub.add_parser("doctor", help="what this machine lacks for the configured cell: packages, real-time "
-                        "kernel, robot, camera, store, bus (exit 1 if something fails)")
+    dr = sub.add_parser(
+        "doctor",
+        help="what this machine lacks for the configured cell: packages, real-time "
+        "kernel, robot, camera, store, bus (exit 1 if something fails)",
+    )
     dr.add_argument("--config", type=Path, default=argparse.SUPPRESS, help="configuration TOML (as cvfd --config)")
     dr.add_argument("--json", action="store_true", help="machine-readable report")
     dr.set_defaults(func=cmd_doctor)

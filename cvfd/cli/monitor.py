@@ -48,8 +48,17 @@ from typing import Any, Callable, Sequence, TextIO
 import zenoh
 
 from cvfd.bus.transport import BusConfig, BusError, MODES, zenoh_config
-from cvfd.cli.monitor_view import (CLEAR_SCREEN, MAX_TEXT, Health, Row, StatusBoard, _seconds, display_width,
-                                   format_duration, render)
+from cvfd.cli.monitor_view import (
+    CLEAR_SCREEN,
+    MAX_TEXT,
+    Health,
+    Row,
+    StatusBoard,
+    _seconds,
+    display_width,
+    format_duration,
+    render,
+)
 from cvfd.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -74,8 +83,9 @@ def _zenoh_message(e: Exception) -> str:
 
 def _normalize_key(key: Any) -> str:
     if not isinstance(key, str) or not key.strip():
-        raise ConfigError(f"monitor key: expected a prefix such as 'cvf/site0/ws0' or a pattern such as "
-                          f"'cvf/**', got {key!r}")
+        raise ConfigError(
+            f"monitor key: expected a prefix such as 'cvf/site0/ws0' or a pattern such as 'cvf/**', got {key!r}"
+        )
     k = key.strip()
     for suffix in ("/" + STATUS, "/" + ALIVE):  # 'cvf/site0/ws0/status' means the workstation
         if k.endswith(suffix) and len(k) > len(suffix):
@@ -83,8 +93,10 @@ def _normalize_key(key: Any) -> str:
     try:
         zenoh.KeyExpr(k)
     except zenoh.ZError as e:
-        raise ConfigError(f"monitor key {key!r}: not a valid zenoh key expression ({_zenoh_message(e)}); "
-                          f"use e.g. 'cvf/**' (all), 'cvf/site0/*' (one site) or 'cvf/site0/ws0'") from None
+        raise ConfigError(
+            f"monitor key {key!r}: not a valid zenoh key expression ({_zenoh_message(e)}); "
+            f"use e.g. 'cvf/**' (all), 'cvf/site0/*' (one site) or 'cvf/site0/ws0'"
+        ) from None
     return k
 
 
@@ -93,19 +105,21 @@ def _check_endpoint(endpoint: Any) -> str:
         raise ConfigError(f"monitor endpoint: expected a string such as '{DEFAULT_ENDPOINT}', got {endpoint!r}")
     m = _ENDPOINT.match(endpoint.strip())
     if m is None:
-        raise ConfigError(f"monitor endpoint {endpoint!r}: expected <protocol>/<address>, "
-                          f"e.g. '{DEFAULT_ENDPOINT}' or 'tls/router.farm:7447'")
+        raise ConfigError(
+            f"monitor endpoint {endpoint!r}: expected <protocol>/<address>, "
+            f"e.g. '{DEFAULT_ENDPOINT}' or 'tls/router.farm:7447'"
+        )
     proto, addr = m["proto"], m["addr"]
     if proto not in _PROTOCOLS:
-        raise ConfigError(f"monitor endpoint {endpoint!r}: unknown protocol {proto!r} "
-                          f"(one of {', '.join(_PROTOCOLS)})")
+        raise ConfigError(f"monitor endpoint {endpoint!r}: unknown protocol {proto!r} (one of {', '.join(_PROTOCOLS)})")
     if proto in _HOST_PORT_PROTOCOLS:
         hp = _HOST_PORT.match(addr)
         if hp is None or not 1 <= int(hp["port"]) <= 65535:
-            raise ConfigError(f"monitor endpoint {endpoint!r}: expected {proto}/<host>:<port> with a port "
-                              f"in 1..65535, e.g. '{proto}/127.0.0.1:7447'")
+            raise ConfigError(
+                f"monitor endpoint {endpoint!r}: expected {proto}/<host>:<port> with a port "
+                f"in 1..65535, e.g. '{proto}/127.0.0.1:7447'"
+            )
     return endpoint.strip()
-
 
 
 def _drop_included(keys: Sequence[str]) -> tuple[str, ...]:
@@ -145,8 +159,10 @@ class MonitorConfig:
     def __post_init__(self) -> None:
         self.keys  # noqa: B018 - validates
         if isinstance(self.connect, str) or not isinstance(self.connect, (list, tuple)) or not self.connect:
-            raise ConfigError(f"monitor connect: expected a non-empty list of endpoints such as "
-                              f"['{DEFAULT_ENDPOINT}'], got {self.connect!r}")
+            raise ConfigError(
+                f"monitor connect: expected a non-empty list of endpoints such as "
+                f"['{DEFAULT_ENDPOINT}'], got {self.connect!r}"
+            )
         for e in self.connect:
             _check_endpoint(e)
         _seconds("stale_after_s", self.stale_after_s, 0.01, 86400)
@@ -160,8 +176,9 @@ class MonitorConfig:
         """The validated key expressions of the watched prefixes (no duplicates)."""
         raw = [self.key_expr] if isinstance(self.key_expr, str) else self.key_expr
         if not isinstance(raw, (list, tuple)) or not raw:
-            raise ConfigError(f"monitor key: expected a key expression or a non-empty list of them, "
-                              f"got {self.key_expr!r}")
+            raise ConfigError(
+                f"monitor key: expected a key expression or a non-empty list of them, got {self.key_expr!r}"
+            )
         return _drop_included([_normalize_key(k) for k in raw])
 
     @property
@@ -171,8 +188,15 @@ class MonitorConfig:
     def bus_config(self) -> BusConfig:
         """The client-side :class:`BusConfig` (listen nowhere, connect to ``connect``) whose
         :func:`zenoh_config` the monitor's session uses; the prefix is unused."""
-        return BusConfig(prefix="cvf/monitor", mode=self.mode, listen=[], connect=list(self.endpoints),
-                         tls_root_ca=self.tls_root_ca, tls_cert=self.tls_cert, tls_key=self.tls_key)
+        return BusConfig(
+            prefix="cvf/monitor",
+            mode=self.mode,
+            listen=[],
+            connect=list(self.endpoints),
+            tls_root_ca=self.tls_root_ca,
+            tls_cert=self.tls_cert,
+            tls_key=self.tls_key,
+        )
 
     def describe(self) -> str:
         return f"{', '.join(self.keys)} via {', '.join(self.endpoints)}"
@@ -203,8 +227,9 @@ class Monitor:
     Raises :class:`cvfd.bus.transport.BusError` when the session cannot be opened and
     :class:`ConfigError` for an unusable zenoh configuration."""
 
-    def __init__(self, config: MonitorConfig, board: StatusBoard | None = None, *,
-                 clock: Callable[[], float] = time.time):
+    def __init__(
+        self, config: MonitorConfig, board: StatusBoard | None = None, *, clock: Callable[[], float] = time.time
+    ):
         self.config = config
         self.board = board if board is not None else StatusBoard(config.stale_after_s)
         self._clock = clock
@@ -217,16 +242,16 @@ class Monitor:
         try:
             self._session = zenoh.open(zconf)
         except zenoh.ZError as e:
-            raise BusError(f"monitor: cannot open the zenoh session (connect {list(config.endpoints)}): "
-                           f"{_zenoh_message(e)}") from None
+            raise BusError(
+                f"monitor: cannot open the zenoh session (connect {list(config.endpoints)}): {_zenoh_message(e)}"
+            ) from None
         self._worker = threading.Thread(target=self._fetch_loop, name="cvfd-monitor-fetch", daemon=True)
         try:
             self._worker.start()
             s = self._session
             for key in config.keys:
                 self._declared.append(s.declare_subscriber(f"{key}/{STATUS}", self._on_status))
-                self._declared.append(s.liveliness().declare_subscriber(f"{key}/{ALIVE}", self._on_alive,
-                                                                        history=True))
+                self._declared.append(s.liveliness().declare_subscriber(f"{key}/{ALIVE}", self._on_alive, history=True))
             for key in config.keys:
                 if not _is_wild(key):
                     self.fetch(key)
@@ -339,10 +364,18 @@ def _isatty(stream: Any) -> bool:
         return False
 
 
-def run_monitor(config: MonitorConfig, once: bool = False, interval_s: float = 1.0,
-                out: TextIO | None = None, max_iterations: int | None = None, *,
-                color: bool | None = None, width: int | None = None, err: TextIO | None = None,
-                monitor_factory: Callable[[MonitorConfig], Monitor] = Monitor) -> int:
+def run_monitor(
+    config: MonitorConfig,
+    once: bool = False,
+    interval_s: float = 1.0,
+    out: TextIO | None = None,
+    max_iterations: int | None = None,
+    *,
+    color: bool | None = None,
+    width: int | None = None,
+    err: TextIO | None = None,
+    monitor_factory: Callable[[MonitorConfig], Monitor] = Monitor,
+) -> int:
     """Show the workstations of ``config`` on ``out`` (default stdout).
 
     ``once``: gather for ``min(1.0, stale_after_s)`` seconds, print one table, return 0,
@@ -355,8 +388,9 @@ def run_monitor(config: MonitorConfig, once: bool = False, interval_s: float = 1
     out = sys.stdout if out is None else out
     err = sys.stderr if err is None else err
     interval_s = _seconds("interval", interval_s, 0.05, 3600)
-    if max_iterations is not None and (isinstance(max_iterations, bool) or not isinstance(max_iterations, int)
-                                       or max_iterations < 1):
+    if max_iterations is not None and (
+        isinstance(max_iterations, bool) or not isinstance(max_iterations, int) or max_iterations < 1
+    ):
         raise ConfigError(f"monitor max_iterations: expected a positive integer, got {max_iterations!r}")
     tty = _isatty(out)
     color = tty if color is None else bool(color)
@@ -369,8 +403,9 @@ def run_monitor(config: MonitorConfig, once: bool = False, interval_s: float = 1
         board = monitor.board
 
         def draw() -> str:
-            return render(board.rows(time.time()), time.time(), width, color=color,
-                          ignored=board.ignored, source=source)
+            return render(
+                board.rows(time.time()), time.time(), width, color=color, ignored=board.ignored, source=source
+            )
 
         if once:
             gather = min(1.0, config.stale_after_s)
@@ -378,10 +413,12 @@ def run_monitor(config: MonitorConfig, once: bool = False, interval_s: float = 1
             out.write(draw() + "\n")
             out.flush()
             if len(board) == 0:
-                err.write(f"cvfd monitor: no workstation seen on {', '.join(config.keys)} (no status, no "
-                          f"liveliness token) via {', '.join(config.endpoints)} within {gather:.1f} s; "
-                          f"is a daemon running, and does --connect name its zenoh listen endpoint "
-                          f"(or the router)?\n")
+                err.write(
+                    f"cvfd monitor: no workstation seen on {', '.join(config.keys)} (no status, no "
+                    f"liveliness token) via {', '.join(config.endpoints)} within {gather:.1f} s; "
+                    f"is a daemon running, and does --connect name its zenoh listen endpoint "
+                    f"(or the router)?\n"
+                )
                 err.flush()
                 return 1
             return 0
@@ -404,18 +441,36 @@ def run_monitor(config: MonitorConfig, once: bool = False, interval_s: float = 1
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the ``cvfd monitor`` options to ``parser``."""
-    parser.add_argument("--connect", metavar="ENDPOINT", action="append", default=None,
-                        help=f"zenoh endpoint of a daemon or router, repeatable (default: {DEFAULT_ENDPOINT})")
-    parser.add_argument("--key", metavar="PREFIX_OR_PATTERN", action="append", default=None,
-                        help=f"workstation prefix (cvf/site0/ws0) or pattern (cvf/site0/*), repeatable "
-                             f"(default: {DEFAULT_KEY}, every workstation)")
+    parser.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=None,
+        help=f"zenoh endpoint of a daemon or router, repeatable (default: {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument(
+        "--key",
+        metavar="PREFIX_OR_PATTERN",
+        action="append",
+        default=None,
+        help=f"workstation prefix (cvf/site0/ws0) or pattern (cvf/site0/*), repeatable "
+        f"(default: {DEFAULT_KEY}, every workstation)",
+    )
     parser.add_argument("--once", action="store_true", help="print one table and exit (1: none seen)")
-    parser.add_argument("--interval", metavar="S", type=float, default=1.0,
-                        help="seconds between redraws (default: 1)")
-    parser.add_argument("--stale-after", metavar="S", type=float, default=5.0,
-                        help="show a workstation SILENT after this many seconds without status (default: 5)")
-    parser.add_argument("--color", choices=("auto", "always", "never"), default="auto",
-                        help="ANSI colours (default: auto, only on a terminal)")
+    parser.add_argument("--interval", metavar="S", type=float, default=1.0, help="seconds between redraws (default: 1)")
+    parser.add_argument(
+        "--stale-after",
+        metavar="S",
+        type=float,
+        default=5.0,
+        help="show a workstation SILENT after this many seconds without status (default: 5)",
+    )
+    parser.add_argument(
+        "--color",
+        choices=("auto", "always", "never"),
+        default="auto",
+        help="ANSI colours (default: auto, only on a terminal)",
+    )
     parser.add_argument("--tls-root-ca", metavar="FILE", help="CA certificate of the farm (tls/ endpoints)")
     parser.add_argument("--tls-cert", metavar="FILE", help="this watcher's certificate (mutual TLS, e.g. CN farmer)")
     parser.add_argument("--tls-key", metavar="FILE", help="its private key")
@@ -424,10 +479,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> MonitorConfig:
     """The :class:`MonitorConfig` the parsed options ask for."""
     keys = getattr(args, "key", None) or [DEFAULT_KEY]
-    return MonitorConfig(key_expr=list(keys), connect=list(getattr(args, "connect", None) or [DEFAULT_ENDPOINT]),
-                         stale_after_s=getattr(args, "stale_after", 5.0),
-                         tls_root_ca=getattr(args, "tls_root_ca", None), tls_cert=getattr(args, "tls_cert", None),
-                         tls_key=getattr(args, "tls_key", None))
+    return MonitorConfig(
+        key_expr=list(keys),
+        connect=list(getattr(args, "connect", None) or [DEFAULT_ENDPOINT]),
+        stale_after_s=getattr(args, "stale_after", 5.0),
+        tls_root_ca=getattr(args, "tls_root_ca", None),
+        tls_cert=getattr(args, "tls_cert", None),
+        tls_key=getattr(args, "tls_key", None),
+    )
 
 
 def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
@@ -435,11 +494,29 @@ def main(args: argparse.Namespace, out: TextIO | None = None) -> int:
     :class:`cvfd.bus.transport.BusError` when zenoh cannot be opened."""
     config = config_from_args(args)
     color = {"always": True, "never": False}.get(getattr(args, "color", "auto"))
-    return run_monitor(config, once=bool(getattr(args, "once", False)),
-                       interval_s=getattr(args, "interval", 1.0), out=out, color=color)
+    return run_monitor(
+        config, once=bool(getattr(args, "once", False)), interval_s=getattr(args, "interval", 1.0), out=out, color=color
+    )
 
 
 #: The public names, as before the split (the view's re-exported).
-__all__ = ["DEFAULT_KEY", "DEFAULT_ENDPOINT", "STATUS", "ALIVE", "MAX_TEXT", "MonitorConfig", "Health", "Row",
-           "StatusBoard", "CLEAR_SCREEN", "display_width", "format_duration", "render", "Monitor", "run_monitor",
-           "add_arguments", "config_from_args", "main"]
+__all__ = [
+    "DEFAULT_KEY",
+    "DEFAULT_ENDPOINT",
+    "STATUS",
+    "ALIVE",
+    "MAX_TEXT",
+    "MonitorConfig",
+    "Health",
+    "Row",
+    "StatusBoard",
+    "CLEAR_SCREEN",
+    "display_width",
+    "format_duration",
+    "render",
+    "Monitor",
+    "run_monitor",
+    "add_arguments",
+    "config_from_args",
+    "main",
+]

@@ -210,15 +210,13 @@ class StatusBoard:
         with self._lock:
             self._ignored += 1
 
-    def update(self, prefix: str, status: Any, received_at: float, *,
-               requested_at: float | None = None) -> bool:
+    def update(self, prefix: str, status: Any, received_at: float, *, requested_at: float | None = None) -> bool:
         """Record ``status`` (a dict) for workstation ``prefix``, received at
         ``received_at``. Anything but a dict is counted in :attr:`ignored` and ignored.
         ``requested_at``: for an answer to a get sent at that time; it is dropped when a
         status arrived since (a get answer must not replace a newer publication).
         Returns whether the status was recorded."""
-        if not isinstance(prefix, str) or not prefix or not isinstance(status, dict) \
-                or _num(received_at) is None:
+        if not isinstance(prefix, str) or not prefix or not isinstance(status, dict) or _num(received_at) is None:
             self.count_ignored()
             return False
         with self._lock:
@@ -229,8 +227,9 @@ class StatusBoard:
             e.received_at = received_at
             return True
 
-    def update_payload(self, prefix: str, payload: bytes, received_at: float, *,
-                       requested_at: float | None = None) -> bool:
+    def update_payload(
+        self, prefix: str, payload: bytes, received_at: float, *, requested_at: float | None = None
+    ) -> bool:
         """:meth:`update` from raw bytes; bytes that are not UTF-8 JSON are counted and ignored."""
         try:
             status = json.loads(bytes(payload))
@@ -264,8 +263,9 @@ class StatusBoard:
         has = e.status is not None
         age = None if e.received_at is None else max(now - e.received_at, 0.0)
         state = _text(st, "state") if has else "?"
-        gone = e.alive is False and (e.received_at is None or e.alive_changed_at is None
-                                     or e.received_at <= e.alive_changed_at)
+        gone = e.alive is False and (
+            e.received_at is None or e.alive_changed_at is None or e.received_at <= e.alive_changed_at
+        )
         alerts = _alerts(st)
         if gone:
             health = Health.GONE
@@ -295,15 +295,20 @@ class StatusBoard:
             pause_pending=st.get("pause_pending") is True,
             age_s=age,
             alive=e.alive,
-            gone_for_s=(max(now - e.alive_changed_at, 0.0) if e.alive is False and e.alive_changed_at is not None
-                        else None),
+            gone_for_s=(
+                max(now - e.alive_changed_at, 0.0) if e.alive is False and e.alive_changed_at is not None else None
+            ),
         )
 
 
 # --- view -----------------------------------------------------------------------------
 _COLOURS = {
-    Health.OK: "\x1b[32m", Health.WAITING: "\x1b[36m", Health.SILENT: "\x1b[33m",
-    Health.GONE: "\x1b[31m", Health.FAULT: "\x1b[1;31m", Health.ESTOP: "\x1b[1;41;37m",
+    Health.OK: "\x1b[32m",
+    Health.WAITING: "\x1b[36m",
+    Health.SILENT: "\x1b[33m",
+    Health.GONE: "\x1b[31m",
+    Health.FAULT: "\x1b[1;31m",
+    Health.ESTOP: "\x1b[1;41;37m",
     Health.ALERT: "\x1b[35m",
 }
 _RESET = "\x1b[0m"
@@ -354,14 +359,29 @@ def format_duration(seconds: float | None) -> str:
 
 
 # (title, width); the workstation column is sized to the prefixes
-_COLUMNS = (("HEALTH", 7), ("WORKSTATION", 0), ("STATE", 14), ("PANEL", 8), ("JOB", 10), ("SLOT", 7),
-            ("PROGRESS", 16), ("IN STATE", 8))
+_COLUMNS = (
+    ("HEALTH", 7),
+    ("WORKSTATION", 0),
+    ("STATE", 14),
+    ("PANEL", 8),
+    ("JOB", 10),
+    ("SLOT", 7),
+    ("PROGRESS", 16),
+    ("IN STATE", 8),
+)
 _WS_MIN, _WS_MAX = 11, 22
 _INDENT = " " * 8
 
 
-def render(rows: Sequence[Row], now: float, width: int = 100, *, color: bool = False,
-           ignored: int = 0, source: str | None = None) -> str:
+def render(
+    rows: Sequence[Row],
+    now: float,
+    width: int = 100,
+    *,
+    color: bool = False,
+    ignored: int = 0,
+    source: str | None = None,
+) -> str:
     """The rows as a plain-text table, every line at most ``width`` columns (long texts
     end in …). ``color``: ANSI colours on the health column (escape codes do not count
     towards the width). ``ignored``: unreadable payloads to mention; ``source``: what
@@ -392,15 +412,28 @@ def render(rows: Sequence[Row], now: float, width: int = 100, *, color: bool = F
         parts = [_fit(c, w) for c, w in zip(cells, widths)]
         text = _fit(" ".join(parts).rstrip(), width, pad=False)
         if color and health is not None and text.startswith(parts[0]):
-            text = _COLOURS[health] + parts[0] + _RESET + text[len(parts[0]):]
+            text = _COLOURS[health] + parts[0] + _RESET + text[len(parts[0]) :]
         return text
 
     lines.append(line([t for t, _ in _COLUMNS]))
     if not rows:
         lines.append("(no workstation seen yet)")
     for r in rows:
-        lines.append(line([r.health.value, r.prefix, r.state, r.panel, r.job, r.slot, r.progress,
-                           format_duration(r.time_in_state_s)], r.health))
+        lines.append(
+            line(
+                [
+                    r.health.value,
+                    r.prefix,
+                    r.state,
+                    r.panel,
+                    r.job,
+                    r.slot,
+                    r.progress,
+                    format_duration(r.time_in_state_s),
+                ],
+                r.health,
+            )
+        )
         notes = []
         if r.health is Health.GONE:
             notes.append(f"liveliness token dropped {format_duration(r.gone_for_s)} ago")

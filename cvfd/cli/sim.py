@@ -62,12 +62,16 @@ def _row_text(j) -> str:
     err = "   -    " if j.slot_error_m is None else f"{j.slot_error_m * 1e3:5.2f} mm"
     verdict = e.get("verdict") or ""
     daemon = (verdict or "ok") if e["succeeded"] else f"{verdict}: {e['reason']}"[:38]
-    return (f"  {e['kind']:<10} {e['slot'][0]},{e['slot'][1]:<3} {err} {m.get('planning_s', 0) * 1e3:7.1f} "
-            f"{m.get('motion_s', 0):7.2f} {m.get('cycle_s', 0):7.2f}  {daemon:<38} {j.verdict.reason[:40]}")
+    return (
+        f"  {e['kind']:<10} {e['slot'][0]},{e['slot'][1]:<3} {err} {m.get('planning_s', 0) * 1e3:7.1f} "
+        f"{m.get('motion_s', 0):7.2f} {m.get('cycle_s', 0):7.2f}  {daemon:<38} {j.verdict.reason[:40]}"
+    )
 
 
-HEADER = (f"  {'task':<10} {'slot':<5} {'slot err':>8} {'plan ms':>7} {'motion s':>7} {'cycle s':>7}  "
-          f"{'daemon says':<38} judge (ground truth)")
+HEADER = (
+    f"  {'task':<10} {'slot':<5} {'slot err':>8} {'plan ms':>7} {'motion s':>7} {'cycle s':>7}  "
+    f"{'daemon says':<38} judge (ground truth)"
+)
 
 
 def _teach_slot(spec) -> tuple[int, int]:
@@ -92,15 +96,27 @@ def _panel_spec(config: CvfdConfig, panel: Path | None) -> tuple[CvfdConfig, str
     path = Path(given).resolve()
     load_panel_spec(path)  # a missing or bad file: ConfigError naming it, before anything starts
     if not SPEC_NAME.fullmatch(path.stem):
-        raise ConfigError(f"panel spec file {path}: the conveyor announces a panel by its file name, which must be "
-                          f"1-64 of [A-Za-z0-9._-]; rename the file (e.g. {path.stem[:64]!r} without other characters)")
-    config = replace(config, hal=replace(config.hal, sim_panel_spec=str(path)),
-                     daemon=replace(config.daemon, panels_dir=str(path.parent)))
+        raise ConfigError(
+            f"panel spec file {path}: the conveyor announces a panel by its file name, which must be "
+            f"1-64 of [A-Za-z0-9._-]; rename the file (e.g. {path.stem[:64]!r} without other characters)"
+        )
+    config = replace(
+        config,
+        hal=replace(config.hal, sim_panel_spec=str(path)),
+        daemon=replace(config.daemon, panels_dir=str(path.parent)),
+    )
     return config, path.stem
 
 
-def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max_slots: int = 0,
-            keep_store: bool = False, real_time_factor: float = 0.0, panel: Path | None = None) -> int:
+def run_sim(
+    out_dir: Path,
+    seed: int = 0,
+    config: CvfdConfig = CvfdConfig(),
+    max_slots: int = 0,
+    keep_store: bool = False,
+    real_time_factor: float = 0.0,
+    panel: Path | None = None,
+) -> int:
     """``panel``: a panel spec file for the world and the daemon (None: the config's
     ``hal.sim_panel_spec``, else the default panel)."""
     from cvfd.bus.transport import BusConfig
@@ -120,7 +136,8 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
         config,
         hal=replace(config.hal, sim_seed=seed, sim_real_time_factor=real_time_factor),
         daemon=replace(config.daemon, store_path=str(out_dir / "cvfd.sqlite"), data_dir=str(out_dir)),
-        zenoh=BusConfig(prefix="cvf/sim/ws0", listen=[endpoint], heartbeat_s=1.0))
+        zenoh=BusConfig(prefix="cvf/sim/ws0", listen=[endpoint], heartbeat_s=1.0),
+    )
     t0 = time.perf_counter()
     ws = build_workstation(config)
     session = ws.devices.sim  # ground truth: the conveyor, the farmer and the judge only
@@ -133,14 +150,18 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
     summary: dict = {"seed": seed, "panel": PANEL, "spec": spec_name, "jobs": {}}
     try:
         conveyor.wait_daemon()
-        print(f"cvfd sim: daemon up on {endpoint} (prefix cvf/sim/ws0), store {out_dir / 'cvfd.sqlite'}; "
-              f"panel {PANEL} of spec {spec_name!r}, {len(session.workcell.slot_ids())} slots")
+        print(
+            f"cvfd sim: daemon up on {endpoint} (prefix cvf/sim/ws0), store {out_dir / 'cvfd.sqlite'}; "
+            f"panel {PANEL} of spec {spec_name!r}, {len(session.workcell.slot_ids())} slots"
+        )
         print(HEADER)
         slots = _slots(session, max_slots, teach_slot)
         if ws.store.active_demonstration("transplant") is None:
             saved = conveyor.teach("transplant", PANEL, spec_name, teach_slot)
-            print(f"  farmer taught a transplant on slot {teach_slot}: {saved['duration_s']:.1f} s, "
-                  f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}")
+            print(
+                f"  farmer taught a transplant on slot {teach_slot}: {saved['duration_s']:.1f} s, "
+                f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}"
+            )
         summary["jobs"]["transplant"] = _job(conveyor, "transplant", slots, spec_name)
         n_plants = conveyor.grow(1.0)
         conveyor.redock()
@@ -152,8 +173,10 @@ def run_sim(out_dir: Path, seed: int = 0, config: CvfdConfig = CvfdConfig(), max
                 return 1
             teach_slot = teach_slot if teach_slot in planted else planted[0]
             saved = conveyor.teach("harvest", PANEL, spec_name, teach_slot)
-            print(f"  farmer taught a harvest on slot {teach_slot}: {saved['duration_s']:.1f} s, "
-                  f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}")
+            print(
+                f"  farmer taught a harvest on slot {teach_slot}: {saved['duration_s']:.1f} s, "
+                f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}"
+            )
         summary["jobs"]["harvest"] = _job(conveyor, "harvest", "all", spec_name)
     finally:
         ws.wait_until_settled()  # the arm's last way back to ready
@@ -178,10 +201,13 @@ def _job(conveyor, kind: str, slots, spec: str = SPEC) -> dict:
         status = _settled_status(conveyor)
         if status.get("state") == "fault":
             taken = conveyor.operator_frees_arm()
-            out["operator_interventions"].append({"slot": done["interrupted"], "reason": status.get("last_error"),
-                                                  "taken_away": taken})
-            print(f"  ... operator freed the arm after slot {done['interrupted']} (took away {taken or 'nothing'}); "
-                  f"the conveyor brings panel {PANEL} again for the {len(done['not_started'])} slots left")
+            out["operator_interventions"].append(
+                {"slot": done["interrupted"], "reason": status.get("last_error"), "taken_away": taken}
+            )
+            print(
+                f"  ... operator freed the arm after slot {done['interrupted']} (took away {taken or 'nothing'}); "
+                f"the conveyor brings panel {PANEL} again for the {len(done['not_started'])} slots left"
+            )
         slots = [[int(v) for v in k.split(",")] for k in done["not_started"]]
     return out
 
@@ -239,16 +265,21 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
         print(line)
         verdicts = Counter(j.event.get("verdict") or "none" for j in mine)
         if verdicts:
-            print("    observed: " + ", ".join(f"{n} {v}" for v, n in verdicts.most_common())
-                  + f"; daemon vs judge: {sum(j.agrees for j in mine)} agree, "
-                  f"{sum(j.event['succeeded'] and not j.verdict.success for j in mine)} silent failure(s), "
-                  f"{sum(not j.event['succeeded'] and j.verdict.success for j in mine)} false alarm(s)")
+            print(
+                "    observed: "
+                + ", ".join(f"{n} {v}" for v, n in verdicts.most_common())
+                + f"; daemon vs judge: {sum(j.agrees for j in mine)} agree, "
+                f"{sum(j.event['succeeded'] and not j.verdict.success for j in mine)} silent failure(s), "
+                f"{sum(not j.event['succeeded'] and j.verdict.success for j in mine)} false alarm(s)"
+            )
         for j in mine:
             # Any task not seen to succeed, whatever the judge says, and any the judge failed.
             if not j.event["succeeded"] or not j.verdict.success:
-                unexpected.append(f"{kind} slot {j.event['slot']}: daemon "
-                                  f"{'ok' if j.event['succeeded'] else 'failed'} ({j.event.get('verdict')}), "
-                                  f"judge: {j.verdict.reason}")
+                unexpected.append(
+                    f"{kind} slot {j.event['slot']}: daemon "
+                    f"{'ok' if j.event['succeeded'] else 'failed'} ({j.event.get('verdict')}), "
+                    f"judge: {j.verdict.reason}"
+                )
         for item in summary["jobs"].get(kind, {}).get("operator_interventions", []):
             unexpected.append(f"{kind}: operator had to free the arm after slot {item['slot']}")
         for slot, reason in skipped.items():
@@ -258,10 +289,19 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
         if phases:
             print("    where the time goes (mean per task, s): " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items()))
         summary["jobs"].setdefault(kind, {})["tasks"] = [
-            {"slot": j.event["slot"], "daemon_succeeded": j.event["succeeded"], "daemon_reason": j.event["reason"],
-             "verdict": j.event.get("verdict"), "observation": j.event.get("observation"),
-             "judge": j.verdict.reason, "slot_error_m": j.slot_error_m, "slot_error_rad": j.slot_error_rad,
-             "metrics": j.event["metrics"]} for j in mine]
+            {
+                "slot": j.event["slot"],
+                "daemon_succeeded": j.event["succeeded"],
+                "daemon_reason": j.event["reason"],
+                "verdict": j.event.get("verdict"),
+                "observation": j.event.get("observation"),
+                "judge": j.verdict.reason,
+                "slot_error_m": j.slot_error_m,
+                "slot_error_rad": j.slot_error_rad,
+                "metrics": j.event["metrics"],
+            }
+            for j in mine
+        ]
     print(f"  wall clock {wall_s:.0f} s for {sim_s:.0f} s of simulated robot time")
     summary.update({"wall_s": wall_s, "simulated_s": sim_s, "unexpected": unexpected})
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
@@ -272,6 +312,15 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
 
 
 def _phases(metrics: list[dict]) -> dict[str, float]:
-    keys = ("view_motion_s", "capture_s", "slot_fit_s", "planning_s", "ready_motion_s", "motion_s", "gripper_s",
-            "observe_motion_s", "observe_s")
+    keys = (
+        "view_motion_s",
+        "capture_s",
+        "slot_fit_s",
+        "planning_s",
+        "ready_motion_s",
+        "motion_s",
+        "gripper_s",
+        "observe_motion_s",
+        "observe_s",
+    )
     return {k.removesuffix("_s"): float(np.mean([m.get(k, 0.0) for m in metrics])) for k in keys} if metrics else {}

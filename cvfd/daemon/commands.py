@@ -60,6 +60,7 @@ class WorkstationCommands:
     _attention: dict[tuple[str, str], str]
 
     if TYPE_CHECKING:  # the workstation's own, used here
+
         @property
         def store(self) -> Store: ...
         def spec(self, name: str) -> PanelSpec: ...
@@ -78,8 +79,13 @@ class WorkstationCommands:
         if not self._up.is_set() and name != "status":
             # Nothing else while the store is being recovered: a command that waited for
             # the store here would hold up zenoh's dispatch thread, and an e-stop behind it.
-            raise StateError(f"{name!r}: the daemon is starting up (opening the store, recovering interrupted "
-                             f"tasks); send it again once it is up", self.machine.state, name, ["estop", "status"])
+            raise StateError(
+                f"{name!r}: the daemon is starting up (opening the store, recovering interrupted "
+                f"tasks); send it again once it is up",
+                self.machine.state,
+                name,
+                ["estop", "status"],
+            )
         if name == "status":
             return {"status": self.status()}
         if name == "health":
@@ -102,14 +108,20 @@ class WorkstationCommands:
             return self._reset()
         if name == "recover":
             if self.machine.state != "fault":
-                raise StateError(f"'recover' is for the fault state; the workstation is {self.machine.state!r}",
-                                 self.machine.state, "recover")
+                raise StateError(
+                    f"'recover' is for the fault state; the workstation is {self.machine.state!r}",
+                    self.machine.state,
+                    "recover",
+                )
             self._work.put(("recover",))
             return {"state": "fault", "note": "recovery queued: the robot's errors are cleared and it goes to ready"}
         if name == "tray_refilled":
             if self.machine.state != "idle":
-                raise StateError(f"refill the sapling tray while idle, between panels; the workstation is "
-                                 f"{self.machine.state!r}", self.machine.state, "tray_refilled")
+                raise StateError(
+                    f"refill the sapling tray while idle, between panels; the workstation is {self.machine.state!r}",
+                    self.machine.state,
+                    "tray_refilled",
+                )
             self.tray.refill()
             return {"pods": self.settings.cell.n_pod_cells}
         if name == "teach_start":
@@ -119,11 +131,13 @@ class WorkstationCommands:
         if name == "teach_stop":
             teach = self._teach
             if teach is None or self.machine.state != "teaching":
-                raise StateError(f"no teach session is running (state {self.machine.state!r})",
-                                 self.machine.state, "teach_stop")
+                raise StateError(
+                    f"no teach session is running (state {self.machine.state!r})", self.machine.state, "teach_stop"
+                )
             teach.stop.set()
-            return {"note": "teach session stopping: the demonstration is saved and activated "
-                            "(event demonstration_saved)"}
+            return {
+                "note": "teach session stopping: the demonstration is saved and activated (event demonstration_saved)"
+            }
         raise DataError(f"command {name!r} is not handled by this daemon")
 
     def _taught(self, kind: str) -> tuple[TaughtSkill, ...]:
@@ -131,19 +145,24 @@ class WorkstationCommands:
         with self._store_lock:
             records = self.store.active_demonstrations(kind)
         if not records:
-            raise DataError(f"no active {kind} demonstration: teach one (cvfd teach {kind}) or activate a "
-                            f"registered one (cvfd demo activate ID)")
+            raise DataError(
+                f"no active {kind} demonstration: teach one (cvfd teach {kind}) or activate a "
+                f"registered one (cvfd demo activate ID)"
+            )
         for record in records:
             if record.id not in self._skills:
-                self._skills[record.id] = taught_skill(record.id, read_demonstration(record.path),
-                                                       self.settings.skill)
+                self._skills[record.id] = taught_skill(record.id, read_demonstration(record.path), self.settings.skill)
         return tuple(self._skills[r.id] for r in records)
 
     def _accept_panel(self, args: dict) -> dict:
         panel_id, kind = args["panel_id"], args["job"]
         if self.machine.state != "idle":
-            raise StateError(f"a panel can only arrive while idle; the workstation is {self.machine.state!r}",
-                             self.machine.state, "panel_arrived", self.machine.allowed_triggers())
+            raise StateError(
+                f"a panel can only arrive while idle; the workstation is {self.machine.state!r}",
+                self.machine.state,
+                "panel_arrived",
+                self.machine.allowed_triggers(),
+            )
         spec = self.spec(args["spec"])
         known = set(spec.slot_ids())
         asked = spec.slot_ids() if args["slots"] == "all" else [tuple(s) for s in args["slots"]]
@@ -163,8 +182,11 @@ class WorkstationCommands:
             needed = SLOT_EMPTY if kind == TaskKind.TRANSPLANT else SLOT_PLANTED
             slots, excluded = [], {}
             for sid in asked:
-                ok = self.store.can_transplant(panel_id, sid) if kind == TaskKind.TRANSPLANT else \
-                    self.store.can_harvest(panel_id, sid)
+                ok = (
+                    self.store.can_transplant(panel_id, sid)
+                    if kind == TaskKind.TRANSPLANT
+                    else self.store.can_harvest(panel_id, sid)
+                )
                 if ok:
                     slots.append(sid)
                 elif states.get(sid) == needed:
@@ -179,24 +201,33 @@ class WorkstationCommands:
                 self.jobs.job = None
                 raise
         self._work.put(("job",))
-        return {"state": out.dest, "panel_id": panel_id, "job": kind, "slots": [list(s) for s in slots],
-                "excluded": excluded, "demonstration_id": taught[0].demonstration_id,
-                "demonstration_ids": [t.demonstration_id for t in taught]}
+        return {
+            "state": out.dest,
+            "panel_id": panel_id,
+            "job": kind,
+            "slots": [list(s) for s in slots],
+            "excluded": excluded,
+            "demonstration_id": taught[0].demonstration_id,
+            "demonstration_ids": [t.demonstration_id for t in taught],
+        }
 
     def _bottom_up(self, panel_id: str, slots: list[SlotId]) -> list[SlotId]:
         """Harvest order: lowest registered slot first, so that no plant is pulled out
         through the foliage of one below it."""
         with self._store_lock:
-            z = {r.slot_id: (r.pose.translation[2] if r.pose is not None else np.inf)
-                 for r in self.store.slots(panel_id)}
+            z = {
+                r.slot_id: (r.pose.translation[2] if r.pose is not None else np.inf) for r in self.store.slots(panel_id)
+            }
         return sorted(slots, key=lambda s: z.get(s, np.inf))
 
     def _accept_teach(self, args: dict) -> dict:
         kind = args["task"]
         missing = [k for k in ("slot", "panel_id", "spec") if k not in args]
         if missing:
-            raise DataError(f"teach_start: give {missing}: the farmer teaches on a slot of the panel at the "
-                            "workstation, and cvfd records that slot")
+            raise DataError(
+                f"teach_start: give {missing}: the farmer teaches on a slot of the panel at the "
+                "workstation, and cvfd records that slot"
+            )
         spec = self.spec(args["spec"])
         sid = tuple(args["slot"])
         with self._store_lock:
@@ -205,8 +236,11 @@ class WorkstationCommands:
         out = self.machine.teach_start()
         self._teach = TeachSession(kind, args["panel_id"], args["spec"], sid)  # type: ignore[arg-type]
         self._work.put(("teach",))
-        return {"state": out.dest, "note": f"teaching a {kind} on slot {list(sid)}: cvfd looks first, then "
-                                           "guiding mode; send teach_stop when done"}
+        return {
+            "state": out.dest,
+            "note": f"teaching a {kind} on slot {list(sid)}: cvfd looks first, then "
+            "guiding mode; send teach_stop when done",
+        }
 
     def _abort(self) -> dict:
         if self.jobs.task_running.is_set() and self.machine.state == "job_executing":
@@ -222,8 +256,12 @@ class WorkstationCommands:
         out = self.machine.estop()
         self._estop_reason = reason
         text = f"e-stop ({reason})" if reason else "e-stop"
-        log.warning("%s: every motion stopped (was %s)%s", text, out.source,
-                    f"; payload: {payload_problem}" if payload_problem else "")
+        log.warning(
+            "%s: every motion stopped (was %s)%s",
+            text,
+            out.source,
+            f"; payload: {payload_problem}" if payload_problem else "",
+        )
         self._last_error = text
         # Stored and published off this thread: the store may be busy (a long recovery at
         # start-up), and the bus's dispatch thread must never wait for it.
@@ -232,16 +270,19 @@ class WorkstationCommands:
             self._side_effects.submit(self.publish_event, event)
         except RuntimeError:  # closed: the e-stop stands, its record is only logged
             log.warning("e-stop event not stored: the daemon is closing (%s)", event)
-        reply = {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue",
-                 "reason": reason}
+        reply = {"state": out.dest, "note": "e-stopped: every motion stopped; send reset to continue", "reason": reason}
         if payload_problem:
             reply["payload_problem"] = payload_problem
         return reply
 
     def _reset(self) -> dict:
         if self.machine.state != "estopped":
-            raise StateError(f"'reset' leaves the e-stop; the workstation is {self.machine.state!r}",
-                             self.machine.state, "reset", self.machine.allowed_triggers())
+            raise StateError(
+                f"'reset' leaves the e-stop; the workstation is {self.machine.state!r}",
+                self.machine.state,
+                "reset",
+                self.machine.allowed_triggers(),
+            )
         self.devices.robot.recover()  # raises (typed) while a user stop is still engaged
         out = self.machine.reset()
         self.estop_seen.clear()
@@ -253,14 +294,18 @@ class WorkstationCommands:
         panel_id, sid, state = args["panel_id"], tuple(args["slot"]), args["state"]
         progress = self.machine.job
         if progress is not None and progress.panel == panel_id and progress.current == slot_key(sid):
-            raise StateError(f"slot {list(sid)} of panel {panel_id!r} is being worked on; clear it after the job",
-                             self.machine.state, "slot_clear")
+            raise StateError(
+                f"slot {list(sid)} of panel {panel_id!r} is being worked on; clear it after the job",
+                self.machine.state,
+                "slot_clear",
+            )
         note = f"cleared by the farmer: {args.get('note') or 'no note'}"
         with self._store_lock:
             record = self.store.clear_slot(panel_id, sid, state, note)  # typed StoreError if not clearable
         self._attention.pop((panel_id, slot_key(sid)), None)
-        self.publish_event({"event": "slot_cleared", "panel_id": panel_id, "slot": list(sid), "state": state,
-                            "note": note})
+        self.publish_event(
+            {"event": "slot_cleared", "panel_id": panel_id, "slot": list(sid), "state": state, "note": note}
+        )
         self.publish_status()
         return {"panel_id": panel_id, "slot": list(sid), "state": record.state, "note": record.note}
 
@@ -270,6 +315,18 @@ class WorkstationCommands:
             if panel is None:
                 raise DataError(f"unknown panel {panel_id!r}")
             slots = self.store.slots(panel_id)
-        return {"panel_id": panel_id, "spec": panel.spec_name, "slots": [
-            {"slot": list(r.slot_id), "state": r.state, "quality": r.quality, "updated_at": r.updated_at,
-             "note": r.note, "pose": None if r.pose is None else pose_to_json(r.pose)} for r in slots]}
+        return {
+            "panel_id": panel_id,
+            "spec": panel.spec_name,
+            "slots": [
+                {
+                    "slot": list(r.slot_id),
+                    "state": r.state,
+                    "quality": r.quality,
+                    "updated_at": r.updated_at,
+                    "note": r.note,
+                    "pose": None if r.pose is None else pose_to_json(r.pose),
+                }
+                for r in slots
+            ],
+        }

@@ -52,8 +52,6 @@ from cvfd.screw.se3 import pose_to_json
 NO_PLANT_STATES = (SLOT_EMPTY, SLOT_HARVESTED)
 
 
-
-
 class JobRunner:
     """The panel job's steps (see the module docstring). ``job`` is the accepted job
     (None between panels), ``slot`` the slot in progress."""
@@ -77,8 +75,9 @@ class JobRunner:
         self.camera_timeouts = 0
         self.tasks_finished = 0
         #: The camera's next move, planned while the arm runs a task (daemon.plan_ahead).
-        self.ahead = PlanAhead(self.settings.daemon, self.settings.planning, self.settings.time_scaling,
-                               self.model.finger_width_m)
+        self.ahead = PlanAhead(
+            self.settings.daemon, self.settings.planning, self.settings.time_scaling, self.model.finger_width_m
+        )
         #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
         self._seen_from: dict[SlotId, tuple[Any, SlotId]] = {}
 
@@ -130,15 +129,25 @@ class JobRunner:
         if job is None or work.motion is None:
             self.ahead.drop()
             return
-        view = work.capture.view if work.capture is not None else \
-            view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
-        self.ahead.submit(work.motion.q_end, slot_prior(job.spec, work.slot_id), self.devices.camera.T_hand_cam, view,
-                          job.cell_ahead)
+        view = (
+            work.capture.view
+            if work.capture is not None
+            else view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
+        )
+        self.ahead.submit(
+            work.motion.q_end, slot_prior(job.spec, work.slot_id), self.devices.camera.T_hand_cam, view, job.cell_ahead
+        )
 
     def run_job(self) -> None:
         m = self.machine
-        steps = {"job_capturing": self._capture, "job_segmenting": self._segment, "job_planning": self._plan,
-                 "job_executing": self._execute, "job_observing": self._observe, "job_logging": self._log_task}
+        steps = {
+            "job_capturing": self._capture,
+            "job_segmenting": self._segment,
+            "job_planning": self._plan,
+            "job_executing": self._execute,
+            "job_observing": self._observe,
+            "job_logging": self._log_task,
+        }
         job_checked = False
         while not self.host.closing.is_set():
             state = self.host.wait_runnable()
@@ -164,7 +173,11 @@ class JobRunner:
             # The job ended (abort, e-stop, fault) after the motion, before its outcome was logged.
             self._finish_unseen("the job ended")
         self.slot = None
-        if m.state not in ("fault", "estopped") and not self.host.closing.is_set() and not self.host.estop_seen.is_set():
+        if (
+            m.state not in ("fault", "estopped")
+            and not self.host.closing.is_set()
+            and not self.host.estop_seen.is_set()
+        ):
             self.host.run_to_ready()
 
     def _start_slot(self) -> None:
@@ -206,8 +219,10 @@ class JobRunner:
         except CameraError as e:
             self.camera_timeouts += 1
             if self.camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:
-                self.host.device_fault(f"camera not answering: {self.camera_timeouts} frames in a row never came "
-                                       f"({e}); check its USB cable, then send recover")
+                self.host.device_fault(
+                    f"camera not answering: {self.camera_timeouts} frames in a row never came "
+                    f"({e}); check its USB cable, then send recover"
+                )
             else:
                 self.host.fire(self.machine.perception_refused, f"no frame: {e}")
             return
@@ -262,8 +277,11 @@ class JobRunner:
             try:
                 with work.timer.wall("slot_fit"):
                     work.estimate = estimate_slot_pose(
-                        SlotObservation(work.capture.frame, work.capture.T_base_cam,
-                                        slot_prior(job.spec, work.slot_id)), self.segmenter)
+                        SlotObservation(
+                            work.capture.frame, work.capture.T_base_cam, slot_prior(job.spec, work.slot_id)
+                        ),
+                        self.segmenter,
+                    )
             except PerceptionError as e:
                 self.host.fire(self.machine.perception_refused, str(e))
                 return
@@ -295,7 +313,10 @@ class JobRunner:
                 est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), self.segmenter)
             except PerceptionError:
                 continue
-            if est.axis_sigma_rad <= d.reuse_max_axis_sigma_rad and est.position_sigma_m <= d.reuse_max_position_sigma_m:
+            if (
+                est.axis_sigma_rad <= d.reuse_max_axis_sigma_rad
+                and est.position_sigma_m <= d.reuse_max_position_sigma_m
+            ):
                 self._seen_from[sid] = (est, work.slot_id)
 
     def _plan(self) -> None:
@@ -320,7 +341,9 @@ class JobRunner:
             left = self.host.tray.cells_left()
             cells: list[int | None] = [work.pod_cell] if work.pod_cell is not None else list(left)
             if not cells:
-                self.host.fire(self.machine.plan_failed, "the sapling tray is empty: refill it, then send tray_refilled")
+                self.host.fire(
+                    self.machine.plan_failed, "the sapling tray is empty: refill it, then send tray_refilled"
+                )
                 return
         else:
             cells = [None]
@@ -369,10 +392,20 @@ class JobRunner:
 
         def plan(turns_rad):
             def plan_one(taught: TaughtSkill) -> MotionPlan:
-                return plan_slot_task(self.model, robot.state().q, taught.skill, self.settings, work.T_base_slot,
-                                      job.cell, panel, pod_cell, cells_left, turns_rad,
-                                      first=job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id)),
-                                      collar_length_m=job.spec.tube_of(work.slot_id).collar_length_m)
+                return plan_slot_task(
+                    self.model,
+                    robot.state().q,
+                    taught.skill,
+                    self.settings,
+                    work.T_base_slot,
+                    job.cell,
+                    panel,
+                    pod_cell,
+                    cells_left,
+                    turns_rad,
+                    first=job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id)),
+                    collar_length_m=job.spec.tube_of(work.slot_id).collar_length_m,
+                )
 
             with work.timer.wall("planning"):
                 used, motion = plan_with_demonstrations(job.demonstrations, work.T_base_slot, plan_one)
@@ -398,8 +431,9 @@ class JobRunner:
         if not recovering:
             with self.host.locked_store() as store:
                 try:
-                    work.task_id = store.begin_task(work.panel_id, work.slot_id, job.kind,
-                                                    work.demonstration_id or job.demonstration_id)
+                    work.task_id = store.begin_task(
+                        work.panel_id, work.slot_id, job.kind, work.demonstration_id or job.demonstration_id
+                    )
                 except StoreError as e:
                     self.host.fire(self.machine.grasp_failed, f"refused by the store: {e}")
                     return
@@ -414,8 +448,7 @@ class JobRunner:
                         store.task_running(work.task_id)
                 t0 = work.timer.robot_now()
                 self._plan_next_view_ahead(work)
-                report = execute_motion(work.motion, self.robot, self.devices.gripper,
-                                        self.settings.gripper)
+                report = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper)
                 # The arm's streams are the motion; the rest of the robot's time, the hand.
                 work.timer.add("motion", report.executed_s)
                 work.timer.add("gripper", max(work.timer.robot_now() - t0 - report.executed_s, 0.0))
@@ -428,8 +461,9 @@ class JobRunner:
                 self._finish_unseen("e-stopped as the motion ended")
             return
         if self.host.estop_seen.is_set() or self.machine.state == "estopped" or report is None:
-            self._finish(False, "e-stop during the motion" if report else "e-stopped before the motion",
-                         slot_unknown=holding)
+            self._finish(
+                False, "e-stop during the motion" if report else "e-stopped before the motion", slot_unknown=holding
+            )
             return
         if isinstance(report.fault, GripperError) and recovering:
             # The pod was not where the look put it: nothing moved it. Look again.
@@ -456,34 +490,61 @@ class JobRunner:
         self._finish(False, f"robot fault: {fault}", slot_unknown=holding)
         self.host.robot_fault(fault, holding=holding)
 
-    def _finish(self, succeeded: bool, reason: str, slot_unknown: bool = False, attention: str | None = None,
-                observation: dict | None = None) -> None:
+    def _finish(
+        self,
+        succeeded: bool,
+        reason: str,
+        slot_unknown: bool = False,
+        attention: str | None = None,
+        observation: dict | None = None,
+    ) -> None:
         """Write the task's outcome (store, ``task_result`` event). ``attention``: the
         slot needs the farmer (an outcome seen to fail, or not seen): why."""
         work = self.slot
         assert work is not None and work.task_id is not None
         metrics = work.metrics()
         with self.host.locked_store() as store:
-            store.finish_task(work.task_id, succeeded, reason, metrics, work.captures,
-                              pose=work.T_base_slot if succeeded else None, slot_unknown=slot_unknown,
-                              attention=None if slot_unknown else attention, observation=observation)
+            store.finish_task(
+                work.task_id,
+                succeeded,
+                reason,
+                metrics,
+                work.captures,
+                pose=work.T_base_slot if succeeded else None,
+                slot_unknown=slot_unknown,
+                attention=None if slot_unknown else attention,
+                observation=observation,
+            )
         self.tasks_finished += 1
-        self.host.publish_event({"event": "task_result", "task_id": work.task_id, "panel_id": work.panel_id,
-                                 "slot": list(work.slot_id), "kind": work.kind, "succeeded": succeeded,
-                                 "reason": reason, "slot_unknown": slot_unknown,
-                                 "needs_attention": attention is not None and not slot_unknown,
-                                 "verdict": (observation or {}).get("verdict"), "observation": observation,
-                                 "metrics": metrics,
-                                 "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot)})
+        self.host.publish_event(
+            {
+                "event": "task_result",
+                "task_id": work.task_id,
+                "panel_id": work.panel_id,
+                "slot": list(work.slot_id),
+                "kind": work.kind,
+                "succeeded": succeeded,
+                "reason": reason,
+                "slot_unknown": slot_unknown,
+                "needs_attention": attention is not None and not slot_unknown,
+                "verdict": (observation or {}).get("verdict"),
+                "observation": observation,
+                "metrics": metrics,
+                "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot),
+            }
+        )
         if attention is not None and not slot_unknown:
             self.host.slot_needs_attention(work.panel_id, work.slot_id, work.kind, attention, work.task_id)
         work.task_id = None
 
     def _finish_unseen(self, why: str) -> None:
         """The task's motion ended but its outcome was never looked at: not a success."""
-        self._finish(False, f"outcome not observed: {why} before the slot was looked at",
-                     attention=f"unobservable: {why} before the slot was looked at after the task",
-                     observation={"verdict": "unobservable", "reason": why})
+        self._finish(
+            False,
+            f"outcome not observed: {why} before the slot was looked at",
+            attention=f"unobservable: {why} before the slot was looked at after the task",
+            observation={"verdict": "unobservable", "reason": why},
+        )
 
     # ---------------------------------------------------------------- observing
     def _observe(self) -> None:
@@ -529,12 +590,19 @@ class JobRunner:
                     except PlanningError as e:
                         unreachable.append(f"{view_label(view)}: {e}")
                 else:
-                    raise PlanningError("; ".join(unreachable[:2]) + (f" (and {len(unreachable) - 2} more views)"
-                                                                       if len(unreachable) > 2 else ""))
-                look = look_into_slot(capture.frame, capture.T_base_cam, work.T_base_slot,
-                                      self.settings.cell.pod_seated_depth_m,
-                                      job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,
-                                      self.settings.cell.pod_size_m, self.settings.observe)
+                    raise PlanningError(
+                        "; ".join(unreachable[:2])
+                        + (f" (and {len(unreachable) - 2} more views)" if len(unreachable) > 2 else "")
+                    )
+                look = look_into_slot(
+                    capture.frame,
+                    capture.T_base_cam,
+                    work.T_base_slot,
+                    self.settings.cell.pod_seated_depth_m,
+                    job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,
+                    self.settings.cell.pod_size_m,
+                    self.settings.observe,
+                )
         except CameraError as e:
             return None, f"no frame ({e})"
         except PlanningError as e:
@@ -545,8 +613,7 @@ class JobRunner:
         work.look_planned_ahead = work.look_planned_ahead or capture.planned_ahead
         if self.settings.daemon.save_captures:
             folder = self.data_dir / "captures" / work.panel_id
-            name = (f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_after{len(work.outcomes)}_"
-                    f"{int(self.host.clock())}")
+            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_after{len(work.outcomes)}_{int(self.host.clock())}"
             saved = [str(p) for p in save_capture(folder, name, capture.frame)]
             work.captures += saved
             work.look_captures += saved
@@ -562,10 +629,20 @@ class JobRunner:
         if top is None:
             top = look.depth_m["front"]
         assert top is not None, "a pod seen on the rim has the depth of what stands in the mouth"
-        return plan_recovery(self.model, self.robot.state().q, work.task_motion, work.report, work.T_base_slot,
-                             self.settings.cell.T_base_pod(work.pod_cell), top, look.pod_offset_m,
-                             self.settings.planning, self.settings.time_scaling, cell=job.cell,
-                             panel_at=lambda T: self._panel_model(job.spec, work.slot_id, T, work.kind))
+        return plan_recovery(
+            self.model,
+            self.robot.state().q,
+            work.task_motion,
+            work.report,
+            work.T_base_slot,
+            self.settings.cell.T_base_pod(work.pod_cell),
+            top,
+            look.pod_offset_m,
+            self.settings.planning,
+            self.settings.time_scaling,
+            cell=job.cell,
+            panel_at=lambda T: self._panel_model(job.spec, work.slot_id, T, work.kind),
+        )
 
     def _log_task(self) -> None:
         work = self.slot
@@ -574,8 +651,11 @@ class JobRunner:
         if outcome is None:
             self._finish_unseen("nothing was observed")
         else:
-            reason = outcome.reason if not work.outcomes[:-1] else \
-                f"{outcome.reason} (after {len(work.outcomes) - 1} recovery motion(s))"
+            reason = (
+                outcome.reason
+                if not work.outcomes[:-1]
+                else f"{outcome.reason} (after {len(work.outcomes) - 1} recovery motion(s))"
+            )
             if outcome.success:
                 self._finish(True, reason, observation=observation)
             else:

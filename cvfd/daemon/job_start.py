@@ -50,8 +50,15 @@ class JobStart:
         if not mc.enabled:
             return True
         try:
-            reading = check_mount(h.robot, h.devices.camera, h.model, mc, self.settings.planning,
-                                  self.settings.time_scaling, cell=job.cell)
+            reading = check_mount(
+                h.robot,
+                h.devices.camera,
+                h.model,
+                mc,
+                self.settings.planning,
+                self.settings.time_scaling,
+                cell=job.cell,
+            )
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
             return False
@@ -80,8 +87,17 @@ class JobStart:
             planted = record.pose if record is not None else None
         unregistered: CvfdError | None = None
         try:
-            reg, _ = look_at_panel(h.robot, h.devices.camera, h.model, job.spec, rc, self.settings.planning,
-                                   self.settings.time_scaling, cell=job.cell, T_expected_base_panel=planted)
+            reg, _ = look_at_panel(
+                h.robot,
+                h.devices.camera,
+                h.model,
+                job.spec,
+                rc,
+                self.settings.planning,
+                self.settings.time_scaling,
+                cell=job.cell,
+                T_expected_base_panel=planted,
+            )
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
             return False
@@ -96,13 +112,19 @@ class JobStart:
         except CvfdError as e:  # no view reachable, no frame: the slots' own fits remain (within 25 mm)
             unregistered = e
         if unregistered is not None:
-            self.host.panel_registered(job.panel_id, {
-                "registered": False, "check": "unregistered",
-                "message": f"panel {job.panel_id} could not be registered ({unregistered}); its slots' priors are "
-                           f"{'the poses stored at planting' if job.kind == TaskKind.HARVEST else 'from its spec'}"})
+            self.host.panel_registered(
+                job.panel_id,
+                {
+                    "registered": False,
+                    "check": "unregistered",
+                    "message": f"panel {job.panel_id} could not be registered ({unregistered}); its slots' priors are "
+                    f"{'the poses stored at planting' if job.kind == TaskKind.HARVEST else 'from its spec'}",
+                },
+            )
             return True
-        self.host.panel_registered(job.panel_id, {"registered": True, **reg.to_json(),
-                                                  **self._follow_panel(job, reg, planted)})
+        self.host.panel_registered(
+            job.panel_id, {"registered": True, **reg.to_json(), **self._follow_panel(job, reg, planted)}
+        )
         return True
 
     def _follow_panel(self, job: Job, reg: PanelRegistration, T_planted: pin.SE3 | None) -> dict:
@@ -120,8 +142,10 @@ class JobStart:
         mouths = np.array([T.translation for T in spec.placed_at(T_planted).nominal_slot_poses().values()])
         moved_m = float(np.max(np.linalg.norm(mouths @ T_moved.rotation.T + T_moved.translation - mouths, axis=1)))
         job.T_moved_since_planting = T_moved if moved_m > self.settings.panel_registration.redock_deadband_m else None
-        return {"moved_since_planting_mm": round(moved_m * 1e3, 2),
-                "slot_poses_moved": job.T_moved_since_planting is not None}
+        return {
+            "moved_since_planting_mm": round(moved_m * 1e3, 2),
+            "slot_poses_moved": job.T_moved_since_planting is not None,
+        }
 
     def start_from_ready(self) -> bool:
         """The job starts from the ready pose, as the demonstrations did."""

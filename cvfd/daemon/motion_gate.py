@@ -30,9 +30,15 @@ class MotionGate:
         self._executing.set()
         try:
             if self._estopped.is_set():
-                return ExecutionResult(False, 0.0, self._robot.state().q, UserStopError(
-                    "e-stop engaged: the motion was not started; send reset to continue",
-                    kind=FaultKind.USER_STOP.value))
+                return ExecutionResult(
+                    False,
+                    0.0,
+                    self._robot.state().q,
+                    UserStopError(
+                        "e-stop engaged: the motion was not started; send reset to continue",
+                        kind=FaultKind.USER_STOP.value,
+                    ),
+                )
             return self._robot.execute(trajectory)
         finally:
             self._executing.clear()

@@ -71,10 +71,18 @@ class TaskOutcome:
 def hand_evidence(report: ExecutionReport) -> dict:
     """The execution's gripper record as JSON-ready numbers (m), and where the robot
     felt a contact (the phases: ``pod``, ``slot``, ...)."""
-    return {"grasps": [{"held": g.held, "width_m": round(g.width_m, 5)} for g in report.grasps],
-            "releases": [{"width_before_m": round(r.width_before_m, 5), "target_m": round(r.target_m, 5),
-                          "width_after_m": round(r.width_after_m, 5)} for r in report.releases],
-            "contacts_felt": list(report.contacts_felt)}
+    return {
+        "grasps": [{"held": g.held, "width_m": round(g.width_m, 5)} for g in report.grasps],
+        "releases": [
+            {
+                "width_before_m": round(r.width_before_m, 5),
+                "target_m": round(r.target_m, 5),
+                "width_after_m": round(r.width_after_m, 5),
+            }
+            for r in report.releases
+        ],
+        "contacts_felt": list(report.contacts_felt),
+    }
 
 
 def _evidence(report: ExecutionReport, look: SlotLook | None, look_error: str | None) -> dict:
@@ -94,13 +102,16 @@ def _held_then_lost(report: ExecutionReport, tolerance_m: float) -> tuple[bool, 
     held, release = report.grasps[-1].width_m, report.releases[-1]
     lost = release.width_before_m < held - tolerance_m
     stuck = release.width_after_m < release.target_m - tolerance_m
-    words = (f"the fingers held {held * 1e3:.1f} mm, were at {release.width_before_m * 1e3:.1f} mm before "
-             f"letting go and opened to {release.width_after_m * 1e3:.1f} mm of {release.target_m * 1e3:.1f} mm")
+    words = (
+        f"the fingers held {held * 1e3:.1f} mm, were at {release.width_before_m * 1e3:.1f} mm before "
+        f"letting go and opened to {release.width_after_m * 1e3:.1f} mm of {release.target_m * 1e3:.1f} mm"
+    )
     return lost, stuck, words
 
 
-def transplant_outcome(report: ExecutionReport, look: SlotLook | None, tolerance_m: float,
-                       look_error: str | None = None) -> TaskOutcome:
+def transplant_outcome(
+    report: ExecutionReport, look: SlotLook | None, tolerance_m: float, look_error: str | None = None
+) -> TaskOutcome:
     """The outcome of a transplant whose motion ended (``report.completed``): the pod
     seated, on the rim, missing from the slot (dropped on the way when the hand says
     so), still in the fingers, or unobservable. ``tolerance_m``: how far a width may
@@ -110,31 +121,48 @@ def transplant_outcome(report: ExecutionReport, look: SlotLook | None, tolerance
     if stuck:
         return TaskOutcome(Verdict.STILL_HELD, f"the pod may still be in the fingers: {hand}", evidence, look)
     if look is None:
-        return TaskOutcome(Verdict.UNOBSERVABLE, f"the slot could not be looked at after the task: {look_error}",
-                           evidence, look)
+        return TaskOutcome(
+            Verdict.UNOBSERVABLE, f"the slot could not be looked at after the task: {look_error}", evidence, look
+        )
     if look.contents is SlotContents.SEATED and "slot" in report.contacts_felt:
-        return TaskOutcome(Verdict.TOUCHED, "pod seen seated, but the robot felt a contact at the slot on the way "
-                           "in: the pod may have scraped the rim (crooked or damaged); look at it", evidence, look)
+        return TaskOutcome(
+            Verdict.TOUCHED,
+            "pod seen seated, but the robot felt a contact at the slot on the way "
+            "in: the pod may have scraped the rim (crooked or damaged); look at it",
+            evidence,
+            look,
+        )
     if look.contents is SlotContents.SEATED:
         seat_m = look.depth_m["seat"]
         assert seat_m is not None, "a seated verdict needs a share > 0 of the probe's points at the seat"
-        return TaskOutcome(Verdict.SEATED, "pod seated (seen in the slot at "
-                           f"{seat_m * 1e3:.0f} mm inside the mouth)", evidence, look)
+        return TaskOutcome(
+            Verdict.SEATED, f"pod seated (seen in the slot at {seat_m * 1e3:.0f} mm inside the mouth)", evidence, look
+        )
     if look.contents is SlotContents.ON_RIM:
         top = look.depth_m.get("standing", look.depth_m.get("front"))
-        return TaskOutcome(Verdict.ON_RIM, f"pod not seated: something stands in the slot's mouth, its top "
-                           f"{-top * 1e3:.0f} mm out of it" if top is not None and top < 0 else
-                           "pod not seated: it stops short of its seat", evidence, look)
+        return TaskOutcome(
+            Verdict.ON_RIM,
+            f"pod not seated: something stands in the slot's mouth, its top {-top * 1e3:.0f} mm out of it"
+            if top is not None and top < 0
+            else "pod not seated: it stops short of its seat",
+            evidence,
+            look,
+        )
     if look.contents is SlotContents.EMPTY:
         if lost:
             return TaskOutcome(Verdict.DROPPED, f"pod dropped on the way, the slot is empty: {hand}", evidence, look)
         return TaskOutcome(Verdict.MISSING, "pod not in the slot: the bore is empty", evidence, look)
-    return TaskOutcome(Verdict.UNOBSERVABLE, "the look into the slot could not be read: "
-                       + ("; ".join(look.notes) or "no verdict"), evidence, look)
+    return TaskOutcome(
+        Verdict.UNOBSERVABLE,
+        "the look into the slot could not be read: " + ("; ".join(look.notes) or "no verdict"),
+        evidence,
+        look,
+    )
 
 
-def harvest_outcome(report: ExecutionReport, look: SlotLook | None, tolerance_m: float,
-                    look_error: str | None = None) -> TaskOutcome:
+def harvest_outcome(
+    report: ExecutionReport, look: SlotLook | None, tolerance_m: float, look_error: str | None = None
+) -> TaskOutcome:
     """The outcome of a harvest whose motion ended (see the module docstring): the plant
     held until it was let go over the tray, and the slot seen empty or hidden; else the
     plant lost on the way, the slot seen not empty, or, without the hand's record,
@@ -151,8 +179,13 @@ def harvest_outcome(report: ExecutionReport, look: SlotLook | None, tolerance_m:
         what = "the pod is still seated" if look.contents is SlotContents.SEATED else "something stands in its mouth"
         return TaskOutcome(Verdict.SLOT_NOT_EMPTY, f"the slot is not empty after the harvest: {what}", evidence, look)
     if look is not None and look.contents is SlotContents.EMPTY:
-        return TaskOutcome(Verdict.SLOT_EMPTY, "plant held to the tray and let go there; slot seen empty",
-                           evidence, look)
+        return TaskOutcome(
+            Verdict.SLOT_EMPTY, "plant held to the tray and let go there; slot seen empty", evidence, look
+        )
     hidden = look_error or "; ".join(look.notes) if look is not None else look_error
-    return TaskOutcome(Verdict.PLANT_TO_TRAY, f"plant held to the tray and let go there; the slot itself not seen "
-                       f"({hidden or 'hidden'})", evidence, look)
+    return TaskOutcome(
+        Verdict.PLANT_TO_TRAY,
+        f"plant held to the tray and let go there; the slot itself not seen ({hidden or 'hidden'})",
+        evidence,
+        look,
+    )

@@ -33,8 +33,9 @@ class PlanAhead:
     """One view move planned at a time, off the worker thread (``daemon.plan_ahead``
     with ``daemon.direct_moves``; otherwise :attr:`model` is None and nothing is planned)."""
 
-    def __init__(self, daemon: DaemonConfig, planning: RmrcConfig, time_scaling: TimeScalingConfig,
-                 finger_width_m: float):
+    def __init__(
+        self, daemon: DaemonConfig, planning: RmrcConfig, time_scaling: TimeScalingConfig, finger_width_m: float
+    ):
         self.enabled = daemon.plan_ahead and daemon.direct_moves
         self._planning, self._time_scaling, self._finger_width_m = planning, time_scaling, finger_width_m
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
@@ -48,16 +49,18 @@ class PlanAhead:
             self._model = PandaModel(finger_width_m=self._finger_width_m)
         return self._model if self.enabled else None
 
-    def submit(self, q_from: np.ndarray, prior: SlotPrior, T_hand_cam: pin.SE3, view: ViewConfig,
-               cell: CellModel | None) -> None:
+    def submit(
+        self, q_from: np.ndarray, prior: SlotPrior, T_hand_cam: pin.SE3, view: ViewConfig, cell: CellModel | None
+    ) -> None:
         """Start planning the camera's move from joint angles ``q_from`` (7,) rad to
         ``view`` of ``prior``'s slot, kept clear of ``cell`` (the job's ``cell_ahead``,
         built on :attr:`model`); a move planned before and not taken is dropped."""
         self.drop()
         if self.model is None or cell is None:
             return
-        self._future = self._pool.submit(plan_view_move, self.model, q_from, prior, T_hand_cam, view,
-                                         self._planning, self._time_scaling, cell, True)
+        self._future = self._pool.submit(
+            plan_view_move, self.model, q_from, prior, T_hand_cam, view, self._planning, self._time_scaling, cell, True
+        )
 
     def drop(self) -> None:
         """Forget the move planned ahead (the next look plans its own)."""

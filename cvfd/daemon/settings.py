@@ -122,9 +122,15 @@ class DaemonConfig:
         v = self.camera_timeouts_to_fault
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
             raise ConfigError(f"daemon.camera_timeouts_to_fault: expected an integer 1..100, got {v!r}")
-        _positive("daemon", watchdog_period_s=self.watchdog_period_s, alert_after_s=self.alert_after_s,
-                  reuse_max_offset=self.reuse_max_offset, view_retreat_m=self.view_retreat_m, reuse_max_axis_sigma_rad=self.reuse_max_axis_sigma_rad,
-                  reuse_max_position_sigma_m=self.reuse_max_position_sigma_m)
+        _positive(
+            "daemon",
+            watchdog_period_s=self.watchdog_period_s,
+            alert_after_s=self.alert_after_s,
+            reuse_max_offset=self.reuse_max_offset,
+            view_retreat_m=self.view_retreat_m,
+            reuse_max_axis_sigma_rad=self.reuse_max_axis_sigma_rad,
+            reuse_max_position_sigma_m=self.reuse_max_position_sigma_m,
+        )
 
     def panel_spec_path(self, spec_name: str) -> Path:
         """The file of panel spec ``spec_name``; DataError if there is none."""
@@ -138,11 +144,16 @@ class DaemonConfig:
 
 def _angles_deg(name: str, angles, limit_deg: float, max_count: int) -> tuple[float, ...]:
     """``cell.<name>`` as a tuple of 1 to ``max_count`` angles within +-``limit_deg`` (deg)."""
-    if (not isinstance(angles, (list, tuple)) or not 1 <= len(angles) <= max_count
-            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and -limit_deg <= a <= limit_deg
-                       for a in angles)):
-        raise ConfigError(f"cell.{name}: expected 1 to {max_count} angles in [-{limit_deg:g}, {limit_deg:g}] deg, "
-                          f"got {angles!r}")
+    if (
+        not isinstance(angles, (list, tuple))
+        or not 1 <= len(angles) <= max_count
+        or not all(
+            isinstance(a, (int, float)) and not isinstance(a, bool) and -limit_deg <= a <= limit_deg for a in angles
+        )
+    ):
+        raise ConfigError(
+            f"cell.{name}: expected 1 to {max_count} angles in [-{limit_deg:g}, {limit_deg:g}] deg, got {angles!r}"
+        )
     return tuple(float(a) for a in angles)
 
 
@@ -228,11 +239,12 @@ class CellConfig(CellLayout):
     def __post_init__(self) -> None:
         super().__post_init__()
         standoffs = self.approach_standoffs_m
-        if (not isinstance(standoffs, (list, tuple)) or len(standoffs) > 4
-                or not all(isinstance(d, (int, float)) and not isinstance(d, bool) and 0.0 < d <= 0.3
-                           for d in standoffs)):
-            raise ConfigError(f"cell.approach_standoffs_m: expected up to 4 distances in (0, 0.3] m, "
-                              f"got {standoffs!r}")
+        if (
+            not isinstance(standoffs, (list, tuple))
+            or len(standoffs) > 4
+            or not all(isinstance(d, (int, float)) and not isinstance(d, bool) and 0.0 < d <= 0.3 for d in standoffs)
+        ):
+            raise ConfigError(f"cell.approach_standoffs_m: expected up to 4 distances in (0, 0.3] m, got {standoffs!r}")
         object.__setattr__(self, "approach_standoffs_m", tuple(float(d) for d in standoffs))
         object.__setattr__(self, "slot_turns_deg", _angles_deg("slot_turns_deg", self.slot_turns_deg, 180.0, 24))
         object.__setattr__(self, "grasp_tilts_deg", _angles_deg("grasp_tilts_deg", self.grasp_tilts_deg, 45.0, 12))
@@ -274,13 +286,15 @@ class CellConfig(CellLayout):
         (:class:`cvfd.planning.cell_model.CellModel` of ``model``, a ``PandaModel``)."""
         from cvfd.planning.cell_model import CellModel, CollisionConfig, panel_obstacles
 
-        return CellModel(model, panel_obstacles(spec) + self.obstacles(), CollisionConfig(margin_m=self.collision_margin_m))
+        return CellModel(
+            model, panel_obstacles(spec) + self.obstacles(), CollisionConfig(margin_m=self.collision_margin_m)
+        )
 
     def stems(self, kind: str, planted: Iterable):
         """The stems (:class:`cvfd.planning.cell_model.Stems`) of the slots in ``planted``
         (those that may hold a plant) as a task of ``kind`` finds them: grown at a
         harvest, saplings at a transplant."""
-        
+
         from cvfd.planning.cell_model import Stems
 
         out = self.grown_stem_out_m if kind == TaskKind.HARVEST else self.sapling_stem_out_m
@@ -297,9 +311,12 @@ class CellConfig(CellLayout):
             return None
         T_panel = panel_pose_from_slot(spec, slot_id, T_base_slot)
         # The held pod goes into its slot's bore, through its tube's wall.
-        return CellModel(model, panel_obstacles(spec, T_panel, skip=(tuple(slot_id),), stems=stems),
-                         CollisionConfig(margin_m=self.task_check_margin_m),
-                         held_may_touch=frozenset({f"tube{slot_id[0]}"}))
+        return CellModel(
+            model,
+            panel_obstacles(spec, T_panel, skip=(tuple(slot_id),), stems=stems),
+            CollisionConfig(margin_m=self.task_check_margin_m),
+            held_may_touch=frozenset({f"tube{slot_id[0]}"}),
+        )
 
     def tray_model(self, model, taking: int, left: Iterable[int] | None = None):
         """The sapling tray's block and the pods still in it when the pod of cell
@@ -314,8 +331,12 @@ class CellConfig(CellLayout):
             return None
         cells = range(taking + 1, self.n_pod_cells) if left is None else sorted(set(left) - {taking})
         boxes = [self.sapling_tray_box(with_pods=False)] + [self.pod_box(c) for c in cells]
-        return CellModel(model, [box(*b) for b in boxes], CollisionConfig(margin_m=self.task_check_margin_m),
-                         held_may_touch=frozenset({boxes[0][0]}))
+        return CellModel(
+            model,
+            [box(*b) for b in boxes],
+            CollisionConfig(margin_m=self.task_check_margin_m),
+            held_may_touch=frozenset({boxes[0][0]}),
+        )
 
     def collection_tray_model(self, model):
         """The collection tray's floor and walls (:meth:`CellLayout.collection_tray_walls`),
@@ -326,8 +347,9 @@ class CellConfig(CellLayout):
 
         if not self.check_task_against_panel:
             return None
-        return CellModel(model, [box(*b) for b in self.collection_tray_walls()],
-                         CollisionConfig(margin_m=self.task_check_margin_m))
+        return CellModel(
+            model, [box(*b) for b in self.collection_tray_walls()], CollisionConfig(margin_m=self.task_check_margin_m)
+        )
 
     @property
     def pod_size_m(self) -> tuple[float, float]:

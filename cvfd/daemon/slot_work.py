@@ -195,6 +195,12 @@ class SlotWork:
         if not self.outcomes:
             return None
         last = self.outcomes[-1]
-        return {"verdict": last.verdict.value, "reason": last.reason, **last.evidence, "looks": len(self.outcomes),
-                "recoveries": [o.verdict.value for o in self.outcomes[:-1]], "captures": list(self.look_captures),
-                "notes": list(self.notes)}
+        return {
+            "verdict": last.verdict.value,
+            "reason": last.reason,
+            **last.evidence,
+            "looks": len(self.outcomes),
+            "recoveries": [o.verdict.value for o in self.outcomes[:-1]],
+            "captures": list(self.look_captures),
+            "notes": list(self.notes),
+        }

@@ -157,16 +157,16 @@ class Store(TaskStore):
         The file is not a usable SQLite database, or was written by a newer cvfd.
     """
 
-    def __init__(self, path: str | os.PathLike, clock: Callable[[], float] = time.time,
-                 check_same_thread: bool = True):
+    def __init__(self, path: str | os.PathLike, clock: Callable[[], float] = time.time, check_same_thread: bool = True):
         """``check_same_thread=False`` lets other threads use the connection; the caller
         must then serialise every call (one lock around the store)."""
         self.path = Path(path)
         self._clock = clock
         self._conn: sqlite3.Connection | None = None
         try:
-            conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None,
-                                   check_same_thread=check_same_thread)
+            conn = sqlite3.connect(
+                self.path, timeout=BUSY_TIMEOUT_S, isolation_level=None, check_same_thread=check_same_thread
+            )
         except sqlite3.Error as exc:
             raise StoreError(f"cannot open the store {self.path}: {exc}") from None
         self._conn = conn
@@ -223,8 +223,10 @@ class Store(TaskStore):
                     conn.execute(statement)
             broken = conn.execute("PRAGMA foreign_key_check").fetchall()
             if broken:
-                raise StoreError(f"the store {self.path}: migrating to schema {SCHEMA_VERSION} would break "
-                                 f"{len(broken)} reference(s) (e.g. {broken[0]}); nothing was changed")
+                raise StoreError(
+                    f"the store {self.path}: migrating to schema {SCHEMA_VERSION} would break "
+                    f"{len(broken)} reference(s) (e.g. {broken[0]}); nothing was changed"
+                )
             conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
             conn.execute("COMMIT")
         except BaseException:
@@ -258,7 +260,8 @@ class Store(TaskStore):
             conn.execute(
                 "INSERT INTO workstation_values (key, value_json, updated_at) VALUES (?, ?, ?) "
                 "ON CONFLICT (key) DO UPDATE SET value_json = excluded.value_json, updated_at = excluded.updated_at",
-                (key, value_json, self._clock()))
+                (key, value_json, self._clock()),
+            )
 
     # -- events --
 
@@ -276,7 +279,5 @@ class Store(TaskStore):
     def events(self, since_id: int = 0) -> list[EventRecord]:
         """Events with an id greater than ``since_id``, oldest first."""
         _check_id(since_id, "since_id")
-        rows = self._read(
-            "SELECT id, at, kind, payload_json FROM events WHERE id > ? ORDER BY id", (since_id,)
-        )
+        rows = self._read("SELECT id, at, kind, payload_json FROM events WHERE id > ? ORDER BY id", (since_id,))
         return [EventRecord(i, at, kind, json.loads(p)) for i, at, kind, p in rows]

@@ -67,14 +67,17 @@ class SlotStore(StoreConnection):
         with self._transaction() as conn:
             row = conn.execute("SELECT spec_name FROM panels WHERE id = ?", (panel_id,)).fetchone()
             if row is None:
-                conn.execute("INSERT INTO panels (id, spec_name, arrived_at) VALUES (?, ?, ?)",
-                             (panel_id, spec_name, self._clock()))
+                conn.execute(
+                    "INSERT INTO panels (id, spec_name, arrived_at) VALUES (?, ?, ?)",
+                    (panel_id, spec_name, self._clock()),
+                )
                 return True
             if row[0] != spec_name:
-                raise StoreError(f"panel {panel_id!r} is known with spec {row[0]!r}, not {spec_name!r}: "
-                                 "a different panel needs its own id")
-            conn.execute("UPDATE panels SET arrived_at = ?, released_at = NULL WHERE id = ?",
-                         (self._clock(), panel_id))
+                raise StoreError(
+                    f"panel {panel_id!r} is known with spec {row[0]!r}, not {spec_name!r}: "
+                    "a different panel needs its own id"
+                )
+            conn.execute("UPDATE panels SET arrived_at = ?, released_at = NULL WHERE id = ?", (self._clock(), panel_id))
             return False
 
     def release_panel(self, panel_id: str) -> None:
@@ -93,8 +96,13 @@ class SlotStore(StoreConnection):
         if not rows:
             return None
         id_, spec_name, arrived_at, released_at, pose_json = rows[0]
-        return PanelRecord(id_, spec_name, arrived_at, released_at,
-                           pose=_pose_from_json(pose_json, f"registered pose of panel {panel_id}"))
+        return PanelRecord(
+            id_,
+            spec_name,
+            arrived_at,
+            released_at,
+            pose=_pose_from_json(pose_json, f"registered pose of panel {panel_id}"),
+        )
 
     def set_panel_pose(self, panel_id: str, T_base_panel: pin.SE3) -> None:
         """Record where the panel was registered (the reference of the slot poses
@@ -137,9 +145,17 @@ class SlotStore(StoreConnection):
             self._panel_row(conn, panel_id)
             self._write_slot(conn, panel_id, slot_id, state, pose_json, quality, task_id)
 
-    def _write_slot(self, conn: sqlite3.Connection, panel_id: str, slot_id: SlotId, state: str,
-                    pose_json: str | None, quality: float | None, task_id: int | None,
-                    note: str | None = None) -> None:
+    def _write_slot(
+        self,
+        conn: sqlite3.Connection,
+        panel_id: str,
+        slot_id: SlotId,
+        state: str,
+        pose_json: str | None,
+        quality: float | None,
+        task_id: int | None,
+        note: str | None = None,
+    ) -> None:
         now = self._clock()
         conn.execute(
             "INSERT INTO slots (panel_id, tube, slot, state, pose_json, quality, updated_at, note) "
@@ -194,8 +210,10 @@ class SlotStore(StoreConnection):
 
     def slots_needing_attention(self) -> list[SlotRecord]:
         """Every slot (of every panel) in ``needs_attention``, ordered by panel and slot."""
-        rows = self._read(f"SELECT {self._SLOT_COLUMNS} FROM slots WHERE state = ? ORDER BY panel_id, tube, slot",
-                          (SLOT_NEEDS_ATTENTION,))
+        rows = self._read(
+            f"SELECT {self._SLOT_COLUMNS} FROM slots WHERE state = ? ORDER BY panel_id, tube, slot",
+            (SLOT_NEEDS_ATTENTION,),
+        )
         return [self._slot_record(r) for r in rows]
 
     def clear_slot(self, panel_id: str, slot_id: SlotId, state: str, note: str) -> SlotRecord:
@@ -209,26 +227,41 @@ class SlotStore(StoreConnection):
         _check_text(note, "note")
         with self._transaction() as conn:
             self._panel_row(conn, panel_id)
-            row = conn.execute("SELECT state, pose_json, quality, note FROM slots WHERE panel_id = ? AND tube = ? "
-                               "AND slot = ?", (panel_id, *slot_id)).fetchone()
+            row = conn.execute(
+                "SELECT state, pose_json, quality, note FROM slots WHERE panel_id = ? AND tube = ? AND slot = ?",
+                (panel_id, *slot_id),
+            ).fetchone()
             if row is None:
                 raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} is not in the store")
             if row[0] not in CLEARABLE_STATES:
-                raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} is {row[0]!r}: only a slot that "
-                                 f"{' or '.join(repr(s) for s in CLEARABLE_STATES)} is cleared")
+                raise StoreError(
+                    f"slot {list(slot_id)} of panel {panel_id!r} is {row[0]!r}: only a slot that "
+                    f"{' or '.join(repr(s) for s in CLEARABLE_STATES)} is cleared"
+                )
             open_task = conn.execute(
                 f"SELECT id FROM tasks WHERE panel_id = ? AND tube = ? AND slot = ? "
-                f"AND status IN ({', '.join('?' * len(OPEN_STATUSES))})", (panel_id, *slot_id, *OPEN_STATUSES),
+                f"AND status IN ({', '.join('?' * len(OPEN_STATUSES))})",
+                (panel_id, *slot_id, *OPEN_STATUSES),
             ).fetchone()
             if open_task:
                 raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} has open task {open_task[0]}")
             self._write_slot(conn, panel_id, slot_id, state, row[1], row[2], None, note)
-            payload = {"panel_id": panel_id, "slot": list(slot_id), "was": row[0], "state": state, "note": note,
-                       "reason_was": row[3]}
-            conn.execute("INSERT INTO events (at, kind, payload_json) VALUES (?, ?, ?)",
-                         (self._clock(), EVENT_SLOT_CLEARED, json.dumps(payload)))
-            record = conn.execute(f"SELECT {self._SLOT_COLUMNS} FROM slots WHERE panel_id = ? AND tube = ? "
-                                  f"AND slot = ?", (panel_id, *slot_id)).fetchone()
+            payload = {
+                "panel_id": panel_id,
+                "slot": list(slot_id),
+                "was": row[0],
+                "state": state,
+                "note": note,
+                "reason_was": row[3],
+            }
+            conn.execute(
+                "INSERT INTO events (at, kind, payload_json) VALUES (?, ?, ?)",
+                (self._clock(), EVENT_SLOT_CLEARED, json.dumps(payload)),
+            )
+            record = conn.execute(
+                f"SELECT {self._SLOT_COLUMNS} FROM slots WHERE panel_id = ? AND tube = ? AND slot = ?",
+                (panel_id, *slot_id),
+            ).fetchone()
         return self._slot_record(record)
 
     def can_transplant(self, panel_id: str, slot_id: SlotId) -> bool:

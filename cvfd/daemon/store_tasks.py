@@ -107,8 +107,7 @@ class TaskStore(SlotStore):
         if kind is not None:
             _check_choice(kind, TASK_KINDS, "demonstration kind")
         rows = self._read(
-            "SELECT id, kind, path, active, created_at FROM demonstrations "
-            "WHERE ? IS NULL OR kind = ? ORDER BY id",
+            "SELECT id, kind, path, active, created_at FROM demonstrations WHERE ? IS NULL OR kind = ? ORDER BY id",
             (kind, kind),
         )
         return [self._demo_record(r) for r in rows]
@@ -208,8 +207,15 @@ class TaskStore(SlotStore):
             conn.execute(
                 "UPDATE tasks SET status = ?, finished_at = ?, outcome_reason = ?, "
                 "metrics_json = ?, captures_json = ?, observation_json = ? WHERE id = ?",
-                (STATUS_SUCCEEDED if succeeded else STATUS_FAILED, self._clock(), reason,
-                 metrics_json, json.dumps(capture_paths), observation_json, task_id),
+                (
+                    STATUS_SUCCEEDED if succeeded else STATUS_FAILED,
+                    self._clock(),
+                    reason,
+                    metrics_json,
+                    json.dumps(capture_paths),
+                    observation_json,
+                    task_id,
+                ),
             )
             if not succeeded and not slot_unknown and attention is None:
                 return
@@ -223,8 +229,16 @@ class TaskStore(SlotStore):
                 new_state, note = SLOT_UNKNOWN, reason
             else:
                 new_state, note = SLOT_NEEDS_ATTENTION, attention
-            self._write_slot(conn, panel_id, (tube, slot), new_state,
-                             pose_json if pose_json is not None else old_pose, old_quality, task_id, note)
+            self._write_slot(
+                conn,
+                panel_id,
+                (tube, slot),
+                new_state,
+                pose_json if pose_json is not None else old_pose,
+                old_quality,
+                task_id,
+                note,
+            )
 
     def recover_interrupted(self) -> list[TaskRecord]:
         """Call once at start-up, before any task begins: every task still ``intent`` or
@@ -248,10 +262,14 @@ class TaskStore(SlotStore):
                     "SELECT pose_json, quality FROM slots WHERE panel_id = ? AND tube = ? AND slot = ?",
                     (panel_id, tube, slot),
                 ).fetchone()
-                self._write_slot(conn, panel_id, (tube, slot), SLOT_UNKNOWN, old_pose, old_quality, task_id,
-                                 reason)
-                payload = {"task_id": task_id, "panel_id": panel_id, "slot": [tube, slot],
-                           "was": status, "reason": reason}
+                self._write_slot(conn, panel_id, (tube, slot), SLOT_UNKNOWN, old_pose, old_quality, task_id, reason)
+                payload = {
+                    "task_id": task_id,
+                    "panel_id": panel_id,
+                    "slot": [tube, slot],
+                    "was": status,
+                    "reason": reason,
+                }
                 conn.execute(
                     "INSERT INTO events (at, kind, payload_json) VALUES (?, ?, ?)",
                     (now, EVENT_TASK_INTERRUPTED, json.dumps(payload)),
@@ -259,8 +277,10 @@ class TaskStore(SlotStore):
             recovered = [self._task_record(self._task_row(conn, r[0])) for r in rows]
         return recovered
 
-    _TASK_COLUMNS = ("id, panel_id, tube, slot, kind, status, demonstration_id, intent_at, "
-                     "finished_at, outcome_reason, metrics_json, captures_json, observation_json")
+    _TASK_COLUMNS = (
+        "id, panel_id, tube, slot, kind, status, demonstration_id, intent_at, "
+        "finished_at, outcome_reason, metrics_json, captures_json, observation_json"
+    )
 
     def _task_row(self, conn: sqlite3.Connection, task_id: int) -> tuple:
         _check_id(task_id, "task id")
@@ -271,11 +291,31 @@ class TaskStore(SlotStore):
 
     @staticmethod
     def _task_record(row: tuple) -> TaskRecord:
-        (i, panel_id, tube, slot, kind, status, demo_id, intent_at, finished_at, reason,
-         metrics_json, captures_json, observation_json) = row
+        (
+            i,
+            panel_id,
+            tube,
+            slot,
+            kind,
+            status,
+            demo_id,
+            intent_at,
+            finished_at,
+            reason,
+            metrics_json,
+            captures_json,
+            observation_json,
+        ) = row
         return TaskRecord(
-            id=i, panel_id=panel_id, slot_id=(tube, slot), kind=kind, demonstration_id=demo_id,
-            status=status, intent_at=intent_at, finished_at=finished_at, outcome_reason=reason,
+            id=i,
+            panel_id=panel_id,
+            slot_id=(tube, slot),
+            kind=kind,
+            demonstration_id=demo_id,
+            status=status,
+            intent_at=intent_at,
+            finished_at=finished_at,
+            outcome_reason=reason,
             metrics=json.loads(metrics_json) if metrics_json else {},
             captures=json.loads(captures_json) if captures_json else [],
             observation=json.loads(observation_json) if observation_json else None,

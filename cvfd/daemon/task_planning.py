@@ -70,8 +70,9 @@ def by_fit(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3) -> list[TaughtSk
     return sorted(taught, key=lambda t: demonstration_fit(t, T_base_slot))
 
 
-def plan_with_demonstrations(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3,
-                             plan_one: Callable[[TaughtSkill], MotionPlan]) -> tuple[TaughtSkill, MotionPlan]:
+def plan_with_demonstrations(
+    taught: Sequence[TaughtSkill], T_base_slot: pin.SE3, plan_one: Callable[[TaughtSkill], MotionPlan]
+) -> tuple[TaughtSkill, MotionPlan]:
     """Try ``plan_one`` with each demonstration, the best fitting to ``T_base_slot``
     first, and return the first that plans with its motion. When none does, raises the
     best-fitting one's PlanningError (its type, e.g. a tray refusal, kept) with each
@@ -92,10 +93,20 @@ def plan_with_demonstrations(taught: Sequence[TaughtSkill], T_base_slot: pin.SE3
     raise error
 
 
-def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, settings: CvfdConfig,
-                   T_base_slot: pin.SE3, cell: CellModel | None, panel: CellModel | None,
-                   pod_cell: int | None, cells_left: Sequence[int] = (), turns_rad: Sequence[float] | None = None,
-                   first: tuple[float, float] | None = None, collar_length_m: float | None = None) -> MotionPlan:
+def plan_slot_task(
+    model: PandaModel,
+    q_start: np.ndarray,
+    skill: Skill,
+    settings: CvfdConfig,
+    T_base_slot: pin.SE3,
+    cell: CellModel | None,
+    panel: CellModel | None,
+    pod_cell: int | None,
+    cells_left: Sequence[int] = (),
+    turns_rad: Sequence[float] | None = None,
+    first: tuple[float, float] | None = None,
+    collar_length_m: float | None = None,
+) -> MotionPlan:
     """The task's motion from joint angles ``q_start`` (7,) rad to slot ``T_base_slot``:
     a transplant of the pod in sapling-tray cell ``pod_cell`` (``cells_left``: the cells
     still holding a pod besides it), or a harvest into the collection tray when
@@ -114,10 +125,23 @@ def plan_slot_task(model: PandaModel, q_start: np.ndarray, skill: Skill, setting
     else:
         objects = {"pod": cell_cfg.T_base_pod(pod_cell), "slot": T_base_slot}
         tray, collection = cell_cfg.tray_model(model, pod_cell, left=list(cells_left)), None
-    return plan_task(model, q_start, skill, objects, settings.planning, settings.time_scaling, cell=cell,
-                     panel=panel, turns_rad=cell_cfg.slot_turns_rad if turns_rad is None else turns_rad,
-                     tilts_rad=cell_cfg.grasp_tilts_rad, first=first, tray=tray, pod_size_m=cell_cfg.pod_size_m,
-                     collection=collection, other_ways_in=cell_cfg.ways_in)
+    return plan_task(
+        model,
+        q_start,
+        skill,
+        objects,
+        settings.planning,
+        settings.time_scaling,
+        cell=cell,
+        panel=panel,
+        turns_rad=cell_cfg.slot_turns_rad if turns_rad is None else turns_rad,
+        tilts_rad=cell_cfg.grasp_tilts_rad,
+        first=first,
+        tray=tray,
+        pod_size_m=cell_cfg.pod_size_m,
+        collection=collection,
+        other_ways_in=cell_cfg.ways_in,
+    )
 
 
 @dataclass(frozen=True)
@@ -136,16 +160,26 @@ class SlotReach:
     planning_s: float = 0.0
 
     def to_json(self) -> dict:
-        return {"slot": list(self.slot_id), "kind": self.kind, "demonstration_id": self.demonstration_id,
-                "plannable": self.plannable, "reason": self.reason,
-                "turn_deg": None if self.turn_rad is None else float(np.degrees(self.turn_rad)),
-                "tilt_deg": None if self.tilt_rad is None else float(np.degrees(self.tilt_rad)),
-                "planning_s": self.planning_s}
+        return {
+            "slot": list(self.slot_id),
+            "kind": self.kind,
+            "demonstration_id": self.demonstration_id,
+            "plannable": self.plannable,
+            "reason": self.reason,
+            "turn_deg": None if self.turn_rad is None else float(np.degrees(self.turn_rad)),
+            "tilt_deg": None if self.tilt_rad is None else float(np.degrees(self.tilt_rad)),
+            "planning_s": self.planning_s,
+        }
 
 
-def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]], settings: CvfdConfig,
-                     model: PandaModel | None = None, pod_cell: int = 0,
-                     slots: Sequence[SlotId] | None = None) -> list[SlotReach]:
+def reachability_map(
+    spec: PanelSpec,
+    skills: Mapping[str, Sequence[TaughtSkill]],
+    settings: CvfdConfig,
+    model: PandaModel | None = None,
+    pod_cell: int = 0,
+    slots: Sequence[SlotId] | None = None,
+) -> list[SlotReach]:
     """Plan every slot of ``spec`` (or ``slots``) at its nominal pose from the ready pose
     with the demonstrations of each kind in ``skills`` (kind -> its active ones), as a
     job would (:func:`plan_with_demonstrations`: the best fitting first): the
@@ -168,9 +202,18 @@ def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]
             panel = settings.cell.panel_model(model, spec, sid, T, settings.cell.stems(kind, spec.slot_ids()))
 
             def plan_one(t: TaughtSkill) -> MotionPlan:
-                return plan_slot_task(model, Q_READY, t.skill, settings, T, cell, panel,
-                                      pod_cell if kind == TaskKind.TRANSPLANT else None, full_tray,
-                                      collar_length_m=spec.tube_of(sid).collar_length_m)
+                return plan_slot_task(
+                    model,
+                    Q_READY,
+                    t.skill,
+                    settings,
+                    T,
+                    cell,
+                    panel,
+                    pod_cell if kind == TaskKind.TRANSPLANT else None,
+                    full_tray,
+                    collar_length_m=spec.tube_of(sid).collar_length_m,
+                )
 
             t0 = time.perf_counter()
             try:
@@ -179,8 +222,17 @@ def reachability_map(spec: PanelSpec, skills: Mapping[str, Sequence[TaughtSkill]
                 best = by_fit(taught, T)[0].demonstration_id if taught else -1
                 out.append(SlotReach(sid, kind, best, False, str(e), planning_s=time.perf_counter() - t0))
                 continue
-            out.append(SlotReach(sid, kind, used.demonstration_id, True, turn_rad=motion.turn_rad,
-                                 tilt_rad=motion.tilt_rad, planning_s=time.perf_counter() - t0))
+            out.append(
+                SlotReach(
+                    sid,
+                    kind,
+                    used.demonstration_id,
+                    True,
+                    turn_rad=motion.turn_rad,
+                    tilt_rad=motion.tilt_rad,
+                    planning_s=time.perf_counter() - t0,
+                )
+            )
     return out
 
 
@@ -195,8 +247,10 @@ def render_map(spec: PanelSpec, reach: list[SlotReach]) -> str:
         several = len(demos) > 1
         served = sum(r.plannable for r in mine.values())
         which = f"demonstration{'s' if several else ''} {', '.join(str(d) for d in demos)}"
-        lines.append(f"{kind} ({which}): {served} of {len(mine)} slots of panel {spec.name!r}"
-                     + (" (each served slot shows the demonstration that serves it)" if several else ""))
+        lines.append(
+            f"{kind} ({which}): {served} of {len(mine)} slots of panel {spec.name!r}"
+            + (" (each served slot shows the demonstration that serves it)" if several else "")
+        )
         lines.append("  slot " + "".join(f"{'tube ' + str(i):>8}" for i in range(len(spec.tubes))))
         for j in reversed(range(max(t.n_slots for t in spec.tubes))):
             cells = []

@@ -85,11 +85,15 @@ def check_teach_start(kind: str, panel_id: str, spec: PanelSpec, slot_id: SlotId
         raise DataError(f"teach_start: spec {spec.name!r} has no slot {list(slot_id)}")
     state = record.state if record else SLOT_EMPTY
     if kind == TaskKind.TRANSPLANT and state != SLOT_EMPTY:
-        raise DataError(f"teach_start: slot {list(slot_id)} of panel {panel_id!r} is {state!r}; "
-                        "a transplant is taught on an empty slot")
+        raise DataError(
+            f"teach_start: slot {list(slot_id)} of panel {panel_id!r} is {state!r}; "
+            "a transplant is taught on an empty slot"
+        )
     if kind == TaskKind.HARVEST and (state != SLOT_PLANTED or record is None or record.pose is None):
-        raise DataError(f"teach_start: slot {list(slot_id)} of panel {panel_id!r} is {state!r}; a harvest "
-                        "is taught on a planted slot whose pose cvfd registered")
+        raise DataError(
+            f"teach_start: slot {list(slot_id)} of panel {panel_id!r} is {state!r}; a harvest "
+            "is taught on a planted slot whose pose cvfd registered"
+        )
 
 
 def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill, dict]:
@@ -110,12 +114,20 @@ def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill
     if teach.kind == TaskKind.TRANSPLANT:
         teach.phase = "looking"
         host.publish_status()
-        seen = look_at_slot(robot, host.devices.camera, host.model, slot_prior(spec, teach.slot_id),
-                            host.segmenter, ViewConfig(distance_m=host.settings.perception.view_distance_m),
-                            host.settings.planning, host.settings.time_scaling)
+        seen = look_at_slot(
+            robot,
+            host.devices.camera,
+            host.model,
+            slot_prior(spec, teach.slot_id),
+            host.segmenter,
+            ViewConfig(distance_m=host.settings.perception.view_distance_m),
+            host.settings.planning,
+            host.settings.time_scaling,
+        )
         if seen.estimate is None:
-            raise PerceptionError(f"slot {list(teach.slot_id)} could not be seen: "
-                                  f"{seen.refusals[-1] if seen.refusals else 'no view'}")
+            raise PerceptionError(
+                f"slot {list(teach.slot_id)} could not be seen: {seen.refusals[-1] if seen.refusals else 'no view'}"
+            )
         T_slot = seen.estimate.T_base_slot
         with host.locked_store() as store:
             store.set_slot(teach.panel_id, teach.slot_id, SLOT_EMPTY, T_slot, seen.estimate.quality)
@@ -145,9 +157,14 @@ def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill
     if host.machine.state != "teaching" or host.closing.is_set():
         raise DataError(f"teaching ended in state {host.machine.state!r}: the demonstration is discarded")
     demo = demonstration_from_recording(
-        recording.t, recording.q, recording.gripper_width_m, host.model, TaskInstance(objects),
-        TaskKind(teach.kind), metadata={"source": "teach mode", "panel_id": teach.panel_id,
-                                        "slot": list(teach.slot_id)})
+        recording.t,
+        recording.q,
+        recording.gripper_width_m,
+        host.model,
+        TaskInstance(objects),
+        TaskKind(teach.kind),
+        metadata={"source": "teach mode", "panel_id": teach.panel_id, "slot": list(teach.slot_id)},
+    )
     skill = learn_skill(demo, host.settings.skill)  # refuses a demonstration it cannot use
     folder = host.data_dir / "demonstrations"
     folder.mkdir(parents=True, exist_ok=True)
@@ -156,10 +173,16 @@ def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill
         demo_id = store.register_demonstration(teach.kind, path, activate=True)
         # The farmer's own task is a task on that slot like any other.
         task_id = store.begin_task(teach.panel_id, teach.slot_id, teach.kind, demo_id)
-        store.finish_task(task_id, True, "taught by the farmer", timer.metrics(), [str(path)],
-                               pose=T_slot)
+        store.finish_task(task_id, True, "taught by the farmer", timer.metrics(), [str(path)], pose=T_slot)
     taught = TaughtSkill(demo_id, skill, objects.get("slot"))
-    return taught, {"event": "demonstration_saved", "demonstration_id": demo_id, "task": teach.kind,
-                    "path": str(path), "duration_s": float(demo.duration),
-                    "segments": skill.segmentation.n_segments, "panel_id": teach.panel_id,
-                    "slot": list(teach.slot_id), "pod_cell": pod_cell}
+    return taught, {
+        "event": "demonstration_saved",
+        "demonstration_id": demo_id,
+        "task": teach.kind,
+        "path": str(path),
+        "duration_s": float(demo.duration),
+        "segments": skill.segmentation.n_segments,
+        "panel_id": teach.panel_id,
+        "slot": list(teach.slot_id),
+        "pod_cell": pod_cell,
+    }

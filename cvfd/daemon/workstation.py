@@ -51,14 +51,23 @@ from cvfd.planning.robot_model import PandaModel
 
 log = logging.getLogger(__name__)
 
+
 class Workstation(WorkstationCommands):
     """The daemon. ``start()`` opens the store (recovering interrupted tasks), the bus
     and the threads; ``close()`` stops them. Without a bus (``bus=False``) commands go
     to :meth:`handle_command` directly (tests, tools)."""
 
-    def __init__(self, settings: CvfdConfig, devices: Devices, segmenter: Segmenter,
-                 model: PandaModel | None = None, *, teacher: Teacher | None = None,
-                 notifier: SystemdNotifier | None = None, clock: Callable[[], float] = time.time):
+    def __init__(
+        self,
+        settings: CvfdConfig,
+        devices: Devices,
+        segmenter: Segmenter,
+        model: PandaModel | None = None,
+        *,
+        teacher: Teacher | None = None,
+        notifier: SystemdNotifier | None = None,
+        clock: Callable[[], float] = time.time,
+    ):
         self.settings = settings
         self.devices = devices
         self.model = model or PandaModel(finger_width_m=settings.gripper.approach_width_m)
@@ -68,8 +77,12 @@ class Workstation(WorkstationCommands):
         self._clock = clock
         d = settings.daemon
         self.data_dir = Path(d.data_dir)
-        self.machine = WorkstationMachine(max_retakes=d.max_retakes, grasp_retries=d.grasp_retries,
-                                          push_retries=d.push_retries, on_estop=[self._stop_motion])
+        self.machine = WorkstationMachine(
+            max_retakes=d.max_retakes,
+            grasp_retries=d.grasp_retries,
+            push_retries=d.push_retries,
+            on_estop=[self._stop_motion],
+        )
         self.machine.add_listener(self._on_change)
         self._estop_reason: str | None = None
         self._store: Store | None = None
@@ -130,15 +143,26 @@ class Workstation(WorkstationCommands):
             self._bus = Bus(self.settings.zenoh, self.handle_command, initial_status=self.status())
         with self._store_lock:
             interrupted = self.store.recover_interrupted()
-            self._attention = {(r.panel_id, slot_key(r.slot_id)): r.note or "" for r in
-                               self.store.slots_needing_attention()}
+            self._attention = {
+                (r.panel_id, slot_key(r.slot_id)): r.note or "" for r in self.store.slots_needing_attention()
+            }
         for task in interrupted:
-            msg = (f"task {task.id} ({task.kind} of panel {task.panel_id} slot {slot_key(task.slot_id)}) was "
-                   f"interrupted by a restart: slot state unknown, not retried; check the slot by hand")
+            msg = (
+                f"task {task.id} ({task.kind} of panel {task.panel_id} slot {slot_key(task.slot_id)}) was "
+                f"interrupted by a restart: slot state unknown, not retried; check the slot by hand"
+            )
             log.warning(msg)
             self._last_error = msg
-            self.publish_event({"event": "task_interrupted", "task_id": task.id, "panel_id": task.panel_id,
-                                 "slot": list(task.slot_id), "kind": task.kind, "reason": task.outcome_reason})
+            self.publish_event(
+                {
+                    "event": "task_interrupted",
+                    "task_id": task.id,
+                    "panel_id": task.panel_id,
+                    "slot": list(task.slot_id),
+                    "kind": task.kind,
+                    "reason": task.outcome_reason,
+                }
+            )
         for target, name in ((self._worker, "cvfd-worker"), (self._watchdog, "cvfd-watchdog")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
@@ -218,8 +242,9 @@ class Workstation(WorkstationCommands):
         self.publish_event({"event": "mount_check", **reading})
         if reading["level"] != "ok":
             log.warning("mount check: %s", reading["message"])
-            self.publish_event({"event": "alert", "kind": "mount_check", "state": self.machine.state,
-                                "message": reading["message"]})
+            self.publish_event(
+                {"event": "alert", "kind": "mount_check", "state": self.machine.state, "message": reading["message"]}
+            )
         self.publish_status()
 
     def panel_registered(self, panel_id: str, doc: dict) -> None:
@@ -231,8 +256,9 @@ class Workstation(WorkstationCommands):
         if not doc["registered"]:
             if doc["check"] == "unregistered":  # a refusal is logged as the job's error
                 log.warning("panel registration: %s", doc["message"])
-            self.publish_event({"event": "alert", "kind": "panel_registration", "state": self.machine.state,
-                                "message": doc["message"]})
+            self.publish_event(
+                {"event": "alert", "kind": "panel_registration", "state": self.machine.state, "message": doc["message"]}
+            )
         else:
             log.info("panel %s registered: %s", panel_id, doc)
         self.publish_status()
@@ -241,9 +267,17 @@ class Workstation(WorkstationCommands):
         """A task's outcome was seen to fail (the job goes on): tell the farmer."""
         self._attention[(panel_id, slot_key(slot_id))] = reason
         log.warning("slot %s of panel %s needs attention after a %s: %s", slot_key(slot_id), panel_id, kind, reason)
-        self.publish_event({"event": "slot_needs_attention", "panel_id": panel_id, "slot": list(slot_id),
-                            "kind": kind, "task_id": task_id, "reason": reason,
-                            "note": "look at the slot, mend it, then clear it (cvfd slot clear)"})
+        self.publish_event(
+            {
+                "event": "slot_needs_attention",
+                "panel_id": panel_id,
+                "slot": list(slot_id),
+                "kind": kind,
+                "task_id": task_id,
+                "reason": reason,
+                "note": "look at the slot, mend it, then clear it (cvfd slot clear)",
+            }
+        )
 
     def health(self) -> dict:
         robot_ok, robot_msg = True, "answering"
@@ -254,11 +288,16 @@ class Workstation(WorkstationCommands):
             robot_ok, robot_msg = False, str(e)
         with self._store_lock:
             integrity = self.store.integrity_check()
-        return {"robot": {"ok": robot_ok, "detail": robot_msg},
-                "camera": {"ok": self.jobs.camera_timeouts < self.settings.daemon.camera_timeouts_to_fault,
-                           "consecutive_timeouts": self.jobs.camera_timeouts},
-                "store": {"ok": integrity == ["ok"], "path": str(self.store.path), "detail": integrity[:3]},
-                "worker_alive": all(t.is_alive() for t in self._threads), "state": self.machine.state}
+        return {
+            "robot": {"ok": robot_ok, "detail": robot_msg},
+            "camera": {
+                "ok": self.jobs.camera_timeouts < self.settings.daemon.camera_timeouts_to_fault,
+                "consecutive_timeouts": self.jobs.camera_timeouts,
+            },
+            "store": {"ok": integrity == ["ok"], "path": str(self.store.path), "detail": integrity[:3]},
+            "worker_alive": all(t.is_alive() for t in self._threads),
+            "state": self.machine.state,
+        }
 
     def spec(self, name: str) -> PanelSpec:
         """The panel spec ``name`` (from ``[daemon] panels_dir``), read once."""
@@ -273,17 +312,25 @@ class Workstation(WorkstationCommands):
         self._seq += 1
         teach = self._teach
         return {
-            "workstation": self.settings.zenoh.prefix, "state": m.state, "since": self._state_since,
-            "panel": job.panel if job else None, "job": self.jobs.job.kind if (job and self.jobs.job) else None,
+            "workstation": self.settings.zenoh.prefix,
+            "state": m.state,
+            "since": self._state_since,
+            "panel": job.panel if job else None,
+            "job": self.jobs.job.kind if (job and self.jobs.job) else None,
             "slot": list(parse_slot_key(job.current)) if job and job.current else None,
             "progress": {"done": len(job.done), "skipped": len(job.skipped), "total": len(job.slots)} if job else None,
-            "pause_pending": m.pause_pending, "last_error": self._last_error, "alerts": list(self._alerts),
+            "pause_pending": m.pause_pending,
+            "last_error": self._last_error,
+            "alerts": list(self._alerts),
             "estop_reason": self._estop_reason if m.state == "estopped" else None,
-            "needs_attention": len(self._attention), "mount_check": self.mount_check,
+            "needs_attention": len(self._attention),
+            "mount_check": self.mount_check,
             "panel_registration": self.panel_registration,
             "counts": {**m.counters, "tasks_finished": self.jobs.tasks_finished},
             "teach": {"task": teach.kind, "slot": list(teach.slot_id), "phase": teach.phase} if teach else None,
-            "time": self._clock(), "uptime_s": round(time.monotonic() - self._started, 3), "seq": self._seq,
+            "time": self._clock(),
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "seq": self._seq,
         }
 
     def _status_line(self) -> str:
@@ -344,13 +391,22 @@ class Workstation(WorkstationCommands):
                 self.store.release_panel(report.panel)
             except CvfdError:
                 log.exception("panel %s not released in the store", report.panel)
-        self.publish_event({
-            "event": "panel_done", "panel_id": report.panel, "job": job.kind if job else None,
-            "ended_by": report.ended_by, "completed": report.completed, "done": list(report.done),
-            "skipped": dict(report.skipped), "not_started": list(report.remaining),
-            "interrupted": report.interrupted, "interrupted_step": report.interrupted_step,
-            "needs_attention": sorted(k for (panel, k) in self._attention if panel == report.panel),
-            "reason": None if report.completed else self._last_error})
+        self.publish_event(
+            {
+                "event": "panel_done",
+                "panel_id": report.panel,
+                "job": job.kind if job else None,
+                "ended_by": report.ended_by,
+                "completed": report.completed,
+                "done": list(report.done),
+                "skipped": dict(report.skipped),
+                "not_started": list(report.remaining),
+                "interrupted": report.interrupted,
+                "interrupted_step": report.interrupted_step,
+                "needs_attention": sorted(k for (panel, k) in self._attention if panel == report.panel),
+                "reason": None if report.completed else self._last_error,
+            }
+        )
 
     def error(self, message: str) -> None:
         self._last_error = message
@@ -409,8 +465,10 @@ class Workstation(WorkstationCommands):
         waited = self._clock() - since
         if waited >= self.settings.daemon.alert_after_s and self._alerted_state_since != since:
             self._alerted_state_since = since
-            text = (f"in {state} for {waited:.0f} s (alert after {self.settings.daemon.alert_after_s:.0f} s): "
-                    f"{self._last_error or 'no error recorded'}")
+            text = (
+                f"in {state} for {waited:.0f} s (alert after {self.settings.daemon.alert_after_s:.0f} s): "
+                f"{self._last_error or 'no error recorded'}"
+            )
             self._alerts.append(text)
             log.error("ALERT %s", text)
             self.publish_event({"event": "alert", "state": state, "seconds": waited, "message": text})
@@ -423,8 +481,12 @@ class Workstation(WorkstationCommands):
             except queue.Empty:
                 continue
             try:
-                {"job": self.jobs.run_job, "teach": self._run_teach, "recover": self._run_recover,
-                 "to_ready": self.run_to_ready}[item[0]]()
+                {
+                    "job": self.jobs.run_job,
+                    "teach": self._run_teach,
+                    "recover": self._run_recover,
+                    "to_ready": self.run_to_ready,
+                }[item[0]]()
             except Exception as e:  # noqa: BLE001 - a bug must not kill the daemon
                 self._worker_failed(item[0], e)
             finally:
@@ -459,8 +521,13 @@ class Workstation(WorkstationCommands):
         """Back out of the panel and move to the ready pose (through the e-stop gate);
         raises PlanningError or the robot's fault."""
         job = self.jobs.job or self.jobs.last_job  # after a job, its panel is still there
-        return move_to_ready(self.robot, self.model, self.settings.time_scaling, self.settings.planning,
-                             cell=job.cell if job is not None else None)
+        return move_to_ready(
+            self.robot,
+            self.model,
+            self.settings.time_scaling,
+            self.settings.planning,
+            cell=job.cell if job is not None else None,
+        )
 
     def run_to_ready(self) -> None:
         try:
@@ -493,15 +560,19 @@ class Workstation(WorkstationCommands):
         if self.estop_seen.is_set():
             return  # e-stopped meanwhile: nothing moves until reset
         if holding:
-            self.error(f"{message.rstrip('.')}. Operator needed: the hand may hold a pod or a plant next to the panel; "
-                        "free the arm by hand, then send recover")
+            self.error(
+                f"{message.rstrip('.')}. Operator needed: the hand may hold a pod or a plant next to the panel; "
+                "free the arm by hand, then send recover"
+            )
             return
         try:
             self.devices.robot.recover()
             self.to_ready()
         except CvfdError as e:
-            self.error(f"{message.rstrip('.')}. Automatic recovery failed ({e}); operator needed: free the arm, then "
-                        "send recover")
+            self.error(
+                f"{message.rstrip('.')}. Automatic recovery failed ({e}); operator needed: free the arm, then "
+                "send recover"
+            )
             return
         self.fire(self.machine.recovered)
 

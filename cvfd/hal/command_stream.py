@@ -81,8 +81,8 @@ def padded_differences(q: np.ndarray, rate_hz: float | None) -> list[np.ndarray]
     K, n = q.shape
     rows = np.empty((n, K + 2 * REST_PADDING))
     rows[:, :REST_PADDING] = q[:1].T
-    rows[:, REST_PADDING: REST_PADDING + K] = q.T
-    rows[:, REST_PADDING + K:] = q[-1:].T
+    rows[:, REST_PADDING : REST_PADDING + K] = q.T
+    rows[:, REST_PADDING + K :] = q[-1:].T
     out = []
     d = rows
     for _ in DIFFERENCES:
@@ -94,8 +94,13 @@ def padded_differences(q: np.ndarray, rate_hz: float | None) -> list[np.ndarray]
     return out
 
 
-def first_violation(q: np.ndarray, limits: JointLimits, rate_hz: float, slack: float = LIMIT_SLACK,
-                    position_slack_rad: float = POSITION_SLACK_RAD) -> StreamViolation | None:
+def first_violation(
+    q: np.ndarray,
+    limits: JointLimits,
+    rate_hz: float,
+    slack: float = LIMIT_SLACK,
+    position_slack_rad: float = POSITION_SLACK_RAD,
+) -> StreamViolation | None:
     """The earliest command of ``q`` (K, n) rad at ``rate_hz`` that breaks ``limits``, or
     None. Only values above a limit break it (by more than ``slack`` relative, or
     ``position_slack_rad`` for positions); at the same command position is reported
@@ -108,11 +113,13 @@ def first_violation(q: np.ndarray, limits: JointLimits, rate_hz: float, slack: f
         k = int(bad[0])
         j = int(np.argmax(outside[k]))
         bound = limits.q_min[j] if q[k, j] < limits.q_min[j] else limits.q_max[j]
-        found.append(StreamViolation(k, FaultKind.JOINT_POSITION_LIMIT, "position", "rad", j, float(q[k, j]),
-                                     float(bound)))
+        found.append(
+            StreamViolation(k, FaultKind.JOINT_POSITION_LIMIT, "position", "rad", j, float(q[k, j]), float(bound))
+        )
     caps = (limits.dq_max, limits.ddq_max, limits.dddq_max)
-    for order, (d, (name, kind, unit), cap) in enumerate(zip(padded_differences(q, rate_hz), DIFFERENCES, caps),
-                                                         start=1):
+    for order, (d, (name, kind, unit), cap) in enumerate(
+        zip(padded_differences(q, rate_hz), DIFFERENCES, caps), start=1
+    ):
         ratio = np.abs(d) / cap[:, None]  # (n, K')
         bad = np.flatnonzero((ratio > 1.0 + slack).any(axis=0))
         if not len(bad):

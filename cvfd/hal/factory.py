@@ -83,13 +83,15 @@ class HalConfig:
         if self.cell is None:
             raise ConfigError(
                 f"hal: robot {self.robot!r}, gripper {self.gripper!r}, camera {self.camera!r} mix the simulator and "
-                f"the real cell; use {CELLS['sim']} or {CELLS['real']}")
+                f"the real cell; use {CELLS['sim']} or {CELLS['real']}"
+            )
         if self.cell == "real" and not self.franka.robot_ip:
             raise ConfigError("hal.franka.robot_ip: the real cell needs the arm's FCI address (e.g. 172.16.0.2)")
         r = self.sim_real_time_factor
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 1000.0:
-            raise ConfigError(f"hal.sim_real_time_factor: expected 0 (as fast as possible) or a factor in "
-                              f"(0, 1000], got {r!r}")
+            raise ConfigError(
+                f"hal.sim_real_time_factor: expected 0 (as fast as possible) or a factor in (0, 1000], got {r!r}"
+            )
         try:
             object.__setattr__(self, "hand_eye_position_m", tuple(float(v) for v in self.hand_eye_position_m))
             object.__setattr__(self, "hand_eye_quaternion", tuple(float(v) for v in self.hand_eye_quaternion))

@@ -55,8 +55,10 @@ def _import_panda_py():
         import panda_py
         import panda_py.libfranka as libfranka
     except ImportError as e:
-        raise ConfigError(f"hal.franka.driver = 'panda-python', but panda_py is not installed here ({e}). Install "
-                          f"it: {PANDA_PY_INSTALL}") from e
+        raise ConfigError(
+            f"hal.franka.driver = 'panda-python', but panda_py is not installed here ({e}). Install "
+            f"it: {PANDA_PY_INSTALL}"
+        ) from e
     return panda_py, libfranka
 
 
@@ -69,7 +71,8 @@ def connect_franka(config: FrankaConfig) -> tuple["FrankaRobot", FrankaGripper]:
         raise ConfigError(
             "hal.franka.driver = 'pylibfranka': Franka's pylibfranka binds libfranka >= 0.15, which serves the FR3 "
             "only; the Panda (FER) of this cell needs libfranka 0.9.x. Set hal.franka.driver = 'panda-python' "
-            f"({PANDA_PY_INSTALL}). For an FR3, cvfd has no backend yet (pip install pylibfranka would be its driver).")
+            f"({PANDA_PY_INSTALL}). For an FR3, cvfd has no backend yet (pip install pylibfranka would be its driver)."
+        )
     if not config.robot_ip:
         raise ConfigError("hal.franka.robot_ip: the arm's FCI address is needed (e.g. 172.16.0.2)")
     panda_py, libfranka = _import_panda_py()
@@ -77,18 +80,23 @@ def connect_franka(config: FrankaConfig) -> tuple["FrankaRobot", FrankaGripper]:
     try:
         panda = panda_py.Panda(config.robot_ip, realtime_config=realtime)
     except getattr(panda_py, "IncompatibleVersionError", ()) as e:  # panda-python >= 1.1 names the build
-        raise ConfigError(f"hal.franka: the robot at {config.robot_ip} speaks another libfranka protocol than this "
-                          f"panda-python: {e}") from e
+        raise ConfigError(
+            f"hal.franka: the robot at {config.robot_ip} speaks another libfranka protocol than this panda-python: {e}"
+        ) from e
     except RuntimeError as e:
         if "realtime" in str(e).lower():
-            raise ConfigError(f"hal.franka.realtime = true, but {e} Run cvfd on a PREEMPT_RT kernel with an rtprio "
-                              "limit, or set hal.franka.realtime = false.") from e
+            raise ConfigError(
+                f"hal.franka.realtime = true, but {e} Run cvfd on a PREEMPT_RT kernel with an rtprio "
+                "limit, or set hal.franka.realtime = false."
+            ) from e
         raise fault_from_exception(e, f"connecting to {config.robot_ip}") from e
     try:
         hand = libfranka.Gripper(config.robot_ip)
     except RuntimeError as e:
-        raise GripperError(f"cannot connect to the Franka Hand at {config.robot_ip}: {e}. Check that the hand is "
-                           "mounted and enabled in Desk.") from e
+        raise GripperError(
+            f"cannot connect to the Franka Hand at {config.robot_ip}: {e}. Check that the hand is "
+            "mounted and enabled in Desk."
+        ) from e
     gripper = FrankaGripper(hand)
     return FrankaRobot(panda, config, libfranka.JointPositions, gripper), gripper
 
@@ -131,8 +139,12 @@ class FrankaRobot:
             return
         c = self.config
         try:
-            self._robot.set_collision_behavior(list(c.lower_torque_thresholds_nm), list(c.upper_torque_thresholds_nm),
-                                               list(c.lower_force_thresholds_n), list(c.upper_force_thresholds_n))
+            self._robot.set_collision_behavior(
+                list(c.lower_torque_thresholds_nm),
+                list(c.upper_torque_thresholds_nm),
+                list(c.lower_force_thresholds_n),
+                list(c.upper_force_thresholds_n),
+            )
             self._robot.set_joint_impedance(list(c.joint_impedance_nm_per_rad))
             self._robot.set_load(c.load_mass_kg, list(c.load_com_m), list(c.load_inertia_kgm2))
         except RuntimeError as e:
@@ -159,8 +171,9 @@ class FrankaRobot:
 
     def state(self) -> JointState:
         s = self._read()
-        return JointState(t_s=s.time.to_sec(), q=np.array(s.q, dtype=float), dq=np.array(s.dq, dtype=float),
-                          mode=self._mode_of(s))
+        return JointState(
+            t_s=s.time.to_sec(), q=np.array(s.q, dtype=float), dq=np.array(s.dq, dtype=float), mode=self._mode_of(s)
+        )
 
     @property
     def mode(self) -> RobotMode:
@@ -174,8 +187,10 @@ class FrankaRobot:
     def _not_ready(self, what: str, state) -> RobotFault:
         name = getattr(state.robot_mode, "name", str(state.robot_mode))
         if name == _USER_STOPPED:
-            return UserStopError(f"cannot {what}: the user stop is engaged. Release it, then call recover().",
-                                 kind=FaultKind.USER_STOP.value)
+            return UserStopError(
+                f"cannot {what}: the user stop is engaged. Release it, then call recover().",
+                kind=FaultKind.USER_STOP.value,
+            )
         hint = "call stop_guiding() first" if self._guiding or name == _GUIDING else "call recover() first"
         errors = active_errors(state.current_errors)
         listed = f" (errors: {', '.join(errors)})" if errors else ""
@@ -202,10 +217,13 @@ class FrankaRobot:
             blended = JointTrajectory(trajectory.times, q_cmd, trajectory.dq)
             fault = check_trajectory(blended, q_cmd[0], c.start_tolerance_rad, c.max_speed_factor)
             if fault is not None:
-                fault = type(fault)(f"{fault} (after blending the start difference of "
-                                    f"{np.abs(q_cmd[0] - trajectory.q[0]).max():.2g} rad out over "
-                                    f"hal.franka.start_blend_s: start the trajectory at state().q or make it "
-                                    "longer)", kind=fault.kind)
+                fault = type(fault)(
+                    f"{fault} (after blending the start difference of "
+                    f"{np.abs(q_cmd[0] - trajectory.q[0]).max():.2g} rad out over "
+                    f"hal.franka.start_blend_s: start the trajectory at state().q or make it "
+                    "longer)",
+                    kind=fault.kind,
+                )
         if fault is not None:
             return ExecutionResult(False, 0.0, q_now, fault)
         player = StreamPlayer(driver_commands(q_cmd, self._joint_positions))
@@ -247,18 +265,25 @@ class FrankaRobot:
         :class:`UserStopError` while the user stop is pressed, a
         :class:`~cvfd.errors.RobotFault` if the arm is still not idle afterwards."""
         if self._player is not None:
-            raise ReflexError("cannot recover while a trajectory runs: stop() it first.", kind=FaultKind.NOT_READY.value)
+            raise ReflexError(
+                "cannot recover while a trajectory runs: stop() it first.", kind=FaultKind.NOT_READY.value
+            )
         if self._guiding:
-            raise ReflexError("cannot recover while teaching: call stop_guiding() first.",
-                              kind=FaultKind.NOT_READY.value)
+            raise ReflexError(
+                "cannot recover while teaching: call stop_guiding() first.", kind=FaultKind.NOT_READY.value
+            )
         s = self._read()
         name = getattr(s.robot_mode, "name", str(s.robot_mode))
         if name == _USER_STOPPED:
-            raise UserStopError("the user stop is pressed: release it (turn the button until it pops out), then "
-                                "call recover() again.", kind=FaultKind.USER_STOP.value)
+            raise UserStopError(
+                "the user stop is pressed: release it (turn the button until it pops out), then call recover() again.",
+                kind=FaultKind.USER_STOP.value,
+            )
         if name == _GUIDING:
-            raise ReflexError("the arm is being guided with the buttons on its hand: release them, then call "
-                              "recover().", kind=FaultKind.NOT_READY.value)
+            raise ReflexError(
+                "the arm is being guided with the buttons on its hand: release them, then call recover().",
+                kind=FaultKind.NOT_READY.value,
+            )
         if name in _NEEDS_RECOVERY or bool(s.current_errors):
             try:
                 self._robot.automatic_error_recovery()
@@ -292,8 +317,9 @@ class FrankaRobot:
         """Leave teaching mode; the joint stream since :meth:`start_guiding` at the
         driver's 1 kHz, with the hand's width interpolated onto it."""
         if not self._guiding:
-            raise ReflexError("stop_guiding(): teaching mode was not started (call start_guiding()).",
-                              kind=FaultKind.NOT_READY.value)
+            raise ReflexError(
+                "stop_guiding(): teaching mode was not started (call start_guiding()).", kind=FaultKind.NOT_READY.value
+            )
         samples = self._sampler.stop() if self._sampler is not None else None
         self._sampler = None
         self._guiding = False

@@ -127,8 +127,9 @@ class FrankaConfig:
         if not isinstance(self.robot_ip, str):
             raise ConfigError(f"hal.franka.robot_ip: expected a host name or address, got {self.robot_ip!r}")
         if self.driver not in DRIVERS:
-            raise ConfigError(f"hal.franka.driver = {self.driver!r}: choose one of {list(DRIVERS)} "
-                              "(panda-python for the Panda / FER)")
+            raise ConfigError(
+                f"hal.franka.driver = {self.driver!r}: choose one of {list(DRIVERS)} (panda-python for the Panda / FER)"
+            )
         if not isinstance(self.realtime, bool):
             raise ConfigError(f"hal.franka.realtime: expected true or false, got {self.realtime!r}")
         _number("max_speed_factor", self.max_speed_factor, 0.0, 1.0, lo_open=True)
@@ -137,24 +138,33 @@ class FrankaConfig:
         _number("load_mass_kg", self.load_mass_kg, 0.0, PANDA_PAYLOAD_KG)
         _number("gripper_sample_hz", self.gripper_sample_hz, *GRIPPER_SAMPLE_HZ_RANGE)
         _number("max_guiding_s", self.max_guiding_s, 1.0, MAX_GUIDING_S)
-        for lower, upper, n in (("lower_torque_thresholds_nm", "upper_torque_thresholds_nm", 7),
-                                ("lower_force_thresholds_n", "upper_force_thresholds_n", 6)):
+        for lower, upper, n in (
+            ("lower_torque_thresholds_nm", "upper_torque_thresholds_nm", 7),
+            ("lower_force_thresholds_n", "upper_force_thresholds_n", 6),
+        ):
             lo, hi = _floats(lower, getattr(self, lower), n), _floats(upper, getattr(self, upper), n)
             if not all(0.0 < a <= b <= MAX_COLLISION_THRESHOLD for a, b in zip(lo, hi)):
-                raise ConfigError(f"hal.franka.{lower} / {upper}: each pair needs 0 < lower <= upper <= "
-                                  f"{MAX_COLLISION_THRESHOLD:g}, got {lo} and {hi}")
+                raise ConfigError(
+                    f"hal.franka.{lower} / {upper}: each pair needs 0 < lower <= upper <= "
+                    f"{MAX_COLLISION_THRESHOLD:g}, got {lo} and {hi}"
+                )
             object.__setattr__(self, lower, lo)
             object.__setattr__(self, upper, hi)
         stiffness = _floats("joint_impedance_nm_per_rad", self.joint_impedance_nm_per_rad, 7)
         if not all(0.0 <= k <= MAX_JOINT_IMPEDANCE_NM_PER_RAD for k in stiffness):
-            raise ConfigError(f"hal.franka.joint_impedance_nm_per_rad: each in [0, {MAX_JOINT_IMPEDANCE_NM_PER_RAD:g}] "
-                              f"Nm/rad, got {stiffness}")
+            raise ConfigError(
+                f"hal.franka.joint_impedance_nm_per_rad: each in [0, {MAX_JOINT_IMPEDANCE_NM_PER_RAD:g}] "
+                f"Nm/rad, got {stiffness}"
+            )
         object.__setattr__(self, "joint_impedance_nm_per_rad", stiffness)
         object.__setattr__(self, "load_com_m", _floats("load_com_m", self.load_com_m, 3))
         inertia = _floats("load_inertia_kgm2", self.load_inertia_kgm2, 9)
-        symmetric = all(math.isclose(inertia[3 * i + j], inertia[3 * j + i], abs_tol=1e-9)
-                        for i in range(3) for j in range(3))
+        symmetric = all(
+            math.isclose(inertia[3 * i + j], inertia[3 * j + i], abs_tol=1e-9) for i in range(3) for j in range(3)
+        )
         if not symmetric or min(inertia[0], inertia[4], inertia[8]) < 0.0:
-            raise ConfigError(f"hal.franka.load_inertia_kgm2: a 3x3 inertia tensor (row-major) must be symmetric "
-                              f"with a non-negative diagonal, got {inertia}")
+            raise ConfigError(
+                f"hal.franka.load_inertia_kgm2: a 3x3 inertia tensor (row-major) must be symmetric "
+                f"with a non-negative diagonal, got {inertia}"
+            )
         object.__setattr__(self, "load_inertia_kgm2", inertia)

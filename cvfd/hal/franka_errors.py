@@ -60,28 +60,39 @@ REFLEX_KINDS: dict[str, FaultKind] = {
 }
 #: When several flags are up, the one reported: the cause before its consequences
 #: (a collision makes the velocity jump; a missed packet makes the command jump).
-_PRIORITY = (FaultKind.COMMUNICATION, FaultKind.COLLISION, FaultKind.START_MISMATCH,
-             FaultKind.JOINT_POSITION_LIMIT, FaultKind.JOINT_VELOCITY_LIMIT,
-             FaultKind.JOINT_ACCELERATION_DISCONTINUITY, FaultKind.JOINT_JERK_DISCONTINUITY)
+_PRIORITY = (
+    FaultKind.COMMUNICATION,
+    FaultKind.COLLISION,
+    FaultKind.START_MISMATCH,
+    FaultKind.JOINT_POSITION_LIMIT,
+    FaultKind.JOINT_VELOCITY_LIMIT,
+    FaultKind.JOINT_ACCELERATION_DISCONTINUITY,
+    FaultKind.JOINT_JERK_DISCONTINUITY,
+)
 
 #: What a person should do after each kind of reflex.
 _ADVICE = {
     FaultKind.COMMUNICATION: (
         "commands missed their 1 ms deadline (network or scheduling): connect the workstation directly to "
         "the controller's FCI port, run it on a realtime kernel (hal.franka.realtime), keep other load off, "
-        "then call recover()"),
+        "then call recover()"
+    ),
     FaultKind.COLLISION: (
         "the arm felt more external force than the collision thresholds allow: look for what it touched, "
-        "call recover() and move it away; raise hal.franka.*_thresholds only if the contact was intended"),
+        "call recover() and move it away; raise hal.franka.*_thresholds only if the contact was intended"
+    ),
     FaultKind.START_MISMATCH: "the trajectory did not start where the arm is: plan it from state().q",
     FaultKind.JOINT_POSITION_LIMIT: (
         "a joint reached its position limit: guide the arm away from the limit (or call recover()) and "
-        "plan inside the limits"),
+        "plan inside the limits"
+    ),
     FaultKind.JOINT_VELOCITY_LIMIT: "a joint exceeded its velocity limit: time-scale the plan within the limits",
     FaultKind.JOINT_ACCELERATION_DISCONTINUITY: (
-        "the commanded velocity jumped (acceleration above the limit): time-scale the plan within the limits"),
+        "the commanded velocity jumped (acceleration above the limit): time-scale the plan within the limits"
+    ),
     FaultKind.JOINT_JERK_DISCONTINUITY: (
-        "the commanded acceleration jumped (jerk above the limit): time-scale the plan within the limits"),
+        "the commanded acceleration jumped (jerk above the limit): time-scale the plan within the limits"
+    ),
 }
 
 #: libfranka's RobotMode names -> cvfd's. ``kAutomaticErrorRecovery`` (recovery in
@@ -97,8 +108,13 @@ MODES: dict[str, RobotMode] = {
     "kOther": RobotMode.REFLEX,
 }
 #: libfranka's words for a mode in "command not possible in the current mode (...)".
-_MODE_WORDS = {"User stopped": RobotMode.USER_STOP, "Reflex": RobotMode.REFLEX, "Guiding": RobotMode.GUIDING,
-               "Move": RobotMode.MOVING, "Idle": RobotMode.IDLE}
+_MODE_WORDS = {
+    "User stopped": RobotMode.USER_STOP,
+    "Reflex": RobotMode.REFLEX,
+    "Guiding": RobotMode.GUIDING,
+    "Move": RobotMode.MOVING,
+    "Idle": RobotMode.IDLE,
+}
 
 _BRACKETS = re.compile(r"\[([^\]]*)\]")
 _MODE_IN_MESSAGE = re.compile(r'current mode \("?([^")]*)"?\)')
@@ -123,7 +139,7 @@ def reflex_names(message: str) -> list[str]:
     """The reflex reasons libfranka lists in brackets in ``message`` (may be empty)."""
     names: list[str] = []
     for group in _BRACKETS.findall(message):
-        names += [n.strip().strip('"').strip("'") for n in group.split(",") if n.strip().strip('"\'')]
+        names += [n.strip().strip('"').strip("'") for n in group.split(",") if n.strip().strip("\"'")]
     return names
 
 
@@ -136,7 +152,9 @@ def fault_from_reflexes(names: list[str], where: str = "") -> RobotFault:
     if not kinds:
         return ReflexError(
             f"the robot stopped itself ({listed}){at}. Read Desk's log for the reason, clear it there or call "
-            "recover(), then try again.", kind=UNKNOWN_KIND)
+            "recover(), then try again.",
+            kind=UNKNOWN_KIND,
+        )
     kind = min(kinds, key=_PRIORITY.index)
     text = f"{kind.value.replace('_', ' ')} reflex ({listed}){at}; the arm stopped: {_ADVICE[kind]}."
     if kind is FaultKind.COMMUNICATION:
@@ -158,8 +176,9 @@ def fault_from_exception(exc: BaseException, where: str = "") -> RobotFault:
     cls = _exception_class(exc)
     if "user stop" in lower:
         return UserStopError(
-            f"the user stop was pressed{at}: the arm stopped. Release it (turn the button), then call "
-            "recover().", kind=FaultKind.USER_STOP.value)
+            f"the user stop was pressed{at}: the arm stopped. Release it (turn the button), then call recover().",
+            kind=FaultKind.USER_STOP.value,
+        )
     if "aborted by reflex" in lower or cls == "ControlException":
         return fault_from_reflexes(reflex_names(message), where)
     mode = _MODE_IN_MESSAGE.search(message)
@@ -168,26 +187,35 @@ def fault_from_exception(exc: BaseException, where: str = "") -> RobotFault:
         if robot_mode is RobotMode.USER_STOP:
             return UserStopError(
                 f"the robot refused the command{at}: the user stop is engaged. Release it, then call recover().",
-                kind=FaultKind.USER_STOP.value)
+                kind=FaultKind.USER_STOP.value,
+            )
         hint = "call stop_guiding() first" if robot_mode is RobotMode.GUIDING else "call recover() first"
-        return ReflexError(f"the robot refused the command in mode {mode.group(1)!r}{at}: {hint}.",
-                           kind=FaultKind.NOT_READY.value)
+        return ReflexError(
+            f"the robot refused the command in mode {mode.group(1)!r}{at}: {hint}.", kind=FaultKind.NOT_READY.value
+        )
     if "manual error recovery" in lower:
         return ReflexError(
             f"the robot needs a manual error recovery{at} (libfranka: {message.strip()}): open Desk, follow its "
             "instructions (often: guide the arm out of a joint limit with the brakes open), then call recover().",
-            kind=FaultKind.NOT_READY.value)
+            kind=FaultKind.NOT_READY.value,
+        )
     if "fci refused" in lower:
         return CommunicationError(
             f"the controller refused the FCI connection{at}: activate FCI in Desk (and install the FCI feature), "
-            "then call recover().", kind=FaultKind.COMMUNICATION.value)
+            "then call recover().",
+            kind=FaultKind.COMMUNICATION.value,
+        )
     if cls == "NetworkException" or any(m in lower for m in _NETWORK_MARKERS):
         return CommunicationError(
             f"lost the connection to the robot{at} ({message.strip()}): check the cable to the controller's FCI "
-            "port and that the controller is on, then call recover().", kind=FaultKind.COMMUNICATION.value)
+            "port and that the controller is on, then call recover().",
+            kind=FaultKind.COMMUNICATION.value,
+        )
     return ReflexError(
         f"the robot rejected the command{at} ({cls}: {message.strip()}); the arm is at rest. Check Desk, call "
-        "recover() and try again.", kind=FaultKind.NOT_READY.value)
+        "recover() and try again.",
+        kind=FaultKind.NOT_READY.value,
+    )
 
 
 def is_preemption(exc: BaseException) -> bool:

@@ -34,7 +34,9 @@ class FrankaGripper:
         try:
             return self._hand.read_once()
         except RuntimeError as e:
-            raise GripperError(f"cannot read the Franka Hand: {e}. Check that it is mounted and enabled in Desk.") from e
+            raise GripperError(
+                f"cannot read the Franka Hand: {e}. Check that it is mounted and enabled in Desk."
+            ) from e
 
     def _read_max_width(self) -> float:
         # max_width is known only after a homing; until then assume the hand's spec.
@@ -58,17 +60,27 @@ class FrankaGripper:
         try:
             return bool(call())
         except RuntimeError as e:
-            raise GripperError(f"the Franka Hand failed to {what}: {e}. Check for an obstacle between the fingers; "
-                               "run homing() if the hand lost its calibration.") from e
+            raise GripperError(
+                f"the Franka Hand failed to {what}: {e}. Check for an obstacle between the fingers; "
+                "run homing() if the hand lost its calibration."
+            ) from e
 
     def move(self, width_m: float, speed_m_s: float = 0.1) -> None:
         self._check(width_m, speed_m_s)
         if not self._command(f"move to {width_m:.4f} m", lambda: self._hand.move(width_m, speed_m_s)):
-            raise GripperError(f"the Franka Hand did not reach {width_m:.4f} m (at {self.width():.4f} m): something "
-                               "blocks the fingers; clear it and try again.")
+            raise GripperError(
+                f"the Franka Hand did not reach {width_m:.4f} m (at {self.width():.4f} m): something "
+                "blocks the fingers; clear it and try again."
+            )
 
-    def grasp(self, width_m: float, speed_m_s: float = 0.05, force_n: float = 20.0,
-              epsilon_inner_m: float = 0.005, epsilon_outer_m: float = 0.005) -> GraspResult:
+    def grasp(
+        self,
+        width_m: float,
+        speed_m_s: float = 0.05,
+        force_n: float = 20.0,
+        epsilon_inner_m: float = 0.005,
+        epsilon_outer_m: float = 0.005,
+    ) -> GraspResult:
         """Close on an object ``width_m`` wide with ``force_n``; ``held`` when libfranka
         reports success (fingers stopped within ``[width - epsilon_inner, width +
         epsilon_outer]``) and the hand still reports an object (``is_grasped``)."""
@@ -77,8 +89,10 @@ class FrankaGripper:
             raise GripperError(f"grasp force {force_n} N is outside the hand's (0, {HAND_MAX_FORCE_N:g}] N")
         if epsilon_inner_m < 0.0 or epsilon_outer_m < 0.0:
             raise GripperError("grasp tolerances epsilon_inner_m and epsilon_outer_m must be >= 0")
-        ok = self._command(f"grasp at {width_m:.4f} m",
-                           lambda: self._hand.grasp(width_m, speed_m_s, force_n, epsilon_inner_m, epsilon_outer_m))
+        ok = self._command(
+            f"grasp at {width_m:.4f} m",
+            lambda: self._hand.grasp(width_m, speed_m_s, force_n, epsilon_inner_m, epsilon_outer_m),
+        )
         s = self._state()
         return GraspResult(held=ok and bool(s.is_grasped), width_m=float(s.width))
 

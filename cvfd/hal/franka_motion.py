@@ -36,6 +36,7 @@ from cvfd.hal.limits import PANDA_LIMITS
 from cvfd.hal.command_stream import StreamViolation, first_violation
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, JointTrajectory
 
+
 def _start_mismatch(q0: np.ndarray, q_now: np.ndarray, tolerance_rad: float) -> RobotFault | None:
     err = np.abs(q0 - q_now)
     if err.max() <= tolerance_rad:
@@ -43,7 +44,9 @@ def _start_mismatch(q0: np.ndarray, q_now: np.ndarray, tolerance_rad: float) -> 
     j = int(np.argmax(err))
     return ReflexError(
         f"the trajectory starts {err[j]:.4f} rad away from the arm on joint {j + 1} (tolerance {tolerance_rad:g} "
-        "rad); nothing moved. Plan it from the robot's current state().q.", kind=FaultKind.START_MISMATCH.value)
+        "rad); nothing moved. Plan it from the robot's current state().q.",
+        kind=FaultKind.START_MISMATCH.value,
+    )
 
 
 def _refusal(v: StreamViolation, speed_factor: float, n_commands: int) -> RobotFault:
@@ -55,16 +58,19 @@ def _refusal(v: StreamViolation, speed_factor: float, n_commands: int) -> RobotF
         return ReflexError(
             f"refused before moving: joint {v.joint + 1} would be commanded to {v.value:.4f} rad, beyond its limit "
             f"{v.limit:.4f} rad, at t = {t:.3f} s of the trajectory. Plan inside the joint limits.",
-            kind=v.kind.value)
+            kind=v.kind.value,
+        )
     return ReflexError(
         f"refused before moving: joint {v.joint + 1} {v.quantity} {abs(v.value):.4g} {v.unit} at t = {t:.3f} s"
         f"{end} exceeds {speed_factor:g} x the Panda's limit {v.limit / speed_factor:g} {v.unit}. Time-scale "
         "the plan within the limits ([time_scaling] speed_factor, at most [hal.franka] max_speed_factor).",
-        kind=v.kind.value)
+        kind=v.kind.value,
+    )
 
 
-def check_trajectory(trajectory: JointTrajectory, q_now: np.ndarray, start_tolerance_rad: float,
-                     speed_factor: float = 1.0) -> RobotFault | None:
+def check_trajectory(
+    trajectory: JointTrajectory, q_now: np.ndarray, start_tolerance_rad: float, speed_factor: float = 1.0
+) -> RobotFault | None:
     """Why the Panda must not run ``trajectory`` from the measured ``q_now`` (7,) rad, or
     None. The earliest offending command is reported; at a tie position comes before
     velocity, acceleration and jerk. A trajectory sampled at another period than 1 ms
@@ -72,7 +78,8 @@ def check_trajectory(trajectory: JointTrajectory, q_now: np.ndarray, start_toler
     if abs(trajectory.period_s - CONTROL_PERIOD_S) > 1e-12:
         raise DataError(
             f"the Panda takes a command every {CONTROL_PERIOD_S * 1e3:g} ms; this trajectory is sampled every "
-            f"{trajectory.period_s * 1e3:g} ms. Resample it with JointTrajectory.from_trajectory().")
+            f"{trajectory.period_s * 1e3:g} ms. Resample it with JointTrajectory.from_trajectory()."
+        )
     mismatch = _start_mismatch(trajectory.q[0], np.asarray(q_now, dtype=float), start_tolerance_rad)
     if mismatch is not None:
         return mismatch

@@ -23,12 +23,17 @@ def recording_from_log(log: dict, widths: WidthSamples | None, capacity: int | N
     q = np.array([np.ravel(v) for v in log.get("q", [])], dtype=float).reshape(-1, 7)
     t_ms = np.array([float(np.ravel(v)[0]) for v in log.get("time", [])], dtype=float)
     if len(q) == 0 or len(t_ms) != len(q):
-        raise ReflexError(f"teaching mode recorded no usable joint samples ({len(q)} positions, {len(t_ms)} times): "
-                          "check that the arm was idle and teaching mode was on, then record again.",
-                          kind=FaultKind.NOT_READY.value)
+        raise ReflexError(
+            f"teaching mode recorded no usable joint samples ({len(q)} positions, {len(t_ms)} times): "
+            "check that the arm was idle and teaching mode was on, then record again.",
+            kind=FaultKind.NOT_READY.value,
+        )
     if capacity is not None and len(q) >= capacity:
-        _log.warning("the teaching log filled its %d samples: the start of the demonstration is lost "
-                     "(raise hal.franka.max_guiding_s)", capacity)
+        _log.warning(
+            "the teaching log filled its %d samples: the start of the demonstration is lost "
+            "(raise hal.franka.max_guiding_s)",
+            capacity,
+        )
     t_s = t_ms * 1e-3
     width = resample_width(t_s, widths) if widths is not None else None
     return GuidingRecording(t=t_s - t_s[0], q=q, gripper_width_m=width)

@@ -18,7 +18,16 @@ from typing import Protocol, runtime_checkable
 
 import pinocchio as pin
 
-from cvfd.hal.types import CameraIntrinsics, ExecutionResult, GraspResult, GuidingRecording, JointState, JointTrajectory, RgbdFrame, RobotMode
+from cvfd.hal.types import (
+    CameraIntrinsics,
+    ExecutionResult,
+    GraspResult,
+    GuidingRecording,
+    JointState,
+    JointTrajectory,
+    RgbdFrame,
+    RobotMode,
+)
 
 
 @runtime_checkable
@@ -71,8 +80,14 @@ class Gripper(Protocol):
         """Open or close to ``width_m`` without force control."""
         ...
 
-    def grasp(self, width_m: float, speed_m_s: float = 0.05, force_n: float = 20.0,
-              epsilon_inner_m: float = 0.005, epsilon_outer_m: float = 0.005) -> GraspResult:
+    def grasp(
+        self,
+        width_m: float,
+        speed_m_s: float = 0.05,
+        force_n: float = 20.0,
+        epsilon_inner_m: float = 0.005,
+        epsilon_outer_m: float = 0.005,
+    ) -> GraspResult:
         """Close on an object expected ``width_m`` wide; ``held`` if the fingers stop
         within ``[width - epsilon_inner, width + epsilon_outer]``."""
         ...

@@ -33,13 +33,19 @@ from cvfd.hal.types import CameraIntrinsics, RgbdFrame
 #: librealsense timestamps and timeouts are in milliseconds.
 MS_PER_S = 1000.0
 #: Distortion models whose coefficients are Brown-Conrady's ``[k1, k2, p1, p2, k3]``.
-BROWN_CONRADY_MODELS = (rs.distortion.none, rs.distortion.brown_conrady, rs.distortion.inverse_brown_conrady,
-                        rs.distortion.modified_brown_conrady)
+BROWN_CONRADY_MODELS = (
+    rs.distortion.none,
+    rs.distortion.brown_conrady,
+    rs.distortion.inverse_brown_conrady,
+    rs.distortion.modified_brown_conrady,
+)
 #: Bound on the queued frame sets one capture drops (librealsense's queues are shorter).
 MAX_STALE_FRAMESETS = 64
 #: What a person checks when the camera gives no frames.
-USB_ADVICE = ("check the camera's USB cable and that it is plugged into a USB 3 port (on USB 2 a D415 cannot "
-              "stream colour and depth at this resolution and rate)")
+USB_ADVICE = (
+    "check the camera's USB cable and that it is plugged into a USB 3 port (on USB 2 a D415 cannot "
+    "stream colour and depth at this resolution and rate)"
+)
 
 #: Returns the RealSense devices attached now.
 DeviceLister = Callable[[], Sequence["rs.device"]]
@@ -57,13 +63,17 @@ def select_device(serial: str, devices: Sequence[rs.device]) -> rs.device:
     if serial:
         if serial in attached:
             return devices[attached.index(serial)]
-        raise CameraError(f"RealSense {serial} (hal.realsense.serial) is not attached (attached: {attached or 'none'}); "
-                          f"plug it in, or set hal.realsense.serial to one of those; {USB_ADVICE}")
+        raise CameraError(
+            f"RealSense {serial} (hal.realsense.serial) is not attached (attached: {attached or 'none'}); "
+            f"plug it in, or set hal.realsense.serial to one of those; {USB_ADVICE}"
+        )
     if not attached:
         raise CameraError(f"no RealSense camera is attached; {USB_ADVICE}, and that its udev rule is installed")
     if len(attached) > 1:
-        raise CameraError(f"{len(attached)} RealSense cameras are attached ({attached}); set hal.realsense.serial "
-                          "to the wrist camera's serial number")
+        raise CameraError(
+            f"{len(attached)} RealSense cameras are attached ({attached}); set hal.realsense.serial "
+            "to the wrist camera's serial number"
+        )
     return devices[0]
 
 
@@ -72,10 +82,19 @@ def intrinsics_from_profile(profile: rs.video_stream_profile) -> CameraIntrinsic
     coefficients as reported)."""
     i = profile.get_intrinsics()
     if i.model not in BROWN_CONRADY_MODELS:
-        raise CameraError(f"the {profile.stream_type()} stream reports a {i.model} lens model, which cvfd does not "
-                          "handle (it expects a Brown-Conrady one, as D415s have)")
-    return CameraIntrinsics(width=i.width, height=i.height, fx=i.fx, fy=i.fy, cx=i.ppx, cy=i.ppy,
-                            distortion=tuple(float(c) for c in i.coeffs))
+        raise CameraError(
+            f"the {profile.stream_type()} stream reports a {i.model} lens model, which cvfd does not "
+            "handle (it expects a Brown-Conrady one, as D415s have)"
+        )
+    return CameraIntrinsics(
+        width=i.width,
+        height=i.height,
+        fx=i.fx,
+        fy=i.fy,
+        cx=i.ppx,
+        cy=i.ppy,
+        distortion=tuple(float(c) for c in i.coeffs),
+    )
 
 
 @dataclass
@@ -108,8 +127,10 @@ def _start(pipeline: rs.pipeline, request: rs.config, config: RealSenseConfig, w
     try:
         profile = pipeline.start(request)
     except RuntimeError as e:
-        raise CameraError(f"{what}: cannot stream colour and depth at {config.width}x{config.height} {config.fps} Hz "
-                          f"({e}); check hal.realsense.width/height/fps, and {USB_ADVICE}") from e
+        raise CameraError(
+            f"{what}: cannot stream colour and depth at {config.width}x{config.height} {config.fps} Hz "
+            f"({e}); check hal.realsense.width/height/fps, and {USB_ADVICE}"
+        ) from e
     try:
         depth_scale_m = profile.get_device().first_depth_sensor().get_depth_scale()
         intrinsics = intrinsics_from_profile(profile.get_stream(rs.stream.color).as_video_stream_profile())
@@ -291,8 +312,10 @@ class RealSenseCamera:
         if attempts == 0:
             if not self._source.reconnectable:
                 raise CameraError(f"{what}: no frame within {timeout_s:g} s: the recording has no more frames")
-            raise CameraError(f"{what}: no frame within {timeout_s:g} s (hal.realsense.frame_timeout_s) and "
-                              f"reconnecting is off (hal.realsense.reconnect_attempts = 0); {USB_ADVICE}")
+            raise CameraError(
+                f"{what}: no frame within {timeout_s:g} s (hal.realsense.frame_timeout_s) and "
+                f"reconnecting is off (hal.realsense.reconnect_attempts = 0); {USB_ADVICE}"
+            )
         failures = []
         for attempt in range(1, attempts + 1):
             self._stop_stream()
@@ -307,9 +330,11 @@ class RealSenseCamera:
                 return frames
             failures.append(f"attempt {attempt}: restarted, but no frame within {timeout_s:g} s")
         self._stop_stream()
-        raise CameraError(f"{what}: no frame within {timeout_s:g} s, and {attempts} reconnect attempt(s) "
-                          f"{self._config.reconnect_wait_s:g} s apart failed ({'; '.join(failures)}); {USB_ADVICE}; "
-                          "the next capture tries again")
+        raise CameraError(
+            f"{what}: no frame within {timeout_s:g} s, and {attempts} reconnect attempt(s) "
+            f"{self._config.reconnect_wait_s:g} s apart failed ({'; '.join(failures)}); {USB_ADVICE}; "
+            "the next capture tries again"
+        )
 
     def _to_rgbd(self, aligned: rs.composite_frame) -> RgbdFrame:
         depth_frame, color_frame = aligned.get_depth_frame(), aligned.get_color_frame()
@@ -317,11 +342,14 @@ class RealSenseCamera:
         color = np.array(color_frame.get_data(), dtype=np.uint8, copy=True)
         size = (self._intrinsics.height, self._intrinsics.width)
         if counts.shape != size or color.shape != (*size, 3):
-            raise CameraError(f"{self._source.what}: frames of shape {color.shape} (colour) and {counts.shape} "
-                              f"(depth), expected {(*size, 3)} and {size}")
+            raise CameraError(
+                f"{self._source.what}: frames of shape {color.shape} (colour) and {counts.shape} "
+                f"(depth), expected {(*size, 3)} and {size}"
+            )
         depth_m = counts.astype(np.float32) * np.float32(self._depth_scale_m)
-        return RgbdFrame(t_s=color_frame.get_timestamp() / MS_PER_S, color=color, depth_m=depth_m,
-                         intrinsics=self._intrinsics)
+        return RgbdFrame(
+            t_s=color_frame.get_timestamp() / MS_PER_S, color=color, depth_m=depth_m, intrinsics=self._intrinsics
+        )
 
     # ------------------------------------------------------------------ depth filters
 
@@ -332,8 +360,9 @@ class RealSenseCamera:
             filters["to_disparity"] = rs.disparity_transform(True)
             filters["to_depth"] = rs.disparity_transform(False)
         if c.spatial_filter:
-            filters["spatial"] = rs.spatial_filter(c.spatial_smooth_alpha, c.spatial_smooth_delta,
-                                                   c.spatial_magnitude, c.spatial_holes_fill)
+            filters["spatial"] = rs.spatial_filter(
+                c.spatial_smooth_alpha, c.spatial_smooth_delta, c.spatial_magnitude, c.spatial_holes_fill
+            )
         if c.hole_filling:
             filters["hole_filling"] = rs.hole_filling_filter(HOLE_FILLING_MODES.index(c.hole_filling_mode))
         return filters
@@ -356,9 +385,14 @@ class RealSenseCamera:
         return frame.as_frameset()
 
 
-def open_realsense(config: RealSenseConfig, T_hand_cam: pin.SE3, *, list_devices: DeviceLister | None = None,
-                   playback_path: str | Path | None = None,
-                   sleep: Callable[[float], None] = time.sleep) -> RealSenseCamera:
+def open_realsense(
+    config: RealSenseConfig,
+    T_hand_cam: pin.SE3,
+    *,
+    list_devices: DeviceLister | None = None,
+    playback_path: str | Path | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> RealSenseCamera:
     """The D415 ``config`` names, streaming and settled, with the hand-eye calibration
     ``T_hand_cam`` (camera pose in ``panda_hand``, OpenCV camera frame).
 

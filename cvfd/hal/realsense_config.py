@@ -119,13 +119,18 @@ class RealSenseConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.serial, str):
-            raise ConfigError(f"hal.realsense.serial: expected the camera's serial number as a string, got {self.serial!r}")
+            raise ConfigError(
+                f"hal.realsense.serial: expected the camera's serial number as a string, got {self.serial!r}"
+            )
         if (self.width, self.height) not in D415_MODES_PX:
-            raise ConfigError(f"hal.realsense: {self.width}x{self.height} is not a D415 mode cvfd uses; "
-                              "choose 640x480, 848x480 or 1280x720")
+            raise ConfigError(
+                f"hal.realsense: {self.width}x{self.height} is not a D415 mode cvfd uses; "
+                "choose 640x480, 848x480 or 1280x720"
+            )
         if self.fps not in D415_RATES_HZ:
-            raise ConfigError(f"hal.realsense.fps: {self.fps} Hz; the D415 streams colour and depth together at "
-                              "6, 15 or 30 Hz")
+            raise ConfigError(
+                f"hal.realsense.fps: {self.fps} Hz; the D415 streams colour and depth together at 6, 15 or 30 Hz"
+            )
         check_number(_key("frame_timeout_s"), self.frame_timeout_s, 0.0, low_open=True)
         check_number(_key("reconnect_wait_s"), self.reconnect_wait_s, 0.0)
         for key, low_count in (("settle_frames", 0), ("reconnect_attempts", 0), ("temporal_frames", 1)):
@@ -133,14 +138,17 @@ class RealSenseConfig:
         check_int(_key("spatial_magnitude"), self.spatial_magnitude, *SPATIAL_MAGNITUDE_RANGE)
         check_int(_key("spatial_holes_fill"), self.spatial_holes_fill, *SPATIAL_HOLES_FILL_RANGE)
         check_int(_key("temporal_persistence"), self.temporal_persistence, *TEMPORAL_PERSISTENCE_RANGE)
-        for key, (low, high) in (("spatial_smooth_alpha", SPATIAL_ALPHA_RANGE),
-                                 ("spatial_smooth_delta", SPATIAL_DELTA_RANGE),
-                                 ("temporal_smooth_alpha", TEMPORAL_ALPHA_RANGE),
-                                 ("temporal_smooth_delta", TEMPORAL_DELTA_RANGE)):
+        for key, (low, high) in (
+            ("spatial_smooth_alpha", SPATIAL_ALPHA_RANGE),
+            ("spatial_smooth_delta", SPATIAL_DELTA_RANGE),
+            ("temporal_smooth_alpha", TEMPORAL_ALPHA_RANGE),
+            ("temporal_smooth_delta", TEMPORAL_DELTA_RANGE),
+        ):
             check_number(_key(key), getattr(self, key), low, high)
         if self.hole_filling_mode not in HOLE_FILLING_MODES:
-            raise ConfigError(f"hal.realsense.hole_filling_mode: {self.hole_filling_mode!r}; "
-                              f"choose one of {list(HOLE_FILLING_MODES)}")
+            raise ConfigError(
+                f"hal.realsense.hole_filling_mode: {self.hole_filling_mode!r}; choose one of {list(HOLE_FILLING_MODES)}"
+            )
 
 
 def _key(name: str) -> str:

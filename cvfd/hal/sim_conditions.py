@@ -49,14 +49,19 @@ def _key(name: str) -> str:
 
 def _vector3(name: str, value, norm_max: float, unit: str) -> tuple[float, float, float]:
     """``value`` as 3 finite floats whose Euclidean norm is at most ``norm_max``."""
-    ok = isinstance(value, (list, tuple)) and len(value) == 3 and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    ok = (
+        isinstance(value, (list, tuple))
+        and len(value) == 3
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    )
     if not ok:
         raise ConfigError(f"{_key(name)}: expected 3 finite numbers [x, y, z] ({unit}), got {value!r}")
     out = tuple(float(v) for v in value)
     if math.hypot(*out) > norm_max:
-        raise ConfigError(f"{_key(name)}: {list(out)} is {math.hypot(*out):g} {unit} long; at most "
-                          f"{norm_max:g} {unit} (a camera knocked further is off its mount, not miscalibrated)")
+        raise ConfigError(
+            f"{_key(name)}: {list(out)} is {math.hypot(*out):g} {unit} long; at most "
+            f"{norm_max:g} {unit} (a camera knocked further is off its mount, not miscalibrated)"
+        )
     return out  # type: ignore[return-value]
 
 
@@ -126,17 +131,24 @@ class SimConditions:
     grasp_slip_sigma_m: float = 0.0
 
     def __post_init__(self) -> None:
-        check_number(_key("conveyor_position_error_m"), self.conveyor_position_error_m, 0.0,
-                     MAX_CONVEYOR_POSITION_ERROR_M)
+        check_number(
+            _key("conveyor_position_error_m"), self.conveyor_position_error_m, 0.0, MAX_CONVEYOR_POSITION_ERROR_M
+        )
         check_number(_key("conveyor_yaw_error_deg"), self.conveyor_yaw_error_deg, 0.0, MAX_ANGLE_DEG)
         for name in ("tube_spacing_sigma_m", "slot_height_sigma_m"):
             check_number(_key(name), getattr(self, name), 0.0, MAX_SCATTER_SIGMA_M)
         for name in ("slot_angle_sigma_deg", "slot_azimuth_sigma_deg"):
             check_number(_key(name), getattr(self, name), 0.0, MAX_ANGLE_DEG / SCATTER_CLIP_SIGMAS)
-        object.__setattr__(self, "camera_mount_error_m",
-                           _vector3("camera_mount_error_m", self.camera_mount_error_m, MAX_MOUNT_ERROR_M, "m"))
-        object.__setattr__(self, "camera_mount_error_deg",
-                           _vector3("camera_mount_error_deg", self.camera_mount_error_deg, MAX_MOUNT_ERROR_DEG, "deg"))
+        object.__setattr__(
+            self,
+            "camera_mount_error_m",
+            _vector3("camera_mount_error_m", self.camera_mount_error_m, MAX_MOUNT_ERROR_M, "m"),
+        )
+        object.__setattr__(
+            self,
+            "camera_mount_error_deg",
+            _vector3("camera_mount_error_deg", self.camera_mount_error_deg, MAX_MOUNT_ERROR_DEG, "deg"),
+        )
         check_int(_key("camera_mount_error_after_grasps"), self.camera_mount_error_after_grasps, 0, MAX_AFTER_GRASPS)
         check_number(_key("pod_position_sigma_m"), self.pod_position_sigma_m, 0.0, MAX_POD_POSITION_SIGMA_M)
         check_number(_key("pod_drop_probability"), self.pod_drop_probability, 0.0, 1.0)

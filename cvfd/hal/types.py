@@ -66,7 +66,9 @@ class JointTrajectory:
     def __post_init__(self) -> None:
         t, q, dq = (np.asarray(a, dtype=float) for a in (self.times, self.q, self.dq))
         if t.ndim != 1 or len(t) < 1 or q.shape != (len(t), 7) or dq.shape != q.shape:
-            raise DataError(f"joint trajectory: times (K,), q and dq (K, 7) expected, got {t.shape}, {q.shape}, {dq.shape}")
+            raise DataError(
+                f"joint trajectory: times (K,), q and dq (K, 7) expected, got {t.shape}, {q.shape}, {dq.shape}"
+            )
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
             raise DataError("joint trajectory: contains NaN or infinity")
         if len(t) > 1 and not np.allclose(np.diff(t), self.period_s, atol=1e-9):

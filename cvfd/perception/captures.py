@@ -54,8 +54,14 @@ def save_capture(folder: str | Path, name: str, frame: RgbdFrame, mask: np.ndarr
     return out
 
 
-def draw_overlay(frame: RgbdFrame, T_base_cam: pin.SE3, prompt_uv: np.ndarray | None = None,
-                 mask: np.ndarray | None = None, T_base_slot: pin.SE3 | None = None, text: str = "") -> np.ndarray:
+def draw_overlay(
+    frame: RgbdFrame,
+    T_base_cam: pin.SE3,
+    prompt_uv: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    T_base_slot: pin.SE3 | None = None,
+    text: str = "",
+) -> np.ndarray:
     """BGR image (H, W, 3) uint8: the colour image with the prompt (cross), the mask's
     outline (yellow) and the slot axis from the mouth 3 cm into the tube (red)."""
     img = cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR).copy()

@@ -112,9 +112,18 @@ class ClassicalConfig:
     opening_px: int = 3
 
     def __post_init__(self) -> None:
-        positive = ("max_prompt_offset_radii", "window_margin_radii", "face_search_radii",
-                    "face_cluster_width_m", "face_cluster_min_fraction", "deep_margin_m", "min_area_ratio",
-                    "max_area_ratio", "min_axis_ratio", "min_fill_ratio")
+        positive = (
+            "max_prompt_offset_radii",
+            "window_margin_radii",
+            "face_search_radii",
+            "face_cluster_width_m",
+            "face_cluster_min_fraction",
+            "deep_margin_m",
+            "min_area_ratio",
+            "max_area_ratio",
+            "min_axis_ratio",
+            "min_fill_ratio",
+        )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -124,7 +133,9 @@ class ClassicalConfig:
         if self.min_axis_ratio > 1.0 or self.min_fill_ratio > 1.0:
             raise ConfigError("classical segmenter: min_axis_ratio and min_fill_ratio must be <= 1")
         if self.max_face_candidates < 1:
-            raise ConfigError(f"classical segmenter: max_face_candidates must be >= 1, got {self.max_face_candidates!r}")
+            raise ConfigError(
+                f"classical segmenter: max_face_candidates must be >= 1, got {self.max_face_candidates!r}"
+            )
         if self.opening_px < 0 or self.missing_grow_px < 0:
             raise ConfigError("classical segmenter: opening_px and missing_grow_px must be >= 0")
 
@@ -170,18 +181,21 @@ class ClassicalSegmenter:
         if not (0.0 <= prompt[0] <= width - 1 and 0.0 <= prompt[1] <= height - 1):
             raise PerceptionError(
                 f"segmenter: the prompt ({prompt[0]:.0f}, {prompt[1]:.0f}) lies outside the {width}x{height} image: "
-                "the slot is not in view; move the camera to the slot's view pose and retake the image")
+                "the slot is not in view; move the camera to the slot's view pose and retake the image"
+            )
         if not (math.isfinite(r) and r >= MIN_EXPECTED_RADIUS_PX):
             raise PerceptionError(
                 f"segmenter: the expected opening radius {r:.1f} px is below {MIN_EXPECTED_RADIUS_PX:g} px: the "
-                "camera is too far from the slot (or the prior is wrong); take the image from nearer")
+                "camera is too far from the slot (or the prior is wrong); take the image from nearer"
+            )
         window = _window(prompt, r * (1.0 + cfg.max_prompt_offset_radii + cfg.window_margin_radii), width, height)
         crop = depth[window.slices]
         valid = crop > 0.0
         if not valid.any():
             raise PerceptionError(
                 "segmenter: no depth at all around the slot: check that the depth stream is on and the lens "
-                "and projector are clean, then retake the image")
+                "and projector are clean, then retake the image"
+            )
         local_prompt = prompt - (window.u0, window.v0)
         failures = []
         candidates = _face_depth_candidates(crop, valid, local_prompt, r, cfg)
@@ -218,8 +232,9 @@ def _disk(shape: tuple[int, int], centre_uv: np.ndarray, radius_px: float) -> np
     return (uu - centre_uv[0]) ** 2 + (vv - centre_uv[1]) ** 2 <= radius_px**2
 
 
-def _face_depth_candidates(crop: np.ndarray, valid: np.ndarray, prompt_uv: np.ndarray, r: float,
-                           cfg: ClassicalConfig) -> list[float]:
+def _face_depth_candidates(
+    crop: np.ndarray, valid: np.ndarray, prompt_uv: np.ndarray, r: float, cfg: ClassicalConfig
+) -> list[float]:
     """Candidate depths (m) of the collar's face near the prompt, nearest first: the
     dense clusters of valid depths in the search disk (a depth ``z`` with at least the
     face cluster's minimum count of pixels in ``[z, z + cluster width]``), each at
@@ -238,7 +253,8 @@ def _face_depth_candidates(crop: np.ndarray, valid: np.ndarray, prompt_uv: np.nd
     if z.size < min_count:
         raise PerceptionError(
             f"segmenter: too little depth near the slot ({z.size} pixels with depth, need {min_count}): the "
-            "collar's face is not visible (dark, wet or out of range); retake the image from the slot's view pose")
+            "collar's face is not visible (dark, wet or out of range); retake the image from the slot's view pose"
+        )
     counts = np.searchsorted(z, z + cfg.face_cluster_width_m, side="right") - np.arange(z.size)
     candidates: list[float] = []
     for i in np.flatnonzero(counts >= min_count):
@@ -251,7 +267,8 @@ def _face_depth_candidates(crop: np.ndarray, valid: np.ndarray, prompt_uv: np.nd
     if not candidates:
         raise PerceptionError(
             "segmenter: no surface near the prompt is large enough to be the collar's face; "
-            "retake the image from the slot's view pose")
+            "retake the image from the slot's view pose"
+        )
     return candidates
 
 
@@ -279,16 +296,26 @@ def _pick_opening(deep: np.ndarray, prompt_uv: np.ndarray, r: float, cfg: Classi
         if distance > max_offset + r:
             continue  # far from the prompt: another slot or the background, not a candidate
         if x == 0 or y == 0 or x + bw == w or y + bh == h:
-            reasons.append((distance, "the deep region around the prompt is not enclosed by a collar face "
-                                      "(it runs to the edge of the search window)"))
+            reasons.append(
+                (
+                    distance,
+                    "the deep region around the prompt is not enclosed by a collar face "
+                    "(it runs to the edge of the search window)",
+                )
+            )
             continue
         component = labels[y : y + bh, x : x + bw] == label
         filled = fill_holes(component)
         filled_area = int(filled.sum())
         ratio = filled_area / expected_area
         if not cfg.min_area_ratio <= ratio <= cfg.max_area_ratio:
-            reasons.append((distance, f"the opening's area is {ratio:.2f} x the expected "
-                                      f"(allowed {cfg.min_area_ratio:g}-{cfg.max_area_ratio:g})"))
+            reasons.append(
+                (
+                    distance,
+                    f"the opening's area is {ratio:.2f} x the expected "
+                    f"(allowed {cfg.min_area_ratio:g}-{cfg.max_area_ratio:g})",
+                )
+            )
             continue
         roundness = roundness_of(filled)
         if roundness is None:
@@ -296,12 +323,22 @@ def _pick_opening(deep: np.ndarray, prompt_uv: np.ndarray, r: float, cfg: Classi
             continue
         axis_ratio, fill_ratio = roundness
         if axis_ratio < cfg.min_axis_ratio or fill_ratio < cfg.min_fill_ratio:
-            reasons.append((distance, f"the opening is not round (axis ratio {axis_ratio:.2f}, fill "
-                                      f"{fill_ratio:.2f}; need {cfg.min_axis_ratio:g} and {cfg.min_fill_ratio:g})"))
+            reasons.append(
+                (
+                    distance,
+                    f"the opening is not round (axis ratio {axis_ratio:.2f}, fill "
+                    f"{fill_ratio:.2f}; need {cfg.min_axis_ratio:g} and {cfg.min_fill_ratio:g})",
+                )
+            )
             continue
         if label != prompt_label and distance > max_offset:
-            reasons.append((distance, f"the nearest opening lies {distance / r:.1f} radii from the prompt "
-                                      f"(allowed {cfg.max_prompt_offset_radii:g})"))
+            reasons.append(
+                (
+                    distance,
+                    f"the nearest opening lies {distance / r:.1f} radii from the prompt "
+                    f"(allowed {cfg.max_prompt_offset_radii:g})",
+                )
+            )
             continue
         score = _score(ratio, axis_ratio, fill_ratio)
         if best is None or distance < best[0]:
@@ -312,7 +349,8 @@ def _pick_opening(deep: np.ndarray, prompt_uv: np.ndarray, r: float, cfg: Classi
         why = min(reasons)[1] if reasons else "nothing deeper than the collar's face lies near the prompt"
         raise PerceptionError(
             f"segmenter: no slot opening found near the prompt: {why}; retake the image from the slot's view "
-            "pose (or check the panel spec if the slot is not where the spec puts it)")
+            "pose (or check the panel spec if the slot is not where the spec puts it)"
+        )
     return best[1], best[2]
 
 
@@ -353,5 +391,5 @@ def roundness_of(filled: np.ndarray) -> tuple[float, float] | None:
 def _score(area_ratio: float, axis_ratio: float, fill_ratio: float) -> float:
     """Confidence in [0, 1]: 1 for a full-size, circular, solid opening; falls with the
     log of the area ratio and with elongation or raggedness."""
-    size = math.exp(-(math.log(area_ratio) / 0.5) ** 2)
+    size = math.exp(-((math.log(area_ratio) / 0.5) ** 2))
     return float(np.clip(size * axis_ratio * min(fill_ratio, 1.0), 0.0, 1.0))

@@ -18,8 +18,12 @@ from cvfd.errors import CameraError, PerceptionError, PlanningError
 from cvfd.hal.protocols import Camera, Robot
 from cvfd.hal.types import JointTrajectory, RgbdFrame
 from cvfd.cell.panel import PanelSpec
-from cvfd.perception.panel_registration import (PanelRegistration, PanelRegistrationConfig,
-                                                 panel_view_cameras, register_panel)
+from cvfd.perception.panel_registration import (
+    PanelRegistration,
+    PanelRegistrationConfig,
+    panel_view_cameras,
+    register_panel,
+)
 from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_camera
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotEstimate, SlotObservation, SlotPrior
@@ -81,19 +85,44 @@ class ViewMove:
     stream: JointTrajectory
 
 
-def plan_view_move(model: PandaModel, q: np.ndarray, prior: SlotPrior, T_hand_cam, view: ViewConfig,
-                   planning: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                   cell: CellModel | None = None, require_clear: bool = False) -> ViewMove:
+def plan_view_move(
+    model: PandaModel,
+    q: np.ndarray,
+    prior: SlotPrior,
+    T_hand_cam,
+    view: ViewConfig,
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+    require_clear: bool = False,
+) -> ViewMove:
     """The move from joint angles ``q`` to ``view`` of ``prior``'s slot
     (:func:`plan_camera_move` to the view pose's camera)."""
-    stream = plan_camera_move(model, q, view_pose_camera(prior, view), T_hand_cam, f"to {view_label(view)}",
-                              planning, time_scaling, cell, require_clear)
+    stream = plan_camera_move(
+        model,
+        q,
+        view_pose_camera(prior, view),
+        T_hand_cam,
+        f"to {view_label(view)}",
+        planning,
+        time_scaling,
+        cell,
+        require_clear,
+    )
     return ViewMove(prior.slot_id, view, np.asarray(q, dtype=float), stream)
 
 
-def plan_camera_move(model: PandaModel, q: np.ndarray, T_base_cam: pin.SE3, T_hand_cam, label: str,
-                     planning: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                     cell: CellModel | None = None, require_clear: bool = False) -> JointTrajectory:
+def plan_camera_move(
+    model: PandaModel,
+    q: np.ndarray,
+    T_base_cam: pin.SE3,
+    T_hand_cam,
+    label: str,
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+    require_clear: bool = False,
+) -> JointTrajectory:
     """The command stream from joint angles ``q`` that puts the camera (on the hand at
     ``T_hand_cam``) at ``T_base_cam``: to a stand-off pose behind it, then in along the
     camera's axis (one screw from afar could sweep the fingers through the collars next
@@ -119,14 +148,17 @@ def plan_camera_move(model: PandaModel, q: np.ndarray, T_base_cam: pin.SE3, T_ha
     if cell is not None:
         contact = cell.joint_line_contact(q, paths[0].q[-1])
         if contact is None:
-            paths[0] = joint_line(q, paths[0].q[-1], paths[0].T_base_start, paths[0].T_base_end, f"{label} (joint move)")
+            paths[0] = joint_line(
+                q, paths[0].q[-1], paths[0].T_base_start, paths[0].T_base_end, f"{label} (joint move)"
+            )
         elif require_clear:
             raise PlanningError(f"{label}: the direct way is not clear ({contact})")
         for path in paths:  # the screws too: nothing moves into what cvfd knows is there
             contact = path_contact(cell, path.q, leaving=path is paths[0]) if path.on_screw else None
             if contact is not None:
-                raise PlanningError(f"{path.label}: the move would bring {contact} into contact (cvfd's model of "
-                                    f"the cell)")
+                raise PlanningError(
+                    f"{path.label}: the move would bring {contact} into contact (cvfd's model of the cell)"
+                )
     q_end = paths[-1].q[-1]
     room = np.minimum(q_end - model.limits.q_min, model.limits.q_max - q_end)
     wrist = list(WRIST_JOINTS)
@@ -134,15 +166,25 @@ def plan_camera_move(model: PandaModel, q: np.ndarray, T_base_cam: pin.SE3, T_ha
         # From a wrist turned to its stop nothing else can be planned: not there. (The
         # elbow near its stop is how the arm reaches the lowest slots: allowed.)
         joint = wrist[int(np.argmin(room[wrist]))]
-        raise PlanningError(f"{label}: the move would end {np.degrees(room[joint]):.1f} deg from joint "
-                            f"{joint + 1}'s limit (at least {np.degrees(END_LIMIT_MARGIN_RAD):.0f} deg wanted)")
+        raise PlanningError(
+            f"{label}: the move would end {np.degrees(room[joint]):.1f} deg from joint "
+            f"{joint + 1}'s limit (at least {np.degrees(END_LIMIT_MARGIN_RAD):.0f} deg wanted)"
+        )
     return JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))
 
 
-def capture_view(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPrior, view: ViewConfig,
-                 planning: RmrcConfig = RmrcConfig(), time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                 cell: CellModel | None = None, require_clear: bool = False,
-                 planned: ViewMove | None = None) -> Capture:
+def capture_view(
+    robot: Robot,
+    camera: Camera,
+    model: PandaModel,
+    prior: SlotPrior,
+    view: ViewConfig,
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+    require_clear: bool = False,
+    planned: ViewMove | None = None,
+) -> Capture:
     """Move the camera to ``view`` of ``prior``'s slot (:func:`plan_view_move`, or the
     ``planned`` move if it starts where the arm is) and take an image.
 
@@ -164,9 +206,17 @@ def capture_view(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPri
     return Capture(frame, model.fk_frame(q, HAND_FRAME) * camera.T_hand_cam, view, planned_ahead=reused)
 
 
-def look_at_slot(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPrior, segmenter: Segmenter,
-                 view: ViewConfig = ViewConfig(), planning: RmrcConfig = RmrcConfig(),
-                 time_scaling: TimeScalingConfig = TimeScalingConfig(), cell: CellModel | None = None) -> Look:
+def look_at_slot(
+    robot: Robot,
+    camera: Camera,
+    model: PandaModel,
+    prior: SlotPrior,
+    segmenter: Segmenter,
+    view: ViewConfig = ViewConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+) -> Look:
     """Move to the first view of ``prior``'s slot that works, capture and estimate
     (``cell``: every move checked against it, as :func:`capture_view`)."""
     look = Look(None)
@@ -185,7 +235,9 @@ def look_at_slot(robot: Robot, camera: Camera, model: PandaModel, prior: SlotPri
     return look
 
 
-def least_turn_roll(T_base_cam: pin.SE3, T_base_hand: pin.SE3, T_hand_cam: pin.SE3, step_rad: float = np.radians(5.0)) -> pin.SE3:
+def least_turn_roll(
+    T_base_cam: pin.SE3, T_base_hand: pin.SE3, T_hand_cam: pin.SE3, step_rad: float = np.radians(5.0)
+) -> pin.SE3:
     """``T_base_cam`` turned about its optical axis so that the hand carrying it turns
     least from ``T_base_hand``: for a view whose image's roll does not matter, this
     keeps the wrist (joint 7) away from its stops."""
@@ -199,10 +251,17 @@ def least_turn_roll(T_base_cam: pin.SE3, T_base_hand: pin.SE3, T_hand_cam: pin.S
     return best
 
 
-def look_at_panel(robot: Robot, camera: Camera, model: PandaModel, spec: PanelSpec,
-                  config: PanelRegistrationConfig = PanelRegistrationConfig(), planning: RmrcConfig = RmrcConfig(),
-                  time_scaling: TimeScalingConfig = TimeScalingConfig(), cell: CellModel | None = None,
-                  T_expected_base_panel: pin.SE3 | None = None) -> tuple[PanelRegistration, list[Capture]]:
+def look_at_panel(
+    robot: Robot,
+    camera: Camera,
+    model: PandaModel,
+    spec: PanelSpec,
+    config: PanelRegistrationConfig = PanelRegistrationConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    cell: CellModel | None = None,
+    T_expected_base_panel: pin.SE3 | None = None,
+) -> tuple[PanelRegistration, list[Capture]]:
     """Move the camera to each of :func:`panel_view_cameras`, take an image at each and
     register the panel (:func:`register_panel`, with ``T_expected_base_panel``). Raises
     :class:`PlanningError` (a view cannot be reached, before that move), the robot's
@@ -211,14 +270,27 @@ def look_at_panel(robot: Robot, camera: Camera, model: PandaModel, spec: PanelSp
     for k, T_base_cam in enumerate(panel_view_cameras(spec, camera.intrinsics, config)):
         q = robot.state().q
         T_base_cam = least_turn_roll(T_base_cam, model.fk_frame(q, HAND_FRAME), camera.T_hand_cam)
-        stream = plan_camera_move(model, robot.state().q, T_base_cam, camera.T_hand_cam, f"to panel view {k + 1}",
-                                  planning, time_scaling, cell)
+        stream = plan_camera_move(
+            model,
+            robot.state().q,
+            T_base_cam,
+            camera.T_hand_cam,
+            f"to panel view {k + 1}",
+            planning,
+            time_scaling,
+            cell,
+        )
         result = robot.execute(stream)
         if not result.completed:
             if result.fault is not None:
                 raise result.fault
             raise PlanningError(f"the move to panel view {k + 1} was stopped before it ended")
         frame = camera.capture()
-        captures.append(Capture(frame, model.fk_frame(robot.state().q, HAND_FRAME) * camera.T_hand_cam,
-                                ViewConfig(distance_m=config.view_distance_m)))
+        captures.append(
+            Capture(
+                frame,
+                model.fk_frame(robot.state().q, HAND_FRAME) * camera.T_hand_cam,
+                ViewConfig(distance_m=config.view_distance_m),
+            )
+        )
     return register_panel([(c.frame, c.T_base_cam) for c in captures], spec, config, T_expected_base_panel), captures

@@ -122,10 +122,16 @@ class PanelRegistrationConfig:
     redock_deadband_m: float = 0.001
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (("view_distance_m", 0.3, 1.0), ("view_elevation_deg", 0.0, 80.0),
-                             ("max_shift_m", 0.0, 0.2), ("max_yaw_deg", 0.0, 30.0), ("min_fitness", 0.0, 1.0),
-                             ("max_rms_m", 1e-4, 0.02), ("ambiguity_margin", 0.0, 1.0),
-                             ("redock_deadband_m", 0.0, 0.01)):
+        for name, lo, hi in (
+            ("view_distance_m", 0.3, 1.0),
+            ("view_elevation_deg", 0.0, 80.0),
+            ("max_shift_m", 0.0, 0.2),
+            ("max_yaw_deg", 0.0, 30.0),
+            ("min_fitness", 0.0, 1.0),
+            ("max_rms_m", 1e-4, 0.02),
+            ("ambiguity_margin", 0.0, 1.0),
+            ("redock_deadband_m", 0.0, 0.01),
+        ):
             check_number(f"panel_registration.{name}", getattr(self, name), lo, hi)
 
     @property
@@ -162,10 +168,14 @@ class PanelRegistration:
         return spec.placed_at(self.T_base_panel)
 
     def to_json(self) -> dict:
-        return {"shift_mm": [round(float(v) * 1e3, 2) for v in self.shift_m],
-                "yaw_deg": round(math.degrees(self.yaw_rad), 3), "fitness": round(self.fitness, 3),
-                "rms_mm": round(self.rms_m * 1e3, 2), "points": self.points,
-                "runner_up_fitness": round(self.runner_up_fitness, 3)}
+        return {
+            "shift_mm": [round(float(v) * 1e3, 2) for v in self.shift_m],
+            "yaw_deg": round(math.degrees(self.yaw_rad), 3),
+            "fitness": round(self.fitness, 3),
+            "rms_mm": round(self.rms_m * 1e3, 2),
+            "points": self.points,
+            "runner_up_fitness": round(self.runner_up_fitness, 3),
+        }
 
 
 # ---------------------------------------------------------------------------- the views
@@ -189,8 +199,9 @@ def look_at(eye_m: np.ndarray, target_m: np.ndarray) -> pin.SE3:
     return pin.SE3(np.column_stack([x, np.cross(z, x), z]), np.asarray(eye_m, dtype=float))
 
 
-def panel_view_cameras(spec: PanelSpec, intrinsics: CameraIntrinsics,
-                       config: PanelRegistrationConfig = PanelRegistrationConfig()) -> list[pin.SE3]:
+def panel_view_cameras(
+    spec: PanelSpec, intrinsics: CameraIntrinsics, config: PanelRegistrationConfig = PanelRegistrationConfig()
+) -> list[pin.SE3]:
     """The camera poses ``T_base_cam`` that together see the whole nominal panel with
     room for the accepted stopping error: from the robot's side, ``view_distance_m``
     from the middle of the slots' mouths, looking down by ``view_elevation_rad``; as
@@ -200,8 +211,11 @@ def panel_view_cameras(spec: PanelSpec, intrinsics: CameraIntrinsics,
     normal, row = R[:, 0], R[:, 1]  # away from the robot; along the tube row
     d, el = config.view_distance_m, config.view_elevation_rad
     reach = 2 * d * math.tan(math.atan2(intrinsics.width / 2, intrinsics.fx)) * 0.9
-    width = (len(spec.tubes) - 1) * spec.tube_spacing_m + max(t.outer_diameter_m for t in spec.tubes) \
+    width = (
+        (len(spec.tubes) - 1) * spec.tube_spacing_m
+        + max(t.outer_diameter_m for t in spec.tubes)
         + 2 * config.max_shift_m
+    )
     n = max(1, math.ceil(width / reach))
     offsets = (np.arange(n) - (n - 1) / 2) * (width - reach) / max(n - 1, 1) if n > 1 else np.zeros(1)
     views = []
@@ -301,9 +315,14 @@ def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometr
 def _icp(source, target, T: np.ndarray, distances: tuple[float, ...], iterations: int) -> np.ndarray:
     reg = o3d.pipelines.registration
     for dist in distances:
-        T = reg.registration_icp(source, target, dist, T,
-                                 reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist)),
-                                 reg.ICPConvergenceCriteria(max_iteration=iterations)).transformation
+        T = reg.registration_icp(
+            source,
+            target,
+            dist,
+            T,
+            reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist)),
+            reg.ICPConvergenceCriteria(max_iteration=iterations),
+        ).transformation
     return T
 
 
@@ -316,13 +335,17 @@ def _about_centre(centre_m: np.ndarray, dx: float, dy: float, yaw: float) -> pin
     """The floor motion that turns by ``yaw`` about the vertical through ``centre_m``
     (3,), then shifts by (dx, dy) (base frame)."""
     c = pin.SE3(np.eye(3), np.asarray(centre_m, dtype=float))
-    return pin.SE3(np.eye(3), np.array([dx, dy, 0.0])) * c * pin.SE3(pin.utils.rotate("z", yaw), np.zeros(3)) \
-        * c.inverse()
+    return (
+        pin.SE3(np.eye(3), np.array([dx, dy, 0.0])) * c * pin.SE3(pin.utils.rotate("z", yaw), np.zeros(3)) * c.inverse()
+    )
 
 
-def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
-                   config: PanelRegistrationConfig = PanelRegistrationConfig(),
-                   T_expected_base_panel: pin.SE3 | None = None) -> PanelRegistration:
+def register_panel(
+    views: list[tuple[RgbdFrame, pin.SE3]],
+    spec: PanelSpec,
+    config: PanelRegistrationConfig = PanelRegistrationConfig(),
+    T_expected_base_panel: pin.SE3 | None = None,
+) -> PanelRegistration:
     """Register ``spec``'s panel from depth images: ``views`` is a list of (frame,
     ``T_base_cam`` at its capture). ``T_expected_base_panel``: where the panel is known
     to stand to within a few millimetres (a returning panel: where it was registered
@@ -348,7 +371,9 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
     if len(coarse.points) < MIN_POINTS:
         raise PanelRegistrationError(
             f"the camera sees only {len(coarse.points)} depth points where the panel should stand "
-            f"(at least {MIN_POINTS} wanted): is a panel there, and is the camera's view clear?", "points")
+            f"(at least {MIN_POINTS} wanted): is a panel there, and is the camera's view clear?",
+            "points",
+        )
 
     # Starts: the scene moved back by the inverse of each candidate stopping error.
     centre = T_nom.act(spec.centre_in_panel_m)
@@ -359,8 +384,12 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
         # Along x (towards the robot) too: from the nominal depth a panel stopped 50 mm
         # further back is beyond the coarse ICP's first correspondence distance.
         dxs = np.array([-1.0, 0.0, 1.0]) * config.max_shift_m / 2
-        starts = [_about_centre(centre, float(dx), float(dy), float(yaw)).inverse().homogeneous
-                  for dx in dxs for dy in np.arange(-n_y, n_y + 1) * step for yaw in yaws]
+        starts = [
+            _about_centre(centre, float(dx), float(dy), float(yaw)).inverse().homogeneous
+            for dx in dxs
+            for dy in np.arange(-n_y, n_y + 1) * step
+            for yaw in yaws
+        ]
     else:
         starts = [(T_nom * T_expected_base_panel.inverse()).homogeneous]
     results = []
@@ -376,7 +405,8 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
     T_scene_model = pin.SE3(_icp(fine, model, T_best, FINE_DISTANCES_M, 30))
     T_base_panel = _planar(T_scene_model.inverse()) * T_nom
     ev = o3d.pipelines.registration.evaluate_registration(
-        fine, model, FIT_DISTANCE_M, (T_nom * T_base_panel.inverse()).homogeneous)
+        fine, model, FIT_DISTANCE_M, (T_nom * T_base_panel.inverse()).homogeneous
+    )
     moved = T_base_panel * T_nom.inverse()
     new_centre = T_base_panel.act(spec.centre_in_panel_m)
     shift = (new_centre - centre)[:2]
@@ -393,23 +423,29 @@ def register_panel(views: list[tuple[RgbdFrame, pin.SE3]], spec: PanelSpec,
         return bool(np.max(np.linalg.norm(apart, axis=1)) > AMBIGUOUS_MOUTH_DISTANCE_M)
 
     runner_up = max((fit for fit, T in results[1:] if far(T)), default=0.0)
-    reg = PanelRegistration(T_base_panel, shift, yaw, float(ev.fitness), float(ev.inlier_rmse), len(fine.points),
-                            float(runner_up))
+    reg = PanelRegistration(
+        T_base_panel, shift, yaw, float(ev.fitness), float(ev.inlier_rmse), len(fine.points), float(runner_up)
+    )
     where = f"(shift {shift[0] * 1e3:+.1f}, {shift[1] * 1e3:+.1f} mm, yaw {math.degrees(yaw):+.2f} deg)"
     if reg.fitness < config.min_fitness or reg.rms_m > config.max_rms_m:
         raise PanelRegistrationError(
             f"the depth does not match panel spec {spec.name!r}: {reg.fitness:.0%} of the points fit its tubes "
             f"and collars (at least {config.min_fitness:.0%} wanted), rms {reg.rms_m * 1e3:.1f} mm "
             f"{where}; check that the panel is a {spec.name!r}, that nothing stands in front of it and that the "
-            f"camera's mount has not moved (cvfd calibrate check)", "fit")
+            f"camera's mount has not moved (cvfd calibrate check)",
+            "fit",
+        )
     if best_fit - runner_up < config.ambiguity_margin:
         raise PanelRegistrationError(
             f"panel {spec.name!r} registers about as well {where} as a tube or a few degrees away "
             f"(fitness {best_fit:.2f} against {runner_up:.2f}): its tubes look alike from here; widen the view "
-            f"([panel_registration] view_distance_m) so that both ends of the row are seen", "ambiguous")
+            f"([panel_registration] view_distance_m) so that both ends of the row are seen",
+            "ambiguous",
+        )
     if max(abs(shift[0]), abs(shift[1])) > config.max_shift_m or abs(yaw) > config.max_yaw_rad:
         raise PanelRegistrationError(
             f"the panel stands {where} from its nominal place, beyond what the workstation accepts "
             f"(±{config.max_shift_m * 1e3:.0f} mm, ±{math.degrees(config.max_yaw_rad):.0f} deg): re-dock it",
-            "too_far")
+            "too_far",
+        )
     return reg

@@ -42,7 +42,9 @@ class ViewConfig:
 
     def __post_init__(self) -> None:
         if not MIN_VIEW_DISTANCE_M <= self.distance_m <= 1.0:
-            raise ConfigError(f"view distance must be within the D415's useful range 0.16..1.0 m, got {self.distance_m}")
+            raise ConfigError(
+                f"view distance must be within the D415's useful range 0.16..1.0 m, got {self.distance_m}"
+            )
         if not abs(self.tilt_rad) <= np.radians(30.0):
             raise ConfigError(f"view tilt must be within ±30°, got {np.degrees(self.tilt_rad):.1f}°")
         if not abs(self.roll_rad) <= np.pi:
@@ -96,6 +98,8 @@ def view_pose_camera(prior: SlotPrior, view: ViewConfig = ViewConfig()) -> pin.S
     return prior.T_base_slot * T_slot_cam
 
 
-def view_pose_tcp(prior: SlotPrior, T_hand_cam: pin.SE3, T_hand_tcp: pin.SE3, view: ViewConfig = ViewConfig()) -> pin.SE3:
+def view_pose_tcp(
+    prior: SlotPrior, T_hand_cam: pin.SE3, T_hand_tcp: pin.SE3, view: ViewConfig = ViewConfig()
+) -> pin.SE3:
     """``T_base_tcp`` that puts the camera (on the hand at ``T_hand_cam``) at the view pose."""
     return view_pose_camera(prior, view) * T_hand_cam.inverse() * T_hand_tcp

@@ -124,9 +124,21 @@ class SamArchitecture:
         def fail(why: str) -> None:
             raise ConfigError(f"SAM architecture: {why}")
 
-        positive = ("image_size", "patch_size", "encoder_embed_dim", "encoder_depth", "encoder_num_heads",
-                    "prompt_embed_dim", "mask_in_chans", "decoder_depth", "decoder_num_heads", "decoder_mlp_dim",
-                    "num_multimask_outputs", "iou_head_depth", "iou_head_hidden_dim")
+        positive = (
+            "image_size",
+            "patch_size",
+            "encoder_embed_dim",
+            "encoder_depth",
+            "encoder_num_heads",
+            "prompt_embed_dim",
+            "mask_in_chans",
+            "decoder_depth",
+            "decoder_num_heads",
+            "decoder_mlp_dim",
+            "num_multimask_outputs",
+            "iou_head_depth",
+            "iou_head_hidden_dim",
+        )
         for name in positive:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -138,8 +150,10 @@ class SamArchitecture:
         # The decoder's cross-attention works at half the width (segment-anything's
         # attention_downsample_rate 2); its upscaling goes down to width / 8 channels.
         if self.prompt_embed_dim % 8 or (self.prompt_embed_dim // 2) % self.decoder_num_heads:
-            fail(f"prompt_embed_dim {self.prompt_embed_dim} must be a multiple of 8 and of "
-                 f"2 x decoder_num_heads ({2 * self.decoder_num_heads})")
+            fail(
+                f"prompt_embed_dim {self.prompt_embed_dim} must be a multiple of 8 and of "
+                f"2 x decoder_num_heads ({2 * self.decoder_num_heads})"
+            )
         if self.mask_in_chans % 4:
             fail(f"mask_in_chans {self.mask_in_chans} must be a multiple of 4")
         if not isinstance(self.encoder_window_size, int) or self.encoder_window_size < 0:
@@ -208,14 +222,18 @@ class SamConfig:
         if self.model_type not in known:
             raise ConfigError(f"SAM: model_type must be one of {', '.join(known)}, got {self.model_type!r}")
         if self.model_type == CUSTOM_MODEL_TYPE and self.architecture is None:
-            raise ConfigError("SAM: model_type 'custom' needs an architecture (SamArchitecture) describing the "
-                              "checkpoint")
+            raise ConfigError(
+                "SAM: model_type 'custom' needs an architecture (SamArchitecture) describing the checkpoint"
+            )
         if self.model_type != CUSTOM_MODEL_TYPE and self.architecture is not None:
-            raise ConfigError(f"SAM: an architecture is given with model_type {self.model_type!r}, whose architecture "
-                              "the registry fixes; use model_type 'custom' for a model of your own architecture")
+            raise ConfigError(
+                f"SAM: an architecture is given with model_type {self.model_type!r}, whose architecture "
+                "the registry fixes; use model_type 'custom' for a model of your own architecture"
+            )
         if not str(self.checkpoint_path).strip():
-            raise ConfigError("SAM: checkpoint_path is empty: name the local checkpoint file (weights are never "
-                              "downloaded)")
+            raise ConfigError(
+                "SAM: checkpoint_path is empty: name the local checkpoint file (weights are never downloaded)"
+            )
         for name in ("min_area_ratio", "max_area_ratio", "min_axis_ratio", "min_fill_ratio"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -231,14 +249,17 @@ class SamConfig:
 class Predictor(Protocol):
     """What :class:`SamSegmenter` uses of ``segment_anything.SamPredictor``."""
 
-    def set_image(self, image: np.ndarray, image_format: str = "RGB") -> None:
-        ...
+    def set_image(self, image: np.ndarray, image_format: str = "RGB") -> None: ...
 
-    def predict(self, point_coords: np.ndarray | None = None, point_labels: np.ndarray | None = None,
-                box: np.ndarray | None = None, mask_input: np.ndarray | None = None,
-                multimask_output: bool = True,
-                return_logits: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        ...
+    def predict(
+        self,
+        point_coords: np.ndarray | None = None,
+        point_labels: np.ndarray | None = None,
+        box: np.ndarray | None = None,
+        mask_input: np.ndarray | None = None,
+        multimask_output: bool = True,
+        return_logits: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
 # ------------------------------------------------------------------------------ loading
@@ -259,7 +280,8 @@ def load_sam(config: SamConfig) -> SamSegmenter:
         example = f" (for {config.model_type}: {published}, published with segment-anything)" if published else ""
         raise ConfigError(
             f"SAM checkpoint {str(path)!r} does not exist or is not a file: cvfd never downloads weights; put the "
-            f"checkpoint file{example} on this machine and name it in checkpoint_path")
+            f"checkpoint file{example} on this machine and name it in checkpoint_path"
+        )
     device = _device(torch, config.device)
     state = _read_state_dict(torch, path)
     model = _build_model(segment_anything, config)
@@ -278,8 +300,10 @@ def _import_sam() -> tuple[Any, Any]:
         import torch
         import segment_anything
     except Exception as e:  # ImportError, or a torch/torchvision build mismatch at import
-        raise ConfigError(f"the SAM segmenter needs torch and segment-anything ({type(e).__name__}: {e}); "
-                          f"{INSTALL_HINT}, or use the classical segmenter") from e
+        raise ConfigError(
+            f"the SAM segmenter needs torch and segment-anything ({type(e).__name__}: {e}); "
+            f"{INSTALL_HINT}, or use the classical segmenter"
+        ) from e
     return torch, segment_anything
 
 
@@ -306,11 +330,14 @@ def _read_state_dict(torch: Any, path: Path) -> Mapping[str, Any]:
         raise ConfigError(
             f"SAM checkpoint {str(path)!r} cannot be read as PyTorch weights ({_load_failure(e)}): the file is "
             "corrupt or truncated, or is not a state dict saved with torch.save; get the file again and check its "
-            "size against the published one") from e
+            "size against the published one"
+        ) from e
     if not isinstance(state, Mapping) or not state or not all(torch.is_tensor(v) for v in state.values()):
         kind = type(state).__name__
-        raise ConfigError(f"SAM checkpoint {str(path)!r} holds a {kind}, not a state dict (a mapping of parameter "
-                          "names to tensors): save the model's state_dict() itself")
+        raise ConfigError(
+            f"SAM checkpoint {str(path)!r} holds a {kind}, not a state dict (a mapping of parameter "
+            "names to tensors): save the model's state_dict() itself"
+        )
     return state
 
 
@@ -335,20 +362,37 @@ def _build_custom(arch: SamArchitecture) -> Any:
     side = arch.image_embedding_size
     return Sam(
         image_encoder=ImageEncoderViT(
-            depth=arch.encoder_depth, embed_dim=arch.encoder_embed_dim, img_size=arch.image_size,
-            mlp_ratio=arch.encoder_mlp_ratio, norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
-            num_heads=arch.encoder_num_heads, patch_size=arch.patch_size, qkv_bias=True, use_rel_pos=True,
-            global_attn_indexes=tuple(arch.encoder_global_attn_indexes), window_size=arch.encoder_window_size,
-            out_chans=arch.prompt_embed_dim),
+            depth=arch.encoder_depth,
+            embed_dim=arch.encoder_embed_dim,
+            img_size=arch.image_size,
+            mlp_ratio=arch.encoder_mlp_ratio,
+            norm_layer=partial(torch.nn.LayerNorm, eps=1e-6),
+            num_heads=arch.encoder_num_heads,
+            patch_size=arch.patch_size,
+            qkv_bias=True,
+            use_rel_pos=True,
+            global_attn_indexes=tuple(arch.encoder_global_attn_indexes),
+            window_size=arch.encoder_window_size,
+            out_chans=arch.prompt_embed_dim,
+        ),
         prompt_encoder=PromptEncoder(
-            embed_dim=arch.prompt_embed_dim, image_embedding_size=(side, side),
-            input_image_size=(arch.image_size, arch.image_size), mask_in_chans=arch.mask_in_chans),
+            embed_dim=arch.prompt_embed_dim,
+            image_embedding_size=(side, side),
+            input_image_size=(arch.image_size, arch.image_size),
+            mask_in_chans=arch.mask_in_chans,
+        ),
         mask_decoder=MaskDecoder(
             num_multimask_outputs=arch.num_multimask_outputs,
-            transformer=TwoWayTransformer(depth=arch.decoder_depth, embedding_dim=arch.prompt_embed_dim,
-                                          mlp_dim=arch.decoder_mlp_dim, num_heads=arch.decoder_num_heads),
-            transformer_dim=arch.prompt_embed_dim, iou_head_depth=arch.iou_head_depth,
-            iou_head_hidden_dim=arch.iou_head_hidden_dim),
+            transformer=TwoWayTransformer(
+                depth=arch.decoder_depth,
+                embedding_dim=arch.prompt_embed_dim,
+                mlp_dim=arch.decoder_mlp_dim,
+                num_heads=arch.decoder_num_heads,
+            ),
+            transformer_dim=arch.prompt_embed_dim,
+            iou_head_depth=arch.iou_head_depth,
+            iou_head_hidden_dim=arch.iou_head_hidden_dim,
+        ),
         pixel_mean=list(arch.pixel_mean),
         pixel_std=list(arch.pixel_std),
     )
@@ -359,8 +403,11 @@ def _check_state_dict(expected: Mapping[str, Any], state: Mapping[str, Any], pat
     which (torch's own message is one line per tensor: hundreds for a wrong model)."""
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
-    resized = [f"{k} {tuple(state[k].shape)} (model: {tuple(expected[k].shape)})"
-               for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape)]
+    resized = [
+        f"{k} {tuple(state[k].shape)} (model: {tuple(expected[k].shape)})"
+        for k in expected
+        if k in state and tuple(state[k].shape) != tuple(expected[k].shape)
+    ]
     if not (missing or unexpected or resized):
         return
     problems = []
@@ -371,10 +418,14 @@ def _check_state_dict(expected: Mapping[str, Any], state: Mapping[str, Any], pat
     if config.model_type == CUSTOM_MODEL_TYPE:
         fix = "set the architecture fields to those the checkpoint was trained with"
     else:
-        fix = ("name the model type the checkpoint was made for ("
-               + ", ".join(f"{t}: {f}" for t, f in STANDARD_MODEL_TYPES.items()) + ")")
-    raise ConfigError(f"SAM checkpoint {str(path)!r} is not a {config.model_type} model's state dict: "
-                      f"{'; '.join(problems)}; {fix}")
+        fix = (
+            "name the model type the checkpoint was made for ("
+            + ", ".join(f"{t}: {f}" for t, f in STANDARD_MODEL_TYPES.items())
+            + ")"
+        )
+    raise ConfigError(
+        f"SAM checkpoint {str(path)!r} is not a {config.model_type} model's state dict: {'; '.join(problems)}; {fix}"
+    )
 
 
 def _load_failure(e: Exception) -> str:
@@ -431,28 +482,33 @@ class SamSegmenter:
         color = np.asarray(frame.color)
         depth = np.asarray(frame.depth_m)
         if color.ndim != 3 or color.shape[2] != 3 or color.dtype != np.uint8:
-            raise PerceptionError(f"SAM segmenter: the colour image must be (H, W, 3) uint8 RGB, got "
-                                  f"{color.shape} {color.dtype}")
+            raise PerceptionError(
+                f"SAM segmenter: the colour image must be (H, W, 3) uint8 RGB, got {color.shape} {color.dtype}"
+            )
         height, width = color.shape[:2]
         prompt = _checked_prompt(prompt_uv, width, height)
         r = float(expected_radius_px)
         if not (math.isfinite(r) and r >= MIN_EXPECTED_RADIUS_PX):
             raise PerceptionError(
                 f"SAM segmenter: the expected opening radius {r:.1f} px is below {MIN_EXPECTED_RADIUS_PX:g} px: the "
-                "camera is too far from the slot (or the prior is wrong); take the image from nearer")
+                "camera is too far from the slot (or the prior is wrong); take the image from nearer"
+            )
         _check_depth_near(depth, (height, width), prompt, DEPTH_CHECK_RADII * r)
         with self._lock:
             self._set_image(color)
-            masks, scores, _ = self.predictor.predict(point_coords=prompt[None, :], point_labels=np.array([1]),
-                                                      multimask_output=self.config.multimask)
-        candidates = [self._judge(i, m, s, prompt, r, (height, width))
-                      for i, (m, s) in enumerate(zip(masks, np.ravel(scores)))]
+            masks, scores, _ = self.predictor.predict(
+                point_coords=prompt[None, :], point_labels=np.array([1]), multimask_output=self.config.multimask
+            )
+        candidates = [
+            self._judge(i, m, s, prompt, r, (height, width)) for i, (m, s) in enumerate(zip(masks, np.ravel(scores)))
+        ]
         plausible = [c for c in candidates if c.why is None]
         if not plausible:
             reasons = "; ".join(f"mask {c.index + 1}: {c.why}" for c in candidates) or "SAM returned no mask"
             raise PerceptionError(
                 f"SAM segmenter: no plausible slot opening under the prompt ({reasons}); retake the image from the "
-                "slot's view pose (or check the panel spec if the slot is not where the spec puts it)")
+                "slot's view pose (or check the panel spec if the slot is not where the spec puts it)"
+            )
         best = max(plausible, key=lambda c: c.score)
         return SegmentationResult(mask=best.mask, score=float(np.clip(best.score, 0.0, 1.0)))
 
@@ -467,8 +523,9 @@ class SamSegmenter:
         self.predictor.set_image(color, "RGB")
         self._image_key = key
 
-    def _judge(self, index: int, raw: np.ndarray, score: float, prompt: np.ndarray, r: float,
-               shape: tuple[int, int]) -> _Candidate:
+    def _judge(
+        self, index: int, raw: np.ndarray, score: float, prompt: np.ndarray, r: float, shape: tuple[int, int]
+    ) -> _Candidate:
         """One of SAM's masks, reduced to the piece under the prompt and judged
         (``shape``: the image's (H, W))."""
         cfg = self.config
@@ -492,8 +549,10 @@ class SamSegmenter:
             return refuse("outline too small to fit an ellipse")
         axis_ratio, fill_ratio = roundness
         if axis_ratio < cfg.min_axis_ratio or fill_ratio < cfg.min_fill_ratio:
-            return refuse(f"not round (axis ratio {axis_ratio:.2f}, fill {fill_ratio:.2f}; need "
-                          f"{cfg.min_axis_ratio:g} and {cfg.min_fill_ratio:g})")
+            return refuse(
+                f"not round (axis ratio {axis_ratio:.2f}, fill {fill_ratio:.2f}; need "
+                f"{cfg.min_axis_ratio:g} and {cfg.min_fill_ratio:g})"
+            )
         if not score >= cfg.min_score:  # also refuses a NaN score
             return refuse(f"predicted IoU {score:.2f} below {cfg.min_score:g}")
         return _Candidate(index, piece, score, None)
@@ -508,7 +567,8 @@ def _checked_prompt(prompt_uv: np.ndarray, width: int, height: int) -> np.ndarra
     if not (-0.5 < prompt[0] < width - 0.5 and -0.5 < prompt[1] < height - 0.5):
         raise PerceptionError(
             f"SAM segmenter: the prompt ({prompt[0]:.0f}, {prompt[1]:.0f}) lies outside the {width}x{height} image: "
-            "the slot is not in view; move the camera to the slot's view pose and retake the image")
+            "the slot is not in view; move the camera to the slot's view pose and retake the image"
+        )
     return prompt
 
 
@@ -516,15 +576,18 @@ def _check_depth_near(depth: np.ndarray, shape: tuple[int, int], prompt: np.ndar
     """Refuses a frame whose depth is missing (or of another size than the colour)
     around the prompt: the opening's pose needs the depth of its surroundings."""
     if depth.shape != shape:
-        raise PerceptionError(f"SAM segmenter: the depth image {depth.shape} is not aligned to the colour "
-                              f"image {shape}: capture aligned frames")
+        raise PerceptionError(
+            f"SAM segmenter: the depth image {depth.shape} is not aligned to the colour "
+            f"image {shape}: capture aligned frames"
+        )
     h = int(math.ceil(radius_px))
     u, v = np.rint(prompt).astype(int)
-    window = depth[max(v - h, 0): v + h + 1, max(u - h, 0): u + h + 1]
+    window = depth[max(v - h, 0) : v + h + 1, max(u - h, 0) : u + h + 1]
     if not np.any(window > 0.0):
         raise PerceptionError(
             "SAM segmenter: no depth at all around the slot: check that the depth stream is on and the lens and "
-            "projector are clean, then retake the image")
+            "projector are clean, then retake the image"
+        )
 
 
 def _piece_under(mask: np.ndarray, u: int, v: int) -> np.ndarray:

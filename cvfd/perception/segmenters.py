@@ -34,8 +34,10 @@ class PerceptionConfig:
         if self.segmenter not in SEGMENTERS:
             raise ConfigError(f"perception.segmenter = {self.segmenter!r}: choose one of {list(SEGMENTERS)}")
         if self.segmenter == "sam" and not self.sam_checkpoint:
-            raise ConfigError("perception.segmenter = 'sam' needs perception.sam_checkpoint: the path of a "
-                              "Segment Anything checkpoint file on this machine (weights are never downloaded)")
+            raise ConfigError(
+                "perception.segmenter = 'sam' needs perception.sam_checkpoint: the path of a "
+                "Segment Anything checkpoint file on this machine (weights are never downloaded)"
+            )
 
 
 def build_segmenter(config: PerceptionConfig = PerceptionConfig()) -> Segmenter:

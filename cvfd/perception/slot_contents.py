@@ -101,23 +101,28 @@ class SlotLook:
 
     def evidence(self) -> dict:
         """The look as JSON-ready numbers (for the store and the ``task_result`` event)."""
-        return {"contents": self.contents.value, "n_points": self.n_points,
-                "shares": {k: round(v, 3) for k, v in self.shares.items()},
-                "depth_m": {k: None if v is None else round(v, 4) for k, v in self.depth_m.items()},
-                "pod_offset_m": None if self.pod_offset_m is None else [round(v, 4) for v in self.pod_offset_m],
-                "notes": list(self.notes)}
+        return {
+            "contents": self.contents.value,
+            "n_points": self.n_points,
+            "shares": {k: round(v, 3) for k, v in self.shares.items()},
+            "depth_m": {k: None if v is None else round(v, 4) for k, v in self.depth_m.items()},
+            "pod_offset_m": None if self.pod_offset_m is None else [round(v, 4) for v in self.pod_offset_m],
+            "notes": list(self.notes),
+        }
 
 
-def _points_in_slot_frame(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, reach_m: float,
-                          front_m: float, depth_far_m: float) -> np.ndarray:
+def _points_in_slot_frame(
+    frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, reach_m: float, front_m: float, depth_far_m: float
+) -> np.ndarray:
     """(N, 3) valid depth points (slot frame) in the image region where the slot's
     neighbourhood (``reach_m`` about the axis, from ``front_m`` in front of the mouth
     to ``depth_far_m`` inside) projects; only that region is de-projected."""
     intr = frame.intrinsics
     T_cam_slot = T_base_cam.actInv(T_base_slot)
     angles = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-    ring = np.array([[reach_m * np.cos(a), reach_m * np.sin(a), z] for a in angles
-                     for z in (-front_m, 0.0, depth_far_m)])
+    ring = np.array(
+        [[reach_m * np.cos(a), reach_m * np.sin(a), z] for a in angles for z in (-front_m, 0.0, depth_far_m)]
+    )
     p_cam = ring @ T_cam_slot.rotation.T + T_cam_slot.translation
     p_cam = p_cam[p_cam[:, 2] > 1e-3]
     if len(p_cam) == 0:
@@ -125,7 +130,7 @@ def _points_in_slot_frame(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pi
     uv = intr.project(p_cam)
     u0, v0 = np.clip(np.floor(uv.min(axis=0)).astype(int) - 2, 0, [intr.width - 1, intr.height - 1])
     u1, v1 = np.clip(np.ceil(uv.max(axis=0)).astype(int) + 2, 0, [intr.width - 1, intr.height - 1])
-    depth = np.asarray(frame.depth_m, dtype=float)[v0:v1 + 1, u0:u1 + 1]
+    depth = np.asarray(frame.depth_m, dtype=float)[v0 : v1 + 1, u0 : u1 + 1]
     vv, uu = np.nonzero(depth > 0.0)
     if len(vv) == 0:
         return np.zeros((0, 3))
@@ -153,9 +158,15 @@ def _pod_cluster(xy: np.ndarray, standing: np.ndarray, inside: np.ndarray, pod_w
     return cluster
 
 
-def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, seated_depth_m: float,
-                   collar_radius_m: float, pod_size_m: tuple[float, float],
-                   config: ContentsConfig = ContentsConfig()) -> SlotLook:
+def look_into_slot(
+    frame: RgbdFrame,
+    T_base_cam: pin.SE3,
+    T_base_slot: pin.SE3,
+    seated_depth_m: float,
+    collar_radius_m: float,
+    pod_size_m: tuple[float, float],
+    config: ContentsConfig = ContentsConfig(),
+) -> SlotLook:
     """What ``frame`` shows in the slot at ``T_base_slot`` (the estimate the task used).
 
     ``T_base_cam``: the camera's pose at the capture (forward kinematics and the
@@ -169,13 +180,18 @@ def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, 
     pod_width_m, pod_height_m = pod_size_m
     top_m = pod_height_m + c.seat_tolerance_m  # nothing of a pod in or on the slot is further out
     seat_lo, seat_hi = seated_depth_m - c.seat_tolerance_m, seated_depth_m + c.seat_tolerance_m
-    p = _points_in_slot_frame(frame, T_base_cam, T_base_slot, max(collar_radius_m, c.probe_radius_m),
-                              c.front_limit_m, 0.5)
+    p = _points_in_slot_frame(
+        frame, T_base_cam, T_base_slot, max(collar_radius_m, c.probe_radius_m), c.front_limit_m, 0.5
+    )
     radial, z = np.hypot(p[:, 0], p[:, 1]), p[:, 2]
     zp = z[(radial <= c.probe_radius_m) & (z >= -c.front_limit_m)]
     n = int(len(zp))
-    bands = {"hidden": zp < -top_m, "front": (zp >= -top_m) & (zp < seat_lo), "seat": (zp >= seat_lo) & (zp <= seat_hi),
-             "deep": zp > seat_hi}
+    bands = {
+        "hidden": zp < -top_m,
+        "front": (zp >= -top_m) & (zp < seat_lo),
+        "seat": (zp >= seat_lo) & (zp <= seat_hi),
+        "deep": zp > seat_hi,
+    }
     shares = {k: (float(m.sum()) / n if n else 0.0) for k, m in bands.items()}
     depth = {k: (float(np.median(zp[m])) if m.any() else None) for k, m in bands.items()}
     # In front of the mouth's plane, beside the axis too: a pod resting on the rim. The
@@ -204,9 +220,11 @@ def look_into_slot(frame: RgbdFrame, T_base_cam: pin.SE3, T_base_slot: pin.SE3, 
         if shares["hidden"] >= max(shares.values()):
             hidden_m = depth["hidden"]
             assert hidden_m is not None, "n >= min_points >= 1 here, so the largest band has points"
-            notes.append(f"the slot is hidden: {shares['hidden']:.0%} of the probe sees something "
-                         f"{-hidden_m * 1e3:.0f} mm in front of the mouth, further out than a pod stands "
-                         "(a leaf across the view?)")
+            notes.append(
+                f"the slot is hidden: {shares['hidden']:.0%} of the probe sees something "
+                f"{-hidden_m * 1e3:.0f} mm in front of the mouth, further out than a pod stands "
+                "(a leaf across the view?)"
+            )
         else:
             notes.append("no band dominates the probe: " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
     return SlotLook(contents, n, shares, depth, offset, tuple(notes))

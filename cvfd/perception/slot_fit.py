@@ -114,8 +114,9 @@ def _project(intrinsics: CameraIntrinsics, p_cam: np.ndarray) -> np.ndarray:
     """(N, 2) pixels of camera-frame points (N, 3), with the intrinsics' distortion."""
     p = np.atleast_2d(np.asarray(p_cam, dtype=float))
     if any(intrinsics.distortion):
-        uv, _ = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intrinsics.K,
-                                  np.asarray(intrinsics.distortion))
+        uv, _ = cv2.projectPoints(
+            p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intrinsics.K, np.asarray(intrinsics.distortion)
+        )
         return uv.reshape(-1, 2)
     return intrinsics.project(p)
 
@@ -133,14 +134,22 @@ def _prior_view(obs: SlotObservation) -> _PriorView:
     T_cam_slot = obs.T_base_cam.inverse() * prior.T_base_slot
     centre = T_cam_slot.translation
     if not centre[2] > MIN_PROMPT_DEPTH_M:
-        raise _reject("prompt", f"the slot's prior centre is {'behind' if centre[2] <= 0 else 'at'} the camera "
-                                f"(z = {centre[2]:.3f} m): the camera does not look at slot {prior.slot_id}; move it "
-                                "to the slot's view pose", {"prompt_depth_m": float(centre[2])})
+        raise _reject(
+            "prompt",
+            f"the slot's prior centre is {'behind' if centre[2] <= 0 else 'at'} the camera "
+            f"(z = {centre[2]:.3f} m): the camera does not look at slot {prior.slot_id}; move it "
+            "to the slot's view pose",
+            {"prompt_depth_m": float(centre[2])},
+        )
     uv = _project(intr, centre)[0]
     if not (0.0 <= uv[0] <= intr.width - 1 and 0.0 <= uv[1] <= intr.height - 1):
-        raise _reject("prompt", f"the slot's prior centre projects to ({uv[0]:.0f}, {uv[1]:.0f}), outside the "
-                                f"{intr.width}x{intr.height} image: slot {prior.slot_id} is not in view; move the "
-                                "camera to its view pose", {"prompt_uv": uv.tolist()})
+        raise _reject(
+            "prompt",
+            f"the slot's prior centre projects to ({uv[0]:.0f}, {uv[1]:.0f}), outside the "
+            f"{intr.width}x{intr.height} image: slot {prior.slot_id} is not in view; move the "
+            "camera to its view pose",
+            {"prompt_uv": uv.tolist()},
+        )
     focal = 0.5 * (intr.fx + intr.fy)
     z = float(centre[2])
     radius_px = focal * prior.slot_diameter_m / 2 / z
@@ -152,8 +161,12 @@ def _prior_view(obs: SlotObservation) -> _PriorView:
 def _checked_mask(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.shape != shape or mask.dtype != bool:
-        raise _reject("mask", f"the segmenter returned a {mask.dtype} mask of shape {mask.shape}, expected bool "
-                              f"{shape}: a bug in the segmenter", {})
+        raise _reject(
+            "mask",
+            f"the segmenter returned a {mask.dtype} mask of shape {mask.shape}, expected bool "
+            f"{shape}: a bug in the segmenter",
+            {},
+        )
     return mask
 
 
@@ -215,8 +228,7 @@ def _svd_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
     return vt[2], float(vt[2] @ centroid)
 
 
-def _plane_from(points: np.ndarray, normal: np.ndarray, offset: float, threshold_m: float,
-                n_candidates: int) -> _Plane:
+def _plane_from(points: np.ndarray, normal: np.ndarray, offset: float, threshold_m: float, n_candidates: int) -> _Plane:
     """The :class:`_Plane` of ``normal``/``offset`` with statistics over ``points``
     (N, 3) within ``threshold_m`` of it; ``n_candidates`` points were offered."""
     if normal @ points.mean(axis=0) < 0.0:  # away from the camera at the origin
@@ -232,12 +244,14 @@ def _plane_from(points: np.ndarray, normal: np.ndarray, offset: float, threshold
     # plane's weakest in-plane direction (a partial annulus is narrow one way).
     spread = np.linalg.eigvalsh(np.cov((inliers - inliers.mean(axis=0)).T))
     lever = math.sqrt(max(spread[1], 1e-12))
-    return _Plane(normal, offset, rms, n_in, n_in / max(n_candidates, 1), rms / (lever * math.sqrt(n_in)),
-                  rms / math.sqrt(n_in))
+    return _Plane(
+        normal, offset, rms, n_in, n_in / max(n_candidates, 1), rms / (lever * math.sqrt(n_in)), rms / math.sqrt(n_in)
+    )
 
 
-def _refine_plane(points: np.ndarray, plane: _Plane, circle: _Circle, collar_radius_m: float, margin_m: float,
-                  cfg: SlotFitConfig) -> _Plane:
+def _refine_plane(
+    points: np.ndarray, plane: _Plane, circle: _Circle, collar_radius_m: float, margin_m: float, cfg: SlotFitConfig
+) -> _Plane:
     """The face plane again, from the points (N, 3) whose rays meet the first plane
     inside the face's annulus ``[rim radius + margin, collar radius - margin]`` around
     the rim circle's centre.
@@ -283,8 +297,12 @@ def _rim_edges(roi: _Roi, plane: _Plane, reach_px: int, tolerance_m: float) -> t
     hole = np.isin(labels, touching[touching > 0])
     points, outward = [], []
     # Pairs of 4-neighbours, hole then face: along u (hole left or right), along v.
-    for a, b, step in ((hole[:, :-1], face[:, 1:], (1.0, 0.0)), (face[:, :-1], hole[:, 1:], (-1.0, 0.0)),
-                       (hole[:-1, :], face[1:, :], (0.0, 1.0)), (face[:-1, :], hole[1:, :], (0.0, -1.0))):
+    for a, b, step in (
+        (hole[:, :-1], face[:, 1:], (1.0, 0.0)),
+        (face[:, :-1], hole[:, 1:], (-1.0, 0.0)),
+        (hole[:-1, :], face[1:, :], (0.0, 1.0)),
+        (face[:-1, :], hole[1:, :], (0.0, -1.0)),
+    ):
         rows, cols = np.nonzero(a & b)
         # The midpoint of the two pixel centres (the first pixel is at (cols, rows)).
         du, dv = abs(step[0]) / 2, abs(step[1]) / 2
@@ -300,8 +318,7 @@ def _in_plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(normal, e1)
 
 
-def _fit_circle(points: np.ndarray, plane: _Plane, radius_m: float, edge_sigma_m: float,
-                cfg: SlotFitConfig) -> _Circle:
+def _fit_circle(points: np.ndarray, plane: _Plane, radius_m: float, edge_sigma_m: float, cfg: SlotFitConfig) -> _Circle:
     """Circle through ``points`` (N, 3) lying in ``plane``: algebraic fit (Kasa) in the
     plane's 2D coordinates, then a robust geometric fit (Huber) with the spec's
     ``radius_m`` as a soft constraint (1-sigma ``cfg.radius_prior_sigma_m``)."""
@@ -326,8 +343,7 @@ def _fit_circle(points: np.ndarray, plane: _Plane, radius_m: float, edge_sigma_m
         J[-1] = (0.0, 0.0, 1.0 / cfg.radius_prior_sigma_m)
         return J
 
-    fit = least_squares(residuals, np.array([a, b, r0]), jac=jacobian, loss="huber",
-                        f_scale=cfg.circle_huber_scale)
+    fit = least_squares(residuals, np.array([a, b, r0]), jac=jacobian, loss="huber", f_scale=cfg.circle_huber_scale)
     # Robust scale (MAD) of the residuals: the scatter of the good points, not the outliers'.
     data = fit.fun[:-1] * edge_sigma_m
     rms = float(1.4826 * np.median(np.abs(data - np.median(data))))
@@ -352,8 +368,9 @@ def _fit_circle(points: np.ndarray, plane: _Plane, radius_m: float, edge_sigma_m
     return _Circle(centre, float(r), centre_sigma, rms, len(bins) / COVERAGE_BINS)
 
 
-def _fuse_axis(n_data: np.ndarray, sigma_data: float, z_prior: np.ndarray,
-               cfg: SlotFitConfig) -> tuple[np.ndarray, float, float]:
+def _fuse_axis(
+    n_data: np.ndarray, sigma_data: float, z_prior: np.ndarray, cfg: SlotFitConfig
+) -> tuple[np.ndarray, float, float]:
     """The measured axis ``n_data`` (3,) base frame, 1-sigma ``sigma_data`` rad, fused
     with the prior's axis ``z_prior`` in the prior's tangent plane: coordinates along
     the horizontal ``e_h`` (the yaw direction) and ``e_v`` (the slot angle's), prior
@@ -378,32 +395,54 @@ def _slot_angle(axis_base: np.ndarray) -> float:
     return float(math.asin(float(np.clip(-axis_base @ BASE_UP, -1.0, 1.0))))
 
 
-def _quality(segment_score: float, coverage: float, radius_error_m: float, plane: _Plane,
-             circle_rms_m: float, cfg: SlotFitConfig) -> float:
+def _quality(
+    segment_score: float, coverage: float, radius_error_m: float, plane: _Plane, circle_rms_m: float, cfg: SlotFitConfig
+) -> float:
     """Quality in [0, 1]: the product of factors that are 1 for a perfect fit and fall
     to 0 at the corresponding rejection limit: the rim's coverage, the radius' and the
     plane's and circle's residuals against their limits, the plane's inlier fraction,
     and the segmenter's own score (square root: it is a confidence, not a residual)."""
+
     def margin(value: float, limit: float) -> float:
         return max(0.0, 1.0 - value / limit)
 
-    return float(np.clip(
-        math.sqrt(max(segment_score, 0.0)) * coverage * plane.inlier_fraction
-        * (0.5 + 0.5 * margin(abs(radius_error_m), cfg.max_radius_error_m))
-        * (0.5 + 0.5 * margin(plane.rms_m, cfg.max_plane_rms_m))
-        * (0.5 + 0.5 * margin(circle_rms_m, cfg.max_circle_rms_m)), 0.0, 1.0))
+    return float(
+        np.clip(
+            math.sqrt(max(segment_score, 0.0))
+            * coverage
+            * plane.inlier_fraction
+            * (0.5 + 0.5 * margin(abs(radius_error_m), cfg.max_radius_error_m))
+            * (0.5 + 0.5 * margin(plane.rms_m, cfg.max_plane_rms_m))
+            * (0.5 + 0.5 * margin(circle_rms_m, cfg.max_circle_rms_m)),
+            0.0,
+            1.0,
+        )
+    )
 
 
 def _check_plane(plane: _Plane, min_inlier_fraction: float, cfg: SlotFitConfig, diag: dict) -> None:
     if plane.rms_m > cfg.max_plane_rms_m or plane.inlier_fraction < min_inlier_fraction:
-        raise _reject("plane", f"the depth around the opening is not a flat face: rms {plane.rms_m * 1e3:.2f} mm "
-                               f"(allowed {cfg.max_plane_rms_m * 1e3:.2f}), {plane.inlier_fraction:.0%} on the plane "
-                               f"(need {min_inlier_fraction:.0%}); retake the image from another view", diag)
+        raise _reject(
+            "plane",
+            f"the depth around the opening is not a flat face: rms {plane.rms_m * 1e3:.2f} mm "
+            f"(allowed {cfg.max_plane_rms_m * 1e3:.2f}), {plane.inlier_fraction:.0%} on the plane "
+            f"(need {min_inlier_fraction:.0%}); retake the image from another view",
+            diag,
+        )
 
 
-def _trace_rim(roi: _Roi, plane: _Plane, intr: CameraIntrinsics, reach_px: int, radius_m: float, band_m: float,
-               pixel_m: float, cfg: SlotFitConfig, diag: dict,
-               around: _Circle | None = None) -> tuple[np.ndarray, _Circle]:
+def _trace_rim(
+    roi: _Roi,
+    plane: _Plane,
+    intr: CameraIntrinsics,
+    reach_px: int,
+    radius_m: float,
+    band_m: float,
+    pixel_m: float,
+    cfg: SlotFitConfig,
+    diag: dict,
+    around: _Circle | None = None,
+) -> tuple[np.ndarray, _Circle]:
     """The rim's edge points (N, 2) px against ``plane`` and the circle fitted to their
     rays' intersections with it; records the counts and the circle in ``diag``.
 
@@ -424,18 +463,28 @@ def _trace_rim(roi: _Roi, plane: _Plane, intr: CameraIntrinsics, reach_px: int, 
         rim_uv, edge_points = rim_uv[keep], edge_points[keep]
     diag["edge_points"] = len(rim_uv)
     if len(rim_uv) < cfg.min_edge_points:
-        raise _reject("edge_points", f"only {len(rim_uv)} points on the rim's edge (need {cfg.min_edge_points}): "
-                                     "the opening's edge is not seen against the face; retake the image", diag)
+        raise _reject(
+            "edge_points",
+            f"only {len(rim_uv)} points on the rim's edge (need {cfg.min_edge_points}): "
+            "the opening's edge is not seen against the face; retake the image",
+            diag,
+        )
     circle = _fit_circle(edge_points, plane, radius_m, cfg.edge_sigma_px * pixel_m, cfg)
-    diag.update(rim_coverage=circle.coverage, circle_radius_m=circle.radius_m,
-                radius_error_m=circle.radius_m - radius_m, circle_rms_m=circle.rms_m)
+    diag.update(
+        rim_coverage=circle.coverage,
+        circle_radius_m=circle.radius_m,
+        radius_error_m=circle.radius_m - radius_m,
+        circle_rms_m=circle.rms_m,
+    )
     return rim_uv, circle
 
 
 # ------------------------------------------------------------------------------ the API
 
 
-def estimate_slot_pose(obs: SlotObservation, segmenter: Segmenter, config: SlotFitConfig = SlotFitConfig()) -> SlotEstimate:
+def estimate_slot_pose(
+    obs: SlotObservation, segmenter: Segmenter, config: SlotFitConfig = SlotFitConfig()
+) -> SlotEstimate:
     """The slot's pose in the robot base frame from one image (see the module's
     description for the algorithm).
 
@@ -468,19 +517,27 @@ def estimate_slot_pose(obs: SlotObservation, segmenter: Segmenter, config: SlotF
     depth = np.asarray(frame.depth_m)
     intr = frame.intrinsics
     view = _prior_view(obs)
-    diag: dict = {"prompt_uv": view.prompt_uv.tolist(), "prompt_depth_m": view.depth_m,
-                  "expected_radius_px": view.radius_px, "expected_area_px": view.area_px,
-                  "view_obliquity_rad": view.obliquity_rad}
+    diag: dict = {
+        "prompt_uv": view.prompt_uv.tolist(),
+        "prompt_depth_m": view.depth_m,
+        "expected_radius_px": view.radius_px,
+        "expected_area_px": view.area_px,
+        "view_obliquity_rad": view.obliquity_rad,
+    }
 
     seg = segmenter.segment(frame, view.prompt_uv, view.radius_px)
     mask = _checked_mask(seg.mask, depth.shape)
     area = int(mask.sum())
     diag.update(segmenter_score=float(seg.score), mask_area_px=area, mask_area_ratio=area / view.area_px)
     if area == 0 or not cfg.min_mask_area_ratio <= area / view.area_px <= cfg.max_mask_area_ratio:
-        raise _reject("mask_area", f"the mask's area is {area} px, {area / view.area_px:.2f} x the "
-                                   f"{view.area_px:.0f} px expected (allowed {cfg.min_mask_area_ratio:g}-"
-                                   f"{cfg.max_mask_area_ratio:g}): the segmenter found something other than the "
-                                   "slot's opening; retake the image from another view", diag)
+        raise _reject(
+            "mask_area",
+            f"the mask's area is {area} px, {area / view.area_px:.2f} x the "
+            f"{view.area_px:.0f} px expected (allowed {cfg.min_mask_area_ratio:g}-"
+            f"{cfg.max_mask_area_ratio:g}): the segmenter found something other than the "
+            "slot's opening; retake the image from another view",
+            diag,
+        )
 
     band_px = max(cfg.min_rim_band_px, int(round(cfg.rim_band_face_fraction * view.face_width_px)))
     reach = max(int(math.ceil(view.face_width_px)), band_px) + 2
@@ -490,9 +547,13 @@ def estimate_slot_pose(obs: SlotObservation, segmenter: Segmenter, config: SlotF
     n_band, n_valid = int(band.sum()), int(valid_band.sum())
     diag.update(rim_band_px=band_px, rim_pixels=n_band, rim_points=n_valid)
     if n_valid < cfg.min_rim_points or n_valid < cfg.min_rim_valid_fraction * n_band:
-        raise _reject("rim_points", f"only {n_valid} of the {n_band} pixels around the opening have depth (need "
-                                    f"{cfg.min_rim_points} and {cfg.min_rim_valid_fraction:.0%}): the collar's face "
-                                    "is not seen; retake the image from another view", diag)
+        raise _reject(
+            "rim_points",
+            f"only {n_valid} of the {n_band} pixels around the opening have depth (need "
+            f"{cfg.min_rim_points} and {cfg.min_rim_valid_fraction:.0%}): the collar's face "
+            "is not seen; retake the image from another view",
+            diag,
+        )
     plane = _fit_plane(roi.points[valid_band], cfg)
     diag.update(plane_rms_m=plane.rms_m, plane_inliers=plane.n_inliers, plane_inlier_fraction=plane.inlier_fraction)
     _check_plane(plane, cfg.min_band_inlier_fraction, cfg, diag)
@@ -509,23 +570,36 @@ def estimate_slot_pose(obs: SlotObservation, segmenter: Segmenter, config: SlotF
     _, circle = _trace_rim(roi, plane, intr, reach, radius, band_m, pixel_m, cfg, diag)
     _, circle = _trace_rim(roi, plane, intr, reach, radius, band_m, pixel_m, cfg, diag, around=circle)
     near = roi.dilated_mask(reach) & ~roi.mask & roi.valid
-    plane = _refine_plane(roi.points[near], plane, circle, prior.collar_outer_diameter_m / 2,
-                          FACE_MARGIN_PX * pixel_m, cfg)
+    plane = _refine_plane(
+        roi.points[near], plane, circle, prior.collar_outer_diameter_m / 2, FACE_MARGIN_PX * pixel_m, cfg
+    )
     diag.update(plane_rms_m=plane.rms_m, plane_inliers=plane.n_inliers, plane_inlier_fraction=plane.inlier_fraction)
     _check_plane(plane, cfg.min_plane_inlier_fraction, cfg, diag)
     rim_uv, circle = _trace_rim(roi, plane, intr, reach, radius, band_m, pixel_m, cfg, diag, around=circle)
     if circle.coverage < cfg.min_rim_coverage:
-        raise _reject("rim_coverage", f"the rim's edge is seen over {circle.coverage:.0%} of its circumference "
-                                      f"(need {cfg.min_rim_coverage:.0%}): too little to place the centre; retake "
-                                      "the image from a view looking more along the slot", diag)
+        raise _reject(
+            "rim_coverage",
+            f"the rim's edge is seen over {circle.coverage:.0%} of its circumference "
+            f"(need {cfg.min_rim_coverage:.0%}): too little to place the centre; retake "
+            "the image from a view looking more along the slot",
+            diag,
+        )
     if abs(circle.radius_m - radius) > cfg.max_radius_error_m:
-        raise _reject("radius", f"the opening's radius is {circle.radius_m * 1e3:.1f} mm, the spec's "
-                                f"{radius * 1e3:.1f} mm (allowed +-{cfg.max_radius_error_m * 1e3:.1f} mm): the mask is "
-                                "not this slot's bore (or the panel spec is wrong); retake the image", diag)
+        raise _reject(
+            "radius",
+            f"the opening's radius is {circle.radius_m * 1e3:.1f} mm, the spec's "
+            f"{radius * 1e3:.1f} mm (allowed +-{cfg.max_radius_error_m * 1e3:.1f} mm): the mask is "
+            "not this slot's bore (or the panel spec is wrong); retake the image",
+            diag,
+        )
     if circle.rms_m > cfg.max_circle_rms_m:
-        raise _reject("circle", f"the rim's edge points scatter {circle.rms_m * 1e3:.2f} mm about the circle "
-                                f"(allowed {cfg.max_circle_rms_m * 1e3:.2f} mm): the edge is not round; retake the "
-                                "image", diag)
+        raise _reject(
+            "circle",
+            f"the rim's edge points scatter {circle.rms_m * 1e3:.2f} mm about the circle "
+            f"(allowed {cfg.max_circle_rms_m * 1e3:.2f} mm): the edge is not round; retake the "
+            "image",
+            diag,
+        )
 
     # To the base frame; the checks use the measured axis, the pose the fused one.
     R_bc, t_bc = obs.T_base_cam.rotation, obs.T_base_cam.translation
@@ -540,45 +614,93 @@ def estimate_slot_pose(obs: SlotObservation, segmenter: Segmenter, config: SlotF
     distance = float(np.linalg.norm(centre - prior.T_base_slot.translation))
     axis_to_prior = _angle(n_data, z_prior)
     angle_error = _slot_angle(n_data) - prior.slot_angle_rad
-    diag.update(distance_to_prior_m=distance, axis_angle_to_prior_rad=axis_to_prior,
-                slot_angle_rad=_slot_angle(n_data), slot_angle_error_rad=angle_error,
-                axis_prior_weight=prior_share)
+    diag.update(
+        distance_to_prior_m=distance,
+        axis_angle_to_prior_rad=axis_to_prior,
+        slot_angle_rad=_slot_angle(n_data),
+        slot_angle_error_rad=angle_error,
+        axis_prior_weight=prior_share,
+    )
     if distance > cfg.max_prior_distance_m:
-        raise _reject("prior_distance", f"the opening found is {distance * 1e3:.0f} mm from where the prior puts "
-                                        f"slot {prior.slot_id} (allowed {cfg.max_prior_distance_m * 1e3:.0f} mm): "
-                                        "probably a neighbouring slot; check the panel's position and spec, then "
-                                        "retake the image", diag)
+        raise _reject(
+            "prior_distance",
+            f"the opening found is {distance * 1e3:.0f} mm from where the prior puts "
+            f"slot {prior.slot_id} (allowed {cfg.max_prior_distance_m * 1e3:.0f} mm): "
+            "probably a neighbouring slot; check the panel's position and spec, then "
+            "retake the image",
+            diag,
+        )
     if axis_to_prior > cfg.max_prior_axis_angle_rad:
-        raise _reject("prior_axis", f"the measured slot axis is {math.degrees(axis_to_prior):.1f} deg from the "
-                                    f"prior's (allowed {math.degrees(cfg.max_prior_axis_angle_rad):.1f}): the face "
-                                    "seen is not this slot's; retake the image from another view", diag)
+        raise _reject(
+            "prior_axis",
+            f"the measured slot axis is {math.degrees(axis_to_prior):.1f} deg from the "
+            f"prior's (allowed {math.degrees(cfg.max_prior_axis_angle_rad):.1f}): the face "
+            "seen is not this slot's; retake the image from another view",
+            diag,
+        )
     if abs(angle_error) > cfg.max_spec_angle_error_rad:
-        raise _reject("spec_angle", f"the measured slot angle is {math.degrees(_slot_angle(n_data)):.1f} deg below "
-                                    f"the horizontal, the spec says {math.degrees(prior.slot_angle_rad):.1f} (allowed "
-                                    f"+-{math.degrees(cfg.max_spec_angle_error_rad):.1f}): check the panel spec, or "
-                                    "retake the image", diag)
+        raise _reject(
+            "spec_angle",
+            f"the measured slot angle is {math.degrees(_slot_angle(n_data)):.1f} deg below "
+            f"the horizontal, the spec says {math.degrees(prior.slot_angle_rad):.1f} (allowed "
+            f"+-{math.degrees(cfg.max_spec_angle_error_rad):.1f}): check the panel spec, or "
+            "retake the image",
+            diag,
+        )
 
     quality = _quality(seg.score, circle.coverage, circle.radius_m - radius, plane, circle.rms_m, cfg)
     diag["quality"] = quality
     if quality < cfg.min_quality:
-        raise _reject("quality", f"the fit's quality is {quality:.2f} (need {cfg.min_quality:.2f}): rim coverage "
-                                 f"{circle.coverage:.0%}, plane rms {plane.rms_m * 1e3:.2f} mm, radius off by "
-                                 f"{abs(circle.radius_m - radius) * 1e3:.2f} mm; retake the image", diag)
+        raise _reject(
+            "quality",
+            f"the fit's quality is {quality:.2f} (need {cfg.min_quality:.2f}): rim coverage "
+            f"{circle.coverage:.0%}, plane rms {plane.rms_m * 1e3:.2f} mm, radius off by "
+            f"{abs(circle.radius_m - radius) * 1e3:.2f} mm; retake the image",
+            diag,
+        )
 
     x_axis = _unit(x_prior - (x_prior @ axis) * axis)
     rotation = np.column_stack([x_axis, np.cross(axis, x_axis), axis])
     position_sigma = math.sqrt(circle.centre_sigma_m**2 + plane.offset_sigma_m**2 + cfg.position_sigma_floor_m**2)
-    return SlotEstimate(T_base_slot=pin.SE3(rotation, centre), position_sigma_m=position_sigma,
-                        axis_sigma_rad=axis_sigma, quality=quality, mask=mask, prompt_uv=view.prompt_uv,
-                        rim_uv=rim_uv, diagnostics=diag)
+    return SlotEstimate(
+        T_base_slot=pin.SE3(rotation, centre),
+        position_sigma_m=position_sigma,
+        axis_sigma_rad=axis_sigma,
+        quality=quality,
+        mask=mask,
+        prompt_uv=view.prompt_uv,
+        rim_uv=rim_uv,
+        diagnostics=diag,
+    )
 
 
 #: Keys of :attr:`SlotEstimate.diagnostics` (SI units; px for image quantities; a
 #: rejection's diagnostics hold those measured before the failed check).
 DIAGNOSTICS = (
-    "prompt_uv", "prompt_depth_m", "expected_radius_px", "expected_area_px", "view_obliquity_rad",
-    "segmenter_score", "mask_area_px", "mask_area_ratio", "rim_band_px", "rim_pixels", "rim_points",
-    "plane_rms_m", "plane_inliers", "plane_inlier_fraction", "edge_points", "rim_coverage", "circle_radius_m",
-    "expected_radius_m", "radius_error_m", "circle_rms_m", "distance_to_prior_m", "axis_angle_to_prior_rad",
-    "slot_angle_rad", "slot_angle_error_rad", "axis_prior_weight", "quality",
+    "prompt_uv",
+    "prompt_depth_m",
+    "expected_radius_px",
+    "expected_area_px",
+    "view_obliquity_rad",
+    "segmenter_score",
+    "mask_area_px",
+    "mask_area_ratio",
+    "rim_band_px",
+    "rim_pixels",
+    "rim_points",
+    "plane_rms_m",
+    "plane_inliers",
+    "plane_inlier_fraction",
+    "edge_points",
+    "rim_coverage",
+    "circle_radius_m",
+    "expected_radius_m",
+    "radius_error_m",
+    "circle_rms_m",
+    "distance_to_prior_m",
+    "axis_angle_to_prior_rad",
+    "slot_angle_rad",
+    "slot_angle_error_rad",
+    "axis_prior_weight",
+    "quality",
 )

@@ -20,8 +20,21 @@ class SlotEstimateRejected(PerceptionError):
 
 
 #: Names of the sanity checks (``SlotEstimateRejected.check``).
-CHECKS = ("prompt", "mask", "mask_area", "rim_points", "plane", "edge_points", "rim_coverage", "radius",
-          "circle", "prior_distance", "prior_axis", "spec_angle", "quality")
+CHECKS = (
+    "prompt",
+    "mask",
+    "mask_area",
+    "rim_points",
+    "plane",
+    "edge_points",
+    "rim_coverage",
+    "radius",
+    "circle",
+    "prior_distance",
+    "prior_axis",
+    "spec_angle",
+    "quality",
+)
 
 
 @dataclass(frozen=True)
@@ -142,16 +155,33 @@ class SlotFitConfig:
                 continue
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"slot fit: {name} must be a finite number >= 0, got {value!r}")
-        for name in ("plane_ransac_threshold_m", "face_tolerance_m", "edge_sigma_px", "radius_prior_sigma_m",
-                     "circle_huber_scale", "axis_prior_azimuth_sigma_rad", "axis_prior_elevation_sigma_rad",
-                     "max_plane_rms_m", "max_radius_error_m", "max_circle_rms_m", "max_prior_distance_m"):
+        for name in (
+            "plane_ransac_threshold_m",
+            "face_tolerance_m",
+            "edge_sigma_px",
+            "radius_prior_sigma_m",
+            "circle_huber_scale",
+            "axis_prior_azimuth_sigma_rad",
+            "axis_prior_elevation_sigma_rad",
+            "max_plane_rms_m",
+            "max_radius_error_m",
+            "max_circle_rms_m",
+            "max_prior_distance_m",
+        ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"slot fit: {name} must be > 0, got {getattr(self, name)!r}")
         if not self.min_mask_area_ratio < self.max_mask_area_ratio:
             raise ConfigError("slot fit: min_mask_area_ratio must be below max_mask_area_ratio")
         if self.plane_ransac_iterations < 1 or self.min_rim_points < 3 or self.min_edge_points < 3:
-            raise ConfigError("slot fit: plane_ransac_iterations >= 1, min_rim_points >= 3 and "
-                              "min_edge_points >= 3 are needed")
-        for name in ("min_rim_valid_fraction", "min_band_inlier_fraction", "min_plane_inlier_fraction", "min_rim_coverage", "min_quality"):
+            raise ConfigError(
+                "slot fit: plane_ransac_iterations >= 1, min_rim_points >= 3 and min_edge_points >= 3 are needed"
+            )
+        for name in (
+            "min_rim_valid_fraction",
+            "min_band_inlier_fraction",
+            "min_plane_inlier_fraction",
+            "min_rim_coverage",
+            "min_quality",
+        ):
             if getattr(self, name) > 1:
                 raise ConfigError(f"slot fit: {name} must be in [0, 1], got {getattr(self, name)!r}")

@@ -62,8 +62,12 @@ def _transform(T: pin.SE3) -> coal.Transform3s:
 def box(name: str, centre_m, extents_m) -> Obstacle:
     """An axis-aligned box: ``centre_m`` (3,), ``extents_m`` (3,) full sizes (m)."""
     extents = np.asarray(extents_m, dtype=float)
-    return Obstacle(name, coal.Box(*extents), pin.SE3(np.eye(3), np.asarray(centre_m, dtype=float)),
-                    float(np.linalg.norm(extents) / 2))
+    return Obstacle(
+        name,
+        coal.Box(*extents),
+        pin.SE3(np.eye(3), np.asarray(centre_m, dtype=float)),
+        float(np.linalg.norm(extents) / 2),
+    )
 
 
 def _cylinder(name: str, radius_m: float, length_m: float, T_base_centre: pin.SE3) -> Obstacle:
@@ -82,8 +86,9 @@ class Stems:
     diameter_m: float = 0.008
 
 
-def panel_obstacles(spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: tuple = (),
-                    stems: Stems | None = None) -> list[Obstacle]:
+def panel_obstacles(
+    spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: tuple = (), stems: Stems | None = None
+) -> list[Obstacle]:
     """Tubes and collars of ``spec`` with the panel at ``T_base_panel`` (default: the
     spec's nominal pose), and the ``stems`` standing out of their slots; the collars
     and stems of the slots in ``skip`` are left out."""
@@ -91,8 +96,12 @@ def panel_obstacles(spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: 
     out = []
     if stems is not None:
         for i, j in sorted(set(stems.slot_ids) - {tuple(s) for s in skip}):
-            mid = T_panel * spec.T_panel_tube(i) * spec.tubes[i].T_tube_slot(j) * pin.SE3(
-                np.eye(3), np.array([0.0, 0.0, -stems.out_m / 2]))
+            mid = (
+                T_panel
+                * spec.T_panel_tube(i)
+                * spec.tubes[i].T_tube_slot(j)
+                * pin.SE3(np.eye(3), np.array([0.0, 0.0, -stems.out_m / 2]))
+            )
             out.append(_cylinder(f"tube{i}/slot{j}/stem", stems.diameter_m / 2, stems.out_m, mid))
     for i, tube in enumerate(spec.tubes):
         T_tube = T_panel * spec.T_panel_tube(i)
@@ -113,8 +122,14 @@ def panel_obstacles(spec: PanelSpec, T_base_panel: pin.SE3 | None = None, skip: 
 class CellModel:
     """The obstacles, and the check of a joint path against them."""
 
-    def __init__(self, model: PandaModel, obstacles: list[Obstacle], config: CollisionConfig = CollisionConfig(),
-                 held: Obstacle | None = None, held_may_touch: frozenset[str] = frozenset()):
+    def __init__(
+        self,
+        model: PandaModel,
+        obstacles: list[Obstacle],
+        config: CollisionConfig = CollisionConfig(),
+        held: Obstacle | None = None,
+        held_may_touch: frozenset[str] = frozenset(),
+    ):
         self.model = model
         self.obstacles = list(obstacles)
         self.config = config
@@ -152,8 +167,9 @@ class CellModel:
         """The same model less the obstacles named in ``names`` (another model checks
         them more closely)."""
         names = frozenset(names)
-        return CellModel(self.model, [o for o in self.obstacles if o.name not in names], self.config, self.held,
-                         self.held_may_touch)
+        return CellModel(
+            self.model, [o for o in self.obstacles if o.name not in names], self.config, self.held, self.held_may_touch
+        )
 
     def contact_indices(self, q: np.ndarray) -> frozenset[int]:
         """Indices of the obstacles closer than the margin to the arm at ``q`` (7,)."""
@@ -178,8 +194,9 @@ class CellModel:
                 if n in exempt or n in its_own:
                     continue
                 result = coal.CollisionResult()
-                if coal.collide(geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n],
-                                self._request, result):
+                if coal.collide(
+                    geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n], self._request, result
+                ):
                     yield f"{name} ~ {self.obstacles[n].name}", int(n)
                     if first_only:
                         return

@@ -227,10 +227,7 @@ def _worst_offender(q, times, normalised, limits, rate_hz, report, where) -> str
         k, j = np.unravel_index(np.argmax(outside), outside.shape)
         limit = limits.q_min[j] if q[k, j] < limits.q_min[j] else limits.q_max[j]
         t = float(times[k])
-        return (
-            f"joint {j + 1} position {q[k, j]:.4f} rad beyond its limit {limit:.4f} rad "
-            f"at t = {t:.3f} s{where(t)}"
-        )
+        return f"joint {j + 1} position {q[k, j]:.4f} rad beyond its limit {limit:.4f} rad at t = {t:.3f} s{where(t)}"
     ratios = [report.max_velocity_ratio, report.max_acceleration_ratio, report.max_jerk_ratio]
     which = int(np.argmax(ratios))
     r = normalised[which]  # (n, K')

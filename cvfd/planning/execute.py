@@ -48,8 +48,9 @@ class GripperSettings:
         for name in ("grasp_speed_m_s", "open_speed_m_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v <= MAX_FINGER_SPEED_M_S:
-                raise ConfigError(f"gripper.{name}: expected (0, {MAX_FINGER_SPEED_M_S}] m/s (the Franka Hand's "
-                                  f"fastest), got {v!r}")
+                raise ConfigError(
+                    f"gripper.{name}: expected (0, {MAX_FINGER_SPEED_M_S}] m/s (the Franka Hand's fastest), got {v!r}"
+                )
         if not 0.0 < self.approach_width_m <= 0.08:
             raise ConfigError(f"gripper.approach_width_m: expected (0, 0.08] m, got {self.approach_width_m!r}")
         if not 0.0 < self.grasp_force_n <= MAX_GRASP_FORCE_N:
@@ -111,9 +112,15 @@ def command_stream(motion: MotionPlan, first: int, last: int, period_s: float = 
     return JointTrajectory(times=times - t0, q=q, dq=dq, period_s=period_s)
 
 
-def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: float | None,
-                   settings: GripperSettings, grasps: list[GraspResult], where: str,
-                   releases: list[ReleaseRecord] | None = None) -> GripperError | None:
+def gripper_action(
+    gripper: Gripper,
+    action: GripperAction | None,
+    width_m: float | None,
+    settings: GripperSettings,
+    grasps: list[GraspResult],
+    where: str,
+    releases: list[ReleaseRecord] | None = None,
+) -> GripperError | None:
     """Do one gripper action with the arm at rest: a grasp on an object ``width_m`` wide
     (its result appended to ``grasps``), or a release (opening as wide as ``width_m``,
     or less with ``settings.release_clearance_m``; its widths appended to ``releases``).
@@ -121,12 +128,15 @@ def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: floa
     message), else None."""
     if action is GripperAction.GRASP:
         width = width_m if width_m is not None else 0.0
-        grasp = gripper.grasp(width, settings.grasp_speed_m_s, settings.grasp_force_n,
-                              settings.epsilon_inner_m, settings.epsilon_outer_m)
+        grasp = gripper.grasp(
+            width, settings.grasp_speed_m_s, settings.grasp_force_n, settings.epsilon_inner_m, settings.epsilon_outer_m
+        )
         grasps.append(grasp)
         if not grasp.held:
-            return GripperError(f"grasp {where} holds nothing: the fingers closed to {grasp.width_m * 1e3:.1f} mm, "
-                                f"expected {width * 1e3:.1f} mm")
+            return GripperError(
+                f"grasp {where} holds nothing: the fingers closed to {grasp.width_m * 1e3:.1f} mm, "
+                f"expected {width * 1e3:.1f} mm"
+            )
     elif action is GripperAction.RELEASE:
         width = width_m if width_m is not None else gripper.max_width_m
         if settings.release_clearance_m > 0.0 and grasps and grasps[-1].held:
@@ -140,7 +150,9 @@ def gripper_action(gripper: Gripper, action: GripperAction | None, width_m: floa
     return None
 
 
-def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()) -> ExecutionReport:
+def execute_motion(
+    motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()
+) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking). A hand open wider than
     ``settings.approach_width_m`` is narrowed to it first when the motion grasps."""
     executed = 0.0
@@ -158,8 +170,15 @@ def execute_motion(motion: MotionPlan, robot: Robot, gripper: Gripper, settings:
         if not result.completed:
             return ExecutionReport(False, first, executed, result.fault, tuple(grasps), tuple(releases), tuple(felt))
         step = motion.steps[last]
-        fault = gripper_action(gripper, step.action, step.gripper_width_m, settings, grasps,
-                               f"after segment {last} ({step.object_name})", releases)
+        fault = gripper_action(
+            gripper,
+            step.action,
+            step.gripper_width_m,
+            settings,
+            grasps,
+            f"after segment {last} ({step.object_name})",
+            releases,
+        )
         if fault is not None:
             return ExecutionReport(False, last + 1, executed, fault, tuple(grasps), tuple(releases), tuple(felt))
     return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps), tuple(releases), tuple(felt))
@@ -176,8 +195,7 @@ def may_be_holding(motion: MotionPlan, report: ExecutionReport) -> bool:
     """Whether the hand may hold the object when the execution stopped: the last gripper
     action of the steps that ran was a grasp that held (a reflex after the release, on
     the way back, leaves the hand empty)."""
-    actions = [st.action for st in motion.steps[:report.steps_done] if st.action is not None]
+    actions = [st.action for st in motion.steps[: report.steps_done] if st.action is not None]
     if report.grasps and not report.grasps[-1].held:
         return False
     return bool(actions) and actions[-1] is GripperAction.GRASP
-

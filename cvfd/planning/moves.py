@@ -42,9 +42,15 @@ class ReadyMoveConfig:
     at_ready_rad: float = 1e-3
 
 
-def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                  planning: RmrcConfig = RmrcConfig(), config: ReadyMoveConfig = ReadyMoveConfig(),
-                  q_ready: np.ndarray = Q_READY, cell: CellModel | None = None) -> list[JointTrajectory]:
+def plan_to_ready(
+    model: PandaModel,
+    q: np.ndarray,
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    config: ReadyMoveConfig = ReadyMoveConfig(),
+    q_ready: np.ndarray = Q_READY,
+    cell: CellModel | None = None,
+) -> list[JointTrajectory]:
     """The 1 kHz command streams from joint angles ``q`` (7,) rad to ``q_ready``:
     empty if the arm is there already. ``cell``: what the way must keep clear of (see
     the module docstring). Raises :class:`PlanningError` if no way is found."""
@@ -69,16 +75,20 @@ def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingCon
         # turned): the rest of the way in joint space, already clear of the panel.
         pass
     q_end = paths[-1].q[-1] if paths else q
-    if np.max(np.abs(q_end - q_ready)) >= config.at_ready_rad and cell is not None \
-            and path_contact(cell, np.stack([q_end, q_ready]), leaving=True) is not None:
+    if (
+        np.max(np.abs(q_end - q_ready)) >= config.at_ready_rad
+        and cell is not None
+        and path_contact(cell, np.stack([q_end, q_ready]), leaving=True) is not None
+    ):
         # Neither straight way is clear from here: first a straight move away, then in
         # joint space.
         paths.append(_escape(follower, cell, q_end, model.fk(q_end), q_ready))
         q_end = paths[-1].q[-1]
     streams = [JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))] if paths else []
     if np.max(np.abs(q_end - q_ready)) >= config.at_ready_rad:
-        streams.append(JointTrajectory.from_trajectory(
-            plan_joint_move(model, q_end, q_ready, time_scaling, label="onto ready")))
+        streams.append(
+            JointTrajectory.from_trajectory(plan_joint_move(model, q_end, q_ready, time_scaling, label="onto ready"))
+        )
     return streams
 
 
@@ -87,10 +97,14 @@ def plan_to_ready(model: PandaModel, q: np.ndarray, time_scaling: TimeScalingCon
 #: hand's axis, away from the panel (base -x), up (base z); (label, in the TCP frame,
 #: translation m).
 ESCAPES: tuple[tuple[str, bool, tuple[float, float, float]], ...] = (
-    ("back 0.10 m", True, (0.0, 0.0, -0.10)), ("back 0.20 m", True, (0.0, 0.0, -0.20)),
-    ("away 0.10 m", False, (-0.10, 0.0, 0.0)), ("away 0.20 m", False, (-0.20, 0.0, 0.0)),
-    ("up 0.10 m", False, (0.0, 0.0, 0.10)), ("up 0.20 m", False, (0.0, 0.0, 0.20)),
-    ("away and up 0.15 m", False, (-0.15, 0.0, 0.15)))
+    ("back 0.10 m", True, (0.0, 0.0, -0.10)),
+    ("back 0.20 m", True, (0.0, 0.0, -0.20)),
+    ("away 0.10 m", False, (-0.10, 0.0, 0.0)),
+    ("away 0.20 m", False, (-0.20, 0.0, 0.0)),
+    ("up 0.10 m", False, (0.0, 0.0, 0.10)),
+    ("up 0.20 m", False, (0.0, 0.0, 0.20)),
+    ("away and up 0.15 m", False, (-0.15, 0.0, 0.15)),
+)
 
 
 def _escape(follower: ScrewFollower, cell: CellModel, q: np.ndarray, T_now: pin.SE3, q_ready: np.ndarray):
@@ -105,18 +119,26 @@ def _escape(follower: ScrewFollower, cell: CellModel, q: np.ndarray, T_now: pin.
         except PlanningError as e:
             why.append(f"{label}: {type(e).__name__}")
             continue
-        contact = path_contact(cell, path.q, leaving=True) or \
-            path_contact(cell, np.stack([path.q[-1], q_ready]), leaving=True)
+        contact = path_contact(cell, path.q, leaving=True) or path_contact(
+            cell, np.stack([path.q[-1], q_ready]), leaving=True
+        )
         if contact is None:
             return path
         why.append(f"{label}: {contact}")
-    raise PlanningError("no clear way to the ready pose (cvfd's model of the cell): by the screw, the joint-space "
-                        "line, or after a straight move (" + "; ".join(why) + "); move the arm clear by hand")
+    raise PlanningError(
+        "no clear way to the ready pose (cvfd's model of the cell): by the screw, the joint-space "
+        "line, or after a straight move (" + "; ".join(why) + "); move the arm clear by hand"
+    )
 
 
-def move_to_ready(robot: Robot, model: PandaModel, time_scaling: TimeScalingConfig = TimeScalingConfig(),
-                  planning: RmrcConfig = RmrcConfig(), config: ReadyMoveConfig = ReadyMoveConfig(),
-                  cell: CellModel | None = None) -> float:
+def move_to_ready(
+    robot: Robot,
+    model: PandaModel,
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    config: ReadyMoveConfig = ReadyMoveConfig(),
+    cell: CellModel | None = None,
+) -> float:
     """Plan and execute :func:`plan_to_ready` from where the robot is; returns the arm's
     motion time (s). Raises :class:`PlanningError`, or the robot's fault if it stopped."""
     executed = 0.0
@@ -130,8 +152,13 @@ def move_to_ready(robot: Robot, model: PandaModel, time_scaling: TimeScalingConf
     return executed
 
 
-def back_out(robot: Robot, model: PandaModel, time_scaling: TimeScalingConfig = TimeScalingConfig(),
-             planning: RmrcConfig = RmrcConfig(), config: ReadyMoveConfig = ReadyMoveConfig()) -> float:
+def back_out(
+    robot: Robot,
+    model: PandaModel,
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    planning: RmrcConfig = RmrcConfig(),
+    config: ReadyMoveConfig = ReadyMoveConfig(),
+) -> float:
     """Back the hand out along its approach axis by ``config.retreat_m`` (the first leg
     of :func:`plan_to_ready`), if the arm can; returns the motion time (s), 0 if it
     cannot. Raises the robot's fault if it stopped."""

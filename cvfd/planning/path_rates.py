@@ -55,8 +55,6 @@ class PathRateLimits:
         return PathRateLimits(min(self.velocity, v), min(self.acceleration, a), min(self.jerk, j))
 
 
-
-
 @dataclass(frozen=True)
 class PathDerivativeBounds:
     """Exact maxima over a segment of ``|q'|`` (rad), ``|q''|`` (rad), ``|q'''|`` (rad)
@@ -65,7 +63,6 @@ class PathDerivativeBounds:
     d1: np.ndarray
     d2: np.ndarray
     d3: np.ndarray
-
 
 
 def interval_maxima(spline: CubicSpline) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -94,8 +91,6 @@ def derivative_bounds(spline: CubicSpline) -> PathDerivativeBounds:
     (the largest of :func:`interval_maxima`)."""
     d1, d2, d3 = interval_maxima(spline)
     return PathDerivativeBounds(d1.max(axis=0), d2.max(axis=0), d3.max(axis=0))
-
-
 
 
 def rest_to_rest_duration(v: np.ndarray | float, a: np.ndarray | float, j: np.ndarray | float) -> np.ndarray:
@@ -145,13 +140,17 @@ def path_rate_limits(
     not move (``d1 = 0``) bound nothing. :func:`path_rate_limits_many` does the same
     for many sets of maxima at once.
     """
-    v, a, j = path_rate_limits_many(bounds.d1[None], bounds.d2[None], bounds.d3[None], dq_max, ddq_max, dddq_max,
-                                    grid)
+    v, a, j = path_rate_limits_many(bounds.d1[None], bounds.d2[None], bounds.d3[None], dq_max, ddq_max, dddq_max, grid)
     return PathRateLimits(float(v[0]), float(a[0]), float(j[0]))
 
 
 def path_rate_limits_many(
-    d1: np.ndarray, d2: np.ndarray, d3: np.ndarray, dq_max: np.ndarray, ddq_max: np.ndarray, dddq_max: np.ndarray,
+    d1: np.ndarray,
+    d2: np.ndarray,
+    d3: np.ndarray,
+    dq_max: np.ndarray,
+    ddq_max: np.ndarray,
+    dddq_max: np.ndarray,
     grid: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`path_rate_limits` of B sets of maxima ``d1, d2, d3`` (B, n) (e.g. one per
@@ -166,12 +165,14 @@ def path_rate_limits_many(
     moving = d1 > _DERIVATIVE_EPS  # (B, n)
     inf = np.inf
     with np.errstate(divide="ignore", invalid="ignore"):
-        v_top = np.minimum.reduce([
-            np.where(moving, dq_max / d1, inf).min(axis=1),
-            np.where(moving, np.sqrt(ddq_max / d2), inf).min(axis=1),  # beyond it q'' V^2 alone breaks the limit
-            np.where(moving, np.cbrt(dddq_max / d3), inf).min(axis=1),  # beyond it q''' V^3 alone breaks it
-            np.full(len(d1), PATH_RATE_CAP[0]),
-        ])  # (B,)
+        v_top = np.minimum.reduce(
+            [
+                np.where(moving, dq_max / d1, inf).min(axis=1),
+                np.where(moving, np.sqrt(ddq_max / d2), inf).min(axis=1),  # beyond it q'' V^2 alone breaks the limit
+                np.where(moving, np.cbrt(dddq_max / d3), inf).min(axis=1),  # beyond it q''' V^3 alone breaks it
+                np.full(len(d1), PATH_RATE_CAP[0]),
+            ]
+        )  # (B,)
         fractions = np.r_[np.arange(1, grid + 1) / (grid + 1), 1.0]  # 0 would leave no budget
         V = v_top[:, None, None, None] * fractions[None, :, None, None]  # (B, G+1, 1, 1); V = v_top: if A, J > 0
         m, e1, e2, e3 = (x[:, None, None, :] for x in (moving, d1, d2, d3))  # (B, 1, 1, n)
@@ -187,6 +188,7 @@ def path_rate_limits_many(
     T[feasible] = rest_to_rest_duration(V[feasible], A[feasible], J[feasible])
     best = np.argmin(T.reshape(len(T), -1), axis=1)
     still = ~np.any(moving, axis=1)  # nothing moves: the caps
-    V_best, A_best, J_best = (np.where(still, cap, X.reshape(len(X), -1)[np.arange(len(X)), best])
-                              for X, cap in zip((V, A, J), PATH_RATE_CAP))
+    V_best, A_best, J_best = (
+        np.where(still, cap, X.reshape(len(X), -1)[np.arange(len(X)), best]) for X, cap in zip((V, A, J), PATH_RATE_CAP)
+    )
     return V_best, A_best, J_best

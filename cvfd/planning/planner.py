@@ -163,8 +163,9 @@ def plan_motion(
         elif ways_in is None:
             paths = [move.checked(q, T_from, wp.T_base_tcp, label)]
         else:
-            paths = move.other_way_in(q, T_from, wp.T_base_tcp, label, model_here, _approach_direction(plan, n),
-                                      ways_in)
+            paths = move.other_way_in(
+                q, T_from, wp.T_base_tcp, label, model_here, _approach_direction(plan, n), ways_in
+            )
         if wp.action is GripperAction.GRASP:
             hand_empty = False
         elif wp.action is GripperAction.RELEASE:
@@ -175,9 +176,12 @@ def plan_motion(
             for path in paths:
                 contact = path_contact(model_here.holding(held if carrying[-1] else None), path.q)
                 if contact is not None:
-                    raise ContactForeseenError(f"{path.label}: the demonstrated motion would bring {contact} into "
-                                               f"contact (cvfd's model of the {what}); this {wp.object_name} cannot "
-                                               f"be done with this demonstration", what)
+                    raise ContactForeseenError(
+                        f"{path.label}: the demonstrated motion would bring {contact} into "
+                        f"contact (cvfd's model of the {what}); this {wp.object_name} cannot "
+                        f"be done with this demonstration",
+                        what,
+                    )
         steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
         steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = paths[-1].q[-1], wp.T_base_tcp
@@ -212,12 +216,15 @@ class _FreeMove:
             if cell is None:
                 return path
             if cell.joint_line_contact(q, path.q[-1]) is None:
-                return joint_line(q, path.q[-1], T_from, T_to, f"{label.split(':')[0]}: joint move to "
-                                                               f"{self.object_name}")
+                return joint_line(
+                    q, path.q[-1], T_from, T_to, f"{label.split(':')[0]}: joint move to {self.object_name}"
+                )
             contact = path_contact(cell, path.q)
             if contact is not None:
-                raise FreeMoveBlockedError(f"{label}: the free-space move would bring {contact} into contact "
-                                           f"(cvfd's model of the cell), by the straight joint line and by the screw")
+                raise FreeMoveBlockedError(
+                    f"{label}: the free-space move would bring {contact} into contact "
+                    f"(cvfd's model of the cell), by the straight joint line and by the screw"
+                )
             return path
         for model_here in (m for m in (cell, self.tray) if m is not None):
             if self.object_name == "tray":
@@ -225,12 +232,22 @@ class _FreeMove:
             contact = path_contact(model_here.holding(self.held, may_touch=("sapling_tray",)), path.q, leaving=True)
             if contact is not None:
                 what = f"the {self.held.name}" if self.held is not None else "what it grasped"
-                raise FreeMoveBlockedError(f"{label}: the free-space move with {what} in the hand would bring "
-                                           f"{contact} into contact (cvfd's model of the cell)")
+                raise FreeMoveBlockedError(
+                    f"{label}: the free-space move with {what} in the hand would bring "
+                    f"{contact} into contact (cvfd's model of the cell)"
+                )
         return path
 
-    def other_way_in(self, q: np.ndarray, T_from: pin.SE3, T_to: pin.SE3, label: str, near: CellModel | None,
-                     direction: np.ndarray | None, standoffs_m: Sequence[float]) -> list[JointPath]:
+    def other_way_in(
+        self,
+        q: np.ndarray,
+        T_from: pin.SE3,
+        T_to: pin.SE3,
+        label: str,
+        near: CellModel | None,
+        direction: np.ndarray | None,
+        standoffs_m: Sequence[float],
+    ) -> list[JointPath]:
         """The move to ``T_to`` checked against ``near`` (the phase's own model, which
         the caller checks it against) in place of the cell's copy of those obstacles;
         or, where that still touches, by way of ``T_to`` moved back ``d`` (m) along the
@@ -264,7 +281,7 @@ def _approach_direction(plan: TaskPlan, n: int) -> np.ndarray | None:
     the first of the phase's later key poses at least :data:`MIN_APPROACH_LINE_M` away
     (the line the demonstration goes in along); None when the phase has none."""
     entry = plan.waypoints[n]
-    for wp in plan.waypoints[n + 1:]:
+    for wp in plan.waypoints[n + 1 :]:
         if wp.enters_phase:
             break
         d = wp.T_base_tcp.translation - entry.T_base_tcp.translation
@@ -333,9 +350,19 @@ def plan_task(
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
         plan = transfer(tilted[tilt], TaskInstance(turned))
-        motion = plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel, tray=tray,
-                             held=_held_pod(plan, objects, pod_size_m), collection=collection,
-                             ways_in=ways_in)
+        motion = plan_motion(
+            model,
+            q_start,
+            plan,
+            rmrc,
+            time_scaling,
+            cell=cell,
+            panel=panel,
+            tray=tray,
+            held=_held_pod(plan, objects, pod_size_m),
+            collection=collection,
+            ways_in=ways_in,
+        )
         return replace(motion, turn_rad=turn, tilt_rad=tilt)
 
     for turn, tilt in candidates:
@@ -359,14 +386,17 @@ def plan_task(
         raise why[0][2]
     turn, tilt, error = why[0]
     others = Counter(_refusal_kind(e) for _, _, e in why[1:])
-    summary = (f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
-               f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {error}. The others: "
-               + ", ".join(f"{n} {kind}" for kind, n in others.most_common()))
+    summary = (
+        f"no roll about the {turn_object} axis and no grasp tilt plans ({len(why)} tried). Turned "
+        f"{np.degrees(turn):+.0f} deg, tilted {np.degrees(tilt):+.0f} deg: {error}. The others: "
+        + ", ".join(f"{n} {kind}" for kind, n in others.most_common())
+    )
     if by_standoff:
-        summary += (f". Another way in (checked against the panel where the estimate puts it; standoffs "
-                    f"{', '.join(f'{d * 1e3:.0f}' for d in other_ways_in or ())} mm back) "
-                    f"{sum(by_standoff.values())} tried: "
-                    + ", ".join(f"{n} {kind}" for kind, n in by_standoff.most_common()))
+        summary += (
+            f". Another way in (checked against the panel where the estimate puts it; standoffs "
+            f"{', '.join(f'{d * 1e3:.0f}' for d in other_ways_in or ())} mm back) "
+            f"{sum(by_standoff.values())} tried: " + ", ".join(f"{n} {kind}" for kind, n in by_standoff.most_common())
+        )
     in_the_way = {r.what for _, _, r in why if isinstance(r, ContactForeseenError)}
     if "sapling tray" in in_the_way:  # what the caller can change: another pod
         raise ContactForeseenError(summary, "sapling tray")
@@ -387,7 +417,9 @@ def _held_pod(plan: TaskPlan, objects: dict[str, pin.SE3], pod_size_m: tuple[flo
         return None
     width, height = pod_size_m
     T_tcp_centre = grasp.T_base_tcp.actInv(objects["pod"]) * pin.SE3(np.eye(3), np.array([0.0, 0.0, -height / 2]))
-    return Obstacle("pod", coal.Box(width, width, height), T_tcp_centre, float(np.linalg.norm([width, width, height]) / 2))
+    return Obstacle(
+        "pod", coal.Box(width, width, height), T_tcp_centre, float(np.linalg.norm([width, width, height]) / 2)
+    )
 
 
 def _refusal_kind(error: PlanningError) -> str:
@@ -405,17 +437,30 @@ def _refusal_kind(error: PlanningError) -> str:
     return "other: " + type(error).__name__
 
 
-def joint_line(q_from: np.ndarray, q_to: np.ndarray, T_base_start: pin.SE3, T_base_end: pin.SE3, label: str) -> JointPath:
+def joint_line(
+    q_from: np.ndarray, q_to: np.ndarray, T_base_start: pin.SE3, T_base_end: pin.SE3, label: str
+) -> JointPath:
     """The straight joint-space line from ``q_from`` to ``q_to`` (7,) rad, sampled every
     :data:`JOINT_MOVE_STEP_RAD` on the joint that moves most; the TCP follows no screw."""
     n = max(2, int(np.ceil(np.abs(q_to - q_from).max() / JOINT_MOVE_STEP_RAD)) + 1)
     s = np.linspace(0.0, 1.0, n)
-    return JointPath(s=s, q=q_from + np.outer(s, q_to - q_from), T_base_start=T_base_start, T_base_end=T_base_end,
-                     label=label, on_screw=False)
+    return JointPath(
+        s=s,
+        q=q_from + np.outer(s, q_to - q_from),
+        T_base_start=T_base_start,
+        T_base_end=T_base_end,
+        label=label,
+        on_screw=False,
+    )
 
 
-def plan_joint_move(model: PandaModel, q_from: np.ndarray, q_to: np.ndarray,
-                    time_scaling: TimeScalingConfig = TimeScalingConfig(), label: str = "joint move") -> Trajectory:
+def plan_joint_move(
+    model: PandaModel,
+    q_from: np.ndarray,
+    q_to: np.ndarray,
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    label: str = "joint move",
+) -> Trajectory:
     """A straight line in joint space (e.g. back to the ready pose after a task), time
     scaled like every other segment. It keeps no Cartesian constraint: use it only for
     moves whose TCP path does not matter, away from the objects."""

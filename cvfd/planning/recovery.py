@@ -64,11 +64,22 @@ def _along_slot(T_base_slot: pin.SE3, dx: float, dy: float, dz: float) -> pin.SE
     return pin.SE3(np.eye(3), T_base_slot.rotation @ np.array([dx, dy, dz]))
 
 
-def plan_push_in(model: PandaModel, q_start: np.ndarray, T_base_slot: pin.SE3, T_base_tcp_release: pin.SE3,
-                 pod_top_depth_m: float, released_depth_m: float, pod_offset_m: tuple[float, float],
-                 pod_width_m: float, open_width_m: float, rmrc: RmrcConfig = RmrcConfig(),
-                 time_scaling: TimeScalingConfig = TimeScalingConfig(), config: PushConfig = PushConfig(),
-                 cell: CellModel | None = None, panel: CellModel | None = None) -> MotionPlan:
+def plan_push_in(
+    model: PandaModel,
+    q_start: np.ndarray,
+    T_base_slot: pin.SE3,
+    T_base_tcp_release: pin.SE3,
+    pod_top_depth_m: float,
+    released_depth_m: float,
+    pod_offset_m: tuple[float, float],
+    pod_width_m: float,
+    open_width_m: float,
+    rmrc: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    config: PushConfig = PushConfig(),
+    cell: CellModel | None = None,
+    panel: CellModel | None = None,
+) -> MotionPlan:
     """The recovery motion for a pod on the rim (see the module docstring).
 
     ``q_start`` (7,) rad: where the arm is; ``T_base_slot``: the slot estimate the task
@@ -82,8 +93,10 @@ def plan_push_in(model: PandaModel, q_start: np.ndarray, T_base_slot: pin.SE3, T
     (nothing partial)."""
     dx, dy = (float(v) for v in pod_offset_m)
     if np.hypot(dx, dy) > config.max_offset_m:
-        raise PlanningError(f"the pod stands {np.hypot(dx, dy) * 1e3:.1f} mm beside the slot axis, more than "
-                            f"{config.max_offset_m * 1e3:.0f} mm: it is not on this slot's rim")
+        raise PlanningError(
+            f"the pod stands {np.hypot(dx, dy) * 1e3:.1f} mm beside the slot axis, more than "
+            f"{config.max_offset_m * 1e3:.0f} mm: it is not on this slot's rim"
+        )
     came_out = float(pod_top_depth_m) - float(released_depth_m)  # < 0: out of the mouth
     T_grasp = _along_slot(T_base_slot, 0.0, 0.0, came_out) * T_base_tcp_release
     T_approach = _along_slot(T_base_slot, 0.0, 0.0, -config.approach_m) * T_grasp
@@ -91,20 +104,36 @@ def plan_push_in(model: PandaModel, q_start: np.ndarray, T_base_slot: pin.SE3, T
     T_aligned = _along_slot(T_base_slot, -dx, -dy, 0.0) * T_lifted
     T_seated = _along_slot(T_base_slot, 0.0, 0.0, config.lift_m - came_out) * T_aligned
     T_retreat = _along_slot(T_base_slot, 0.0, 0.0, -config.retreat_m) * T_seated
-    poses = [(T_approach, True, None, None), (T_grasp, False, GripperAction.GRASP, pod_width_m),
-             (T_lifted, False, None, None), (T_aligned, False, None, None),
-             (T_seated, False, GripperAction.RELEASE, open_width_m), (T_retreat, False, None, None)]
-    plan = TaskPlan(TaskKind.TRANSPLANT, tuple(
-        PlanWaypoint(T, "slot", -1, enters, action, width) for T, enters, action, width in poses))
+    poses = [
+        (T_approach, True, None, None),
+        (T_grasp, False, GripperAction.GRASP, pod_width_m),
+        (T_lifted, False, None, None),
+        (T_aligned, False, None, None),
+        (T_seated, False, GripperAction.RELEASE, open_width_m),
+        (T_retreat, False, None, None),
+    ]
+    plan = TaskPlan(
+        TaskKind.TRANSPLANT,
+        tuple(PlanWaypoint(T, "slot", -1, enters, action, width) for T, enters, action, width in poses),
+    )
     return plan_motion(model, q_start, plan, rmrc, time_scaling, cell=cell, panel=panel)
 
 
-def plan_recovery(model: PandaModel, q_start: np.ndarray, task_motion: MotionPlan, report: ExecutionReport,
-                  T_base_slot: pin.SE3, T_base_pod_at_grasp: pin.SE3, pod_top_depth_m: float,
-                  pod_offset_m: tuple[float, float], rmrc: RmrcConfig = RmrcConfig(),
-                  time_scaling: TimeScalingConfig = TimeScalingConfig(), config: PushConfig = PushConfig(),
-                  cell: CellModel | None = None,
-                  panel_at: Callable[[pin.SE3], CellModel | None] | None = None) -> MotionPlan:
+def plan_recovery(
+    model: PandaModel,
+    q_start: np.ndarray,
+    task_motion: MotionPlan,
+    report: ExecutionReport,
+    T_base_slot: pin.SE3,
+    T_base_pod_at_grasp: pin.SE3,
+    pod_top_depth_m: float,
+    pod_offset_m: tuple[float, float],
+    rmrc: RmrcConfig = RmrcConfig(),
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    config: PushConfig = PushConfig(),
+    cell: CellModel | None = None,
+    panel_at: Callable[[pin.SE3], CellModel | None] | None = None,
+) -> MotionPlan:
     """:func:`plan_push_in` for a transplant whose pod was seen on the rim.
 
     ``task_motion``: the transplant's plan (its grasp at the tray and its release);
@@ -124,6 +153,19 @@ def plan_recovery(model: PandaModel, q_start: np.ndarray, task_motion: MotionPla
     dx, dy = (float(v) for v in pod_offset_m)
     T_slot_seen = _along_slot(T_base_slot, -dx, -dy, 0.0) * T_base_slot
     panel = panel_at(T_slot_seen) if panel_at is not None else None
-    return plan_push_in(model, q_start, T_base_slot, release.path.T_base_end, pod_top_depth_m, released_depth,
-                        (dx, dy), report.grasps[-1].width_m, report.releases[-1].target_m, rmrc, time_scaling,
-                        config, cell=cell, panel=panel)
+    return plan_push_in(
+        model,
+        q_start,
+        T_base_slot,
+        release.path.T_base_end,
+        pod_top_depth_m,
+        released_depth,
+        (dx, dy),
+        report.grasps[-1].width_m,
+        report.releases[-1].target_m,
+        rmrc,
+        time_scaling,
+        config,
+        cell=cell,
+        panel=panel,
+    )

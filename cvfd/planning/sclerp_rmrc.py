@@ -94,8 +94,15 @@ class RmrcConfig:
     null_space_gain: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("max_step_m", "max_step_rad", "tolerance_m", "tolerance_rad", "singular_value",
-                     "between_tolerance_m", "between_tolerance_rad"):
+        for name in (
+            "max_step_m",
+            "max_step_rad",
+            "tolerance_m",
+            "tolerance_rad",
+            "singular_value",
+            "between_tolerance_m",
+            "between_tolerance_rad",
+        ):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"RmrcConfig.{name} must be > 0")
         if self.max_corrections < 1:
@@ -201,7 +208,9 @@ class ScrewFollower:
                 ds *= 0.5
             else:
                 raise failure
-        return JointPath(s=np.array(s_values), q=np.array(qs), T_base_start=T_base_start, T_base_end=T_base_end, label=label)
+        return JointPath(
+            s=np.array(s_values), q=np.array(qs), T_base_start=T_base_start, T_base_end=T_base_end, label=label
+        )
 
     def _waypoint(self, q: np.ndarray, screw: "_Screw", s: float) -> tuple[np.ndarray, PlanningError | None]:
         """Joint angles from ``q`` that put the TCP on the screw at ``s``, or why not."""
@@ -217,8 +226,9 @@ class ScrewFollower:
             return q, JointLimitError(f"{where}: joint(s) {at_limit.tolist()} at their limit, {detail}")
         return q, UnreachablePoseError(f"{where}: the arm cannot follow the screw, {detail}")
 
-    def _leaves_screw_between(self, q_a: np.ndarray, q_b: np.ndarray, screw: "_Screw", s_a: float,
-                              s_b: float) -> UnreachablePoseError | None:
+    def _leaves_screw_between(
+        self, q_a: np.ndarray, q_b: np.ndarray, screw: "_Screw", s_a: float, s_b: float
+    ) -> UnreachablePoseError | None:
         """Why the TCP would leave the screw halfway between two waypoints (joints
         interpolated linearly), or None if it stays within the between-tolerance."""
         cfg = self.config
@@ -230,7 +240,8 @@ class ScrewFollower:
         return UnreachablePoseError(
             f"{screw.label} at s = {s_mid:.3f}: near a singularity, the TCP would leave the screw by "
             f"{e_pos * 1e3:.2f} mm / {np.degrees(e_rot):.2f} deg between waypoints (joints turning up to "
-            f"{np.abs(q_b - q_a).max():.2f} rad in a step of s = {s_b - s_a:.4f})")
+            f"{np.abs(q_b - q_a).max():.2f} rad in a step of s = {s_b - s_a:.4f})"
+        )
 
 
 @dataclass(frozen=True)

@@ -64,9 +64,7 @@ class TimeLaw:
         ``duration`` (= the old duration / c, given to keep it a whole number of control
         periods exactly). Every joint velocity, acceleration and jerk along the path
         scales by ``c``, ``c^2``, ``c^3``."""
-        return TimeLaw(
-            duration, self.phase_start / c, self.s0.copy(), self.sd0 * c, self.sdd0 * c**2, self.jerk * c**3
-        )
+        return TimeLaw(duration, self.phase_start / c, self.s0.copy(), self.sd0 * c, self.sdd0 * c**2, self.jerk * c**3)
 
     def compressed(self, k: float) -> TimeLaw:
         """The law ``s(k tau)``, its duration ``duration / k``: the same operation as

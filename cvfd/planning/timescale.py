@@ -167,11 +167,15 @@ class TimeScalingConfig:
         need(self.join_dwell_periods >= 0, f"join_dwell_periods must be >= 0, got {self.join_dwell_periods}")
         need(self.bound_grid >= 2, f"bound_grid must be >= 2, got {self.bound_grid}")
         object.__setattr__(self, "parameterisations", tuple(self.parameterisations))
-        need(len(self.parameterisations) > 0 and set(self.parameterisations) <= set(PARAMETERISATIONS),
-             f"parameterisations must be some of {list(PARAMETERISATIONS)}, got {list(self.parameterisations)}")
+        need(
+            len(self.parameterisations) > 0 and set(self.parameterisations) <= set(PARAMETERISATIONS),
+            f"parameterisations must be some of {list(PARAMETERISATIONS)}, got {list(self.parameterisations)}",
+        )
         need(isinstance(self.topp_law, bool), f"topp_law must be true or false, got {self.topp_law!r}")
-        need(int(self.topp_gridpoints) == self.topp_gridpoints and self.topp_gridpoints >= 10,
-             f"topp_gridpoints must be an integer >= 10, got {self.topp_gridpoints}")
+        need(
+            int(self.topp_gridpoints) == self.topp_gridpoints and self.topp_gridpoints >= 10,
+            f"topp_gridpoints must be an integer >= 10, got {self.topp_gridpoints}",
+        )
         need(0.0 < self.topp_jerk_share <= 1.0, f"topp_jerk_share must be in (0, 1], got {self.topp_jerk_share}")
 
 
@@ -310,8 +314,11 @@ def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarra
 
 
 def _tightened(
-    spline: CubicSpline, rates: LawSpec, target: JointLimits,
-    planner: _TimeLawPlanner, config: TimeScalingConfig,
+    spline: CubicSpline,
+    rates: LawSpec,
+    target: JointLimits,
+    planner: _TimeLawPlanner,
+    config: TimeScalingConfig,
 ) -> LawSpec:
     """Compress ``rates`` until the segment's command stream meets ``target``."""
     rate_hz = 1.0 / config.control_period_s
@@ -330,8 +337,10 @@ def _tightened(
         if not np.isfinite(k):
             break
         if k < _SMALLEST_COMPRESSION:
-            raise PlanningError(f"time scaling: a time law measured {np.max(ratios):.3g} x its limits at 1 kHz; "
-                                f"refused rather than slowed {1.0 / k:.3g} times")
+            raise PlanningError(
+                f"time scaling: a time law measured {np.max(ratios):.3g} x its limits at 1 kHz; "
+                f"refused rather than slowed {1.0 / k:.3g} times"
+            )
         if np.all(ratios <= 1.0):  # measured within the target: the fastest such rates so far
             best = rates
             if k - 1.0 <= config.tighten_tolerance:
@@ -366,15 +375,29 @@ def _plan_segment(
     return fastest[1]
 
 
-def _optional_laws(path: JointPath, spline: CubicSpline, single: PathRateLimits, single_s: float,
-                   target: JointLimits, config: TimeScalingConfig) -> list[TimeLaw]:
+def _optional_laws(
+    path: JointPath,
+    spline: CubicSpline,
+    single: PathRateLimits,
+    single_s: float,
+    target: JointLimits,
+    config: TimeScalingConfig,
+) -> list[TimeLaw]:
     """The laws the config asks for beside the single one (``single_s``: its duration),
     those that are worth planning and could be."""
     laws: list[TimeLaw] = []
     if config.topp_law and single_s > TOPP_GAIN_FACTOR * _joint_travel_bound(path, target):
         try:
-            laws.append(topp_law(spline, target.dq_max, target.ddq_max, target.dddq_max, config.topp_gridpoints,
-                                 config.topp_jerk_share))
+            laws.append(
+                topp_law(
+                    spline,
+                    target.dq_max,
+                    target.ddq_max,
+                    target.dddq_max,
+                    config.topp_gridpoints,
+                    config.topp_jerk_share,
+                )
+            )
         except PlanningError:
             pass  # toppra failed: the single law remains
     return laws

@@ -67,8 +67,9 @@ def even_grid(spline: CubicSpline, dq_max: np.ndarray, gridpoints: int) -> np.nd
     return s
 
 
-def optimal_speeds(spline: CubicSpline, dq_max: np.ndarray, ddq_max: np.ndarray,
-                   gridpoints: int) -> tuple[np.ndarray, np.ndarray]:
+def optimal_speeds(
+    spline: CubicSpline, dq_max: np.ndarray, ddq_max: np.ndarray, gridpoints: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Time-optimal rest-to-rest path speeds along ``spline`` (knots spanning [0, 1]):
     ``(s, s_d)``, (gridpoints,) each, ``s`` from 0 to 1 (:func:`even_grid`), ``s_d`` in
     1/s, under ``|dq| <= dq_max`` and ``|ddq| <= ddq_max`` (n,) at every gridpoint.
@@ -89,8 +90,10 @@ def optimal_speeds(spline: CubicSpline, dq_max: np.ndarray, ddq_max: np.ndarray,
     d_scale = float(travel.max())
     t_scale = float(np.max(2.0 * np.sqrt(travel / ddq_max) + travel / dq_max))  # an upper bound suffices
     curve = toppra.SplineInterpolator(spline.x, (spline(spline.x) - q[0]) / d_scale, bc_type="not-a-knot")
-    constraints = [toppra.constraint.JointVelocityConstraint(dq_max * t_scale / d_scale),
-                   toppra.constraint.JointAccelerationConstraint(ddq_max * t_scale**2 / d_scale)]
+    constraints = [
+        toppra.constraint.JointVelocityConstraint(dq_max * t_scale / d_scale),
+        toppra.constraint.JointAccelerationConstraint(ddq_max * t_scale**2 / d_scale),
+    ]
     try:
         instance = toppra.algorithm.TOPPRA(constraints, curve, gridpoints=s, solver_wrapper=_SOLVER)
         instance.compute_parameterization(0.0, 0.0)
@@ -115,8 +118,9 @@ def _stages(s: np.ndarray, sd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.n
     return np.r_[0.0, np.cumsum(dt)], s[:-1], sd[:-1], acc
 
 
-def smoothing_window(spline: CubicSpline, s: np.ndarray, sd: np.ndarray, dddq_max: np.ndarray,
-                     jerk_share: float) -> float:
+def smoothing_window(
+    spline: CubicSpline, s: np.ndarray, sd: np.ndarray, dddq_max: np.ndarray, jerk_share: float
+) -> float:
     """Width (s) of the moving average that keeps the jerk of the acceleration jumps of
     the law through ``(s, sd)`` within ``jerk_share`` of ``dddq_max`` (n,): the largest
     ``|q'_i(s_k)| |da_k| / (jerk_share dddq_max_i)`` over gridpoints ``k`` and joints
@@ -150,8 +154,10 @@ def smoothed_law(s: np.ndarray, sd: np.ndarray, window_s: float) -> TimeLaw:
         v = np.where(x < 0.0, 0.0, np.where(x >= T, 0.0, v_k[i] + a_k[i] * hx))
         p = np.where(x < 0.0, 0.0, np.where(x >= T, 1.0, s_k[i] + hx * (v_k[i] + hx * a_k[i] / 2.0)))
         integral = np.where(
-            x < 0.0, 0.0,
-            np.where(x >= T, I_k[-1] + (x - T), I_k[i] + hx * (s_k[i] + hx * (v_k[i] / 2.0 + hx * a_k[i] / 6.0))))
+            x < 0.0,
+            0.0,
+            np.where(x >= T, I_k[-1] + (x - T), I_k[i] + hx * (s_k[i] + hx * (v_k[i] / 2.0 + hx * a_k[i] / 6.0))),
+        )
         return a, v, p, integral
 
     ends = np.unique(np.r_[t_k, t_k + w])
@@ -162,12 +168,19 @@ def smoothed_law(s: np.ndarray, sd: np.ndarray, window_s: float) -> TimeLaw:
     # The jerk from mid-phase: at a start t_k + w, (t_k + w) - w may round below t_k.
     middle = 0.5 * (starts + ends[1:])
     a_now, a_before = raw(middle)[0], raw(middle - w)[0]
-    return TimeLaw(T + w, starts, (i_now - i_before) / w, (p_now - p_before) / w, (v_now - v_before) / w,
-                   (a_now - a_before) / w)
+    return TimeLaw(
+        T + w, starts, (i_now - i_before) / w, (p_now - p_before) / w, (v_now - v_before) / w, (a_now - a_before) / w
+    )
 
 
-def topp_law(spline: CubicSpline, dq_max: np.ndarray, ddq_max: np.ndarray, dddq_max: np.ndarray,
-             gridpoints: int, jerk_share: float) -> TimeLaw:
+def topp_law(
+    spline: CubicSpline,
+    dq_max: np.ndarray,
+    ddq_max: np.ndarray,
+    dddq_max: np.ndarray,
+    gridpoints: int,
+    jerk_share: float,
+) -> TimeLaw:
     """The time-optimal law along ``spline`` under the velocity and acceleration limits
     (n,) on ``gridpoints`` parameters (:func:`optimal_speeds`), averaged over the window
     that keeps its acceleration jumps within ``jerk_share`` of the jerk limits ``dddq_max``

@@ -150,9 +150,7 @@ class Trajectory:
         n = math.ceil(self.duration / dt - TIME_ROUNDING)
         return np.minimum(np.arange(n + 1) * dt, self.duration)
 
-    def sample_uniform(
-        self, dt: float = CONTROL_PERIOD_S
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def sample_uniform(self, dt: float = CONTROL_PERIOD_S) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The command stream of a controller at period ``dt``: times (K,), joint
         angles, velocities, accelerations (K, 7) each."""
         times = self.uniform_times(dt)

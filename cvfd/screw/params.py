@@ -93,9 +93,7 @@ def screw_of_twist(xi: pin.Motion | np.ndarray) -> ScrewParameters:
     u = w / theta
     pitch = float(u @ v) / theta
     point = np.cross(u, v) / theta
-    return ScrewParameters(
-        ScrewKind.SCREW, u, point, np.cross(point, u), pitch, theta, pitch * theta
-    )
+    return ScrewParameters(ScrewKind.SCREW, u, point, np.cross(point, u), pitch, theta, pitch * theta)
 
 
 def screw_of_motion(T_base_start: pin.SE3, T_base_end: pin.SE3) -> ScrewParameters:

@@ -42,8 +42,7 @@ def pose_from_matrix(T: np.ndarray, what: str = "pose") -> pin.SE3:
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > ORTHONORMAL_TOLERANCE or np.linalg.det(R) <= 0.0:
         raise DataError(
-            f"{what}: rotation part is not a rotation matrix "
-            f"(|R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.4f})"
+            f"{what}: rotation part is not a rotation matrix (|R^T R - I| = {err:.2e}, det = {np.linalg.det(R):.4f})"
         )
     return pin.SE3(R.copy(), T[:3, 3].copy())
 

@@ -110,34 +110,43 @@ def _encode_metadata(metadata: dict[str, Any]) -> str:
         return json.dumps(metadata, default=_json_default, allow_nan=False)
     except (TypeError, ValueError) as e:
         raise DemonstrationError(
-            f"the demonstration's metadata cannot be stored as JSON ({e}); "
-            "use strings, finite numbers, lists and dicts"
+            f"the demonstration's metadata cannot be stored as JSON ({e}); use strings, finite numbers, lists and dicts"
         ) from e
 
 
 def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """(topic, log time ns, message) of a demonstration, in time order."""
     t_ns = [seconds_to_ns(t) for t in demo.t]
-    yield TOPIC_TASK_INSTANCE, t_ns[0], {
-        "objects": [{"name": name, "pose": _pose_json(T)} for name, T in demo.task.objects.items()]
-    }
+    yield (
+        TOPIC_TASK_INSTANCE,
+        t_ns[0],
+        {"objects": [{"name": name, "pose": _pose_json(T)} for name, T in demo.task.objects.items()]},
+    )
     for name, T in demo.task.objects.items():
         yield TOPIC_TF, t_ns[0], _transform_json(t_ns[0], name, T)
     for k, T in enumerate(demo.T_base_tcp):
         stamp = _stamp(t_ns[k])
-        yield TOPIC_TCP_POSE, t_ns[k], {
-            "timestamp": stamp,
-            "frame_id": BASE_FRAME,
-            "pose": _pose_json(T),
-            "t_s": float(demo.t[k]),
-        }
+        yield (
+            TOPIC_TCP_POSE,
+            t_ns[k],
+            {
+                "timestamp": stamp,
+                "frame_id": BASE_FRAME,
+                "pose": _pose_json(T),
+                "t_s": float(demo.t[k]),
+            },
+        )
         yield TOPIC_TF, t_ns[k], _transform_json(t_ns[k], TCP_FRAME, T)
         if demo.q is not None:
-            yield TOPIC_JOINT_STATES, t_ns[k], {
-                "timestamp": stamp,
-                "name": list(ARM_JOINTS),
-                "position": [float(x) for x in demo.q[k]],
-            }
+            yield (
+                TOPIC_JOINT_STATES,
+                t_ns[k],
+                {
+                    "timestamp": stamp,
+                    "name": list(ARM_JOINTS),
+                    "position": [float(x) for x in demo.q[k]],
+                },
+            )
         if demo.gripper_width is not None:
             yield TOPIC_GRIPPER, t_ns[k], {"timestamp": stamp, "width_m": float(demo.gripper_width[k])}
 
@@ -393,7 +402,9 @@ def _kind(path: Path, header: dict[str, str]) -> TaskKind:
         return TaskKind(header.get("kind", ""))
     except ValueError:
         valid = ", ".join(k.value for k in TaskKind)
-        raise DemonstrationError(f"{path}: unknown task kind {header.get('kind')!r} (expected one of {valid})") from None
+        raise DemonstrationError(
+            f"{path}: unknown task kind {header.get('kind')!r} (expected one of {valid})"
+        ) from None
 
 
 def _user_metadata(path: Path, header: dict[str, str]) -> dict[str, Any]:
@@ -467,8 +478,10 @@ def _gripper(path: Path, raw: _RawFile, t_ns: list[int]) -> np.ndarray | None:
     if messages is None:
         return None
     return np.array(
-        [_number(path, f"{TOPIC_GRIPPER} message {k}", _field(path, f"{TOPIC_GRIPPER} message {k}", m, "width_m"))
-         for k, m in enumerate(messages)]
+        [
+            _number(path, f"{TOPIC_GRIPPER} message {k}", _field(path, f"{TOPIC_GRIPPER} message {k}", m, "width_m"))
+            for k, m in enumerate(messages)
+        ]
     )
 
 

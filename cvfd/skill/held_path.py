@@ -74,7 +74,9 @@ def check_straight_in_collar(skill: Skill, collar_length_m: float, tolerance_m: 
     if reach_m >= collar_length_m:
         return
     what = "pull out of" if skill.kind is TaskKind.HARVEST else "push into"
-    raise PlanningError(f"the demonstrated {what} the slot stays within {tolerance_m * 1e3:.0f} mm of its axis only "
-                        f"{reach_m * 1e3:.0f} mm out of the mouth, less than this tube's {collar_length_m * 1e3:.0f} mm "
-                        f"collar: the pod would scrape it. Teach the task again with a straight {what.split()[0]} past "
-                        "the collar, or on a slot of this tube")
+    raise PlanningError(
+        f"the demonstrated {what} the slot stays within {tolerance_m * 1e3:.0f} mm of its axis only "
+        f"{reach_m * 1e3:.0f} mm out of the mouth, less than this tube's {collar_length_m * 1e3:.0f} mm "
+        f"collar: the pod would scrape it. Teach the task again with a straight {what.split()[0]} past "
+        "the collar, or on a slot of this tube"
+    )

@@ -263,15 +263,18 @@ def read_stacked_matrices_csv(path: str | os.PathLike) -> list[pin.SE3]:
 
 def _vector(path: Path, name: str, entry: dict[str, Any], key: str, size: int) -> list[float]:
     value = entry.get(key)
-    if not (isinstance(value, list) and len(value) == size
-            and all(not isinstance(x, bool) and isinstance(x, (int, float)) for x in value)):
+    if not (
+        isinstance(value, list)
+        and len(value) == size
+        and all(not isinstance(x, bool) and isinstance(x, (int, float)) for x in value)
+    ):
         raise DemonstrationError(f"{path}: object {name!r}: '{key}' must be a list of {size} numbers, got {value!r}")
     return [float(x) for x in value]
 
 
 def _object_pose(path: Path, name: str, entry: Any) -> pin.SE3:
     if not isinstance(entry, dict):
-        raise DemonstrationError(f"{path}: object {name!r} must be {{\"position\": [...], \"quaternion\": [...]}}")
+        raise DemonstrationError(f'{path}: object {name!r} must be {{"position": [...], "quaternion": [...]}}')
     xyz = _vector(path, name, entry, "position", 3)
     quat = _vector(path, name, entry, "quaternion", 4)
     try:

@@ -95,8 +95,6 @@ def assign_phases(
     runs.sort(key=lambda r: r[2])
     for a, b in zip(runs[:-1], runs[1:]):
         if a[3] >= b[1]:  # overlap: split where the later object becomes the nearer one
-            split = next(
-                (k for k in range(max(b[1], a[2] + 1), b[2] + 1) if dist[b[0]][k] < dist[a[0]][k]), b[2]
-            )
+            split = next((k for k in range(max(b[1], a[2] + 1), b[2] + 1) if dist[b[0]][k] < dist[a[0]][k]), b[2])
             a[3], b[1] = split - 1, split
     return [Phase(name, radii[name], tuple(range(start, end + 1))) for name, start, _, end in runs]

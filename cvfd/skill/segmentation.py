@@ -139,9 +139,7 @@ class _Fitter:
         path = ScrewPath(self.poses[i], self.poses[j])
         cfg = self.cfg
         rotation_scale = cfg.rotation_tolerance if cfg.nearest == "pose" else float("inf")
-        _, dp, dr = path.nearest(
-            self.P[i + 1 : j], self.Q[i + 1 : j], cfg.position_tolerance_m, rotation_scale
-        )
+        _, dp, dr = path.nearest(self.P[i + 1 : j], self.Q[i + 1 : j], cfg.position_tolerance_m, rotation_scale)
         ratio = np.maximum(dp / cfg.position_tolerance_m, dr / cfg.rotation_tolerance)
         k = int(np.argmax(ratio))
         return float(ratio[k]), i + 1 + k

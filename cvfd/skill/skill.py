@@ -131,8 +131,10 @@ def learn_skill(demo: Demonstration, config: SkillConfig = SkillConfig()) -> Ski
     in_phase = {seg.indices[m] for p in phases for m in p.members}
     for e in events:
         if e.index not in in_phase:
-            d = {n: float(np.linalg.norm(seg.poses[seg.indices.index(e.index)].translation - T.translation))
-                 for n, T in objects.items()}
+            d = {
+                n: float(np.linalg.norm(seg.poses[seg.indices.index(e.index)].translation - T.translation))
+                for n, T in objects.items()
+            }
             raise TransferError(
                 f"the {e.action.value} at sample {e.index} (t = {demo.t[e.index]:.2f} s) is outside every "
                 f"object's region of interest (distances: {', '.join(f'{n} {v:.2f} m' for n, v in d.items())}); "
@@ -168,8 +170,7 @@ def transfer(skill: Skill, task: TaskInstance) -> TaskPlan:
     missing = [n for n in skill.object_names if n not in task.objects]
     if missing:
         raise TransferError(
-            f"the new task instance has no pose for {missing}; the skill needs {skill.object_names}, "
-            f"got {task.names}"
+            f"the new task instance has no pose for {missing}; the skill needs {skill.object_names}, got {task.names}"
         )
     waypoints = []
     for phase in skill.phases:

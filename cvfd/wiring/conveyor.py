@@ -84,8 +84,11 @@ class SimJudge:
         records = [r for r in s.robot.executions if t0 - 1e-9 <= r.t_start_s <= t1 + 1e-9]
         if event["kind"] == "transplant":
             pod = s.pod_name(int(m["pod_cell"])) if "pod_cell" in m else ""
-            verdict = judge_transplant(s.physics, sid, pod, records) if pod else \
-                Verdict(False, (), {"note": "no pod was taken"})
+            verdict = (
+                judge_transplant(s.physics, sid, pod, records)
+                if pod
+                else Verdict(False, (), {"note": "no pod was taken"})
+            )
         else:
             verdict = judge_harvest(s.physics, sid, records)
         err_m = err_rad = None
@@ -104,8 +107,14 @@ class SimJudge:
 class SimConveyor:
     """Brings panels to the daemon over Zenoh (``bus``: where the daemon listens)."""
 
-    def __init__(self, session: SimSession, bus: BusConfig, redock_position_m: float = 0.0005,
-                 redock_yaw_rad: float = math.radians(0.05), seed: int = 0):
+    def __init__(
+        self,
+        session: SimSession,
+        bus: BusConfig,
+        redock_position_m: float = 0.0005,
+        redock_yaw_rad: float = math.radians(0.05),
+        seed: int = 0,
+    ):
         self.session = session
         self.client = BusClient(BusConfig(prefix=bus.prefix, listen=[], connect=list(bus.listen) + list(bus.connect)))
         self.redock_position_m = redock_position_m
@@ -202,8 +211,7 @@ class SimConveyor:
         """Announce the panel, wait for the daemon to release it. Returns the
         acceptance reply and the ``panel_done`` event."""
         reply = self.request("panel_arrival", {"panel_id": panel_id, "spec": spec, "job": job, "slots": slots})
-        done = self.wait_event(lambda e: e.get("event") == "panel_done" and e.get("panel_id") == panel_id,
-                               timeout_s)
+        done = self.wait_event(lambda e: e.get("event") == "panel_done" and e.get("panel_id") == panel_id, timeout_s)
         return reply, done
 
     def teach(self, task: str, panel_id: str, spec: str, slot: SlotId, timeout_s: float = 120.0) -> dict:

@@ -17,7 +17,12 @@ def build_sim_devices(config: HalConfig = HalConfig()) -> Devices:
     spec = Path(config.sim_panel_spec) if config.sim_panel_spec else None
     # The camera reports the configured hand-eye; it renders from it times the mount's
     # error ([hal.sim]), which cvfd is never told.
-    session = SimSession.build(spec, seed=config.sim_seed, camera_config=SimCameraConfig(noise=config.sim_camera_noise),
-                               T_hand_cam=config.T_hand_cam,
-                               real_time_factor=config.sim_real_time_factor or None, conditions=config.sim)
+    session = SimSession.build(
+        spec,
+        seed=config.sim_seed,
+        camera_config=SimCameraConfig(noise=config.sim_camera_noise),
+        T_hand_cam=config.T_hand_cam,
+        real_time_factor=config.sim_real_time_factor or None,
+        conditions=config.sim,
+    )
     return Devices(session.robot, session.gripper, session.camera, session)

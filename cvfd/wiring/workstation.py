@@ -20,5 +20,6 @@ def build_workstation(cfg: CvfdConfig, teacher: Teacher | None = None) -> Workst
 
         teacher = SimTeacher(devices.sim)
     model = devices.sim.model if devices.sim is not None else None
-    return Workstation(cfg, devices, build_segmenter(cfg.perception), model,
-                       teacher=teacher, notifier=SystemdNotifier())
+    return Workstation(
+        cfg, devices, build_segmenter(cfg.perception), model, teacher=teacher, notifier=SystemdNotifier()
+    )

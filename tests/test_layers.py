@@ -161,3 +161,17 @@ def test_the_rules_see_a_forbidden_import(tmp_path):
     assert any("cvfd.planning.planner (planning) imports cvfd.daemon.store" in s for s in upward_imports(graph))
     graph["cvfd.daemon.store"] = graph["cvfd.daemon.store"] | {"cvfd.daemon.workstation"}
     assert any({"cvfd.daemon.store", "cvfd.daemon.workstation"} <= set(c) for c in import_cycles(graph))
+
+
+#: The largest a source file may grow (lines): past it, split it by concern.
+MAX_LINES = 600
+
+
+def test_no_source_file_is_a_big_room():
+    big = {
+        str(p.relative_to(REPO)): n
+        for root in (ROOT, SIM)
+        for p in root.rglob("*.py")
+        if (n := len(p.read_text().splitlines())) >= MAX_LINES
+    }
+    assert big == {}, f"split these by concern (at most {MAX_LINES - 1} lines each)"

@@ -229,12 +229,13 @@ class WorkstationCommands:
                 "workstation, and cvfd records that slot"
             )
         spec = self.spec(args["spec"])
-        sid = tuple(args["slot"])
+        tube, slot = args["slot"]  # two integers: the protocol checked them
+        sid: SlotId = (int(tube), int(slot))
         with self._store_lock:
             record = self.store.slot(args["panel_id"], sid) if self.store.panel(args["panel_id"]) else None
-        check_teach_start(kind, args["panel_id"], spec, sid, record)  # type: ignore[arg-type]
+        check_teach_start(kind, args["panel_id"], spec, sid, record)
         out = self.machine.teach_start()
-        self._teach = TeachSession(kind, args["panel_id"], args["spec"], sid)  # type: ignore[arg-type]
+        self._teach = TeachSession(kind, args["panel_id"], args["spec"], sid)
         self._work.put(("teach",))
         return {
             "state": out.dest,

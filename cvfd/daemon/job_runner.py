@@ -13,46 +13,41 @@ Before the first slot the camera's mount is checked and the whole panel register
 from where the panel stopped. For a harvest, *capturing* and *segmenting* take the slot
 pose registered when the slot was planted (a grown plant hides the slot's mouth from
 the camera), moved with the panel by how far its re-registration found it moved since.
+
+The capturing and segmenting steps are :class:`~cvfd.daemon.slot_capture.CaptureSteps`', observing and logging
+:class:`~cvfd.daemon.slot_observe.ObserveSteps`' (mixins of :class:`JobRunner`, which owns the state they use);
+planning and executing are here.
 """
 
 from __future__ import annotations
 
 import threading
-from dataclasses import replace
 from typing import Any, Sequence
-
-import numpy as np
 
 from cvfd.skill.demonstration import TaskKind
 from cvfd.daemon.job_host import JobHost
 from cvfd.daemon.job_start import JobStart
 from cvfd.daemon.machine import JobProgress
 from cvfd.daemon.plan_ahead import PlanAhead
-from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
+from cvfd.daemon.slot_capture import CaptureSteps
+from cvfd.daemon.slot_observe import ObserveSteps
 from cvfd.daemon.slot_work import Job, SlotWork, TaskTimer, parse_slot_key
 from cvfd.daemon.task_planning import TaughtSkill, plan_slot_task, plan_with_demonstrations
 from cvfd.daemon.store import SLOT_EMPTY, SLOT_HARVESTED, StoreError
-from cvfd.errors import CameraError, CvfdError, DataError, GripperError, PerceptionError, PlanningError, RobotFault
+from cvfd.errors import CvfdError, DataError, GripperError, PlanningError, RobotFault
 from cvfd.cell.panel import PanelSpec, SlotId
-from cvfd.perception.captures import save_capture
-from cvfd.perception.look import capture_view, view_label
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
-from cvfd.perception.slot_contents import SlotLook, look_into_slot
-from cvfd.perception.slot_fit import estimate_slot_pose
-from cvfd.perception.types import SlotObservation
 from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion, may_be_holding
-from cvfd.planning.moves import ReadyMoveConfig, back_out
+from cvfd.planning.moves import back_out
 from cvfd.planning.planner import MotionPlan, refused_by_tray
-from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
-from cvfd.screw.se3 import pose_to_json
 
 #: Slot states in which a slot holds no plant: every other slot's stem is an obstacle.
 NO_PLANT_STATES = (SLOT_EMPTY, SLOT_HARVESTED)
 
 
-class JobRunner:
+class JobRunner(CaptureSteps, ObserveSteps):
     """The panel job's steps (see the module docstring). ``job`` is the accepted job
     (None between panels), ``slot`` the slot in progress."""
 
@@ -191,133 +186,6 @@ class JobRunner:
         sid = parse_slot_key(current)
         self.slot = SlotWork(job.panel_id, sid, job.kind, TaskTimer(self.devices.robot))
         self.host.publish_status()
-
-    def _capture(self) -> None:
-        work, job = self.slot, self.job
-        assert work is not None and job is not None
-        if work.kind == TaskKind.HARVEST:
-            with self.host.locked_store() as store:
-                record = store.slot(work.panel_id, work.slot_id)
-            if record is None or record.pose is None:
-                self.host.fire(self.machine.perception_refused, "no registered pose for this slot")
-                return
-            moved = job.T_moved_since_planting
-            work.T_base_slot = record.pose if moved is None else moved * record.pose
-            self.host.fire(self.machine.captured)
-            return
-        reused = self._seen_from.pop(work.slot_id, None) if self._progress.view == 0 else None
-        if reused is not None:  # this slot was estimated in an earlier slot's image
-            work.estimate, work.seen_from = reused
-            self.host.fire(self.machine.captured)
-            return
-        views = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))
-        view = views[min(self._progress.view, len(views) - 1)]
-        prior = slot_prior(job.spec, work.slot_id)
-        try:
-            with work.timer.robot("view_motion"), work.timer.wall("capture"):
-                work.capture = self._move_and_capture(prior, view, first_view=self._progress.view == 0)
-        except CameraError as e:
-            self.camera_timeouts += 1
-            if self.camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:
-                self.host.device_fault(
-                    f"camera not answering: {self.camera_timeouts} frames in a row never came "
-                    f"({e}); check its USB cable, then send recover"
-                )
-            else:
-                self.host.fire(self.machine.perception_refused, f"no frame: {e}")
-            return
-        except PlanningError as e:
-            self.host.fire(self.machine.perception_refused, f"view pose not reachable: {e}")
-            return
-        except RobotFault as e:
-            self.host.robot_fault(e, holding=False)
-            return
-        self.camera_timeouts = 0
-        if self.settings.daemon.save_captures:
-            folder = self.data_dir / "captures" / work.panel_id
-            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_view{self._progress.view}_{int(self.host.clock())}"
-            work.captures += [str(p) for p in save_capture(folder, name, work.capture.frame)]
-        self.host.fire(self.machine.captured)
-
-    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool):
-        """The camera to ``view`` and an image. The first view of a slot comes after a
-        task: with direct moves, straight there if the way is clear, else back out of
-        the panel first, else through the ready pose; without, through the ready pose."""
-        ts, rmrc, d = self.settings.time_scaling, self.settings.planning, self.settings.daemon
-        cell = self.job.cell if self.job is not None else None
-
-        def capture(**kw):
-            return capture_view(self.robot, self.devices.camera, self.model, prior, view, rmrc, ts, cell=cell, **kw)
-
-        if not first_view:
-            return capture()
-        if not d.direct_moves:
-            self.host.to_ready()
-            return capture()
-        if cell is not None:
-            try:
-                # refused before anything moves
-                return capture(require_clear=True, planned=self.ahead.take(prior.slot_id))
-            except PlanningError:
-                pass
-        back_out(self.robot, self.model, ts, rmrc, ReadyMoveConfig(retreat_m=d.view_retreat_m))
-        try:
-            return capture()
-        except PlanningError:
-            self.host.to_ready()  # from ready, the usual way
-            return capture()
-
-    def _segment(self) -> None:
-        work, job = self.slot, self.job
-        assert work is not None and job is not None
-        if work.kind == TaskKind.HARVEST:
-            self.host.fire(self.machine.segmented)
-            return
-        if work.estimate is None:
-            try:
-                with work.timer.wall("slot_fit"):
-                    work.estimate = estimate_slot_pose(
-                        SlotObservation(
-                            work.capture.frame, work.capture.T_base_cam, slot_prior(job.spec, work.slot_id)
-                        ),
-                        self.segmenter,
-                    )
-            except PerceptionError as e:
-                self.host.fire(self.machine.perception_refused, str(e))
-                return
-            if self.settings.daemon.reuse_views:
-                with work.timer.wall("slot_fit"):
-                    self._estimate_neighbours(work)
-        work.T_base_slot = work.estimate.T_base_slot
-        with self.host.locked_store() as store:
-            store.set_slot(work.panel_id, work.slot_id, SLOT_EMPTY, work.T_base_slot, work.estimate.quality)
-        self.host.fire(self.machine.segmented)
-
-    def _estimate_neighbours(self, work: SlotWork) -> None:
-        """Estimate the job's remaining slots that this image shows near its centre, and
-        keep the confident fits for when their turn comes (their own view move is saved)."""
-        job, d = self.job, self.settings.daemon
-        assert job is not None
-        frame, T_base_cam = work.capture.frame, work.capture.T_base_cam
-        K = frame.intrinsics
-        centre, half = np.array([K.cx, K.cy]), 0.5 * K.width
-        for key in self._progress.remaining:
-            sid = parse_slot_key(key)
-            if sid in self._seen_from:
-                continue
-            prior = slot_prior(job.spec, sid)
-            p_cam = T_base_cam.actInv(prior.T_base_slot.translation)
-            if p_cam[2] <= 0 or np.linalg.norm(K.project(p_cam)[0] - centre) > d.reuse_max_offset * half:
-                continue
-            try:
-                est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), self.segmenter)
-            except PerceptionError:
-                continue
-            if (
-                est.axis_sigma_rad <= d.reuse_max_axis_sigma_rad
-                and est.position_sigma_m <= d.reuse_max_position_sigma_m
-            ):
-                self._seen_from[sid] = (est, work.slot_id)
 
     def _plan(self) -> None:
         work, job = self.slot, self.job
@@ -489,175 +357,3 @@ class JobRunner:
         fault = report.fault if report.fault is not None else RobotFault("the motion stopped before its end")
         self._finish(False, f"robot fault: {fault}", slot_unknown=holding)
         self.host.robot_fault(fault, holding=holding)
-
-    def _finish(
-        self,
-        succeeded: bool,
-        reason: str,
-        slot_unknown: bool = False,
-        attention: str | None = None,
-        observation: dict | None = None,
-    ) -> None:
-        """Write the task's outcome (store, ``task_result`` event). ``attention``: the
-        slot needs the farmer (an outcome seen to fail, or not seen): why."""
-        work = self.slot
-        assert work is not None and work.task_id is not None
-        metrics = work.metrics()
-        with self.host.locked_store() as store:
-            store.finish_task(
-                work.task_id,
-                succeeded,
-                reason,
-                metrics,
-                work.captures,
-                pose=work.T_base_slot if succeeded else None,
-                slot_unknown=slot_unknown,
-                attention=None if slot_unknown else attention,
-                observation=observation,
-            )
-        self.tasks_finished += 1
-        self.host.publish_event(
-            {
-                "event": "task_result",
-                "task_id": work.task_id,
-                "panel_id": work.panel_id,
-                "slot": list(work.slot_id),
-                "kind": work.kind,
-                "succeeded": succeeded,
-                "reason": reason,
-                "slot_unknown": slot_unknown,
-                "needs_attention": attention is not None and not slot_unknown,
-                "verdict": (observation or {}).get("verdict"),
-                "observation": observation,
-                "metrics": metrics,
-                "pose": None if work.T_base_slot is None else pose_to_json(work.T_base_slot),
-            }
-        )
-        if attention is not None and not slot_unknown:
-            self.host.slot_needs_attention(work.panel_id, work.slot_id, work.kind, attention, work.task_id)
-        work.task_id = None
-
-    def _finish_unseen(self, why: str) -> None:
-        """The task's motion ended but its outcome was never looked at: not a success."""
-        self._finish(
-            False,
-            f"outcome not observed: {why} before the slot was looked at",
-            attention=f"unobservable: {why} before the slot was looked at after the task",
-            observation={"verdict": "unobservable", "reason": why},
-        )
-
-    # ---------------------------------------------------------------- observing
-    def _observe(self) -> None:
-        """Look at the slot (from the view its estimate came from), read the hand's
-        widths, decide the outcome; a pod on the rim gets one recovery motion."""
-        work, job = self.slot, self.job
-        assert work is not None and job is not None and work.report is not None
-        look, error = self._look_after_task(work, job)
-        tolerance = self.settings.gripper.epsilon_inner_m
-        judge = transplant_outcome if work.kind == TaskKind.TRANSPLANT else harvest_outcome
-        # A contact felt in any of the task's motions (the first try, a recovery) counts.
-        work.contacts_felt += [c for c in work.report.contacts_felt]
-        outcome = judge(replace(work.report, contacts_felt=tuple(work.contacts_felt)), look, tolerance, error)
-        if self.machine.state != "job_observing":
-            return  # paused, aborted, e-stopped or faulted meanwhile: the machine decides
-        work.outcomes.append(outcome)
-        progress = self._progress
-        if outcome.recoverable and work.kind == TaskKind.TRANSPLANT and progress.pushes < self.machine.push_retries:
-            try:
-                with work.timer.wall("planning"):
-                    work.motion = self._plan_push(work, job, outcome)
-            except PlanningError as e:
-                work.notes.append(f"no recovery motion planned: {e}")
-            else:
-                self.host.fire(self.machine.push_planned, outcome.reason)
-                return
-        self.host.fire(self.machine.observed)
-
-    def _look_after_task(self, work: SlotWork, job: Job) -> tuple[SlotLook | None, str | None]:
-        """Look at the slot from the view its estimate came from, else from the other
-        view candidates (after the first, from where the failed try left the arm)."""
-        prior = slot_prior(job.spec, work.slot_id)
-        views = view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))
-        if work.capture is not None:
-            views = [work.capture.view, *(v for v in views if v != work.capture.view)]
-        unreachable: list[str] = []
-        try:
-            with work.timer.robot("observe_motion"), work.timer.wall("observe"):
-                for view in views:
-                    try:
-                        capture = self._move_and_capture(prior, view, first_view=not unreachable)
-                        break
-                    except PlanningError as e:
-                        unreachable.append(f"{view_label(view)}: {e}")
-                else:
-                    raise PlanningError(
-                        "; ".join(unreachable[:2])
-                        + (f" (and {len(unreachable) - 2} more views)" if len(unreachable) > 2 else "")
-                    )
-                look = look_into_slot(
-                    capture.frame,
-                    capture.T_base_cam,
-                    work.T_base_slot,
-                    self.settings.cell.pod_seated_depth_m,
-                    job.spec.tube_of(work.slot_id).collar_outer_diameter_m / 2,
-                    self.settings.cell.pod_size_m,
-                    self.settings.observe,
-                )
-        except CameraError as e:
-            return None, f"no frame ({e})"
-        except PlanningError as e:
-            return None, f"the view pose cannot be reached ({e})"
-        except RobotFault as e:
-            self.host.robot_fault(e, holding=False)
-            return None, f"robot fault on the way to the view ({e})"
-        work.look_planned_ahead = work.look_planned_ahead or capture.planned_ahead
-        if self.settings.daemon.save_captures:
-            folder = self.data_dir / "captures" / work.panel_id
-            name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_after{len(work.outcomes)}_{int(self.host.clock())}"
-            saved = [str(p) for p in save_capture(folder, name, capture.frame)]
-            work.captures += saved
-            work.look_captures += saved
-        return look, None
-
-    def _plan_push(self, work: SlotWork, job: Job, outcome: TaskOutcome) -> MotionPlan:
-        """The recovery motion of a pod on the rim (:func:`~cvfd.planning.recovery.plan_recovery`)."""
-        if work.task_motion is None or work.pod_cell is None:
-            raise PlanningError("no transplant motion to recover from")
-        look = outcome.look
-        assert look is not None and look.pod_offset_m is not None, "called only for a recoverable outcome"
-        top = look.depth_m.get("standing")
-        if top is None:
-            top = look.depth_m["front"]
-        assert top is not None, "a pod seen on the rim has the depth of what stands in the mouth"
-        return plan_recovery(
-            self.model,
-            self.robot.state().q,
-            work.task_motion,
-            work.report,
-            work.T_base_slot,
-            self.settings.cell.T_base_pod(work.pod_cell),
-            top,
-            look.pod_offset_m,
-            self.settings.planning,
-            self.settings.time_scaling,
-            cell=job.cell,
-            panel_at=lambda T: self._panel_model(job.spec, work.slot_id, T, work.kind),
-        )
-
-    def _log_task(self) -> None:
-        work = self.slot
-        assert work is not None
-        outcome, observation = (work.outcomes[-1] if work.outcomes else None), work.observation()
-        if outcome is None:
-            self._finish_unseen("nothing was observed")
-        else:
-            reason = (
-                outcome.reason
-                if not work.outcomes[:-1]
-                else f"{outcome.reason} (after {len(work.outcomes) - 1} recovery motion(s))"
-            )
-            if outcome.success:
-                self._finish(True, reason, observation=observation)
-            else:
-                self._finish(False, reason, attention=f"{outcome.verdict.value}: {reason}", observation=observation)
-        self.host.fire(self.machine.logged)

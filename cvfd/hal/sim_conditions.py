@@ -56,13 +56,13 @@ def _vector3(name: str, value, norm_max: float, unit: str) -> tuple[float, float
     )
     if not ok:
         raise ConfigError(f"{_key(name)}: expected 3 finite numbers [x, y, z] ({unit}), got {value!r}")
-    out = tuple(float(v) for v in value)
+    out = (float(value[0]), float(value[1]), float(value[2]))
     if math.hypot(*out) > norm_max:
         raise ConfigError(
             f"{_key(name)}: {list(out)} is {math.hypot(*out):g} {unit} long; at most "
             f"{norm_max:g} {unit} (a camera knocked further is off its mount, not miscalibrated)"
         )
-    return out  # type: ignore[return-value]
+    return out
 
 
 @dataclass(frozen=True)

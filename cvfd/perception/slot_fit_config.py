@@ -114,7 +114,7 @@ class SlotFitConfig:
         Largest difference (rad) between the measured slot angle below the horizontal
         and the spec's (the yaw does not change it; scatter is up to 3 deg).
     min_quality : float
-        Estimates of lower quality (see :func:`_quality`) are refused.
+        Estimates of lower quality (see :func:`~cvfd.perception.rim_geometry._quality`) are refused.
     seed : int
         Seed of the RANSAC (results are reproducible).
     """

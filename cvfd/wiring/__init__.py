@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from cvfd.hal.factory import Devices, HalConfig, connect_real_devices
 
+__all__ = ["Devices", "build_devices", "connect_real_devices"]
+
 
 def build_devices(config: HalConfig = HalConfig()) -> Devices:
     """The devices ``config`` names (``cell`` real or sim), connected and ready; a real

@@ -46,3 +46,23 @@ def setup_logging(verbose: bool = False) -> str:
     chosen = setup("DEBUG" if verbose else "INFO")
     logging.getLogger("transitions").setLevel(logging.WARNING)
     return chosen
+
+
+def bus_client(args: Any):
+    """A :class:`~cvfd.bus.transport.BusClient` to the daemon ``args`` name: ``--connect``
+    endpoints (default: the configuration's listen and router endpoints), ``--prefix``
+    where the command has it (default: the configuration's), the configuration's TLS."""
+    from cvfd.bus.transport import BusClient, BusConfig
+
+    cfg = load_args_config(args).zenoh
+    endpoints = list(getattr(args, "connect", None) or []) or list(cfg.listen) + list(cfg.router_endpoints)
+    return BusClient(
+        BusConfig(
+            prefix=getattr(args, "prefix", None) or cfg.prefix,
+            listen=[],
+            connect=endpoints,
+            tls_root_ca=cfg.tls_root_ca,
+            tls_cert=cfg.tls_cert,
+            tls_key=cfg.tls_key,
+        )
+    )

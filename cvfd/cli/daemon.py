@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 
-from cvfd.cli.args import parse_slot, setup_logging
+from cvfd.cli.args import bus_client, parse_slot, setup_logging
 from cvfd.errors import DataError
 
 log = logging.getLogger("cvfd")
@@ -50,29 +50,11 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _client(args):
-    from cvfd.config import load_config
-    from cvfd.bus.transport import BusClient, BusConfig
-
-    cfg = load_config(args.config)
-    endpoints = list(args.connect or []) or list(cfg.zenoh.listen) + list(cfg.zenoh.router_endpoints)
-    return BusClient(
-        BusConfig(
-            prefix=cfg.zenoh.prefix,
-            listen=[],
-            connect=endpoints,
-            tls_root_ca=cfg.zenoh.tls_root_ca,
-            tls_cert=cfg.zenoh.tls_cert,
-            tls_key=cfg.zenoh.tls_key,
-        )
-    )
-
-
 def cmd_teach(args) -> int:
     """Teach mode through the running daemon: start, guide, stop, save."""
     slot = parse_slot(args.slot)
     events: list[dict] = []
-    with _client(args) as client:
+    with bus_client(args) as client:
         client.subscribe_events(events.append)
         reply = client.request(
             "teach_start",
@@ -247,7 +229,7 @@ def _reply(reply: dict, what: str) -> dict:
 
 def cmd_slot_list(args) -> int:
     """The panel's slots as the running daemon knows them (state, note, fit quality)."""
-    with _client(args) as client:
+    with bus_client(args) as client:
         reply = _reply(client.request("slot_registry", {"panel_id": args.panel}, timeout_s=5.0), "slot_registry")
     slots = [s for s in reply["slots"] if not args.attention or s["state"] == "needs_attention"]
     print(
@@ -265,7 +247,7 @@ def cmd_slot_clear(args) -> int:
     payload = {"panel_id": args.panel, "slot": list(parse_slot(args.slot)), "state": args.state}
     if args.note:
         payload["note"] = args.note
-    with _client(args) as client:
+    with bus_client(args) as client:
         reply = _reply(client.request("slot_clear", payload, timeout_s=5.0), "slot_clear")
     print(
         f"slot {reply['slot'][0]},{reply['slot'][1]} of panel {reply['panel_id']} is now {reply['state']} "

@@ -430,6 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_bench_command(sub)
 
+    from cvfd.cli.job import add_job_command
+
+    add_job_command(sub)
+
     pc = sub.add_parser(
         "perceive",
         help="look at a slot and estimate its pose (simulated workstation)",

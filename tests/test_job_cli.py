@@ -96,3 +96,14 @@ def test_bad_input_is_refused_before_anything_is_sent(capsys):
     assert e.value.code == 2
     assert main(["job", "status", "--connect", nobody, "--timeout", "0.5"]) == EXIT_NO_ANSWER
     assert "no daemon answered" in capsys.readouterr().err
+
+
+def test_the_shipped_schema_is_the_one_the_daemon_validates_with(capsys):
+    from pathlib import Path
+
+    from cvfd.bus.protocol import json_schema
+
+    assert main(["job", "schema"]) == EXIT_OK
+    printed = json.loads(capsys.readouterr().out)
+    shipped = json.loads((Path(__file__).resolve().parents[1] / "docs" / "protocol.schema.json").read_text())
+    assert printed == shipped == json_schema(), "docs/protocol.schema.json is stale: run cvfd job schema -o it"

@@ -153,3 +153,67 @@ def test_identifiers_outside_the_pattern_are_refused(panel_id):
 @pytest.mark.parametrize("panel_id", ["x" * 64, "a", "P-0042_b.c", "0"])
 def test_identifiers_inside_the_pattern_pass(panel_id):
     assert parse_command("panel_arrival", _arrival(panel_id)).args["panel_id"] == panel_id
+
+
+def _documents():
+    """Payload objects, valid and not, for every command with fields: the fuzz corpus of
+    the schema test (mutations of valid payloads, one field at a time)."""
+    valid = {
+        "panel_arrival": {"panel_id": "P-0042", "spec": "default", "job": "transplant", "slots": [[0, 1], [2, 3]]},
+        "teach_start": {"task": "harvest", "slot": [1, 2], "panel_id": "P1", "spec": "default"},
+        "slot_registry": {"panel_id": "P1"},
+        "slot_clear": {"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": "pod re-seated"},
+        "pause": {},
+    }
+    values = [
+        "all",
+        "P 1",
+        "",
+        "x" * 65,
+        "harvest",
+        "seed",
+        [1, 2],
+        [1, 2, 3],
+        [[0, 0], [0, 0]],
+        [[0, 0]],
+        [],
+        [-1, 0],
+        [True, 1],
+        [10_000, 0],
+        3,
+        None,
+        "   ",
+        "ok\nnote",
+        "n" * 201,
+        {"a": 1},
+        1.5,
+    ]
+    for name, doc in valid.items():
+        yield name, doc
+        for key in list(doc) + ["extra"]:
+            yield name, {k: v for k, v in doc.items() if k != key}
+            for value in values:
+                yield name, {**doc, key: value}
+
+
+def test_the_json_schema_accepts_exactly_what_the_daemon_accepts():
+    """The schema is generated from the definition the daemon validates with: on every
+    payload of the corpus, the schema and parse_command agree."""
+    jsonschema = pytest.importorskip("jsonschema")
+    from cvfd.bus.protocol import COMMANDS, json_schema
+
+    schema = json_schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    assert set(schema["commands"]) == set(COMMANDS)
+    checked = accepted = 0
+    for name, doc in _documents():
+        validator = jsonschema.Draft202012Validator(schema["commands"][name]["payload"])
+        try:
+            parse_command(name, json.dumps(doc).encode())
+            daemon_ok = True
+        except ProtocolError:
+            daemon_ok = False
+        assert validator.is_valid(doc) == daemon_ok, (name, doc)
+        checked += 1
+        accepted += daemon_ok
+    assert checked > 300 and 0 < accepted < checked

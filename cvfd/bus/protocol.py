@@ -81,90 +81,196 @@ def _fields(name: str, doc: dict, required: tuple[str, ...], optional: tuple[str
         raise ProtocolError("missing_field", f"{name}: missing field(s) {missing}")
 
 
-def _string(name: str, key: str, value: Any, pattern: re.Pattern) -> str:
-    if not isinstance(value, str) or not pattern.fullmatch(value):
-        raise ProtocolError(
-            "bad_value",
-            f"{name}.{key}: expected 1-64 characters of letters, digits, '.', '_' or '-', got {str(value)[:80]!r}",
-        )
-    return value
-
-
-def _choice(name: str, key: str, value: Any, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise ProtocolError("bad_value", f"{name}.{key}: expected one of {list(choices)}, got {str(value)[:80]!r}")
-    return value
-
-
-def _slot(name: str, value: Any) -> tuple[int, int]:
-    ok = (
-        isinstance(value, list)
-        and len(value) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INDEX for v in value)
-    )
-    if not ok:
-        raise ProtocolError(
-            "bad_value", f"{name}: a slot is [tube, slot], two integers 0..{MAX_INDEX - 1}, got {str(value)[:80]!r}"
-        )
-    return value[0], value[1]
-
-
 def _printable(text: str) -> str:
     """``text`` with control characters (newlines too) turned into spaces, stripped."""
     return "".join(c if c.isprintable() else " " for c in text).strip()
 
 
+# --------------------------------------------------------------------------- field types
+# Each field type checks a value (parse: the value the daemon gets, or a ProtocolError)
+# and says the same as JSON Schema (schema): one definition for both.
+
+
+@dataclass(frozen=True)
+class Identifier:
+    """A name of 1-64 ASCII letters, digits, '.', '_' or '-'."""
+
+    pattern: re.Pattern = PANEL_ID
+
+    def parse(self, where: str, value: Any) -> str:
+        if not isinstance(value, str) or not self.pattern.fullmatch(value):
+            raise ProtocolError(
+                "bad_value",
+                f"{where}: expected 1-64 characters of letters, digits, '.', '_' or '-', got {str(value)[:80]!r}",
+            )
+        return value
+
+    def schema(self) -> dict:
+        return {"type": "string", "pattern": f"^{self.pattern.pattern}$"}
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One of a few strings."""
+
+    choices: tuple[str, ...]
+
+    def parse(self, where: str, value: Any) -> str:
+        if value not in self.choices:
+            raise ProtocolError("bad_value", f"{where}: expected one of {list(self.choices)}, got {str(value)[:80]!r}")
+        return value
+
+    def schema(self) -> dict:
+        return {"enum": list(self.choices)}
+
+
+@dataclass(frozen=True)
+class Slot:
+    """``[tube, slot]``: two integers 0..MAX_INDEX - 1 (a tuple for the daemon)."""
+
+    def parse(self, where: str, value: Any) -> tuple[int, int]:
+        ok = (
+            isinstance(value, list)
+            and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < MAX_INDEX for v in value)
+        )
+        if not ok:
+            raise ProtocolError(
+                "bad_value",
+                f"{where}: a slot is [tube, slot], two integers 0..{MAX_INDEX - 1}, got {str(value)[:80]!r}",
+            )
+        return value[0], value[1]
+
+    def schema(self) -> dict:
+        index = {"type": "integer", "minimum": 0, "maximum": MAX_INDEX - 1}
+        return {"type": "array", "items": index, "minItems": 2, "maxItems": 2}
+
+
+@dataclass(frozen=True)
+class Slots:
+    """``"all"`` or a list of 1..MAX_SLOTS distinct slots."""
+
+    def parse(self, where: str, value: Any) -> Any:
+        if value == "all":
+            return "all"
+        if not isinstance(value, list) or not 0 < len(value) <= MAX_SLOTS:
+            raise ProtocolError("bad_value", f'{where}: expected "all" or a list of 1..{MAX_SLOTS} [tube, slot]')
+        parsed = [Slot().parse(f"{where}[{i}]", s) for i, s in enumerate(value)]
+        if len(set(parsed)) != len(parsed):
+            raise ProtocolError("bad_value", f"{where}: a slot is listed twice")
+        return parsed
+
+    def schema(self) -> dict:
+        listed = {"type": "array", "items": Slot().schema(), "minItems": 1, "maxItems": MAX_SLOTS, "uniqueItems": True}
+        return {"oneOf": [{"const": "all"}, listed]}
+
+
+@dataclass(frozen=True)
+class Text:
+    """Free text of 1..MAX_REASON_CHARS characters, not only blanks (control characters
+    become spaces)."""
+
+    def parse(self, where: str, value: Any) -> str:
+        if not isinstance(value, str) or not value.strip() or len(value) > MAX_REASON_CHARS:
+            raise ProtocolError("bad_value", f"{where}: expected 1-{MAX_REASON_CHARS} characters of text")
+        return _printable(value)
+
+    def schema(self) -> dict:
+        return {"type": "string", "minLength": 1, "maxLength": MAX_REASON_CHARS, "pattern": "\\S"}
+
+
+Field = Identifier | Choice | Slot | Slots | Text
+
+
+@dataclass(frozen=True)
+class Fields:
+    """A command's payload: its required and optional fields, each with its type."""
+
+    required: dict[str, Field] = field(default_factory=dict)
+    optional: dict[str, Field] = field(default_factory=dict)
+
+
+#: Every command but the e-stop (:func:`parse_estop`), with its payload: what
+#: :func:`parse_command` accepts and :func:`json_schema` describes.
+PAYLOADS: dict[str, Fields] = {
+    **{name: Fields() for name in NO_FIELDS},
+    "panel_arrival": Fields(
+        {"panel_id": Identifier(PANEL_ID), "spec": Identifier(SPEC_NAME), "job": Choice(JOBS), "slots": Slots()}
+    ),
+    # The daemon needs all four; the last three are optional here so that its refusal
+    # can say what is missing.
+    "teach_start": Fields(
+        {"task": Choice(JOBS)}, {"slot": Slot(), "panel_id": Identifier(PANEL_ID), "spec": Identifier(SPEC_NAME)}
+    ),
+    "slot_registry": Fields({"panel_id": Identifier(PANEL_ID)}),
+    "slot_clear": Fields(
+        {"panel_id": Identifier(PANEL_ID), "slot": Slot(), "state": Choice(CLEARED)}, {"note": Text()}
+    ),
+}
+
+
 def _parse_args(name: str, doc: dict) -> dict:
-    if name in NO_FIELDS:
-        _fields(name, doc, ())
-        return {}
-    if name == "panel_arrival":
-        _fields(name, doc, ("panel_id", "spec", "job", "slots"))
-        slots = doc["slots"]
-        if slots == "all":
-            parsed: Any = "all"
-        elif isinstance(slots, list) and 0 < len(slots) <= MAX_SLOTS:
-            parsed = [_slot(f"{name}.slots[{i}]", s) for i, s in enumerate(slots)]
-            if len(set(parsed)) != len(parsed):
-                raise ProtocolError("bad_value", f"{name}.slots: a slot is listed twice")
-        else:
-            raise ProtocolError("bad_value", f'{name}.slots: expected "all" or a list of 1..{MAX_SLOTS} [tube, slot]')
-        return {
-            "panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
-            "spec": _string(name, "spec", doc["spec"], SPEC_NAME),
-            "job": _choice(name, "job", doc["job"], JOBS),
-            "slots": parsed,
-        }
-    if name == "teach_start":
-        _fields(name, doc, ("task",), ("slot", "panel_id", "spec"))
-        args: dict[str, Any] = {"task": _choice(name, "task", doc["task"], JOBS)}
-        if "slot" in doc:
-            args["slot"] = _slot(f"{name}.slot", doc["slot"])
-        if "panel_id" in doc:
-            args["panel_id"] = _string(name, "panel_id", doc["panel_id"], PANEL_ID)
-        if "spec" in doc:
-            args["spec"] = _string(name, "spec", doc["spec"], SPEC_NAME)
-        return args
-    if name == "slot_registry":
-        _fields(name, doc, ("panel_id",))
-        return {"panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID)}
-    if name == "slot_clear":
-        _fields(name, doc, ("panel_id", "slot", "state"), ("note",))
-        args = {
-            "panel_id": _string(name, "panel_id", doc["panel_id"], PANEL_ID),
-            "slot": _slot(f"{name}.slot", doc["slot"]),
-            "state": _choice(name, "state", doc["state"], CLEARED),
-        }
-        if "note" in doc:
-            note = doc["note"]
-            if not isinstance(note, str) or not note.strip() or len(note) > MAX_REASON_CHARS:
-                raise ProtocolError("bad_value", f"{name}.note: expected 1-{MAX_REASON_CHARS} characters of text")
-            args["note"] = _printable(note)
-        return args
-    raise ProtocolError("unknown_command", f"unknown command {name[:64]!r}; known: {sorted(COMMANDS)}")
+    if name not in PAYLOADS:
+        raise ProtocolError("unknown_command", f"unknown command {name[:64]!r}; known: {sorted(COMMANDS)}")
+    spec = PAYLOADS[name]
+    _fields(name, doc, tuple(spec.required), tuple(spec.optional))
+    every = {**spec.required, **spec.optional}
+    return {key: every[key].parse(f"{name}.{key}", doc[key]) for key in every if key in doc}
 
 
-COMMANDS = frozenset(NO_FIELDS) | {ESTOP, "panel_arrival", "teach_start", "slot_registry", "slot_clear"}
+COMMANDS = frozenset(PAYLOADS) | {ESTOP}
+#: The codes of :class:`ProtocolError` (the ``code`` of an error reply to a bad payload).
+ERROR_CODES = ("too_large", "not_json", "not_object", "unknown_command", "unknown_field", "missing_field", "bad_value")
+
+
+def json_schema() -> dict:
+    """The protocol as JSON Schema (draft 2020-12): each command's payload, generated from
+    :data:`PAYLOADS` (the definition :func:`parse_command` validates with), the e-stop's
+    (anything: never refused), and the two reply forms. A payload the schema accepts is
+    one :func:`parse_command` accepts, and the other way round (tested)."""
+
+    def payload(spec: Fields) -> dict:
+        props = {key: f.schema() for key, f in {**spec.required, **spec.optional}.items()}
+        return {"type": "object", "properties": props, "required": list(spec.required), "additionalProperties": False}
+
+    commands = {name: {"payload": payload(spec)} for name, spec in sorted(PAYLOADS.items())}
+    commands[ESTOP] = {
+        "payload": {
+            "description": "anything: the e-stop is never refused; a reason (string) is kept, "
+            "what else was wrong comes back as payload_problem",
+            "type": "object",
+            "properties": {"reason": {"type": "string"}},
+        }
+    }
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "cvfd workstation bus protocol",
+        "description": f"Queries on <prefix>/cmd/<name>, a UTF-8 JSON object as payload (at most {MAX_PAYLOAD_BYTES} "
+        "bytes; empty = {}); one reply each, ok or error.",
+        "commands": commands,
+        "replies": {
+            "ok": {"type": "object", "properties": {"ok": {"const": True}}, "required": ["ok"]},
+            "error": {
+                "type": "object",
+                "properties": {
+                    "ok": {"const": False},
+                    "error": {
+                        "type": "object",
+                        "properties": {
+                            "code": {
+                                "type": "string",
+                                "description": f"one of {list(ERROR_CODES)} for a bad payload, else the daemon's "
+                                "error type (StateError, DataError, ...)",
+                            },
+                            "message": {"type": "string"},
+                        },
+                        "required": ["code", "message"],
+                    },
+                },
+                "required": ["ok", "error"],
+            },
+        },
+    }
 
 
 def _bounded(convert: Callable[[str], Any]) -> Callable[[str], Any]:

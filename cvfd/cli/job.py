@@ -10,6 +10,7 @@ What a conveyor's PLC gateway or an integrator sends, without writing a Zenoh cl
     cvfd job clear --panel P1 --slot 1,2 --state empty [--note TEXT]
     cvfd job teach-start --task transplant --panel P1 --spec default --slot 1,2
     cvfd job events [--follow] [--count N]   (JSON lines)
+    cvfd job schema [-o FILE]                 (the protocol as JSON Schema; no daemon needed)
 
 Every command takes ``--connect ENDPOINT`` (default: the configuration's), ``--prefix``
 (the workstation's key prefix, default the configuration's), ``--timeout`` (s) and
@@ -25,6 +26,7 @@ import json
 import queue
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 from cvfd.bus.protocol import CLEARED, JOBS
@@ -101,6 +103,8 @@ def cmd_job(args: argparse.Namespace) -> int:
 
     if args.job_command == "events":
         return _events(args)
+    if args.job_command == "schema":
+        return _schema(args)
     name, payload = _payload(args)
     try:
         with bus_client(args) as client:
@@ -116,6 +120,20 @@ def cmd_job(args: argparse.Namespace) -> int:
         return EXIT_REFUSED
     if not args.json:
         print(_summary(name, reply))
+    return EXIT_OK
+
+
+def _schema(args: argparse.Namespace) -> int:
+    """The protocol's JSON Schema (:func:`cvfd.bus.protocol.json_schema`) on stdout or
+    into ``--output``."""
+    from cvfd.bus.protocol import json_schema
+
+    text = json.dumps(json_schema(), indent=2) + "\n"
+    if args.output is None:
+        sys.stdout.write(text)
+    else:
+        args.output.write_text(text)
+        print(f"wrote {args.output}")
     return EXIT_OK
 
 
@@ -188,4 +206,6 @@ def add_job_command(sub: argparse._SubParsersAction) -> None:
     ev = jsub.add_parser("events", parents=[common], help="the workstation's events as JSON lines")
     ev.add_argument("--follow", action="store_true", help="until interrupted (else --timeout seconds)")
     ev.add_argument("--count", type=int, default=None, help="stop after N events")
+    sc = jsub.add_parser("schema", help="the protocol as JSON Schema (docs/protocol.schema.json)")
+    sc.add_argument("-o", "--output", type=Path, default=None, help="write it to this file")
     j.set_defaults(func=cmd_job)

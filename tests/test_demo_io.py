@@ -191,6 +191,32 @@ def test_plain_mcap_reader_sees_foxglove_channels(tmp_path, joint_demo):
     assert json.loads(header["metadata_json"]) == joint_demo.metadata
 
 
+def test_a_taught_recording_is_on_the_wall_clock_of_its_teaching(tmp_path, joint_demo):
+    """recorded_at_unix_s puts the file's timeline at the hour of the teaching (Foxglove
+    shows it there, not at 1970); the sample times read back exactly, with or without
+    the exact-seconds field."""
+    from dataclasses import replace
+
+    taught_at = 1_766_592_000.25  # 2025-12-24 16:00:00.25 UTC
+    demo = replace(joint_demo, metadata={**joint_demo.metadata, "recorded_at_unix_s": taught_at})
+    path = write_demonstration(demo, tmp_path / "taught.mcap")
+    _, messages, _ = raw_records(path)
+    poses = [(t_ns, json.loads(data)) for topic, t_ns, data in messages if topic == "/cvfd/tcp_pose"]
+    start_ns = round(taught_at * 1e9)
+    assert poses[0][0] == start_ns + round(demo.t[0] * 1e9)
+    assert poses[0][1]["timestamp"]["sec"] == (start_ns + round(demo.t[0] * 1e9)) // 10**9
+    back = read_demonstration(path)
+    assert_same_demo(back, demo)
+    assert back.metadata["recorded_at_unix_s"] == taught_at
+    # a reader of the log times alone (no t_s) gets the same sample times to the nanosecond
+    k = len(demo.t) // 2
+    assert (poses[k][0] - start_ns) / 1e9 == pytest.approx(demo.t[k], abs=1e-9)
+    bad = replace(joint_demo, metadata={"recorded_at_unix_s": "yesterday"})
+    with pytest.raises(DemonstrationError, match="recorded_at_unix_s"):
+        write_demonstration(bad, tmp_path / "bad.mcap")
+    assert not (tmp_path / "bad.mcap").exists()
+
+
 def test_pose_only_file_has_no_joint_or_gripper_channel(tmp_path, pose_demo):
     channels, _, _ = raw_records(write_demonstration(pose_demo, tmp_path / "p.mcap"))
     assert set(channels) == {"/cvfd/tcp_pose", "/tf", "/cvfd/task_instance"}

@@ -51,6 +51,10 @@ def test_teach_saves_and_activates_the_demonstration(taught):
     assert saved["task"] == "transplant" and saved["slot"] == list(TEACH_SLOT) and saved["pod_cell"] == 0
     assert saved["segments"] >= 3 and saved["duration_s"] > 5.0
     assert os.path.isfile(saved["path"])
+    # on the wall clock of its teaching: the file's timeline is today, not 1970
+    from cvfd.skill.demo_io import read_demonstration
+
+    assert abs(read_demonstration(saved["path"]).metadata["recorded_at_unix_s"] - time.time()) < 3600.0
     assert taught["active"].id == saved["demonstration_id"]
     # the farmer's own task is a task on that slot like any other; the pod is taken from the tray
     assert [(t.status, t.outcome_reason) for t in taught["tasks"]] == [("succeeded", "taught by the farmer")]

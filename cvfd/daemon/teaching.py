@@ -144,6 +144,7 @@ def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill
         objects = {"slot": T_slot, "tray": cell.T_base_collection_tray}
     teach.phase = "guiding"
     host.publish_status()
+    guided_at = time.time()  # the wall clock of the recording's t = 0 (its timeline in Foxglove)
     robot.start_guiding()
     if host.teacher is not None:
         host.teacher(teach.kind, teach.slot_id, pod_cell)
@@ -163,7 +164,12 @@ def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill
         host.model,
         TaskInstance(objects),
         TaskKind(teach.kind),
-        metadata={"source": "teach mode", "panel_id": teach.panel_id, "slot": list(teach.slot_id)},
+        metadata={
+            "source": "teach mode",
+            "recorded_at_unix_s": guided_at,
+            "panel_id": teach.panel_id,
+            "slot": list(teach.slot_id),
+        },
     )
     skill = learn_skill(demo, host.settings.skill)  # refuses a demonstration it cannot use
     folder = host.data_dir / "demonstrations"

@@ -17,7 +17,8 @@ and a metadata record ``cvfd.demonstration`` (string values): ``format_version``
 ``kind``, ``tcp_frame``, ``n_samples``, ``metadata_json``.
 
 Time: sample time ``t`` (float s) becomes the message log time in integer nanoseconds
-(MCAP times are unsigned, so ``t`` must be >= 0). The pose messages also carry the exact
+(MCAP times are unsigned, so ``t`` must be >= 0), counted from the wall clock of the
+recording when its metadata says it (``recorded_at_unix_s``, Unix s; teach mode does). The pose messages also carry the exact
 float seconds in an extra field ``t_s`` (Foxglove ignores fields it does not know), so
 reading a file back reproduces ``t`` bit for bit; files without it fall back to the
 nanosecond timestamp.
@@ -114,9 +115,21 @@ def _encode_metadata(metadata: dict[str, Any]) -> str:
         ) from e
 
 
+def recording_start_ns(metadata: dict[str, Any]) -> int:
+    """The wall clock (Unix ns) of sample time 0: ``metadata["recorded_at_unix_s"]`` where
+    the recording says when it was made (teach mode does), else 0 (a file imported from
+    CSV keeps its own time base)."""
+    start = metadata.get("recorded_at_unix_s", 0.0)
+    if isinstance(start, bool) or not isinstance(start, (int, float)) or not 0.0 <= start < 1e11:
+        raise DemonstrationError(f"metadata recorded_at_unix_s must be Unix seconds, got {start!r}")
+    return seconds_to_ns(float(start))
+
+
 def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """(topic, log time ns, message) of a demonstration, in time order."""
-    t_ns = [seconds_to_ns(t) for t in demo.t]
+    """(topic, log time ns, message) of a demonstration, in time order: the log times on
+    the wall clock of the recording (a timeline Foxglove shows at the hour it was taught)."""
+    start_ns = recording_start_ns(demo.metadata)
+    t_ns = [start_ns + seconds_to_ns(t) for t in demo.t]
     yield (
         TOPIC_TASK_INSTANCE,
         t_ns[0],
@@ -171,6 +184,7 @@ def _checked_for_writing(demo: Demonstration) -> Demonstration:
             f"the first timestamp is {demo.t[0]:.6f} s; MCAP times cannot be negative: "
             "shift t so that it starts at 0 or later"
         )
+    recording_start_ns(demo.metadata)
     return demo
 
 
@@ -426,13 +440,14 @@ def _check_n_samples(path: Path, header: dict[str, str], n: int) -> None:
         )
 
 
-def _samples(path: Path, raw: _RawFile) -> tuple[np.ndarray, list[int], list[pin.SE3]]:
-    """Sample times (s), log times (ns) and TCP poses from ``/cvfd/tcp_pose``."""
+def _samples(path: Path, raw: _RawFile, start_ns: int) -> tuple[np.ndarray, list[int], list[pin.SE3]]:
+    """Sample times (s), log times (ns) and TCP poses from ``/cvfd/tcp_pose``; ``start_ns``:
+    the log time of sample time 0 (:func:`recording_start_ns`)."""
     t, t_ns, poses = [], [], []
     for k, (log_ns, msg) in enumerate(_channel(path, raw, TOPIC_TCP_POSE)):
         where = f"{TOPIC_TCP_POSE} message {k}"
         poses.append(_pose_from_json(path, where, _field(path, where, msg, "pose"), "position", "orientation"))
-        t.append(_number(path, where, msg["t_s"]) if "t_s" in msg else log_ns / NS_PER_S)
+        t.append(_number(path, where, msg["t_s"]) if "t_s" in msg else (log_ns - start_ns) / NS_PER_S)
         t_ns.append(log_ns)
     return np.array(t, dtype=float), t_ns, poses
 
@@ -518,13 +533,17 @@ def read_demonstration(path: str | os.PathLike) -> Demonstration:
     raw = _read_raw(path)
     _require_topics(path, raw)
     header = _header(path, raw)
-    t, t_ns, poses = _samples(path, raw)
+    metadata = _user_metadata(path, header)
+    try:
+        start_ns = recording_start_ns(metadata)
+    except DemonstrationError as e:
+        raise DemonstrationError(f"{path}: {e}") from e
+    t, t_ns, poses = _samples(path, raw, start_ns)
     _check_n_samples(path, header, len(t))
     q = _joints(path, raw, t_ns)
     width = _gripper(path, raw, t_ns)
     task = _task(path, raw)
     kind = _kind(path, header)
-    metadata = _user_metadata(path, header)
     try:
         return Demonstration(
             t=t, T_base_tcp=tuple(poses), task=task, kind=kind, q=q, gripper_width=width, metadata=metadata

@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 
-from cvfd.cli.args import bus_client, parse_slot, setup_logging
+from cvfd.cli.args import bus_client, load_args_config, parse_slot, setup_logging
 from cvfd.errors import DataError
 
 log = logging.getLogger("cvfd")
@@ -22,11 +22,10 @@ log = logging.getLogger("cvfd")
 
 def cmd_run(args) -> int:
     """The daemon, in the foreground, until SIGTERM / SIGINT."""
-    from cvfd.config import load_config
     from cvfd.wiring.workstation import build_workstation
 
     fmt = setup_logging(args.verbose)
-    cfg = load_config(args.config)
+    cfg = load_args_config(args)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -90,10 +89,9 @@ def cmd_teach(args) -> int:
 
 
 def _store(args):
-    from cvfd.config import load_config
     from cvfd.daemon.store import Store
 
-    return Store(load_config(args.config).daemon.store_path)
+    return Store(load_args_config(args).daemon.store_path)
 
 
 def demonstration_path(args, demonstration_id: int) -> str:
@@ -122,15 +120,13 @@ def cmd_demo_show(args) -> int:
     from cvfd.skill.demo_io import read_demonstration
     from cvfd.skill.skill import learn_skill
 
-    from cvfd.config import load_config
-
     with _store(args) as store:
         record = next((r for r in store.demonstrations() if r.id == args.id), None)
         tasks = [t for t in store.tasks() if t.demonstration_id == args.id]
     if record is None:
         raise DataError(f"no demonstration {args.id} in the store (cvfd demo list shows them)")
     demo = read_demonstration(record.path)
-    skill = learn_skill(demo, load_config(args.config).skill)
+    skill = learn_skill(demo, load_args_config(args).skill)
     ok = sum(t.status == "succeeded" for t in tasks)
     print(f"demonstration {record.id}: {record.kind}{' (active)' if record.active else ''}, {record.path}")
     print(
@@ -185,12 +181,11 @@ def cmd_panel_check(args) -> int:
     """The reachability map of a panel spec with the active (or the named) demonstrations."""
     import json
 
-    from cvfd.config import load_config
     from cvfd.daemon.store import TASK_KINDS
     from cvfd.daemon.task_planning import TaughtSkill, reachability_map, render_map, taught_skill
     from cvfd.skill.demo_io import read_demonstration
 
-    cfg = load_config(args.config)
+    cfg = load_args_config(args)
     spec = _panel_spec(cfg, args.spec)
     with _store(args) as store:
         records = store.demonstrations()

@@ -53,15 +53,7 @@ def check_speed(ctx: Context) -> list[Check]:
         return []
     planned, ceiling = ctx.config.time_scaling.speed_factor, ctx.config.hal.franka.max_speed_factor
     found = f"motions planned at {planned:g} of the Panda's limits, the driver's ceiling {ceiling:g}"
-    if planned > ceiling:
-        return [
-            Check(
-                "speed",
-                "fail",
-                found + ": every trajectory would be refused",
-                "[time_scaling] speed_factor at or below [hal.franka] max_speed_factor",
-            )
-        ]
+    # A speed above the cap never gets here: load_config refuses it (check_config says why).
     return [Check("speed", "ok", found)]
 
 

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cvfd.bus.protocol import CLEARED, JOBS
+from cvfd.bus.protocol import CLEARED, JOBS, NO_FIELDS
 from cvfd.cli.args import EXIT_ERROR, bus_client, parse_slot
 
 EXIT_OK = 0
@@ -38,18 +38,8 @@ EXIT_REFUSED = EXIT_ERROR
 #: No daemon answered within ``--timeout``.
 EXIT_NO_ANSWER = 4
 
-#: The commands without fields: CLI name -> protocol name.
-PLAIN = {
-    "pause": "pause",
-    "resume": "resume",
-    "abort": "abort",
-    "reset": "reset",
-    "recover": "recover",
-    "tray-refilled": "tray_refilled",
-    "teach-stop": "teach_stop",
-    "status": "status",
-    "health": "health",
-}
+#: The commands without fields: CLI name (dashes) -> protocol name (underscores).
+PLAIN = {name.replace("_", "-"): name for name in NO_FIELDS}
 
 
 def _payload(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:

@@ -229,8 +229,8 @@ class WorkstationCommands:
                 "workstation, and cvfd records that slot"
             )
         spec = self.spec(args["spec"])
-        tube, slot = args["slot"]  # two integers: the protocol checked them
-        sid: SlotId = (int(tube), int(slot))
+        tube, slot = args["slot"]  # a pair the protocol checked (a list from an in-process caller)
+        sid: SlotId = (tube, slot)
         with self._store_lock:
             record = self.store.slot(args["panel_id"], sid) if self.store.panel(args["panel_id"]) else None
         check_teach_start(kind, args["panel_id"], spec, sid, record)

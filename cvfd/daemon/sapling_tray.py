@@ -49,12 +49,14 @@ class SaplingTray:
             store.set_value(TRAY_TAKEN, sorted(taken | {int(cell)}))
 
     def take_next(self) -> int | None:
-        """Take the first pod left (None when the tray is empty)."""
-        with self._locked_store():  # one booking: no other thread takes the same cell in between
-            left = self.cells_left()
+        """Take the first pod left (None when the tray is empty), in one booking: no
+        other thread takes the same cell in between."""
+        with self._locked_store() as store:
+            taken = self._taken(store)
+            left = [c for c in range(self.n_cells) if c not in taken]
             if not left:
                 return None
-            self.take(left[0])
+            store.set_value(TRAY_TAKEN, sorted(taken | {left[0]}))
         return left[0]
 
     def refill(self) -> None:

@@ -68,11 +68,6 @@ class StreamViolation:
         return abs(self.value) / abs(self.limit)
 
 
-def padded(q: np.ndarray) -> np.ndarray:
-    """The commands ``q`` (K, n) with the robot at rest before and after: (K + 2 P, n)."""
-    return np.concatenate([np.repeat(q[:1], REST_PADDING, axis=0), q, np.repeat(q[-1:], REST_PADDING, axis=0)])
-
-
 def padded_differences(q: np.ndarray, rate_hz: float | None) -> list[np.ndarray]:
     """Velocity, acceleration, jerk of the commands ``q`` (K, n) with the robot at rest
     before and after, each joint-major (n, K + 2 P - 1 - i) for i = 0, 1, 2 (reductions

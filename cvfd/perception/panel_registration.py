@@ -414,13 +414,17 @@ def register_panel(
 
     mouths = np.array([T.translation for T in spec.nominal_slot_poses().values()])  # (S, 3) base frame
 
-    def far(T: np.ndarray) -> bool:
+    def mouths_at(T: np.ndarray) -> np.ndarray:
         # T maps the scene onto the nominal model: its inverse is the panel's motion.
+        m = pin.SE3(T).inverse()
+        return mouths @ m.rotation.T + m.translation
+
+    best_mouths = mouths_at(T_best)
+
+    def far(T: np.ndarray) -> bool:
         # Far: the two registrations put some slot's mouth further apart than the slot
         # fit can be trusted to find it from (a tube off, or a turn of a wide panel).
-        a, b = pin.SE3(T).inverse(), pin.SE3(T_best).inverse()
-        apart = (mouths @ a.rotation.T + a.translation) - (mouths @ b.rotation.T + b.translation)
-        return bool(np.max(np.linalg.norm(apart, axis=1)) > AMBIGUOUS_MOUTH_DISTANCE_M)
+        return bool(np.max(np.linalg.norm(mouths_at(T) - best_mouths, axis=1)) > AMBIGUOUS_MOUTH_DISTANCE_M)
 
     runner_up = max((fit for fit, T in results[1:] if far(T)), default=0.0)
     reg = PanelRegistration(

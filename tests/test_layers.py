@@ -18,6 +18,8 @@ SIM = REPO / "sim_backend"
 LAYERS = [
     "__main__",
     "cli",
+    "web",
+    "watch",
     "bench",
     "wiring",
     "config",

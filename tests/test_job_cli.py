@@ -15,7 +15,7 @@ from workstation_fixtures import PANEL, SPEC, free_port
 
 @pytest.fixture
 def cell(make_cell):
-    c = make_cell(bus=True, prefix="cvf/test/jobcli")
+    c = make_cell(bus=True, prefix="cvf/test/jobcli", save_captures=True)
     c.client()  # the bus is up
     return c
 
@@ -107,3 +107,33 @@ def test_the_shipped_schema_is_the_one_the_daemon_validates_with(capsys):
     printed = json.loads(capsys.readouterr().out)
     shipped = json.loads((Path(__file__).resolve().parents[1] / "docs" / "protocol.schema.json").read_text())
     assert printed == shipped == json_schema(), "docs/protocol.schema.json is stale: run cvfd job schema -o it"
+
+
+def test_history_evidence_and_demonstrations_from_the_shell(cell, capsys, tmp_path):
+    """After a transplant: the task in the history with its timings, its pictures (the
+    fit, the look after) written as JPEG files; the demonstrations listed and one
+    activated; an unknown id refused."""
+    import cv2
+
+    rc, out, _ = _job(cell, capsys, "demonstrations", "--json")
+    demos = json.loads(out)["demonstrations"]
+    assert rc == EXIT_OK and demos and any(d["active"] for d in demos)
+    rc, out, _ = _job(cell, capsys, "activate", str(demos[0]["demonstration_id"]), "--json")
+    assert rc == EXIT_OK and json.loads(out)["active_ids"][0] == demos[0]["demonstration_id"]
+    rc, _, err = _job(cell, capsys, "activate", "99999")
+    assert rc == EXIT_REFUSED and "unknown demonstration 99999" in err
+    assert (
+        _job(cell, capsys, "arrive", "--panel", PANEL, "--spec", SPEC, "--job", "transplant", "--slots", "1,1")[0] == 0
+    )
+    cell.wait_state("idle", timeout_s=90.0)
+    rc, out, _ = _job(cell, capsys, "tasks", "--panel", PANEL, "--json")
+    (task,) = json.loads(out)["tasks"]
+    assert rc == EXIT_OK and task["slot"] == [1, 1] and task["metrics"]["cycle_s"] > 0 and task["evidence"] >= 2
+    assert _job(cell, capsys, "tasks")[1].startswith("1 task(s), newest first")
+    rc, out, _ = _job(cell, capsys, "evidence", str(task["task_id"]), "-o", str(tmp_path))
+    roles = [line.split(":")[0] for line in out.splitlines()]
+    assert rc == EXIT_OK and roles[0] == "fit" and "after" in roles, out
+    pictures = sorted(tmp_path.glob("*.jpg"))
+    assert len(pictures) == len(roles) and all(cv2.imread(str(p)).shape[1] <= 640 for p in pictures)
+    rc, _, err = _job(cell, capsys, "evidence", "424242")
+    assert rc == EXIT_REFUSED and "unknown task 424242" in err

@@ -164,8 +164,18 @@ def _documents():
         "slot_registry": {"panel_id": "P1"},
         "slot_clear": {"panel_id": "P1", "slot": [1, 2], "state": "empty", "note": "pod re-seated"},
         "pause": {},
+        "demonstration_activate": {"demonstration_id": 3, "alongside": True},
+        "tasks": {"panel_id": "P1", "limit": 10},
+        "task_evidence": {"task_id": 7},
     }
     values = [
+        0,
+        7,
+        500,
+        501,
+        2**53,
+        True,
+        False,
         "all",
         "P 1",
         "",

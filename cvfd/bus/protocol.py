@@ -24,6 +24,10 @@ Commands (payload fields; all others refused):
 | ``teach_start`` | ``task`` ("transplant" or "harvest"), ``slot`` ``[tube, slot]``, ``panel_id``, ``spec`` (the daemon needs all four; the parser takes the last three as optional so that the daemon's refusal can say what is missing) |
 | ``slot_registry`` | ``panel_id`` |
 | ``slot_clear`` | ``panel_id``, ``slot`` ``[tube, slot]``, ``state`` ("empty", "planted" or "harvested": what the farmer found and left), ``note`` (optional str, at most 200 characters) |
+| ``demonstrations`` | none |
+| ``demonstration_activate`` | ``demonstration_id`` (int), ``alongside`` (optional bool: one more active one, not instead) |
+| ``tasks`` | ``panel_id`` (optional), ``limit`` (optional int 1..500, default 50) |
+| ``task_evidence`` | ``task_id`` (int) |
 """
 
 from __future__ import annotations
@@ -51,7 +55,22 @@ CLEARED = ("empty", "planted", "harvested")
 ESTOP = "estop"
 #: Longest e-stop reason kept (characters); the rest is cut.
 MAX_REASON_CHARS = 200
-NO_FIELDS = ("pause", "resume", "abort", "reset", "recover", "tray_refilled", "teach_stop", "status", "health")
+NO_FIELDS = (
+    "pause",
+    "resume",
+    "abort",
+    "reset",
+    "recover",
+    "tray_refilled",
+    "teach_stop",
+    "status",
+    "health",
+    "demonstrations",
+)
+#: Largest record id accepted (a task's, a demonstration's): JSON's exact integers.
+MAX_RECORD_ID = 2**53 - 1
+#: Most tasks one ``tasks`` reply lists.
+MAX_TASKS_LISTED = 500
 
 
 class ProtocolError(CvfdError):
@@ -179,7 +198,39 @@ class Text:
         return {"type": "string", "minLength": 1, "maxLength": MAX_REASON_CHARS, "pattern": "\\S"}
 
 
-Field = Identifier | Choice | Slot | Slots | Text
+@dataclass(frozen=True)
+class Count:
+    """An integer in ``[low, high]`` (not a bool, not a float)."""
+
+    low: int
+    high: int
+
+    def parse(self, where: str, value: Any) -> int:
+        if isinstance(value, bool) or not isinstance(value, int) or not self.low <= value <= self.high:
+            raise ProtocolError(
+                "bad_value", f"{where}: expected an integer {self.low}..{self.high}, got {str(value)[:80]!r}"
+            )
+        return value
+
+    def schema(self) -> dict:
+        return {"type": "integer", "minimum": self.low, "maximum": self.high}
+
+
+@dataclass(frozen=True)
+class Flag:
+    """``true`` or ``false``."""
+
+    def parse(self, where: str, value: Any) -> bool:
+        if not isinstance(value, bool):
+            raise ProtocolError("bad_value", f"{where}: expected true or false, got {str(value)[:80]!r}")
+        return value
+
+    def schema(self) -> dict:
+        return {"type": "boolean"}
+
+
+Field = Identifier | Choice | Slot | Slots | Text | Count | Flag
+RECORD_ID = Count(1, MAX_RECORD_ID)
 
 
 @dataclass(frozen=True)
@@ -206,6 +257,9 @@ PAYLOADS: dict[str, Fields] = {
     "slot_clear": Fields(
         {"panel_id": Identifier(PANEL_ID), "slot": Slot(), "state": Choice(CLEARED)}, {"note": Text()}
     ),
+    "demonstration_activate": Fields({"demonstration_id": RECORD_ID}, {"alongside": Flag()}),
+    "tasks": Fields(optional={"panel_id": Identifier(PANEL_ID), "limit": Count(1, MAX_TASKS_LISTED)}),
+    "task_evidence": Fields({"task_id": RECORD_ID}),
 }
 
 

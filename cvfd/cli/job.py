@@ -9,6 +9,9 @@ What a conveyor's PLC gateway or an integrator sends, without writing a Zenoh cl
     cvfd job slots P1
     cvfd job clear --panel P1 --slot 1,2 --state empty [--note TEXT]
     cvfd job teach-start --task transplant --panel P1 --spec default --slot 1,2
+    cvfd job demonstrations | activate ID [--alongside]
+    cvfd job tasks [--panel P1] [--limit N]
+    cvfd job evidence TASK_ID [-o FOLDER]     (the task's pictures, as JPEG files)
     cvfd job events [--follow] [--count N]   (JSON lines)
     cvfd job schema [-o FILE]                 (the protocol as JSON Schema; no daemon needed)
 
@@ -58,6 +61,14 @@ def _payload(args: argparse.Namespace) -> tuple[str, dict[str, Any]]:
     if what == "clear":
         doc = {"panel_id": args.panel, "slot": list(parse_slot(args.slot)), "state": args.state}
         return "slot_clear", doc if args.note is None else {**doc, "note": args.note}
+    if what == "activate":
+        doc = {"demonstration_id": args.demonstration_id}
+        return "demonstration_activate", {**doc, "alongside": True} if args.alongside else doc
+    if what == "tasks":
+        doc = {"limit": args.limit}
+        return "tasks", doc if args.panel is None else {**doc, "panel_id": args.panel}
+    if what == "evidence":
+        return "task_evidence", {"task_id": args.task_id}
     assert what == "teach-start", what
     return "teach_start", {
         "task": args.task,
@@ -81,6 +92,20 @@ def _summary(name: str, reply: dict) -> str:
     if name == "slot_registry":
         rows = [f"  {r['slot'][0]},{r['slot'][1]:<4} {r['state']}" for r in reply["slots"]]
         return "\n".join([f"panel {reply['panel_id']} ({reply['spec']}): {len(rows)} slot(s)", *rows])
+    if name == "demonstrations":
+        rows = [
+            f"  {d['demonstration_id']:>4} {d['kind']:<10} {'active' if d['active'] else '      '} "
+            f"{time.strftime('%Y-%m-%d %H:%M', time.localtime(d['created_at']))} {d['file']}"
+            for d in reply["demonstrations"]
+        ]
+        return "\n".join([f"{len(rows)} demonstration(s)", *rows])
+    if name == "tasks":
+        rows = [
+            f"  {r['task_id']:>6} {r['panel_id']} {r['slot'][0]},{r['slot'][1]:<3} {r['kind']:<10} {r['status']:<9} "
+            f"{r['verdict'] or '-':<14} {r['metrics'].get('cycle_s', float('nan')):5.1f} s"
+            for r in reply["tasks"]
+        ]
+        return "\n".join([f"{len(rows)} task(s), newest first", *rows])
     shown = {k: v for k, v in reply.items() if k != "ok"}
     state, note = shown.pop("state", None), shown.pop("note", None)
     parts = [p for p in (state, note) if p] + [f"{k} {json.dumps(v)}" for k, v in shown.items()]
@@ -108,8 +133,28 @@ def cmd_job(args: argparse.Namespace) -> int:
         error = reply.get("error", {})
         print(f"cvfd job: {name} refused ({error.get('code')}): {error.get('message')}", file=sys.stderr)
         return EXIT_REFUSED
+    if name == "task_evidence":
+        return _write_evidence(args, reply)
     if not args.json:
         print(_summary(name, reply))
+    return EXIT_OK
+
+
+def _write_evidence(args: argparse.Namespace, reply: dict) -> int:
+    """The pictures of a ``task_evidence`` reply as files in ``--output`` (default .)."""
+    import base64
+
+    folder = args.output or Path(".")
+    folder.mkdir(parents=True, exist_ok=True)
+    for image in reply["images"]:
+        path = folder / Path(image["file"]).name
+        path.write_bytes(base64.b64decode(image["data_base64"]))
+        if not args.json:
+            print(f"{image['role']}: {path}")
+    if not args.json and not reply["images"]:
+        print(f"task {reply['task_id']} has no evidence pictures")
+    for name in reply["missing"]:
+        print(f"cvfd job: {name}: gone from the daemon's disk", file=sys.stderr)
     return EXIT_OK
 
 
@@ -193,6 +238,15 @@ def add_job_command(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--panel", required=True)
     t.add_argument("--spec", required=True)
     t.add_argument("--slot", required=True, metavar="TUBE,SLOT")
+    act = jsub.add_parser("activate", parents=[common], help="make a registered demonstration the active one")
+    act.add_argument("demonstration_id", type=int, metavar="ID")
+    act.add_argument("--alongside", action="store_true", help="one more active demonstration, not instead")
+    ts = jsub.add_parser("tasks", parents=[common], help="the task history, the newest first")
+    ts.add_argument("--panel", default=None)
+    ts.add_argument("--limit", type=int, default=20)
+    evi = jsub.add_parser("evidence", parents=[common], help="a task's pictures (the fit, the look after)")
+    evi.add_argument("task_id", type=int, metavar="TASK_ID")
+    evi.add_argument("-o", "--output", type=Path, default=None, help="folder for the JPEG files (default .)")
     ev = jsub.add_parser("events", parents=[common], help="the workstation's events as JSON lines")
     ev.add_argument("--follow", action="store_true", help="until interrupted (else --timeout seconds)")
     ev.add_argument("--count", type=int, default=None, help="stop after N events")

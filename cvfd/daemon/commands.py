@@ -19,6 +19,7 @@ import numpy as np
 
 from cvfd.bus.protocol import Command
 from cvfd.cell.panel import PanelSpec, SlotId
+from cvfd.daemon import queries
 from cvfd.daemon.machine import StateError, WorkstationMachine
 from cvfd.daemon.sapling_tray import SaplingTray
 from cvfd.daemon.settings import CvfdConfig
@@ -36,6 +37,9 @@ if TYPE_CHECKING:
     from cvfd.daemon.job_runner import JobRunner
 
 log = logging.getLogger("cvfd.daemon.workstation")
+
+#: Tasks a ``tasks`` command lists when it names no ``limit``.
+DEFAULT_TASKS_LISTED = 50
 
 
 class WorkstationCommands:
@@ -138,6 +142,15 @@ class WorkstationCommands:
             return {
                 "note": "teach session stopping: the demonstration is saved and activated (event demonstration_saved)"
             }
+        if name in ("demonstrations", "tasks", "task_evidence"):
+            with self._store_lock:
+                if name == "demonstrations":
+                    return queries.demonstrations(self.store)
+                if name == "tasks":
+                    return queries.tasks(self.store, args.get("limit", DEFAULT_TASKS_LISTED), args.get("panel_id"))
+                return queries.task_evidence(self.store, args["task_id"])
+        if name == "demonstration_activate":
+            return self._activate(args["demonstration_id"], args.get("alongside", False))
         raise DataError(f"command {name!r} is not handled by this daemon")
 
     def _taught(self, kind: str) -> tuple[TaughtSkill, ...]:
@@ -153,6 +166,23 @@ class WorkstationCommands:
             if record.id not in self._skills:
                 self._skills[record.id] = taught_skill(record.id, read_demonstration(record.path), self.settings.skill)
         return tuple(self._skills[r.id] for r in records)
+
+    def _activate(self, demonstration_id: int, alongside: bool) -> dict:
+        """Make a registered demonstration the active one of its kind (or one more, with
+        ``alongside``); between panels only, so that a job plans with what it started with."""
+        if self.machine.state != "idle":
+            raise StateError(
+                f"activate a demonstration while idle, between panels; the workstation is {self.machine.state!r}",
+                self.machine.state,
+                "demonstration_activate",
+            )
+        with self._store_lock:
+            self.store.activate_demonstration(demonstration_id, alongside=alongside)  # StoreError if unknown
+            record = next(r for r in self.store.demonstrations() if r.id == demonstration_id)
+            active = [r.id for r in self.store.active_demonstrations(record.kind)]
+        event = {"event": "demonstration_activated", "demonstration_id": demonstration_id, "kind": record.kind}
+        self.publish_event({**event, "active_ids": active})
+        return {**queries.demonstration_row(record), "active": True, "active_ids": active}
 
     def _accept_panel(self, args: dict) -> dict:
         panel_id, kind = args["panel_id"], args["job"]

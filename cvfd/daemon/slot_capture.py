@@ -24,7 +24,7 @@ from cvfd.daemon.store import SLOT_EMPTY
 from cvfd.errors import CameraError, PerceptionError, PlanningError, RobotFault
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
-from cvfd.perception.captures import save_capture
+from cvfd.perception.captures import draw_overlay, save_capture, save_evidence
 from cvfd.perception.look import capture_view
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_fit import estimate_slot_pose
@@ -153,9 +153,27 @@ class CaptureSteps:
                 with work.timer.wall("slot_fit"):
                     self._estimate_neighbours(work)
         work.T_base_slot = work.estimate.T_base_slot
+        if self.settings.daemon.save_captures and work.capture is not None and work.seen_from is None:
+            self._save_fit_evidence(work)
         with self.host.locked_store() as store:
             store.set_slot(work.panel_id, work.slot_id, SLOT_EMPTY, work.T_base_slot, work.estimate.quality)
         self.host.fire(self.machine.segmented)
+
+    def _save_fit_evidence(self, work: SlotWork) -> None:
+        """The view with the fitted rim, mask and slot axis, for the farmer (``fit`` JPEG)."""
+        est, frame = work.estimate, work.capture.frame
+        assert est is not None
+        image = draw_overlay(
+            frame,
+            work.capture.T_base_cam,
+            est.prompt_uv,
+            est.mask,
+            est.T_base_slot,
+            f"slot {work.slot_id[0]},{work.slot_id[1]} fit quality {est.quality:.2f}",
+            rim_uv=est.rim_uv,
+        )
+        name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_{int(self.host.clock())}"
+        work.captures.append(str(save_evidence(self.data_dir / "captures" / work.panel_id, name, "fit", image)))
 
     def _estimate_neighbours(self, work: SlotWork) -> None:
         """Estimate the job's remaining slots that this image shows near its centre, and

@@ -21,7 +21,7 @@ from cvfd.daemon.settings import CvfdConfig
 from cvfd.daemon.slot_work import Job, SlotWork
 from cvfd.errors import CameraError, PlanningError, RobotFault
 from cvfd.hal.protocols import Robot
-from cvfd.perception.captures import save_capture
+from cvfd.perception.captures import draw_overlay, save_capture, save_evidence
 from cvfd.perception.look import view_label
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_contents import SlotLook, look_into_slot
@@ -178,7 +178,8 @@ class ObserveSteps:
             folder = self.data_dir / "captures" / work.panel_id
             name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_after{len(work.outcomes)}_{int(self.host.clock())}"
             saved = [str(p) for p in save_capture(folder, name, capture.frame)]
-            work.captures += saved
+            picture = draw_overlay(capture.frame, capture.T_base_cam, T_base_slot=work.T_base_slot, text="after")
+            work.captures += [*saved, str(save_evidence(folder, name, "after", picture))]
             work.look_captures += saved
         return look, None
 

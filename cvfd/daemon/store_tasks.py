@@ -327,6 +327,15 @@ class TaskStore(SlotStore):
         rows = self._read(f"SELECT {self._TASK_COLUMNS} FROM tasks WHERE id = ?", (task_id,))
         return self._task_record(rows[0]) if rows else None
 
+    def recent_tasks(self, limit: int, panel_id: str | None = None) -> list[TaskRecord]:
+        """The ``limit`` newest tasks (of one panel, or all), the newest first."""
+        _check_id(limit, "task limit")
+        rows = self._read(
+            f"SELECT {self._TASK_COLUMNS} FROM tasks WHERE ? IS NULL OR panel_id = ? ORDER BY id DESC LIMIT ?",
+            (panel_id, panel_id, limit),
+        )
+        return [self._task_record(r) for r in rows]
+
     def tasks(self, panel_id: str | None = None) -> list[TaskRecord]:
         """Tasks (of one panel, or all), oldest first."""
         rows = self._read(

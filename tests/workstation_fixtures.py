@@ -71,6 +71,7 @@ class Cell:
         teacher: bool = False,
         real_time_factor: float | None = None,
         prefix: str = "cvf/test/ws",
+        router: str | None = None,
         registration: dict | None = None,
         **daemon: Any,
     ):
@@ -84,7 +85,10 @@ class Cell:
         if registration:  # [panel_registration] options
             st = replace(st, panel_registration=replace(st.panel_registration, **registration))
         self.endpoint: str | None = None
-        if bus:
+        if bus and router is not None:  # a client of the farm's router
+            self.endpoint = router
+            st = replace(st, zenoh=BusConfig(prefix=prefix, mode="client", router_endpoints=[router], heartbeat_s=0.1))
+        elif bus:
             self.endpoint = f"tcp/127.0.0.1:{free_port()}"
             st = replace(st, zenoh=BusConfig(prefix=prefix, listen=[self.endpoint], heartbeat_s=0.1))
         self.settings = st

@@ -195,6 +195,26 @@ def _open(cfg: BusConfig) -> zenoh.Session:
         ) from None
 
 
+def open_router(listen: list[str], access_control_file: str | None = None) -> zenoh.Session:
+    """A Zenoh router in this process, listening on ``listen`` (e.g.
+    ``["tcp/127.0.0.1:7447"]``), without scouting: the farm's router for ``cvfd sim
+    --workstations N`` and the tests (a real farm runs zenohd with
+    ``config/zenoh/router.json5``). Close the returned session to stop it."""
+    doc = {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}},
+    }
+    try:
+        config = zenoh.Config.from_json5(json.dumps(doc))
+        if access_control_file:
+            config.insert_json5("access_control", Path(access_control_file).read_text(encoding="utf-8"))
+        return zenoh.open(config)
+    except (zenoh.ZError, OSError, UnicodeDecodeError) as e:
+        raise BusError(f"cannot open a zenoh router on {list(listen)}: {e}") from None
+
+
 def _drop(query: zenoh.Query) -> None:
     # finalize the query now (Python finalizers are not reliable): the querier's get
     # completes as soon as every queryable has dropped its instance

@@ -431,8 +431,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_command(sub)
 
     from cvfd.cli.job import add_job_command
+    from cvfd.cli.web import add_web_command
 
     add_job_command(sub)
+    add_web_command(sub)
 
     pc = sub.add_parser(
         "perceive",

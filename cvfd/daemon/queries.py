@@ -9,9 +9,11 @@ fields (JSON-ready: Unix seconds, durations in s). Quick: a few rows and at most
 from __future__ import annotations
 
 import base64
+import time
 from pathlib import Path
 
 from cvfd.daemon.store import Store
+from cvfd.daemon.store_schema import STATUS_SUCCEEDED
 from cvfd.daemon.store_records import DemonstrationRecord, TaskRecord
 from cvfd.errors import DataError
 from cvfd.perception.captures import evidence_role
@@ -62,9 +64,21 @@ def task_row(record: TaskRecord) -> dict:
     }
 
 
-def tasks(store: Store, limit: int, panel_id: str | None = None) -> dict:
-    """``tasks``: the ``limit`` newest tasks (of one panel, or all), the newest first."""
-    return {"tasks": [task_row(r) for r in store.recent_tasks(limit, panel_id)]}
+def tasks(store: Store, limit: int, panel_id: str | None = None, now: float | None = None) -> dict:
+    """``tasks``: the ``limit`` newest tasks (of one panel, or all), the newest first, and
+    ``throughput``: the tasks (of all panels) seen to succeed and those finished since the
+    daemon's local midnight, and those seen to succeed in the last hour."""
+    now = time.time() if now is None else now
+    midnight = time.mktime(time.localtime(now)[:3] + (0, 0, 0, 0, 0, -1))
+    today, last_hour = store.finished_since(midnight), store.finished_since(now - 3600)
+    return {
+        "tasks": [task_row(r) for r in store.recent_tasks(limit, panel_id)],
+        "throughput": {
+            "today_succeeded": today.get(STATUS_SUCCEEDED, 0),
+            "today_finished": sum(today.values()),
+            "last_hour_succeeded": last_hour.get(STATUS_SUCCEEDED, 0),
+        },
+    }
 
 
 def task_evidence(store: Store, task_id: int) -> dict:

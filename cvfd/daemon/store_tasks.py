@@ -327,6 +327,11 @@ class TaskStore(SlotStore):
         rows = self._read(f"SELECT {self._TASK_COLUMNS} FROM tasks WHERE id = ?", (task_id,))
         return self._task_record(rows[0]) if rows else None
 
+    def finished_since(self, since: float) -> dict[str, int]:
+        """How many tasks finished at or after ``since`` (Unix s), per status."""
+        rows = self._read("SELECT status, COUNT(*) FROM tasks WHERE finished_at >= ? GROUP BY status", (since,))
+        return {status: int(n) for status, n in rows}
+
     def recent_tasks(self, limit: int, panel_id: str | None = None) -> list[TaskRecord]:
         """The ``limit`` newest tasks (of one panel, or all), the newest first."""
         _check_id(limit, "task limit")

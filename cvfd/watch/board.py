@@ -247,6 +247,12 @@ class StatusBoard:
             e.alive = bool(alive)
             e.alive_changed_at = at
 
+    def status(self, prefix: str) -> dict | None:
+        """The latest status of ``prefix`` as received (a copy), or None."""
+        with self._lock:
+            e = self._entries.get(prefix)
+            return None if e is None or e.status is None else dict(e.status)
+
     def forget(self, prefix: str) -> None:
         with self._lock:
             self._entries.pop(prefix, None)

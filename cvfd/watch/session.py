@@ -17,6 +17,7 @@ Units: times are Unix seconds (``time.time()``), durations seconds.
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import re
@@ -37,6 +38,8 @@ DEFAULT_KEY = "cvf/**"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 STATUS = "status"
 ALIVE = "alive"
+EVENTS = "events"
+CMD = "cmd"
 
 _PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 _HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
@@ -198,9 +201,18 @@ class Monitor:
     :class:`ConfigError` for an unusable zenoh configuration."""
 
     def __init__(
-        self, config: MonitorConfig, board: StatusBoard | None = None, *, clock: Callable[[], float] = time.time
+        self,
+        config: MonitorConfig,
+        board: StatusBoard | None = None,
+        *,
+        clock: Callable[[], float] = time.time,
+        on_event: Callable[[str, dict], None] | None = None,
+        on_alive: Callable[[str, bool], None] | None = None,
     ):
         self.config = config
+        #: called on zenoh's threads (quick, never raising): an event of a workstation
+        #: (also subscribes to ``<prefix>/events``), a liveliness token come or gone
+        self._on_event_cb, self._on_alive_cb = on_event, on_alive
         self.board = board if board is not None else StatusBoard(config.stale_after_s)
         self._clock = clock
         self._closed = False
@@ -222,6 +234,8 @@ class Monitor:
             for key in config.keys:
                 self._declared.append(s.declare_subscriber(f"{key}/{STATUS}", self._on_status))
                 self._declared.append(s.liveliness().declare_subscriber(f"{key}/{ALIVE}", self._on_alive, history=True))
+                if on_event is not None:
+                    self._declared.append(s.declare_subscriber(f"{key}/{EVENTS}", self._on_event))
             for key in config.keys:
                 if not _is_wild(key):
                     self.fetch(key)
@@ -245,6 +259,22 @@ class Monitor:
         except Exception:  # noqa: BLE001
             log.exception("monitor: could not read a status sample")
 
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        try:
+            prefix = _strip(str(sample.key_expr), EVENTS)
+            if self._closed or sample.kind != zenoh.SampleKind.PUT or prefix is None or self._on_event_cb is None:
+                return
+            try:
+                event = json.loads(sample.payload.to_bytes())
+            except (ValueError, UnicodeDecodeError):
+                event = None
+            if not isinstance(event, dict):
+                self.board.count_ignored()
+                return
+            self._on_event_cb(prefix, event)
+        except Exception:  # noqa: BLE001
+            log.exception("monitor: could not read an event sample")
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
             if self._closed:
@@ -255,6 +285,8 @@ class Monitor:
                 return
             alive = sample.kind == zenoh.SampleKind.PUT
             self.board.set_alive(prefix, alive, self._clock())
+            if self._on_alive_cb is not None:
+                self._on_alive_cb(prefix, alive)
             if alive:
                 self.fetch(prefix)
         except Exception:  # noqa: BLE001
@@ -295,6 +327,26 @@ class Monitor:
             self.board.update_payload(got, sample.payload.to_bytes(), self._clock(), requested_at=requested_at)
 
     # -- API -----------------------------------------------------------------------------
+    def request(self, prefix: str, name: str, payload: dict | None = None, timeout_s: float = 3.0) -> dict:
+        """Send command ``name`` to the workstation ``prefix`` (an exact prefix, never a
+        pattern) and return its reply (``{"ok": ...}``). Only the dashboard's logged-in
+        actions and its read-only queries (``slot_registry``, ``tasks``, ...) come here.
+        Raises :class:`BusError` when no workstation answers within ``timeout_s``."""
+        if _is_wild(prefix):
+            raise BusError(f"monitor: a command goes to one workstation, not to the pattern {prefix!r}")
+        for reply in self._session.get(
+            f"{prefix}/{CMD}/{name}", payload=json.dumps(payload or {}).encode(), timeout=timeout_s
+        ):
+            sample = reply.ok
+            if sample is None:
+                err = reply.err
+                detail = err.payload.to_bytes()[:200] if err is not None else b""
+                raise BusError(f"{prefix}: {name}: error reply {detail!r}")
+            answer = json.loads(sample.payload.to_bytes())
+            if isinstance(answer, dict):
+                return answer
+        raise BusError(f"{prefix}: {name}: no workstation answered within {timeout_s:g} s")
+
     def rows(self) -> list[Row]:
         return self.board.rows(self._clock())
 

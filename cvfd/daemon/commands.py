@@ -19,7 +19,7 @@ import numpy as np
 
 from cvfd.bus.protocol import Command
 from cvfd.cell.panel import PanelSpec, SlotId
-from cvfd.daemon import queries
+import cvfd.daemon.queries as queries
 from cvfd.daemon.machine import StateError, WorkstationMachine
 from cvfd.daemon.sapling_tray import SaplingTray
 from cvfd.daemon.settings import CvfdConfig

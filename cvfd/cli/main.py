@@ -16,7 +16,7 @@ import numpy as np
 
 from cvfd import __version__
 from cvfd.cli.args import EXIT_ERROR, load_args_config, parse_slot, print_json
-from cvfd.errors import CvfdError
+from cvfd.errors import ConfigError, CvfdError
 from cvfd.screw.se3 import pose_to_json
 
 
@@ -238,7 +238,7 @@ def cmd_sim(args) -> int:
     import logging
 
     logging.getLogger("cvfd").setLevel(logging.WARNING)  # the run prints its own progress
-    return run_sim(
+    common = dict(
         out_dir=Path(args.out),
         seed=args.seed,
         config=load_args_config(args),
@@ -246,7 +246,15 @@ def cmd_sim(args) -> int:
         keep_store=args.keep_store,
         real_time_factor=args.real_time_factor,
         panel=Path(args.panel) if args.panel else None,
+        web_port=args.web,
     )
+    if args.workstations < 1:
+        raise ConfigError(f"--workstations: expected 1 or more, got {args.workstations}")
+    if args.workstations > 1:
+        from cvfd.cli.sim_fleet import run_fleet
+
+        return run_fleet(workstations=args.workstations, **common)
+    return run_sim(**common)
 
 
 def cmd_perceive(args) -> int:
@@ -368,6 +376,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="panel spec file the conveyor brings (default: the config's hal.sim_panel_spec, else "
         "config/panels/default.toml); the daemon reads it from the file's folder, by the file's name",
+    )
+    s.add_argument(
+        "--workstations",
+        type=int,
+        default=1,
+        metavar="N",
+        help="a farm: N simulated workstations at once behind one Zenoh router (files in OUT/ws<i>/)",
+    )
+    s.add_argument(
+        "--web",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="also serve the dashboard (read-only) on 127.0.0.1:PORT while the run lasts (0: any free port)",
     )
     s.set_defaults(func=cmd_sim)
 

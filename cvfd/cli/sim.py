@@ -29,11 +29,11 @@ from __future__ import annotations
 import json
 import shutil
 import socket
-import sys
 import time
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -49,6 +49,10 @@ TEACH_SLOT = (1, 2)
 MAX_OPERATOR_INTERVENTIONS = 5
 #: Skip reasons a cell is expected to meet: the arm cannot reach the slot.
 EXPECTED_SKIPS = ("not planned",)
+
+
+def _say(*args, **kwargs) -> None:
+    print(*args, **kwargs, flush=True)
 
 
 def _free_port() -> int:
@@ -116,9 +120,19 @@ def run_sim(
     keep_store: bool = False,
     real_time_factor: float = 0.0,
     panel: Path | None = None,
+    *,
+    prefix: str = "cvf/sim/ws0",
+    router: str | None = None,
+    web_port: int | None = None,
+    say: Callable[..., None] | None = None,
 ) -> int:
     """``panel``: a panel spec file for the world and the daemon (None: the config's
-    ``hal.sim_panel_spec``, else the default panel)."""
+    ``hal.sim_panel_spec``, else the default panel). ``prefix``: the workstation's keys;
+    ``router``: the endpoint of a Zenoh router the daemon and the conveyor are clients of
+    (None: the daemon listens on a free loopback port); ``web_port``: also serve the
+    dashboard (``cvfd web``) there while the run lasts (0: any free port); ``say``: where
+    the run's lines go (``print``'s signature; default: stdout, flushed)."""
+    say = _say if say is None else say
     from cvfd.bus.transport import BusConfig
     from cvfd.wiring.workstation import build_workstation
     from cvfd.wiring.conveyor import SimConveyor, SimJudge
@@ -131,62 +145,81 @@ def run_sim(
             path = out_dir / name
             shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    if router is None:
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        bus = BusConfig(prefix=prefix, listen=[endpoint], heartbeat_s=1.0)
+    else:
+        endpoint = router
+        bus = BusConfig(prefix=prefix, mode="client", router_endpoints=[router], heartbeat_s=1.0)
     config = replace(
         config,
         hal=replace(config.hal, sim_seed=seed, sim_real_time_factor=real_time_factor),
         daemon=replace(config.daemon, store_path=str(out_dir / "cvfd.sqlite"), data_dir=str(out_dir)),
-        zenoh=BusConfig(prefix="cvf/sim/ws0", listen=[endpoint], heartbeat_s=1.0),
+        zenoh=bus,
     )
     t0 = time.perf_counter()
     ws = build_workstation(config)
     session = ws.devices.sim  # ground truth: the conveyor, the farmer and the judge only
     judge = SimJudge(session)
     ws.add_event_listener(judge)
-    ws.add_event_listener(lambda e: _progress(e, judge))
+    ws.add_event_listener(lambda e: _progress(e, judge, say))
     ws.start()
     conveyor = SimConveyor(session, config.zenoh, seed=seed)
     teach_slot = _teach_slot(session.workcell.spec)
-    summary: dict = {"seed": seed, "panel": PANEL, "spec": spec_name, "jobs": {}}
+    summary: dict = {"seed": seed, "panel": PANEL, "spec": spec_name, "jobs": {}, "prefix": prefix}
+    dashboard = None
     try:
         conveyor.wait_daemon()
-        print(
-            f"cvfd sim: daemon up on {endpoint} (prefix cvf/sim/ws0), store {out_dir / 'cvfd.sqlite'}; "
+        if web_port is not None:
+            dashboard = _dashboard(endpoint, prefix, web_port)
+            say(f"cvfd sim: the dashboard (read-only) is at {dashboard.url}")
+        say(
+            f"cvfd sim: daemon up on {endpoint} (prefix {prefix}), store {out_dir / 'cvfd.sqlite'}; "
             f"panel {PANEL} of spec {spec_name!r}, {len(session.workcell.slot_ids())} slots"
         )
-        print(HEADER)
+        say(HEADER)
         slots = _slots(session, max_slots, teach_slot)
         if ws.store.active_demonstration("transplant") is None:
             saved = conveyor.teach("transplant", PANEL, spec_name, teach_slot)
-            print(
+            say(
                 f"  farmer taught a transplant on slot {teach_slot}: {saved['duration_s']:.1f} s, "
                 f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}"
             )
-        summary["jobs"]["transplant"] = _job(conveyor, "transplant", slots, spec_name)
+        summary["jobs"]["transplant"] = _job(conveyor, "transplant", slots, spec_name, say)
         n_plants = conveyor.grow(1.0)
         conveyor.redock()
-        print(f"  ... panel {PANEL} released; {n_plants} plants grew; the panel is back at the workstation")
+        say(f"  ... panel {PANEL} released; {n_plants} plants grew; the panel is back at the workstation")
         if ws.store.active_demonstration("harvest") is None:
             planted = [r.slot_id for r in ws.store.slots(PANEL) if r.state == "planted"]
             if not planted:
-                print("  no planted slot to teach a harvest on")
+                say("  no planted slot to teach a harvest on")
                 return 1
             teach_slot = teach_slot if teach_slot in planted else planted[0]
             saved = conveyor.teach("harvest", PANEL, spec_name, teach_slot)
-            print(
+            say(
                 f"  farmer taught a harvest on slot {teach_slot}: {saved['duration_s']:.1f} s, "
                 f"{saved['segments']} screw segments -> demonstration {saved['demonstration_id']}"
             )
-        summary["jobs"]["harvest"] = _job(conveyor, "harvest", "all", spec_name)
+        summary["jobs"]["harvest"] = _job(conveyor, "harvest", "all", spec_name, say)
     finally:
         ws.wait_until_settled()  # the arm's last way back to ready
+        if dashboard is not None:
+            dashboard.stop()
         conveyor.close()
         ws.close()
     wall_s = time.perf_counter() - t0
-    return _report(judge, summary, wall_s, session.clock.now_s, out_dir)
+    return _report(judge, summary, wall_s, session.clock.now_s, out_dir, say)
 
 
-def _job(conveyor, kind: str, slots, spec: str = SPEC) -> dict:
+def _dashboard(endpoint: str, prefix: str, port: int):
+    """``cvfd web`` on the run's bus, read-only, on a thread."""
+    from cvfd.web import Dashboard, WebConfig
+
+    key = prefix.rsplit("/", 1)[0] + "/*"
+    return Dashboard(WebConfig(port=port, connect=[endpoint], key=[key])).start()
+
+
+def _job(conveyor, kind: str, slots, spec: str = SPEC, say: Callable[..., None] = _say) -> dict:
     """Run a job; when the daemon stops it for the operator (a reflex with something in
     the hand), the operator frees the arm and the conveyor brings the panel again for
     the slots left (each intervention is reported as unexpected)."""
@@ -204,7 +237,7 @@ def _job(conveyor, kind: str, slots, spec: str = SPEC) -> dict:
             out["operator_interventions"].append(
                 {"slot": done["interrupted"], "reason": status.get("last_error"), "taken_away": taken}
             )
-            print(
+            say(
                 f"  ... operator freed the arm after slot {done['interrupted']} (took away {taken or 'nothing'}); "
                 f"the conveyor brings panel {PANEL} again for the {len(done['not_started'])} slots left"
             )
@@ -237,19 +270,18 @@ def _slots(session, max_slots: int, teach_slot=TEACH_SLOT):
     return [list(s) for s in others[:max_slots]]
 
 
-def _progress(event: dict, judge) -> None:
+def _progress(event: dict, judge, say: Callable[..., None] = _say) -> None:
     if event.get("event") == "task_result" and judge.judged and judge.judged[-1].event is event:
-        print(_row_text(judge.judged[-1]))
-        sys.stdout.flush()
+        say(_row_text(judge.judged[-1]))
     elif event.get("event") == "panel_done":
         for slot, reason in event["skipped"].items():
-            print(f"  {event['job']:<10} {slot:<5} skipped: {reason[:110]}")
+            say(f"  {event['job']:<10} {slot:<5} skipped: {reason[:110]}")
 
 
-def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) -> int:
+def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path, say: Callable[..., None] = _say) -> int:
     rows = judge.judged
     unexpected = []
-    print("\nsummary")
+    say("\nsummary")
     for kind in ("transplant", "harvest"):
         mine = [j for j in rows if j.event["kind"] == kind]
         job = summary["jobs"].get(kind, {}).get("panel_done", {})
@@ -262,10 +294,10 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
             line += f"; slot error p50 {np.median(errs) * 1e3:.2f} mm, max {max(errs) * 1e3:.2f} mm"
         if cycles:
             line += f"; cycle {np.mean(cycles):.1f} s -> {3600 / np.mean(cycles):.0f} per hour"
-        print(line)
+        say(line)
         verdicts = Counter(j.event.get("verdict") or "none" for j in mine)
         if verdicts:
-            print(
+            say(
                 "    observed: "
                 + ", ".join(f"{n} {v}" for v, n in verdicts.most_common())
                 + f"; daemon vs judge: {sum(j.agrees for j in mine)} agree, "
@@ -287,7 +319,7 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
                 unexpected.append(f"{kind} slot {slot} skipped: {reason}")
         phases = _phases([j.event["metrics"] for j in mine if j.verdict.success])
         if phases:
-            print("    where the time goes (mean per task, s): " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items()))
+            say("    where the time goes (mean per task, s): " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items()))
         summary["jobs"].setdefault(kind, {})["tasks"] = [
             {
                 "slot": j.event["slot"],
@@ -302,12 +334,12 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path) ->
             }
             for j in mine
         ]
-    print(f"  wall clock {wall_s:.0f} s for {sim_s:.0f} s of simulated robot time")
+    say(f"  wall clock {wall_s:.0f} s for {sim_s:.0f} s of simulated robot time")
     summary.update({"wall_s": wall_s, "simulated_s": sim_s, "unexpected": unexpected})
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     for u in unexpected:
-        print(f"  UNEXPECTED: {u}")
-    print(f"files in {out_dir}/ (store cvfd.sqlite, demonstrations/, captures/, summary.json)")
+        say(f"  UNEXPECTED: {u}")
+    say(f"files in {out_dir}/ (store cvfd.sqlite, demonstrations/, captures/, summary.json)")
     return 1 if unexpected else 0
 
 

@@ -116,7 +116,9 @@ class SimConveyor:
         seed: int = 0,
     ):
         self.session = session
-        self.client = BusClient(BusConfig(prefix=bus.prefix, listen=[], connect=list(bus.listen) + list(bus.connect)))
+        # the daemon's listen endpoints, or the router it is a client of
+        reach = list(bus.listen if bus.mode == "peer" else []) + list(bus.router_endpoints) + list(bus.connect)
+        self.client = BusClient(BusConfig(prefix=bus.prefix, listen=[], connect=reach))
         self.redock_position_m = redock_position_m
         self.redock_yaw_rad = redock_yaw_rad
         self._rng = np.random.default_rng(seed + 17)

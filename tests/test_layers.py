@@ -18,9 +18,9 @@ SIM = REPO / "sim_backend"
 LAYERS = [
     "__main__",
     "cli",
+    "bench",
     "web",
     "watch",
-    "bench",
     "wiring",
     "config",
     "daemon",

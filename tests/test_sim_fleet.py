@@ -10,6 +10,7 @@ import pytest
 
 from cvfd.cli import main
 from cvfd.cli.args import EXIT_ERROR
+from cvfd.errors import ConfigError
 
 
 @pytest.mark.slow
@@ -29,3 +30,22 @@ def test_a_farm_needs_one_workstation_or_more(tmp_path, capsys):
     assert main(["sim", "--workstations", "0", "--out", str(tmp_path)]) == EXIT_ERROR
     assert "--workstations: expected 1 or more, got 0" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # refused before anything started
+
+
+def test_the_fleet_bench_measures_what_the_dashboard_received(tmp_path):
+    from cvfd.bench.fleet import FleetConfig, run_fleet_bench
+
+    (f,) = run_fleet_bench(FleetConfig((3,), rate_hz=5.0, duration_s=2.0, warmup_s=2.0), json_out=tmp_path / "f.json")
+    assert f.seen_by_dashboard == 3 and f.offered_per_s == 15.0
+    assert 0.5 * f.offered_per_s < f.received_per_s <= 1.2 * f.offered_per_s
+    assert 0 < f.latency_p50_ms <= f.latency_p99_ms <= f.latency_max_ms < 5000 and f.feed_frames > 0
+    assert json.loads((tmp_path / "f.json").read_text())["figures"][0]["workstations"] == 3
+
+
+def test_the_fleet_bench_refuses_sizes_it_cannot_mean():
+    from cvfd.bench.fleet import FleetConfig
+
+    with pytest.raises(ConfigError, match="workstations must be 1..500"):
+        FleetConfig((0,))
+    with pytest.raises(ConfigError, match="rate"):
+        FleetConfig(rate_hz=0.0)

@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import socket
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -193,6 +194,13 @@ def _open(cfg: BusConfig) -> zenoh.Session:
             f"cannot open the zenoh session ({cfg.mode}, listen {cfg.listen}, "
             f"connect {cfg.router_endpoints + cfg.connect}): {e}"
         ) from None
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for a router or a daemon on loopback)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def open_router(listen: list[str], access_control_file: str | None = None) -> zenoh.Session:

@@ -190,6 +190,12 @@ def cmd_bench(args) -> int:
 
         soak = SoakConfig(requests=args.requests, sessions=args.sessions, settle_s=args.settle, seed=args.seed)
         return run_soak(Path(args.out or "out/bench_soak"), soak, json_out=args.json)
+    if args.what == "fleet":
+        from cvfd.bench.fleet import FleetConfig, run_fleet_bench
+
+        sizes = tuple(int(x) for x in args.workstations.split(","))
+        run_fleet_bench(FleetConfig(sizes, args.rate, args.duration), json_out=args.json)
+        return 0
     if args.what == "throughput":
         from dataclasses import replace
 
@@ -220,9 +226,12 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
         "the paper's table, rates with 95%% intervals, failure reasons, JSON and pictures. "
         "skill: segmentation and planning speed, trajectory durations. perception: "
         "slot-pose errors against the simulator's truth over many panels and slots, and time per slot. "
-        "soak: the daemon's memory under a flood of mixed requests from many new client sessions.",
+        "soak: the daemon's memory under a flood of mixed requests from many new client sessions. "
+        "fleet: what one Zenoh router and one dashboard carry (workstations, statuses per second, latency).",
     )
-    b.add_argument("what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak"], default="paper")
+    b.add_argument(
+        "what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak", "fleet"], default="paper"
+    )
     b.add_argument("--out", default=None, help="paper / throughput: the folder for JSON, pictures, the run's store")
     b.add_argument(
         "--panel",
@@ -298,5 +307,10 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--requests", type=int, default=100_000, help="soak: requests in all (default 100000)")
     b.add_argument("--sessions", type=int, default=40, help="soak: concurrent client sessions (default 40)")
     b.add_argument("--settle", type=float, default=15.0, help="soak: idle time before the last reading (s)")
+    b.add_argument(
+        "--workstations", default="1,10,50,100", metavar="N,N,...", help="fleet: farm sizes (default 1,10,50,100)"
+    )
+    b.add_argument("--rate", type=float, default=10.0, help="fleet: statuses per second per workstation (default 10)")
+    b.add_argument("--duration", type=float, default=10.0, help="fleet: seconds measured per farm size (default 10)")
     b.add_argument("--json", type=Path, help="also write the figures as JSON")
     b.set_defaults(func=cmd_bench)

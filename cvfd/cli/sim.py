@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import time
 from collections import Counter
 from dataclasses import replace
@@ -53,12 +52,6 @@ EXPECTED_SKIPS = ("not planned",)
 
 def _say(*args, **kwargs) -> None:
     print(*args, **kwargs, flush=True)
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _row_text(j) -> str:
@@ -133,7 +126,7 @@ def run_sim(
     dashboard (``cvfd web``) there while the run lasts (0: any free port); ``say``: where
     the run's lines go (``print``'s signature; default: stdout, flushed)."""
     say = _say if say is None else say
-    from cvfd.bus.transport import BusConfig
+    from cvfd.bus.transport import BusConfig, free_loopback_port
     from cvfd.wiring.workstation import build_workstation
     from cvfd.wiring.conveyor import SimConveyor, SimJudge
 
@@ -146,7 +139,7 @@ def run_sim(
             shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     if router is None:
-        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         bus = BusConfig(prefix=prefix, listen=[endpoint], heartbeat_s=1.0)
     else:
         endpoint = router

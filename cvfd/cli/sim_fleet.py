@@ -53,10 +53,10 @@ def run_fleet(
 ) -> int:
     """Run ``workstations`` simulated workstations at once behind one router; returns the
     worst exit status of their runs."""
-    from cvfd.bus.transport import open_router
-    from cvfd.cli.sim import _free_port, run_sim
+    from cvfd.bus.transport import free_loopback_port, open_router
+    from cvfd.cli.sim import run_sim
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     router = open_router([endpoint])
     dashboard = None
     codes: dict[str, int] = {}

@@ -207,6 +207,7 @@ class FarmView:
             "age_s": row.age_s if row else None,
             "state": status.get("state"),
             "since": status.get("since"),
+            "status_time": status.get("time"),
             "panel": status.get("panel"),
             "job": status.get("job"),
             "slot": status.get("slot"),

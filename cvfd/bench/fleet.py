@@ -156,7 +156,7 @@ def measure(n: int, config: FleetConfig) -> FleetFigures:
     ready = ctx.Event()
     run_s = config.warmup_s + config.duration_s + 1.0
     proc = ctx.Process(target=_workstations, args=(endpoint, n, config.rate_hz, run_s, ready), daemon=True)
-    stop, frames = threading.Event(), []
+    stop, frames = threading.Event(), list[tuple[float, dict]]()
     feed = threading.Thread(target=_feed, args=(dashboard.url, stop, frames), daemon=True)
     try:
         proc.start()

@@ -19,6 +19,7 @@ import pytest
 import zenoh
 
 from cvfd.bus.transport import Bus, BusClient, BusConfig, BusError, zenoh_config
+from cvfd.errors import CvfdError
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "systemd" / "cvfd.service"
@@ -231,34 +232,46 @@ def test_acl_loads_denies_by_default_and_is_consistent(path):
     assert used == set(rule_ids)
 
 
-def test_acl_names_the_three_parties_by_certificate():
+def test_acl_names_the_parties_by_certificate():
     acl = acl_value(ACL)
     cns = {cn for s in acl["subjects"] for cn in s.get("cert_common_names", [])}
-    assert cns == {"ws0", "conveyor", "farmer"}
+    assert cns == {"ws0", "ws1", "conveyor-ws0", "conveyor-ws1", "farmer"}
     # only the certificate decides (no interface, username, protocol or zid condition)
     assert all(v is None for s in acl["subjects"] for k, v in s.items() if k not in ("id", "cert_common_names"))
     assert {cn for s in acl_value(ACL_WS0)["subjects"] for cn in s.get("cert_common_names", [])} == {"router"}
 
 
 CMD = "cvf/site0/ws0/cmd"
+CMD1 = "cvf/site0/ws1/cmd"
 # (cn, flow, message, key, allowed?) as the router sees it
 ROUTER_CASES = [
-    ("conveyor", "ingress", "query", f"{CMD}/panel_arrival", True),
-    ("conveyor", "ingress", "query", f"{CMD}/estop", True),
-    ("conveyor", "egress", "reply", f"{CMD}/estop", True),
-    ("conveyor", "ingress", "declare_subscriber", "cvf/site0/ws0/status", True),
-    ("conveyor", "egress", "put", "cvf/site0/ws0/events", True),
-    ("conveyor", "ingress", "put", "cvf/site0/ws0/status", False),  # cannot fake a status
-    ("conveyor", "ingress", "declare_queryable", f"{CMD}/*", False),  # cannot pose as a daemon
+    ("conveyor-ws0", "ingress", "query", f"{CMD}/panel_arrival", True),
+    ("conveyor-ws0", "ingress", "query", f"{CMD}/estop", True),
+    ("conveyor-ws0", "egress", "reply", f"{CMD}/estop", True),
+    ("conveyor-ws0", "ingress", "query", f"{CMD1}/panel_arrival", False),  # the other container's
+    ("conveyor-ws0", "ingress", "query", f"{CMD1}/estop", False),
+    ("conveyor-ws0", "ingress", "query", "cvf/site0/ws1/status", True),  # but it may watch it
+    ("conveyor-ws1", "ingress", "query", f"{CMD1}/panel_arrival", True),
+    ("conveyor-ws1", "ingress", "query", f"{CMD}/pause", False),
+    ("conveyor-ws0", "ingress", "declare_subscriber", "cvf/site0/ws0/status", True),
+    ("conveyor-ws0", "egress", "put", "cvf/site0/ws0/events", True),
+    ("conveyor-ws0", "ingress", "put", "cvf/site0/ws0/status", False),  # cannot fake a status
+    ("conveyor-ws0", "ingress", "declare_queryable", f"{CMD}/*", False),  # cannot pose as a daemon
     ("farmer", "ingress", "query", f"{CMD}/status", True),
     ("farmer", "ingress", "query", f"{CMD}/health", True),
     ("farmer", "ingress", "query", f"{CMD}/slot_registry", True),
+    ("farmer", "ingress", "query", f"{CMD}/tasks", True),
+    ("farmer", "ingress", "query", f"{CMD1}/task_evidence", True),
     ("farmer", "ingress", "query", "cvf/site0/ws0/status", True),
-    ("farmer", "ingress", "query", f"{CMD}/pause", False),
+    ("farmer", "ingress", "query", f"{CMD}/pause", True),  # the dashboard's logged-in actions
+    ("farmer", "ingress", "query", f"{CMD1}/slot_clear", True),
+    ("farmer", "egress", "reply", f"{CMD}/abort", True),
+    ("farmer", "ingress", "query", f"{CMD}/estop", False),  # no e-stop on the dashboard
     ("farmer", "ingress", "query", f"{CMD}/panel_arrival", False),
+    ("farmer", "ingress", "query", f"{CMD}/teach_start", False),
+    ("farmer", "ingress", "query", f"{CMD}/reset", False),
     ("farmer", "ingress", "query", f"{CMD}/*", False),  # no wildcard way round
     ("farmer", "ingress", "query", f"{CMD}/**", False),
-    ("farmer", "egress", "reply", f"{CMD}/abort", False),
     ("farmer", "ingress", "declare_liveliness_subscriber", "cvf/site0/ws0/alive", True),
     ("farmer", "ingress", "liveliness_query", "cvf/*/*/alive", True),
     ("farmer", "egress", "liveliness_token", "cvf/site0/ws0/alive", True),
@@ -277,10 +290,14 @@ ROUTER_CASES = [
     ("ws0", "egress", "query", f"{CMD}/pause", True),
     ("ws0", "egress", "declare_subscriber", "cvf/site0/ws0/status", True),
     ("ws0", "ingress", "put", "cvf/site0/ws1/status", False),  # only its own prefix
-    ("ws0", "ingress", "declare_queryable", "cvf/site0/ws1/cmd/*", False),
-    ("ws0", "ingress", "query", "cvf/site0/ws1/cmd/pause", False),
+    ("ws0", "ingress", "declare_queryable", f"{CMD1}/*", False),
+    ("ws0", "ingress", "query", f"{CMD1}/pause", False),
+    ("ws0", "egress", "query", f"{CMD1}/pause", False),  # never asked the other's commands
+    ("ws1", "ingress", "put", "cvf/site0/ws1/status", True),
+    ("ws1", "ingress", "declare_queryable", f"{CMD1}/*", True),
+    ("ws1", "ingress", "put", "cvf/site0/ws0/events", False),
     ("intruder", "ingress", "query", f"{CMD}/status", False),
-    ("conveyor", "ingress", "query", "@/**", False),  # admin space
+    ("conveyor-ws0", "ingress", "query", "@/**", False),  # admin space
 ]
 
 
@@ -381,7 +398,18 @@ def certs(tmp_path_factory):
     out = tmp_path_factory.mktemp("tls")
     env = {**os.environ, "SAN": "DNS:localhost,IP:127.0.0.1"}
     subprocess.run(
-        ["bash", str(MAKE_CERTS), str(out), "router", "ws0", "conveyor", "farmer", "intruder"],
+        [
+            "bash",
+            str(MAKE_CERTS),
+            str(out),
+            "router",
+            "ws0",
+            "ws1",
+            "conveyor-ws0",
+            "conveyor-ws1",
+            "farmer",
+            "intruder",
+        ],
         check=True,
         capture_output=True,
         env=env,
@@ -390,9 +418,9 @@ def certs(tmp_path_factory):
     return out
 
 
-def party(certs: Path, cn: str, **kw) -> BusConfig:
+def party(certs: Path, cn: str, prefix: str = "cvf/site0/ws0", **kw) -> BusConfig:
     return BusConfig(
-        prefix="cvf/site0/ws0",
+        prefix=prefix,
         tls_root_ca=str(certs / "ca.pem"),
         tls_cert=str(certs / f"{cn}.pem"),
         tls_key=str(certs / f"{cn}.key"),
@@ -400,11 +428,31 @@ def party(certs: Path, cn: str, **kw) -> BusConfig:
     )
 
 
+def _daemon_bus(certs: Path, endpoint: str, name: str, acl_dir: Path) -> tuple[Bus, Handler]:
+    """Workstation ``name``'s daemon bus as cvfd-production-bus.toml sets it up, with its
+    own access control (access_control_ws0.json5, ws0 replaced by ``name``)."""
+    own_acl = acl_dir / f"access_control_{name}.json5"
+    own_acl.write_text(ACL_WS0.read_text().replace("ws0", name))
+    table = tomllib.loads(PROD_TOML.read_text())["zenoh"]
+    table.update(
+        prefix=f"cvf/site0/{name}",
+        router_endpoints=[endpoint],
+        heartbeat_s=0.1,
+        tls_root_ca=str(certs / "ca.pem"),
+        tls_cert=str(certs / f"{name}.pem"),
+        tls_key=str(certs / f"{name}.key"),
+        access_control_file=str(own_acl),
+    )
+    handler = Handler()
+    return Bus(BusConfig(**table), handler, initial_status={"state": "idle", "workstation": name}), handler
+
+
 @pytest.fixture(scope="module")
-def farm(certs):
-    """The production topology: router (router.json5 + access_control.json5) and the
-    daemon (cvfd-production-bus.toml's [zenoh] with access_control_ws0.json5), paths
-    pointed at the test's certificates and a free port."""
+def farm(certs, tmp_path_factory):
+    """The production topology of a farm of two containers: the router (router.json5 +
+    access_control.json5) and the daemons ws0 and ws1 (cvfd-production-bus.toml's
+    [zenoh] with their own access control), paths pointed at the test's certificates and
+    a free port."""
     port = free_port()
     rc = zenoh.Config.from_json5(ROUTER.read_text())
     rc.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
@@ -417,28 +465,22 @@ def farm(certs):
     rc.insert_json5("access_control", ACL.read_text())
     router = zenoh.open(rc)
     endpoint = f"tls/localhost:{port}"
-    table = tomllib.loads(PROD_TOML.read_text())["zenoh"]
-    table.update(
-        router_endpoints=[endpoint],
-        heartbeat_s=0.1,
-        tls_root_ca=str(certs / "ca.pem"),
-        tls_cert=str(certs / "ws0.pem"),
-        tls_key=str(certs / "ws0.key"),
-        access_control_file=str(ACL_WS0),
-    )
-    handler = Handler()
-    bus = None
+    acl_dir = tmp_path_factory.mktemp("acl")
+    buses: list[Bus] = []
     try:
-        bus = Bus(BusConfig(**table), handler, initial_status={"state": "idle"})
-        yield {"endpoint": endpoint, "handler": handler, "bus": bus}
+        bus, handler = _daemon_bus(certs, endpoint, "ws0", acl_dir)
+        buses.append(bus)
+        bus1, handler1 = _daemon_bus(certs, endpoint, "ws1", acl_dir)
+        buses.append(bus1)
+        yield {"endpoint": endpoint, "handler": handler, "bus": bus, "handler1": handler1, "bus1": bus1}
     finally:
-        if bus is not None:
-            bus.close()
+        for b in buses:
+            b.close()
         router.close()
 
 
-def client_of(farm, certs, cn) -> BusClient:
-    return BusClient(party(certs, cn, mode="client", router_endpoints=[farm["endpoint"]]))
+def client_of(farm, certs, cn, prefix: str = "cvf/site0/ws0") -> BusClient:
+    return BusClient(party(certs, cn, prefix, mode="client", router_endpoints=[farm["endpoint"]]))
 
 
 def watch(client: BusClient, pattern: str = "cvf/*/*") -> dict[str, list]:
@@ -467,39 +509,88 @@ def alive_keys(client: BusClient) -> list[str]:
 
 
 @pytest.mark.slow
-def test_mtls_conveyor_commands_and_watches(farm, certs):
-    with client_of(farm, certs, "conveyor") as c:
+def test_mtls_each_conveyor_commands_its_own_workstation_and_watches_all(farm, certs):
+    both = ["cvf/site0/ws0/alive", "cvf/site0/ws1/alive"]
+    with client_of(farm, certs, "conveyor-ws0") as c, client_of(farm, certs, "conveyor-ws0", "cvf/site0/ws1") as c1:
         seen = watch(c)
         assert wait_for(lambda: request(c, "status", timeout_s=0.5) != "timeout", 10), "no session to the router"
         assert request(c, "pause") == {"ok": True, "done": "pause"}
         assert request(
             c, "panel_arrival", {"panel_id": "P-1", "spec": "default", "job": "transplant", "slots": "all"}
         ) == {"ok": True, "done": "panel_arrival"}
-        assert c.latest_status(timeout_s=2.0) == {"state": "idle"}
+        assert c.latest_status(timeout_s=2.0) == {"state": "idle", "workstation": "ws0"}
+        # container B's workstation: watched, never commanded by container A's conveyor
+        assert c1.latest_status(timeout_s=2.0) == {"state": "idle", "workstation": "ws1"}
+        before = farm["handler1"].count("pause") + farm["handler1"].count("estop")
+        assert request(c1, "pause", timeout_s=0.7) == "timeout"
+        assert request(c1, "estop", timeout_s=0.7) == "timeout"
+        assert farm["handler1"].count("pause") + farm["handler1"].count("estop") == before
         assert wait_for(lambda: seen["status"], 3), "no status heartbeat reached the conveyor"
         farm["bus"].publish_event({"event": "for-conveyor"})
         assert wait_for(lambda: {"event": "for-conveyor"} in seen["events"], 3)
-        assert seen["alive"] == ["cvf/site0/ws0/alive"]
-        assert wait_for(lambda: alive_keys(c) == ["cvf/site0/ws0/alive"], 5), alive_keys(c)  # via the router
+        assert wait_for(lambda: sorted(alive_keys(c)) == both, 5), alive_keys(c)  # via the router
+    with client_of(farm, certs, "conveyor-ws1", "cvf/site0/ws1") as d:
+        assert wait_for(lambda: request(d, "status", timeout_s=0.5) != "timeout", 10)
+        assert request(d, "pause") == {"ok": True, "done": "pause"}
+        before = farm["handler"].count("abort")
+        with client_of(farm, certs, "conveyor-ws1") as d0:
+            assert request(d0, "abort", timeout_s=0.7) == "timeout"
+        assert farm["handler"].count("abort") == before
 
 
 @pytest.mark.slow
-def test_mtls_farmer_only_watches_and_reads(farm, certs):
+def test_mtls_farmer_watches_reads_and_sends_only_the_dashboards_actions(farm, certs):
     handler = farm["handler"]
     with client_of(farm, certs, "farmer") as c:
         seen = watch(c, "cvf/**")  # the dashboard / cvfd monitor's default pattern
         assert wait_for(lambda: request(c, "status", timeout_s=0.5) != "timeout", 10), "no session to the router"
-        assert request(c, "health") == {"ok": True, "done": "health"}
+        for name in ("health", "tasks", "demonstrations"):
+            assert request(c, name) == {"ok": True, "done": name}
         assert request(c, "slot_registry", {"panel_id": "P-1"}) == {"ok": True, "done": "slot_registry"}
-        assert c.latest_status(timeout_s=5.0) == {"state": "idle"}  # generous: a loaded machine answers late
-        before = handler.count("abort") + handler.count("estop")
-        assert request(c, "abort", timeout_s=0.7) == "timeout"  # dropped by the router: no reply
-        assert request(c, "estop", timeout_s=0.7) == "timeout"
-        assert handler.count("abort") + handler.count("estop") == before
+        assert request(c, "task_evidence", {"task_id": 1}) == {"ok": True, "done": "task_evidence"}
+        assert c.latest_status(timeout_s=5.0) == {
+            "state": "idle",
+            "workstation": "ws0",
+        }  # a loaded machine answers late
+        assert request(c, "pause") == {"ok": True, "done": "pause"}  # the dashboard's logged-in action
+        before = {n: handler.count(n) for n in ("estop", "panel_arrival", "reset", "teach_start")}
+        assert request(c, "estop", timeout_s=0.7) == "timeout"  # dropped by the router: no reply
+        assert request(c, "reset", timeout_s=0.7) == "timeout"
+        assert (
+            request(c, "panel_arrival", {"panel_id": "P", "spec": "d", "job": "harvest", "slots": "all"}, 0.7)
+            == "timeout"
+        )
+        assert request(c, "teach_start", {"task": "harvest"}, timeout_s=0.7) == "timeout"
+        assert {n: handler.count(n) for n in before} == before
         assert wait_for(lambda: seen["status"], 3)
         farm["bus"].publish_event({"event": "for-farmer"})
         assert wait_for(lambda: {"event": "for-farmer"} in seen["events"], 3)
-        assert wait_for(lambda: alive_keys(c) == ["cvf/site0/ws0/alive"], 5), alive_keys(c)  # via the router
+        assert wait_for(lambda: len(alive_keys(c)) == 2, 5), alive_keys(c)  # via the router
+
+
+@pytest.mark.slow
+def test_mtls_the_dashboard_holds_the_farm_and_acts_only_as_the_farmer(farm, certs):
+    """cvfd web with the farmer's certificate: both workstations, an action goes through,
+    and nothing the farmer may not send leaves it."""
+    from cvfd.web import Dashboard, WebConfig
+
+    config = WebConfig(
+        port=0,
+        connect=[farm["endpoint"]],
+        key=["cvf/site0/*"],
+        tls_root_ca=str(certs / "ca.pem"),
+        tls_cert=str(certs / "farmer.pem"),
+        tls_key=str(certs / "farmer.key"),
+    )
+    with Dashboard(config) as d:
+        assert wait_for(
+            lambda: len([w for w in d.hub.view.snapshot()["workstations"] if w["state"] == "idle"]) == 2, 10
+        )
+        before = farm["handler1"].count("abort")
+        assert d.hub.action("cvf/site0/ws1", "abort", {}) == {"ok": True, "done": "abort"}
+        assert farm["handler1"].count("abort") == before + 1
+        with pytest.raises(CvfdError, match="not an action of the dashboard"):
+            d.hub.action("cvf/site0/ws1", "estop", {})
 
 
 @pytest.mark.slow
@@ -531,13 +622,13 @@ def test_mtls_peer_mode_daemon_enforces_the_router_acl(certs):
         def peer(cn):
             return BusClient(party(certs, cn, mode="peer", listen=[], connect=[f"tls/localhost:{port}"]))
 
-        with peer("conveyor") as conveyor, peer("farmer") as farmer:
+        with peer("conveyor-ws0") as conveyor, peer("farmer") as farmer:
             assert wait_for(lambda: request(conveyor, "status", timeout_s=0.5) != "timeout", 10)
             assert request(conveyor, "pause") == {"ok": True, "done": "pause"}
             assert wait_for(lambda: request(farmer, "status", timeout_s=0.5) != "timeout", 10)
             assert request(farmer, "health") == {"ok": True, "done": "health"}
-            assert request(farmer, "resume", timeout_s=0.7) == "timeout"
-            assert handler.count("resume") == 0
+            assert request(farmer, "estop", timeout_s=0.7) == "timeout"
+            assert handler.count("estop") == 0
 
 
 def test_make_certs_documented_in_readme():

@@ -2,7 +2,7 @@
 # Make the farm's certificate authority and the certificates of the bus's parties, for
 # zenoh's mutual TLS (see README.md in this folder).
 #
-#   make-certs.sh OUTDIR [CN ...]      (default CNs: router ws0 conveyor farmer)
+#   make-certs.sh OUTDIR [CN ...]      (default CNs: router ws0 ws1 conveyor-ws0 conveyor-ws1 farmer)
 #
 # The CA (OUTDIR/ca.key, ca.pem) is made on the first run and reused after, so a new
 # party is added later with `make-certs.sh OUTDIR ws1`. Each CN gets CN.key (EC P-256,
@@ -14,7 +14,7 @@
 set -euo pipefail
 out=${1:?usage: make-certs.sh OUTDIR [CN ...]}
 shift
-if [ $# -gt 0 ]; then names=("$@"); else names=(router ws0 conveyor farmer); fi
+if [ $# -gt 0 ]; then names=("$@"); else names=(router ws0 ws1 conveyor-ws0 conveyor-ws1 farmer); fi
 days=${DAYS:-825}
 mkdir -p "$out"
 cd "$out"

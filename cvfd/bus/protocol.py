@@ -280,21 +280,28 @@ ERROR_CODES = ("too_large", "not_json", "not_object", "unknown_command", "unknow
 def json_schema() -> dict:
     """The protocol as JSON Schema (draft 2020-12): each command's payload, generated from
     :data:`PAYLOADS` (the definition :func:`parse_command` validates with), the e-stop's
-    (anything: never refused), and the two reply forms. A payload the schema accepts is
-    one :func:`parse_command` accepts, and the other way round (tested)."""
+    (anything: never refused), each command's success reply
+    (:mod:`cvfd.bus.replies`) and the two reply forms. A payload the schema accepts is one
+    :func:`parse_command` accepts, and the other way round; the daemon's replies are
+    validated against theirs (both tested)."""
 
     def payload(spec: Fields) -> dict:
         props = {key: f.schema() for key, f in {**spec.required, **spec.optional}.items()}
         return {"type": "object", "properties": props, "required": list(spec.required), "additionalProperties": False}
 
-    commands = {name: {"payload": payload(spec)} for name, spec in sorted(PAYLOADS.items())}
+    from cvfd.bus.replies import reply_schema
+
+    commands = {
+        name: {"payload": payload(spec), "reply": reply_schema(name)} for name, spec in sorted(PAYLOADS.items())
+    }
     commands[ESTOP] = {
+        "reply": reply_schema(ESTOP),
         "payload": {
             "description": "anything: the e-stop is never refused; a reason (string) is kept, "
             "what else was wrong comes back as payload_problem",
             "type": "object",
             "properties": {"reason": {"type": "string"}},
-        }
+        },
     }
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",

@@ -155,7 +155,8 @@ def test_plain_mcap_reader_sees_foxglove_channels(tmp_path, joint_demo):
     expected = {
         "/cvfd/tcp_pose": "foxglove.PoseInFrame",
         "/tf": "foxglove.FrameTransform",
-        "/cvfd/joint_states": "cvfd.JointState",
+        "/cvfd/joint_states": "foxglove.JointStates",
+        "/cvfd/tcp_path": "foxglove.PosesInFrame",
         "/cvfd/gripper": "cvfd.GripperState",
         "/cvfd/task_instance": "cvfd.TaskInstance",
     }
@@ -174,6 +175,7 @@ def test_plain_mcap_reader_sees_foxglove_channels(tmp_path, joint_demo):
         "/cvfd/joint_states": n,
         "/cvfd/gripper": n,
         "/cvfd/task_instance": 1,
+        "/cvfd/tcp_path": 1,
     }
     t0_ns, pose0 = by_topic["/cvfd/tcp_pose"][0]
     assert t0_ns == round(joint_demo.t[0] * 1e9)
@@ -183,10 +185,14 @@ def test_plain_mcap_reader_sees_foxglove_channels(tmp_path, joint_demo):
     tf = [m for _, m in by_topic["/tf"]]
     assert {m["child_frame_id"] for m in tf} == {"panda_hand_tcp", "pod", "slot"}
     assert {m["parent_frame_id"] for m in tf} == {"panda_link0"}
-    assert by_topic["/cvfd/joint_states"][0][1]["name"] == list(ARM_JOINTS)
+    joints = by_topic["/cvfd/joint_states"][0][1]["joints"]
+    assert [j["name"] for j in joints] == [*ARM_JOINTS, "panda_finger_joint1", "panda_finger_joint2"]
+    assert joints[-1]["position"] == pytest.approx(joint_demo.gripper_width[0] / 2)
+    (path_msg,) = [m for _, m in by_topic["/cvfd/tcp_path"]]
+    assert len(path_msg["poses"]) == n and path_msg["frame_id"] == "panda_link0"
     assert by_topic["/cvfd/gripper"][-1][1]["width_m"] == pytest.approx(joint_demo.gripper_width[-1])
     header = metadata["cvfd.demonstration"]
-    assert header["format_version"] == "1" and header["kind"] == "transplant"
+    assert header["format_version"] == "2" and header["kind"] == "transplant"
     assert header["tcp_frame"] == "panda_hand_tcp" and header["n_samples"] == str(n)
     assert json.loads(header["metadata_json"]) == joint_demo.metadata
 
@@ -219,7 +225,23 @@ def test_a_taught_recording_is_on_the_wall_clock_of_its_teaching(tmp_path, joint
 
 def test_pose_only_file_has_no_joint_or_gripper_channel(tmp_path, pose_demo):
     channels, _, _ = raw_records(write_demonstration(pose_demo, tmp_path / "p.mcap"))
-    assert set(channels) == {"/cvfd/tcp_pose", "/tf", "/cvfd/task_instance"}
+    assert set(channels) == {"/cvfd/tcp_pose", "/tf", "/cvfd/task_instance", "/cvfd/tcp_path"}
+
+
+def test_a_version_1_file_is_still_read(tmp_path, joint_demo, monkeypatch):
+    """Files taught before version 2 (joint states as cvfd.JointState: name and position
+    arrays) read back the same."""
+    import cvfd.skill.demo_io as demo_io
+
+    def v1(stamp, q, width=None):
+        return {"timestamp": stamp, "name": list(ARM_JOINTS), "position": [float(x) for x in q]}
+
+    monkeypatch.setattr(demo_io, "joint_states_message", v1)
+    monkeypatch.setattr(demo_io, "FORMAT_VERSION", "1")
+    path = write_demonstration(joint_demo, tmp_path / "v1.mcap")
+    assert raw_records(path)[2]["cvfd.demonstration"]["format_version"] == "1"
+    monkeypatch.undo()
+    assert_same_demo(read_demonstration(path), joint_demo)
 
 
 # --- damaged and foreign files -------------------------------------------------------

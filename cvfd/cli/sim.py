@@ -134,7 +134,7 @@ def run_sim(
 
     out_dir = Path(out_dir)
     if not keep_store:
-        for name in ("cvfd.sqlite", "cvfd.sqlite-wal", "cvfd.sqlite-shm", "demonstrations", "captures"):
+        for name in ("cvfd.sqlite", "cvfd.sqlite-wal", "cvfd.sqlite-shm", "demonstrations", "captures", "task_logs"):
             path = out_dir / name
             shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -147,7 +147,8 @@ def run_sim(
     config = replace(
         config,
         hal=replace(config.hal, sim_seed=seed, sim_real_time_factor=real_time_factor),
-        daemon=replace(config.daemon, store_path=str(out_dir / "cvfd.sqlite"), data_dir=str(out_dir)),
+        # a Foxglove log per task: the simulator's run is there to be looked at
+        daemon=replace(config.daemon, store_path=str(out_dir / "cvfd.sqlite"), data_dir=str(out_dir), task_logs=True),
         zenoh=bus,
     )
     t0 = time.perf_counter()
@@ -332,7 +333,7 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path, sa
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     for u in unexpected:
         say(f"  UNEXPECTED: {u}")
-    say(f"files in {out_dir}/ (store cvfd.sqlite, demonstrations/, captures/, summary.json)")
+    say(f"files in {out_dir}/ (store cvfd.sqlite, demonstrations/, captures/, task_logs/, summary.json)")
     return 1 if unexpected else 0
 
 

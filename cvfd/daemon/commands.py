@@ -62,6 +62,7 @@ class WorkstationCommands:
     _estop_reason: str | None
     _last_error: str | None
     _attention: dict[tuple[str, str], str]
+    _threads: list[threading.Thread]
 
     if TYPE_CHECKING:  # the workstation's own, used here
 
@@ -69,7 +70,6 @@ class WorkstationCommands:
         def store(self) -> Store: ...
         def spec(self, name: str) -> PanelSpec: ...
         def status(self) -> dict: ...
-        def health(self) -> dict: ...
         def publish_event(self, event: dict) -> None: ...
         def publish_status(self) -> None: ...
 
@@ -166,6 +166,27 @@ class WorkstationCommands:
             if record.id not in self._skills:
                 self._skills[record.id] = taught_skill(record.id, read_demonstration(record.path), self.settings.skill)
         return tuple(self._skills[r.id] for r in records)
+
+    def health(self) -> dict:
+        """The ``health`` reply: the robot, the camera, the store, the worker threads."""
+        robot_ok, robot_msg = True, "answering"
+        try:
+            mode = self.devices.robot.state().mode.value
+            robot_msg = f"mode {mode}"
+        except CvfdError as e:
+            robot_ok, robot_msg = False, str(e)
+        with self._store_lock:
+            integrity = self.store.integrity_check()
+        return {
+            "robot": {"ok": robot_ok, "detail": robot_msg},
+            "camera": {
+                "ok": self.jobs.camera_timeouts < self.settings.daemon.camera_timeouts_to_fault,
+                "consecutive_timeouts": self.jobs.camera_timeouts,
+            },
+            "store": {"ok": integrity == ["ok"], "path": str(self.store.path), "detail": integrity[:3]},
+            "worker_alive": all(t.is_alive() for t in self._threads),
+            "state": self.machine.state,
+        }
 
     def _activate(self, demonstration_id: int, alongside: bool) -> dict:
         """Make a registered demonstration the active one of its kind (or one more, with

@@ -15,6 +15,7 @@ from typing import Any, Callable, Protocol
 from cvfd.daemon.machine import WorkstationMachine
 from cvfd.daemon.sapling_tray import SaplingTray
 from cvfd.daemon.settings import CvfdConfig
+from cvfd.daemon.task_log import MotionRecorder
 from cvfd.daemon.store import Store
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
@@ -38,6 +39,8 @@ class JobHost(Protocol):
     closing: threading.Event
     #: The sapling tray's pods, booked in the store.
     tray: SaplingTray
+    #: The motions sent since the last task (``[daemon] task_logs``), else None.
+    motions: MotionRecorder | None
 
     def fire(self, trigger: Callable[..., Any], *args: Any) -> Any: ...
     def robot_fault(self, fault: Exception, holding: bool) -> None: ...

@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+from cvfd.daemon.task_log import MotionRecorder
 from cvfd.errors import UserStopError
 from cvfd.hal.protocols import Robot
 from cvfd.hal.types import ExecutionResult, FaultKind, GuidingRecording, JointState, JointTrajectory, RobotMode
@@ -21,10 +22,18 @@ from cvfd.hal.types import ExecutionResult, FaultKind, GuidingRecording, JointSt
 class MotionGate:
     """Wraps a :class:`~cvfd.hal.protocols.Robot`; every other attribute is the robot's."""
 
-    def __init__(self, robot: Robot, estopped: threading.Event, executing: threading.Event):
+    def __init__(
+        self,
+        robot: Robot,
+        estopped: threading.Event,
+        executing: threading.Event,
+        recorder: MotionRecorder | None = None,
+    ):
         self._robot = robot
         self._estopped = estopped
         self._executing = executing
+        #: every motion sent, for the task logs (None: not kept)
+        self.recorder = recorder
 
     def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
         self._executing.set()
@@ -39,7 +48,12 @@ class MotionGate:
                         kind=FaultKind.USER_STOP.value,
                     ),
                 )
-            return self._robot.execute(trajectory)
+            if self.recorder is None:
+                return self._robot.execute(trajectory)
+            started_at, robot_t0_s = self.recorder.started(), self._robot.state().t_s
+            result = self._robot.execute(trajectory)
+            self.recorder.record(started_at, robot_t0_s, trajectory, result.executed_s)
+            return result
         finally:
             self._executing.clear()
 

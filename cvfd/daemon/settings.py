@@ -70,6 +70,10 @@ class DaemonConfig:
         In fault or e-stop longer than this, an alert is raised (event and status).
     save_captures : bool
         Keep every image the pipeline used (colour PNG, depth as 16-bit mm PNG).
+    task_logs : bool
+        Write a Foxglove log per task (``data_dir/task_logs/<panel>/<task_id>.mcap``:
+        the commanded joints, the TCP path, the pictures, the slot pose; see
+        :mod:`cvfd.daemon.task_log`). On in ``cvfd sim``.
     reuse_views : bool
         Estimate the other slots of the job that one image shows well enough (near the
         image centre, a confident fit) and skip their own view move: fewer camera moves
@@ -103,6 +107,7 @@ class DaemonConfig:
     watchdog_period_s: float = 1.0
     alert_after_s: float = 300.0
     save_captures: bool = True
+    task_logs: bool = False
     direct_moves: bool = True
     view_retreat_m: float = 0.10
     plan_ahead: bool = True

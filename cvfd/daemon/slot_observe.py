@@ -19,9 +19,10 @@ from cvfd.daemon.machine import JobProgress, WorkstationMachine
 from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.settings import CvfdConfig
 from cvfd.daemon.slot_work import Job, SlotWork
-from cvfd.errors import CameraError, PlanningError, RobotFault
+from cvfd.errors import CameraError, CvfdError, PlanningError, RobotFault
 from cvfd.hal.protocols import Robot
-from cvfd.perception.captures import draw_overlay, save_capture, save_evidence
+from cvfd.daemon.task_log import write_task_log
+from cvfd.perception.captures import draw_overlay, evidence_role, save_capture, save_evidence
 from cvfd.perception.look import view_label
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_contents import SlotLook, look_into_slot
@@ -79,6 +80,8 @@ class ObserveSteps:
                 observation=observation,
             )
         self.tasks_finished += 1
+        if self.host.motions is not None:
+            self._write_task_log(work, succeeded, observation)
         self.host.publish_event(
             {
                 "event": "task_result",
@@ -99,6 +102,25 @@ class ObserveSteps:
         if attention is not None and not slot_unknown:
             self.host.slot_needs_attention(work.panel_id, work.slot_id, work.kind, attention, work.task_id)
         work.task_id = None
+
+    def _write_task_log(self, work: SlotWork, succeeded: bool, observation: dict | None) -> None:
+        """The task's Foxglove log (``[daemon] task_logs``); a failure to write it is
+        logged, never the task's."""
+        assert self.host.motions is not None and work.task_id is not None
+        info = {
+            "task_id": work.task_id,
+            "panel_id": work.panel_id,
+            "slot": list(work.slot_id),
+            "kind": str(work.kind),
+            "succeeded": succeeded,
+            "verdict": (observation or {}).get("verdict"),
+        }
+        path = self.data_dir / "task_logs" / work.panel_id / f"{work.task_id}.mcap"
+        pictures = [p for p in work.captures if evidence_role(p) is not None]
+        try:
+            write_task_log(path, info, self.host.motions.take(), self.model.fk, pictures, work.T_base_slot)
+        except (OSError, CvfdError, ValueError) as e:
+            self.host.error(f"task {work.task_id}: its log {path} was not written: {e}")
 
     def _finish_unseen(self, why: str) -> None:
         """The task's motion ended but its outcome was never looked at: not a success."""

@@ -36,6 +36,7 @@ from cvfd.daemon.task_planning import TaughtSkill
 from cvfd.daemon.teaching import Teacher, TeachSession, run_teach_session
 from cvfd.daemon.machine import StateError, WorkstationMachine
 from cvfd.daemon.motion_gate import MotionGate
+from cvfd.daemon.task_log import MotionRecorder
 from cvfd.daemon.notify import SystemdNotifier
 from cvfd.daemon.sapling_tray import SaplingTray
 from cvfd.daemon.settings import CvfdConfig
@@ -96,7 +97,8 @@ class Workstation(WorkstationCommands):
         self._executing = threading.Event()  # a command stream is running (or starting)
         self.estop_seen = threading.Event()  # set by the e-stop hook, cleared by reset
         #: The robot as the worker moves it: nothing starts once an e-stop is accepted.
-        self.robot: Robot = MotionGate(devices.robot, self.estop_seen, self._executing)
+        self.motions = MotionRecorder() if settings.daemon.task_logs else None
+        self.robot: Robot = MotionGate(devices.robot, self.estop_seen, self._executing, self.motions)
         self._resumed = threading.Condition()
         self._skills: dict[int, TaughtSkill] = {}
         #: What a bus command causes that may wait (the store): never on zenoh's thread.
@@ -278,26 +280,6 @@ class Workstation(WorkstationCommands):
                 "note": "look at the slot, mend it, then clear it (cvfd slot clear)",
             }
         )
-
-    def health(self) -> dict:
-        robot_ok, robot_msg = True, "answering"
-        try:
-            mode = self.devices.robot.state().mode.value
-            robot_msg = f"mode {mode}"
-        except CvfdError as e:
-            robot_ok, robot_msg = False, str(e)
-        with self._store_lock:
-            integrity = self.store.integrity_check()
-        return {
-            "robot": {"ok": robot_ok, "detail": robot_msg},
-            "camera": {
-                "ok": self.jobs.camera_timeouts < self.settings.daemon.camera_timeouts_to_fault,
-                "consecutive_timeouts": self.jobs.camera_timeouts,
-            },
-            "store": {"ok": integrity == ["ok"], "path": str(self.store.path), "detail": integrity[:3]},
-            "worker_alive": all(t.is_alive() for t in self._threads),
-            "state": self.machine.state,
-        }
 
     def spec(self, name: str) -> PanelSpec:
         """The panel spec ``name`` (from ``[daemon] panels_dir``), read once."""

@@ -8,13 +8,17 @@ channel                    schema                     messages
 ``/cvfd/tcp_pose``         ``foxglove.PoseInFrame``   one per sample, frame ``panda_link0``
 ``/tf``                    ``foxglove.FrameTransform`` one per sample (base -> TCP), plus one
                                                       per task object at the first sample
-``/cvfd/joint_states``     ``cvfd.JointState``        one per sample, if the demo has joints
+``/cvfd/tcp_path``         ``foxglove.PosesInFrame``  one, at the first sample: the whole TCP path
+``/cvfd/joint_states``     ``foxglove.JointStates``   one per sample, if the demo has joints (the
+                                                      fingers at half the opening each, if it
+                                                      has a gripper signal)
 ``/cvfd/gripper``          ``cvfd.GripperState``      one per sample, if it has a gripper signal
 ``/cvfd/task_instance``    ``cvfd.TaskInstance``      one, at the first sample
 =========================  =========================  =====================================
 
 and a metadata record ``cvfd.demonstration`` (string values): ``format_version``,
-``kind``, ``tcp_frame``, ``n_samples``, ``metadata_json``.
+``kind``, ``tcp_frame``, ``n_samples``, ``metadata_json``. Version 1 files (joint states
+as ``cvfd.JointState``: ``name`` and ``position`` arrays; no TCP path) are read too.
 
 Time: sample time ``t`` (float s) becomes the message log time in integer nanoseconds
 (MCAP times are unsigned, so ``t`` must be >= 0), counted from the wall clock of the
@@ -48,7 +52,7 @@ from mcap.writer import Writer
 
 from cvfd.errors import DataError, DemonstrationError
 from cvfd.screw.se3 import pose_from_xyz_quat, pose_to_xyz_quat
-from cvfd.skill.demonstration import ARM_JOINTS, TCP_FRAME, Demonstration, TaskInstance, TaskKind
+from cvfd.skill.demonstration import TCP_FRAME, Demonstration, TaskInstance, TaskKind
 from cvfd.skill.mcap_layout import (
     BASE_FRAME,
     CHANNEL_SCHEMAS,
@@ -63,8 +67,13 @@ from cvfd.skill.mcap_layout import (
     TOPIC_GRIPPER,
     TOPIC_JOINT_STATES,
     TOPIC_TASK_INSTANCE,
+    TOPIC_TCP_PATH,
     TOPIC_TCP_POSE,
     TOPIC_TF,
+    READABLE_VERSIONS,
+    arm_positions,
+    joint_states_message,
+    thinned,
 )
 
 # --- encoding ------------------------------------------------------------------------
@@ -137,6 +146,8 @@ def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
     )
     for name, T in demo.task.objects.items():
         yield TOPIC_TF, t_ns[0], _transform_json(t_ns[0], name, T)
+    path = [_pose_json(demo.T_base_tcp[k]) for k in thinned(demo.n_samples)]
+    yield TOPIC_TCP_PATH, t_ns[0], {"timestamp": _stamp(t_ns[0]), "frame_id": BASE_FRAME, "poses": path}
     for k, T in enumerate(demo.T_base_tcp):
         stamp = _stamp(t_ns[k])
         yield (
@@ -151,21 +162,14 @@ def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
         )
         yield TOPIC_TF, t_ns[k], _transform_json(t_ns[k], TCP_FRAME, T)
         if demo.q is not None:
-            yield (
-                TOPIC_JOINT_STATES,
-                t_ns[k],
-                {
-                    "timestamp": stamp,
-                    "name": list(ARM_JOINTS),
-                    "position": [float(x) for x in demo.q[k]],
-                },
-            )
+            width = None if demo.gripper_width is None else demo.gripper_width[k]
+            yield TOPIC_JOINT_STATES, t_ns[k], joint_states_message(stamp, demo.q[k], width)
         if demo.gripper_width is not None:
             yield TOPIC_GRIPPER, t_ns[k], {"timestamp": stamp, "width_m": float(demo.gripper_width[k])}
 
 
 def _topics_of(demo: Demonstration) -> list[str]:
-    topics = [TOPIC_TASK_INSTANCE, TOPIC_TF, TOPIC_TCP_POSE]
+    topics = [TOPIC_TASK_INSTANCE, TOPIC_TF, TOPIC_TCP_PATH, TOPIC_TCP_POSE]
     if demo.q is not None:
         topics.append(TOPIC_JOINT_STATES)
     if demo.gripper_width is not None:
@@ -399,9 +403,9 @@ def _header(path: Path, raw: _RawFile) -> dict[str, str]:
     if header is None:
         raise DemonstrationError(f"{path}: no '{METADATA_RECORD}' metadata record; not a cvfd demonstration")
     version = header.get("format_version")
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise DemonstrationError(
-            f"{path}: format version {version!r}, this cvfd reads version {FORMAT_VERSION!r}; "
+            f"{path}: format version {version!r}, this cvfd reads versions {list(READABLE_VERSIONS)}; "
             "update cvfd or convert the file"
         )
     if header.get("tcp_frame") != TCP_FRAME:
@@ -471,19 +475,17 @@ def _aligned(path: Path, raw: _RawFile, topic: str, t_ns: list[int]) -> list[dic
     return [msg for _, msg in messages]
 
 
-def _joints(path: Path, raw: _RawFile, t_ns: list[int]) -> np.ndarray | None:
+def _joints(path: Path, raw: _RawFile, t_ns: list[int], version: str) -> np.ndarray | None:
     messages = _aligned(path, raw, TOPIC_JOINT_STATES, t_ns)
     if messages is None:
         return None
     q = np.empty((len(messages), N_JOINTS))
     for k, msg in enumerate(messages):
         where = f"{TOPIC_JOINT_STATES} message {k}"
-        names = _field(path, where, msg, "name")
-        if list(names) != list(ARM_JOINTS):
-            raise DemonstrationError(f"{path}: {where}: joint names {names!r}, expected {list(ARM_JOINTS)}")
-        position = _field(path, where, msg, "position")
-        if not isinstance(position, list) or len(position) != N_JOINTS:
-            raise DemonstrationError(f"{path}: {where}: 'position' must be a list of {N_JOINTS} angles")
+        try:
+            position = arm_positions(msg, version)
+        except ValueError as e:
+            raise DemonstrationError(f"{path}: {where}: {e}") from None
         q[k] = [_number(path, where, x) for x in position]
     return q
 
@@ -540,7 +542,7 @@ def read_demonstration(path: str | os.PathLike) -> Demonstration:
         raise DemonstrationError(f"{path}: {e}") from e
     t, t_ns, poses = _samples(path, raw, start_ns)
     _check_n_samples(path, header, len(t))
-    q = _joints(path, raw, t_ns)
+    q = _joints(path, raw, t_ns, header["format_version"])
     width = _gripper(path, raw, t_ns)
     task = _task(path, raw)
     kind = _kind(path, header)

@@ -8,8 +8,15 @@ from typing import Any
 
 from cvfd.skill.demonstration import ARM_JOINTS
 
-#: Version of this layout; written to and checked in the metadata record.
-FORMAT_VERSION = "1"
+#: Version of this layout; written to and checked in the metadata record. Version 2:
+#: joint states as ``foxglove.JointStates`` (version 1: ``cvfd.JointState``, still read),
+#: the TCP path channel.
+FORMAT_VERSION = "2"
+READABLE_VERSIONS = ("1", "2")
+#: The Panda hand's finger joints (prismatic, each half the opening, m) as the URDF names them.
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+#: Most poses one TCP path message carries (a longer path is thinned evenly).
+MAX_PATH_POSES = 1000
 #: Robot base frame: the world frame of a demonstration.
 BASE_FRAME = "panda_link0"
 
@@ -18,6 +25,9 @@ TOPIC_TF = "/tf"
 TOPIC_JOINT_STATES = "/cvfd/joint_states"
 TOPIC_GRIPPER = "/cvfd/gripper"
 TOPIC_TASK_INSTANCE = "/cvfd/task_instance"
+TOPIC_TCP_PATH = "/cvfd/tcp_path"
+TOPIC_CAMERA = "/cvfd/camera"
+TOPIC_SLOT_POSE = "/cvfd/slot_pose"
 #: Channels without which a file is not a demonstration.
 REQUIRED_TOPICS = (TOPIC_TCP_POSE, TOPIC_TASK_INSTANCE)
 
@@ -84,6 +94,43 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "rotation": _QUATERNION_SCHEMA,
         },
     },
+    "foxglove.JointStates": {
+        "title": "foxglove.JointStates",
+        "description": "The state of a set of joints at a given time (rad, m)",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME_SCHEMA,
+            "joints": {
+                "type": "array",
+                "items": {
+                    "title": "foxglove.JointState",
+                    "type": "object",
+                    "properties": {"name": {"type": "string"}, "position": {"type": "number"}},
+                },
+            },
+        },
+    },
+    "foxglove.PosesInFrame": {
+        "title": "foxglove.PosesInFrame",
+        "description": "An array of timestamped poses for an object or reference frame in 3D space",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME_SCHEMA,
+            "frame_id": {"type": "string"},
+            "poses": {"type": "array", "items": _POSE_SCHEMA},
+        },
+    },
+    "foxglove.CompressedImage": {
+        "title": "foxglove.CompressedImage",
+        "description": "A compressed image",
+        "type": "object",
+        "properties": {
+            "timestamp": _TIME_SCHEMA,
+            "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+            "format": {"type": "string"},
+        },
+    },
     "cvfd.JointState": {
         "title": "cvfd.JointState",
         "description": "Panda arm joint angles (rad)",
@@ -120,7 +167,47 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 CHANNEL_SCHEMAS = {
     TOPIC_TCP_POSE: "foxglove.PoseInFrame",
     TOPIC_TF: "foxglove.FrameTransform",
-    TOPIC_JOINT_STATES: "cvfd.JointState",
+    TOPIC_JOINT_STATES: "foxglove.JointStates",
+    TOPIC_TCP_PATH: "foxglove.PosesInFrame",
+    TOPIC_CAMERA: "foxglove.CompressedImage",
+    TOPIC_SLOT_POSE: "foxglove.PoseInFrame",
     TOPIC_GRIPPER: "cvfd.GripperState",
     TOPIC_TASK_INSTANCE: "cvfd.TaskInstance",
 }
+
+
+def joint_states_message(stamp: dict[str, int], q: Any, gripper_width_m: float | None = None) -> dict[str, Any]:
+    """A ``foxglove.JointStates`` message: the arm's 7 angles ``q`` (rad) and, with the
+    hand's opening (m), its two finger joints at half of it each (the URDF's joints, so
+    Foxglove's 3D panel moves the fingers too)."""
+    joints = [{"name": name, "position": float(x)} for name, x in zip(ARM_JOINTS, q, strict=True)]
+    if gripper_width_m is not None:
+        joints += [{"name": name, "position": 0.5 * float(gripper_width_m)} for name in FINGER_JOINTS]
+    return {"timestamp": stamp, "joints": joints}
+
+
+def arm_positions(message: dict[str, Any], version: str) -> list[Any]:
+    """The 7 arm joint positions of a joint-states message of file ``version``, in
+    :data:`ARM_JOINTS` order; a :class:`ValueError` saying what is wrong otherwise."""
+    if version == "1":
+        if list(message.get("name") or []) != list(ARM_JOINTS):
+            raise ValueError(f"joint names {message.get('name')!r}, expected {list(ARM_JOINTS)}")
+        position = message.get("position")
+        if not isinstance(position, list) or len(position) != N_JOINTS:
+            raise ValueError(f"'position' must be a list of {N_JOINTS} angles")
+        return position
+    joints = message.get("joints")
+    if not isinstance(joints, list) or not all(isinstance(j, dict) for j in joints):
+        raise ValueError("'joints' must be a list of {name, position} objects")
+    by_name = {j.get("name"): j.get("position") for j in joints}
+    missing = [n for n in ARM_JOINTS if n not in by_name]
+    if missing:
+        raise ValueError(f"no position for joint(s) {missing}")
+    return [by_name[n] for n in ARM_JOINTS]
+
+
+def thinned(n: int, most: int = MAX_PATH_POSES) -> list[int]:
+    """Indices of at most ``most`` of ``n`` samples, evenly spread, first and last kept."""
+    if n <= most:
+        return list(range(n))
+    return sorted({round(i * (n - 1) / (most - 1)) for i in range(most)})

@@ -134,11 +134,9 @@ def _messages(
             continue
         tcp = [fk(traj.q[k]) for k in keep]
         path = [_pose(tcp[i]) for i in thinned(len(tcp))]
-        out.append(
-            (TOPIC_TCP_PATH, m.started_at, {"timestamp": _stamp(m.started_at), "frame_id": BASE_FRAME, "poses": path})
-        )
+        out.append((TOPIC_TCP_PATH, start, {"timestamp": _stamp(start), "frame_id": BASE_FRAME, "poses": path}))
         for k, T in zip(keep, tcp, strict=True):
-            t = m.started_at + float(traj.times[k])
+            t = start + float(traj.times[k])
             out.append((TOPIC_JOINT_STATES, t, joint_states_message(_stamp(t), traj.q[k])))
             out.append((TOPIC_TF, t, _transform(t, TCP_FRAME, T)))
     for taken_at, role, data in pictures:

@@ -27,21 +27,17 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO, Callable
+from typing import Any, Callable
 
 import numpy as np
 import pinocchio as pin
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import Writer
 
 from cvfd.hal.types import JointTrajectory
 from cvfd.screw.se3 import pose_to_xyz_quat
-from cvfd.skill.demo_io import atomic_write, seconds_to_ns
+from cvfd.skill.demo_io import atomic_write, seconds_to_ns, write_json_mcap
 from cvfd.skill.demonstration import TCP_FRAME
 from cvfd.skill.mcap_layout import (
     BASE_FRAME,
-    CHANNEL_SCHEMAS,
-    SCHEMAS,
     TOPIC_CAMERA,
     TOPIC_JOINT_STATES,
     TOPIC_SLOT_POSE,
@@ -169,33 +165,8 @@ def write_task_log(
     t0 = min(starts) if starts else time.time()
     messages = _messages(motions, fk, loaded, T_base_slot, t0)
 
-    def write(stream: BinaryIO) -> None:
-        writer = Writer(stream, enable_data_crcs=True)
-        writer.start()
-        channels: dict[str, int] = {}
-        sequence: dict[str, int] = {}
-        for topic, t, message in messages:
-            if topic not in channels:
-                name = CHANNEL_SCHEMAS[topic]
-                schema = writer.register_schema(
-                    name=name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(SCHEMAS[name]).encode()
-                )
-                channels[topic] = writer.register_channel(
-                    topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema
-                )
-                sequence[topic] = 0
-            t_ns = seconds_to_ns(t)
-            writer.add_message(
-                channel_id=channels[topic],
-                log_time=t_ns,
-                publish_time=t_ns,
-                sequence=sequence[topic],
-                data=json.dumps(message, allow_nan=False).encode(),
-            )
-            sequence[topic] += 1
-        writer.add_metadata(METADATA_RECORD, {k: json.dumps(v) for k, v in info.items()})
-        writer.finish()
-
+    timed = [(topic, seconds_to_ns(t), message) for topic, t, message in messages]
+    header = {k: json.dumps(v) for k, v in info.items()}
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    return atomic_write(target, write)
+    return atomic_write(target, lambda stream: write_json_mcap(stream, timed, METADATA_RECORD, header))

@@ -39,7 +39,7 @@ import json
 import os
 import stat
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -168,15 +168,6 @@ def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
             yield TOPIC_GRIPPER, t_ns[k], {"timestamp": stamp, "width_m": float(demo.gripper_width[k])}
 
 
-def _topics_of(demo: Demonstration) -> list[str]:
-    topics = [TOPIC_TASK_INSTANCE, TOPIC_TF, TOPIC_TCP_PATH, TOPIC_TCP_POSE]
-    if demo.q is not None:
-        topics.append(TOPIC_JOINT_STATES)
-    if demo.gripper_width is not None:
-        topics.append(TOPIC_GRIPPER)
-    return topics
-
-
 def _checked_for_writing(demo: Demonstration) -> Demonstration:
     """Re-run the Demonstration's validation (its arrays may have been changed in place
     since construction) and check what the file format adds."""
@@ -192,20 +183,26 @@ def _checked_for_writing(demo: Demonstration) -> Demonstration:
     return demo
 
 
-def _write_mcap(demo: Demonstration, metadata_json: str, stream: BinaryIO) -> None:
+def write_json_mcap(
+    stream: BinaryIO, messages: Iterable[tuple[str, int, dict[str, Any]]], record: str, metadata: dict[str, str]
+) -> None:
+    """Write an MCAP of JSON ``messages`` ((topic, log time ns, message) in time order;
+    each topic's schema is :data:`CHANNEL_SCHEMAS`'s, registered when first used) and
+    one metadata ``record``. Demonstrations and task logs are written by it."""
     writer = Writer(stream, enable_data_crcs=True)
     writer.start()
-    channel_ids = {}
-    for topic in _topics_of(demo):
-        name = CHANNEL_SCHEMAS[topic]
-        schema_id = writer.register_schema(
-            name=name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(SCHEMAS[name]).encode()
-        )
-        channel_ids[topic] = writer.register_channel(
-            topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
-        )
-    sequence: dict[str, int] = dict.fromkeys(channel_ids, 0)
-    for topic, t_ns, message in _messages(demo):
+    channel_ids: dict[str, int] = {}
+    sequence: dict[str, int] = {}
+    for topic, t_ns, message in messages:
+        if topic not in channel_ids:
+            name = CHANNEL_SCHEMAS[topic]
+            schema_id = writer.register_schema(
+                name=name, encoding=SchemaEncoding.JSONSchema, data=json.dumps(SCHEMAS[name]).encode()
+            )
+            channel_ids[topic] = writer.register_channel(
+                topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema_id
+            )
+            sequence[topic] = 0
         writer.add_message(
             channel_id=channel_ids[topic],
             log_time=t_ns,
@@ -214,17 +211,19 @@ def _write_mcap(demo: Demonstration, metadata_json: str, stream: BinaryIO) -> No
             data=json.dumps(message, allow_nan=False).encode(),
         )
         sequence[topic] += 1
-    writer.add_metadata(
-        METADATA_RECORD,
-        {
-            "format_version": FORMAT_VERSION,
-            "kind": demo.kind.value,
-            "tcp_frame": TCP_FRAME,
-            "n_samples": str(demo.n_samples),
-            "metadata_json": metadata_json,
-        },
-    )
+    writer.add_metadata(record, metadata)
     writer.finish()
+
+
+def _write_mcap(demo: Demonstration, metadata_json: str, stream: BinaryIO) -> None:
+    header = {
+        "format_version": FORMAT_VERSION,
+        "kind": demo.kind.value,
+        "tcp_frame": TCP_FRAME,
+        "n_samples": str(demo.n_samples),
+        "metadata_json": metadata_json,
+    }
+    write_json_mcap(stream, _messages(demo), METADATA_RECORD, header)
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -> Path:

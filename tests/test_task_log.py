@@ -52,7 +52,9 @@ def test_each_task_leaves_a_log_foxglove_can_show(make_cell):
     joints = messages["/cvfd/joint_states"]
     assert [j["name"] for j in joints[0][1]["joints"]] == list(ARM_JOINTS)
     times = np.array([t for t, _ in joints]) * 1e-9
-    assert t_before - 1 < times[0] < time.time() + 1 and np.all(np.diff(times) >= 0)  # the robot's timeline (a motion starts where the last ended)
+    assert t_before - 1 < times[0] < time.time() + 1 and np.all(
+        np.diff(times) >= 0
+    )  # the robot's timeline (a motion starts where the last ended)
     motion_s = result["metrics"]["motion_s"]
     assert len(joints) >= 0.8 * 50 * motion_s  # 50 Hz over at least the task's own motion
     # the TCP path of each motion follows the arm: its last pose is the TCP at its last joint state

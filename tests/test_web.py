@@ -193,6 +193,17 @@ def test_the_dashboard_shows_a_job_refuses_actions_without_the_token_and_leaves_
     status, evidence = _http(f"{d.url}api/evidence?ws=cvf/test/web&task={task['task_id']}")
     assert status == 200 and [i["role"] for i in evidence["images"]][:1] == ["fit"]
     assert _http(f"{d.url}api/evidence?ws=cvf/test/web&task=x1")[0] == 400
+    # the farmer's other actions: a mended slot cleared, a demonstration activated
+    cell.ws.store.set_slot(PANEL, (3, 3), "unknown")
+    clear = {"panel_id": PANEL, "slot": [3, 3], "state": "empty", "note": "looked: nothing there"}
+    status, reply = _http(d.url + "api/action", {**action, "command": "slot_clear", "payload": clear}, bearer)
+    assert status == 200 and reply["state"] == "empty" and cell.ws.store.slot(PANEL, (3, 3)).state == "empty"
+    demo_id = ws["demonstrations"][0]["demonstration_id"]
+    payload = {"demonstration_id": demo_id}
+    status, reply = _http(
+        d.url + "api/action", {**action, "command": "demonstration_activate", "payload": payload}, bearer
+    )
+    assert status == 200 and reply["active_ids"] == [demo_id]
     # the cell leaves the bus: shown lost (its liveliness token went), not silently stale
     cell.close()
     ws = _wait(lambda: (s := _station(d)) and s["health"] == "GONE" and s, 15.0)

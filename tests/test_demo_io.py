@@ -228,6 +228,18 @@ def test_pose_only_file_has_no_joint_or_gripper_channel(tmp_path, pose_demo):
     assert set(channels) == {"/cvfd/tcp_pose", "/tf", "/cvfd/task_instance", "/cvfd/tcp_path"}
 
 
+def test_key_poses_named_in_the_metadata_are_a_channel(tmp_path, joint_demo):
+    from dataclasses import replace
+
+    demo = replace(joint_demo, metadata={**joint_demo.metadata, "key_pose_indices": [0, 3, joint_demo.n_samples - 1]})
+    channels, messages, _ = raw_records(write_demonstration(demo, tmp_path / "k.mcap"))
+    assert channels["/cvfd/key_poses"][0].name == "foxglove.PosesInFrame"
+    ((_, _, data),) = [m for m in messages if m[0] == "/cvfd/key_poses"]
+    poses = json.loads(data)["poses"]
+    np.testing.assert_allclose([poses[1]["position"][a] for a in "xyz"], demo.T_base_tcp[3].translation)
+    assert read_demonstration(tmp_path / "k.mcap").metadata["key_pose_indices"] == [0, 3, demo.n_samples - 1]
+
+
 def test_a_version_1_file_is_still_read(tmp_path, joint_demo, monkeypatch):
     """Files taught before version 2 (joint states as cvfd.JointState: name and position
     arrays) read back the same."""

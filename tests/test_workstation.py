@@ -54,7 +54,11 @@ def test_teach_saves_and_activates_the_demonstration(taught):
     # on the wall clock of its teaching: the file's timeline is today, not 1970
     from cvfd.skill.demo_io import read_demonstration
 
-    assert abs(read_demonstration(saved["path"]).metadata["recorded_at_unix_s"] - time.time()) < 3600.0
+    demo = read_demonstration(saved["path"])
+    assert abs(demo.metadata["recorded_at_unix_s"] - time.time()) < 3600.0
+    # its key poses as cvfd segmented it, for Foxglove's 3D view: one more than the segments
+    keys = demo.metadata["key_pose_indices"]
+    assert len(keys) == saved["segments"] + 1 and keys[0] == 0 and keys[-1] == demo.n_samples - 1
     assert taught["active"].id == saved["demonstration_id"]
     # the farmer's own task is a task on that slot like any other; the pod is taken from the tray
     assert [(t.status, t.outcome_reason) for t in taught["tasks"]] == [("succeeded", "taught by the farmer")]

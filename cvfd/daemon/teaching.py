@@ -12,6 +12,8 @@ farmer's own task on that slot.
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import threading
 import time
@@ -172,6 +174,8 @@ def run_teach_session(host: TeachHost, teach: TeachSession) -> tuple[TaughtSkill
         },
     )
     skill = learn_skill(demo, host.settings.skill)  # refuses a demonstration it cannot use
+    # the key poses as cvfd segmented them, shown in Foxglove with the file
+    demo = dataclasses.replace(demo, metadata={**demo.metadata, "key_pose_indices": list(skill.segmentation.indices)})
     folder = host.data_dir / "demonstrations"
     folder.mkdir(parents=True, exist_ok=True)
     path = write_demonstration(demo, folder / f"{teach.kind}_{time.strftime('%Y%m%dT%H%M%S')}_{os.getpid()}.mcap")

@@ -9,6 +9,9 @@ channel                    schema                     messages
 ``/tf``                    ``foxglove.FrameTransform`` one per sample (base -> TCP), plus one
                                                       per task object at the first sample
 ``/cvfd/tcp_path``         ``foxglove.PosesInFrame``  one, at the first sample: the whole TCP path
+``/cvfd/key_poses``        ``foxglove.PosesInFrame``  one, at the first sample, if the metadata
+                                                      names them (``key_pose_indices``: teach
+                                                      mode's segmentation)
 ``/cvfd/joint_states``     ``foxglove.JointStates``   one per sample, if the demo has joints (the
                                                       fingers at half the opening each, if it
                                                       has a gripper signal)
@@ -66,6 +69,7 @@ from cvfd.skill.mcap_layout import (
     REQUIRED_TOPICS,
     TOPIC_GRIPPER,
     TOPIC_JOINT_STATES,
+    TOPIC_KEY_POSES,
     TOPIC_TASK_INSTANCE,
     TOPIC_TCP_PATH,
     TOPIC_TCP_POSE,
@@ -148,6 +152,10 @@ def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
         yield TOPIC_TF, t_ns[0], _transform_json(t_ns[0], name, T)
     path = [_pose_json(demo.T_base_tcp[k]) for k in thinned(demo.n_samples)]
     yield TOPIC_TCP_PATH, t_ns[0], {"timestamp": _stamp(t_ns[0]), "frame_id": BASE_FRAME, "poses": path}
+    keys = demo.metadata.get("key_pose_indices")
+    if isinstance(keys, list) and keys and all(isinstance(k, int) and 0 <= k < demo.n_samples for k in keys):
+        poses = [_pose_json(demo.T_base_tcp[k]) for k in keys]
+        yield TOPIC_KEY_POSES, t_ns[0], {"timestamp": _stamp(t_ns[0]), "frame_id": BASE_FRAME, "poses": poses}
     for k, T in enumerate(demo.T_base_tcp):
         stamp = _stamp(t_ns[k])
         yield (

@@ -26,6 +26,7 @@ TOPIC_JOINT_STATES = "/cvfd/joint_states"
 TOPIC_GRIPPER = "/cvfd/gripper"
 TOPIC_TASK_INSTANCE = "/cvfd/task_instance"
 TOPIC_TCP_PATH = "/cvfd/tcp_path"
+TOPIC_KEY_POSES = "/cvfd/key_poses"
 TOPIC_CAMERA = "/cvfd/camera"
 TOPIC_SLOT_POSE = "/cvfd/slot_pose"
 #: Channels without which a file is not a demonstration.
@@ -169,6 +170,7 @@ CHANNEL_SCHEMAS = {
     TOPIC_TF: "foxglove.FrameTransform",
     TOPIC_JOINT_STATES: "foxglove.JointStates",
     TOPIC_TCP_PATH: "foxglove.PosesInFrame",
+    TOPIC_KEY_POSES: "foxglove.PosesInFrame",
     TOPIC_CAMERA: "foxglove.CompressedImage",
     TOPIC_SLOT_POSE: "foxglove.PoseInFrame",
     TOPIC_GRIPPER: "cvfd.GripperState",

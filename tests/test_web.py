@@ -148,7 +148,7 @@ def dashboard(make_cell):
         cell.client()
         config = WebConfig(port=0, connect=[router_endpoint], key=["cvf/test/**"], token=TOKEN, stale_after_s=30.0)
         with Dashboard(config) as d:
-            yield cell, d
+            yield cell, d, (make_cell, router_endpoint)
     finally:
         router.close()
 
@@ -160,7 +160,7 @@ def _station(d) -> dict | None:
 
 
 def test_the_dashboard_shows_a_job_refuses_actions_without_the_token_and_leaves_when_the_cell_does(dashboard):
-    cell, d = dashboard
+    cell, d, (make_cell, router_endpoint) = dashboard
     ws = _wait(lambda: (s := _station(d)) and s["state"] == "idle" and s["demonstrations"] and s)
     assert ws["health"] == "OK" and any(x["active"] for x in ws["demonstrations"])
     # an action without login: refused, nothing sent; bad token refused; a bad payload refused here
@@ -208,6 +208,10 @@ def test_the_dashboard_shows_a_job_refuses_actions_without_the_token_and_leaves_
     cell.close()
     ws = _wait(lambda: (s := _station(d)) and s["health"] == "GONE" and s, 15.0)
     assert ws["alive"] is False
+    # ... and comes back (a restarted daemon, its own store): live again, asked afresh
+    make_cell(bus=True, prefix="cvf/test/web", router=router_endpoint).client()
+    ws = _wait(lambda: (s := _station(d)) and s["health"] == "OK" and s["alive"] and not s["history"] and s, 20.0)
+    assert ws["state"] == "idle"
 
 
 def test_a_dashboard_without_a_token_is_read_only(make_cell):

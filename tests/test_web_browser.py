@@ -154,3 +154,42 @@ def test_the_farmer_sees_the_job_its_evidence_and_an_alert(farm, browser, tmp_pa
     assert not errors, json.dumps(errors)[:1000]
     cell.cmd("reset")
     cell.wait_state("idle", timeout_s=60.0)
+
+
+def test_the_page_follows_cvfd_sim(browser, tmp_path):
+    """``cvfd sim --web PORT``: the whole main job (the farmer teaching, the transplant, the
+    harvest) as the dashboard shows it while it runs."""
+    import subprocess
+    import sys
+
+    port = free_port()
+    argv = [sys.executable, "-m", "cvfd", "sim", "--slots", "2", "--web", str(port), "--out", str(tmp_path)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    try:
+        for line in proc.stdout:  # type: ignore[union-attr]
+            lines.append(line)
+            if "the dashboard (read-only) is at" in line:
+                break
+        browser.get(f"http://127.0.0.1:{port}/")
+        browser.execute_script(
+            "window.seen = []; window.planted = 0; window.harvested = 0; setInterval(() => {"
+            " const s = document.querySelector('[data-testid=state]')?.textContent;"
+            " if (s && s !== window.seen[window.seen.length - 1]) window.seen.push(s);"
+            " const n = (st) => document.querySelectorAll(`section.ws [data-state=${st}]`).length;"
+            " window.planted = Math.max(window.planted, n('planted'));"
+            " window.harvested = Math.max(window.harvested, n('harvested')); }, 50);"
+        )
+        _until(browser, "return window.harvested >= 1", 240.0)
+        seen = browser.execute_script("return window.seen")
+        planted = browser.execute_script("return window.planted")
+        events = browser.execute_script("return document.querySelector('section.ws .events').textContent")
+        lines += proc.stdout.readlines()  # type: ignore[union-attr]
+        assert proc.wait(timeout=120) == 0, "".join(lines[-40:])
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    # the farmer's teaching: seen live, or at least in the events the dashboard kept
+    assert ("teaching" in seen or "demonstration_saved" in events) and any(s.startswith("job_") for s in seen), seen
+    assert planted >= 2, planted  # the farmer's slot and at least one of the job's

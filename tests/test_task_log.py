@@ -95,3 +95,16 @@ def test_the_layout_opens_the_channels_the_files_have():
     plots = [v for k, v in layout["configById"].items() if k.startswith("Plot!")]
     paths = [p["value"] for plot in plots for p in plot["paths"]]
     assert paths and all(p.split(".")[0] in CHANNEL_SCHEMAS for p in paths)
+
+
+def test_evidence_pictures_are_small_and_never_stop_the_work(tmp_path, caplog):
+    from cvfd.perception.captures import evidence_role, save_evidence, try_save_evidence
+
+    image = np.zeros((960, 1280, 3), np.uint8)
+    path = save_evidence(tmp_path, "transplant_1_1_5", "fit", image)
+    assert path.name == "transplant_1_1_5_fit.jpg" and evidence_role(path) == "fit"
+    assert cv2.imread(str(path)).shape == (480, 640, 3)  # scaled to 640 px wide
+    assert evidence_role(tmp_path / "transplant_1_1_5_color.png") is None
+    (tmp_path / "blocked").write_text("a file where the folder should be")
+    assert try_save_evidence(tmp_path / "blocked", "x", "after", image) == []
+    assert "evidence picture x_after not written" in caplog.text

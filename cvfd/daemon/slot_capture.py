@@ -24,7 +24,7 @@ from cvfd.daemon.store import SLOT_EMPTY
 from cvfd.errors import CameraError, PerceptionError, PlanningError, RobotFault
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
-from cvfd.perception.captures import draw_overlay, save_capture, save_evidence
+from cvfd.perception.captures import draw_overlay, save_capture, try_save_evidence
 from cvfd.perception.look import capture_view
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_fit import estimate_slot_pose
@@ -173,7 +173,7 @@ class CaptureSteps:
             rim_uv=est.rim_uv,
         )
         name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_{int(self.host.clock())}"
-        work.captures.append(str(save_evidence(self.data_dir / "captures" / work.panel_id, name, "fit", image)))
+        work.captures += try_save_evidence(self.data_dir / "captures" / work.panel_id, name, "fit", image)
 
     def _estimate_neighbours(self, work: SlotWork) -> None:
         """Estimate the job's remaining slots that this image shows near its centre, and

@@ -22,7 +22,7 @@ from cvfd.daemon.slot_work import Job, SlotWork
 from cvfd.errors import CameraError, CvfdError, PlanningError, RobotFault
 from cvfd.hal.protocols import Robot
 from cvfd.daemon.task_log import write_task_log
-from cvfd.perception.captures import draw_overlay, evidence_role, save_capture, save_evidence
+from cvfd.perception.captures import draw_overlay, evidence_role, save_capture, try_save_evidence
 from cvfd.perception.look import view_label
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.perception.slot_contents import SlotLook, look_into_slot
@@ -201,7 +201,7 @@ class ObserveSteps:
             name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_after{len(work.outcomes)}_{int(self.host.clock())}"
             saved = [str(p) for p in save_capture(folder, name, capture.frame)]
             picture = draw_overlay(capture.frame, capture.T_base_cam, T_base_slot=work.T_base_slot, text="after")
-            work.captures += [*saved, str(save_evidence(folder, name, "after", picture))]
+            work.captures += [*saved, *try_save_evidence(folder, name, "after", picture)]
             work.look_captures += saved
         return look, None
 

@@ -10,6 +10,7 @@ the fitted slot axis drawn on it). Evidence for people (the dashboard, ``task_ev
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,8 @@ import pinocchio as pin
 
 from cvfd.errors import DataError
 from cvfd.hal.types import RgbdFrame
+
+log = logging.getLogger(__name__)
 
 #: Depth PNG unit (m per count) and largest value.
 DEPTH_PNG_UNIT_M = 0.001
@@ -124,3 +127,14 @@ def evidence_role(path: str | Path) -> str | None:
     stem, suffix = Path(path).stem, Path(path).suffix
     role = stem.rsplit("_", 1)[-1]
     return role if suffix == ".jpg" and role in EVIDENCE_ROLES else None
+
+
+def try_save_evidence(folder: str | Path, name: str, role: str, image_bgr: np.ndarray) -> list[str]:
+    """:func:`save_evidence`, best effort: ``[path]``, or ``[]`` (and a warning in the
+    log) when the picture cannot be written. Evidence is for people: a full disk must not
+    stop the cell's work."""
+    try:
+        return [str(save_evidence(folder, name, role, image_bgr))]
+    except (DataError, OSError, cv2.error) as e:
+        log.warning("evidence picture %s_%s not written: %s", name, role, e)
+        return []

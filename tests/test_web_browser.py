@@ -137,7 +137,7 @@ def test_the_farmer_sees_the_job_its_evidence_and_an_alert(farm, browser, tmp_pa
     assert "seated" in browser.find_element("css selector", "section.ws .detail").text
     browser.save_screenshot(str(shots / "dashboard-evidence.png"))
     # a logged-in action goes through to the daemon, which answers (idle: pause refused)
-    browser.find_element("css selector", "section.ws [data-action=pause]").click()
+    browser.find_element("css selector", "section.ws .actions [data-action=pause]").click()
     message = _until(
         browser, "const m = document.getElementById('message').textContent; return m.includes('pause') && m"
     )

@@ -155,14 +155,12 @@ function headHtml(ws) {
   const total = p?.total || 0, done = p?.done || 0;
   const bar = total ? `<span class="bar"><span style="width:${(100 * done / total).toFixed(0)}%"></span></span> ${done}/${total}${p.skipped ? ` (${p.skipped} skipped)` : ""}` : "";
   const job = ws.panel ? `${esc(ws.job)} of panel <b>${esc(ws.panel)}</b>${ws.slot ? `, slot ${key(ws.slot)}` : ""}` : "";
-  const dis = ui.loggedIn && ws.health !== "GONE" ? "" : " disabled";
   const tp = ws.throughput;
   const today = tp ? `today ${tp.today_succeeded} done of ${tp.today_finished}, ${tp.last_hour_succeeded} in the last hour` : "";
   return `<h2>${esc(ws.prefix)}</h2><span class="badge ${esc(ws.health)}" data-testid="health">${esc(ws.health)}</span>` +
     `<span class="state" data-testid="state">${esc(ws.state || "?")}</span><span class="muted">for ${ago(ws.since)}</span>` +
     `<span>${job}</span><span data-testid="progress">${bar}</span><span class="muted" data-testid="throughput">${today}</span>` +
-    (ws.last_error ? `<span class="muted">last error: ${esc(ws.last_error)}</span>` : "") +
-    `<span class="actions">${["pause", "resume", "abort"].map((a) => `<button data-action="${a}"${dis}>${a}</button>`).join("")}</span>`;
+    (ws.last_error ? `<span class="muted">last error: ${esc(ws.last_error)}</span>` : "");
 }
 
 function card(ws) {
@@ -173,7 +171,10 @@ function card(ws) {
     c.id = id;
     c.className = "ws";
     c.dataset.prefix = ws.prefix;
-    c.innerHTML = `<div class="ws-head"></div><div class="grid"><div class="panel"></div><div><div class="detail"></div>` +
+    // The action buttons are made once and never re-rendered: a click must not land on
+    // a button the next snapshot replaces.
+    const buttons = ["pause", "resume", "abort"].map((a) => `<button data-action="${a}" disabled>${a}</button>`).join("");
+    c.innerHTML = `<div class="top"><div class="ws-head"></div><span class="actions">${buttons}</span></div><div class="grid"><div class="panel"></div><div><div class="detail"></div>` +
       `<div class="cols"><div><h3>tasks</h3><div class="history"></div></div><div><h3>demonstrations</h3><div class="demos"></div>` +
       `<h3>events</h3><ul class="events"></ul></div></div></div></div>`;
     c.addEventListener("click", (e) => onClick(e, ws.prefix));
@@ -195,6 +196,11 @@ function onClick(e, prefix) {
   }
 }
 
+// Only what changed is replaced: an element under the farmer's pointer stays put.
+function setHtml(el, html) {
+  if (el.dataset.html !== html) { el.dataset.html = html; el.innerHTML = html; }
+}
+
 function render(farm) {
   ui.farm = farm;
   const farmEl = document.getElementById("farm");
@@ -204,7 +210,8 @@ function render(farm) {
     const c = card(ws);
     c.classList.toggle("gone", ws.health === "GONE");
     c.querySelector(".ws-head").innerHTML = headHtml(ws);
-    c.querySelector(".panel").innerHTML = panelSvg(ws);
+    for (const b of c.querySelectorAll(".actions [data-action]")) b.disabled = !ui.loggedIn || ws.health === "GONE";
+    setHtml(c.querySelector(".panel"), panelSvg(ws));
     const detail = c.querySelector(".detail");
     const before = detail.querySelector(".evidence");
     const html = detailHtml(ws);
@@ -217,9 +224,9 @@ function render(farm) {
         loadEvidence(c, ws);
       }
     }
-    c.querySelector(".history").innerHTML = historyHtml(ws);
-    c.querySelector(".demos").innerHTML = demosHtml(ws);
-    c.querySelector(".events").innerHTML = ws.events.map((e) => `<li>${clock(e.time)} ${esc(e.text)}</li>`).join("");
+    setHtml(c.querySelector(".history"), historyHtml(ws));
+    setHtml(c.querySelector(".demos"), demosHtml(ws));
+    setHtml(c.querySelector(".events"), ws.events.map((e) => `<li>${clock(e.time)} ${esc(e.text)}</li>`).join(""));
     if (ws.health === "GONE") alerts.push(`${ws.prefix}: lost (its daemon left the bus ${ws.age_s ? ago(Date.now() / 1000 - ws.age_s) + " ago" : ""})`);
     for (const a of ws.alerts) alerts.push(`${ws.prefix}: ${a}`);
     if (ws.estop_reason) alerts.push(`${ws.prefix}: e-stopped (${ws.estop_reason})`);

@@ -22,6 +22,8 @@ def test_two_workstations_work_at_once_and_the_dashboard_sees_both(tmp_path, cap
     for name in ("ws0", "ws1"):
         summary = json.loads((tmp_path / name / "summary.json").read_text())
         assert summary["prefix"] == f"cvf/sim/{name}" and summary["unexpected"] == []
+        waits = summary["jobs"]["transplant"]["cpu_waits"]  # issue 19's yardstick: planning, the arm idle
+        assert 0 < waits["planning_p50_s"] <= waits["planning_p95_s"] and 0 < waits["share_of_cycle"] < 1
         assert re.search(rf"^\[{name}\]   transplant: \d+/\d+ tasks succeeded", out, re.M)
     assert json.loads((tmp_path / "ws1" / "summary.json").read_text())["seed"] == 1  # seeds differ
 
@@ -49,3 +51,16 @@ def test_the_fleet_bench_refuses_sizes_it_cannot_mean():
         FleetConfig((0,))
     with pytest.raises(ConfigError, match="rate"):
         FleetConfig(rate_hz=0.0)
+
+
+def test_the_cpu_wait_share_is_the_compute_phases_over_the_cycle():
+    from cvfd.cli.sim import _cpu_waits
+
+    metrics = [
+        {"planning_s": 0.1, "slot_fit_s": 0.05, "observe_s": 0.05, "cycle_s": 5.0},
+        {"planning_s": 0.3, "slot_fit_s": 0.0, "observe_s": 0.1, "cycle_s": 5.0},
+    ]
+    waits = _cpu_waits(metrics)
+    assert waits["share_of_cycle"] == pytest.approx(0.6 / 10.0)
+    assert waits["planning_p50_s"] == pytest.approx(0.2) and waits["planning_p95_s"] == pytest.approx(0.29)
+    assert _cpu_waits([]) == {}

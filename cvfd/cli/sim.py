@@ -314,6 +314,13 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path, sa
         phases = _phases([j.event["metrics"] for j in mine if j.verdict.success])
         if phases:
             say("    where the time goes (mean per task, s): " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items()))
+        waits = _cpu_waits([j.event["metrics"] for j in mine if j.verdict.success])
+        if waits:
+            summary["jobs"].setdefault(kind, {})["cpu_waits"] = waits
+            say(
+                f"    planning p50 {waits['planning_p50_s'] * 1e3:.0f} ms, p95 {waits['planning_p95_s'] * 1e3:.0f} ms; "
+                f"the arm waits for the CPU {waits['share_of_cycle']:.1%} of the cycle (slot fit, planning, looking)"
+            )
         summary["jobs"].setdefault(kind, {})["tasks"] = [
             {
                 "slot": j.event["slot"],
@@ -350,3 +357,22 @@ def _phases(metrics: list[dict]) -> dict[str, float]:
         "observe_s",
     )
     return {k.removesuffix("_s"): float(np.mean([m.get(k, 0.0) for m in metrics])) for k in keys} if metrics else {}
+
+
+#: Phases in which the arm stands still while this computer works (wall clock).
+CPU_PHASES = ("slot_fit_s", "planning_s", "observe_s")
+
+
+def _cpu_waits(metrics: list[dict]) -> dict[str, float]:
+    """Planning time per task (p50, p95, s) and the share of the cycle the arm stands
+    still for the CPU (:data:`CPU_PHASES` over ``cycle_s``, summed over the tasks)."""
+    if not metrics:
+        return {}
+    planning = [m.get("planning_s", 0.0) for m in metrics]
+    cycle = sum(m.get("cycle_s", 0.0) for m in metrics)
+    waiting = sum(m.get(k, 0.0) for m in metrics for k in CPU_PHASES)
+    return {
+        "planning_p50_s": float(np.percentile(planning, 50)),
+        "planning_p95_s": float(np.percentile(planning, 95)),
+        "share_of_cycle": waiting / cycle if cycle > 0 else 0.0,
+    }

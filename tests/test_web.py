@@ -193,6 +193,8 @@ def test_the_dashboard_shows_a_job_refuses_actions_without_the_token_and_leaves_
     status, evidence = _http(f"{d.url}api/evidence?ws=cvf/test/web&task={task['task_id']}")
     assert status == 200 and [i["role"] for i in evidence["images"]][:1] == ["fit"]
     assert _http(f"{d.url}api/evidence?ws=cvf/test/web&task=x1")[0] == 400
+    too_big = "9" * 16  # past JSON's exact integers: refused here, never sent
+    assert _http(f"{d.url}api/evidence?ws=cvf/test/web&task={too_big}")[0] == 400
     # the farmer's other actions: a mended slot cleared, a demonstration activated
     cell.ws.store.set_slot(PANEL, (3, 3), "unknown")
     clear = {"panel_id": PANEL, "slot": [3, 3], "state": "empty", "note": "looked: nothing there"}

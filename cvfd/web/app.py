@@ -123,8 +123,12 @@ def create_app(hub: FarmHub, token: str | None, session_s: float = 12 * 3600.0) 
 
     async def evidence(request: Request) -> Response:
         prefix, task = request.query_params.get("ws", ""), request.query_params.get("task", "")
-        if not task.isdigit():
+        if not task.isdigit() or len(task) > 16:
             return _error(400, "bad_value", f"task: expected a task id, got {task[:40]!r}")
+        try:
+            parse_command("task_evidence", json.dumps({"task_id": int(task)}).encode())
+        except ProtocolError as e:
+            return _error(400, e.code, str(e))
         return await _send(prefix, "task_evidence", {"task_id": int(task)}, query=True)
 
     async def session(request: Request) -> Response:

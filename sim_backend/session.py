@@ -113,32 +113,26 @@ class SimSession:
         the true object poses: standing in for the poses cvfd's perception will give."""
         farmer = farmer or self.farmer(seed=pod_index)
         T_pod, T_slot = self.pod_pose(pod_index), self.workcell.slot_pose(slot_id)
-        rec = farmer.guide(self.robot, self.gripper, farmer.transplant_strokes(T_pod, T_slot))
-        self.last_recording = rec
-        task = TaskInstance({"pod": T_pod, "slot": T_slot})
-        return demonstration_from_recording(
-            rec.t,
-            rec.q,
-            rec.gripper_width_m,
-            self.model,
-            task,
-            TaskKind.TRANSPLANT,
-            metadata={"source": "sim teach", "slot": list(slot_id)},
-        )
+        strokes = farmer.transplant_strokes(T_pod, T_slot)
+        return self._guided(farmer, strokes, TaskInstance({"pod": T_pod, "slot": T_slot}), TaskKind.TRANSPLANT, slot_id)
 
     def teach_harvest(self, slot_id: SlotId, farmer: Farmer | None = None) -> Demonstration:
         """The simulated farmer harvests the plant of ``slot_id`` in teach mode."""
         farmer = farmer or self.farmer(seed=1)
         T_slot, T_tray = self.workcell.slot_pose(slot_id), self.workcell.T_base_collection_tray
-        rec = farmer.guide(self.robot, self.gripper, farmer.harvest_strokes(T_slot, T_tray))
+        strokes = farmer.harvest_strokes(T_slot, T_tray)
+        return self._guided(farmer, strokes, TaskInstance({"slot": T_slot, "tray": T_tray}), TaskKind.HARVEST, slot_id)
+
+    def _guided(self, farmer: Farmer, strokes, task: TaskInstance, kind: TaskKind, slot_id: SlotId) -> Demonstration:
+        """The farmer guides the arm through ``strokes``; the recording as a demonstration."""
+        rec = farmer.guide(self.robot, self.gripper, strokes)
         self.last_recording = rec
-        task = TaskInstance({"slot": T_slot, "tray": T_tray})
         return demonstration_from_recording(
             rec.t,
             rec.q,
             rec.gripper_width_m,
             self.model,
             task,
-            TaskKind.HARVEST,
+            kind,
             metadata={"source": "sim teach", "slot": list(slot_id)},
         )

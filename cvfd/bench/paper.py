@@ -527,35 +527,25 @@ class Experiment:
     # ----------------------------------------------------------------------------------
     def _look_after(self, session, spec: PanelSpec, sid: SlotId, T_slot: pin.SE3, look, cell):
         """The daemon's look at the outcome: from the view the estimate came from."""
-        view = look.view or ViewConfig()
-        try:
-            capture = capture_view(
-                session.robot,
-                session.camera,
-                self.model,
-                slot_prior(spec, sid),
-                view,
-                time_scaling=self.time_scaling,
-                cell=cell,
+        view, prior = look.view or ViewConfig(), slot_prior(spec, sid)
+
+        def capture():
+            return capture_view(
+                session.robot, session.camera, self.model, prior, view, time_scaling=self.time_scaling, cell=cell
             )
+
+        try:
+            capture_after = capture()
         except CvfdError:
             try:  # as the daemon does: from the ready pose, the usual way
                 move_to_ready(session.robot, self.model, self.time_scaling, cell=cell)
-                capture = capture_view(
-                    session.robot,
-                    session.camera,
-                    self.model,
-                    slot_prior(spec, sid),
-                    view,
-                    time_scaling=self.time_scaling,
-                    cell=cell,
-                )
+                capture_after = capture()
             except CvfdError as e:
                 return None, str(e)
         collar = spec.tube_of(sid).collar_outer_diameter_m / 2
         return look_into_slot(
-            capture.frame,
-            capture.T_base_cam,
+            capture_after.frame,
+            capture_after.T_base_cam,
             T_slot,
             self.cell.pod_seated_depth_m,
             collar,

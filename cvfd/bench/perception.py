@@ -50,21 +50,22 @@ def _still(T_base_cam: pin.SE3) -> Callable[[], pin.SE3]:
     return lambda: T_base_cam
 
 
+def _still_camera(cell, T_base_cam: pin.SE3, cam_cfg, rng: np.random.Generator):
+    """A simulated D415 (:class:`sim_backend.camera.SimCamera`) held still at ``T_base_cam``
+    in ``cell``'s world, its noise drawn from a seed of ``rng``."""
+    from sim_backend.camera import SimCamera
+
+    seed = int(rng.integers(1 << 31))
+    return SimCamera(cell.world, _still(T_base_cam), pin.SE3.Identity(), cam_cfg, rng=np.random.default_rng(seed))
+
+
 def _register(cell, cam_cfg, rng: np.random.Generator, registration: PanelRegistrationConfig):
     """The cell's panel registered from rendered wide views: (registration or the
     refusal, seconds spent registering)."""
-    from sim_backend.camera import SimCamera
 
     views = []
     for T_base_cam in panel_view_cameras(cell.spec, cam_cfg.intrinsics, registration):
-        camera = SimCamera(
-            cell.world,
-            _still(T_base_cam),
-            pin.SE3.Identity(),
-            cam_cfg,
-            rng=np.random.default_rng(int(rng.integers(1 << 31))),
-        )
-        views.append((camera.capture(), T_base_cam))
+        views.append((_still_camera(cell, T_base_cam, cam_cfg, rng).capture(), T_base_cam))
     t0 = time.perf_counter()
     try:
         return register_panel(views, cell.spec, registration), time.perf_counter() - t0
@@ -91,7 +92,7 @@ def run_perception_bench(
     panel specs the arrivals take in turn (None: the default panel); ``plants``: every
     slot holds a plant of this growth (0..1), as a panel returning for its harvest:
     only the registration is measured then (the slots are not looked into)."""
-    from sim_backend.camera import SimCamera, SimCameraConfig
+    from sim_backend.camera import SimCameraConfig
     from sim_backend.panel_world import PanelArrival
     from sim_backend.workcell import Workcell
 
@@ -144,14 +145,7 @@ def run_perception_bench(
             sid = sids[k]
             prior = slot_prior(spec, sid)
             T_base_cam = view_pose_camera(prior, view)
-            camera = SimCamera(
-                cell.world,
-                _still(T_base_cam),
-                pin.SE3.Identity(),
-                cam_cfg,
-                rng=np.random.default_rng(int(rng.integers(1 << 31))),
-            )
-            frame = camera.capture()
+            frame = _still_camera(cell, T_base_cam, cam_cfg, rng).capture()
             t0 = time.perf_counter()
             try:
                 est = estimate_slot_pose(SlotObservation(frame, T_base_cam, prior), segmenter)

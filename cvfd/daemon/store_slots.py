@@ -238,13 +238,9 @@ class SlotStore(StoreConnection):
                     f"slot {list(slot_id)} of panel {panel_id!r} is {row[0]!r}: only a slot that "
                     f"{' or '.join(repr(s) for s in CLEARABLE_STATES)} is cleared"
                 )
-            open_task = conn.execute(
-                f"SELECT id FROM tasks WHERE panel_id = ? AND tube = ? AND slot = ? "
-                f"AND status IN ({', '.join('?' * len(OPEN_STATUSES))})",
-                (panel_id, *slot_id, *OPEN_STATUSES),
-            ).fetchone()
-            if open_task:
-                raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} has open task {open_task[0]}")
+            open_task = self._open_task(conn, panel_id, slot_id)
+            if open_task is not None:
+                raise StoreError(f"slot {list(slot_id)} of panel {panel_id!r} has open task {open_task}")
             self._write_slot(conn, panel_id, slot_id, state, row[1], row[2], None, note)
             payload = {
                 "panel_id": panel_id,
@@ -277,6 +273,16 @@ class SlotStore(StoreConnection):
         slot_id = _check_slot_id(slot_id)
         return self._refusal(self.conn, panel_id, slot_id, kind) is None
 
+    @staticmethod
+    def _open_task(conn: sqlite3.Connection, panel_id: str, slot_id: SlotId) -> int | None:
+        """The id of the slot's task that was begun and not finished, or None."""
+        row = conn.execute(
+            f"SELECT id FROM tasks WHERE panel_id = ? AND tube = ? AND slot = ? "
+            f"AND status IN ({', '.join('?' * len(OPEN_STATUSES))})",
+            (panel_id, *slot_id, *OPEN_STATUSES),
+        ).fetchone()
+        return None if row is None else int(row[0])
+
     def _refusal(self, conn: sqlite3.Connection, panel_id: str, slot_id: SlotId, kind: str) -> str | None:
         """Why a task of ``kind`` may not begin on the slot, or None if it may."""
         row = conn.execute(
@@ -288,11 +294,7 @@ class SlotStore(StoreConnection):
         needed = REQUIRED_SLOT_STATE[kind]
         if row[0] != needed:
             return f"slot {slot_id} of panel {panel_id!r} is {row[0]!r}; a {kind} needs {needed!r}"
-        open_task = conn.execute(
-            f"SELECT id FROM tasks WHERE panel_id = ? AND tube = ? AND slot = ? "
-            f"AND status IN ({', '.join('?' * len(OPEN_STATUSES))})",
-            (panel_id, *slot_id, *OPEN_STATUSES),
-        ).fetchone()
-        if open_task:
-            return f"slot {slot_id} of panel {panel_id!r} already has open task {open_task[0]}"
+        open_task = self._open_task(conn, panel_id, slot_id)
+        if open_task is not None:
+            return f"slot {slot_id} of panel {panel_id!r} already has open task {open_task}"
         return None

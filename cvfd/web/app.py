@@ -112,11 +112,12 @@ def create_app(hub: FarmHub, token: str | None, session_s: float = 12 * 3600.0) 
             last, sent_at = None, 0.0
             while not await request.is_disconnected():
                 snap = hub.view.snapshot()
-                key = json.dumps({**snap, "time": None}, sort_keys=True, default=str)
+                # serialised once: the farm's part is what is compared, the frame adds the time
+                farm_json = json.dumps(snap["workstations"], default=str)
                 now = time.monotonic()
-                if key != last or now - sent_at > STREAM_KEEPALIVE_S:
-                    last, sent_at = key, now
-                    yield f"data: {json.dumps(snap, default=str)}\n\n"
+                if farm_json != last or now - sent_at > STREAM_KEEPALIVE_S:
+                    last, sent_at = farm_json, now
+                    yield f'data: {{"time": {snap["time"]!r}, "workstations": {farm_json}}}\n\n'
                 await asyncio.sleep(STREAM_PERIOD_S)
 
         return StreamingResponse(feed(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})

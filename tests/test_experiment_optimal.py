@@ -17,7 +17,9 @@ from cvfd.bench.optimal import (
     motion_optimal_duration,
     optimality_ratio,
     segment_optimal_durations,
+    stop_to_stop_runs,
     time_optimal_duration,
+    whole_path_optimal_duration,
 )
 from cvfd.planning.limits import PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
@@ -146,8 +148,24 @@ def test_cvfd_plan_is_no_faster_than_the_optimum(task_plan, speed_factor: float)
     for seg, opt in zip(traj.segments, per_segment):
         print(f"  {seg.label:45s} cvfd {seg.duration:.3f} s  optimum {opt:.3f} s  ratio {seg.duration / opt:.3f}")
     assert math.isfinite(ratio)
-    assert ratio >= 1.0 - DISCRETISATION_SLACK
-    for seg, opt in zip(traj.segments, per_segment):  # each segment, too: ruckig cannot beat it
+    # Key poses passed without stopping: the rest-to-rest sum is no bound of the whole, the
+    # whole path's optimum (stops only where the task stops) is, and it is below the sum.
+    whole = whole_path_optimal_duration(traj, PANDA_LIMITS, speed_factor)
+    print(f"  whole path, stops only where the task stops: optimum {whole:.3f} s, ratio {traj.duration / whole:.3f}")
+    assert len(stop_to_stop_runs(traj)) < len(traj.segments), "some key poses are passed"
+    assert whole < total
+    assert traj.duration >= (1.0 - DISCRETISATION_SLACK) * whole
+    for seg, opt in zip(traj.segments, per_segment):  # each segment from rest to rest, too
+        if seg.time_law.at_rest:
+            assert seg.duration >= (1.0 - DISCRETISATION_SLACK) * opt, seg.label
+
+
+def test_rest_to_rest_plans_are_no_faster_than_each_segments_optimum(task_plan) -> None:
+    rest = TimeScalingConfig(speed_factor=1.0, blend_joins=False)
+    traj = plan_motion(PandaModel(), Q_READY, task_plan, time_scaling=rest).trajectory
+    assert len(stop_to_stop_runs(traj)) == len(traj.segments)
+    assert whole_path_optimal_duration(traj, PANDA_LIMITS) == pytest.approx(motion_optimal_duration(traj, PANDA_LIMITS))
+    for seg, opt in zip(traj.segments, segment_optimal_durations(traj, PANDA_LIMITS)):
         assert seg.duration >= (1.0 - DISCRETISATION_SLACK) * opt, seg.label
 
 

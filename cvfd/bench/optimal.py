@@ -189,6 +189,52 @@ def optimality_ratio(
     return float(trajectory.duration / optimum)
 
 
+def stop_to_stop_runs(trajectory: Trajectory) -> list[list[int]]:
+    """Indices of the trajectory's segments, grouped into runs between stops: a segment
+    joins the one before when the time law passes their join without stopping (both
+    laws windows of one, :attr:`~cvfd.planning.time_law.TimeLaw.at_rest` false)."""
+    runs: list[list[int]] = []
+    for i, seg in enumerate(trajectory.segments):
+        before = trajectory.segments[i - 1] if i else None
+        if before is not None and not before.time_law.at_rest and not seg.time_law.at_rest:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    return runs
+
+
+def whole_path_optimal_duration(
+    trajectory: Trajectory, limits: JointLimits, speed_factor: float = 1.0, config: OptimalConfig = OptimalConfig()
+) -> float:
+    """Sum over the trajectory's runs between stops (:func:`stop_to_stop_runs`) of the
+    time-optimal rest-to-rest duration (s) along each run's whole curve (the curve
+    through all its waypoints that cvfd executes, :func:`cvfd.planning.blend.composite_spline`;
+    ``config.gridpoints`` per segment): the fastest the same path can be run with stops
+    only where the task stops. ``limits`` and ``speed_factor`` as for
+    :func:`motion_optimal_duration`."""
+    from cvfd.planning.blend import composite_spline
+
+    reference = _reference_limits(limits, speed_factor)
+    total = 0.0
+    for run in stop_to_stop_runs(trajectory):
+        paths = [trajectory.segments[i].path for i in run]
+        if len(paths) == 1:
+            seg = trajectory.segments[run[0]]
+            total += time_optimal_duration(seg.path, reference, config.gridpoints, seg.spline.x)
+            continue
+        spline, _ = composite_spline(paths, reference.dq_max)
+        whole = JointPath(
+            spline.x,
+            np.asarray(spline(spline.x)),
+            paths[0].T_base_start,
+            paths[-1].T_base_end,
+            " + ".join(p.label for p in paths),
+            on_screw=False,
+        )
+        total += time_optimal_duration(whole, reference, config.gridpoints * len(paths), spline.x)
+    return total
+
+
 __all__ = [
     "DEFAULT_GRIDPOINTS",
     "OptimalConfig",
@@ -197,5 +243,7 @@ __all__ = [
     "motion_optimal_duration",
     "optimality_ratio",
     "segment_optimal_durations",
+    "stop_to_stop_runs",
     "time_optimal_duration",
+    "whole_path_optimal_duration",
 ]

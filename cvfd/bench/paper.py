@@ -143,6 +143,9 @@ class Trial:
     motion_s: float | None = None
     axis_deviation_m: float | None = None
     optimal_ratio: float | None = None
+    #: The motion's duration over the time-optimal one on its whole path, stops only where
+    #: the task stops (:func:`cvfd.bench.optimal.whole_path_optimal_duration`).
+    whole_path_ratio: float | None = None
     #: cvfd only: the verdict it observed (None: the motion did not end), whether that is
     #: a success, and whether a recovery motion ran.
     observed: str | None = None
@@ -513,11 +516,12 @@ class Experiment:
             self.examples.setdefault(r.task, motion)
         if r.method == "cvfd":
             try:
-                from cvfd.bench.optimal import optimality_ratio
+                from cvfd.bench.optimal import optimality_ratio, whole_path_optimal_duration
 
-                r.optimal_ratio = float(
-                    optimality_ratio(motion.trajectory, self.model.limits, self.time_scaling.speed_factor)
-                )
+                f = self.time_scaling.speed_factor
+                r.optimal_ratio = float(optimality_ratio(motion.trajectory, self.model.limits, f))
+                whole = whole_path_optimal_duration(motion.trajectory, self.model.limits, f)
+                r.whole_path_ratio = float(motion.trajectory.duration / whole)
             except ImportError:
                 pass
             except CvfdError as e:

@@ -87,6 +87,7 @@ def summarise(results: list[Trial]) -> dict:
             "planning_s": _stats([r.planning_s for r in rs]),
             "motion_s": _stats([r.motion_s for r in rs]),
             "optimal_ratio": _stats([r.optimal_ratio for r in rs]),
+            "whole_path_ratio": _stats([r.whole_path_ratio for r in rs]),
         }
         if method == "cvfd":
             out[task][method]["observed"] = observed_against_judge(rs)
@@ -152,17 +153,19 @@ def render(summary: dict) -> str:
                 lines.append(f"  {method:<8} {row['demo']:>4} {row['trials']:>6} {row['successes']:>9}  {row['panel']}")
         lines.append(
             f"  {'method':<8} {'success':>14} {'95% CI':>15}  {'axis dev p50/p95':>18}  "
-            f"{'plan p50':>9} {'motion p50':>10} {'vs optimal':>10}"
+            f"{'plan p50':>9} {'motion p50':>10} {'vs optimal':>10} {'vs whole path p50/p95':>22}"
         )
         for method, s in methods.items():
             lo, hi = s["ci95"]
             ratio = "-" if s["optimal_ratio"] is None else f"{s['optimal_ratio']['p50']:.2f}x"
+            whole = s.get("whole_path_ratio")
+            whole_text = "-" if whole is None else f"{whole['p50']:.2f}x / {whole['p95']:.2f}x"
             plan = "-" if s["planning_s"] is None else f"{s['planning_s']['p50'] * 1e3:.0f} ms"
             motion = "-" if s["motion_s"] is None else f"{s['motion_s']['p50']:.1f} s"
             lines.append(
                 f"  {method:<8} {s['successes']:>4}/{s['trials']:<4} {100 * s['rate']:5.1f}% "
                 f"[{100 * lo:5.1f}, {100 * hi:5.1f}]%  {_fmt(s['axis_deviation_m'], 1e3, 'mm'):>18}  "
-                f"{plan:>9} {motion:>10} {ratio:>10}"
+                f"{plan:>9} {motion:>10} {ratio:>10} {whole_text:>22}"
             )
         for method, s in methods.items():
             specs = ", ".join(

@@ -27,11 +27,12 @@ from cvfd.errors import (
     UnreachablePoseError,
 )
 from cvfd.planning.cell_model import CellModel, Obstacle, path_contact
+from cvfd.planning.blend import blend_joins
 from cvfd.planning.check import TrajectoryReport, check_trajectory
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
-from cvfd.planning.timescale import TimeScalingConfig, time_scale
+from cvfd.planning.timescale import TimeScalingConfig, joint_spline, time_scale
 from cvfd.planning.trajectory import Trajectory
 from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.demonstration import TaskInstance
@@ -185,11 +186,28 @@ def plan_motion(
         steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
         steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = paths[-1].q[-1], wp.T_base_tcp
-    trajectory = time_scale([s.path for s in steps], model.limits, time_scaling)
+    steps, passed = _blended(model, steps, time_scaling)
+    trajectory = time_scale([s.path for s in steps], model.limits, time_scaling, passed)
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
     report.raise_if_violated()
     return MotionPlan(tuple(steps), trajectory, report, planning_time)
+
+
+def _blended(
+    model: PandaModel, steps: list[PlannedStep], time_scaling: TimeScalingConfig
+) -> tuple[list[PlannedStep], list[bool]]:
+    """The steps (with waypoints added near the key poses passed) and which joins the
+    time law passes without stopping (:func:`~cvfd.planning.blend.blend_joins`): never
+    where a gripper action waits; between two demonstrated screws only within the
+    planner's own tolerance of them."""
+    paths = [s.path for s in steps]
+    dq_max = model.limits.dq_max
+    may_pass = [s.action is None for s in steps[:-1]]
+    on_axis = [a.constrained and b.constrained for a, b in zip(steps[:-1], steps[1:])]
+    splines = [joint_spline(p, "arc_length", dq_max) for p in paths]
+    paths, passed = blend_joins(model, paths, may_pass, on_axis, splines, dq_max, time_scaling.blending)
+    return [replace(s, path=p) for s, p in zip(steps, paths)], passed
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from ruckig import Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
 from cvfd.errors import PlanningError, TrajectoryLimitError
+from cvfd.planning.blend import BlendConfig, composite_spline, piece_spline
 from cvfd.planning.check import check_trajectory, peak_ratios
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
@@ -40,7 +41,7 @@ from cvfd.planning.path_rates import (
     rest_to_rest_duration,
 )
 from cvfd.planning.time_law import RUCKIG_OK, TIME_ROUNDING, TimeLaw
-from cvfd.planning.topp_law import topp_law
+from cvfd.planning.topp_law import NO_CAP, topp_law
 from cvfd.planning.trajectory import LawSpec, TimedSegment, Trajectory
 
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
@@ -131,6 +132,16 @@ class TimeScalingConfig:
     topp_jerk_share : float, in (0, 1], default 0.8
         Share of the jerk limit the smoothed acceleration jumps of the TOPP-RA law may
         use; the rest is left to the chain rule's other jerk terms.
+    blend_joins : bool, default True
+        Where the caller allows it (no gripper action at a key pose), pass the join of two
+        segments without stopping: one curve and one TOPP-RA law over both
+        (:mod:`cvfd.planning.blend`), the corner rounded within the tolerances below.
+    blend_tolerance_m, blend_tolerance_rad : float, default 3e-4 m, 3.5e-3 rad
+        How far the rounded corner may leave the segments' own curves (TCP position,
+        rotation angle): 0.3 mm and 0.2 degrees.
+    blend_axis_tolerance_m, blend_axis_tolerance_rad : float, default 1e-4 m, 1e-3 rad
+        The same between two demonstrated screws, where a slot's or a tray's axis matters
+        (the ScLERP planner's own waypoint tolerance).
     """
 
     speed_factor: float = 0.5
@@ -149,6 +160,22 @@ class TimeScalingConfig:
     topp_law: bool = True
     topp_gridpoints: int = 100
     topp_jerk_share: float = 0.8
+    blend_joins: bool = True
+    blend_tolerance_m: float = 3e-4
+    blend_tolerance_rad: float = 3.5e-3
+    blend_axis_tolerance_m: float = 1e-4
+    blend_axis_tolerance_rad: float = 1e-3
+
+    @property
+    def blending(self) -> BlendConfig:
+        """The options of :func:`cvfd.planning.blend.blend_joins` these give."""
+        return BlendConfig(
+            self.blend_joins,
+            self.blend_tolerance_m,
+            self.blend_tolerance_rad,
+            self.blend_axis_tolerance_m,
+            self.blend_axis_tolerance_rad,
+        )
 
     def __post_init__(self) -> None:
         def need(ok: bool, what: str) -> None:
@@ -177,6 +204,11 @@ class TimeScalingConfig:
             f"topp_gridpoints must be an integer >= 10, got {self.topp_gridpoints}",
         )
         need(0.0 < self.topp_jerk_share <= 1.0, f"topp_jerk_share must be in (0, 1], got {self.topp_jerk_share}")
+        need(isinstance(self.blend_joins, bool), f"blend_joins must be true or false, got {self.blend_joins!r}")
+        try:
+            self.blending
+        except ValueError as e:
+            need(False, str(e))
 
 
 # --------------------------------------------------------------------------- curves
@@ -417,26 +449,170 @@ def _law_duration(rates: LawSpec, planner: _TimeLawPlanner) -> float:
     return float(rest_to_rest_duration(rates.velocity, rates.acceleration, rates.jerk))
 
 
-def _assemble(plans: Sequence[_SegmentPlan], planner: _TimeLawPlanner, config: TimeScalingConfig) -> Trajectory:
+@dataclass(frozen=True)
+class _GroupPlan:
+    """Consecutive segments whose joins are passed without stopping: one curve through
+    all their waypoints, one time law along it (:mod:`cvfd.planning.blend`)."""
+
+    paths: tuple[JointPath, ...]
+    spline: CubicSpline
+    #: (P + 1,) where each path starts on the curve's parameter, and the last ends.
+    bounds: np.ndarray
+    rates: TimeLaw
+    still: bool = False
+
+
+def _plan_group(
+    paths: Sequence[JointPath], target: JointLimits, planner: _TimeLawPlanner, config: TimeScalingConfig
+) -> _GroupPlan:
+    """The TOPP-RA law over the curve through all of ``paths``' waypoints (its grid holds
+    every waypoint: a corner rounded close bends within a few of them), measured and
+    compressed like a segment's. Raises PlanningError when toppra fails."""
+    spline, bounds = composite_spline(paths, target.dq_max)
+    cap: tuple[np.ndarray, np.ndarray] | None = None
+    for _ in range(GROUP_CAP_PASSES):
+        law = topp_law(
+            spline,
+            target.dq_max,
+            target.ddq_max,
+            target.dddq_max,
+            config.topp_gridpoints * len(paths),
+            config.topp_jerk_share,
+            knots=True,
+            speed_cap=cap,
+        )
+        cap = _measured_cap(spline, planner.plan(law), target, config.control_period_s, cap)
+        if cap is None:
+            break
+    rates = _tightened(spline, law, target, planner, config) if config.tighten else law
+    assert isinstance(rates, TimeLaw), "a given law stays a law when tightened"
+    return _GroupPlan(tuple(paths), spline, bounds, rates)
+
+
+#: TOPP-RA runs of a group at most: the first, then again under the speed caps where
+#: its 1 kHz commands exceeded a limit (near rounded corners, between gridpoints).
+GROUP_CAP_PASSES = 3
+#: A cap is set this much below the speed that was measured too fast.
+_CAP_MARGIN = 0.97
+#: A cap covers the path from this many commands before an excess to as many after it
+#: (the stencils of the 1 kHz differences reach 3 commands).
+_CAP_SPREAD = 4
+#: Fine grid of the speed cap along the curve's parameter.
+_CAP_GRID = 2001
+
+
+def _measured_cap(
+    spline: CubicSpline,
+    law: TimeLaw,
+    target: JointLimits,
+    dt: float,
+    cap: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Path-speed caps (``s``, ``cap`` on a fine grid) lowered wherever the law's
+    commands every ``dt`` exceed ``target`` (the speed there times the root of the excess
+    that scales like it: 1, 1/2, 1/3 for velocity, acceleration, jerk), over the few
+    commands around; None when nothing exceeds."""
+    q = _segment_commands(spline, law, dt)
+    ratios = np.zeros(len(q))  # per command: the worst excess of a stencil touching it
+    for order, (limit, root) in enumerate(((target.dq_max, 1.0), (target.ddq_max, 2.0), (target.dddq_max, 3.0)), 1):
+        r = np.max(np.abs(np.diff(q, order, axis=0)) / (limit * dt**order), axis=1) ** (1.0 / root)
+        for shift in range(order + 1):  # every command the stencil touches
+            ratios[shift : shift + len(r)] = np.maximum(ratios[shift : shift + len(r)], r)
+    over = np.flatnonzero(ratios > 1.0)
+    if len(over) == 0:
+        return None
+    s_grid, cap_grid = cap if cap is not None else (np.linspace(0.0, 1.0, _CAP_GRID), np.full(_CAP_GRID, NO_CAP))
+    cap_grid = cap_grid.copy()
+    times = np.arange(len(q)) * dt
+    s_now, sd_now = law.evaluate(times)[:2]
+    for k in over.tolist():
+        lo, hi = max(k - _CAP_SPREAD, 0), min(k + _CAP_SPREAD, len(q) - 1)
+        inside = (s_grid >= s_now[lo]) & (s_grid <= s_now[hi])
+        inside[np.clip(np.searchsorted(s_grid, s_now[k]), 0, len(s_grid) - 1)] = True
+        cap_grid[inside] = np.minimum(cap_grid[inside], _CAP_MARGIN * sd_now[k] / ratios[k])
+    return s_grid, np.where(np.isfinite(cap_grid), cap_grid, NO_CAP)
+
+
+#: Bisection steps of :func:`_times_at` (the law's duration / 2**60: far below a nanosecond).
+_BISECTION_STEPS = 60
+
+
+def _times_at(law: TimeLaw, s: np.ndarray) -> np.ndarray:
+    """The first times (K,) at which the non-decreasing law reaches ``s`` (K,)."""
+    lo, hi = np.zeros(len(s)), np.full(len(s), law.duration)
+    for _ in range(_BISECTION_STEPS):
+        mid = 0.5 * (lo + hi)
+        below = law.positions(mid) < s
+        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+    return hi
+
+
+def _pieces(plan: _GroupPlan, law: TimeLaw, start_time: float) -> list[TimedSegment]:
+    """The group's segments, each with its part of the curve and its window of the law."""
+    cuts = np.r_[0.0, _times_at(law, plan.bounds[1:-1]), law.duration]
+    s_cut = np.r_[0.0, law.positions(cuts[1:-1]), 1.0]
+    knot = np.r_[0, np.cumsum([len(p.s) - 1 for p in plan.paths])]
+    out = []
+    for i, path in enumerate(plan.paths):
+        window = law.window(cuts[i], cuts[i + 1], s_cut[i], s_cut[i + 1])
+        spline = piece_spline(plan.spline, int(knot[i]), int(knot[i + 1]), s_cut[i], s_cut[i + 1])
+        out.append(TimedSegment(start_time + cuts[i], cuts[i + 1] - cuts[i], path, spline, window, window))
+    return out
+
+
+def _assemble(
+    plans: Sequence[_SegmentPlan | _GroupPlan], planner: _TimeLawPlanner, config: TimeScalingConfig
+) -> Trajectory:
     segments = []
     steps = 0  # whole control periods so far: start times carry no rounding drift
     for i, plan in enumerate(plans):
         law = TimeLaw.still() if plan.still else planner.plan(plan.rates)
         n = round(law.duration / config.control_period_s)
         law = replace(law, duration=n * config.control_period_s)
-        segments.append(
-            TimedSegment(steps * config.control_period_s, law.duration, plan.path, plan.spline, law, plan.rates)
-        )
+        if isinstance(plan, _GroupPlan):
+            segments += _pieces(plan, law, steps * config.control_period_s)
+        else:
+            segments.append(
+                TimedSegment(steps * config.control_period_s, law.duration, plan.path, plan.spline, law, plan.rates)
+            )
         steps += n
         if not plan.still and i < len(plans) - 1:
             steps += config.join_dwell_periods
     return Trajectory(segments)
 
 
+def _units(
+    paths: Sequence[JointPath],
+    passed: Sequence[bool],
+    target: JointLimits,
+    planner: _TimeLawPlanner,
+    config: TimeScalingConfig,
+) -> list[_SegmentPlan | _GroupPlan]:
+    """One plan per run of paths joined by passed joins (a group where toppra plans it,
+    else each path on its own, rest to rest)."""
+    runs: list[list[JointPath]] = [[paths[0]]]
+    for path, through in zip(paths[1:], passed):
+        if through:
+            runs[-1].append(path)
+        else:
+            runs.append([path])
+    plans: list[_SegmentPlan | _GroupPlan] = []
+    for run in runs:
+        if len(run) > 1:
+            try:
+                plans.append(_plan_group(run, target, planner, config))
+                continue
+            except PlanningError:
+                pass  # stops at its joins, as without blending
+        plans += [_plan_segment(p, target, planner, config) for p in run]
+    return plans
+
+
 def time_scale(
     paths: Sequence[JointPath],
     limits: JointLimits = PANDA_LIMITS,
     config: TimeScalingConfig = TimeScalingConfig(),
+    passed: Sequence[bool] | None = None,
 ) -> Trajectory:
     """Time-scale consecutive joint paths without leaving them.
 
@@ -448,6 +624,10 @@ def time_scale(
     limits : JointLimits
         The robot's limits; the dynamic ones are scaled by ``config.speed_factor``.
     config : TimeScalingConfig
+    passed : sequence of bool (len(paths) - 1,), optional
+        Joins to pass without stopping (:func:`cvfd.planning.blend.blend_joins` decides
+        which may be): the segments on both sides share one curve and one time law.
+        None: every join is a stop.
 
     Returns
     -------
@@ -464,12 +644,15 @@ def time_scale(
         For paths that do not join, or joint counts that do not match the limits.
     """
     _check_paths(paths, limits, config)
+    if passed is not None and len(passed) != len(paths) - 1:
+        raise PlanningError(f"time scaling: {len(passed)} joins to pass for {len(paths)} paths")
     f = config.speed_factor
     allowed = limits.scaled(f, f, f)
     m = config.safety_margin
     target = allowed.scaled(m, m, m)
     planner = _TimeLawPlanner(config.control_period_s)
-    plans = [_plan_segment(p, target, planner, config) for p in paths]
+    plans = _units(paths, passed if passed is not None else [False] * (len(paths) - 1), target, planner, config)
+    owner = np.repeat(np.arange(len(plans)), [len(p.paths) if isinstance(p, _GroupPlan) else 1 for p in plans])
     rate_hz = 1.0 / config.control_period_s
     for attempt in range(config.max_retries + 1):
         traj = _assemble(plans, planner, config)
@@ -482,9 +665,9 @@ def time_scale(
             return traj
         if attempt == config.max_retries:
             break
-        for i in bad:
-            k = config.retry_time_factor * min(1.0, _compression(ratios[i]))
-            plans[i] = replace(plans[i], rates=plans[i].rates.compressed(k))
+        for u in np.unique(owner[bad]):
+            k = config.retry_time_factor * min(1.0, min(_compression(ratios[i]) for i in bad if owner[i] == u))
+            plans[u] = replace(plans[u], rates=plans[u].rates.compressed(k))
     raise TrajectoryLimitError(
         f"time scaling: still over the limits after {config.max_retries} slow-downs: {report.worst}"
     )

@@ -50,29 +50,44 @@ _DENSE_FACTOR = 16
 _GRID_BLEND = 1e-3
 #: Below this squared path speed (normalised units) a gridpoint counts as at rest.
 _REST_SPEED_SQ = 1e-14
+#: A speed cap of this (1/s) caps nothing (and no grid point is added for it).
+NO_CAP = 1e9
 #: Breakpoints of the smoothed law closer than this (s) are one.
 _TIME_EPS = 1e-12
 
 
-def even_grid(spline: CubicSpline, dq_max: np.ndarray, gridpoints: int) -> np.ndarray:
+def even_grid(spline: CubicSpline, dq_max: np.ndarray, gridpoints: int, knots: bool = False) -> np.ndarray:
     """``gridpoints`` parameters from 0 to 1 spaced evenly along the joints' arc length
     in units of their velocity limits ``dq_max`` (n,): a grid uniform in ``s`` would step
     over a part of the curve where the joints move much per unit of ``s`` and leave the
-    limits unchecked there."""
+    limits unchecked there. With ``knots``, the spline's knots and the midpoints between
+    them too (a curve rounded close to a corner bends within a few of them)."""
     u = np.linspace(0.0, 1.0, _DENSE_FACTOR * gridpoints)
     steps = np.linalg.norm(np.diff(spline(u), axis=0) / dq_max, axis=1)
     length = np.r_[0.0, np.cumsum(steps)] + _GRID_BLEND * u * max(float(steps.sum()), 1.0)
     s = np.interp(np.linspace(0.0, length[-1], gridpoints), length, u)
+    if knots:
+        x = spline.x
+        s = np.unique(np.r_[s, x, 0.5 * (x[1:] + x[:-1])])
+        s = s[np.r_[True, np.diff(s) > 1e-9]]
     s[0], s[-1] = 0.0, 1.0
     return s
 
 
 def optimal_speeds(
-    spline: CubicSpline, dq_max: np.ndarray, ddq_max: np.ndarray, gridpoints: int
+    spline: CubicSpline,
+    dq_max: np.ndarray,
+    ddq_max: np.ndarray,
+    gridpoints: int,
+    knots: bool = False,
+    speed_cap: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Time-optimal rest-to-rest path speeds along ``spline`` (knots spanning [0, 1]):
     ``(s, s_d)``, (gridpoints,) each, ``s`` from 0 to 1 (:func:`even_grid`), ``s_d`` in
-    1/s, under ``|dq| <= dq_max`` and ``|ddq| <= ddq_max`` (n,) at every gridpoint.
+    1/s, under ``|dq| <= dq_max`` and ``|ddq| <= ddq_max`` (n,) at every gridpoint
+    (``knots``: the grid includes the spline's knots, :func:`even_grid`). ``speed_cap``:
+    ``(s, cap)`` (C,) each, a further bound ``s_d <= cap`` (1/s) interpolated between
+    its points (where a measurement found the limits exceeded between gridpoints).
 
     toppra works with the squared path speed and absolute tolerances, so it is solved in
     units where the largest joint travel is 1 and time is of the order of the motion's
@@ -84,7 +99,11 @@ def optimal_speeds(
     PlanningError
         toppra found no parameterisation, or failed numerically.
     """
-    s = even_grid(spline, dq_max, gridpoints)
+    s = even_grid(spline, dq_max, gridpoints, knots)
+    if speed_cap is not None:  # the cap holds where the grid has points: put some there
+        s = np.unique(np.r_[s, speed_cap[0][speed_cap[1] < NO_CAP]])
+        s = s[np.r_[True, np.diff(s) > 1e-9]]
+        s[-1] = 1.0
     q = spline(s)
     travel = np.abs(np.diff(q, axis=0)).sum(axis=0)  # (n,) rad
     d_scale = float(travel.max())
@@ -94,6 +113,19 @@ def optimal_speeds(
         toppra.constraint.JointVelocityConstraint(dq_max * t_scale / d_scale),
         toppra.constraint.JointAccelerationConstraint(ddq_max * t_scale**2 / d_scale),
     ]
+    if speed_cap is not None:
+        cap_s, cap = speed_cap
+
+        def capped_joint_speeds(x: float) -> np.ndarray:
+            # |q_i'(x)| s_d <= |q_i'(x)| cap(x): the cap, through the joint that moves most.
+            c = float(np.interp(x, cap_s, cap)) * t_scale
+            d1 = np.abs(np.asarray(curve(x, 1), dtype=float).reshape(-1))
+            v = np.full(len(d1), np.inf)
+            i = int(np.argmax(d1))
+            v[i] = d1[i] * c
+            return np.stack([-v, v], axis=1)
+
+        constraints.append(toppra.constraint.JointVelocityConstraintVarying(capped_joint_speeds))
     try:
         instance = toppra.algorithm.TOPPRA(constraints, curve, gridpoints=s, solver_wrapper=_SOLVER)
         instance.compute_parameterization(0.0, 0.0)
@@ -180,6 +212,8 @@ def topp_law(
     dddq_max: np.ndarray,
     gridpoints: int,
     jerk_share: float,
+    knots: bool = False,
+    speed_cap: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TimeLaw:
     """The time-optimal law along ``spline`` under the velocity and acceleration limits
     (n,) on ``gridpoints`` parameters (:func:`optimal_speeds`), averaged over the window
@@ -191,5 +225,5 @@ def topp_law(
     PlanningError
         toppra failed.
     """
-    s, sd = optimal_speeds(spline, dq_max, ddq_max, gridpoints)
+    s, sd = optimal_speeds(spline, dq_max, ddq_max, gridpoints, knots, speed_cap)
     return smoothed_law(s, sd, smoothing_window(spline, s, sd, dddq_max, jerk_share))

@@ -142,6 +142,30 @@ def test_view_move_takes_the_clear_joint_line_or_refuses_before_moving():
     assert len(s.robot.executions) == n1
 
 
+def test_a_view_move_in_the_clear_is_one_straight_joint_move_to_the_view():
+    from cvfd.perception.look import HAND_FRAME, capture_view, plan_view_move
+    from cvfd.perception.prior import ViewConfig, slot_prior, view_pose_camera
+    from sim_backend.session import SimSession
+
+    s = SimSession.build(seed=0)
+    spec = s.workcell.spec
+    clear = CellModel(s.model, panel_obstacles(spec) + CellConfig().obstacles())
+    capture_view(s.robot, s.camera, s.model, slot_prior(spec, (1, 2)), ViewConfig(), cell=clear, require_clear=True)
+    q0 = s.robot.state().q
+    prior = slot_prior(spec, (1, 3))
+    move = plan_view_move(s.model, q0, prior, s.camera.T_hand_cam, ViewConfig(), cell=clear, require_clear=True)
+    q = move.stream.q
+    line = q[-1] - q0
+    off_line = (q - q0) - np.outer((q - q0) @ line / (line @ line), line)
+    assert np.abs(off_line).max() < 1e-9, "no stand-off: the straight joint line"
+    T_cam = s.model.fk_frame(q[-1], HAND_FRAME) * s.camera.T_hand_cam
+    goal = view_pose_camera(prior, ViewConfig())
+    assert np.linalg.norm(T_cam.translation - goal.translation) < 1e-3
+    # Without a cell model nothing says the line is clear: by way of the stand-off.
+    screwed = plan_view_move(s.model, q0, prior, s.camera.T_hand_cam, ViewConfig())
+    assert screwed.stream.times[-1] > move.stream.times[-1]
+
+
 def test_panel_pose_from_a_slot_estimate_recovers_the_stopping_error():
     from cvfd.planning.cell_model import panel_pose_from_slot
 

@@ -190,14 +190,11 @@ class JobRunner(CaptureSteps, ObserveSteps):
     def _plan(self) -> None:
         work, job = self.slot, self.job
         assert work is not None and job is not None
-        robot = self.robot
         direct = self.settings.daemon.direct_moves
         try:
             with work.timer.robot("ready_motion"):
                 if not direct:
                     self.host.to_ready()
-                elif work.kind == TaskKind.HARVEST:
-                    back_out(robot, self.model, self.settings.time_scaling, self.settings.planning)
         except PlanningError as e:
             self.host.fire(self.machine.plan_failed, f"no way back to the ready pose: {e}")
             return
@@ -287,7 +284,16 @@ class JobRunner(CaptureSteps, ObserveSteps):
         except PlanningError:
             if not direct:
                 raise
-        # Not from here: from the ready pose, as the demonstration started.
+        if work.kind == TaskKind.HARVEST:
+            # Not from here: with the hand backed out of the panel first.
+            with work.timer.robot("ready_motion"):
+                moved = back_out(robot, self.model, self.settings.time_scaling, self.settings.planning)
+            if moved > 0.0:
+                try:
+                    return plan(turns[:1])
+                except PlanningError:
+                    pass
+        # Not from there: from the ready pose, as the demonstration started.
         with work.timer.robot("ready_motion"):
             self.host.to_ready()
         return plan(turns)

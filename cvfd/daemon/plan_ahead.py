@@ -38,6 +38,7 @@ class PlanAhead:
     ):
         self.enabled = daemon.plan_ahead and daemon.direct_moves
         self._planning, self._time_scaling, self._finger_width_m = planning, time_scaling, finger_width_m
+        self._back_out_m = daemon.view_retreat_m
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
         self._model: PandaModel | None = None
         self._future: Future | None = None
@@ -54,12 +55,23 @@ class PlanAhead:
     ) -> None:
         """Start planning the camera's move from joint angles ``q_from`` (7,) rad to
         ``view`` of ``prior``'s slot, kept clear of ``cell`` (the job's ``cell_ahead``,
-        built on :attr:`model`); a move planned before and not taken is dropped."""
+        built on :attr:`model`), straight there or backing out of the panel first
+        (``daemon.view_retreat_m``); a move planned before and not taken is dropped."""
         self.drop()
         if self.model is None or cell is None:
             return
         self._future = self._pool.submit(
-            plan_view_move, self.model, q_from, prior, T_hand_cam, view, self._planning, self._time_scaling, cell, True
+            plan_view_move,
+            self.model,
+            q_from,
+            prior,
+            T_hand_cam,
+            view,
+            self._planning,
+            self._time_scaling,
+            cell,
+            True,
+            self._back_out_m,
         )
 
     def drop(self) -> None:

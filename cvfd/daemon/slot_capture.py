@@ -120,8 +120,9 @@ class CaptureSteps:
             return capture()
         if cell is not None:
             try:
-                # refused before anything moves
-                return capture(require_clear=True, planned=self.ahead.take(prior.slot_id))
+                # Straight there, or backing out of the panel on the way, in one motion;
+                # refused before anything moves.
+                return capture(require_clear=True, planned=self.ahead.take(prior.slot_id), back_out_m=d.view_retreat_m)
             except PlanningError:
                 pass
         back_out(self.robot, self.model, ts, rmrc, ReadyMoveConfig(retreat_m=d.view_retreat_m))

@@ -28,10 +28,11 @@ from cvfd.perception.prior import ViewConfig, view_candidates, view_pose_camera
 from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotEstimate, SlotObservation, SlotPrior
 from cvfd.planning.cell_model import CellModel, path_contact
-from cvfd.planning.planner import joint_line
+from cvfd.planning.path import JointPath
+from cvfd.planning.planner import blended_time_scale, joint_line
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
-from cvfd.planning.timescale import TimeScalingConfig, time_scale
+from cvfd.planning.timescale import TimeScalingConfig
 
 HAND_FRAME = "panda_hand"
 #: The camera approaches its view pose along its own axis over this last stretch (m).
@@ -95,20 +96,21 @@ def plan_view_move(
     time_scaling: TimeScalingConfig = TimeScalingConfig(),
     cell: CellModel | None = None,
     require_clear: bool = False,
+    back_out_m: float = 0.0,
 ) -> ViewMove:
     """The move from joint angles ``q`` to ``view`` of ``prior``'s slot
-    (:func:`plan_camera_move` to the view pose's camera)."""
-    stream = plan_camera_move(
-        model,
-        q,
-        view_pose_camera(prior, view),
-        T_hand_cam,
-        f"to {view_label(view)}",
-        planning,
-        time_scaling,
-        cell,
-        require_clear,
-    )
+    (:func:`plan_camera_move` to the view pose's camera). With ``back_out_m`` > 0 and
+    ``require_clear``, where the direct way is not clear: by way of the hand backed out
+    that far along its axis first (the way from there must be clear), in one motion."""
+    T_base_cam = view_pose_camera(prior, view)
+    label = f"to {view_label(view)}"
+    args = (planning, time_scaling, cell, require_clear)
+    try:
+        stream = plan_camera_move(model, q, T_base_cam, T_hand_cam, label, *args)
+    except PlanningError:
+        if not (require_clear and back_out_m > 0.0 and cell is not None):
+            raise
+        stream = plan_camera_move(model, q, T_base_cam, T_hand_cam, label, *args, back_out_m=back_out_m)
     return ViewMove(prior.slot_id, view, np.asarray(q, dtype=float), stream)
 
 
@@ -122,21 +124,37 @@ def plan_camera_move(
     time_scaling: TimeScalingConfig = TimeScalingConfig(),
     cell: CellModel | None = None,
     require_clear: bool = False,
+    back_out_m: float = 0.0,
 ) -> JointTrajectory:
     """The command stream from joint angles ``q`` that puts the camera (on the hand at
-    ``T_hand_cam``) at ``T_base_cam``: to a stand-off pose behind it, then in along the
-    camera's axis (one screw from afar could sweep the fingers through the collars next
-    to what it looks at).
+    ``T_hand_cam``) at ``T_base_cam``. With ``cell`` (what cvfd knows is in the cell; the
+    hand must be empty) and the straight joint-space line to the view keeping the
+    collision margin: that line, one motion. Otherwise to a stand-off pose behind the
+    view, then in along the camera's axis (one screw from afar could sweep the fingers
+    through the collars next to what it looks at). With ``back_out_m`` > 0, first the
+    hand backs out that far along its own axis (out of a slot it stands in front of).
+    The stops between these moves are passed where
+    :func:`~cvfd.planning.planner.blended_time_scale` allows.
 
-    With ``cell`` (the hand must be empty), the way to the stand-off pose is the
-    straight joint-space line where that keeps the collision margin; with
-    ``require_clear`` it must be; the screws must keep the margin too. Raises
+    With ``cell``, the way to the stand-off pose is the straight joint-space line where
+    that keeps the collision margin; with ``require_clear`` it must be; the screws must
+    keep the margin too. Raises
     :class:`PlanningError`. Touches nothing but ``model`` (so another thread may plan
     with its own model while the robot moves)."""
     q = np.asarray(q, dtype=float)
+    follower = ScrewFollower(model, planning)
+    lead: list[JointPath] = []
+    if back_out_m > 0.0:
+        T_now = model.fk(q)
+        lead = [follower.follow(q, T_now, T_now * pin.SE3(np.eye(3), np.array([0.0, 0.0, -back_out_m])), "back out")]
+        q = lead[0].q[-1]
     T_hand_tcp = model.fk_frame(q, HAND_FRAME).inverse() * model.fk(q)
     T_goal = T_base_cam * T_hand_cam.inverse() * T_hand_tcp
-    follower = ScrewFollower(model, planning)
+    direct = _direct_joint_move(model, follower, q, T_goal, label, cell)
+    if direct is not None:
+        _check_end_room(model, direct.q[-1], label)
+        _, trajectory = blended_time_scale(model, [*lead, direct], time_scaling)
+        return JointTrajectory.from_trajectory(trajectory)
     try:
         T_standoff = T_goal * pin.SE3(np.eye(3), np.array([0.0, 0.0, -VIEW_STANDOFF_M]))
         first = follower.follow(q, model.fk(q), T_standoff, label=f"{label} (stand-off)")
@@ -153,13 +171,38 @@ def plan_camera_move(
             )
         elif require_clear:
             raise PlanningError(f"{label}: the direct way is not clear ({contact})")
-        for path in paths:  # the screws too: nothing moves into what cvfd knows is there
-            contact = path_contact(cell, path.q, leaving=path is paths[0]) if path.on_screw else None
+        for path in [*lead, *paths]:  # the screws too: nothing moves into what cvfd knows is there
+            leaving = any(path is first for first in (*lead[:1], paths[0]))  # each way out may start close
+            contact = path_contact(cell, path.q, leaving=leaving) if path.on_screw else None
             if contact is not None:
                 raise PlanningError(
                     f"{path.label}: the move would bring {contact} into contact (cvfd's model of the cell)"
                 )
-    q_end = paths[-1].q[-1]
+    _check_end_room(model, paths[-1].q[-1], label)
+    _, trajectory = blended_time_scale(model, [*lead, *paths], time_scaling)
+    return JointTrajectory.from_trajectory(trajectory)
+
+
+def _direct_joint_move(
+    model: PandaModel, follower: ScrewFollower, q: np.ndarray, T_goal: pin.SE3, label: str, cell: CellModel | None
+) -> JointPath | None:
+    """The straight joint-space line from ``q`` to the joint angles that put the TCP at
+    ``T_goal`` (those the screw there ends at), where cvfd's model of the cell says that
+    line keeps the collision margin: no stand-off needed. None without a cell model, or
+    where the line or the screw is not clear."""
+    if cell is None:
+        return None
+    try:
+        screw = follower.follow(q, model.fk(q), T_goal, label=label)
+    except PlanningError:
+        return None
+    if cell.joint_line_contact(q, screw.q[-1]) is not None:
+        return None
+    return joint_line(q, screw.q[-1], screw.T_base_start, screw.T_base_end, f"{label} (joint move)")
+
+
+def _check_end_room(model: PandaModel, q_end: np.ndarray, label: str) -> None:
+    """Refuse a camera move that would end with a wrist joint near its stop."""
     room = np.minimum(q_end - model.limits.q_min, model.limits.q_max - q_end)
     wrist = list(WRIST_JOINTS)
     if room[wrist].min() < END_LIMIT_MARGIN_RAD:
@@ -170,7 +213,6 @@ def plan_camera_move(
             f"{label}: the move would end {np.degrees(room[joint]):.1f} deg from joint "
             f"{joint + 1}'s limit (at least {np.degrees(END_LIMIT_MARGIN_RAD):.0f} deg wanted)"
         )
-    return JointTrajectory.from_trajectory(time_scale(paths, model.limits, time_scaling))
 
 
 def capture_view(
@@ -184,9 +226,11 @@ def capture_view(
     cell: CellModel | None = None,
     require_clear: bool = False,
     planned: ViewMove | None = None,
+    back_out_m: float = 0.0,
 ) -> Capture:
-    """Move the camera to ``view`` of ``prior``'s slot (:func:`plan_view_move`, or the
-    ``planned`` move if it starts where the arm is) and take an image.
+    """Move the camera to ``view`` of ``prior``'s slot (:func:`plan_view_move`, with
+    ``back_out_m``; or the ``planned`` move if it starts where the arm is) and take an
+    image.
 
     Raises :class:`PlanningError` (the view pose cannot be reached, before anything
     moves), the robot's :class:`~cvfd.errors.RobotFault` if the move stopped,
@@ -195,7 +239,9 @@ def capture_view(
     move = planned
     reused = move is not None and move.view == view and np.max(np.abs(move.q_start - q)) <= START_TOLERANCE_RAD
     if move is None or not reused:  # (reused implies a move)
-        move = plan_view_move(model, q, prior, camera.T_hand_cam, view, planning, time_scaling, cell, require_clear)
+        move = plan_view_move(
+            model, q, prior, camera.T_hand_cam, view, planning, time_scaling, cell, require_clear, back_out_m
+        )
     result = robot.execute(move.stream)
     if not result.completed:
         if result.fault is not None:

@@ -186,28 +186,52 @@ def plan_motion(
         steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
         steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = paths[-1].q[-1], wp.T_base_tcp
-    steps, passed = _blended(model, steps, time_scaling)
-    trajectory = time_scale([s.path for s in steps], model.limits, time_scaling, passed)
+    steps, trajectory = _blended(model, steps, time_scaling)
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
     report.raise_if_violated()
     return MotionPlan(tuple(steps), trajectory, report, planning_time)
 
 
+def blended_time_scale(
+    model: PandaModel,
+    paths: Sequence[JointPath],
+    time_scaling: TimeScalingConfig = TimeScalingConfig(),
+    may_pass: Sequence[bool] | None = None,
+    on_axis: Sequence[bool] | None = None,
+) -> tuple[list[JointPath], Trajectory]:
+    """:func:`~cvfd.planning.timescale.time_scale` of ``paths`` (P,) with the joins
+    passed without stopping where :func:`~cvfd.planning.blend.blend_joins` allows
+    (``time_scaling.blend_joins``): ``may_pass`` (P - 1,), the joins the caller allows
+    (default all), ``on_axis`` (P - 1,), those between two demonstrated screws (default
+    none). Returns the paths as time-scaled (waypoints added near each join passed) and
+    the trajectory."""
+    n = len(paths) - 1
+    may_pass = [True] * n if may_pass is None else list(may_pass)
+    on_axis = [False] * n if on_axis is None else list(on_axis)
+    passed = [False] * n
+    if time_scaling.blend_joins and n > 0:
+        dq_max = model.limits.dq_max
+        splines = [joint_spline(p, "arc_length", dq_max) for p in paths]
+        paths, passed = blend_joins(model, paths, may_pass, on_axis, splines, dq_max, time_scaling.blending)
+    return list(paths), time_scale(paths, model.limits, time_scaling, passed)
+
+
 def _blended(
     model: PandaModel, steps: list[PlannedStep], time_scaling: TimeScalingConfig
-) -> tuple[list[PlannedStep], list[bool]]:
-    """The steps (with waypoints added near the key poses passed) and which joins the
-    time law passes without stopping (:func:`~cvfd.planning.blend.blend_joins`): never
-    where a gripper action waits; between two demonstrated screws only within the
-    planner's own tolerance of them."""
-    paths = [s.path for s in steps]
-    dq_max = model.limits.dq_max
-    may_pass = [s.action is None for s in steps[:-1]]
-    on_axis = [a.constrained and b.constrained for a, b in zip(steps[:-1], steps[1:])]
-    splines = [joint_spline(p, "arc_length", dq_max) for p in paths]
-    paths, passed = blend_joins(model, paths, may_pass, on_axis, splines, dq_max, time_scaling.blending)
-    return [replace(s, path=p) for s, p in zip(steps, paths)], passed
+) -> tuple[list[PlannedStep], Trajectory]:
+    """The steps (with waypoints added near the key poses passed) and their trajectory,
+    the joins passed without stopping where :func:`blended_time_scale` allows: never where
+    a gripper action waits; between two demonstrated screws only within the planner's own
+    tolerance of them."""
+    paths, trajectory = blended_time_scale(
+        model,
+        [s.path for s in steps],
+        time_scaling,
+        may_pass=[s.action is None for s in steps[:-1]],
+        on_axis=[a.constrained and b.constrained for a, b in zip(steps[:-1], steps[1:])],
+    )
+    return [replace(s, path=p) for s, p in zip(steps, paths)], trajectory
 
 
 @dataclass(frozen=True)

@@ -107,15 +107,17 @@ class JobRunner(CaptureSteps, ObserveSteps):
             return None
         return cell.cell_model(model, spec)
 
-    def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str) -> CellModel | None:
+    def _panel_model(
+        self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str, model: PandaModel | None = None
+    ) -> CellModel | None:
         """The panel's other collars, its tubes and the stems of the slots that may hold a
         plant (the store's record: all but the empty and harvested ones), where the slot's
-        estimate puts them."""
+        estimate puts them; on ``model`` (default the worker's)."""
         assert self.job is not None
         with self.host.locked_store() as store:
             planted = [r.slot_id for r in store.slots(self.job.panel_id) if r.state not in NO_PLANT_STATES]
         cell = self.settings.cell
-        return cell.panel_model(self.model, spec, slot_id, T_base_slot, cell.stems(kind, planted))
+        return cell.panel_model(model or self.model, spec, slot_id, T_base_slot, cell.stems(kind, planted))
 
     def _plan_next_view_ahead(self, work: SlotWork) -> None:
         """While this task's motion runs: plan the camera's way from where it will end
@@ -132,6 +134,37 @@ class JobRunner(CaptureSteps, ObserveSteps):
         self.ahead.submit(
             work.motion.q_end, slot_prior(job.spec, work.slot_id), self.devices.camera.T_hand_cam, view, job.cell_ahead
         )
+        if work.kind == TaskKind.HARVEST:
+            self._plan_next_harvest_ahead(job)
+
+    def _plan_next_harvest_ahead(self, job: Job) -> None:
+        """While this harvest runs: plan the next slot's harvest from where the look at
+        this one will leave the arm (its slot pose is the store's; the stems of every slot
+        still planted now, this one's too, are obstacles: at worst one too many)."""
+        remaining = self._progress.remaining
+        model = self.ahead.model
+        if not remaining or model is None or job.cell_ahead is None:
+            return
+        sid = parse_slot_key(remaining[0])
+        T_next = self._harvest_slot_pose(job, sid)
+        if T_next is None:
+            return
+        panel = self._panel_model(job.spec, sid, T_next, TaskKind.HARVEST, model)
+        firsts = {t.demonstration_id: job.grasp_by_tube.get((sid[0], t.demonstration_id)) for t in job.demonstrations}
+        turns = self.settings.cell.slot_turns_rad[:1]
+        collar = job.spec.tube_of(sid).collar_length_m
+        settings, cell, demonstrations = self.settings, job.cell_ahead, job.demonstrations
+
+        def plan(q_start):
+            def plan_one(taught: TaughtSkill) -> MotionPlan:
+                first = firsts.get(taught.demonstration_id)
+                return plan_slot_task(
+                    model, q_start, taught.skill, settings, T_next, cell, panel, None, (), turns, first, collar
+                )
+
+            return plan_with_demonstrations(demonstrations, T_next, plan_one)
+
+        self.ahead.submit_task(sid, T_next, plan)
 
     def run_job(self) -> None:
         m = self.machine
@@ -190,6 +223,7 @@ class JobRunner(CaptureSteps, ObserveSteps):
     def _plan(self) -> None:
         work, job = self.slot, self.job
         assert work is not None and job is not None
+        robot = self.robot
         direct = self.settings.daemon.direct_moves
         try:
             with work.timer.robot("ready_motion"):
@@ -212,6 +246,14 @@ class JobRunner(CaptureSteps, ObserveSteps):
                 return
         else:
             cells = [None]
+        if work.kind == TaskKind.HARVEST:
+            with work.timer.wall("planning"):
+                ahead = self.ahead.take_task(work.slot_id, work.T_base_slot, robot.state().q)
+            if ahead is not None:
+                work.motion, work.demonstration_id = ahead.motion, ahead.demonstration.demonstration_id
+                work.task_planned_ahead = True
+                self._planned(work, job)
+                return
         panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot, work.kind)
         turns = self.settings.cell.slot_turns_rad
         tried: list[str] = []
@@ -235,7 +277,11 @@ class JobRunner(CaptureSteps, ObserveSteps):
         else:
             self.host.fire(self.machine.plan_failed, self._out_of_reach(work, job, tried))
             return
-        assert work.demonstration_id is not None
+        self._planned(work, job)
+
+    def _planned(self, work: SlotWork, job: Job) -> None:
+        """The task's motion is planned: remember its turn and tilt for the tube."""
+        assert work.demonstration_id is not None and work.motion is not None
         job.grasp_by_tube[(work.slot_id[0], work.demonstration_id)] = (work.motion.turn_rad, work.motion.tilt_rad)
         work.task_motion = work.motion
         self.host.fire(self.machine.planned)

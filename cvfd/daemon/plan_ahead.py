@@ -1,16 +1,23 @@
-"""Planning the camera's next move while the arm runs a task.
+"""Planning the camera's next move, and the next harvest, while the arm runs a task.
 
 A task's motion takes seconds; the camera's way from where it will end to the view
-that looks at the outcome can be planned meanwhile. :class:`PlanAhead` plans on its
-own thread with its own robot model (pinocchio's data are not shared between threads)
-and its own cell model (the job's ``cell_ahead``); nothing moves on that thread. A move
-planned ahead is used only if it is for the slot asked and starts where the arm is
-(:func:`cvfd.perception.look.capture_view` checks that); otherwise it is planned afresh.
+that looks at the outcome can be planned meanwhile, and for a harvest (whose slot pose
+comes from the store, not from an image) the next slot's task too, from where that look
+will leave the arm. :class:`PlanAhead` plans on its own thread with its own robot model
+(pinocchio's data are not shared between threads) and its own cell model (the job's
+``cell_ahead``); nothing moves on that thread. A move planned ahead is used only if it is
+for the slot asked and starts where the arm is (:func:`cvfd.perception.look.capture_view`
+checks that); a task planned ahead only if it is for the slot asked, at the pose asked,
+and starts where the arm is (:meth:`PlanAhead.take_task`); otherwise each is planned
+afresh.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -20,13 +27,30 @@ from cvfd.perception.look import ViewMove, plan_view_move
 from cvfd.perception.prior import ViewConfig
 from cvfd.perception.types import SlotPrior
 from cvfd.planning.cell_model import CellModel
+from cvfd.planning.planner import MotionPlan
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.planning.timescale import TimeScalingConfig
 
+if TYPE_CHECKING:
+    from cvfd.daemon.task_planning import TaughtSkill
+
 #: How long a look waits for the move planned ahead (s): it was done long before the
 #: motion ended.
 RESULT_TIMEOUT_S = 10.0
+#: A task planned ahead is used only if the arm is this close to its start (rad).
+TASK_START_TOLERANCE_RAD = 1e-4
+
+
+@dataclass(frozen=True)
+class TaskAhead:
+    """A task planned ahead: for ``slot_id`` at ``T_base_slot``, the demonstration used
+    and its motion plan (from ``motion.steps[0].path.q[0]``)."""
+
+    slot_id: object
+    T_base_slot: pin.SE3
+    demonstration: TaughtSkill
+    motion: MotionPlan
 
 
 class PlanAhead:
@@ -42,6 +66,7 @@ class PlanAhead:
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cvfd-plan-ahead")
         self._model: PandaModel | None = None
         self._future: Future | None = None
+        self._task: Future | None = None
 
     @property
     def model(self) -> PandaModel | None:
@@ -74,9 +99,42 @@ class PlanAhead:
             self._back_out_m,
         )
 
+    def submit_task(self, slot_id, T_base_slot: pin.SE3, plan: Callable[[np.ndarray], tuple]) -> None:
+        """After the move of :meth:`submit`: plan the task on ``slot_id`` (at ``T_base_slot``)
+        from where that move ends, ``plan(q_start)`` returning ``(demonstration,
+        motion)`` (on :attr:`model`; it may raise: then nothing is planned ahead)."""
+        self._task = None
+        move = self._future
+        if self.model is None or move is None:
+            return
+
+        def after_the_move() -> TaskAhead:
+            q_start = move.result().stream.q[-1]
+            demonstration, motion = plan(q_start)
+            return TaskAhead(slot_id, T_base_slot, demonstration, motion)
+
+        self._task = self._pool.submit(after_the_move)
+
+    def take_task(self, slot_id, T_base_slot: pin.SE3, q: np.ndarray) -> TaskAhead | None:
+        """The task planned ahead, if it is for ``slot_id`` at ``T_base_slot`` and starts at
+        joint angles ``q`` (7,) rad, where the arm is; else None (plan it afresh)."""
+        future, self._task = self._task, None
+        if future is None:
+            return None
+        try:
+            ahead = future.result(timeout=RESULT_TIMEOUT_S)
+        except Exception:  # noqa: BLE001 - not planned ahead: planned afresh, as without
+            return None
+        same_pose = np.allclose(ahead.T_base_slot.homogeneous, T_base_slot.homogeneous, rtol=0.0, atol=1e-12)
+        q_start = ahead.motion.steps[0].path.q[0]
+        if ahead.slot_id != slot_id or not same_pose or np.max(np.abs(q_start - q)) > TASK_START_TOLERANCE_RAD:
+            return None
+        return ahead
+
     def drop(self) -> None:
-        """Forget the move planned ahead (the next look plans its own)."""
+        """Forget what was planned ahead (the next look and task plan their own)."""
         self._future = None
+        self._task = None
 
     def take(self, slot_id) -> ViewMove | None:
         """The move planned ahead, if it is for ``slot_id`` and could be planned."""

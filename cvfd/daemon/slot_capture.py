@@ -60,13 +60,11 @@ class CaptureSteps:
         work, job = self.slot, self.job
         assert work is not None and job is not None
         if work.kind == TaskKind.HARVEST:
-            with self.host.locked_store() as store:
-                record = store.slot(work.panel_id, work.slot_id)
-            if record is None or record.pose is None:
+            T_base_slot = self._harvest_slot_pose(job, work.slot_id)
+            if T_base_slot is None:
                 self.host.fire(self.machine.perception_refused, "no registered pose for this slot")
                 return
-            moved = job.T_moved_since_planting
-            work.T_base_slot = record.pose if moved is None else moved * record.pose
+            work.T_base_slot = T_base_slot
             self.host.fire(self.machine.captured)
             return
         reused = self._seen_from.pop(work.slot_id, None) if self._progress.view == 0 else None
@@ -102,6 +100,16 @@ class CaptureSteps:
             name = f"{work.kind}_{work.slot_id[0]}_{work.slot_id[1]}_view{self._progress.view}_{int(self.host.clock())}"
             work.captures += [str(p) for p in save_capture(folder, name, work.capture.frame)]
         self.host.fire(self.machine.captured)
+
+    def _harvest_slot_pose(self, job: Job, slot_id: SlotId):
+        """A harvest's slot pose (base frame): the one registered when it was planted,
+        moved with the panel since (``job.T_moved_since_planting``); None: none stored."""
+        with self.host.locked_store() as store:
+            record = store.slot(job.panel_id, slot_id)
+        if record is None or record.pose is None:
+            return None
+        moved = job.T_moved_since_planting
+        return record.pose if moved is None else moved * record.pose
 
     def _move_and_capture(self, prior, view: ViewConfig, first_view: bool):
         """The camera to ``view`` and an image. The first view of a slot comes after a

@@ -162,6 +162,8 @@ class SlotWork:
     look_captures: list[str] = field(default_factory=list)
     #: The camera's move to a look was planned during the motion before it.
     look_planned_ahead: bool = False
+    #: The task's motion was planned during the task before it (a harvest).
+    task_planned_ahead: bool = False
     #: The phases (``pod``, ``slot``) of every motion of the task, recoveries included,
     #: in which the robot felt a contact.
     contacts_felt: list[str] = field(default_factory=list)
@@ -187,6 +189,8 @@ class SlotWork:
             out["view_planned_ahead"] = bool(self.capture.planned_ahead)
         if self.outcomes:
             out["look_planned_ahead"] = bool(self.look_planned_ahead)
+        if self.motion is not None:
+            out["task_planned_ahead"] = bool(self.task_planned_ahead)
         return out
 
     def observation(self) -> dict[str, Any] | None:

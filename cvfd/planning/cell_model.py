@@ -188,18 +188,25 @@ class CellModel:
             yield f"held {self.held.name}", self.held.geometry, T, T.translation, self.held.radius_m, self._held_exempt
 
     def _contacts(self, q: np.ndarray, exempt: frozenset[int], first_only: bool):
-        for name, geometry, T, centre, radius, its_own in self._moving_parts(q):
-            near = np.linalg.norm(self._obs_centre - centre, axis=1) <= self._obs_radius + radius + self.config.margin_m
-            for n in np.flatnonzero(near):
-                if n in exempt or n in its_own:
-                    continue
-                result = coal.CollisionResult()
-                if coal.collide(
-                    geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n], self._request, result
-                ):
-                    yield f"{name} ~ {self.obstacles[n].name}", int(n)
-                    if first_only:
-                        return
+        parts = list(self._moving_parts(q))
+        if not parts or not len(self.obstacles):
+            return
+        # The quick rejection for every pair at once: bounding spheres apart by more than the margin.
+        centres = np.array([part[3] for part in parts])
+        radii = np.array([part[4] for part in parts])
+        gap = np.linalg.norm(centres[:, None, :] - self._obs_centre[None, :, :], axis=2)
+        near = gap <= self._obs_radius[None, :] + radii[:, None] + self.config.margin_m
+        for i, n in zip(*np.nonzero(near)):  # parts in order, then obstacles: the order checked before
+            name, geometry, T, _, _, its_own = parts[i]
+            if n in exempt or n in its_own:
+                continue
+            result = coal.CollisionResult()
+            if coal.collide(
+                geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n], self._request, result
+            ):
+                yield f"{name} ~ {self.obstacles[n].name}", int(n)
+                if first_only:
+                    return
 
     def joint_line_contact(self, q_from: np.ndarray, q_to: np.ndarray) -> str | None:
         """The first contact along the straight joint-space line ``q_from`` → ``q_to``

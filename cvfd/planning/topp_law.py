@@ -87,7 +87,8 @@ def optimal_speeds(
     1/s, under ``|dq| <= dq_max`` and ``|ddq| <= ddq_max`` (n,) at every gridpoint
     (``knots``: the grid includes the spline's knots, :func:`even_grid`). ``speed_cap``:
     ``(s, cap)`` (C,) each, a further bound ``s_d <= cap`` (1/s) interpolated between
-    its points (where a measurement found the limits exceeded between gridpoints).
+    its points (where a measurement found the limits exceeded between gridpoints;
+    :data:`NO_CAP` caps nothing).
 
     toppra works with the squared path speed and absolute tolerances, so it is solved in
     units where the largest joint travel is 1 and time is of the order of the motion's
@@ -114,18 +115,7 @@ def optimal_speeds(
         toppra.constraint.JointAccelerationConstraint(ddq_max * t_scale**2 / d_scale),
     ]
     if speed_cap is not None:
-        cap_s, cap = speed_cap
-
-        def capped_joint_speeds(x: float) -> np.ndarray:
-            # |q_i'(x)| s_d <= |q_i'(x)| cap(x): the cap, through the joint that moves most.
-            c = float(np.interp(x, cap_s, cap)) * t_scale
-            d1 = np.abs(np.asarray(curve(x, 1), dtype=float).reshape(-1))
-            v = np.full(len(d1), np.inf)
-            i = int(np.argmax(d1))
-            v[i] = d1[i] * c
-            return np.stack([-v, v], axis=1)
-
-        constraints.append(toppra.constraint.JointVelocityConstraintVarying(capped_joint_speeds))
+        constraints.append(_PathSpeedCap(spline.c.shape[-1], speed_cap[0], speed_cap[1] * t_scale))
     try:
         instance = toppra.algorithm.TOPPRA(constraints, curve, gridpoints=s, solver_wrapper=_SOLVER)
         instance.compute_parameterization(0.0, 0.0)
@@ -138,6 +128,20 @@ def optimal_speeds(
     if not np.all(np.isfinite(sd)) or np.all(sd[1:-1] ** 2 <= _REST_SPEED_SQ):
         raise PlanningError("time scaling: toppra returned no motion")
     return np.asarray(data.gridpoints, dtype=float), np.maximum(sd, 0.0) / t_scale
+
+
+class _PathSpeedCap(toppra.constraint.JointVelocityConstraintVarying):
+    """``s_d <= cap(s)`` (normalised units) as toppra's bound on ``x = s_d**2`` at each
+    gridpoint, computed for all gridpoints at once (toppra's own varying velocity
+    constraint calls a function per gridpoint)."""
+
+    def __init__(self, dof: int, cap_s: np.ndarray, cap: np.ndarray):
+        super().__init__(lambda _: np.tile([-np.inf, np.inf], (dof, 1)))
+        self._cap_s, self._cap = cap_s, cap
+
+    def compute_constraint_params(self, path, gridpoints):
+        x_max = np.interp(gridpoints, self._cap_s, self._cap) ** 2
+        return None, None, None, None, None, None, np.stack([np.zeros(len(gridpoints)), x_max], axis=1)
 
 
 def _stages(s: np.ndarray, sd: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

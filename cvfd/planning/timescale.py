@@ -28,7 +28,8 @@ from ruckig import Trajectory as RuckigTrajectory
 from scipy.interpolate import CubicSpline
 
 from cvfd.errors import PlanningError, TrajectoryLimitError
-from cvfd.planning.blend import BlendConfig, composite_spline, piece_spline
+from cvfd.planning.blend import BlendConfig, composite_spline
+from cvfd.planning.group_law import GROUP_CAP_PASSES, GroupPlan, measured_cap, pieces, segment_commands
 from cvfd.planning.check import check_trajectory, peak_ratios
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath
@@ -41,7 +42,7 @@ from cvfd.planning.path_rates import (
     rest_to_rest_duration,
 )
 from cvfd.planning.time_law import RUCKIG_OK, TIME_ROUNDING, TimeLaw
-from cvfd.planning.topp_law import NO_CAP, topp_law
+from cvfd.planning.topp_law import topp_law
 from cvfd.planning.trajectory import LawSpec, TimedSegment, Trajectory
 
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
@@ -339,12 +340,6 @@ def _compression(ratios: np.ndarray, exponents: np.ndarray = _TIME_SCALING_EXPON
     return float(np.min(r ** (-1.0 / exponents)))
 
 
-def _segment_commands(spline: CubicSpline, law: TimeLaw, dt: float) -> np.ndarray:
-    """The segment's own position commands every ``dt`` from its start to its end (K, n)."""
-    n = round(law.duration / dt)
-    return spline(law.positions(np.arange(n + 1) * dt))
-
-
 def _tightened(
     spline: CubicSpline,
     rates: LawSpec,
@@ -359,7 +354,7 @@ def _tightened(
     previous: tuple[np.ndarray, float] | None = None  # (ratios, k applied after them)
     for _ in range(config.tighten_passes):
         law = planner.plan(rates)
-        ratios = peak_ratios(_segment_commands(spline, law, config.control_period_s), target, rate_hz)
+        ratios = peak_ratios(segment_commands(spline, law, config.control_period_s), target, rate_hz)
         if previous is not None and abs(math.log(previous[1])) > _EXPONENT_MIN_LOG_STEP:
             # Secant step in log space: how each ratio actually grew with the last k.
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -449,22 +444,9 @@ def _law_duration(rates: LawSpec, planner: _TimeLawPlanner) -> float:
     return float(rest_to_rest_duration(rates.velocity, rates.acceleration, rates.jerk))
 
 
-@dataclass(frozen=True)
-class _GroupPlan:
-    """Consecutive segments whose joins are passed without stopping: one curve through
-    all their waypoints, one time law along it (:mod:`cvfd.planning.blend`)."""
-
-    paths: tuple[JointPath, ...]
-    spline: CubicSpline
-    #: (P + 1,) where each path starts on the curve's parameter, and the last ends.
-    bounds: np.ndarray
-    rates: TimeLaw
-    still: bool = False
-
-
 def _plan_group(
     paths: Sequence[JointPath], target: JointLimits, planner: _TimeLawPlanner, config: TimeScalingConfig
-) -> _GroupPlan:
+) -> GroupPlan:
     """The TOPP-RA law over the curve through all of ``paths``' waypoints (its grid holds
     every waypoint: a corner rounded close bends within a few of them), measured and
     compressed like a segment's. Raises PlanningError when toppra fails."""
@@ -481,87 +463,16 @@ def _plan_group(
             knots=True,
             speed_cap=cap,
         )
-        cap = _measured_cap(spline, planner.plan(law), target, config.control_period_s, cap)
+        cap = measured_cap(spline, planner.plan(law), target, config.control_period_s, cap)
         if cap is None:
             break
     rates = _tightened(spline, law, target, planner, config) if config.tighten else law
     assert isinstance(rates, TimeLaw), "a given law stays a law when tightened"
-    return _GroupPlan(tuple(paths), spline, bounds, rates)
-
-
-#: TOPP-RA runs of a group at most: the first, then again under the speed caps where
-#: its 1 kHz commands exceeded a limit (near rounded corners, between gridpoints).
-GROUP_CAP_PASSES = 3
-#: A cap is set this much below the speed that was measured too fast.
-_CAP_MARGIN = 0.97
-#: A cap covers the path from this many commands before an excess to as many after it
-#: (the stencils of the 1 kHz differences reach 3 commands).
-_CAP_SPREAD = 4
-#: Fine grid of the speed cap along the curve's parameter.
-_CAP_GRID = 2001
-
-
-def _measured_cap(
-    spline: CubicSpline,
-    law: TimeLaw,
-    target: JointLimits,
-    dt: float,
-    cap: tuple[np.ndarray, np.ndarray] | None,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """Path-speed caps (``s``, ``cap`` on a fine grid) lowered wherever the law's
-    commands every ``dt`` exceed ``target`` (the speed there times the root of the excess
-    that scales like it: 1, 1/2, 1/3 for velocity, acceleration, jerk), over the few
-    commands around; None when nothing exceeds."""
-    q = _segment_commands(spline, law, dt)
-    ratios = np.zeros(len(q))  # per command: the worst excess of a stencil touching it
-    for order, (limit, root) in enumerate(((target.dq_max, 1.0), (target.ddq_max, 2.0), (target.dddq_max, 3.0)), 1):
-        r = np.max(np.abs(np.diff(q, order, axis=0)) / (limit * dt**order), axis=1) ** (1.0 / root)
-        for shift in range(order + 1):  # every command the stencil touches
-            ratios[shift : shift + len(r)] = np.maximum(ratios[shift : shift + len(r)], r)
-    over = np.flatnonzero(ratios > 1.0)
-    if len(over) == 0:
-        return None
-    s_grid, cap_grid = cap if cap is not None else (np.linspace(0.0, 1.0, _CAP_GRID), np.full(_CAP_GRID, NO_CAP))
-    cap_grid = cap_grid.copy()
-    times = np.arange(len(q)) * dt
-    s_now, sd_now = law.evaluate(times)[:2]
-    for k in over.tolist():
-        lo, hi = max(k - _CAP_SPREAD, 0), min(k + _CAP_SPREAD, len(q) - 1)
-        inside = (s_grid >= s_now[lo]) & (s_grid <= s_now[hi])
-        inside[np.clip(np.searchsorted(s_grid, s_now[k]), 0, len(s_grid) - 1)] = True
-        cap_grid[inside] = np.minimum(cap_grid[inside], _CAP_MARGIN * sd_now[k] / ratios[k])
-    return s_grid, np.where(np.isfinite(cap_grid), cap_grid, NO_CAP)
-
-
-#: Bisection steps of :func:`_times_at` (the law's duration / 2**60: far below a nanosecond).
-_BISECTION_STEPS = 60
-
-
-def _times_at(law: TimeLaw, s: np.ndarray) -> np.ndarray:
-    """The first times (K,) at which the non-decreasing law reaches ``s`` (K,)."""
-    lo, hi = np.zeros(len(s)), np.full(len(s), law.duration)
-    for _ in range(_BISECTION_STEPS):
-        mid = 0.5 * (lo + hi)
-        below = law.positions(mid) < s
-        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
-    return hi
-
-
-def _pieces(plan: _GroupPlan, law: TimeLaw, start_time: float) -> list[TimedSegment]:
-    """The group's segments, each with its part of the curve and its window of the law."""
-    cuts = np.r_[0.0, _times_at(law, plan.bounds[1:-1]), law.duration]
-    s_cut = np.r_[0.0, law.positions(cuts[1:-1]), 1.0]
-    knot = np.r_[0, np.cumsum([len(p.s) - 1 for p in plan.paths])]
-    out = []
-    for i, path in enumerate(plan.paths):
-        window = law.window(cuts[i], cuts[i + 1], s_cut[i], s_cut[i + 1])
-        spline = piece_spline(plan.spline, int(knot[i]), int(knot[i + 1]), s_cut[i], s_cut[i + 1])
-        out.append(TimedSegment(start_time + cuts[i], cuts[i + 1] - cuts[i], path, spline, window, window))
-    return out
+    return GroupPlan(tuple(paths), spline, bounds, rates)
 
 
 def _assemble(
-    plans: Sequence[_SegmentPlan | _GroupPlan], planner: _TimeLawPlanner, config: TimeScalingConfig
+    plans: Sequence[_SegmentPlan | GroupPlan], planner: _TimeLawPlanner, config: TimeScalingConfig
 ) -> Trajectory:
     segments = []
     steps = 0  # whole control periods so far: start times carry no rounding drift
@@ -569,8 +480,8 @@ def _assemble(
         law = TimeLaw.still() if plan.still else planner.plan(plan.rates)
         n = round(law.duration / config.control_period_s)
         law = replace(law, duration=n * config.control_period_s)
-        if isinstance(plan, _GroupPlan):
-            segments += _pieces(plan, law, steps * config.control_period_s)
+        if isinstance(plan, GroupPlan):
+            segments += pieces(plan, law, steps * config.control_period_s)
         else:
             segments.append(
                 TimedSegment(steps * config.control_period_s, law.duration, plan.path, plan.spline, law, plan.rates)
@@ -587,7 +498,7 @@ def _units(
     target: JointLimits,
     planner: _TimeLawPlanner,
     config: TimeScalingConfig,
-) -> list[_SegmentPlan | _GroupPlan]:
+) -> list[_SegmentPlan | GroupPlan]:
     """One plan per run of paths joined by passed joins (a group where toppra plans it,
     else each path on its own, rest to rest)."""
     runs: list[list[JointPath]] = [[paths[0]]]
@@ -596,7 +507,7 @@ def _units(
             runs[-1].append(path)
         else:
             runs.append([path])
-    plans: list[_SegmentPlan | _GroupPlan] = []
+    plans: list[_SegmentPlan | GroupPlan] = []
     for run in runs:
         if len(run) > 1:
             try:
@@ -652,7 +563,7 @@ def time_scale(
     target = allowed.scaled(m, m, m)
     planner = _TimeLawPlanner(config.control_period_s)
     plans = _units(paths, passed if passed is not None else [False] * (len(paths) - 1), target, planner, config)
-    owner = np.repeat(np.arange(len(plans)), [len(p.paths) if isinstance(p, _GroupPlan) else 1 for p in plans])
+    owner = np.repeat(np.arange(len(plans)), [len(p.paths) if isinstance(p, GroupPlan) else 1 for p in plans])
     rate_hz = 1.0 / config.control_period_s
     for attempt in range(config.max_retries + 1):
         traj = _assemble(plans, planner, config)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import CubicSpline
 
+from cvfd.bench.optimal import stop_to_stop_runs
 from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
 from cvfd.config import load_config
 from cvfd.daemon.task_planning import plan_slot_task
@@ -71,6 +72,9 @@ def test_some_key_poses_are_passed_at_speed_and_every_gripper_action_is_a_stop(p
             elif np.linalg.norm(dq) > 1e-3:
                 passed += 1
         assert passed >= 2, "the joins without a gripper action are mostly passed"
+        runs = stop_to_stop_runs(blended.trajectory)
+        assert sum(len(r) - 1 for r in runs) == passed, "the bench's runs between stops are the joins passed"
+        assert all(blended.steps[i].action is None for run in runs for i in run[:-1])
 
 
 def test_blended_motion_meets_every_limit_and_keeps_to_the_screws_at_1khz(plans, model):
@@ -88,6 +92,10 @@ def test_blended_motion_meets_every_limit_and_keeps_to_the_screws_at_1khz(plans,
 def test_blended_motion_is_shorter_than_rest_to_rest(plans):
     for blended, rest in plans:
         assert blended.trajectory.duration < rest.trajectory.duration
+        for run in stop_to_stop_runs(blended.trajectory):  # each run is faster than its stops were
+            segs = [blended.trajectory.segments[i] for i in run]
+            rest_segs = [rest.trajectory.segments[i] for i in run]
+            assert segs[-1].end_time - segs[0].start_time <= rest_segs[-1].end_time - rest_segs[0].start_time + 1e-9
         assert len(blended.steps) == len(rest.steps)
         assert [s.action for s in blended.steps] == [s.action for s in rest.steps]
 

@@ -31,7 +31,7 @@ from cvfd.errors import PlanningError
 from cvfd.planning.limits import JointLimits
 from cvfd.planning.path import JointPath
 from cvfd.planning.path_rates import bang_coast_bang_duration
-from cvfd.planning.trajectory import Trajectory
+from cvfd.planning.trajectory import TimedSegment, Trajectory, joint_derivatives
 
 #: Spline end conditions of the geometric curve: those of
 #: :func:`cvfd.planning.timescale.joint_spline`, so both follow the same ``q(s)``.
@@ -191,16 +191,26 @@ def optimality_ratio(
 
 def stop_to_stop_runs(trajectory: Trajectory) -> list[list[int]]:
     """Indices of the trajectory's segments, grouped into runs between stops: a segment
-    joins the one before when the time law passes their join without stopping (both
-    laws windows of one, :attr:`~cvfd.planning.time_law.TimeLaw.at_rest` false)."""
+    joins the one before when the arm passes their join moving (joint speed above
+    :data:`MOVING_RAD_S` at the end of the one before)."""
     runs: list[list[int]] = []
     for i, seg in enumerate(trajectory.segments):
         before = trajectory.segments[i - 1] if i else None
-        if before is not None and not before.time_law.at_rest and not seg.time_law.at_rest:
+        if before is not None and _end_speed(before) > MOVING_RAD_S:
             runs[-1].append(i)
         else:
             runs.append([i])
     return runs
+
+
+#: A joint speed (rad/s, norm over the joints) above which the arm is moving, not at rest.
+MOVING_RAD_S = 1e-6
+
+
+def _end_speed(seg: TimedSegment) -> float:
+    """The joint speed (rad/s, norm) at the end of a timed segment."""
+    s, sd, sdd, sddd = seg.time_law.evaluate(np.array([seg.duration]))
+    return float(np.linalg.norm(joint_derivatives(seg.spline, s, sd, sdd, sddd, 1)[1]))
 
 
 def whole_path_optimal_duration(

@@ -131,8 +131,14 @@ class JobRunner(CaptureSteps, ObserveSteps):
             if work.capture is not None
             else view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
         )
+        q_seen = work.capture.q if work.capture is not None else None
         self.ahead.submit(
-            work.motion.q_end, slot_prior(job.spec, work.slot_id), self.devices.camera.T_hand_cam, view, job.cell_ahead
+            work.motion.q_end,
+            slot_prior(job.spec, work.slot_id),
+            self.devices.camera.T_hand_cam,
+            view,
+            job.cell_ahead,
+            q_seen,
         )
         if work.kind == TaskKind.HARVEST:
             self._plan_next_harvest_ahead(job)
@@ -217,7 +223,7 @@ class JobRunner(CaptureSteps, ObserveSteps):
         current = self._progress.current
         assert current is not None, "slot_started took the next slot"
         sid = parse_slot_key(current)
-        self.slot = SlotWork(job.panel_id, sid, job.kind, TaskTimer(self.devices.robot))
+        self.slot = SlotWork(job.panel_id, sid, job.kind, TaskTimer(self.robot))
         self.host.publish_status()
 
     def _plan(self) -> None:

@@ -11,6 +11,7 @@ in which an e-stop could miss a motion.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 from cvfd.daemon.task_log import MotionRecorder
@@ -34,8 +35,12 @@ class MotionGate:
         self._executing = executing
         #: every motion sent, for the task logs (None: not kept)
         self.recorder = recorder
+        #: Wall-clock seconds spent in :meth:`execute` so far: what a timer of the
+        #: computing phases leaves out (the arm moved, nobody waited for the CPU).
+        self.busy_wall_s = 0.0
 
     def execute(self, trajectory: JointTrajectory) -> ExecutionResult:
+        t0 = time.perf_counter()
         self._executing.set()
         try:
             if self._estopped.is_set():
@@ -56,6 +61,7 @@ class MotionGate:
             return result
         finally:
             self._executing.clear()
+            self.busy_wall_s += time.perf_counter() - t0
 
     # The rest of the Robot protocol, spelled out so that a MotionGate is a Robot to the type checker.
     def state(self) -> JointState:

@@ -76,12 +76,19 @@ class PlanAhead:
         return self._model if self.enabled else None
 
     def submit(
-        self, q_from: np.ndarray, prior: SlotPrior, T_hand_cam: pin.SE3, view: ViewConfig, cell: CellModel | None
+        self,
+        q_from: np.ndarray,
+        prior: SlotPrior,
+        T_hand_cam: pin.SE3,
+        view: ViewConfig,
+        cell: CellModel | None,
+        q_goal: np.ndarray | None = None,
     ) -> None:
         """Start planning the camera's move from joint angles ``q_from`` (7,) rad to
         ``view`` of ``prior``'s slot, kept clear of ``cell`` (the job's ``cell_ahead``,
         built on :attr:`model`), straight there or backing out of the panel first
-        (``daemon.view_retreat_m``); a move planned before and not taken is dropped."""
+        (``daemon.view_retreat_m``), to ``q_goal`` (7,) rad where given (the joint angles
+        the same view was taken at); a move planned before and not taken is dropped."""
         self.drop()
         if self.model is None or cell is None:
             return
@@ -97,6 +104,7 @@ class PlanAhead:
             cell,
             True,
             self._back_out_m,
+            q_goal,
         )
 
     def submit_task(self, slot_id, T_base_slot: pin.SE3, plan: Callable[[np.ndarray], tuple]) -> None:

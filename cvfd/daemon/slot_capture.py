@@ -111,10 +111,12 @@ class CaptureSteps:
         moved = job.T_moved_since_planting
         return record.pose if moved is None else moved * record.pose
 
-    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool):
+    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool, q_goal=None):
         """The camera to ``view`` and an image. The first view of a slot comes after a
         task: with direct moves, straight there if the way is clear, else back out of
-        the panel first, else through the ready pose; without, through the ready pose."""
+        the panel first, else through the ready pose; without, through the ready pose.
+        ``q_goal``: joint angles (7,) rad the same view was taken at before (go straight
+        back to them where the way is clear)."""
         ts, rmrc, d = self.settings.time_scaling, self.settings.planning, self.settings.daemon
         cell = self.job.cell if self.job is not None else None
 
@@ -130,7 +132,12 @@ class CaptureSteps:
             try:
                 # Straight there, or backing out of the panel on the way, in one motion;
                 # refused before anything moves.
-                return capture(require_clear=True, planned=self.ahead.take(prior.slot_id), back_out_m=d.view_retreat_m)
+                return capture(
+                    require_clear=True,
+                    planned=self.ahead.take(prior.slot_id),
+                    back_out_m=d.view_retreat_m,
+                    q_goal=q_goal,
+                )
             except PlanningError:
                 pass
         back_out(self.robot, self.model, ts, rmrc, ReadyMoveConfig(retreat_m=d.view_retreat_m))

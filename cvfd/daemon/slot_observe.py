@@ -34,6 +34,12 @@ from cvfd.screw.se3 import pose_to_json
 from cvfd.skill.demonstration import TaskKind
 
 
+def _where_seen(work: SlotWork, view: ViewConfig):
+    """The joint angles the slot's own image was taken at from ``view`` (None: not from it)."""
+    capture = work.capture
+    return capture.q if capture is not None and capture.view == view else None
+
+
 class ObserveSteps:
     """The observing and logging steps of :class:`~cvfd.daemon.job_runner.JobRunner` (see the module docstring)."""
 
@@ -51,7 +57,7 @@ class ObserveSteps:
 
         @property
         def _progress(self) -> JobProgress: ...
-        def _move_and_capture(self, prior, view: ViewConfig, first_view: bool): ...
+        def _move_and_capture(self, prior, view: ViewConfig, first_view: bool, q_goal=None): ...
         def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str) -> CellModel | None: ...
 
     def _finish(
@@ -170,7 +176,9 @@ class ObserveSteps:
             with work.timer.robot("observe_motion"), work.timer.wall("observe"):
                 for view in views:
                     try:
-                        capture = self._move_and_capture(prior, view, first_view=not unreachable)
+                        capture = self._move_and_capture(
+                            prior, view, first_view=not unreachable, q_goal=_where_seen(work, view)
+                        )
                         break
                     except PlanningError as e:
                         unreachable.append(f"{view_label(view)}: {e}")

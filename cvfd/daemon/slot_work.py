@@ -44,8 +44,8 @@ def parse_slot_key(key: str) -> SlotId:
 
 class TaskTimer:
     """Seconds charged to phases. ``with timer.wall("planning"):`` charges the wall
-    time of the block; :meth:`robot` charges the robot clock's advance over the block
-    (read from ``robot.state().t_s``)."""
+    time of the block in which the arm did not move; :meth:`robot` charges the robot
+    clock's advance over the block (read from ``robot.state().t_s``)."""
 
     def __init__(self, robot: Robot):
         self._robot = robot
@@ -62,11 +62,17 @@ class TaskTimer:
 
     @contextmanager
     def wall(self, phase: str) -> Iterator[None]:
-        t0 = time.perf_counter()
+        """Charge the block's wall time to ``phase``, less the wall time the arm spent
+        moving in it (a robot that counts it, ``busy_wall_s``: the daemon's
+        :class:`~cvfd.daemon.motion_gate.MotionGate`): the time nothing moved."""
+        t0, busy0 = time.perf_counter(), self._busy()
         try:
             yield
         finally:
-            self.seconds[phase] += time.perf_counter() - t0
+            self.seconds[phase] += max(time.perf_counter() - t0 - (self._busy() - busy0), 0.0)
+
+    def _busy(self) -> float:
+        return float(getattr(self._robot, "busy_wall_s", 0.0))
 
     @contextmanager
     def robot(self, phase: str) -> Iterator[None]:

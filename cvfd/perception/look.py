@@ -42,6 +42,9 @@ VIEW_STANDOFF_M = 0.10
 #: cannot be planned.
 END_LIMIT_MARGIN_RAD = 0.1
 WRIST_JOINTS = (4, 5, 6)
+#: Shares of the largest back-out a view move tries in turn where the direct way is not
+#: clear (:func:`plan_view_move`): the least that clears the panel is the quickest.
+BACK_OUT_SHARES = (1.0 / 3.0, 2.0 / 3.0, 1.0)
 #: A planned view move is used only if the arm is this close to its start (rad).
 START_TOLERANCE_RAD = 1e-4
 
@@ -68,6 +71,9 @@ class Capture:
     view: ViewConfig
     #: The move there was the ``planned`` one given (planned ahead), not planned here.
     planned_ahead: bool = False
+    #: Joint angles (7,) rad at the capture (None: not known): a later look from the
+    #: same view may go straight back to them.
+    q: np.ndarray | None = None
 
 
 def view_label(view: ViewConfig) -> str:
@@ -97,20 +103,34 @@ def plan_view_move(
     cell: CellModel | None = None,
     require_clear: bool = False,
     back_out_m: float = 0.0,
+    q_goal: np.ndarray | None = None,
 ) -> ViewMove:
     """The move from joint angles ``q`` to ``view`` of ``prior``'s slot
-    (:func:`plan_camera_move` to the view pose's camera). With ``back_out_m`` > 0 and
+    (:func:`plan_camera_move` to the view pose's camera; ``q_goal``: joint angles (7,)
+    rad that put the camera there, e.g. where the same view was taken before, to go
+    straight back to where the way is clear). With ``back_out_m`` > 0 and
     ``require_clear``, where the direct way is not clear: by way of the hand backed out
-    that far along its axis first (the way from there must be clear), in one motion."""
+    along its axis first, in one motion, a third of ``back_out_m``, two thirds, then all
+    of it (:data:`BACK_OUT_SHARES`; the way from there must be clear): the least that
+    clears the panel."""
     T_base_cam = view_pose_camera(prior, view)
     label = f"to {view_label(view)}"
     args = (planning, time_scaling, cell, require_clear)
     try:
-        stream = plan_camera_move(model, q, T_base_cam, T_hand_cam, label, *args)
-    except PlanningError:
+        stream = plan_camera_move(model, q, T_base_cam, T_hand_cam, label, *args, q_goal=q_goal)
+    except PlanningError as direct:
         if not (require_clear and back_out_m > 0.0 and cell is not None):
             raise
-        stream = plan_camera_move(model, q, T_base_cam, T_hand_cam, label, *args, back_out_m=back_out_m)
+        for share in BACK_OUT_SHARES:
+            try:
+                stream = plan_camera_move(
+                    model, q, T_base_cam, T_hand_cam, label, *args, back_out_m=share * back_out_m, q_goal=q_goal
+                )
+                break
+            except PlanningError:
+                continue
+        else:
+            raise direct
     return ViewMove(prior.slot_id, view, np.asarray(q, dtype=float), stream)
 
 
@@ -125,6 +145,7 @@ def plan_camera_move(
     cell: CellModel | None = None,
     require_clear: bool = False,
     back_out_m: float = 0.0,
+    q_goal: np.ndarray | None = None,
 ) -> JointTrajectory:
     """The command stream from joint angles ``q`` that puts the camera (on the hand at
     ``T_hand_cam``) at ``T_base_cam``. With ``cell`` (what cvfd knows is in the cell; the
@@ -150,7 +171,7 @@ def plan_camera_move(
         q = lead[0].q[-1]
     T_hand_tcp = model.fk_frame(q, HAND_FRAME).inverse() * model.fk(q)
     T_goal = T_base_cam * T_hand_cam.inverse() * T_hand_tcp
-    direct = _direct_joint_move(model, follower, q, T_goal, label, cell)
+    direct = _direct_joint_move(model, follower, q, T_goal, label, cell, q_goal)
     if direct is not None:
         _check_end_room(model, direct.q[-1], label)
         _, trajectory = blended_time_scale(model, [*lead, direct], time_scaling)
@@ -183,22 +204,40 @@ def plan_camera_move(
     return JointTrajectory.from_trajectory(trajectory)
 
 
+#: Joint angles given as a camera move's goal are used only if they put the TCP this
+#: close to it (m, rad).
+GOAL_TOLERANCE = (1e-4, 1e-3)
+
+
 def _direct_joint_move(
-    model: PandaModel, follower: ScrewFollower, q: np.ndarray, T_goal: pin.SE3, label: str, cell: CellModel | None
+    model: PandaModel,
+    follower: ScrewFollower,
+    q: np.ndarray,
+    T_goal: pin.SE3,
+    label: str,
+    cell: CellModel | None,
+    q_goal: np.ndarray | None = None,
 ) -> JointPath | None:
-    """The straight joint-space line from ``q`` to the joint angles that put the TCP at
-    ``T_goal`` (those the screw there ends at), where cvfd's model of the cell says that
-    line keeps the collision margin: no stand-off needed. None without a cell model, or
-    where the line or the screw is not clear."""
+    """The straight joint-space line from ``q`` to joint angles that put the TCP at
+    ``T_goal`` (``q_goal`` where given and it does, else those the screw there ends at),
+    where cvfd's model of the cell says that line keeps the collision margin: no
+    stand-off needed. None without a cell model, or where no line is clear."""
     if cell is None:
         return None
+    ends = []
+    if q_goal is not None:
+        q_goal = np.asarray(q_goal, dtype=float)
+        err = pin.log6(model.fk(q_goal).inverse() * T_goal).vector
+        if np.linalg.norm(err[:3]) <= GOAL_TOLERANCE[0] and np.linalg.norm(err[3:]) <= GOAL_TOLERANCE[1]:
+            ends.append(q_goal)
     try:
-        screw = follower.follow(q, model.fk(q), T_goal, label=label)
+        ends.append(follower.follow(q, model.fk(q), T_goal, label=label).q[-1])
     except PlanningError:
-        return None
-    if cell.joint_line_contact(q, screw.q[-1]) is not None:
-        return None
-    return joint_line(q, screw.q[-1], screw.T_base_start, screw.T_base_end, f"{label} (joint move)")
+        pass
+    for q_end in ends:
+        if cell.joint_line_contact(q, q_end) is None:
+            return joint_line(q, q_end, model.fk(q), T_goal, f"{label} (joint move)")
+    return None
 
 
 def _check_end_room(model: PandaModel, q_end: np.ndarray, label: str) -> None:
@@ -227,10 +266,11 @@ def capture_view(
     require_clear: bool = False,
     planned: ViewMove | None = None,
     back_out_m: float = 0.0,
+    q_goal: np.ndarray | None = None,
 ) -> Capture:
     """Move the camera to ``view`` of ``prior``'s slot (:func:`plan_view_move`, with
-    ``back_out_m``; or the ``planned`` move if it starts where the arm is) and take an
-    image.
+    ``back_out_m`` and ``q_goal``; or the ``planned`` move if it starts where the arm is)
+    and take an image.
 
     Raises :class:`PlanningError` (the view pose cannot be reached, before anything
     moves), the robot's :class:`~cvfd.errors.RobotFault` if the move stopped,
@@ -240,7 +280,7 @@ def capture_view(
     reused = move is not None and move.view == view and np.max(np.abs(move.q_start - q)) <= START_TOLERANCE_RAD
     if move is None or not reused:  # (reused implies a move)
         move = plan_view_move(
-            model, q, prior, camera.T_hand_cam, view, planning, time_scaling, cell, require_clear, back_out_m
+            model, q, prior, camera.T_hand_cam, view, planning, time_scaling, cell, require_clear, back_out_m, q_goal
         )
     result = robot.execute(move.stream)
     if not result.completed:
@@ -249,7 +289,7 @@ def capture_view(
         raise PlanningError(f"the move to {view_label(view)} was stopped before it ended")
     frame = camera.capture()
     q = robot.state().q
-    return Capture(frame, model.fk_frame(q, HAND_FRAME) * camera.T_hand_cam, view, planned_ahead=reused)
+    return Capture(frame, model.fk_frame(q, HAND_FRAME) * camera.T_hand_cam, view, planned_ahead=reused, q=q.copy())
 
 
 def look_at_slot(

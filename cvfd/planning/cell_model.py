@@ -196,14 +196,15 @@ class CellModel:
         radii = np.array([part[4] for part in parts])
         gap = np.linalg.norm(centres[:, None, :] - self._obs_centre[None, :, :], axis=2)
         near = gap <= self._obs_radius[None, :] + radii[:, None] + self.config.margin_m
+        placed: dict[int, coal.Transform3s] = {}  # each part's pose for coal, made once
         for i, n in zip(*np.nonzero(near)):  # parts in order, then obstacles: the order checked before
             name, geometry, T, _, _, its_own = parts[i]
             if n in exempt or n in its_own:
                 continue
+            if i not in placed:
+                placed[i] = _transform(T)
             result = coal.CollisionResult()
-            if coal.collide(
-                geometry, _transform(T), self.obstacles[n].geometry, self._obs_tf[n], self._request, result
-            ):
+            if coal.collide(geometry, placed[i], self.obstacles[n].geometry, self._obs_tf[n], self._request, result):
                 yield f"{name} ~ {self.obstacles[n].name}", int(n)
                 if first_only:
                     return

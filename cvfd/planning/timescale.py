@@ -499,8 +499,9 @@ def _units(
     planner: _TimeLawPlanner,
     config: TimeScalingConfig,
 ) -> list[_SegmentPlan | GroupPlan]:
-    """One plan per run of paths joined by passed joins (a group where toppra plans it,
-    else each path on its own, rest to rest)."""
+    """One plan per run of paths joined by passed joins: a group, where toppra plans it
+    and it is faster than each path on its own, rest to rest (a corner rounded close can
+    only be passed slowly, and the caps there cost time); else each path on its own."""
     runs: list[list[JointPath]] = [[paths[0]]]
     for path, through in zip(paths[1:], passed):
         if through:
@@ -509,13 +510,18 @@ def _units(
             runs.append([path])
     plans: list[_SegmentPlan | GroupPlan] = []
     for run in runs:
+        alone = [_plan_segment(p, target, planner, config) for p in run]
         if len(run) > 1:
             try:
-                plans.append(_plan_group(run, target, planner, config))
-                continue
+                group = _plan_group(run, target, planner, config)
             except PlanningError:
-                pass  # stops at its joins, as without blending
-        plans += [_plan_segment(p, target, planner, config) for p in run]
+                group = None  # stops at its joins, as without blending
+            dwells = config.join_dwell_periods * config.control_period_s * sum(not p.still for p in alone[:-1])
+            rest_to_rest = sum(0.0 if p.still else _law_duration(p.rates, planner) for p in alone) + dwells
+            if group is not None and _law_duration(group.rates, planner) < rest_to_rest:
+                plans.append(group)
+                continue
+        plans += alone
     return plans
 
 

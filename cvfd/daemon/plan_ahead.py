@@ -127,11 +127,8 @@ class PlanAhead:
         """The task planned ahead, if it is for ``slot_id`` at ``T_base_slot`` and starts at
         joint angles ``q`` (7,) rad, where the arm is; else None (plan it afresh)."""
         future, self._task = self._task, None
-        if future is None:
-            return None
-        try:
-            ahead = future.result(timeout=RESULT_TIMEOUT_S)
-        except Exception:  # noqa: BLE001 - not planned ahead: planned afresh, as without
+        ahead = _outcome(future)
+        if ahead is None:
             return None
         same_pose = np.allclose(ahead.T_base_slot.homogeneous, T_base_slot.homogeneous, rtol=0.0, atol=1e-12)
         q_start = ahead.motion.steps[0].path.q[0]
@@ -147,13 +144,19 @@ class PlanAhead:
     def take(self, slot_id) -> ViewMove | None:
         """The move planned ahead, if it is for ``slot_id`` and could be planned."""
         future, self._future = self._future, None
-        if future is None:
-            return None
-        try:
-            move = future.result(timeout=RESULT_TIMEOUT_S)
-        except Exception:  # noqa: BLE001 - no plan ahead: planned afresh, as without
-            return None
-        return move if move.slot_id == slot_id else None
+        move = _outcome(future)
+        return move if move is not None and move.slot_id == slot_id else None
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _outcome(future: Future | None):
+    """What ``future`` planned (waiting up to :data:`RESULT_TIMEOUT_S`), None when nothing
+    was asked or it could not be planned (then it is planned afresh, as without)."""
+    if future is None:
+        return None
+    try:
+        return future.result(timeout=RESULT_TIMEOUT_S)
+    except Exception:  # noqa: BLE001 - a failure ahead is no failure: planned afresh
+        return None

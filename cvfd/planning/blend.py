@@ -157,7 +157,7 @@ def _cut(
     """Largest TCP distance (m, rad) of the curve through ``a``'s and ``b``'s waypoints
     from their own curves, over the :data:`_MEASURED_INTERVALS` waypoint intervals on
     each side of their join."""
-    composite, bounds = composite_spline([a, b], dq_max)
+    composite, _ = composite_spline([a, b], dq_max)
     na = len(a.s)
     sides = (
         (a, own_a, composite.x[:na], slice(-_MEASURED_INTERVALS - 1, None)),

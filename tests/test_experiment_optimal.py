@@ -152,8 +152,10 @@ def test_cvfd_plan_is_no_faster_than_the_optimum(task_plan, speed_factor: float)
     # whole path's optimum (stops only where the task stops) is, and it is below the sum.
     whole = whole_path_optimal_duration(traj, PANDA_LIMITS, speed_factor)
     print(f"  whole path, stops only where the task stops: optimum {whole:.3f} s, ratio {traj.duration / whole:.3f}")
-    assert len(stop_to_stop_runs(traj)) < len(traj.segments), "some key poses are passed"
-    assert whole < total
+    if len(stop_to_stop_runs(traj)) < len(traj.segments):  # some key poses are passed
+        assert whole < total
+    else:
+        assert whole == pytest.approx(total)
     assert traj.duration >= (1.0 - DISCRETISATION_SLACK) * whole
     for seg, opt in zip(traj.segments, per_segment):  # each segment from rest to rest, too
         if seg.time_law.at_rest:

@@ -209,12 +209,20 @@ def blended_time_scale(
     n = len(paths) - 1
     may_pass = [True] * n if may_pass is None else list(may_pass)
     on_axis = [False] * n if on_axis is None else list(on_axis)
-    passed = [False] * n
-    if time_scaling.blend_joins and n > 0:
-        dq_max = model.limits.dq_max
-        splines = [joint_spline(p, "arc_length", dq_max) for p in paths]
-        paths, passed = blend_joins(model, paths, may_pass, on_axis, splines, dq_max, time_scaling.blending)
-    return list(paths), time_scale(paths, model.limits, time_scaling, passed)
+    if not time_scaling.blend_joins or n == 0:
+        return list(paths), time_scale(paths, model.limits, time_scaling)
+    dq_max = model.limits.dq_max
+    splines = [joint_spline(p, "arc_length", dq_max) for p in paths]
+    for _ in range(2):
+        blended, passed = blend_joins(model, paths, may_pass, on_axis, splines, dq_max, time_scaling.blending)
+        trajectory = time_scale(blended, model.limits, time_scaling, passed)
+        # A join the time scaler found faster to stop at (its group was slower) is planned
+        # again without the waypoints added for it: they would only bend the segments.
+        stopped = [j for j in range(n) if passed[j] and trajectory.segments[j].time_law.at_rest]
+        if not stopped:
+            break
+        may_pass = [ok and j not in stopped for j, ok in enumerate(may_pass)]
+    return blended, trajectory
 
 
 def _blended(

@@ -219,9 +219,10 @@ def _direct_joint_move(
     q_goal: np.ndarray | None = None,
 ) -> JointPath | None:
     """The straight joint-space line from ``q`` to joint angles that put the TCP at
-    ``T_goal`` (``q_goal`` where given and it does, else those the screw there ends at),
-    where cvfd's model of the cell says that line keeps the collision margin: no
-    stand-off needed. None without a cell model, or where no line is clear."""
+    ``T_goal`` (``q_goal`` where given and it does, else those the screws by way of the
+    stand-off end at, else the one screw there), where cvfd's model of the cell says that
+    line keeps the collision margin: no stand-off needed. None without a cell model, or
+    where no line is clear."""
     if cell is None:
         return None
     ends = []
@@ -230,10 +231,18 @@ def _direct_joint_move(
         err = pin.log6(model.fk(q_goal).inverse() * T_goal).vector
         if np.linalg.norm(err[:3]) <= GOAL_TOLERANCE[0] and np.linalg.norm(err[3:]) <= GOAL_TOLERANCE[1]:
             ends.append(q_goal)
-    try:
-        ends.append(follower.follow(q, model.fk(q), T_goal, label=label).q[-1])
-    except PlanningError:
-        pass
+    # Else where the screws by way of the stand-off end (the joint angles the way in along
+    # the camera's axis reaches), or the one screw there.
+    T_standoff = T_goal * pin.SE3(np.eye(3), np.array([0.0, 0.0, -VIEW_STANDOFF_M]))
+    for way in ((T_standoff, T_goal), (T_goal,)):
+        try:
+            q_end, T_from = q, model.fk(q)
+            for T_to in way:
+                q_end, T_from = follower.follow(q_end, T_from, T_to, label=label).q[-1], T_to
+            ends.append(q_end)
+            break
+        except PlanningError:
+            continue
     for q_end in ends:
         if cell.joint_line_contact(q, q_end) is None:
             return joint_line(q, q_end, model.fk(q), T_goal, f"{label} (joint move)")

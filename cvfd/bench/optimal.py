@@ -28,6 +28,7 @@ import toppra.constraint
 from toppra.exceptions import ToppraError
 
 from cvfd.errors import PlanningError
+from cvfd.planning.blend import composite_spline
 from cvfd.planning.limits import JointLimits
 from cvfd.planning.path import JointPath
 from cvfd.planning.path_rates import bang_coast_bang_duration
@@ -222,8 +223,6 @@ def whole_path_optimal_duration(
     ``config.gridpoints`` per segment): the fastest the same path can be run with stops
     only where the task stops. ``limits`` and ``speed_factor`` as for
     :func:`motion_optimal_duration`."""
-    from cvfd.planning.blend import composite_spline
-
     reference = _reference_limits(limits, speed_factor)
     total = 0.0
     for run in stop_to_stop_runs(trajectory):

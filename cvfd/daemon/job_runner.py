@@ -131,14 +131,13 @@ class JobRunner(CaptureSteps, ObserveSteps):
             if work.capture is not None
             else view_candidates(ViewConfig(distance_m=self.settings.perception.view_distance_m))[0]
         )
-        q_seen = work.capture.q if work.capture is not None else None
         self.ahead.submit(
             work.motion.q_end,
             slot_prior(job.spec, work.slot_id),
             self.devices.camera.T_hand_cam,
             view,
             job.cell_ahead,
-            q_seen,
+            work.seen_at(view),
         )
         if work.kind == TaskKind.HARVEST:
             self._plan_next_harvest_ahead(job)

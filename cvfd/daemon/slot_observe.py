@@ -34,12 +34,6 @@ from cvfd.screw.se3 import pose_to_json
 from cvfd.skill.demonstration import TaskKind
 
 
-def _where_seen(work: SlotWork, view: ViewConfig):
-    """The joint angles the slot's own image was taken at from ``view`` (None: not from it)."""
-    capture = work.capture
-    return capture.q if capture is not None and capture.view == view else None
-
-
 class ObserveSteps:
     """The observing and logging steps of :class:`~cvfd.daemon.job_runner.JobRunner` (see the module docstring)."""
 
@@ -177,7 +171,7 @@ class ObserveSteps:
                 for view in views:
                     try:
                         capture = self._move_and_capture(
-                            prior, view, first_view=not unreachable, q_goal=_where_seen(work, view)
+                            prior, view, first_view=not unreachable, q_goal=work.seen_at(view)
                         )
                         break
                     except PlanningError as e:

@@ -174,6 +174,12 @@ class SlotWork:
     #: in which the robot felt a contact.
     contacts_felt: list[str] = field(default_factory=list)
 
+    def seen_at(self, view) -> np.ndarray | None:
+        """The joint angles (7,) rad the slot's own image was taken at, if from ``view``
+        (a look from the same view may go straight back to them); else None."""
+        capture = self.capture
+        return capture.q if capture is not None and capture.view == view else None
+
     def metrics(self) -> dict[str, Any]:
         """The task's figures for the store and the ``task_result`` event: the timer's
         (:meth:`TaskTimer.metrics`, s) and what the task worked with (the estimate's

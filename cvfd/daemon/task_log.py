@@ -33,10 +33,12 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.hal.types import JointTrajectory
-from cvfd.screw.se3 import pose_to_xyz_quat
 from cvfd.skill.demo_io import atomic_write, seconds_to_ns, write_json_mcap
 from cvfd.skill.demonstration import TCP_FRAME
 from cvfd.skill.mcap_layout import (
+    pose_message,
+    stamp_message,
+    transform_message,
     BASE_FRAME,
     TOPIC_CAMERA,
     TOPIC_JOINT_STATES,
@@ -90,24 +92,8 @@ class MotionRecorder:
 
 
 def _stamp(t: float) -> dict[str, int]:
-    sec, nsec = divmod(seconds_to_ns(t), 1_000_000_000)
-    return {"sec": sec, "nsec": nsec}
-
-
-def _pose(T: pin.SE3) -> dict[str, dict[str, float]]:
-    x, y, z, qx, qy, qz, qw = (float(v) for v in pose_to_xyz_quat(T))
-    return {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}
-
-
-def _transform(t: float, child: str, T: pin.SE3) -> dict[str, Any]:
-    pose = _pose(T)
-    return {
-        "timestamp": _stamp(t),
-        "parent_frame_id": BASE_FRAME,
-        "child_frame_id": child,
-        "translation": pose["position"],
-        "rotation": pose["orientation"],
-    }
+    """A Foxglove time of float seconds ``t``."""
+    return stamp_message(seconds_to_ns(t))
 
 
 def _messages(
@@ -119,8 +105,10 @@ def _messages(
     offset = motions[0].started_at - motions[0].robot_t0_s if motions else 0.0
     ends = [(m.started_at, offset + m.robot_t0_s + m.executed_s) for m in motions]
     if T_base_slot is not None:
-        out.append((TOPIC_SLOT_POSE, t0, {"timestamp": _stamp(t0), "frame_id": BASE_FRAME, "pose": _pose(T_base_slot)}))
-        out.append((TOPIC_TF, t0, _transform(t0, "slot", T_base_slot)))
+        out.append(
+            (TOPIC_SLOT_POSE, t0, {"timestamp": _stamp(t0), "frame_id": BASE_FRAME, "pose": pose_message(T_base_slot)})
+        )
+        out.append((TOPIC_TF, t0, transform_message(seconds_to_ns(t0), "slot", T_base_slot)))
     for m in motions:
         traj, start = m.trajectory, offset + m.robot_t0_s
         ran = np.flatnonzero(traj.times <= m.executed_s + 1e-9)
@@ -129,12 +117,12 @@ def _messages(
         if len(keep) == 0:
             continue
         tcp = [fk(traj.q[k]) for k in keep]
-        path = [_pose(tcp[i]) for i in thinned(len(tcp))]
+        path = [pose_message(tcp[i]) for i in thinned(len(tcp))]
         out.append((TOPIC_TCP_PATH, start, {"timestamp": _stamp(start), "frame_id": BASE_FRAME, "poses": path}))
         for k, T in zip(keep, tcp, strict=True):
             t = start + float(traj.times[k])
             out.append((TOPIC_JOINT_STATES, t, joint_states_message(_stamp(t), traj.q[k])))
-            out.append((TOPIC_TF, t, _transform(t, TCP_FRAME, T)))
+            out.append((TOPIC_TF, t, transform_message(seconds_to_ns(t), TCP_FRAME, T)))
     for taken_at, role, data in pictures:
         # shown when the motion before it ended (the camera waits for the arm to stop)
         t = max((end for sent, end in ends if sent <= taken_at), default=t0)

@@ -171,19 +171,26 @@ def plan_camera_move(
         q = lead[0].q[-1]
     T_hand_tcp = model.fk_frame(q, HAND_FRAME).inverse() * model.fk(q)
     T_goal = T_base_cam * T_hand_cam.inverse() * T_hand_tcp
-    direct = _direct_joint_move(model, follower, q, T_goal, label, cell, q_goal)
+    # The screws by way of the stand-off, else the one screw there: the way in along the
+    # camera's axis, and the joint angles at the view (the same arm configuration).
+    T_standoff = T_goal * pin.SE3(np.eye(3), np.array([0.0, 0.0, -VIEW_STANDOFF_M]))
+    refusal: PlanningError | None = None  # why not by way of the stand-off (or at all)
+    try:
+        first = follower.follow(q, model.fk(q), T_standoff, label=f"{label} (stand-off)")
+        paths = [first, follower.follow(first.q[-1], T_standoff, T_goal, label=label)]
+    except PlanningError as e:
+        refusal = e
+        try:
+            paths = [follower.follow(q, model.fk(q), T_goal, label=label)]
+        except PlanningError as alone:
+            paths, refusal = [], refusal if require_clear else alone
+    direct = _direct_joint_move(model, q, T_goal, label, cell, [q_goal, *(p.q[-1] for p in paths[-1:])])
     if direct is not None:
         _check_end_room(model, direct.q[-1], label)
         _, trajectory = blended_time_scale(model, [*lead, direct], time_scaling)
         return JointTrajectory.from_trajectory(trajectory)
-    try:
-        T_standoff = T_goal * pin.SE3(np.eye(3), np.array([0.0, 0.0, -VIEW_STANDOFF_M]))
-        first = follower.follow(q, model.fk(q), T_standoff, label=f"{label} (stand-off)")
-        paths = [first, follower.follow(first.q[-1], T_standoff, T_goal, label=label)]
-    except PlanningError:
-        if require_clear:
-            raise
-        paths = [follower.follow(q, model.fk(q), T_goal, label=label)]
+    if refusal is not None and (require_clear or not paths):
+        raise refusal
     if cell is not None:
         contact = cell.joint_line_contact(q, paths[0].q[-1])
         if contact is None:
@@ -211,41 +218,27 @@ GOAL_TOLERANCE = (1e-4, 1e-3)
 
 def _direct_joint_move(
     model: PandaModel,
-    follower: ScrewFollower,
     q: np.ndarray,
     T_goal: pin.SE3,
     label: str,
     cell: CellModel | None,
-    q_goal: np.ndarray | None = None,
+    ends: list[np.ndarray | None],
 ) -> JointPath | None:
-    """The straight joint-space line from ``q`` to joint angles that put the TCP at
-    ``T_goal`` (``q_goal`` where given and it does, else those the screws by way of the
-    stand-off end at, else the one screw there), where cvfd's model of the cell says that
-    line keeps the collision margin: no stand-off needed. None without a cell model, or
-    where no line is clear."""
+    """The straight joint-space line from ``q`` to the first of ``ends`` (joint angles (7,)
+    rad; None entries skipped; one that does not put the TCP at ``T_goal`` within
+    :data:`GOAL_TOLERANCE` too) where cvfd's model of the cell says that line keeps the
+    collision margin: no stand-off needed. None without a cell model, or where no line
+    is clear."""
     if cell is None:
         return None
-    ends = []
-    if q_goal is not None:
-        q_goal = np.asarray(q_goal, dtype=float)
-        err = pin.log6(model.fk(q_goal).inverse() * T_goal).vector
-        if np.linalg.norm(err[:3]) <= GOAL_TOLERANCE[0] and np.linalg.norm(err[3:]) <= GOAL_TOLERANCE[1]:
-            ends.append(q_goal)
-    # Else where the screws by way of the stand-off end (the joint angles the way in along
-    # the camera's axis reaches), or the one screw there.
-    T_standoff = T_goal * pin.SE3(np.eye(3), np.array([0.0, 0.0, -VIEW_STANDOFF_M]))
-    for way in ((T_standoff, T_goal), (T_goal,)):
-        try:
-            q_end, T_from = q, model.fk(q)
-            for T_to in way:
-                q_end, T_from = follower.follow(q_end, T_from, T_to, label=label).q[-1], T_to
-            ends.append(q_end)
-            break
-        except PlanningError:
-            continue
     for q_end in ends:
+        if q_end is None:
+            continue
+        err = pin.log6(model.fk(q_end).inverse() * T_goal).vector
+        if np.linalg.norm(err[:3]) > GOAL_TOLERANCE[0] or np.linalg.norm(err[3:]) > GOAL_TOLERANCE[1]:
+            continue
         if cell.joint_line_contact(q, q_end) is None:
-            return joint_line(q, q_end, model.fk(q), T_goal, f"{label} (joint move)")
+            return joint_line(q, np.asarray(q_end, dtype=float), model.fk(q), T_goal, f"{label} (joint move)")
     return None
 
 

@@ -31,14 +31,14 @@ import numpy as np
 import pinocchio as pin
 from scipy.interpolate import CubicSpline
 
-from cvfd.planning.path import JointPath
+from cvfd.planning.path import JointPath, arc_length
 from cvfd.planning.robot_model import PandaModel
 
 #: Spline end conditions, as :func:`cvfd.planning.timescale.joint_spline`'s.
 _SPLINE_BC = "not-a-knot"
-#: Share of the waypoint count added to the arc length, as in
-#: :func:`cvfd.planning.timescale.spline_knots`: keeps knots increasing where joints stand.
-_KNOT_BLEND = 1e-6
+#: Length (s at the velocity limits) given to a path that does not move the joints, so
+#: that the composite's knots still increase through it.
+_SHORTEST_S = 1e-9
 #: Waypoint intervals on each side of a join where the cut is measured: a cubic spline's
 #: change from one waypoint decays about fourfold per interval.
 _MEASURED_INTERVALS = 3
@@ -88,24 +88,16 @@ class BlendConfig:
             raise ValueError(f"blending: min_tangent_cos must be in [-1, 1), got {self.min_tangent_cos!r}")
 
 
-def arc_lengths(paths: Sequence[JointPath], dq_max: np.ndarray) -> list[np.ndarray]:
-    """Each path's cumulative joint arc length at its waypoints (M_i,), in units of the
-    velocity limits ``dq_max`` (n,) rad/s, plus :data:`_KNOT_BLEND` per waypoint."""
-    out = []
-    for path in paths:
-        steps = np.linalg.norm(np.diff(path.q, axis=0) / dq_max, axis=1) + _KNOT_BLEND
-        out.append(np.r_[0.0, np.cumsum(steps)])
-    return out
-
-
 def composite_spline(paths: Sequence[JointPath], dq_max: np.ndarray) -> tuple[CubicSpline, np.ndarray]:
     """One C2 curve ``q(x)`` through the waypoints of consecutive ``paths`` (each starts
     where the one before ends), ``x`` the joints' arc length normalised to [0, 1]; and the
     parameters (P + 1,) where each path starts and the last ends."""
-    lengths = arc_lengths(paths, dq_max)
+    # Each path's own arc-length parameter (its spline's knots), scaled to its length.
+    parts = [arc_length(p, dq_max) for p in paths]
+    lengths = [u * max(length, _SHORTEST_S) for u, length in parts]
     offsets = np.r_[0.0, np.cumsum([length[-1] for length in lengths])]
     total = offsets[-1]
-    x = np.concatenate([offsets[0] + lengths[0]] + [o + length[1:] for o, length in zip(offsets[1:], lengths[1:])])
+    x = np.concatenate([lengths[0]] + [o + length[1:] for o, length in zip(offsets[1:], lengths[1:])])
     q = np.concatenate([paths[0].q] + [p.q[1:] for p in paths[1:]])
     return CubicSpline(x / total, q, axis=0, bc_type=_SPLINE_BC), offsets / total
 

@@ -57,3 +57,26 @@ class JointPath:
     def T_base_planned(self, s: float) -> pin.SE3:
         """The pose the TCP should have at path parameter ``s``."""
         return self.T_base_start * pin.exp6(float(s) * pin.log6(self.T_base_start.inverse() * self.T_base_end))
+
+
+#: Share of the path parameter added to the arc-length parameter (:func:`arc_length`):
+#: keeps it strictly increasing where waypoints do not move the joints at all, and is too
+#: small to bend a curve through it anywhere else (a larger share would, where the joints
+#: move slowly).
+ARC_LENGTH_BLEND = 1e-6
+
+
+def arc_length(path: JointPath, dq_max: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """The joints' arc length along ``path``: its parameter at the waypoints ``u`` (M,),
+    from 0 to 1 (the cumulative length of the waypoint polygon, each joint's step divided
+    by its velocity limit ``dq_max`` (n,) rad/s, Euclidean norm over the joints, plus
+    :data:`ARC_LENGTH_BLEND` of ``path.s``), and the polygon's length (s at those
+    velocities). Where the joints do not move: ``path.s`` and 0."""
+    s = path.s
+    scale = np.ones(path.q.shape[1]) if dq_max is None else np.asarray(dq_max, dtype=float)
+    steps = np.linalg.norm(np.diff(path.q, axis=0) / scale, axis=1)
+    length = float(steps.sum())
+    if length <= 0.0:
+        return s.copy(), 0.0
+    u = np.r_[0.0, np.cumsum(steps)] / length + ARC_LENGTH_BLEND * s
+    return u / u[-1], length

@@ -32,7 +32,7 @@ from cvfd.planning.blend import BlendConfig, composite_spline
 from cvfd.planning.group_law import GROUP_CAP_PASSES, GroupPlan, measured_cap, pieces, segment_commands
 from cvfd.planning.check import check_trajectory, peak_ratios
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
-from cvfd.planning.path import JointPath
+from cvfd.planning.path import JointPath, arc_length
 from cvfd.planning.path_rates import PATH_RATE_CAP as _PATH_RATE_CAP
 from cvfd.planning.path_rates import (
     PathRateLimits,
@@ -48,10 +48,6 @@ from cvfd.planning.trajectory import LawSpec, TimedSegment, Trajectory
 #: Spline end conditions: not-a-knot reproduces a cubic path exactly and needs no
 #: made-up end derivatives.
 _SPLINE_BC = "not-a-knot"
-#: Share of the ScLERP parameter added to the arc-length parameter: keeps the knots
-#: strictly increasing where waypoints do not move the joints at all, and is too small
-#: to bend the curve anywhere else (a larger share would, where the joints move slowly).
-_ARC_LENGTH_BLEND = 1e-6
 #: The TOPP-RA law is planned only where the single law takes longer than this times
 #: the slowest joint's own rest-to-rest time (a lower bound of any law): on a straight
 #: joint line the single law is within 3 % of it, and TOPP-RA could gain nothing.
@@ -221,19 +217,13 @@ def spline_knots(path: JointPath, parameterisation: str = "path", dq_max: np.nda
     ``"path"``: ``path.s``, the ScLERP parameter. ``"arc_length"``: the cumulative
     length of the waypoint polygon, each joint's step divided by its velocity limit
     ``dq_max`` (n,) rad/s (Euclidean norm over the joints), plus
-    :data:`_ARC_LENGTH_BLEND` of ``path.s``; ``path.s`` where the joints do not move."""
+    :data:`~cvfd.planning.path.ARC_LENGTH_BLEND` of ``path.s`` (:func:`~cvfd.planning.path.arc_length`); ``path.s`` where the joints do not move."""
     s = np.asarray(path.s, dtype=float)
     if parameterisation == "path":
         return s
     if parameterisation != "arc_length":
         raise PlanningError(f"time scaling: unknown parameterisation {parameterisation!r}; known: {PARAMETERISATIONS}")
-    scale = np.ones(path.q.shape[1]) if dq_max is None else np.asarray(dq_max, dtype=float)
-    steps = np.linalg.norm(np.diff(path.q, axis=0) / scale, axis=1)
-    span = s[-1] - s[0]
-    if len(steps) == 0 or steps.sum() <= 0.0 or span <= 0.0:
-        return s
-    u = np.r_[0.0, np.cumsum(steps)] / steps.sum() + _ARC_LENGTH_BLEND * (s - s[0]) / span
-    return s[0] + span * u / u[-1]
+    return arc_length(path, dq_max)[0]  # s spans [0, 1]
 
 
 def joint_spline(path: JointPath, parameterisation: str = "path", dq_max: np.ndarray | None = None) -> CubicSpline:

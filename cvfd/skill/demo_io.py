@@ -54,7 +54,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import Writer
 
 from cvfd.errors import DataError, DemonstrationError
-from cvfd.screw.se3 import pose_from_xyz_quat, pose_to_xyz_quat
+from cvfd.screw.se3 import pose_from_xyz_quat
 from cvfd.skill.demonstration import TCP_FRAME, Demonstration, TaskInstance, TaskKind
 from cvfd.skill.mcap_layout import (
     BASE_FRAME,
@@ -77,7 +77,10 @@ from cvfd.skill.mcap_layout import (
     READABLE_VERSIONS,
     arm_positions,
     joint_states_message,
+    pose_message,
+    stamp_message,
     thinned,
+    transform_message,
 )
 
 # --- encoding ------------------------------------------------------------------------
@@ -86,30 +89,6 @@ from cvfd.skill.mcap_layout import (
 def seconds_to_ns(t: float) -> int:
     """Float seconds (>= 0) -> integer nanoseconds, rounded to the nearest ns."""
     return int(round(float(t) * NS_PER_S))
-
-
-def _stamp(t_ns: int) -> dict[str, int]:
-    sec, nsec = divmod(t_ns, NS_PER_S)
-    return {"sec": sec, "nsec": nsec}
-
-
-def _pose_json(T: pin.SE3) -> dict[str, dict[str, float]]:
-    v = pose_to_xyz_quat(T)
-    return {
-        "position": dict(zip("xyz", map(float, v[:3]))),
-        "orientation": dict(zip("xyzw", map(float, v[3:]))),
-    }
-
-
-def _transform_json(t_ns: int, child: str, T: pin.SE3) -> dict[str, Any]:
-    pose = _pose_json(T)
-    return {
-        "timestamp": _stamp(t_ns),
-        "parent_frame_id": BASE_FRAME,
-        "child_frame_id": child,
-        "translation": pose["position"],
-        "rotation": pose["orientation"],
-    }
 
 
 def _json_default(value: Any) -> Any:
@@ -146,29 +125,29 @@ def _messages(demo: Demonstration) -> Iterator[tuple[str, int, dict[str, Any]]]:
     yield (
         TOPIC_TASK_INSTANCE,
         t_ns[0],
-        {"objects": [{"name": name, "pose": _pose_json(T)} for name, T in demo.task.objects.items()]},
+        {"objects": [{"name": name, "pose": pose_message(T)} for name, T in demo.task.objects.items()]},
     )
     for name, T in demo.task.objects.items():
-        yield TOPIC_TF, t_ns[0], _transform_json(t_ns[0], name, T)
-    path = [_pose_json(demo.T_base_tcp[k]) for k in thinned(demo.n_samples)]
-    yield TOPIC_TCP_PATH, t_ns[0], {"timestamp": _stamp(t_ns[0]), "frame_id": BASE_FRAME, "poses": path}
+        yield TOPIC_TF, t_ns[0], transform_message(t_ns[0], name, T)
+    path = [pose_message(demo.T_base_tcp[k]) for k in thinned(demo.n_samples)]
+    yield TOPIC_TCP_PATH, t_ns[0], {"timestamp": stamp_message(t_ns[0]), "frame_id": BASE_FRAME, "poses": path}
     keys = demo.metadata.get("key_pose_indices")
     if isinstance(keys, list) and keys and all(isinstance(k, int) and 0 <= k < demo.n_samples for k in keys):
-        poses = [_pose_json(demo.T_base_tcp[k]) for k in keys]
-        yield TOPIC_KEY_POSES, t_ns[0], {"timestamp": _stamp(t_ns[0]), "frame_id": BASE_FRAME, "poses": poses}
+        poses = [pose_message(demo.T_base_tcp[k]) for k in keys]
+        yield TOPIC_KEY_POSES, t_ns[0], {"timestamp": stamp_message(t_ns[0]), "frame_id": BASE_FRAME, "poses": poses}
     for k, T in enumerate(demo.T_base_tcp):
-        stamp = _stamp(t_ns[k])
+        stamp = stamp_message(t_ns[k])
         yield (
             TOPIC_TCP_POSE,
             t_ns[k],
             {
                 "timestamp": stamp,
                 "frame_id": BASE_FRAME,
-                "pose": _pose_json(T),
+                "pose": pose_message(T),
                 "t_s": float(demo.t[k]),
             },
         )
-        yield TOPIC_TF, t_ns[k], _transform_json(t_ns[k], TCP_FRAME, T)
+        yield TOPIC_TF, t_ns[k], transform_message(t_ns[k], TCP_FRAME, T)
         if demo.q is not None:
             width = None if demo.gripper_width is None else demo.gripper_width[k]
             yield TOPIC_JOINT_STATES, t_ns[k], joint_states_message(stamp, demo.q[k], width)

@@ -6,6 +6,9 @@ from __future__ import annotations
 
 from typing import Any
 
+import pinocchio as pin
+
+from cvfd.screw.se3 import pose_to_xyz_quat
 from cvfd.skill.demonstration import ARM_JOINTS
 
 #: Version of this layout; written to and checked in the metadata record. Version 2:
@@ -176,6 +179,33 @@ CHANNEL_SCHEMAS = {
     TOPIC_GRIPPER: "cvfd.GripperState",
     TOPIC_TASK_INSTANCE: "cvfd.TaskInstance",
 }
+
+
+def stamp_message(t_ns: int) -> dict[str, int]:
+    """A Foxglove ``time`` (``sec``, ``nsec``) of integer nanoseconds ``t_ns``."""
+    sec, nsec = divmod(int(t_ns), NS_PER_S)
+    return {"sec": sec, "nsec": nsec}
+
+
+def pose_message(T: pin.SE3) -> dict[str, dict[str, float]]:
+    """A Foxglove ``Pose`` (position m, orientation quaternion x y z w) of ``T``."""
+    v = pose_to_xyz_quat(T)
+    return {
+        "position": dict(zip("xyz", map(float, v[:3]))),
+        "orientation": dict(zip("xyzw", map(float, v[3:]))),
+    }
+
+
+def transform_message(t_ns: int, child: str, T_base_child: pin.SE3) -> dict[str, Any]:
+    """A ``foxglove.FrameTransform`` from the base frame to ``child`` at ``t_ns`` (ns)."""
+    pose = pose_message(T_base_child)
+    return {
+        "timestamp": stamp_message(t_ns),
+        "parent_frame_id": BASE_FRAME,
+        "child_frame_id": child,
+        "translation": pose["position"],
+        "rotation": pose["orientation"],
+    }
 
 
 def joint_states_message(stamp: dict[str, int], q: Any, gripper_width_m: float | None = None) -> dict[str, Any]:

@@ -43,6 +43,10 @@ class GroupPlan:
     #: (P + 1,) where each path starts on the curve's parameter, and the last ends.
     bounds: np.ndarray
     rates: TimeLaw
+    #: The same segments planned each on its own (rest to rest), and how long they take
+    #: together with the stops between them (s): what the group must beat.
+    alone: tuple = ()
+    alone_s: float = float("inf")
     still: bool = False
 
 

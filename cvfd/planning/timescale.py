@@ -509,7 +509,7 @@ def _units(
             dwells = config.join_dwell_periods * config.control_period_s * sum(not p.still for p in alone[:-1])
             rest_to_rest = sum(0.0 if p.still else _law_duration(p.rates, planner) for p in alone) + dwells
             if group is not None and _law_duration(group.rates, planner) < rest_to_rest:
-                plans.append(group)
+                plans.append(replace(group, alone=tuple(alone), alone_s=rest_to_rest))
                 continue
         plans += alone
     return plans
@@ -559,9 +559,9 @@ def time_scale(
     target = allowed.scaled(m, m, m)
     planner = _TimeLawPlanner(config.control_period_s)
     plans = _units(paths, passed if passed is not None else [False] * (len(paths) - 1), target, planner, config)
-    owner = np.repeat(np.arange(len(plans)), [len(p.paths) if isinstance(p, GroupPlan) else 1 for p in plans])
     rate_hz = 1.0 / config.control_period_s
     for attempt in range(config.max_retries + 1):
+        owner = np.repeat(np.arange(len(plans)), [len(p.paths) if isinstance(p, GroupPlan) else 1 for p in plans])
         traj = _assemble(plans, planner, config)
         report = check_trajectory(traj, allowed, rate_hz=rate_hz)
         if not report.position_limit_ok:
@@ -572,9 +572,21 @@ def time_scale(
             return traj
         if attempt == config.max_retries:
             break
-        for u in np.unique(owner[bad]):
+        slowed: list[_SegmentPlan | GroupPlan] = []
+        for u, plan in enumerate(plans):
+            if u not in owner[bad]:
+                slowed.append(plan)
+                continue
             k = config.retry_time_factor * min(1.0, min(_compression(ratios[i]) for i in bad if owner[i] == u))
-            plans[u] = replace(plans[u], rates=plans[u].rates.compressed(k))
+            if not isinstance(plan, GroupPlan):
+                slowed.append(replace(plan, rates=plan.rates.compressed(k)))
+                continue
+            group = replace(plan, rates=plan.rates.compressed(k))
+            if _law_duration(group.rates, planner) >= group.alone_s:
+                slowed += group.alone  # slowed, the group no longer beats its stops: stop there
+            else:
+                slowed.append(group)
+        plans = slowed
     raise TrajectoryLimitError(
         f"time scaling: still over the limits after {config.max_retries} slow-downs: {report.worst}"
     )

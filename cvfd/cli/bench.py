@@ -190,6 +190,11 @@ def cmd_bench(args) -> int:
 
         soak = SoakConfig(requests=args.requests, sessions=args.sessions, settle_s=args.settle, seed=args.seed)
         return run_soak(Path(args.out or "out/bench_soak"), soak, json_out=args.json)
+    if args.what == "blending":
+        from cvfd.bench.blending import run_blending_bench
+
+        run_blending_bench(args.random_panels, args.seed, load_args_config(args), args.json)
+        return 0
     if args.what == "fleet":
         from cvfd.bench.fleet import FleetConfig, run_fleet_bench
 
@@ -227,10 +232,21 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
         "skill: segmentation and planning speed, trajectory durations. perception: "
         "slot-pose errors against the simulator's truth over many panels and slots, and time per slot. "
         "soak: the daemon's memory under a flood of mixed requests from many new client sessions. "
-        "fleet: what one Zenoh router and one dashboard carry (workstations, statuses per second, latency).",
+        "fleet: what one Zenoh router and one dashboard carry (workstations, statuses per second, latency). "
+        "blending: the same tasks planned with key poses passed and rest to rest (motion, the whole-path "
+        "bound, planning time, the 1 kHz check).",
     )
     b.add_argument(
-        "what", nargs="?", choices=["paper", "skill", "perception", "throughput", "soak", "fleet"], default="paper"
+        "--random-panels",
+        type=int,
+        default=8,
+        help="blending: random panels planned besides the default one (default 8; drawn with --seed)",
+    )
+    b.add_argument(
+        "what",
+        nargs="?",
+        choices=["paper", "skill", "perception", "throughput", "blending", "soak", "fleet"],
+        default="paper",
     )
     b.add_argument("--out", default=None, help="paper / throughput: the folder for JSON, pictures, the run's store")
     b.add_argument(

@@ -1,0 +1,169 @@
+"""``cvfd bench blending``: the same tasks planned with key poses passed and rest to rest.
+
+The simulated farmer teaches a transplant and a harvest on slot (1, 2) of the default
+panel (as in ``cvfd sim``). Every slot of the default panel and of ``random_panels``
+random ones (:func:`cvfd.bench.panel_family.random_panels`) is planned from the ready
+pose at the Franka's limits as the daemon plans it (every turn and tilt, the cell and
+panel models), once with ``[time_scaling] blend_joins`` and once without (every key pose
+a stop). Reported per task kind: the motion times and how many are shorter, equal or
+longer; the blended motion over the whole-path time-optimal bound
+(:func:`cvfd.bench.optimal.whole_path_optimal_duration`), under the Franka's limits and
+under the limits the planner plans to (its safety margin); planning times; and the
+blended plans' 1 kHz check (every limit, the TCP's distance from the screws, and what
+blending added to it over the rest-to-rest plan). Times in seconds, distances in m, rad.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cvfd.bench.optimal import whole_path_optimal_duration
+from cvfd.bench.panel_family import random_panels
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
+from cvfd.config import CvfdConfig
+from cvfd.daemon.task_planning import plan_slot_task
+from cvfd.errors import CvfdError
+from cvfd.planning.check import check_trajectory
+from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.skill.demonstration import TaskKind
+from cvfd.skill.skill import learn_skill
+
+#: The slot the farmer teaches on, as in ``cvfd sim``.
+TEACH_SLOT = (1, 2)
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values, dtype=float)
+    return {"p50": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def run_blending_bench(
+    random_panel_count: int = 8,
+    seed: int = 0,
+    config: CvfdConfig = CvfdConfig(),
+    json_out: Path | None = None,
+    max_slots: int = 0,
+) -> dict[str, Any]:
+    """Plan every slot (the first ``max_slots`` of each panel, 0: all) both ways and print
+    and return the summary (also written to ``json_out``)."""
+    from sim_backend.session import SimSession
+
+    session = SimSession.build(seed=0)
+    skills = {
+        TaskKind.TRANSPLANT: learn_skill(session.teach_transplant(0, TEACH_SLOT), config.skill),
+        TaskKind.HARVEST: learn_skill(session.teach_harvest(TEACH_SLOT), config.skill),
+    }
+    fast = replace(config.time_scaling, speed_factor=1.0)
+    ways = {blend: replace(config, time_scaling=replace(fast, blend_joins=blend)) for blend in (True, False)}
+    model = PandaModel()
+    m = fast.safety_margin
+    planned_to = model.limits.scaled(m, m, m)
+    rows: dict[str, list[dict[str, Any]]] = {kind.value: [] for kind in skills}
+    refused = {kind.value: 0 for kind in skills}
+    specs = [load_panel_spec(DEFAULT_PANEL_PATH)]
+    if random_panel_count > 0:
+        specs += random_panels(random_panel_count, seed=seed)
+    for spec in specs:
+        cell = config.cell.cell_model(model, spec)
+        slots = spec.slot_ids()[: max_slots or None]
+        for kind, skill in skills.items():
+            for sid in slots:
+                T = spec.nominal_slot_pose(sid)
+                panel = config.cell.panel_model(model, spec, sid, T, config.cell.stems(kind, []))
+                pod = 0 if kind == TaskKind.TRANSPLANT else None
+                plans, seconds = {}, {}
+                try:
+                    for blend, cfg in ways.items():
+                        t0 = time.perf_counter()
+                        plans[blend] = plan_slot_task(
+                            model, Q_READY, skill, cfg, T, cell, panel, pod, list(range(1, 10)),
+                            collar_length_m=spec.tube_of(sid).collar_length_m,
+                        )  # fmt: skip
+                        seconds[blend] = time.perf_counter() - t0
+                except CvfdError:
+                    refused[kind.value] += 1
+                    continue
+                blended, rest = plans[True].trajectory, plans[False].trajectory
+                check = check_trajectory(blended, model.limits, model)
+                reference = check_trajectory(rest, model.limits, model)
+                rows[kind.value].append(
+                    {
+                        "panel": spec.name,
+                        "slot": list(sid),
+                        "turn_tilt_rad": [plans[True].turn_rad, plans[True].tilt_rad],
+                        "rest_turn_tilt_rad": [plans[False].turn_rad, plans[False].tilt_rad],
+                        "blended_s": blended.duration,
+                        "rest_to_rest_s": rest.duration,
+                        "vs_bound": blended.duration / whole_path_optimal_duration(blended, model.limits),
+                        "vs_bound_planned_to": blended.duration / whole_path_optimal_duration(blended, planned_to),
+                        "planning_blended_s": seconds[True],
+                        "planning_rest_to_rest_s": seconds[False],
+                        "within_limits": float(check.ok),
+                        "deviation_m": check.max_path_deviation_m,
+                        "deviation_rad": check.max_path_deviation_rad,
+                        "added_m": check.max_path_deviation_m - reference.max_path_deviation_m,
+                        "added_rad": check.max_path_deviation_rad - reference.max_path_deviation_rad,
+                    }
+                )
+    summary = {kind: _summary(r, refused[kind]) for kind, r in rows.items()}
+    print(_report(summary, random_panel_count, seed))
+    if json_out is not None:
+        Path(json_out).write_text(json.dumps({"summary": summary, "tasks": rows}, indent=1))
+    return summary
+
+
+def _summary(rows: list[dict[str, Any]], refused: int) -> dict[str, Any]:
+    if not rows:
+        return {"tasks": 0, "refused": refused}
+    new = np.array([r["blended_s"] for r in rows])
+    old = np.array([r["rest_to_rest_s"] for r in rows])
+    change = new / old - 1.0
+    return {
+        "tasks": len(rows),
+        "refused": refused,
+        "mean_blended_s": float(new.mean()),
+        "mean_rest_to_rest_s": float(old.mean()),
+        "change": {"mean": float(change.mean()), "min": float(change.min()), "max": float(change.max())},
+        "shorter": int(np.sum(new < old - 1e-9)),
+        "equal": int(np.sum(np.abs(new - old) <= 1e-9)),
+        "longer": int(np.sum(new > old + 1e-9)),
+        **{key: _stats([r[key] for r in rows]) for key in ("vs_bound", "vs_bound_planned_to", "added_m", "added_rad")},
+        "planning_blended_s": _stats([r["planning_blended_s"] for r in rows]),
+        "planning_rest_to_rest_s": _stats([r["planning_rest_to_rest_s"] for r in rows]),
+        "all_within_limits": bool(all(r["within_limits"] for r in rows)),
+        "deviation_m_max": float(max(r["deviation_m"] for r in rows)),
+        "deviation_rad_max": float(max(r["deviation_rad"] for r in rows)),
+    }
+
+
+def _report(summary: dict[str, Any], random_panel_count: int, seed: int) -> str:
+    lines = [
+        f"cvfd bench blending: the default panel and {random_panel_count} random ones (seed {seed}), every slot, "
+        "from the ready pose at the Franka's limits"
+    ]
+    for kind, s in summary.items():
+        if not s["tasks"]:
+            lines.append(f"  {kind}: nothing planned ({s['refused']} refused)")
+            continue
+        c = s["change"]
+        lines += [
+            f"  {kind}: {s['tasks']} tasks ({s['refused']} refused); motion {s['mean_rest_to_rest_s']:.3f} s rest to "
+            f"rest -> {s['mean_blended_s']:.3f} s blended ({100 * c['mean']:+.1f} %, {100 * c['min']:+.1f} .. "
+            f"{100 * c['max']:+.1f} %); shorter {s['shorter']}, equal {s['equal']}, longer {s['longer']}",
+            f"    over the whole-path bound p50 {s['vs_bound']['p50']:.3f} p95 {s['vs_bound']['p95']:.3f} "
+            f"max {s['vs_bound']['max']:.3f}; at the planned limits p50 {s['vs_bound_planned_to']['p50']:.3f} "
+            f"p95 {s['vs_bound_planned_to']['p95']:.3f}",
+            f"    planning p50/p95 rest to rest {1e3 * s['planning_rest_to_rest_s']['p50']:.0f}/"
+            f"{1e3 * s['planning_rest_to_rest_s']['p95']:.0f} ms, blended {1e3 * s['planning_blended_s']['p50']:.0f}/"
+            f"{1e3 * s['planning_blended_s']['p95']:.0f} ms",
+            f"    1 kHz: within every limit {s['all_within_limits']}; TCP from the screws at most "
+            f"{1e3 * s['deviation_m_max']:.3f} mm / {np.degrees(s['deviation_rad_max']):.3f} deg, blending added "
+            f"at most {1e3 * s['added_m']['max']:.3f} mm / {np.degrees(s['added_rad']['max']):.3f} deg",
+        ]
+    return "\n".join(lines)

@@ -310,6 +310,22 @@ def test_pause_queued_then_grasp_failure_pauses_and_resume_retries():
     assert m.state == "job_planning" and m.job.grasp_attempts == 1
 
 
+def test_a_place_that_does_not_plan_during_the_motion_skips_the_slot_and_a_queued_pause_holds():
+    m, _ = _in_job(slots=["s1", "s2"])
+    for step in (m.slot_started, m.captured, m.segmented, m.planned):
+        step()
+    m.plan_failed("no turn plans at this tilt")
+    assert m.state == "job_ready" and "no turn plans" in m.job.skipped["s1"]
+    for step in (m.slot_started, m.captured, m.segmented, m.planned):
+        step()
+    m.pause()
+    m.plan_failed("no turn plans again")
+    assert m.state == "paused" and "no turn plans again" in m.job.skipped["s2"]
+    m.resume()
+    assert m.state == "job_ready"
+    assert set(m.job_done().report.skipped) == {"s1", "s2"}
+
+
 def test_abort_releases_panel_with_remaining_slots():
     m, seen = _in_job()
     _walk_slot(m)

@@ -246,6 +246,9 @@ def test_full_job_through_zenoh_transplant_grow_harvest_store_agrees_with_judge(
     # store's); the first never is
     ahead = [t["metrics"]["task_planned_ahead"] for t in harvests]
     assert ahead[0] is False and any(ahead[1:]), ahead
+    # a tube's later transplants go for the pod while their place is planned
+    during = [t["metrics"]["place_during_pick"] for t in transplants]
+    assert during == [False, True, True], during
     assert all(t["slot_error_m"] < 0.002 for t in transplants)
     assert summary["jobs"]["transplant"]["panel_done"]["ended_by"] == "job_done"
     with Store(tmp_path / "cvfd.sqlite") as store:

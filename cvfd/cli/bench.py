@@ -213,8 +213,16 @@ def cmd_bench(args) -> int:
             time_scaling=replace(cfg.time_scaling, speed_factor=1.0),
             gripper=replace(cfg.gripper, grasp_speed_m_s=0.1, open_speed_m_s=0.1),
         )
-        print("cvfd bench throughput: cvfd sim at the Franka's limits (speed factor 1.0, fingers at 0.1 m/s)")
-        return run_sim(out_dir=Path(args.out or "out/bench_throughput"), seed=args.seed, config=cfg)
+        pace = f"paced x{args.real_time_factor:g}" if args.real_time_factor > 0 else "unpaced"
+        print(
+            f"cvfd bench throughput: cvfd sim at the Franka's limits (speed factor 1.0, fingers at 0.1 m/s, arm {pace})"
+        )
+        return run_sim(
+            out_dir=Path(args.out or "out/bench_throughput"),
+            seed=args.seed,
+            config=cfg,
+            real_time_factor=args.real_time_factor,
+        )
     from cvfd.bench.skill import run_skill_bench
 
     return run_skill_bench(seed=args.seed, json_out=args.json, config=load_args_config(args))
@@ -280,6 +288,13 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
         "or longer / shorter / thicker / thinner fingertips on the simulated hand",
     )
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument(
+        "--real-time-factor",
+        type=float,
+        default=1.0,
+        help="throughput: pace the simulated arm to the wall clock (default 1.0, real speed: what is "
+        "planned while the arm moves overlaps as on a real cell; 0: as fast as possible)",
+    )
     b.add_argument("--slots", type=int, default=60, help="perception: number of slots (default 60)")
     b.add_argument("--noise-scale", type=float, default=1.0, help="perception: D415 noise x this (0: exact images)")
     b.add_argument(

@@ -16,7 +16,8 @@ the camera), moved with the panel by how far its re-registration found it moved 
 
 The capturing and segmenting steps are :class:`~cvfd.daemon.slot_capture.CaptureSteps`', observing and logging
 :class:`~cvfd.daemon.slot_observe.ObserveSteps`' (mixins of :class:`JobRunner`, which owns the state they use);
-planning and executing are here.
+planning and executing are here, a transplant's place planned during its pick in
+:class:`~cvfd.daemon.place_during_pick.PlaceDuringPick`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from cvfd.skill.demonstration import TaskKind
 from cvfd.daemon.job_host import JobHost
 from cvfd.daemon.job_start import JobStart
 from cvfd.daemon.machine import JobProgress
+from cvfd.daemon.place_during_pick import PlaceDuringPick
 from cvfd.daemon.plan_ahead import PlanAhead
 from cvfd.daemon.slot_capture import CaptureSteps
 from cvfd.daemon.slot_observe import ObserveSteps
@@ -47,7 +49,7 @@ from cvfd.planning.robot_model import PandaModel
 NO_PLANT_STATES = (SLOT_EMPTY, SLOT_HARVESTED)
 
 
-class JobRunner(CaptureSteps, ObserveSteps):
+class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
     """The panel job's steps (see the module docstring). ``job`` is the accepted job
     (None between panels), ``slot`` the slot in progress."""
 
@@ -260,6 +262,13 @@ class JobRunner(CaptureSteps, ObserveSteps):
                 self._planned(work, job)
                 return
         panel = self._panel_model(job.spec, work.slot_id, work.T_base_slot, work.kind)
+        pod_cell = cells[0]
+        if direct and pod_cell is not None and self._plan_pick(work, job, panel, pod_cell, left):
+            if work.pod_cell is None:
+                self.host.tray.take(pod_cell)  # taken before the grasp: never grasped twice
+                work.pod_cell = pod_cell
+            self._planned(work, job)
+            return
         turns = self.settings.cell.slot_turns_rad
         tried: list[str] = []
         for cell in cells[: 1 + self.settings.daemon.pod_alternatives]:
@@ -285,11 +294,16 @@ class JobRunner(CaptureSteps, ObserveSteps):
         self._planned(work, job)
 
     def _planned(self, work: SlotWork, job: Job) -> None:
-        """The task's motion is planned: remember its turn and tilt for the tube."""
-        assert work.demonstration_id is not None and work.motion is not None
-        job.grasp_by_tube[(work.slot_id[0], work.demonstration_id)] = (work.motion.turn_rad, work.motion.tilt_rad)
+        """The task's motion is planned (or its pick, the place being planned): remember
+        its turn and tilt for the tube."""
+        self._planned_grasp(work, job)
         work.task_motion = work.motion
         self.host.fire(self.machine.planned)
+
+    @staticmethod
+    def _planned_grasp(work: SlotWork, job: Job) -> None:
+        assert work.demonstration_id is not None and work.motion is not None
+        job.grasp_by_tube[(work.slot_id[0], work.demonstration_id)] = (work.motion.turn_rad, work.motion.tilt_rad)
 
     @staticmethod
     def _out_of_reach(work: SlotWork, job: Job, reasons: list[str]) -> str:
@@ -372,8 +386,12 @@ class JobRunner(CaptureSteps, ObserveSteps):
                     with self.host.locked_store() as store:
                         store.task_running(work.task_id)
                 t0 = work.timer.robot_now()
-                self._plan_next_view_ahead(work)
-                report = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper)
+                if work.place is not None:
+                    report = self._execute_pick_then_place(work, job)
+                    self._planned_grasp(work, job)
+                else:
+                    self._plan_next_view_ahead(work)
+                    report = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper)
                 # The arm's streams are the motion; the rest of the robot's time, the hand.
                 work.timer.add("motion", report.executed_s)
                 work.timer.add("gripper", max(work.timer.robot_now() - t0 - report.executed_s, 0.0))
@@ -389,6 +407,11 @@ class JobRunner(CaptureSteps, ObserveSteps):
             self._finish(
                 False, "e-stop during the motion" if report else "e-stopped before the motion", slot_unknown=holding
             )
+            return
+        if isinstance(report.fault, PlanningError):  # the place, then the whole task, did not plan
+            reason = self._out_of_reach(work, job, [str(report.fault)])
+            self._finish(False, reason, slot_unknown=False)
+            self.host.fire(self.machine.plan_failed, reason)
             return
         if isinstance(report.fault, GripperError) and recovering:
             # The pod was not where the look put it: nothing moved it. Look again.

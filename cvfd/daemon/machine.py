@@ -389,6 +389,13 @@ class WorkstationMachine:
             job.resume_to = "ready"
             self._note += "; paused"
 
+    def _plan_failed_paused(self, event: EventData) -> None:
+        assert self._job is not None
+        self._pause_pending = False
+        self._skip_planning(event)
+        self._job.resume_to = "ready"
+        self._note += "; paused"
+
     def _pause_after_motion(self, event: EventData) -> None:
         assert self._job is not None
         self._pause_pending = False

@@ -37,6 +37,7 @@ class TableHost(Protocol):
     def _skip_perception(self, event: EventData) -> None: ...
     def _skip_planning(self, event: EventData) -> None: ...
     def _grasp_failed_paused(self, event: EventData) -> None: ...
+    def _plan_failed_paused(self, event: EventData) -> None: ...
     def _grasp_retry(self, event: EventData) -> None: ...
     def _skip_grasp(self, event: EventData) -> None: ...
     def _remember_step(self, event: EventData) -> None: ...
@@ -116,6 +117,16 @@ def transition_table(m: TableHost) -> tuple[list[Any], list[dict[str, Any]]]:
             after=m._skip_perception,
         ),
         dict(trigger="plan_failed", source="job_planning", dest="job_ready", after=m._skip_planning),
+        # A transplant's place that did not plan during its pick (the arm went back): a
+        # queued pause takes effect there.
+        dict(
+            trigger="plan_failed",
+            source="job_executing",
+            dest="paused",
+            conditions=[pending],
+            before=m._plan_failed_paused,
+        ),
+        dict(trigger="plan_failed", source="job_executing", dest="job_ready", after=m._skip_planning),
         # A failed grasp ends the motion: a queued pause takes effect there too.
         dict(
             trigger="grasp_failed",

@@ -123,6 +123,13 @@ class PlanAhead:
 
         self._task = self._pool.submit(after_the_move)
 
+    def submit_place(self, plan: Callable[[], MotionPlan]) -> Future | None:
+        """Plan a task's place while its pick runs: ``plan()`` (on :attr:`model`) returns
+        the whole task's motion or raises; None when planning ahead is off."""
+        if self.model is None:
+            return None
+        return self._pool.submit(plan)
+
     def take_task(self, slot_id, T_base_slot: pin.SE3, q: np.ndarray) -> TaskAhead | None:
         """The task planned ahead, if it is for ``slot_id`` at ``T_base_slot`` and starts at
         joint angles ``q`` (7,) rad, where the arm is; else None (plan it afresh)."""

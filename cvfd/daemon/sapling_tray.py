@@ -48,6 +48,12 @@ class SaplingTray:
                 raise DataError(f"the pod of sapling-tray cell {cell} was already taken")
             store.set_value(TRAY_TAKEN, sorted(taken | {int(cell)}))
 
+    def put_back(self, cell: int) -> None:
+        """Cell ``cell``'s pod was booked but never grasped (its task was refused with
+        the fingers still open around it): it is in the tray again."""
+        with self._locked_store() as store:
+            store.set_value(TRAY_TAKEN, sorted(self._taken(store) - {int(cell)}))
+
     def take_next(self) -> int | None:
         """Take the first pod left (None when the tray is empty), in one booking: no
         other thread takes the same cell in between."""

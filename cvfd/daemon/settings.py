@@ -91,6 +91,12 @@ class DaemonConfig:
         With ``direct_moves``: while a task's motion runs, plan the camera's move to the
         next slot's view from where the motion will end (on a thread of its own, with
         its own robot model); used if the arm ends there, else planned afresh.
+    place_during_pick : bool
+        With ``plan_ahead``: a transplant's arm goes for the pod as soon as the pick is
+        planned (from the tube's last grasp tilt, once a slot of the tube has planned);
+        the place is planned meanwhile on the plan-ahead thread and the grasp waits for
+        it. Where the place does not plan at that tilt, the arm goes back the way it
+        came, the hand still open, and the whole task is planned afresh there.
     view_retreat_m : float
         With ``direct_moves``: how far the hand backs out along its axis after a task
         before it heads for the next view pose (m).
@@ -111,6 +117,7 @@ class DaemonConfig:
     direct_moves: bool = True
     view_retreat_m: float = 0.10
     plan_ahead: bool = True
+    place_during_pick: bool = True
     reuse_views: bool = False
     reuse_max_offset: float = 0.6
     reuse_max_axis_sigma_rad: float = 0.02

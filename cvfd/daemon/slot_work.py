@@ -170,6 +170,11 @@ class SlotWork:
     look_planned_ahead: bool = False
     #: The task's motion was planned during the task before it (a harvest).
     task_planned_ahead: bool = False
+    #: A transplant's place, being planned on the plan-ahead thread while its pick runs
+    #: (a Future of the whole task's MotionPlan; ``motion`` is the pick until it is done).
+    place: Any = None
+    #: The place was planned while the pick ran.
+    place_during_pick: bool = False
     #: The phases (``pod``, ``slot``) of every motion of the task, recoveries included,
     #: in which the robot felt a contact.
     contacts_felt: list[str] = field(default_factory=list)
@@ -203,6 +208,7 @@ class SlotWork:
             out["look_planned_ahead"] = bool(self.look_planned_ahead)
         if self.motion is not None:
             out["task_planned_ahead"] = bool(self.task_planned_ahead)
+            out["place_during_pick"] = bool(self.place_during_pick)
         return out
 
     def observation(self) -> dict[str, Any] | None:

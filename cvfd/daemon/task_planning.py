@@ -28,7 +28,7 @@ from cvfd.planning.cell_model import CellModel
 from cvfd.planning.planner import MotionPlan, plan_task
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.held_path import check_straight_in_collar
-from cvfd.skill.skill import Skill, SkillConfig, learn_skill
+from cvfd.skill.skill import Skill, SkillConfig, TaskPart, learn_skill
 
 if TYPE_CHECKING:
     from cvfd.skill.demonstration import Demonstration
@@ -106,6 +106,8 @@ def plan_slot_task(
     turns_rad: Sequence[float] | None = None,
     first: tuple[float, float] | None = None,
     collar_length_m: float | None = None,
+    part: TaskPart = TaskPart.WHOLE,
+    tilts_rad: Sequence[float] | None = None,
 ) -> MotionPlan:
     """The task's motion from joint angles ``q_start`` (7,) rad to slot ``T_base_slot``:
     a transplant of the pod in sapling-tray cell ``pod_cell`` (``cells_left``: the cells
@@ -114,8 +116,11 @@ def plan_slot_task(
     collars and tubes around the slot (``CellConfig.panel_model``); ``turns_rad``: the
     rolls about the slot axis to try (default ``[cell] slot_turns_rad``), each with every
     grasp tilt; ``first``: a (turn, tilt) to try first; ``collar_length_m``: the slot's
-    collar (m), checked first (:func:`check_straight_in_collar`). Raises PlanningError
-    (with every candidate's reason) or DataError."""
+    collar (m), checked first (:func:`check_straight_in_collar`); ``part``: the whole
+    task, or its pick or place (:func:`~cvfd.planning.planner.plan_task`; the place from
+    ``q_start`` where the pick ends); ``tilts_rad``: the grasp tilts to try (default
+    ``[cell] grasp_tilts_rad``). Raises PlanningError (with every candidate's
+    reason) or DataError."""
     cell_cfg = settings.cell
     if collar_length_m is not None:
         check_straight_in_collar(skill, collar_length_m, cell_cfg.max_off_axis_in_collar_m)
@@ -135,12 +140,13 @@ def plan_slot_task(
         cell=cell,
         panel=panel,
         turns_rad=cell_cfg.slot_turns_rad if turns_rad is None else turns_rad,
-        tilts_rad=cell_cfg.grasp_tilts_rad,
+        tilts_rad=cell_cfg.grasp_tilts_rad if tilts_rad is None else tilts_rad,
         first=first,
         tray=tray,
         pod_size_m=cell_cfg.pod_size_m,
         collection=collection,
         other_ways_in=cell_cfg.ways_in,
+        part=part,
     )
 
 

@@ -9,11 +9,13 @@ never reported as success.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from cvfd.errors import ConfigError, CvfdError, GripperError
+from cvfd.errors import ConfigError, CvfdError, GripperError, PlanningError
 from cvfd.hal.protocols import Gripper, Robot
 from cvfd.hal.types import CONTROL_PERIOD_S, GraspResult, JointTrajectory
 from cvfd.planning.planner import MotionPlan
@@ -150,38 +152,121 @@ def gripper_action(
     return None
 
 
+class _Run:
+    """What one execution has done so far (arm time, grasps, releases, contacts felt),
+    shared by :func:`execute_motion` and :func:`execute_pick_then_place`."""
+
+    def __init__(self, robot: Robot, gripper: Gripper, settings: GripperSettings):
+        self.robot, self.gripper, self.settings = robot, gripper, settings
+        self.executed = 0.0
+        self.grasps: list[GraspResult] = []
+        self.releases: list[ReleaseRecord] = []
+        self.felt: list[str] = []
+
+    def approach_width(self, motion: MotionPlan) -> None:
+        """A hand open wider than ``approach_width_m`` narrowed to it when ``motion`` grasps first."""
+        first_action = next((st.action for st in motion.steps if st.action is not None), None)
+        if first_action is GripperAction.GRASP and self.gripper.width() > self.settings.approach_width_m + 1e-4:
+            self.gripper.move(self.settings.approach_width_m, self.settings.open_speed_m_s)
+
+    def stream(self, motion: MotionPlan, first: int, last: int, commands: JointTrajectory | None = None):
+        """Steps ``first..last`` as one arm stream (``commands``: these instead of the
+        plan's own); returns the robot's result."""
+        result = self.robot.execute(commands if commands is not None else command_stream(motion, first, last))
+        self.executed += result.executed_s
+        if result.contact_at_s is not None:
+            # A stream of its own commands (the pick backwards) runs the steps' time backwards.
+            felt_at = result.contact_at_s if commands is None else commands.times[-1] - result.contact_at_s
+            self.felt.append(motion.steps[_step_at(motion, first, last, felt_at)].object_name)
+        return result
+
+    def action(self, motion: MotionPlan, last: int) -> GripperError | None:
+        step = motion.steps[last]
+        where = f"after segment {last} ({step.object_name})"
+        return gripper_action(
+            self.gripper, step.action, step.gripper_width_m, self.settings, self.grasps, where, self.releases
+        )
+
+    def groups(self, motion: MotionPlan, start: int = 0) -> ExecutionReport:
+        """Run ``motion``'s arm streams from the one starting at step ``start``, each with
+        its gripper action."""
+        for first, last in _groups(motion):
+            if first < start:
+                continue
+            result = self.stream(motion, first, last)
+            if not result.completed:
+                return self.report(False, first, result.fault)
+            fault = self.action(motion, last)
+            if fault is not None:
+                return self.report(False, last + 1, fault)
+        return self.report(True, len(motion.steps), None)
+
+    def report(self, completed: bool, steps_done: int, fault: CvfdError | None) -> ExecutionReport:
+        return ExecutionReport(
+            completed, steps_done, self.executed, fault, tuple(self.grasps), tuple(self.releases), tuple(self.felt)
+        )
+
+
 def execute_motion(
     motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()
 ) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking). A hand open wider than
     ``settings.approach_width_m`` is narrowed to it first when the motion grasps."""
-    executed = 0.0
-    grasps: list[GraspResult] = []
-    releases: list[ReleaseRecord] = []
-    felt: list[str] = []
-    first_action = next((st.action for st in motion.steps if st.action is not None), None)
-    if first_action is GripperAction.GRASP and gripper.width() > settings.approach_width_m + 1e-4:
-        gripper.move(settings.approach_width_m, settings.open_speed_m_s)
-    for first, last in _groups(motion):
-        result = robot.execute(command_stream(motion, first, last))
-        executed += result.executed_s
-        if result.contact_at_s is not None:
-            felt.append(motion.steps[_step_at(motion, first, last, result.contact_at_s)].object_name)
-        if not result.completed:
-            return ExecutionReport(False, first, executed, result.fault, tuple(grasps), tuple(releases), tuple(felt))
-        step = motion.steps[last]
-        fault = gripper_action(
-            gripper,
-            step.action,
-            step.gripper_width_m,
-            settings,
-            grasps,
-            f"after segment {last} ({step.object_name})",
-            releases,
-        )
-        if fault is not None:
-            return ExecutionReport(False, last + 1, executed, fault, tuple(grasps), tuple(releases), tuple(felt))
-    return ExecutionReport(True, len(motion.steps), executed, None, tuple(grasps), tuple(releases), tuple(felt))
+    run = _Run(robot, gripper, settings)
+    run.approach_width(motion)
+    return run.groups(motion)
+
+
+@dataclass(frozen=True)
+class PickThenPlace:
+    """What :func:`execute_pick_then_place` did: the motion it ran (the whole task, or
+    the pick where the place could not be planned), its report, how long the arm stood
+    at the grasp waiting for the place's plan (wall clock, s), and that error (None: it
+    was planned)."""
+
+    motion: MotionPlan
+    report: ExecutionReport
+    waited_s: float
+    place_error: CvfdError | None = None
+
+
+def execute_pick_then_place(
+    pick: MotionPlan,
+    whole: Callable[[], MotionPlan],
+    robot: Robot,
+    gripper: Gripper,
+    settings: GripperSettings = GripperSettings(),
+) -> PickThenPlace:
+    """Run ``pick`` (a task's motion up to its grasp, the grasp its only gripper action)
+    while the rest is planned, then the task: ``whole()`` returns the whole task's plan
+    (the pick's steps first; it may block until it is planned) or raises CvfdError.
+    Called with the arm at the grasp pose, before the fingers close: where it raises,
+    the arm goes back along the pick to where it started, the hand still open
+    (``report.completed`` False, ``place_error`` set; plan the task afresh from there).
+    Otherwise the grasp and the rest of the task run as :func:`execute_motion` would."""
+    actions = [k for k, st in enumerate(pick.steps) if st.action is not None]
+    if actions != [len(pick.steps) - 1] or pick.steps[-1].action is not GripperAction.GRASP:
+        raise PlanningError("execute_pick_then_place: the pick must end in its grasp, its only gripper action")
+    run = _Run(robot, gripper, settings)
+    run.approach_width(pick)
+    last = len(pick.steps) - 1
+    result = run.stream(pick, 0, last)
+    if not result.completed:
+        return PickThenPlace(pick, run.report(False, 0, result.fault), 0.0)
+    t0 = time.perf_counter()
+    try:
+        motion = whole()
+    except CvfdError as e:
+        waited = time.perf_counter() - t0
+        there = command_stream(pick, 0, last)
+        back = JointTrajectory(times=there.times, q=there.q[::-1].copy(), dq=-there.dq[::-1], period_s=there.period_s)
+        result = run.stream(pick, 0, last, commands=back)
+        return PickThenPlace(pick, run.report(False, 0, result.fault), waited, e)
+    waited = time.perf_counter() - t0
+    fault = run.action(motion, last)
+    if fault is not None:
+        return PickThenPlace(motion, run.report(False, last + 1, fault), waited)
+    return PickThenPlace(motion, run.groups(motion, start=last + 1), waited)
 
 
 def _step_at(motion: MotionPlan, first: int, last: int, t_s: float) -> int:

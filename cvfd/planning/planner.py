@@ -36,7 +36,7 @@ from cvfd.planning.timescale import TimeScalingConfig, joint_spline, time_scale
 from cvfd.planning.trajectory import Trajectory
 from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.demonstration import TaskInstance
-from cvfd.skill.skill import Skill, TaskPlan, tilt_grasp, transfer
+from cvfd.skill.skill import Skill, TaskPart, TaskPlan, task_part, tilt_grasp, transfer
 
 
 #: Waypoint spacing of joint-space moves (rad).
@@ -103,8 +103,11 @@ def plan_motion(
     held: Obstacle | None = None,
     collection: CellModel | None = None,
     ways_in: Sequence[float] | None = None,
+    hand_empty: bool = True,
 ) -> MotionPlan:
-    """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad.
+    """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad,
+    the hand empty at the start or (``hand_empty`` False: the place part of a task,
+    :func:`~cvfd.skill.skill.task_part`) holding ``held``.
 
     With ``cell`` (what cvfd knows of the cell's obstacles), a free-space move made
     with an empty hand becomes a straight line in joint space to the same joint angles
@@ -151,7 +154,6 @@ def plan_motion(
     q = np.asarray(q_start, dtype=float)
     T_from = model.fk(q)
     steps, carrying = [], []
-    hand_empty = True
     checks = {"slot": (panel, "panel"), "pod": (tray, "sapling tray"), "tray": (collection, "collection tray")}
     for n, wp in enumerate(plan.waypoints):
         kind = "screw" if not wp.enters_phase else "free"
@@ -357,6 +359,7 @@ def plan_task(
     pod_size_m: tuple[float, float] | None = None,
     collection: CellModel | None = None,
     other_ways_in: Sequence[float] | None = None,
+    part: TaskPart = TaskPart.WHOLE,
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_base_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
@@ -377,7 +380,10 @@ def plan_task(
     ``collection``: the collection tray's floor and walls (a harvest's tray phase).
     ``other_ways_in``: when no candidate plans, those whose free-space move into a phase
     was blocked are tried again with :func:`plan_motion`'s other ways in (its
-    ``ways_in``: these standoffs, m); None: never.
+    ``ways_in``: these standoffs, m); None: never. ``part``: the whole task, or only its
+    pick (up to its first grasp; the turn does not change it, so only the first is
+    tried) or its place (from ``q_start`` where the pick ends, the hand holding the pod):
+    :mod:`cvfd.planning.task_parts` joins the two.
 
     Raises
     ------
@@ -388,6 +394,8 @@ def plan_task(
         raise PlanningError(f"the task has no {turn_object!r} to turn about (objects: {sorted(objects)})")
     if len(turns_rad) == 0 or len(tilts_rad) == 0:
         raise PlanningError("plan_task: no turns or no grasp tilts to try")
+    if part is TaskPart.PICK:
+        turns_rad = [first[0] if first is not None else turns_rad[0]]
     candidates = [(float(turn), float(tilt)) for turn in turns_rad for tilt in tilts_rad]
     if first is not None:
         first = (float(first[0]), float(first[1]))
@@ -403,7 +411,7 @@ def plan_task(
         motion = plan_motion(
             model,
             q_start,
-            plan,
+            task_part(plan, part),
             rmrc,
             time_scaling,
             cell=cell,
@@ -412,6 +420,7 @@ def plan_task(
             held=_held_pod(plan, objects, pod_size_m),
             collection=collection,
             ways_in=ways_in,
+            hand_empty=part is not TaskPart.PLACE,
         )
         return replace(motion, turn_rad=turn, tilt_rad=tilt)
 

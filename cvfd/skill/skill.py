@@ -11,6 +11,7 @@ same objects along the same paths with the hand tilted about its closing axis.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from enum import Enum
 
 import numpy as np
 import pinocchio as pin
@@ -99,6 +100,28 @@ class TaskPlan:
                 for w in self.waypoints
             ],
         }
+
+
+class TaskPart(str, Enum):
+    """Which waypoints of a task plan: all, up to and including the first grasp, or after it."""
+
+    WHOLE = "whole"
+    PICK = "pick"
+    PLACE = "place"
+
+
+def task_part(plan: TaskPlan, part: TaskPart) -> TaskPlan:
+    """``plan`` cut at its first grasp: its waypoints up to and including that grasp
+    (:attr:`TaskPart.PICK`), those after it (:attr:`TaskPart.PLACE`: the hand holds what
+    it grasped), or all of them. Raises TransferError where a part is asked of a plan
+    without a grasp, or where nothing follows it."""
+    if part is TaskPart.WHOLE:
+        return plan
+    k = next((i for i, w in enumerate(plan.waypoints) if w.action is GripperAction.GRASP), None)
+    if k is None or k == len(plan.waypoints) - 1:
+        raise TransferError(f"the task plan has no grasp with motion after it: it has no {part.value} part")
+    waypoints = plan.waypoints[: k + 1] if part is TaskPart.PICK else plan.waypoints[k + 1 :]
+    return replace(plan, waypoints=waypoints)
 
 
 def learn_skill(demo: Demonstration, config: SkillConfig = SkillConfig()) -> Skill:

@@ -1,0 +1,179 @@
+"""A transplant's place planned while its pick runs: the arm does not wait for the CPU.
+
+A transplant's pick (from the view to the pod, up to the grasp) does not depend on the
+slot; only its grasp tilt carries on into the place. Once a slot of the tube has
+planned, its (turn, tilt) serves the next slot first (``Job.grasp_by_tube``): the pick
+is planned at that tilt on the worker thread (a few tens of ms), the place at the same
+tilt (every turn) on the plan-ahead thread, and the arm goes for the pod meanwhile.
+The fingers close only once the place is planned and the whole task checked
+(:func:`cvfd.planning.execute.execute_pick_then_place`). Where the place does not plan
+at that tilt, the arm goes back along the pick, the hand still open, and the whole task
+is planned there afresh with the same demonstration (every turn and tilt) and run, or,
+where nothing plans, refused as planning refuses it.
+
+:class:`PlaceDuringPick` is a mixin of :class:`~cvfd.daemon.job_runner.JobRunner`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from cvfd.daemon.job_host import JobHost
+from cvfd.daemon.machine import WorkstationMachine
+from cvfd.daemon.plan_ahead import RESULT_TIMEOUT_S, PlanAhead
+from cvfd.daemon.settings import CvfdConfig
+from cvfd.daemon.slot_work import Job, SlotWork
+from cvfd.daemon.task_planning import by_fit, plan_slot_task
+from cvfd.errors import CvfdError, PlanningError
+from cvfd.hal.factory import Devices
+from cvfd.hal.protocols import Robot
+from cvfd.planning.execute import ExecutionReport, execute_motion, execute_pick_then_place
+from cvfd.planning.planner import MotionPlan
+from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.task_parts import joined
+from cvfd.skill.demonstration import TaskKind
+from cvfd.skill.skill import TaskPart
+
+if TYPE_CHECKING:
+    from cvfd.cell.panel import PanelSpec, SlotId
+    from cvfd.planning.cell_model import CellModel
+
+
+class PlaceDuringPick:
+    """The planning and executing of a transplant whose place is planned during its pick."""
+
+    host: JobHost
+    settings: CvfdConfig
+    devices: Devices
+    model: PandaModel
+    robot: Robot
+    machine: WorkstationMachine
+    ahead: PlanAhead
+
+    if TYPE_CHECKING:  # the job runner's own, used here
+
+        def _panel_model(
+            self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str, model: PandaModel | None = None
+        ) -> CellModel | None: ...
+        def _plan_next_view_ahead(self, work: SlotWork) -> None: ...
+
+    def _plan_pick(self, work: SlotWork, job: Job, panel, pod_cell: int | None, cells_left: list[int]) -> bool:
+        """Plan only the pick of ``work``'s transplant (the pod of tray cell ``pod_cell``)
+        and start its place on the plan-ahead thread; False (nothing planned) where
+        ``daemon.place_during_pick`` is off, nothing is planned ahead, the tube has no
+        grasp that planned before, or the pick does not plan."""
+        model = self.ahead.model
+        if (
+            not self.settings.daemon.place_during_pick
+            or model is None
+            or job.cell_ahead is None
+            or work.kind != TaskKind.TRANSPLANT
+            or pod_cell is None
+        ):
+            return False
+        taught = by_fit(job.demonstrations, work.T_base_slot)[0]
+        first = job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id))
+        if first is None:  # the tube's first slot: its grasp tilt is not known yet
+            return False
+        settings, T_base_slot, collar = self.settings, work.T_base_slot, job.spec.tube_of(work.slot_id).collar_length_m
+        try:
+            with work.timer.wall("planning"):
+                pick = plan_slot_task(
+                    self.model,
+                    self.robot.state().q,
+                    taught.skill,
+                    settings,
+                    T_base_slot,
+                    job.cell,
+                    panel,
+                    pod_cell,
+                    cells_left,
+                    first=first,
+                    collar_length_m=collar,
+                    part=TaskPart.PICK,
+                )
+                panel_ahead = self._panel_model(job.spec, work.slot_id, T_base_slot, work.kind, model)
+        except CvfdError:
+            return False
+        cell_ahead = job.cell_ahead
+
+        def whole() -> MotionPlan:
+            place = plan_slot_task(
+                model,
+                pick.q_end,
+                taught.skill,
+                settings,
+                T_base_slot,
+                cell_ahead,
+                panel_ahead,
+                pod_cell,
+                cells_left,
+                first=(first[0], pick.tilt_rad),
+                part=TaskPart.PLACE,
+                tilts_rad=(pick.tilt_rad,),
+            )
+            return joined(model, pick, place, settings.time_scaling)
+
+        work.place = self.ahead.submit_place(whole)
+        if work.place is None:
+            return False
+        work.motion, work.demonstration_id = pick, taught.demonstration_id
+        return True
+
+    def _execute_pick_then_place(self, work: SlotWork, job: Job) -> ExecutionReport:
+        """Run the pick while the place is planned, then the task (see the module doc)."""
+        future, work.place = work.place, None
+        assert future is not None, "called only for a task whose place is being planned"
+
+        def whole() -> MotionPlan:
+            try:
+                motion = future.result(timeout=RESULT_TIMEOUT_S)
+            except CvfdError:
+                raise
+            except Exception as e:  # noqa: BLE001 - whatever befell the place, the hand is still open
+                raise PlanningError(f"the place was not planned: {type(e).__name__}: {e}") from e
+            work.motion = work.task_motion = motion
+            work.place_during_pick = True
+            self._plan_next_view_ahead(work)
+            return motion
+
+        done = execute_pick_then_place(work.motion, whole, self.robot, self.devices.gripper, self.settings.gripper)
+        # Standing at the grasp for the plan is the CPU's time; the rest, the arm's and the hand's.
+        work.timer.add("planning", done.waited_s)
+        if done.place_error is None or not self._at(work.motion.steps[0].path.q[0]):
+            return done.report
+        work.notes.append(f"the place did not plan at the pick's grasp tilt ({done.place_error}); planned afresh")
+        try:
+            with work.timer.wall("planning"):
+                work.motion = plan_slot_task(
+                    self.model,
+                    self.robot.state().q,
+                    next(t for t in job.demonstrations if t.demonstration_id == work.demonstration_id).skill,
+                    self.settings,
+                    work.T_base_slot,
+                    job.cell,
+                    self._panel_model(job.spec, work.slot_id, work.T_base_slot, work.kind),
+                    work.pod_cell,
+                    self.host.tray.cells_left(),
+                    collar_length_m=job.spec.tube_of(work.slot_id).collar_length_m,
+                )
+        except CvfdError as e:
+            if work.pod_cell is not None:
+                self.host.tray.put_back(work.pod_cell)  # the fingers never closed on it
+            return ExecutionReport(False, 0, done.report.executed_s, e)
+        work.task_motion = work.motion
+        self._plan_next_view_ahead(work)
+        again = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper)
+        return ExecutionReport(
+            again.completed,
+            again.steps_done,
+            done.report.executed_s + again.executed_s,
+            again.fault,
+            again.grasps,
+            again.releases,
+            done.report.contacts_felt + again.contacts_felt,
+        )
+
+    def _at(self, q) -> bool:
+        """The arm is at joint angles ``q`` (7,) rad: the pick went back to where it began."""
+        return float(abs(self.robot.state().q - q).max()) <= 1e-3

@@ -1,0 +1,206 @@
+"""A transplant's place planned while its pick runs: the same task as planned whole, the
+grasp waiting for the place, the way back with the hand open where it does not plan."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
+from cvfd.config import load_config
+from cvfd.daemon.task_planning import plan_slot_task
+from cvfd.errors import PlanningError, TransferError
+from cvfd.planning.execute import execute_pick_then_place
+from cvfd.planning.moves import move_to_ready
+from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.planning.task_parts import joined
+from cvfd.skill.demo_io import read_demonstration
+from cvfd.skill.gripper_events import GripperAction
+from cvfd.skill.skill import TaskPart, learn_skill, task_part, transfer
+from cvfd.skill.demonstration import TaskInstance
+from sim_backend.session import SimSession
+
+CFG = load_config()
+FAST = dataclasses.replace(CFG, time_scaling=dataclasses.replace(CFG.time_scaling, speed_factor=1.0))
+SLOT = (1, 3)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return PandaModel()
+
+
+@pytest.fixture(scope="module")
+def task(taught, model):
+    """How the daemon plans the transplant to ``SLOT`` of the default panel from the ready
+    pose: a function of (joint angles, part, first, tilts) -> MotionPlan."""
+    skill = learn_skill(read_demonstration(taught["path"]), CFG.skill)
+    spec = load_panel_spec(DEFAULT_PANEL_PATH)
+    cell = CFG.cell.cell_model(model, spec)
+    T = spec.nominal_slot_pose(SLOT)
+    panel = CFG.cell.panel_model(model, spec, SLOT, T)
+
+    def plan(q, part=TaskPart.WHOLE, first=None, tilts=None):
+        return plan_slot_task(
+            model, q, skill, FAST, T, cell, panel, 0, list(range(1, 8)), first=first, part=part, tilts_rad=tilts
+        )
+
+    plan.skill = skill
+    plan.T_base_slot = T
+    return plan
+
+
+@pytest.fixture(scope="module")
+def parts(task, model):
+    """(whole, pick, joined) of the transplant from the ready pose."""
+    whole = task(Q_READY)
+    pick = task(Q_READY, TaskPart.PICK, first=(whole.turn_rad, whole.tilt_rad))
+    first = (whole.turn_rad, pick.tilt_rad)
+    place = task(pick.q_end, TaskPart.PLACE, first=first, tilts=(pick.tilt_rad,))
+    return whole, pick, joined(model, pick, place, FAST.time_scaling)
+
+
+def test_pick_and_place_planned_apart_are_the_task_planned_whole(parts):
+    whole, pick, both = parts
+    assert pick.steps[-1].action is GripperAction.GRASP
+    assert [s.action for s in both.steps] == [s.action for s in whole.steps]
+    assert both.trajectory.duration == pytest.approx(whole.trajectory.duration, abs=1e-9)
+    t = whole.trajectory.uniform_times()
+    assert np.abs(both.trajectory.positions(t) - whole.trajectory.positions(t)).max() < 1e-6
+    assert both.report.ok and (both.turn_rad, both.tilt_rad) == (whole.turn_rad, whole.tilt_rad)
+
+
+def test_the_pick_does_not_depend_on_the_turn_about_the_slot_axis(task):
+    a = task(Q_READY, TaskPart.PICK, first=(0.0, 0.0))
+    b = task(Q_READY, TaskPart.PICK, first=(np.pi / 2, 0.0))
+    assert np.abs(a.q_end - b.q_end).max() < 1e-9
+    assert a.trajectory.duration == b.trajectory.duration
+
+
+def test_a_part_needs_a_grasp_with_motion_after_it(task):
+    plan = transfer(task.skill, TaskInstance({"pod": CFG.cell.T_base_pod(0), "slot": task.T_base_slot}))
+    pick = task_part(plan, TaskPart.PICK)
+    with pytest.raises(TransferError, match="no pick part"):
+        task_part(pick, TaskPart.PICK)  # its grasp is its last waypoint
+    assert task_part(plan, TaskPart.WHOLE) is plan
+    assert len(task_part(plan, TaskPart.PICK).waypoints) + len(task_part(plan, TaskPart.PLACE).waypoints) == len(
+        plan.waypoints
+    )
+
+
+def test_a_place_that_starts_elsewhere_is_not_joined(parts, task, model):
+    _, pick, _ = parts
+    place = task(Q_READY, TaskPart.PLACE, first=(0.0, pick.tilt_rad), tilts=(pick.tilt_rad,))
+    with pytest.raises(PlanningError, match="starts"):
+        joined(model, pick, place, FAST.time_scaling)
+
+
+@pytest.fixture
+def at_ready():
+    session = SimSession.build(seed=0)
+    move_to_ready(session.robot, session.model, FAST.time_scaling)
+    assert np.abs(session.robot.state().q - Q_READY).max() < 1e-6
+    return session
+
+
+def test_the_fingers_close_only_once_the_place_is_planned(parts, at_ready):
+    whole, pick, both = parts
+    calls = []
+
+    def planned():
+        calls.append(at_ready.gripper.width())  # the arm stands at the grasp, the hand open
+        return both
+
+    done = execute_pick_then_place(pick, planned, at_ready.robot, at_ready.gripper, CFG.gripper)
+    assert done.place_error is None and done.motion is both
+    assert done.report.completed and done.report.steps_done == len(both.steps)
+    assert [g.held for g in done.report.grasps] == [True] and len(done.report.releases) == 1
+    assert calls == [pytest.approx(CFG.gripper.approach_width_m)]
+    assert np.abs(at_ready.robot.state().q - both.q_end).max() < 1e-3
+    assert done.report.executed_s == pytest.approx(whole.trajectory.duration, abs=0.01)
+
+
+def test_a_place_that_does_not_plan_sends_the_arm_back_with_the_hand_open(parts, at_ready):
+    _, pick, _ = parts
+
+    def refused():
+        raise PlanningError("no turn plans")
+
+    done = execute_pick_then_place(pick, refused, at_ready.robot, at_ready.gripper, CFG.gripper)
+    assert isinstance(done.place_error, PlanningError) and not done.report.completed
+    assert done.report.grasps == () and done.report.steps_done == 0
+    assert at_ready.gripper.held_object() is None
+    assert at_ready.gripper.width() == pytest.approx(CFG.gripper.approach_width_m)
+    assert np.abs(at_ready.robot.state().q - Q_READY).max() < 1e-3  # back where the pick began
+    assert done.report.executed_s == pytest.approx(2 * pick.trajectory.duration, abs=0.01)
+
+
+def test_a_pick_with_another_gripper_action_is_refused(parts, at_ready):
+    whole, _, _ = parts
+    with pytest.raises(PlanningError, match="only gripper action"):
+        execute_pick_then_place(whole, lambda: whole, at_ready.robot, at_ready.gripper, CFG.gripper)
+    assert np.abs(at_ready.robot.state().q - Q_READY).max() < 1e-9  # nothing moved
+
+
+# -- in the daemon ------------------------------------------------------------------------
+def test_a_tubes_later_slots_are_placed_as_planned_during_the_pick(make_cell):
+    c = make_cell()
+    c.run_panel([(1, 1), (1, 3)])
+    results = c.of("task_result")
+    assert [r["verdict"] for r in results] == ["seated", "seated"]
+    # The tube's first slot finds its grasp tilt; the next one's pick starts at it.
+    assert [r["metrics"]["place_during_pick"] for r in results] == [False, True]
+    assert all(len(r["observation"]["hand"]["grasps"]) == 1 for r in results)
+
+
+def test_a_place_that_does_not_plan_during_the_pick_is_planned_afresh(make_cell, monkeypatch):
+    import cvfd.daemon.place_during_pick as module
+
+    def refuse(*args, **kwargs):
+        raise PlanningError("refused for the test")
+
+    monkeypatch.setattr(module, "joined", refuse)
+    c = make_cell()
+    c.run_panel([(1, 1), (1, 3)])
+    results = c.of("task_result")
+    assert [r["verdict"] for r in results] == ["seated", "seated"]
+    assert [r["metrics"]["place_during_pick"] for r in results] == [False, False]
+    second = results[1]["observation"]
+    assert any("planned afresh" in n for n in second["notes"]), second["notes"]
+    assert len(second["hand"]["grasps"]) == 1  # the pod was grasped once: the way back was open-handed
+
+
+def test_off_the_whole_task_is_planned_first(make_cell):
+    c = make_cell(place_during_pick=False)
+    c.run_panel([(1, 1), (1, 3)])
+    results = c.of("task_result")
+    assert [r["verdict"] for r in results] == ["seated", "seated"]
+    assert [r["metrics"]["place_during_pick"] for r in results] == [False, False]
+
+
+def test_a_slot_whose_task_plans_neither_way_is_refused_with_its_pod_left_in_the_tray(make_cell, monkeypatch):
+    import cvfd.daemon.place_during_pick as module
+
+    real = module.plan_slot_task
+
+    def parts_only(*args, part=TaskPart.WHOLE, **kwargs):
+        if part is TaskPart.WHOLE:
+            raise PlanningError("the whole task refused for the test")
+        return real(*args, part=part, **kwargs)
+
+    def refuse(*args, **kwargs):
+        raise PlanningError("the place refused for the test")
+
+    monkeypatch.setattr(module, "joined", refuse)
+    monkeypatch.setattr(module, "plan_slot_task", parts_only)
+    c = make_cell()
+    _, done = c.run_panel([(1, 1), (1, 3), (0, 2)])
+    first, refused, third = c.of("task_result")
+    assert first["succeeded"] and third["succeeded"] and not refused["succeeded"]
+    assert "cannot be done" in refused["reason"] and "the whole task refused" in refused["reason"]
+    assert refused["observation"] is None and "1,3" in done["skipped"]
+    # the refused task's pod was never grasped: the next task takes it
+    assert third["metrics"]["pod_cell"] == refused["metrics"]["pod_cell"]
+    assert c.ws.machine.state == "idle"

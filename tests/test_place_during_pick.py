@@ -155,6 +155,15 @@ def test_a_tubes_later_slots_are_placed_as_planned_during_the_pick(make_cell):
     assert all(len(r["observation"]["hand"]["grasps"]) == 1 for r in results)
 
 
+def test_a_tubes_first_slot_starts_at_the_grasp_planned_from_its_prior_during_the_task_before(make_cell):
+    c = make_cell()
+    c.pace_task_motions(1.0)  # as on a real cell: the plan-ahead thread has the motion's time
+    c.run_panel([(1, 1), (0, 2)])
+    results = c.of("task_result")
+    assert [r["verdict"] for r in results] == ["seated", "seated"]
+    assert [r["metrics"]["place_during_pick"] for r in results] == [False, True]
+
+
 def test_a_place_that_does_not_plan_during_the_pick_is_planned_afresh(make_cell, monkeypatch):
     import cvfd.daemon.place_during_pick as module
 

@@ -2,7 +2,9 @@
 
 A transplant's pick (from the view to the pod, up to the grasp) does not depend on the
 slot; only its grasp tilt carries on into the place. Once a slot of the tube has
-planned, its (turn, tilt) serves the next slot first (``Job.grasp_by_tube``): the pick
+planned, its (turn, tilt) serves the next slot first (``Job.grasp_by_tube``; for a
+tube's first slot, the (turn, tilt) its task planned at from the slot's prior, on the
+plan-ahead thread during the transplant before, where that was done in time): the pick
 is planned at that tilt on the worker thread (a few tens of ms), the place at the same
 tilt (every turn) on the plan-ahead thread, and the arm goes for the pod meanwhile.
 The fingers close only once the place is planned and the whole task checked
@@ -19,14 +21,15 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from cvfd.daemon.job_host import JobHost
-from cvfd.daemon.machine import WorkstationMachine
+from cvfd.daemon.machine import JobProgress, WorkstationMachine
 from cvfd.daemon.plan_ahead import RESULT_TIMEOUT_S, PlanAhead
 from cvfd.daemon.settings import CvfdConfig
-from cvfd.daemon.slot_work import Job, SlotWork
+from cvfd.daemon.slot_work import Job, SlotWork, parse_slot_key
 from cvfd.daemon.task_planning import by_fit, plan_slot_task
 from cvfd.errors import CvfdError, PlanningError
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
+from cvfd.perception.prior import slot_prior
 from cvfd.planning.execute import ExecutionReport, execute_motion, execute_pick_then_place
 from cvfd.planning.planner import MotionPlan
 from cvfd.planning.robot_model import PandaModel
@@ -56,6 +59,8 @@ class PlaceDuringPick:
             self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str, model: PandaModel | None = None
         ) -> CellModel | None: ...
         def _plan_next_view_ahead(self, work: SlotWork) -> None: ...
+        @property
+        def _progress(self) -> JobProgress: ...
 
     def _plan_pick(self, work: SlotWork, job: Job, panel, pod_cell: int | None, cells_left: list[int]) -> bool:
         """Plan only the pick of ``work``'s transplant (the pod of tray cell ``pod_cell``)
@@ -114,11 +119,39 @@ class PlaceDuringPick:
             )
             return joined(model, pick, place, settings.time_scaling)
 
-        work.place = self.ahead.submit_place(whole)
+        work.place = self.ahead.submit_call(whole)
         if work.place is None:
             return False
         work.motion, work.demonstration_id = pick, taught.demonstration_id
         return True
+
+    def _grasp_from_prior_ahead(self, work: SlotWork, job: Job) -> None:
+        """While ``work``'s transplant runs: where the next slot's tube has no grasp that
+        planned yet, plan that slot's task from its prior (the registered panel) on the
+        plan-ahead thread, from the joint angles this slot's image was taken at (its view
+        will be near), and keep the (turn, tilt) that plans as the tube's: the next slot's
+        pick starts at it, its place planned during the pick from its own estimate."""
+        remaining, model, cell_ahead = self._progress.remaining, self.ahead.model, job.cell_ahead
+        left = self.host.tray.cells_left()
+        if not (self.settings.daemon.place_during_pick and remaining and model and cell_ahead and left):
+            return
+        sid = parse_slot_key(remaining[0])
+        T_prior = slot_prior(job.spec, sid).T_base_slot
+        taught = by_fit(job.demonstrations, T_prior)[0]
+        key = (sid[0], taught.demonstration_id)
+        if key in job.grasp_by_tube:
+            return
+        q_from = work.capture.q if work.capture is not None else work.motion.q_end
+        panel = self._panel_model(job.spec, sid, T_prior, TaskKind.TRANSPLANT, model)
+        settings, collar = self.settings, job.spec.tube_of(sid).collar_length_m
+
+        def from_prior() -> None:
+            motion = plan_slot_task(
+                model, q_from, taught.skill, settings, T_prior, cell_ahead, panel, left[0], left, collar_length_m=collar
+            )
+            job.grasp_by_tube.setdefault(key, (motion.turn_rad, motion.tilt_rad))
+
+        self.ahead.submit_call(from_prior)
 
     def _execute_pick_then_place(self, work: SlotWork, job: Job) -> ExecutionReport:
         """Run the pick while the place is planned, then the task (see the module doc)."""

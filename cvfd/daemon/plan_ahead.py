@@ -17,7 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
@@ -123,9 +123,9 @@ class PlanAhead:
 
         self._task = self._pool.submit(after_the_move)
 
-    def submit_place(self, plan: Callable[[], MotionPlan]) -> Future | None:
-        """Plan a task's place while its pick runs: ``plan()`` (on :attr:`model`) returns
-        the whole task's motion or raises; None when planning ahead is off."""
+    def submit_call(self, plan: Callable[[], Any]) -> Future | None:
+        """Run ``plan()`` (planning on :attr:`model`) after what was submitted before: e.g.
+        a task's place while its pick runs. None (nothing runs) when planning ahead is off."""
         if self.model is None:
             return None
         return self._pool.submit(plan)

@@ -30,7 +30,7 @@ a demonstration). Collisions are not checked while the fingers move.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import pinocchio as pin
@@ -136,6 +136,24 @@ class SimGripper:
                 f"the fingers stopped at {stop * 1e3:.1f} mm on {what} before reaching {width_m * 1e3:.1f} mm; "
                 "use grasp() to hold an object."
             )
+
+    def open_while_moving(self, width_m: float, speed_m_s: float = 0.1) -> Callable[[], None]:
+        """Open to ``width_m`` while the arm moves on: what is held is let go now and the
+        fingers are at ``width_m`` at once for the collision checks (the wider end of their
+        way); their time passes with the robot's clock from now on, arm streams included,
+        and the returned call lets the part of it not passed yet pass with the arm still.
+        Closing is :meth:`move`'s (it may meet an object): refused here."""
+        self._check_width(width_m)
+        self._check_speed(speed_m_s)
+        w0 = self._width_m
+        if width_m < w0:
+            raise GripperError(
+                f"open_while_moving opens: {width_m * 1e3:.1f} mm is narrower than the hand ({w0 * 1e3:.1f} mm)"
+            )
+        self._release()
+        self._width_m = float(width_m)
+        self.robot.set_finger_width(self._width_m)
+        return self.robot.time_from_now(abs(width_m - w0) / speed_m_s, self._width_m)
 
     def grasp(
         self,

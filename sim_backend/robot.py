@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -442,6 +443,21 @@ class SimRobot:
             self.clock.advance(n * CONTROL_PERIOD_S)
         else:
             self.clock.advance(duration_s)
+
+    def time_from_now(self, duration_s: float, width_m: float) -> Callable[[], None]:
+        """Sim-only, for the gripper: ``duration_s`` of the fingers' own motion (to
+        ``width_m``) that runs from now alongside whatever passes on the clock (an arm
+        stream). The returned call lets the part not passed yet pass, the arm still."""
+        if duration_s < 0.0:
+            raise DataError(f"a duration must be >= 0 s, got {duration_s}")
+        t_done = self.clock.now_s + duration_s
+
+        def wait() -> None:
+            left = t_done - self.clock.now_s
+            if left > 0.0:
+                self.pass_time(left, width_m, width_m)
+
+        return wait
 
     # ------------------------------------------------------------------ internals
 

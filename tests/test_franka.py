@@ -773,6 +773,32 @@ def test_hand_refuses_bad_input_before_commanding_and_maps_failures():
         gripper.grasp(0.02)
 
 
+def test_the_hand_opens_on_a_thread_of_its_own_and_its_wait_reports_a_blocked_finger():
+    import threading
+
+    hand = FakeHand(width=0.02)
+    release = threading.Event()
+    real_move = hand.move
+
+    def slow_move(width, speed):  # libfranka's move blocks until the fingers are there
+        release.wait(2.0)
+        return real_move(width, speed)
+
+    hand.move = slow_move
+    gripper = FrankaGripper(hand)
+    wait = gripper.open_while_moving(0.035, 0.1)
+    assert hand.calls == []  # returned before the hand got there: the arm may move meanwhile
+    release.set()
+    wait()
+    assert hand.calls == [("move", 0.035, 0.1)] and gripper.width() == pytest.approx(0.035)
+    hand.move_ok = False
+    wait = gripper.open_while_moving(0.04, 0.1)
+    with pytest.raises(GripperError, match="did not reach"):
+        wait()
+    with pytest.raises(GripperError):
+        gripper.open_while_moving(0.1)  # past the hand's opening: refused before commanding
+
+
 def test_max_width_before_and_after_homing():
     hand = FakeHand(max_width=0.0)  # not homed yet
     gripper = FrankaGripper(hand)

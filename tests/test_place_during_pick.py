@@ -15,7 +15,7 @@ from cvfd.errors import PlanningError, TransferError
 from cvfd.planning.execute import execute_pick_then_place
 from cvfd.planning.moves import move_to_ready
 from cvfd.planning.robot_model import Q_READY, PandaModel
-from cvfd.planning.task_parts import joined
+from cvfd.planning.task_parts import joined, pick_of
 from cvfd.skill.demo_io import read_demonstration
 from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.skill import TaskPart, learn_skill, task_part, transfer
@@ -70,6 +70,17 @@ def test_pick_and_place_planned_apart_are_the_task_planned_whole(parts):
     t = whole.trajectory.uniform_times()
     assert np.abs(both.trajectory.positions(t) - whole.trajectory.positions(t)).max() < 1e-6
     assert both.report.ok and (both.turn_rad, both.tilt_rad) == (whole.turn_rad, whole.tilt_rad)
+
+
+def test_the_pick_cut_from_the_whole_task_is_the_pick_planned_alone(parts, model):
+    whole, pick, _ = parts
+    cut = pick_of(model, whole)
+    assert len(cut.steps) == len(pick.steps) and cut.steps[-1].action is GripperAction.GRASP
+    assert cut.trajectory.duration == pytest.approx(pick.trajectory.duration, abs=1e-9)
+    t = pick.trajectory.uniform_times()
+    assert np.abs(cut.trajectory.positions(t) - pick.trajectory.positions(t)).max() < 1e-6
+    with pytest.raises(PlanningError, match="no grasp"):
+        pick_of(model, dataclasses.replace(whole, steps=whole.steps[-1:]))
 
 
 def test_the_pick_does_not_depend_on_the_turn_about_the_slot_axis(task):
@@ -162,6 +173,9 @@ def test_a_tubes_first_slot_starts_at_the_grasp_planned_from_its_prior_during_th
     results = c.of("task_result")
     assert [r["verdict"] for r in results] == ["seated", "seated"]
     assert [r["metrics"]["place_during_pick"] for r in results] == [False, True]
+    # its view move and its pick were planned during the task before, from its prior
+    assert [r["metrics"]["view_planned_ahead"] for r in results] == [False, True]
+    assert [r["metrics"]["pick_planned_ahead"] for r in results] == [False, True]
 
 
 def test_a_place_that_does_not_plan_during_the_pick_is_planned_afresh(make_cell, monkeypatch):
@@ -213,3 +227,54 @@ def test_a_slot_whose_task_plans_neither_way_is_refused_with_its_pod_left_in_the
     # the refused task's pod was never grasped: the next task takes it
     assert third["metrics"]["pod_cell"] == refused["metrics"]["pod_cell"]
     assert c.ws.machine.state == "idle"
+
+
+# -- the hand opening while the arm moves on ------------------------------------------------
+def _stream(session, seconds: float):
+    """A still command stream of ``seconds`` at the arm's joint angles."""
+    from cvfd.hal.types import JointTrajectory
+
+    n = int(round(seconds / 1e-3)) + 1
+    q = np.repeat(session.robot.state().q[None], n, axis=0)
+    return JointTrajectory(np.arange(n) * 1e-3, q, np.zeros_like(q))
+
+
+def test_the_simulated_hand_opens_in_the_time_of_the_arms_stream():
+    s = SimSession.build(seed=0)
+    s.gripper.move(0.02)
+    t0 = s.robot.clock.now_s
+    wait = s.gripper.open_while_moving(0.04, 0.1)  # 0.2 s of the fingers' own
+    assert s.gripper.width() == pytest.approx(0.04)  # the wider end, for the collision checks
+    assert s.robot.execute(_stream(s, 0.5)).completed
+    wait()
+    assert s.robot.clock.now_s - t0 == pytest.approx(0.5, abs=1e-6)  # nothing added to the stream
+    wait = s.gripper.open_while_moving(0.08, 0.1)  # 0.4 s, a stream of 0.1 s
+    assert s.robot.execute(_stream(s, 0.1)).completed
+    wait()
+    assert s.robot.clock.now_s - t0 == pytest.approx(0.5 + 0.4, abs=1e-6)  # the rest passed at rest
+    from cvfd.errors import GripperError
+
+    with pytest.raises(GripperError, match="opens"):
+        s.gripper.open_while_moving(0.01)
+
+
+def test_a_release_lets_go_at_rest_and_opens_the_rest_while_the_arm_moves_on(parts):
+    from cvfd.planning.execute import execute_motion
+
+    whole, _, _ = parts
+    at_rest = dataclasses.replace(CFG.gripper, let_go_m=0.0)
+    times, reports = [], []
+    for settings in (at_rest, CFG.gripper):
+        s = SimSession.build(seed=0)
+        move_to_ready(s.robot, s.model, FAST.time_scaling)
+        t0 = s.robot.clock.now_s
+        reports.append(execute_motion(whole, s.robot, s.gripper, settings))
+        times.append(s.robot.clock.now_s - t0)
+        held = reports[-1].grasps[0].width_m
+        assert reports[-1].completed
+        assert s.gripper.width() == pytest.approx(held + CFG.gripper.release_clearance_m)  # open as before at the end
+    (release,) = reports[1].releases
+    held = reports[1].grasps[0].width_m
+    assert release.target_m == pytest.approx(held + CFG.gripper.let_go_m)  # at rest, only enough to let go
+    saved = (CFG.gripper.release_clearance_m - CFG.gripper.let_go_m) / CFG.gripper.open_speed_m_s
+    assert times[0] - times[1] == pytest.approx(saved, abs=2e-3)

@@ -144,7 +144,7 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
         if work.kind == TaskKind.HARVEST:
             self._plan_next_harvest_ahead(job)
         else:
-            self._grasp_from_prior_ahead(work, job)
+            self._plan_next_transplant_ahead(work, job)
 
     def _plan_next_harvest_ahead(self, job: Job) -> None:
         """While this harvest runs: plan the next slot's harvest from where the look at

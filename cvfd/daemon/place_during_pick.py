@@ -18,22 +18,24 @@ where nothing plans, refused as planning refuses it.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from cvfd.daemon.job_host import JobHost
 from cvfd.daemon.machine import JobProgress, WorkstationMachine
-from cvfd.daemon.plan_ahead import RESULT_TIMEOUT_S, PlanAhead
+from cvfd.daemon.plan_ahead import RESULT_TIMEOUT_S, NextTransplant, PlanAhead
 from cvfd.daemon.settings import CvfdConfig
 from cvfd.daemon.slot_work import Job, SlotWork, parse_slot_key
 from cvfd.daemon.task_planning import by_fit, plan_slot_task
 from cvfd.errors import CvfdError, PlanningError
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
-from cvfd.perception.prior import slot_prior
+from cvfd.perception.look import plan_view_move
+from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.planning.execute import ExecutionReport, execute_motion, execute_pick_then_place
 from cvfd.planning.planner import MotionPlan
 from cvfd.planning.robot_model import PandaModel
-from cvfd.planning.task_parts import joined
+from cvfd.planning.task_parts import joined, pick_of
 from cvfd.skill.demonstration import TaskKind
 from cvfd.skill.skill import TaskPart
 
@@ -77,29 +79,26 @@ class PlaceDuringPick:
         ):
             return False
         taught = by_fit(job.demonstrations, work.T_base_slot)[0]
+        q = self.robot.state().q
+        ahead = self.ahead.take_pick(work.slot_id, pod_cell, taught.demonstration_id, q)
         first = job.grasp_by_tube.get((work.slot_id[0], taught.demonstration_id))
-        if first is None:  # the tube's first slot: its grasp tilt is not known yet
+        if ahead is None and first is None:  # the tube's first slot: its grasp tilt is not known yet
             return False
         settings, T_base_slot, collar = self.settings, work.T_base_slot, job.spec.tube_of(work.slot_id).collar_length_m
         try:
             with work.timer.wall("planning"):
-                pick = plan_slot_task(
-                    self.model,
-                    self.robot.state().q,
-                    taught.skill,
-                    settings,
-                    T_base_slot,
-                    job.cell,
-                    panel,
-                    pod_cell,
-                    cells_left,
-                    first=first,
-                    collar_length_m=collar,
-                    part=TaskPart.PICK,
-                )
+                if ahead is not None and ahead.pick is not None:
+                    pick, first = ahead.pick, ahead.grasp
+                else:
+                    pick = plan_slot_task(
+                        self.model, q, taught.skill, settings, T_base_slot, job.cell, panel, pod_cell, cells_left,
+                        first=first, collar_length_m=collar, part=TaskPart.PICK,
+                    )  # fmt: skip
                 panel_ahead = self._panel_model(job.spec, work.slot_id, T_base_slot, work.kind, model)
         except CvfdError:
             return False
+        assert first is not None, "a pick planned ahead has its grasp"
+        work.pick_planned_ahead = ahead is not None
         cell_ahead = job.cell_ahead
 
         def whole() -> MotionPlan:
@@ -125,33 +124,46 @@ class PlaceDuringPick:
         work.motion, work.demonstration_id = pick, taught.demonstration_id
         return True
 
-    def _grasp_from_prior_ahead(self, work: SlotWork, job: Job) -> None:
-        """While ``work``'s transplant runs: where the next slot's tube has no grasp that
-        planned yet, plan that slot's task from its prior (the registered panel) on the
-        plan-ahead thread, from the joint angles this slot's image was taken at (its view
-        will be near), and keep the (turn, tilt) that plans as the tube's: the next slot's
-        pick starts at it, its place planned during the pick from its own estimate."""
+    def _plan_next_transplant_ahead(self, work: SlotWork, job: Job) -> None:
+        """While ``work``'s transplant runs, on the plan-ahead thread: the camera's move to
+        the next slot's view from where the look at this one will leave the arm (the
+        joint angles this slot's image was taken at), and from that view's end the next
+        slot's task from its prior (the registered panel): its (turn, tilt) seeds the
+        tube's grasp where the tube has none, and its pick is the one the next task runs
+        if the arm starts there (:meth:`_plan_pick`; the place is planned from the slot's
+        own estimate during the pick)."""
         remaining, model, cell_ahead = self._progress.remaining, self.ahead.model, job.cell_ahead
         left = self.host.tray.cells_left()
         if not (self.settings.daemon.place_during_pick and remaining and model and cell_ahead and left):
             return
-        sid = parse_slot_key(remaining[0])
-        T_prior = slot_prior(job.spec, sid).T_base_slot
-        taught = by_fit(job.demonstrations, T_prior)[0]
-        key = (sid[0], taught.demonstration_id)
-        if key in job.grasp_by_tube:
+        if work.capture is None:
             return
-        q_from = work.capture.q if work.capture is not None else work.motion.q_end
-        panel = self._panel_model(job.spec, sid, T_prior, TaskKind.TRANSPLANT, model)
-        settings, collar = self.settings, job.spec.tube_of(sid).collar_length_m
+        sid = parse_slot_key(remaining[0])
+        prior = slot_prior(job.spec, sid)
+        taught = by_fit(job.demonstrations, prior.T_base_slot)[0]
+        key = (sid[0], taught.demonstration_id)
+        panel = self._panel_model(job.spec, sid, prior.T_base_slot, TaskKind.TRANSPLANT, model)
+        settings, collar, q_from = self.settings, job.spec.tube_of(sid).collar_length_m, work.capture.q
+        view = view_candidates(ViewConfig(distance_m=settings.perception.view_distance_m))[0]
+        T_hand_cam, first = self.devices.camera.T_hand_cam, job.grasp_by_tube.get(key)
 
-        def from_prior() -> None:
-            motion = plan_slot_task(
-                model, q_from, taught.skill, settings, T_prior, cell_ahead, panel, left[0], left, collar_length_m=collar
-            )
-            job.grasp_by_tube.setdefault(key, (motion.turn_rad, motion.tilt_rad))
+        def from_prior() -> NextTransplant:
+            move = plan_view_move(
+                model, q_from, prior, T_hand_cam, view, settings.planning, settings.time_scaling,
+                cell_ahead, True, settings.daemon.view_retreat_m,
+            )  # fmt: skip
+            out = NextTransplant(sid, move, left[0], taught.demonstration_id)
+            try:
+                whole = plan_slot_task(
+                    model, move.stream.q[-1], taught.skill, settings, prior.T_base_slot, cell_ahead, panel,
+                    left[0], left, first=first, collar_length_m=collar,
+                )  # fmt: skip
+            except CvfdError:
+                return out  # the view move still serves
+            job.grasp_by_tube.setdefault(key, (whole.turn_rad, whole.tilt_rad))
+            return replace(out, grasp=(whole.turn_rad, whole.tilt_rad), pick=pick_of(model, whole))
 
-        self.ahead.submit_call(from_prior)
+        self.ahead.submit_next(from_prior)
 
     def _execute_pick_then_place(self, work: SlotWork, job: Job) -> ExecutionReport:
         """Run the pick while the place is planned, then the task (see the module doc)."""

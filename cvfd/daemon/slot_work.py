@@ -175,6 +175,8 @@ class SlotWork:
     place: Any = None
     #: The place was planned while the pick ran.
     place_during_pick: bool = False
+    #: That pick was planned during the task before, from the slot's prior.
+    pick_planned_ahead: bool = False
     #: The phases (``pod``, ``slot``) of every motion of the task, recoveries included,
     #: in which the robot felt a contact.
     contacts_felt: list[str] = field(default_factory=list)
@@ -209,6 +211,7 @@ class SlotWork:
         if self.motion is not None:
             out["task_planned_ahead"] = bool(self.task_planned_ahead)
             out["place_during_pick"] = bool(self.place_during_pick)
+            out["pick_planned_ahead"] = bool(self.pick_planned_ahead)
         return out
 
     def observation(self) -> dict[str, Any] | None:

@@ -11,6 +11,9 @@ not for ``read_once``.
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
+
 from cvfd.errors import GripperError
 from cvfd.hal.types import GraspResult
 
@@ -72,6 +75,29 @@ class FrankaGripper:
                 f"the Franka Hand did not reach {width_m:.4f} m (at {self.width():.4f} m): something "
                 "blocks the fingers; clear it and try again."
             )
+
+    def open_while_moving(self, width_m: float, speed_m_s: float = 0.1) -> Callable[[], None]:
+        """:meth:`move` to ``width_m`` on a thread of its own (libfranka's hand is a
+        connection of its own, apart from the arm's); the returned call joins it and
+        raises what :meth:`move` raised."""
+        self._check(width_m, speed_m_s)
+        errors: list[BaseException] = []
+
+        def run() -> None:
+            try:
+                self.move(width_m, speed_m_s)
+            except BaseException as e:  # noqa: BLE001 - handed to the caller's wait
+                errors.append(e)
+
+        thread = threading.Thread(target=run, name="cvfd-hand-open", daemon=True)
+        thread.start()
+
+        def wait() -> None:
+            thread.join()
+            if errors:
+                raise errors[0]
+
+        return wait
 
     def grasp(
         self,

@@ -14,6 +14,7 @@ The control-loop contract, in ten lines::
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import pinocchio as pin
@@ -78,6 +79,12 @@ class Gripper(Protocol):
 
     def move(self, width_m: float, speed_m_s: float = 0.1) -> None:
         """Open or close to ``width_m`` without force control."""
+        ...
+
+    def open_while_moving(self, width_m: float, speed_m_s: float = 0.1) -> Callable[[], None]:
+        """Start opening to ``width_m`` (wider than now) and return at once: the fingers
+        open while the arm runs its next command stream (the hand is a device of its own).
+        The returned call waits until they are there (raising as :meth:`move` would)."""
         ...
 
     def grasp(

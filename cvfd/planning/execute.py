@@ -43,6 +43,10 @@ class GripperSettings:
     #: to it before a motion that grasps, so that the fingers are where cvfd's collision
     #: model has them (:class:`~cvfd.planning.robot_model.PandaModel`'s ``finger_width_m``).
     approach_width_m: float = 0.04
+    #: > 0: where the arm moves on after a release, the release opens at rest only this
+    #: much wider than the object held (m, enough for the fingers to leave it) and the
+    #: rest of ``release_clearance_m`` while the arm moves; 0: all of it at rest.
+    let_go_m: float = 0.006
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.release_clearance_m <= 0.08:
@@ -53,6 +57,8 @@ class GripperSettings:
                 raise ConfigError(
                     f"gripper.{name}: expected (0, {MAX_FINGER_SPEED_M_S}] m/s (the Franka Hand's fastest), got {v!r}"
                 )
+        if not 0.0 <= self.let_go_m <= 0.08:
+            raise ConfigError(f"gripper.let_go_m: expected 0..0.08 m, got {self.let_go_m!r}")
         if not 0.0 < self.approach_width_m <= 0.08:
             raise ConfigError(f"gripper.approach_width_m: expected (0, 0.08] m, got {self.approach_width_m!r}")
         if not 0.0 < self.grasp_force_n <= MAX_GRASP_FORCE_N:
@@ -122,12 +128,15 @@ def gripper_action(
     grasps: list[GraspResult],
     where: str,
     releases: list[ReleaseRecord] | None = None,
+    then_open: list[float] | None = None,
 ) -> GripperError | None:
     """Do one gripper action with the arm at rest: a grasp on an object ``width_m`` wide
     (its result appended to ``grasps``), or a release (opening as wide as ``width_m``,
     or less with ``settings.release_clearance_m``; its widths appended to ``releases``).
-    Returns the error when a grasp holds nothing (``where`` says where, for the
-    message), else None."""
+    ``then_open`` (the arm moves on after it): a release of a held object opens at rest
+    only ``settings.let_go_m`` wider than it and appends the opening still to come (m)
+    for the caller to open while the arm moves. Returns the error when a grasp holds
+    nothing (``where`` says where, for the message), else None."""
     if action is GripperAction.GRASP:
         width = width_m if width_m is not None else 0.0
         grasp = gripper.grasp(
@@ -146,6 +155,10 @@ def gripper_action(
             width = min(width, grasps[-1].width_m + settings.release_clearance_m)
         target = min(width, gripper.max_width_m)
         before = gripper.width()
+        if then_open is not None and settings.let_go_m > 0.0 and grasps and grasps[-1].held:
+            final, target = target, min(target, grasps[-1].width_m + settings.let_go_m)
+            if final > target:
+                then_open.append(final)
         gripper.move(target, settings.open_speed_m_s)
         if releases is not None:
             releases.append(ReleaseRecord(float(before), float(target), float(gripper.width())))
@@ -162,6 +175,8 @@ class _Run:
         self.grasps: list[GraspResult] = []
         self.releases: list[ReleaseRecord] = []
         self.felt: list[str] = []
+        #: The opening the hand is to reach while the next arm stream runs (m).
+        self.opening: list[float] = []
 
     def approach_width(self, motion: MotionPlan) -> None:
         """A hand open wider than ``approach_width_m`` narrowed to it when ``motion`` grasps first."""
@@ -172,7 +187,13 @@ class _Run:
     def stream(self, motion: MotionPlan, first: int, last: int, commands: JointTrajectory | None = None):
         """Steps ``first..last`` as one arm stream (``commands``: these instead of the
         plan's own); returns the robot's result."""
-        result = self.robot.execute(commands if commands is not None else command_stream(motion, first, last))
+        stream = commands if commands is not None else command_stream(motion, first, last)
+        if self.opening:  # the rest of a release's opening, while the arm moves on
+            wait = self.gripper.open_while_moving(self.opening.pop(), self.settings.open_speed_m_s)
+            result = self.robot.execute(stream)
+            wait()
+        else:
+            result = self.robot.execute(stream)
         self.executed += result.executed_s
         if result.contact_at_s is not None:
             # A stream of its own commands (the pick backwards) runs the steps' time backwards.
@@ -181,10 +202,20 @@ class _Run:
         return result
 
     def action(self, motion: MotionPlan, last: int) -> GripperError | None:
+        """The gripper action after step ``last``; a release's opening partly while the
+        arm moves on, where it does."""
         step = motion.steps[last]
         where = f"after segment {last} ({step.object_name})"
+        moves_on = last < len(motion.steps) - 1
         return gripper_action(
-            self.gripper, step.action, step.gripper_width_m, self.settings, self.grasps, where, self.releases
+            self.gripper,
+            step.action,
+            step.gripper_width_m,
+            self.settings,
+            self.grasps,
+            where,
+            self.releases,
+            self.opening if moves_on else None,
         )
 
     def groups(self, motion: MotionPlan, start: int = 0) -> ExecutionReport:

@@ -5,7 +5,8 @@ place is still being planned from the slot's estimate, and the grasp (a full sto
 no blending crosses) waits for it. :func:`cvfd.skill.skill.task_part` cuts a transferred
 plan there, :func:`joined` puts the two motion plans back into one, as if planned whole: the same
 steps, the same time laws, the place starting ``join_dwell_periods`` control periods
-after the pick ends, the whole checked at 1 kHz again.
+after the pick ends, the whole checked at 1 kHz again; :func:`pick_of` cuts a motion plan
+planned whole back to its pick.
 """
 
 from __future__ import annotations
@@ -46,3 +47,15 @@ def joined(model: PandaModel, pick: MotionPlan, place: MotionPlan, time_scaling:
         turn_rad=place.turn_rad,
         tilt_rad=pick.tilt_rad,
     )
+
+
+def pick_of(model: PandaModel, whole: MotionPlan) -> MotionPlan:
+    """``whole``'s pick: its steps and segments up to and including its first grasp (a
+    full stop: the same as the pick planned on its own), checked at 1 kHz."""
+    k = next((i for i, st in enumerate(whole.steps) if st.action is GripperAction.GRASP), None)
+    if k is None:
+        raise PlanningError("pick_of: the motion plan has no grasp")
+    trajectory = Trajectory(whole.trajectory.segments[: k + 1])
+    report = check_trajectory(trajectory, model.limits)
+    report.raise_if_violated()
+    return replace(whole, steps=whole.steps[: k + 1], trajectory=trajectory, report=report)

@@ -1,12 +1,14 @@
 """A transplant's place planned while its pick runs: the arm does not wait for the CPU.
 
 A transplant's pick (from the view to the pod, up to the grasp) does not depend on the
-slot; only its grasp tilt carries on into the place. Once a slot of the tube has
-planned, its (turn, tilt) serves the next slot first (``Job.grasp_by_tube``; for a
-tube's first slot, the (turn, tilt) its task planned at from the slot's prior, on the
-plan-ahead thread during the transplant before, where that was done in time): the pick
-is planned at that tilt on the worker thread (a few tens of ms), the place at the same
-tilt (every turn) on the plan-ahead thread, and the arm goes for the pod meanwhile.
+slot; only its grasp tilt carries on into the place. During the transplant before, the
+plan-ahead thread plans the camera's move to the next slot's view and, from that view,
+the next task from the slot's prior (the registered panel): where the arm then starts
+there, that task's pick is the one run, at its (turn, tilt). Otherwise, once a slot of
+the tube has planned, its (turn, tilt) serves the next slot first (``Job.grasp_by_tube``,
+seeded for a tube's first slot by the prior's): the pick is planned at that tilt on the
+worker thread (a few tens of ms). The place is planned at the same tilt (every turn) on
+the plan-ahead thread from the slot's own estimate, and the arm goes for the pod meanwhile.
 The fingers close only once the place is planned and the whole task checked
 (:func:`cvfd.planning.execute.execute_pick_then_place`). Where the place does not plan
 at that tilt, the arm goes back along the pick, the hand still open, and the whole task
@@ -66,9 +68,11 @@ class PlaceDuringPick:
 
     def _plan_pick(self, work: SlotWork, job: Job, panel, pod_cell: int | None, cells_left: list[int]) -> bool:
         """Plan only the pick of ``work``'s transplant (the pod of tray cell ``pod_cell``)
-        and start its place on the plan-ahead thread; False (nothing planned) where
-        ``daemon.place_during_pick`` is off, nothing is planned ahead, the tube has no
-        grasp that planned before, or the pick does not plan."""
+        (the one planned ahead from the slot's prior where the arm starts at it, else
+        planned here at the tube's last grasp) and start its place on the plan-ahead
+        thread; False (nothing planned) where ``daemon.place_during_pick`` is off, nothing
+        is planned ahead, there is neither a pick planned ahead nor a grasp of the tube,
+        or the pick does not plan."""
         model = self.ahead.model
         if (
             not self.settings.daemon.place_during_pick

@@ -140,9 +140,17 @@ def test_harvest_taught_then_transferred_to_another_slot():
     task = TaskInstance({"slot": session.workcell.slot_pose(sid), "tray": session.workcell.T_base_collection_tray})
     motion = plan_motion(session.model, session.robot.state().q, transfer(skill, task), time_scaling=SPEED)
     n0 = len(session.robot.executions)
-    report = execute_motion(motion, session.robot, session.gripper)
+    settings = GripperSettings()
+    report = execute_motion(motion, session.robot, session.gripper, settings, leave_opening=True)
     verdict = judge_harvest(session.physics, sid, session.robot.executions[n0:])
     assert report.completed and verdict.success, verdict.reason
+    # The release over the tray lets go at rest; nothing moves after it in this motion,
+    # so the rest of its opening is left to the next motion (the daemon's look).
+    (release,) = report.releases
+    held = report.grasps[-1].width_m
+    assert release.target_m == pytest.approx(held + settings.let_go_m)
+    assert session.gripper.width() == pytest.approx(held + settings.let_go_m)
+    assert report.opening_left_m == pytest.approx(held + settings.release_clearance_m)
 
 
 @pytest.mark.slow

@@ -75,6 +75,9 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
         self.ahead = PlanAhead(
             self.settings.daemon, self.settings.planning, self.settings.time_scaling, self.model.finger_width_m
         )
+        #: The opening a task's release still owes the hand (m): it opens during the look,
+        #: else at rest before the next motion (None: none owed).
+        self.opening_owed: float | None = None
         #: Slot estimates taken from another slot's image (reuse_views): slot -> (estimate, from slot).
         self._seen_from: dict[SlotId, tuple[Any, SlotId]] = {}
 
@@ -365,6 +368,12 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
             self.host.to_ready()
         return plan(turns)
 
+    def pay_opening(self) -> None:
+        """Open the hand at rest by what a release still owes it (see :attr:`opening_owed`)."""
+        owed, self.opening_owed = self.opening_owed, None
+        if owed is not None and owed > self.devices.gripper.width():
+            self.devices.gripper.move(owed, self.settings.gripper.open_speed_m_s)
+
     def _execute(self) -> None:
         work, job = self.slot, self.job
         assert work is not None and job is not None
@@ -388,12 +397,16 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
                     with self.host.locked_store() as store:
                         store.task_running(work.task_id)
                 t0 = work.timer.robot_now()
+                self.pay_opening()
                 if work.place is not None:
                     report = self._execute_pick_then_place(work, job)
                     self._planned_grasp(work, job)
                 else:
                     self._plan_next_view_ahead(work)
-                    report = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper)
+                    report = execute_motion(
+                        work.motion, self.robot, self.devices.gripper, self.settings.gripper, leave_opening=True
+                    )
+                self.opening_owed = report.opening_left_m
                 # The arm's streams are the motion; the rest of the robot's time, the hand.
                 work.timer.add("motion", report.executed_s)
                 work.timer.add("gripper", max(work.timer.robot_now() - t0 - report.executed_s, 0.0))

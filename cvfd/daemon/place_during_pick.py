@@ -32,7 +32,7 @@ from cvfd.daemon.task_planning import by_fit, plan_slot_task
 from cvfd.errors import CvfdError, PlanningError
 from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
-from cvfd.perception.look import plan_view_move
+from cvfd.perception.look import ViewMove, plan_view_move
 from cvfd.perception.prior import ViewConfig, slot_prior, view_candidates
 from cvfd.planning.execute import ExecutionReport, execute_motion, execute_pick_then_place
 from cvfd.planning.planner import MotionPlan
@@ -91,7 +91,7 @@ class PlaceDuringPick:
         settings, T_base_slot, collar = self.settings, work.T_base_slot, job.spec.tube_of(work.slot_id).collar_length_m
         try:
             with work.timer.wall("planning"):
-                if ahead is not None and ahead.pick is not None:
+                if ahead is not None:
                     pick, first = ahead.pick, ahead.grasp
                 else:
                     pick = plan_slot_task(
@@ -151,23 +151,22 @@ class PlaceDuringPick:
         view = view_candidates(ViewConfig(distance_m=settings.perception.view_distance_m))[0]
         T_hand_cam, first = self.devices.camera.T_hand_cam, job.grasp_by_tube.get(key)
 
-        def from_prior() -> NextTransplant:
-            move = plan_view_move(
+        def view_move() -> ViewMove:
+            return plan_view_move(
                 model, q_from, prior, T_hand_cam, view, settings.planning, settings.time_scaling,
                 cell_ahead, True, settings.daemon.view_retreat_m,
             )  # fmt: skip
-            out = NextTransplant(sid, move, left[0], taught.demonstration_id)
-            try:
-                whole = plan_slot_task(
-                    model, move.stream.q[-1], taught.skill, settings, prior.T_base_slot, cell_ahead, panel,
-                    left[0], left, first=first, collar_length_m=collar,
-                )  # fmt: skip
-            except CvfdError:
-                return out  # the view move still serves
-            job.grasp_by_tube.setdefault(key, (whole.turn_rad, whole.tilt_rad))
-            return replace(out, grasp=(whole.turn_rad, whole.tilt_rad), pick=pick_of(model, whole))
 
-        self.ahead.submit_next(from_prior)
+        def from_prior(move: ViewMove) -> NextTransplant:
+            whole = plan_slot_task(
+                model, move.stream.q[-1], taught.skill, settings, prior.T_base_slot, cell_ahead, panel,
+                left[0], left, first=first, collar_length_m=collar,
+            )  # fmt: skip
+            job.grasp_by_tube.setdefault(key, (whole.turn_rad, whole.tilt_rad))
+            grasp = (whole.turn_rad, whole.tilt_rad)
+            return NextTransplant(sid, left[0], taught.demonstration_id, grasp, pick_of(model, whole))
+
+        self.ahead.submit_next(sid, view_move, from_prior)
 
     def _execute_pick_then_place(self, work: SlotWork, job: Job) -> ExecutionReport:
         """Run the pick while the place is planned, then the task (see the module doc)."""
@@ -186,7 +185,9 @@ class PlaceDuringPick:
             self._plan_next_view_ahead(work)
             return motion
 
-        done = execute_pick_then_place(work.motion, whole, self.robot, self.devices.gripper, self.settings.gripper)
+        done = execute_pick_then_place(
+            work.motion, whole, self.robot, self.devices.gripper, self.settings.gripper, leave_opening=True
+        )
         # Standing at the grasp for the plan is the CPU's time; the rest, the arm's and the hand's.
         work.timer.add("planning", done.waited_s)
         if done.place_error is None or not self._at(work.motion.steps[0].path.q[0]):
@@ -212,15 +213,11 @@ class PlaceDuringPick:
             return ExecutionReport(False, 0, done.report.executed_s, e)
         work.task_motion = work.motion
         self._plan_next_view_ahead(work)
-        again = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper)
-        return ExecutionReport(
-            again.completed,
-            again.steps_done,
-            done.report.executed_s + again.executed_s,
-            again.fault,
-            again.grasps,
-            again.releases,
-            done.report.contacts_felt + again.contacts_felt,
+        again = execute_motion(work.motion, self.robot, self.devices.gripper, self.settings.gripper, leave_opening=True)
+        return replace(
+            again,
+            executed_s=done.report.executed_s + again.executed_s,
+            contacts_felt=done.report.contacts_felt + again.contacts_felt,
         )
 
     def _at(self, q) -> bool:

@@ -55,17 +55,16 @@ class TaskAhead:
 
 @dataclass(frozen=True)
 class NextTransplant:
-    """The next transplant planned ahead from its slot's prior: the camera's move to its
-    view (from where the look at this slot leaves the arm), and from that view's end its
-    task with the pod of ``pod_cell`` and the demonstration ``demonstration_id``: the
-    (turn, tilt) that planned, and the task's pick (None where none planned)."""
+    """The next transplant planned ahead from its slot's prior, from the end of the
+    camera's move to its view (planned ahead too, from where the look at this slot leaves
+    the arm): its task with the pod of ``pod_cell`` and the demonstration
+    ``demonstration_id``, the (turn, tilt) that planned and the task's pick."""
 
     slot_id: object
-    view: ViewMove
     pod_cell: int
     demonstration_id: int
-    grasp: tuple[float, float] | None = None
-    pick: MotionPlan | None = None
+    grasp: tuple[float, float]
+    pick: MotionPlan
 
 
 class PlanAhead:
@@ -82,7 +81,9 @@ class PlanAhead:
         self._model: PandaModel | None = None
         self._future: Future | None = None
         self._task: Future | None = None
+        self._next_view: Future | None = None
         self._next: Future | None = None
+        self._next_slot: object = None
 
     @property
     def model(self) -> PandaModel | None:
@@ -146,36 +147,35 @@ class PlanAhead:
             return None
         return self._pool.submit(plan)
 
-    def submit_next(self, plan: Callable[[], NextTransplant]) -> None:
-        """After what was submitted before: plan the next transplant's view move and
-        task from its prior (``plan()`` on :attr:`model`; it may raise: then nothing is
-        planned ahead)."""
-        self._next = None if self.model is None else self._pool.submit(plan)
+    def submit_next(
+        self, slot_id, view_move: Callable[[], ViewMove], task: Callable[[ViewMove], NextTransplant]
+    ) -> None:
+        """After what was submitted before: plan the next transplant's (on ``slot_id``)
+        view move, ``view_move()``, then its task from the slot's prior from that move's
+        end, ``task(move)`` (both on :attr:`model`; either may raise: then nothing more
+        is planned ahead)."""
+        self._next_view = self._next = None
+        if self.model is None:
+            return
+        self._next_slot = slot_id
+        view = self._pool.submit(view_move)
+        self._next_view = view
+        self._next = self._pool.submit(lambda: task(view.result()))
 
     def take_pick(self, slot_id, pod_cell: int, demonstration_id: int, q: np.ndarray) -> NextTransplant | None:
         """The next transplant planned ahead, if it is for ``slot_id``, the pod of
         ``pod_cell`` and ``demonstration_id`` and its pick starts at joint angles ``q`` (7,)
-        rad, where the arm is; else None (its grasp may still serve as a first guess:
-        :meth:`next_grasp`)."""
+        rad, where the arm is; else None (plan the pick afresh)."""
         ahead = self.next_for(slot_id)
-        if (
-            ahead is None
-            or ahead.pick is None
-            or (ahead.pod_cell, ahead.demonstration_id)
-            != (
-                pod_cell,
-                demonstration_id,
-            )
-        ):
+        if ahead is None or (ahead.pod_cell, ahead.demonstration_id) != (pod_cell, demonstration_id):
             return None
         q_start = ahead.pick.steps[0].path.q[0]
         return ahead if np.max(np.abs(q_start - q)) <= TASK_START_TOLERANCE_RAD else None
 
     def next_for(self, slot_id) -> NextTransplant | None:
-        """What was planned ahead for the transplant of ``slot_id`` (None: nothing, or not
-        yet: it is not waited for, what it would save is planned afresh in less time)."""
-        future = self._next
-        ahead = _outcome(future) if future is not None and future.done() else None
+        """What was planned ahead for the transplant of ``slot_id`` (waiting for it where
+        it is still being planned: planning it afresh would take longer), None: nothing."""
+        ahead = _outcome(self._next) if self._next_slot == slot_id else None
         return ahead if ahead is not None and ahead.slot_id == slot_id else None
 
     def take_task(self, slot_id, T_base_slot: pin.SE3, q: np.ndarray) -> TaskAhead | None:
@@ -195,7 +195,7 @@ class PlanAhead:
         """Forget what was planned ahead (the next look and task plan their own)."""
         self._future = None
         self._task = None
-        self._next = None
+        self._next_view = self._next = None
 
     def take(self, slot_id) -> ViewMove | None:
         """The move planned ahead, if it is for ``slot_id`` and could be planned: the
@@ -204,8 +204,8 @@ class PlanAhead:
         move = _outcome(future)
         if move is not None and move.slot_id == slot_id:
             return move
-        ahead = self.next_for(slot_id)
-        return ahead.view if ahead is not None else None
+        move = _outcome(self._next_view) if self._next_slot == slot_id else None
+        return move if move is not None and move.slot_id == slot_id else None
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -9,6 +9,7 @@ and judges the outcome (:mod:`cvfd.daemon.outcome`); a transplant's pod on the r
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -20,6 +21,7 @@ from cvfd.daemon.outcome import TaskOutcome, harvest_outcome, transplant_outcome
 from cvfd.daemon.settings import CvfdConfig
 from cvfd.daemon.slot_work import Job, SlotWork
 from cvfd.errors import CameraError, CvfdError, PlanningError, RobotFault
+from cvfd.hal.factory import Devices
 from cvfd.hal.protocols import Robot
 from cvfd.daemon.task_log import write_task_log
 from cvfd.perception.captures import draw_overlay, evidence_role, save_capture, try_save_evidence
@@ -43,9 +45,11 @@ class ObserveSteps:
     robot: Robot
     machine: WorkstationMachine
     data_dir: Path
+    devices: Devices
     job: Job | None
     slot: SlotWork | None
     tasks_finished: int
+    opening_owed: float | None
 
     if TYPE_CHECKING:  # the job runner's own, used here
 
@@ -166,6 +170,7 @@ class ObserveSteps:
         if work.capture is not None:
             views = [work.capture.view, *(v for v in views if v != work.capture.view)]
         unreachable: list[str] = []
+        opening = self._open_during_the_look()
         try:
             with work.timer.robot("observe_motion"), work.timer.wall("observe"):
                 for view in views:
@@ -197,6 +202,8 @@ class ObserveSteps:
         except RobotFault as e:
             self.host.robot_fault(e, holding=False)
             return None, f"robot fault on the way to the view ({e})"
+        finally:
+            opening()
         work.look_planned_ahead = work.look_planned_ahead or capture.planned_ahead
         if self.settings.daemon.save_captures:
             folder = self.data_dir / "captures" / work.panel_id
@@ -206,6 +213,15 @@ class ObserveSteps:
             work.captures += [*saved, *try_save_evidence(folder, name, "after", picture)]
             work.look_captures += saved
         return look, None
+
+    def _open_during_the_look(self) -> Callable[[], None]:
+        """Start the opening a task's release still owes the hand (the runner's
+        ``opening_owed``), to run while the camera moves to the look; returns the wait."""
+        owed, self.opening_owed = self.opening_owed, None
+        gripper = self.devices.gripper
+        if owed is None or owed <= gripper.width():
+            return lambda: None
+        return gripper.open_while_moving(owed, self.settings.gripper.open_speed_m_s)
 
     def _plan_push(self, work: SlotWork, job: Job, outcome: TaskOutcome) -> MotionPlan:
         """The recovery motion of a pod on the rim (:func:`~cvfd.planning.recovery.plan_recovery`)."""

@@ -95,6 +95,9 @@ class ExecutionReport:
     #: The plan's objects (step's ``object_name``) of the steps during which the robot
     #: felt a contact, in order (at most one per arm stream: its first).
     contacts_felt: tuple[str, ...] = field(default_factory=tuple)
+    #: The opening a release still owes (m) where no arm stream of the motion moved after
+    #: it, left for the caller's next motion (``leave_opening``); None: nothing owed.
+    opening_left_m: float | None = None
 
 
 def _groups(motion: MotionPlan) -> list[tuple[int, int]]:
@@ -169,8 +172,9 @@ class _Run:
     """What one execution has done so far (arm time, grasps, releases, contacts felt),
     shared by :func:`execute_motion` and :func:`execute_pick_then_place`."""
 
-    def __init__(self, robot: Robot, gripper: Gripper, settings: GripperSettings):
+    def __init__(self, robot: Robot, gripper: Gripper, settings: GripperSettings, leave_opening: bool = False):
         self.robot, self.gripper, self.settings = robot, gripper, settings
+        self.leave_opening = leave_opening
         self.executed = 0.0
         self.grasps: list[GraspResult] = []
         self.releases: list[ReleaseRecord] = []
@@ -188,7 +192,7 @@ class _Run:
         """Steps ``first..last`` as one arm stream (``commands``: these instead of the
         plan's own); returns the robot's result."""
         stream = commands if commands is not None else command_stream(motion, first, last)
-        if self.opening:  # the rest of a release's opening, while the arm moves on
+        if self.opening and len(stream.times) > 1:  # the rest of a release's opening, while the arm moves on
             wait = self.gripper.open_while_moving(self.opening.pop(), self.settings.open_speed_m_s)
             result = self.robot.execute(stream)
             wait()
@@ -230,20 +234,42 @@ class _Run:
             fault = self.action(motion, last)
             if fault is not None:
                 return self.report(False, last + 1, fault)
-        return self.report(True, len(motion.steps), None)
+        owed = None
+        if self.opening:  # no stream moved after the release
+            if self.leave_opening:
+                owed = self.opening.pop()
+            else:
+                self.gripper.move(self.opening.pop(), self.settings.open_speed_m_s)
+        return self.report(True, len(motion.steps), None, owed)
 
-    def report(self, completed: bool, steps_done: int, fault: CvfdError | None) -> ExecutionReport:
+    def report(
+        self, completed: bool, steps_done: int, fault: CvfdError | None, owed: float | None = None
+    ) -> ExecutionReport:
         return ExecutionReport(
-            completed, steps_done, self.executed, fault, tuple(self.grasps), tuple(self.releases), tuple(self.felt)
+            completed,
+            steps_done,
+            self.executed,
+            fault,
+            tuple(self.grasps),
+            tuple(self.releases),
+            tuple(self.felt),
+            owed,
         )
 
 
 def execute_motion(
-    motion: MotionPlan, robot: Robot, gripper: Gripper, settings: GripperSettings = GripperSettings()
+    motion: MotionPlan,
+    robot: Robot,
+    gripper: Gripper,
+    settings: GripperSettings = GripperSettings(),
+    leave_opening: bool = False,
 ) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking). A hand open wider than
-    ``settings.approach_width_m`` is narrowed to it first when the motion grasps."""
-    run = _Run(robot, gripper, settings)
+    ``settings.approach_width_m`` is narrowed to it first when the motion grasps. A
+    release's opening beyond ``settings.let_go_m`` runs during the next arm stream that
+    moves; where none follows, at rest at the end, or with ``leave_opening`` it is left
+    to the caller (``ExecutionReport.opening_left_m``: open it during the next motion)."""
+    run = _Run(robot, gripper, settings, leave_opening)
     run.approach_width(motion)
     return run.groups(motion)
 
@@ -267,6 +293,7 @@ def execute_pick_then_place(
     robot: Robot,
     gripper: Gripper,
     settings: GripperSettings = GripperSettings(),
+    leave_opening: bool = False,
 ) -> PickThenPlace:
     """Run ``pick`` (a task's motion up to its grasp, the grasp its only gripper action)
     while the rest is planned, then the task: ``whole()`` returns the whole task's plan
@@ -274,11 +301,12 @@ def execute_pick_then_place(
     Called with the arm at the grasp pose, before the fingers close: where it raises,
     the arm goes back along the pick to where it started, the hand still open
     (``report.completed`` False, ``place_error`` set; plan the task afresh from there).
-    Otherwise the grasp and the rest of the task run as :func:`execute_motion` would."""
+    Otherwise the grasp and the rest of the task run as :func:`execute_motion` would
+    (``leave_opening`` as there)."""
     actions = [k for k, st in enumerate(pick.steps) if st.action is not None]
     if actions != [len(pick.steps) - 1] or pick.steps[-1].action is not GripperAction.GRASP:
         raise PlanningError("execute_pick_then_place: the pick must end in its grasp, its only gripper action")
-    run = _Run(robot, gripper, settings)
+    run = _Run(robot, gripper, settings, leave_opening)
     run.approach_width(pick)
     last = len(pick.steps) - 1
     result = run.stream(pick, 0, last)

@@ -96,7 +96,8 @@ class ExecutionReport:
     #: felt a contact, in order (at most one per arm stream: its first).
     contacts_felt: tuple[str, ...] = field(default_factory=tuple)
     #: The opening a release still owes (m) where no arm stream of the motion moved after
-    #: it, left for the caller's next motion (``leave_opening``); None: nothing owed.
+    #: it (``leave_opening``) or the motion stopped before one did: the caller opens it
+    #: during or before its next motion; None: nothing owed.
     opening_left_m: float | None = None
 
 
@@ -229,8 +230,8 @@ class _Run:
             if first < start:
                 continue
             result = self.stream(motion, first, last)
-            if not result.completed:
-                return self.report(False, first, result.fault)
+            if not result.completed:  # what a release still owes is the caller's: nothing moves after a fault
+                return self.report(False, first, result.fault, self.opening.pop() if self.opening else None)
             fault = self.action(motion, last)
             if fault is not None:
                 return self.report(False, last + 1, fault)

@@ -169,8 +169,7 @@ class PlanAhead:
         ahead = self.next_for(slot_id)
         if ahead is None or (ahead.pod_cell, ahead.demonstration_id) != (pod_cell, demonstration_id):
             return None
-        q_start = ahead.pick.steps[0].path.q[0]
-        return ahead if np.max(np.abs(q_start - q)) <= TASK_START_TOLERANCE_RAD else None
+        return ahead if _starts_at(ahead.pick, q) else None
 
     def next_for(self, slot_id) -> NextTransplant | None:
         """What was planned ahead for the transplant of ``slot_id`` (waiting for it where
@@ -186,8 +185,7 @@ class PlanAhead:
         if ahead is None:
             return None
         same_pose = np.allclose(ahead.T_base_slot.homogeneous, T_base_slot.homogeneous, rtol=0.0, atol=1e-12)
-        q_start = ahead.motion.steps[0].path.q[0]
-        if ahead.slot_id != slot_id or not same_pose or np.max(np.abs(q_start - q)) > TASK_START_TOLERANCE_RAD:
+        if ahead.slot_id != slot_id or not same_pose or not _starts_at(ahead.motion, q):
             return None
         return ahead
 
@@ -209,6 +207,11 @@ class PlanAhead:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _starts_at(motion: MotionPlan, q: np.ndarray) -> bool:
+    """``motion`` starts within :data:`TASK_START_TOLERANCE_RAD` of joint angles ``q`` (7,) rad."""
+    return bool(np.max(np.abs(motion.steps[0].path.q[0] - q)) <= TASK_START_TOLERANCE_RAD)
 
 
 def _outcome(future: Future | None):

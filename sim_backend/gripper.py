@@ -126,10 +126,20 @@ class SimGripper:
             self._release()
             self._run_fingers(w0, width_m, speed_m_s)
             return
+        self._close_to(w0, width_m, speed_m_s)
+
+    def _close_to(self, w0: float, width_m: float, speed_m_s: float, timed: bool = True) -> None:
+        """Close from ``w0`` to ``width_m`` at the arm's pose now, stopping at what lies
+        between the fingers (raises GripperError there); ``timed`` False: their time has
+        passed already."""
         objects = [o for o in self._between(w0) if o[0].name not in self._held]
         held_extent = self._held_width()
         stop = max([width_m, held_extent] + [hi - lo for _, lo, hi in objects])
-        self._run_fingers(w0, stop, speed_m_s)
+        if timed:
+            self._run_fingers(w0, stop, speed_m_s)
+        else:
+            self._width_m = float(stop)
+            self.robot.set_finger_width(self._width_m)
         if stop > width_m + _BETWEEN_SLACK_M:
             what = ", ".join(repr(o[0].name) for o in objects) or ", ".join(repr(n) for n in self._held)
             raise GripperError(
@@ -154,6 +164,29 @@ class SimGripper:
         self._width_m = float(width_m)
         self.robot.set_finger_width(self._width_m)
         return self.robot.time_from_now(abs(width_m - w0) / speed_m_s, self._width_m)
+
+    def close_while_moving(self, width_m: float, speed_m_s: float = 0.05, after_s: float = 0.0) -> Callable[[], None]:
+        """Close to ``width_m`` while the arm runs its next stream, starting ``after_s``
+        into it: the fingers stay at their wider width for the collision checks until the
+        returned call, which closes them at the arm's pose then (stopping at what lies
+        between them, as :meth:`move` does) and lets the part of their time not passed
+        yet pass with the arm still. Opening is :meth:`open_while_moving`'s: refused here."""
+        self._check_width(width_m)
+        self._check_speed(speed_m_s)
+        if after_s < 0.0:
+            raise GripperError(f"a finger motion cannot start before now: after_s = {after_s!r} s")
+        w0 = self._width_m
+        if width_m > w0:
+            raise GripperError(
+                f"close_while_moving closes: {width_m * 1e3:.1f} mm is wider than the hand ({w0 * 1e3:.1f} mm)"
+            )
+        fingers_done = self.robot.time_from_now(after_s + (w0 - width_m) / speed_m_s, width_m)
+
+        def wait() -> None:
+            fingers_done()
+            self._close_to(w0, width_m, speed_m_s, timed=False)
+
+        return wait
 
     def grasp(
         self,

@@ -799,6 +799,24 @@ def test_the_hand_opens_on_a_thread_of_its_own_and_its_wait_reports_a_blocked_fi
         gripper.open_while_moving(0.1)  # past the hand's opening: refused before commanding
 
 
+def test_the_hand_closes_ahead_on_a_thread_of_its_own_after_the_delay_asked(monkeypatch):
+    from cvfd.hal import franka_gripper
+
+    hand = FakeHand(width=0.04)
+    slept = []
+    monkeypatch.setattr(franka_gripper.time, "sleep", slept.append)
+    gripper = FrankaGripper(hand)
+    wait = gripper.close_while_moving(0.025, 0.05, after_s=0.3)
+    wait()
+    assert slept == [0.3] and hand.calls == [("move", 0.025, 0.05)]  # the delay first, then the move
+    hand.move_ok = False
+    wait = gripper.close_while_moving(0.02, 0.05)
+    with pytest.raises(GripperError, match="did not reach"):
+        wait()
+    with pytest.raises(GripperError, match="start"):
+        gripper.close_while_moving(0.02, 0.05, after_s=-1.0)  # refused before commanding
+
+
 def test_max_width_before_and_after_homing():
     hand = FakeHand(max_width=0.0)  # not homed yet
     gripper = FrankaGripper(hand)

@@ -121,14 +121,16 @@ def test_the_fingers_close_only_once_the_place_is_planned(parts, at_ready):
     calls = []
 
     def planned():
-        calls.append(at_ready.gripper.width())  # the arm stands at the grasp, the hand open
+        # The arm stands at the grasp, the fingers closed ahead but holding nothing yet.
+        calls.append((at_ready.gripper.width(), at_ready.gripper.held_object()))
         return both
 
     done = execute_pick_then_place(pick, planned, at_ready.robot, at_ready.gripper, CFG.gripper)
     assert done.place_error is None and done.motion is both
     assert done.report.completed and done.report.steps_done == len(both.steps)
     assert [g.held for g in done.report.grasps] == [True] and len(done.report.releases) == 1
-    assert calls == [pytest.approx(CFG.gripper.approach_width_m)]
+    ahead = pick.steps[-1].gripper_width_m + CFG.gripper.close_ahead_m
+    assert calls == [(pytest.approx(ahead), None)] and ahead < CFG.gripper.approach_width_m
     assert np.abs(at_ready.robot.state().q - both.q_end).max() < 1e-3
     assert done.report.executed_s == pytest.approx(whole.trajectory.duration, abs=0.01)
 
@@ -278,3 +280,73 @@ def test_a_release_lets_go_at_rest_and_opens_the_rest_while_the_arm_moves_on(par
     assert release.target_m == pytest.approx(held + CFG.gripper.let_go_m)  # at rest, only enough to let go
     saved = (CFG.gripper.release_clearance_m - CFG.gripper.let_go_m) / CFG.gripper.open_speed_m_s
     assert times[0] - times[1] == pytest.approx(saved, abs=2e-3)
+
+
+# -- the fingers closing while the arm arrives at a grasp ------------------------------------
+def test_the_simulated_hand_closes_in_the_time_of_the_arms_stream():
+    from cvfd.errors import GripperError
+
+    s = SimSession.build(seed=0)
+    s.gripper.move(0.04)
+    t0 = s.robot.clock.now_s
+    wait = s.gripper.close_while_moving(0.02, 0.1, after_s=0.2)  # 0.2 s in, then 0.2 s of the fingers'
+    assert s.gripper.width() == pytest.approx(0.04)  # the wider end, for the collision checks
+    assert s.robot.execute(_stream(s, 0.5)).completed
+    wait()
+    assert s.gripper.width() == pytest.approx(0.02)
+    assert s.robot.clock.now_s - t0 == pytest.approx(0.5, abs=1e-6)  # nothing added to the stream
+    wait = s.gripper.close_while_moving(0.01, 0.1, after_s=0.05)  # done 0.15 s from now, a stream of 0.05 s
+    assert s.robot.execute(_stream(s, 0.05)).completed
+    wait()
+    assert s.robot.clock.now_s - t0 == pytest.approx(0.5 + 0.15, abs=1e-6)  # the rest passed at rest
+    with pytest.raises(GripperError, match="closes"):
+        s.gripper.close_while_moving(0.03)
+
+
+class _Recording:
+    """The simulated hand, recording what is asked of it while the arm moves."""
+
+    def __init__(self, gripper):
+        self._gripper, self.closing = gripper, []
+
+    def __getattr__(self, name):
+        return getattr(self._gripper, name)
+
+    def close_while_moving(self, width_m, speed_m_s=0.05, after_s=0.0):
+        self.closing.append((width_m, speed_m_s, after_s))
+        return self._gripper.close_while_moving(width_m, speed_m_s, after_s)
+
+
+def test_a_grasp_closes_ahead_as_the_arm_arrives_and_holds_the_same(parts):
+    from cvfd.planning.execute import command_stream, execute_motion
+
+    whole, _, _ = parts
+    at_rest = dataclasses.replace(CFG.gripper, close_ahead_m=0.0)
+    times, reports = [], []
+    for settings in (at_rest, CFG.gripper):
+        s = SimSession.build(seed=0)
+        move_to_ready(s.robot, s.model, FAST.time_scaling)
+        hand = _Recording(s.gripper)
+        t0 = s.robot.clock.now_s
+        reports.append(execute_motion(whole, s.robot, hand, settings))
+        times.append(s.robot.clock.now_s - t0)
+        assert reports[-1].completed and [g.held for g in reports[-1].grasps] == [True]
+    assert len(hand.closing) == 1  # the one grasp
+    (width, speed, after), grasp = hand.closing[0], reports[1].grasps[0]
+    k = next(i for i, st in enumerate(whole.steps) if st.action is GripperAction.GRASP)
+    assert width == pytest.approx(whole.steps[k].gripper_width_m + CFG.gripper.close_ahead_m)
+    assert speed == CFG.gripper.grasp_speed_m_s
+    stream_s = command_stream(whole, 0, k).times[-1]
+    closing_s = (CFG.gripper.approach_width_m - width) / speed
+    assert after == pytest.approx(stream_s - closing_s)  # as late as it can: there as the arm arrives
+    assert grasp.width_m == pytest.approx(reports[0].grasps[0].width_m, abs=1e-6)  # held the same
+    assert times[0] - times[1] == pytest.approx(closing_s, abs=2e-3)  # that much less at rest
+
+
+def test_close_ahead_must_leave_the_widest_object_a_grasp_holds_clear():
+    from cvfd.errors import ConfigError
+    from cvfd.planning.execute import GripperSettings
+
+    with pytest.raises(ConfigError, match="close_ahead_m"):
+        GripperSettings(close_ahead_m=0.004, epsilon_outer_m=0.004)
+    assert GripperSettings(close_ahead_m=0.0).close_ahead_m == 0.0

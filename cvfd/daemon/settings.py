@@ -217,6 +217,13 @@ class CellConfig(CellLayout):
         The standoffs of ``other_ways_in``: the phase's first key pose moved back by each
         of these distances (m, each in (0, 0.3], at most 4) along the phase's first
         demonstrated motion, then straight in along that line.
+    join_inside_roi : bool
+        Where the arm already stands inside an object's region of interest when a task
+        sets out for it (the camera looked at the neighbouring slot from in front of the
+        panel), the free-space move joins the demonstration's first screw there at its
+        point nearest the hand, instead of going out to where the demonstration entered
+        the region and coming back in (:mod:`cvfd.planning.phase_entry`); where that way
+        is not clear, the demonstration's own entry. False: always the demonstration's.
     pod_seated_depth_m : float
         How deep a seated pod's top lies inside the slot's mouth, along the axis (m): a
         property of the pods and the tubes' seats, where the camera looks for it after
@@ -242,6 +249,7 @@ class CellConfig(CellLayout):
     grasp_tilts_deg: tuple = (0.0, 15.0, -15.0, 30.0, -30.0, -5.0, 5.0, -10.0, 10.0, -20.0, 20.0)
     other_ways_in: bool = True
     approach_standoffs_m: tuple = (0.03, 0.06)
+    join_inside_roi: bool = True
     pod_seated_depth_m: float = 0.02
     stem_diameter_m: float = 0.008
     grown_stem_out_m: float = 0.03

@@ -147,6 +147,7 @@ def plan_slot_task(
         collection=collection,
         other_ways_in=cell_cfg.ways_in,
         part=part,
+        join_inside_roi=cell_cfg.join_inside_roi,
     )
 
 

@@ -12,6 +12,7 @@ not for ``read_once``.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 
 from cvfd.errors import GripperError
@@ -23,6 +24,9 @@ HAND_MAX_SPEED_M_S = 0.1
 HAND_MAX_FORCE_N = 140.0
 #: A homed hand measures its own opening, a little above the nominal 80 mm (m).
 HOMED_WIDTH_SLACK_M = 0.005
+#: A finger motion asked for while the arm moves starts at most this long after (s):
+#: longer than any arm stream that ends at a grasp.
+MAX_DELAY_S = 30.0
 
 
 class FrankaGripper:
@@ -81,15 +85,33 @@ class FrankaGripper:
         connection of its own, apart from the arm's); the returned call joins it and
         raises what :meth:`move` raised."""
         self._check(width_m, speed_m_s)
+        return self._on_own_thread(lambda: self.move(width_m, speed_m_s), "cvfd-hand-open")
+
+    def close_while_moving(self, width_m: float, speed_m_s: float = 0.05, after_s: float = 0.0) -> Callable[[], None]:
+        """:meth:`move` to ``width_m`` on a thread of its own, ``after_s`` (s) from now;
+        the returned call joins it and raises what :meth:`move` raised."""
+        self._check(width_m, speed_m_s)
+        if not 0.0 <= after_s <= MAX_DELAY_S:
+            raise GripperError(f"a finger motion may start 0..{MAX_DELAY_S:g} s from now, got {after_s!r} s")
+
+        def close() -> None:
+            time.sleep(after_s)
+            self.move(width_m, speed_m_s)
+
+        return self._on_own_thread(close, "cvfd-hand-close")
+
+    @staticmethod
+    def _on_own_thread(motion: Callable[[], None], name: str) -> Callable[[], None]:
+        """Run ``motion`` on a thread; return the call that joins it and raises what it raised."""
         errors: list[BaseException] = []
 
         def run() -> None:
             try:
-                self.move(width_m, speed_m_s)
+                motion()
             except BaseException as e:  # noqa: BLE001 - handed to the caller's wait
                 errors.append(e)
 
-        thread = threading.Thread(target=run, name="cvfd-hand-open", daemon=True)
+        thread = threading.Thread(target=run, name=name, daemon=True)
         thread.start()
 
         def wait() -> None:

@@ -87,6 +87,13 @@ class Gripper(Protocol):
         The returned call waits until they are there (raising as :meth:`move` would)."""
         ...
 
+    def close_while_moving(self, width_m: float, speed_m_s: float = 0.05, after_s: float = 0.0) -> Callable[[], None]:
+        """Start closing to ``width_m`` (narrower than now, without force control) and
+        return at once: the fingers start ``after_s`` (s) into the arm's next command
+        stream and close while it runs. The returned call waits until they are there
+        (raising as :meth:`move` would: an object between the fingers stops them)."""
+        ...
+
     def grasp(
         self,
         width_m: float,

@@ -18,7 +18,7 @@ import numpy as np
 from cvfd.errors import ConfigError, CvfdError, GripperError, PlanningError
 from cvfd.hal.protocols import Gripper, Robot
 from cvfd.hal.types import CONTROL_PERIOD_S, GraspResult, JointTrajectory
-from cvfd.planning.planner import MotionPlan
+from cvfd.planning.planner import MotionPlan, PlannedStep
 from cvfd.skill.gripper_events import GripperAction
 
 
@@ -47,6 +47,11 @@ class GripperSettings:
     #: much wider than the object held (m, enough for the fingers to leave it) and the
     #: rest of ``release_clearance_m`` while the arm moves; 0: all of it at rest.
     let_go_m: float = 0.006
+    #: > 0: while the arm makes its last motion to a grasp, the fingers close to this much
+    #: wider than the object expected (m), timed to be there as the arm arrives, so that
+    #: the grasp at rest has only that much left to close; 0: all of it at rest. More than
+    #: ``epsilon_outer_m``: the widest object a grasp would still hold stays clear.
+    close_ahead_m: float = 0.01
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.release_clearance_m <= 0.08:
@@ -59,6 +64,11 @@ class GripperSettings:
                 )
         if not 0.0 <= self.let_go_m <= 0.08:
             raise ConfigError(f"gripper.let_go_m: expected 0..0.08 m, got {self.let_go_m!r}")
+        if not (self.close_ahead_m == 0.0 or self.epsilon_outer_m < self.close_ahead_m <= 0.08):
+            raise ConfigError(
+                f"gripper.close_ahead_m: expected 0 (off) or more than epsilon_outer_m "
+                f"({self.epsilon_outer_m!r} m) up to 0.08 m, got {self.close_ahead_m!r}"
+            )
         if not 0.0 < self.approach_width_m <= 0.08:
             raise ConfigError(f"gripper.approach_width_m: expected (0, 0.08] m, got {self.approach_width_m!r}")
         if not 0.0 < self.grasp_force_n <= MAX_GRASP_FORCE_N:
@@ -182,6 +192,8 @@ class _Run:
         self.felt: list[str] = []
         #: The opening the hand is to reach while the next arm stream runs (m).
         self.opening: list[float] = []
+        #: The hand's opening before it closed ahead of a grasp (m; None: it did not).
+        self.closed_ahead_from: float | None = None
 
     def approach_width(self, motion: MotionPlan) -> None:
         """A hand open wider than ``approach_width_m`` narrowed to it when ``motion`` grasps first."""
@@ -197,6 +209,12 @@ class _Run:
             wait = self.gripper.open_while_moving(self.opening.pop(), self.settings.open_speed_m_s)
             result = self.robot.execute(stream)
             wait()
+        elif commands is None and (closing := self._close_ahead(motion.steps[last], float(stream.times[-1]))):
+            result = self.robot.execute(stream)
+            try:
+                closing()
+            except GripperError:
+                pass  # something wider than expected stopped the fingers: the grasp measures it
         else:
             result = self.robot.execute(stream)
         self.executed += result.executed_s
@@ -205,6 +223,20 @@ class _Run:
             felt_at = result.contact_at_s if commands is None else commands.times[-1] - result.contact_at_s
             self.felt.append(motion.steps[_step_at(motion, first, last, felt_at)].object_name)
         return result
+
+    def _close_ahead(self, step: PlannedStep, stream_s: float) -> Callable[[], None] | None:
+        """Where ``step`` ends a stream of ``stream_s`` (s) at a grasp: the fingers closing
+        to ``close_ahead_m`` wider than the object, timed to end with the stream (they
+        stay open as long as they can); None where there is nothing to close."""
+        ahead, speed = self.settings.close_ahead_m, self.settings.grasp_speed_m_s
+        if step.action is not GripperAction.GRASP or step.gripper_width_m is None or ahead <= 0.0:
+            return None
+        target = min(step.gripper_width_m + ahead, self.gripper.max_width_m)
+        closing_s = (self.gripper.width() - target) / speed
+        if closing_s <= 0.0:
+            return None
+        self.closed_ahead_from = self.gripper.width()
+        return self.gripper.close_while_moving(target, speed, after_s=max(stream_s - closing_s, 0.0))
 
     def action(self, motion: MotionPlan, last: int) -> GripperError | None:
         """The gripper action after step ``last``; a release's opening partly while the
@@ -266,7 +298,9 @@ def execute_motion(
     leave_opening: bool = False,
 ) -> ExecutionReport:
     """Run ``motion`` on ``robot`` and ``gripper`` (blocking). A hand open wider than
-    ``settings.approach_width_m`` is narrowed to it first when the motion grasps. A
+    ``settings.approach_width_m`` is narrowed to it first when the motion grasps; with
+    ``settings.close_ahead_m`` the fingers close further while the arm makes its last
+    motion to a grasp (to that much wider than the object, as the arm arrives). A
     release's opening beyond ``settings.let_go_m`` runs during the next arm stream that
     moves; where none follows, at rest at the end, or with ``leave_opening`` it is left
     to the caller (``ExecutionReport.opening_left_m``: open it during the next motion)."""
@@ -300,8 +334,8 @@ def execute_pick_then_place(
     while the rest is planned, then the task: ``whole()`` returns the whole task's plan
     (the pick's steps first; it may block until it is planned) or raises CvfdError.
     Called with the arm at the grasp pose, before the fingers close: where it raises,
-    the arm goes back along the pick to where it started, the hand still open
-    (``report.completed`` False, ``place_error`` set; plan the task afresh from there).
+    the arm goes back along the pick to where it started, the hand opening again to
+    where it was before it closed ahead of the grasp (``report.completed`` False, ``place_error`` set; plan the task afresh from there).
     Otherwise the grasp and the rest of the task run as :func:`execute_motion` would
     (``leave_opening`` as there)."""
     actions = [k for k, st in enumerate(pick.steps) if st.action is not None]
@@ -320,6 +354,8 @@ def execute_pick_then_place(
         waited = time.perf_counter() - t0
         there = command_stream(pick, 0, last)
         back = JointTrajectory(times=there.times, q=there.q[::-1].copy(), dq=-there.dq[::-1], period_s=there.period_s)
+        if run.closed_ahead_from is not None:  # back the way it came, the hand as open as it came
+            run.opening.append(run.closed_ahead_from)
         result = run.stream(pick, 0, last, commands=back)
         return PickThenPlace(pick, run.report(False, 0, result.fault), waited, e)
     waited = time.perf_counter() - t0

@@ -30,13 +30,14 @@ from cvfd.planning.cell_model import CellModel, Obstacle, path_contact
 from cvfd.planning.blend import blend_joins
 from cvfd.planning.check import TrajectoryReport, check_trajectory
 from cvfd.planning.path import JointPath
+from cvfd.planning.phase_entry import joined_entry
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
 from cvfd.planning.timescale import TimeScalingConfig, joint_spline, time_scale
 from cvfd.planning.trajectory import Trajectory
 from cvfd.skill.gripper_events import GripperAction
 from cvfd.skill.demonstration import TaskInstance
-from cvfd.skill.skill import Skill, TaskPart, TaskPlan, task_part, tilt_grasp, transfer
+from cvfd.skill.skill import PlanWaypoint, Skill, TaskPart, TaskPlan, task_part, tilt_grasp, transfer
 
 
 #: Waypoint spacing of joint-space moves (rad).
@@ -104,6 +105,7 @@ def plan_motion(
     collection: CellModel | None = None,
     ways_in: Sequence[float] | None = None,
     hand_empty: bool = True,
+    join_inside_roi: bool = False,
 ) -> MotionPlan:
     """Joint trajectory that executes ``plan`` from joint angles ``q_start`` (7,) rad,
     the hand empty at the start or (``hand_empty`` False: the place part of a task,
@@ -135,7 +137,11 @@ def plan_motion(
     the estimate puts it, at the task's margin) instead of the cell's nominal copy of
     it, then by way of a standoff, the phase's first key pose moved back by each
     distance in turn along the phase's first demonstrated motion, and in along that
-    line. The demonstrated screws stay as they are.
+    line. The demonstrated screws stay as they are. ``join_inside_roi``: where the arm
+    already stands inside an object's region of interest when it sets out for that
+    object's phase, the free-space move joins the phase's first screw at its point
+    nearest the TCP instead of at the screw's start
+    (:func:`~cvfd.planning.phase_entry.joined_entry`).
 
     The limits check at 1 kHz always runs (a failed one raises); the check of the
     TCP's deviation from the screws costs one forward kinematics per millisecond of
@@ -156,35 +162,43 @@ def plan_motion(
     steps, carrying = [], []
     checks = {"slot": (panel, "panel"), "pod": (tray, "sapling tray"), "tray": (collection, "collection tray")}
     for n, wp in enumerate(plan.waypoints):
-        kind = "screw" if not wp.enters_phase else "free"
-        label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
         carrying.append(not hand_empty)  # during the motion that comes here
         model_here, what = checks.get(wp.object_name, (None, ""))
         move = _FreeMove(follower, cell, tray, held, hand_empty, wp.object_name)
-        if not wp.enters_phase:
-            paths = [follower.follow(q, T_from, wp.T_base_tcp, label=label)]
-        elif ways_in is None:
-            paths = [move.checked(q, T_from, wp.T_base_tcp, label)]
-        else:
-            paths = move.other_way_in(
-                q, T_from, wp.T_base_tcp, label, model_here, _approach_direction(plan, n), ways_in
-            )
+        kind = "screw" if not wp.enters_phase else "free"
+        label = f"{n}: {kind} to {wp.object_name} (demo sample {wp.sample_index})"
+
+        # Where the arm already stands inside the object's ROI: join its first screw there
+        # first; where that way is not clear, the demonstration's own entry.
+        targets = [(wp, label)]
+        if join_inside_roi and n + 1 < len(plan.waypoints):
+            joined = joined_entry(T_from, wp, plan.waypoints[n + 1])
+            if joined is not wp:
+                targets.insert(0, (joined, f"{label}, joining its first screw"))
+        for k, (target, target_label) in enumerate(targets):
+            try:
+                if not target.enters_phase:
+                    paths = [follower.follow(q, T_from, target.T_base_tcp, label=target_label)]
+                elif ways_in is None:
+                    paths = [move.checked(q, T_from, target.T_base_tcp, target_label)]
+                else:
+                    direction = _approach_direction(plan, n)
+                    paths = move.other_way_in(
+                        q, T_from, target.T_base_tcp, target_label, model_here, direction, ways_in
+                    )
+                # Every motion at an object (the way in and the demonstrated screws), checked
+                # as soon as it is planned: a refused pod's phase costs no slot phase.
+                if model_here is not None:
+                    _check_at_object(paths, model_here.holding(held if carrying[-1] else None), what, target)
+                wp = target
+                break
+            except PlanningError:
+                if k == len(targets) - 1:
+                    raise
         if wp.action is GripperAction.GRASP:
             hand_empty = False
         elif wp.action is GripperAction.RELEASE:
             hand_empty = True
-        # Every motion at an object (the way in and the demonstrated screws), checked as
-        # soon as it is planned: a refused pod's phase costs no slot phase.
-        if model_here is not None:
-            for path in paths:
-                contact = path_contact(model_here.holding(held if carrying[-1] else None), path.q)
-                if contact is not None:
-                    raise ContactForeseenError(
-                        f"{path.label}: the demonstrated motion would bring {contact} into "
-                        f"contact (cvfd's model of the {what}); this {wp.object_name} cannot "
-                        f"be done with this demonstration",
-                        what,
-                    )
         steps += [PlannedStep(path, False, wp.object_name) for path in paths[:-1]]  # the way to a standoff
         steps.append(PlannedStep(paths[-1], not wp.enters_phase, wp.object_name, wp.action, wp.gripper_width_m))
         q, T_from = paths[-1].q[-1], wp.T_base_tcp
@@ -193,6 +207,20 @@ def plan_motion(
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
     report.raise_if_violated()
     return MotionPlan(tuple(steps), trajectory, report, planning_time)
+
+
+def _check_at_object(paths: Sequence[JointPath], model_here: CellModel, what: str, wp: PlanWaypoint) -> None:
+    """Raise ContactForeseenError where one of ``paths`` (the motion to ``wp``) would touch
+    ``model_here`` (the ``what`` around ``wp``'s object)."""
+    for path in paths:
+        contact = path_contact(model_here, path.q)
+        if contact is not None:
+            raise ContactForeseenError(
+                f"{path.label}: the demonstrated motion would bring {contact} into "
+                f"contact (cvfd's model of the {what}); this {wp.object_name} cannot "
+                f"be done with this demonstration",
+                what,
+            )
 
 
 def blended_time_scale(
@@ -268,9 +296,7 @@ class _FreeMove:
             if cell is None:
                 return path
             if cell.joint_line_contact(q, path.q[-1]) is None:
-                return joint_line(
-                    q, path.q[-1], T_from, T_to, f"{label.split(':')[0]}: joint move to {self.object_name}"
-                )
+                return joint_line(q, path.q[-1], T_from, T_to, label.replace(": free to", ": joint move to", 1))
             contact = path_contact(cell, path.q)
             if contact is not None:
                 raise FreeMoveBlockedError(
@@ -360,6 +386,7 @@ def plan_task(
     collection: CellModel | None = None,
     other_ways_in: Sequence[float] | None = None,
     part: TaskPart = TaskPart.WHOLE,
+    join_inside_roi: bool = False,
 ) -> MotionPlan:
     """:func:`plan_motion` of ``skill`` transferred onto ``objects`` (name -> ``T_base_obj``),
     trying each turn of ``turns_rad`` about the z axis of ``objects[turn_object]`` and,
@@ -383,7 +410,8 @@ def plan_task(
     ``ways_in``: these standoffs, m); None: never. ``part``: the whole task, or only its
     pick (up to its first grasp; the turn does not change it, so only the first is
     tried) or its place (from ``q_start`` where the pick ends, the hand holding the pod):
-    :mod:`cvfd.planning.task_parts` joins the two.
+    :mod:`cvfd.planning.task_parts` joins the two. ``join_inside_roi``: as
+    :func:`plan_motion`'s.
 
     Raises
     ------
@@ -421,6 +449,7 @@ def plan_task(
             collection=collection,
             ways_in=ways_in,
             hand_empty=part is not TaskPart.PLACE,
+            join_inside_roi=join_inside_roi,
         )
         return replace(motion, turn_rad=turn, tilt_rad=tilt)
 

@@ -70,7 +70,9 @@ class PlanWaypoint:
     """A key pose of the transferred plan, robot base frame.
 
     ``enters_phase``: the motion arriving here is free space (the first key pose of
-    an object's phase); otherwise it is a constrained screw of the demonstration."""
+    an object's phase); otherwise it is a constrained screw of the demonstration.
+    ``roi_centre_m`` (3,) base frame, m, and ``roi_radius_m`` (m): on a phase's first
+    key pose, the object's region of interest the phase lies in (None, 0: not known)."""
 
     T_base_tcp: pin.SE3
     object_name: str
@@ -78,6 +80,8 @@ class PlanWaypoint:
     enters_phase: bool
     action: GripperAction | None = None
     gripper_width_m: float | None = None
+    roi_centre_m: np.ndarray | None = None
+    roi_radius_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -207,6 +211,8 @@ def transfer(skill: Skill, task: TaskInstance) -> TaskPlan:
                     enters_phase=(n == 0),
                     action=kp.action,
                     gripper_width_m=kp.gripper_width_m,
+                    roi_centre_m=T_base_obj.translation.copy() if n == 0 else None,
+                    roi_radius_m=phase.radius_m if n == 0 else 0.0,
                 )
             )
     return TaskPlan(kind=skill.kind, waypoints=tuple(waypoints))

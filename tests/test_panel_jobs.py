@@ -47,3 +47,19 @@ def test_a_panel_further_off_than_accepted_is_refused_once_before_any_slot(make_
     assert c.ws.store.panel(PANEL).pose is None
     # only the looks (the board, the panel) and the way back moved the arm
     assert len(c.session.robot.executions) - n_exec <= 6
+
+
+def test_a_hand_open_wide_narrows_during_the_job_start_not_before_the_first_task(make_cell):
+    c = make_cell()
+    c.session.gripper.move(c.session.gripper.max_width_m)  # as after homing or teaching
+    t0 = c.session.robot.clock.now_s
+    _, done = c.run_panel([S1], timeout_s=120)
+    (result,) = c.of("task_result")
+    assert done["ended_by"] == "job_done" and result["succeeded"]
+    # At rest before the first grasp, 40 mm of narrowing at 0.1 m/s would be 0.4 s more;
+    # the task's hand time is its grasp (from 10 mm wider than the pod) and release.
+    settings = c.ws.settings.gripper
+    at_rest = (c.session.gripper.max_width_m - settings.approach_width_m) / settings.open_speed_m_s
+    grasp = settings.close_ahead_m / settings.grasp_speed_m_s
+    assert result["metrics"]["gripper_s"] < grasp + at_rest / 2, result["metrics"]
+    assert result["metrics"]["robot_t0_s"] > t0  # the job's start ran first

@@ -21,13 +21,16 @@ from cvfd.skill.demonstration import TaskKind
 from cvfd.calibration.drift import check_mount
 from cvfd.daemon.job_host import JobHost
 
-from cvfd.errors import CvfdError, PlanningError, RobotFault
+from cvfd.errors import CvfdError, GripperError, PlanningError, RobotFault
 from cvfd.cell.panel import PanelSpec
 from cvfd.perception.look import look_at_panel
 from cvfd.perception.panel_registration import PanelRegistration, PanelRegistrationError
 
 if TYPE_CHECKING:
     from cvfd.daemon.slot_work import Job
+
+#: A hand within this of a width is at it (m).
+WIDTH_TOLERANCE_M = 1e-4
 
 
 class JobStart:
@@ -40,8 +43,25 @@ class JobStart:
         self._place_panel = place_panel
 
     def run(self, job: Job) -> bool:
-        """Every step in order; False when the job must not go on."""
-        return self.check_mount(job) and self.register_panel(job) and self.start_from_ready()
+        """Every step in order; False when the job must not go on. A hand open wider than
+        its approach width narrows to it while the camera makes these moves: the first
+        task then does not wait for it (0.4 s from fully open)."""
+        narrowed = self._hand_to_approach_width()
+        try:
+            return self.check_mount(job) and self.register_panel(job) and self.start_from_ready()
+        finally:
+            try:
+                narrowed()
+            except GripperError:
+                pass  # the first task's own narrowing at rest meets it again, and says so there
+
+    def _hand_to_approach_width(self) -> Callable[[], None]:
+        """Start the hand's narrowing to ``[gripper] approach_width_m`` during the arm's
+        next moves where it is open wider; returns the wait."""
+        gripper, width = self.host.devices.gripper, self.settings.gripper.approach_width_m
+        if gripper.width() <= width + WIDTH_TOLERANCE_M:
+            return lambda: None
+        return gripper.close_while_moving(width, self.settings.gripper.open_speed_m_s)
 
     def check_mount(self, job: Job) -> bool:
         """Has the camera's mount moved since its calibration? False when the job must

@@ -250,10 +250,10 @@ def test_full_job_through_zenoh_transplant_grow_harvest_store_agrees_with_judge(
     assert [t["slot"] for t in transplants] == [[0, 0], [0, 1], [0, 2]]
     assert all(t["judge"] == "success" and t["daemon_succeeded"] for t in transplants + harvests)
     assert sorted(t["slot"] for t in harvests) == [[0, 0], [0, 1], [0, 2]]  # (1, 2) was harvested by the farmer
-    # harvests after the first may be planned while the one before runs (their pose is the
-    # store's); the first never is
+    # a harvest is planned while the one before runs (its pose is the store's), the first
+    # while the arm goes to the ready pose at the job's start
     ahead = [t["metrics"]["task_planned_ahead"] for t in harvests]
-    assert ahead[0] is False and any(ahead[1:]), ahead
+    assert ahead[0] is True and any(ahead[1:]), ahead
     # a tube's later transplants go for the pod while their place is planned
     during = [t["metrics"]["place_during_pick"] for t in transplants]
     assert during == [False, True, True], during

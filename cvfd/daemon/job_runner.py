@@ -25,6 +25,8 @@ from __future__ import annotations
 import threading
 from typing import Any, Sequence
 
+import numpy as np
+
 from cvfd.skill.demonstration import TaskKind
 from cvfd.daemon.job_host import JobHost
 from cvfd.daemon.job_start import JobStart
@@ -43,7 +45,7 @@ from cvfd.planning.cell_model import CellModel
 from cvfd.planning.execute import execute_motion, may_be_holding
 from cvfd.planning.moves import back_out
 from cvfd.planning.planner import MotionPlan, refused_by_tray
-from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.robot_model import Q_READY, PandaModel
 
 #: Slot states in which a slot holds no plant: every other slot's stem is an obstacle.
 NO_PLANT_STATES = (SLOT_EMPTY, SLOT_HARVESTED)
@@ -149,10 +151,19 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
         else:
             self._plan_next_transplant_ahead(work, job)
 
-    def _plan_next_harvest_ahead(self, job: Job) -> None:
+    def _plan_first_harvest_ahead(self) -> None:
+        """Before the arm goes to the ready pose at a harvest's start: plan the first
+        slot's harvest from there, while it moves."""
+        job = self.job
+        if job is not None and job.kind == TaskKind.HARVEST:
+            self.ahead.drop()
+            self._plan_next_harvest_ahead(job, q_start=Q_READY)
+
+    def _plan_next_harvest_ahead(self, job: Job, q_start: np.ndarray | None = None) -> None:
         """While this harvest runs: plan the next slot's harvest from where the look at
-        this one will leave the arm (its slot pose is the store's; the stems of every slot
-        still planted now, this one's too, are obstacles: at worst one too many)."""
+        this one will leave the arm, or from ``q_start`` (its slot pose is the store's;
+        the stems of every slot still planted now, this one's too, are obstacles: at
+        worst one too many)."""
         remaining = self._progress.remaining
         model = self.ahead.model
         if not remaining or model is None or job.cell_ahead is None:
@@ -176,7 +187,7 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
 
             return plan_with_demonstrations(demonstrations, T_next, plan_one)
 
-        self.ahead.submit_task(sid, T_next, plan)
+        self.ahead.submit_task(sid, T_next, plan, q_start)
 
     def run_job(self) -> None:
         m = self.machine
@@ -198,7 +209,9 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
                 self.slot = None
                 if not job_checked:
                     job_checked = True
-                    if self.job is not None and not JobStart(self.host, self.place_job_panel).run(self.job):
+                    if self.job is not None and not JobStart(
+                        self.host, self.place_job_panel, self._plan_first_harvest_ahead
+                    ).run(self.job):
                         continue
                 if self.abort_requested:
                     self.host.fire(m.abort)

@@ -35,10 +35,19 @@ WIDTH_TOLERANCE_M = 1e-4
 
 class JobStart:
     """The start of a job on ``host``; ``place_panel(job, spec)`` moves the job's panel
-    (its slots' priors and cell models) to where ``spec`` stands."""
+    (its slots' priors and cell models) to where ``spec`` stands; ``before_ready()`` runs
+    just before the arm sets out for the ready pose."""
 
-    def __init__(self, host: JobHost, place_panel: Callable[[Job, PanelSpec], None]):
+    def __init__(
+        self,
+        host: JobHost,
+        place_panel: Callable[[Job, PanelSpec], None],
+        before_ready: Callable[[], None] = lambda: None,
+    ):
         self.host = host
+        #: Called just before the arm sets out for the ready pose (the panel registered):
+        #: the first task may be planned from there meanwhile.
+        self.before_ready = before_ready
         self.settings = host.settings
         self._place_panel = place_panel
 
@@ -169,6 +178,7 @@ class JobStart:
 
     def start_from_ready(self) -> bool:
         """The job starts from the ready pose, as the demonstrations did."""
+        self.before_ready()
         try:
             self.host.to_ready()
         except RobotFault as e:

@@ -124,18 +124,22 @@ class PlanAhead:
             q_goal,
         )
 
-    def submit_task(self, slot_id, T_base_slot: pin.SE3, plan: Callable[[np.ndarray], tuple]) -> None:
+    def submit_task(
+        self, slot_id, T_base_slot: pin.SE3, plan: Callable[[np.ndarray], tuple], q_start: np.ndarray | None = None
+    ) -> None:
         """After the move of :meth:`submit`: plan the task on ``slot_id`` (at ``T_base_slot``)
-        from where that move ends, ``plan(q_start)`` returning ``(demonstration,
-        motion)`` (on :attr:`model`; it may raise: then nothing is planned ahead)."""
+        from where that move ends (or from joint angles ``q_start`` (7,) rad, where no
+        move comes first), ``plan(q_start)`` returning ``(demonstration, motion)`` (on
+        :attr:`model`; it may raise: then nothing is planned ahead)."""
         self._task = None
-        move = self._future
-        if self.model is None or move is None:
+        move = self._future if q_start is None else None
+        if self.model is None or (move is None and q_start is None):
             return
 
         def after_the_move() -> TaskAhead:
-            q_start = move.result().stream.q[-1]
-            demonstration, motion = plan(q_start)
+            start = move.result().stream.q[-1] if move is not None else q_start
+            assert start is not None, "a move or q_start, checked above"
+            demonstration, motion = plan(start)
             return TaskAhead(slot_id, T_base_slot, demonstration, motion)
 
         self._task = self._pool.submit(after_the_move)

@@ -105,6 +105,7 @@ def harvest():
 def test_a_harvest_after_the_look_below_joins_its_approach_and_is_shorter(harvest):
     plan, q_look, model, T_base_slot = harvest
     joined, demonstrated = plan(q_look, FAST), plan(q_look, OFF)
+    assert joined.joined_inside_roi and not demonstrated.joined_inside_roi
     assert "joining its first screw" in joined.steps[0].path.label
     assert "joining" not in demonstrated.steps[0].path.label
     assert joined.trajectory.duration < demonstrated.trajectory.duration - 0.15
@@ -146,3 +147,21 @@ def test_where_the_way_to_the_join_is_not_clear_the_demonstrations_entry_is_take
 def test_from_outside_the_roi_the_plan_is_the_demonstrations(harvest):
     plan, _, _, _ = harvest
     assert "joining" not in plan(Q_READY, FAST).steps[0].path.label
+
+
+def test_a_join_that_makes_the_task_slower_gives_way_to_the_demonstrations_entry(harvest, monkeypatch):
+    import types
+
+    plan, q_look, _, _ = harvest
+    slow = types.SimpleNamespace(duration=60.0)  # what the comparison reads of a trajectory
+    original = planner.plan_motion
+
+    def slower_when_joined(*args, **kw):
+        motion = original(*args, **kw)
+        return dataclasses.replace(motion, trajectory=slow) if motion.joined_inside_roi else motion
+
+    monkeypatch.setattr(planner, "plan_motion", slower_when_joined)
+    kept = plan(q_look, FAST)
+    assert not kept.joined_inside_roi and "joining" not in kept.steps[0].path.label
+    assert kept.trajectory.duration == pytest.approx(plan(q_look, OFF).trajectory.duration, abs=1e-6)
+    assert kept.trajectory.duration < slow.duration

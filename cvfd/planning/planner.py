@@ -68,6 +68,9 @@ class MotionPlan:
     turn_rad: float = 0.0
     #: The grasp's tilt about the hand's closing axis (rad; see :func:`plan_task`).
     tilt_rad: float = 0.0
+    #: A free-space move joined a phase's first screw inside its object's region of
+    #: interest (:func:`plan_motion`'s ``join_inside_roi``).
+    joined_inside_roi: bool = False
 
     @property
     def q_end(self) -> np.ndarray:
@@ -160,6 +163,7 @@ def plan_motion(
     q = np.asarray(q_start, dtype=float)
     T_from = model.fk(q)
     steps, carrying = [], []
+    joined_any = False
     checks = {"slot": (panel, "panel"), "pod": (tray, "sapling tray"), "tray": (collection, "collection tray")}
     for n, wp in enumerate(plan.waypoints):
         carrying.append(not hand_empty)  # during the motion that comes here
@@ -190,6 +194,7 @@ def plan_motion(
                 # as soon as it is planned: a refused pod's phase costs no slot phase.
                 if model_here is not None:
                     _check_at_object(paths, model_here.holding(held if carrying[-1] else None), what, target)
+                joined_any = joined_any or target is not wp
                 wp = target
                 break
             except PlanningError:
@@ -206,7 +211,7 @@ def plan_motion(
     planning_time = time.perf_counter() - t0
     report = check_trajectory(trajectory, model.limits, model if check_path_deviation else None)
     report.raise_if_violated()
-    return MotionPlan(tuple(steps), trajectory, report, planning_time)
+    return MotionPlan(tuple(steps), trajectory, report, planning_time, joined_inside_roi=joined_any)
 
 
 def _check_at_object(paths: Sequence[JointPath], model_here: CellModel, what: str, wp: PlanWaypoint) -> None:
@@ -411,7 +416,9 @@ def plan_task(
     pick (up to its first grasp; the turn does not change it, so only the first is
     tried) or its place (from ``q_start`` where the pick ends, the hand holding the pod):
     :mod:`cvfd.planning.task_parts` joins the two. ``join_inside_roi``: as
-    :func:`plan_motion`'s.
+    :func:`plan_motion`'s; where a candidate joins inside an ROI it is also planned as
+    demonstrated, and the faster of the two is kept (never slower than the
+    demonstration's own way in).
 
     Raises
     ------
@@ -436,21 +443,34 @@ def plan_task(
         turned = dict(objects)
         turned[turn_object] = objects[turn_object] * pin.SE3(pin.utils.rotate("z", turn), np.zeros(3))
         plan = transfer(tilted[tilt], TaskInstance(turned))
-        motion = plan_motion(
-            model,
-            q_start,
-            task_part(plan, part),
-            rmrc,
-            time_scaling,
-            cell=cell,
-            panel=panel,
-            tray=tray,
-            held=_held_pod(plan, objects, pod_size_m),
-            collection=collection,
-            ways_in=ways_in,
-            hand_empty=part is not TaskPart.PLACE,
-            join_inside_roi=join_inside_roi,
-        )
+
+        def planned(join: bool) -> MotionPlan:
+            return plan_motion(
+                model,
+                q_start,
+                task_part(plan, part),
+                rmrc,
+                time_scaling,
+                cell=cell,
+                panel=panel,
+                tray=tray,
+                held=_held_pod(plan, objects, pod_size_m),
+                collection=collection,
+                ways_in=ways_in,
+                hand_empty=part is not TaskPart.PLACE,
+                join_inside_roi=join,
+            )
+
+        motion = planned(join_inside_roi)
+        if motion.joined_inside_roi:
+            # Joined inside the ROI, the arm's configuration along the screws differs from the
+            # demonstration's way in: where that makes the task slower, the demonstration's.
+            try:
+                taught = planned(False)
+            except PlanningError:
+                taught = motion
+            if taught.trajectory.duration < motion.trajectory.duration:
+                motion = taught
         return replace(motion, turn_rad=turn, tilt_rad=tilt)
 
     for turn, tilt in candidates:

@@ -202,3 +202,26 @@ def test_blend_tolerances_are_checked():
         TimeScalingConfig(blend_tolerance_m=0.0)
     with pytest.raises(ValueError, match="blend_joins"):
         TimeScalingConfig(blend_joins="yes")
+
+
+def test_a_blended_trajectory_slower_than_stopping_at_every_join_gives_way_to_it(model, monkeypatch):
+    from cvfd.planning import planner
+
+    paths = _corner(np.radians(1.0))  # nearly straight on: the join is passed
+    ts = TimeScalingConfig(speed_factor=1.0)
+    _, blended = planner.blended_time_scale(model, paths, ts)
+    rest = planner.time_scale(paths, model.limits, ts)
+    assert blended.duration < rest.duration - 0.05  # passed at speed
+    real = planner.time_scale
+
+    def slower_when_passing(paths_, limits, config, passed=None):
+        trajectory = real(paths_, limits, config, passed)
+        if passed is not None and any(passed):
+            trajectory.duration += 1.0  # as if the passed group were a second slower
+        return trajectory
+
+    monkeypatch.setattr(planner, "time_scale", slower_when_passing)
+    _, kept = planner.blended_time_scale(model, paths, ts)
+    assert kept.duration == pytest.approx(rest.duration)  # not the passed one, a second slower now
+    _, dq, _ = kept.sample(kept.segments[0].end_time)
+    assert np.linalg.norm(dq) < 1e-9  # it stops at the join

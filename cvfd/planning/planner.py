@@ -240,7 +240,8 @@ def blended_time_scale(
     (``time_scaling.blend_joins``): ``may_pass`` (P - 1,), the joins the caller allows
     (default all), ``on_axis`` (P - 1,), those between two demonstrated screws (default
     none). Returns the paths as time-scaled (waypoints added near each join passed) and
-    the trajectory."""
+    the trajectory; where stopping at every join would be faster, ``paths`` as given and
+    that trajectory."""
     n = len(paths) - 1
     may_pass = [True] * n if may_pass is None else list(may_pass)
     on_axis = [False] * n if on_axis is None else list(on_axis)
@@ -257,6 +258,12 @@ def blended_time_scale(
         if not stopped:
             break
         may_pass = [ok and j not in stopped for j, ok in enumerate(may_pass)]
+    if any(passed):
+        # Never slower than a stop at every join: the waypoints added near the joins passed
+        # bend the segments next to them, and the 1 kHz check may slow a group it tightens.
+        rest_to_rest = time_scale(paths, model.limits, time_scaling)
+        if rest_to_rest.duration < trajectory.duration:
+            return list(paths), rest_to_rest
     return blended, trajectory
 
 

@@ -260,21 +260,30 @@ def test_the_simulated_hand_opens_in_the_time_of_the_arms_stream():
         s.gripper.open_while_moving(0.01)
 
 
-def test_a_release_lets_go_at_rest_and_opens_the_rest_while_the_arm_moves_on(parts):
+def _from_ready(motion, settings, hand=None):
+    """``motion`` executed from the ready pose on a fresh simulated cell with these
+    gripper settings (``hand``: a wrapper of the simulated hand); (report, robot's time
+    it took (s), the simulated hand)."""
     from cvfd.planning.execute import execute_motion
 
+    s = SimSession.build(seed=0)
+    move_to_ready(s.robot, s.model, FAST.time_scaling)
+    t0 = s.robot.clock.now_s
+    report = execute_motion(motion, s.robot, hand(s.gripper) if hand else s.gripper, settings)
+    return report, s.robot.clock.now_s - t0, s.gripper
+
+
+def test_a_release_lets_go_at_rest_and_opens_the_rest_while_the_arm_moves_on(parts):
     whole, _, _ = parts
     at_rest = dataclasses.replace(CFG.gripper, let_go_m=0.0)
     times, reports = [], []
     for settings in (at_rest, CFG.gripper):
-        s = SimSession.build(seed=0)
-        move_to_ready(s.robot, s.model, FAST.time_scaling)
-        t0 = s.robot.clock.now_s
-        reports.append(execute_motion(whole, s.robot, s.gripper, settings))
-        times.append(s.robot.clock.now_s - t0)
-        held = reports[-1].grasps[0].width_m
-        assert reports[-1].completed
-        assert s.gripper.width() == pytest.approx(held + CFG.gripper.release_clearance_m)  # open as before at the end
+        report, seconds, gripper = _from_ready(whole, settings)
+        reports.append(report)
+        times.append(seconds)
+        held = report.grasps[0].width_m
+        assert report.completed
+        assert gripper.width() == pytest.approx(held + CFG.gripper.release_clearance_m)  # open as before at the end
     (release,) = reports[1].releases
     held = reports[1].grasps[0].width_m
     assert release.target_m == pytest.approx(held + CFG.gripper.let_go_m)  # at rest, only enough to let go
@@ -318,20 +327,23 @@ class _Recording:
 
 
 def test_a_grasp_closes_ahead_as_the_arm_arrives_and_holds_the_same(parts):
-    from cvfd.planning.execute import command_stream, execute_motion
+    from cvfd.planning.execute import command_stream
 
     whole, _, _ = parts
     at_rest = dataclasses.replace(CFG.gripper, close_ahead_m=0.0)
-    times, reports = [], []
+    times, reports, hands = [], [], []
+
+    def recording(gripper):
+        hands.append(_Recording(gripper))
+        return hands[-1]
+
     for settings in (at_rest, CFG.gripper):
-        s = SimSession.build(seed=0)
-        move_to_ready(s.robot, s.model, FAST.time_scaling)
-        hand = _Recording(s.gripper)
-        t0 = s.robot.clock.now_s
-        reports.append(execute_motion(whole, s.robot, hand, settings))
-        times.append(s.robot.clock.now_s - t0)
-        assert reports[-1].completed and [g.held for g in reports[-1].grasps] == [True]
-    assert len(hand.closing) == 1  # the one grasp
+        report, seconds, _ = _from_ready(whole, settings, recording)
+        reports.append(report)
+        times.append(seconds)
+        assert report.completed and [g.held for g in report.grasps] == [True]
+    assert hands[0].closing == [] and len(hands[1].closing) == 1  # the one grasp, only with close_ahead_m
+    hand = hands[1]
     (width, speed, after), grasp = hand.closing[0], reports[1].grasps[0]
     k = next(i for i, st in enumerate(whole.steps) if st.action is GripperAction.GRASP)
     assert width == pytest.approx(whole.steps[k].gripper_width_m + CFG.gripper.close_ahead_m)

@@ -335,7 +335,8 @@ def execute_pick_then_place(
     (the pick's steps first; it may block until it is planned) or raises CvfdError.
     Called with the arm at the grasp pose, before the fingers close: where it raises,
     the arm goes back along the pick to where it started, the hand opening again to
-    where it was before it closed ahead of the grasp (``report.completed`` False, ``place_error`` set; plan the task afresh from there).
+    where it was before it closed ahead of the grasp (``report.completed`` False,
+    ``place_error`` set; plan the task afresh from there).
     Otherwise the grasp and the rest of the task run as :func:`execute_motion` would
     (``leave_opening`` as there)."""
     actions = [k for k, st in enumerate(pick.steps) if st.action is not None]

@@ -25,12 +25,10 @@ from cvfd.errors import CvfdError, GripperError, PlanningError, RobotFault
 from cvfd.cell.panel import PanelSpec
 from cvfd.perception.look import look_at_panel
 from cvfd.perception.panel_registration import PanelRegistration, PanelRegistrationError
+from cvfd.planning.execute import WIDTH_TOLERANCE_M
 
 if TYPE_CHECKING:
     from cvfd.daemon.slot_work import Job
-
-#: A hand within this of a width is at it (m).
-WIDTH_TOLERANCE_M = 1e-4
 
 
 class JobStart:

@@ -138,16 +138,15 @@ class PlaceDuringPick:
         own estimate during the pick)."""
         remaining, model, cell_ahead = self._progress.remaining, self.ahead.model, job.cell_ahead
         left = self.host.tray.cells_left()
-        if not (self.settings.daemon.place_during_pick and remaining and model and cell_ahead and left):
-            return
-        if work.capture is None:
+        capture = work.capture
+        if not (self.settings.daemon.place_during_pick and remaining and model and cell_ahead and left and capture):
             return
         sid = parse_slot_key(remaining[0])
         prior = slot_prior(job.spec, sid)
         taught = by_fit(job.demonstrations, prior.T_base_slot)[0]
         key = (sid[0], taught.demonstration_id)
         panel = self._panel_model(job.spec, sid, prior.T_base_slot, TaskKind.TRANSPLANT, model)
-        settings, collar, q_from = self.settings, job.spec.tube_of(sid).collar_length_m, work.capture.q
+        settings, collar, q_from = self.settings, job.spec.tube_of(sid).collar_length_m, capture.q
         view = view_candidates(ViewConfig(distance_m=settings.perception.view_distance_m))[0]
         T_hand_cam, first = self.devices.camera.T_hand_cam, job.grasp_by_tube.get(key)
 
@@ -162,8 +161,8 @@ class PlaceDuringPick:
                 model, move.stream.q[-1], taught.skill, settings, prior.T_base_slot, cell_ahead, panel,
                 left[0], left, first=first, collar_length_m=collar,
             )  # fmt: skip
-            job.grasp_by_tube.setdefault(key, (whole.turn_rad, whole.tilt_rad))
             grasp = (whole.turn_rad, whole.tilt_rad)
+            job.grasp_by_tube.setdefault(key, grasp)
             return NextTransplant(sid, left[0], taught.demonstration_id, grasp, pick_of(model, whole))
 
         self.ahead.submit_next(sid, view_move, from_prior)

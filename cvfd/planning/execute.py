@@ -25,6 +25,8 @@ from cvfd.skill.gripper_events import GripperAction
 #: The Franka Hand's fastest finger speed (m/s, change of width) and largest grasp force (N).
 MAX_FINGER_SPEED_M_S = 0.1
 MAX_GRASP_FORCE_N = 70.0
+#: A hand within this of a width is at it (m).
+WIDTH_TOLERANCE_M = 1e-4
 
 
 @dataclass(frozen=True)
@@ -198,7 +200,10 @@ class _Run:
     def approach_width(self, motion: MotionPlan) -> None:
         """A hand open wider than ``approach_width_m`` narrowed to it when ``motion`` grasps first."""
         first_action = next((st.action for st in motion.steps if st.action is not None), None)
-        if first_action is GripperAction.GRASP and self.gripper.width() > self.settings.approach_width_m + 1e-4:
+        if (
+            first_action is GripperAction.GRASP
+            and self.gripper.width() > self.settings.approach_width_m + WIDTH_TOLERANCE_M
+        ):
             self.gripper.move(self.settings.approach_width_m, self.settings.open_speed_m_s)
 
     def stream(self, motion: MotionPlan, first: int, last: int, commands: JointTrajectory | None = None):

@@ -126,6 +126,7 @@ def test_view_move_takes_the_clear_joint_line_or_refuses_before_moving():
     n0 = len(s.robot.executions)
     cap = capture_view(s.robot, s.camera, s.model, prior, ViewConfig(), cell=clear, require_clear=True)
     assert cap.frame.depth_m.shape == (480, 640) and len(s.robot.executions) == n0 + 1
+    assert 0.0 < cap.frame_wait_s < 5.0, "the wall time the camera took to deliver the frame"
     from cvfd.bench.upper_bound import go_ready
 
     go_ready(s, FAST)

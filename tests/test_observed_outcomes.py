@@ -60,6 +60,8 @@ def test_seated_pods_are_seen_seated_with_their_evidence_stored(make_cell, tmp_p
         task = c.ws.store.task(r["task_id"])
         assert task.observation["verdict"] == "seated" and task.observation["captures"] == obs["captures"]
         assert r["metrics"]["observe_motion_s"] > 0
+        # The look's frame is the camera's time, apart from this computer's.
+        assert r["metrics"]["observe_capture_s"] > 0 and r["metrics"]["capture_s"] > 0
     assert done["needs_attention"] == []
 
 

@@ -57,10 +57,11 @@ def test_the_cpu_wait_share_is_the_compute_phases_over_the_cycle():
     from cvfd.cli.sim import _cpu_waits
 
     metrics = [
-        {"planning_s": 0.1, "slot_fit_s": 0.05, "observe_s": 0.05, "cycle_s": 5.0},
-        {"planning_s": 0.3, "slot_fit_s": 0.0, "observe_s": 0.1, "cycle_s": 5.0},
+        {"planning_s": 0.1, "slot_fit_s": 0.05, "observe_s": 0.05, "capture_s": 0.07, "cycle_s": 5.0},
+        {"planning_s": 0.3, "view_planning_s": 0.1, "observe_s": 0.1, "observe_capture_s": 0.06, "cycle_s": 5.0},
     ]
     waits = _cpu_waits(metrics)
-    assert waits["share_of_cycle"] == pytest.approx(0.6 / 10.0)
+    assert waits["share_of_cycle"] == pytest.approx(0.7 / 10.0)
+    assert waits["frame_share_of_cycle"] == pytest.approx(0.13 / 10.0), "the camera's frames apart"
     assert waits["planning_p50_s"] == pytest.approx(0.2) and waits["planning_p95_s"] == pytest.approx(0.29)
     assert _cpu_waits([]) == {}

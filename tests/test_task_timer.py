@@ -45,3 +45,18 @@ def test_without_a_motion_counter_the_whole_block_counts():
     with timer.wall("planning"):
         time.sleep(0.02)
     assert timer.seconds["planning"] >= 0.015
+
+
+def test_a_measured_part_of_a_block_is_recharged_to_its_own_phase():
+    robot = _Robot()
+    timer = TaskTimer(robot)
+    with timer.wall("observe"):
+        time.sleep(0.03)
+    held = timer.seconds["observe"]
+    timer.recharge(0.01, "observe", "observe_capture")
+    assert timer.seconds["observe_capture"] == pytest.approx(0.01)
+    assert timer.seconds["observe"] == pytest.approx(held - 0.01)
+    cycle = timer.metrics()["cycle_s"]
+    timer.recharge(10.0, "observe", "observe_capture")  # never more than the block held
+    assert timer.seconds["observe"] == 0.0 and timer.seconds["observe_capture"] == pytest.approx(held)
+    assert timer.metrics()["cycle_s"] == pytest.approx(cycle, abs=1e-5), "both phases count in the cycle"

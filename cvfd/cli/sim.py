@@ -319,7 +319,8 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path, sa
             summary["jobs"].setdefault(kind, {})["cpu_waits"] = waits
             say(
                 f"    planning p50 {waits['planning_p50_s'] * 1e3:.0f} ms, p95 {waits['planning_p95_s'] * 1e3:.0f} ms; "
-                f"the arm waits for the CPU {waits['share_of_cycle']:.1%} of the cycle (slot fit, planning, looking)"
+                f"the arm waits for the CPU {waits['share_of_cycle']:.1%} of the cycle (slot fit, planning, looking), "
+                f"for camera frames {waits['frame_share_of_cycle']:.1%}"
             )
         summary["jobs"].setdefault(kind, {})["tasks"] = [
             {
@@ -347,6 +348,7 @@ def _report(judge, summary: dict, wall_s: float, sim_s: float, out_dir: Path, sa
 def _phases(metrics: list[dict]) -> dict[str, float]:
     keys = (
         "view_motion_s",
+        "view_planning_s",
         "capture_s",
         "slot_fit_s",
         "planning_s",
@@ -355,24 +357,34 @@ def _phases(metrics: list[dict]) -> dict[str, float]:
         "gripper_s",
         "observe_motion_s",
         "observe_s",
+        "observe_capture_s",
     )
     return {k.removesuffix("_s"): float(np.mean([m.get(k, 0.0) for m in metrics])) for k in keys} if metrics else {}
 
 
 #: Phases in which the arm stands still while this computer works (wall clock).
-CPU_PHASES = ("slot_fit_s", "planning_s", "observe_s")
+CPU_PHASES = ("view_planning_s", "slot_fit_s", "planning_s", "observe_s")
+#: Phases in which the arm stands still for a camera frame (wall clock; in the
+#: simulator the frame is rendered on this computer, on a cell the D415 delivers it).
+FRAME_PHASES = ("capture_s", "observe_capture_s")
 
 
 def _cpu_waits(metrics: list[dict]) -> dict[str, float]:
-    """Planning time per task (p50, p95, s) and the share of the cycle the arm stands
-    still for the CPU (:data:`CPU_PHASES` over ``cycle_s``, summed over the tasks)."""
+    """Planning time per task (p50, p95, s), the share of the cycle the arm stands still
+    for the CPU (:data:`CPU_PHASES` over ``cycle_s``, summed over the tasks) and for the
+    camera's frames (:data:`FRAME_PHASES`)."""
     if not metrics:
         return {}
     planning = [m.get("planning_s", 0.0) for m in metrics]
     cycle = sum(m.get("cycle_s", 0.0) for m in metrics)
-    waiting = sum(m.get(k, 0.0) for m in metrics for k in CPU_PHASES)
+
+    def share(phases: tuple[str, ...]) -> float:
+        waiting = sum(m.get(k, 0.0) for m in metrics for k in phases)
+        return waiting / cycle if cycle > 0 else 0.0
+
     return {
         "planning_p50_s": float(np.percentile(planning, 50)),
         "planning_p95_s": float(np.percentile(planning, 95)),
-        "share_of_cycle": waiting / cycle if cycle > 0 else 0.0,
+        "share_of_cycle": share(CPU_PHASES),
+        "frame_share_of_cycle": share(FRAME_PHASES),
     }

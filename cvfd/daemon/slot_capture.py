@@ -76,8 +76,9 @@ class CaptureSteps:
         view = views[min(self._progress.view, len(views) - 1)]
         prior = slot_prior(job.spec, work.slot_id)
         try:
-            with work.timer.robot("view_motion"), work.timer.wall("capture"):
+            with work.timer.robot("view_motion"), work.timer.wall("view_planning"):
                 work.capture = self._move_and_capture(prior, view, first_view=self._progress.view == 0)
+            work.timer.recharge(work.capture.frame_wait_s, "view_planning", "capture")
         except CameraError as e:
             self.camera_timeouts += 1
             if self.camera_timeouts >= self.settings.daemon.camera_timeouts_to_fault:

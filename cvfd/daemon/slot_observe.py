@@ -204,6 +204,7 @@ class ObserveSteps:
             return None, f"robot fault on the way to the view ({e})"
         finally:
             opening()
+        work.timer.recharge(capture.frame_wait_s, "observe", "observe_capture")
         work.look_planned_ahead = work.look_planned_ahead or capture.planned_ahead
         if self.settings.daemon.save_captures:
             folder = self.data_dir / "captures" / work.panel_id

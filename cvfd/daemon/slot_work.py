@@ -27,8 +27,12 @@ from cvfd.planning.cell_model import CellModel
 from cvfd.skill.skill import Skill
 from cvfd.daemon.task_planning import TaughtSkill
 
-#: Phases a task's time is charged to (wall clock unless marked robot).
-WALL_PHASES = ("capture", "slot_fit", "planning", "observe")
+#: Phases a task's time is charged to (wall clock unless marked robot). ``capture`` and
+#: ``observe_capture`` are the camera's frames (the sensor's time); ``view_planning`` and
+#: ``observe`` the rest of the view's and of the look's standstill (planning the move where
+#: it was not planned ahead, reading the image): this computer's, as are ``slot_fit`` and
+#: ``planning``.
+WALL_PHASES = ("capture", "view_planning", "slot_fit", "planning", "observe", "observe_capture")
 ROBOT_PHASES = ("view_motion", "ready_motion", "motion", "gripper", "observe_motion")
 
 
@@ -86,6 +90,13 @@ class TaskTimer:
 
     def add(self, phase: str, seconds: float) -> None:
         self.seconds[phase] += float(seconds)
+
+    def recharge(self, seconds: float, from_phase: str, to_phase: str) -> None:
+        """Move ``seconds`` (at most what ``from_phase`` holds) to ``to_phase``: a
+        block timed as one phase of which a measured part belongs to another."""
+        moved = min(max(float(seconds), 0.0), self.seconds[from_phase])
+        self.seconds[from_phase] -= moved
+        self.seconds[to_phase] += moved
 
     def metrics(self) -> dict[str, float]:
         """Every phase (s), plus ``wall_s`` and ``robot_s`` since the timer started and

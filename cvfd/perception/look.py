@@ -9,6 +9,7 @@ the joint state (forward kinematics) and the hand-eye calibration.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,6 +75,9 @@ class Capture:
     #: Joint angles (7,) rad at the capture (None: not known): a later look from the
     #: same view may go straight back to them.
     q: np.ndarray | None = None
+    #: Wall time (s) from asking the camera for the frame to having it: the sensor's
+    #: share of the capture, not this computer's (a D415 delivers at 30 Hz).
+    frame_wait_s: float = 0.0
 
 
 def view_label(view: ViewConfig) -> str:
@@ -289,9 +293,12 @@ def capture_view(
         if result.fault is not None:
             raise result.fault
         raise PlanningError(f"the move to {view_label(view)} was stopped before it ended")
+    t_ask = time.perf_counter()
     frame = camera.capture()
+    frame_wait_s = time.perf_counter() - t_ask
     q = robot.state().q
-    return Capture(frame, model.fk_frame(q, HAND_FRAME) * camera.T_hand_cam, view, planned_ahead=reused, q=q.copy())
+    T_base_cam = model.fk_frame(q, HAND_FRAME) * camera.T_hand_cam
+    return Capture(frame, T_base_cam, view, planned_ahead=reused, q=q.copy(), frame_wait_s=frame_wait_s)
 
 
 def look_at_slot(

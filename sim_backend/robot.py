@@ -20,6 +20,7 @@ import math
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -54,6 +55,9 @@ from sim_backend.robot_reflexes import (
 )
 from sim_backend.robot_stream import FollowOutcome, StreamFollower
 from sim_backend.world import World
+
+if TYPE_CHECKING:
+    from sim_backend.robot_live import LiveStream
 
 #: Franka Hand: largest opening (m), i.e. 4 cm per finger.
 MAX_FINGER_WIDTH_M = 0.08
@@ -220,7 +224,7 @@ class SimRobot:
                 f"{trajectory.period_s * 1e3:g} ms. Resample it with JointTrajectory.from_trajectory()."
             )
         t0 = self.clock.now_s
-        refusal = self._refusal(trajectory)
+        refusal = self._refusal(trajectory.q[0])
         if refusal is not None:
             return self._finish("execute", t0, self._q[None].copy(), FollowOutcome(0, [], False, []), False, refusal)
 
@@ -269,6 +273,17 @@ class SimRobot:
         for listener in self.execution_listeners:
             listener(self.executions[-1], (K - 1) * CONTROL_PERIOD_S)
         return result
+
+    def live_stream(self) -> LiveStream:
+        """A joint stream fed one command at a time from the arm's position
+        (:class:`~sim_backend.robot_live.LiveStream`: the emulated controller's); raises
+        the fault of a robot that would not start one (not idle, user stop, offline)."""
+        from sim_backend.robot_live import LiveStream
+
+        refusal = self._refusal(self._q)
+        if refusal is not None:
+            raise refusal
+        return LiveStream(self)
 
     def stop(self) -> None:
         """Stop the motion within one control cycle (callable from any thread; the arm
@@ -518,10 +533,12 @@ class SimRobot:
         outcome: FollowOutcome,
         completed: bool,
         fault: RobotFault | None,
+        clock_advanced: bool = False,
     ) -> ExecutionResult:
-        """Advance the clock over what was executed, log it, and report."""
+        """Advance the clock over what was executed (unless ``clock_advanced``: a live
+        stream's steps did), log it, and report."""
         executed_s = outcome.at * CONTROL_PERIOD_S
-        if kind == "execute":
+        if kind == "execute" and not clock_advanced:
             self.clock.advance(executed_s)
         # (guide_along's clock advance happens in _record.)
         self.executions.append(
@@ -555,15 +572,16 @@ class SimRobot:
             self._recording[1].append(np.full(len(q_passed), self._finger_width_m))
         self.clock.advance(len(q_passed) * CONTROL_PERIOD_S)
 
-    def _refusal(self, trajectory: JointTrajectory) -> RobotFault | None:
-        """Why the robot would not start this stream at all, or None."""
+    def _refusal(self, q_first: np.ndarray) -> RobotFault | None:
+        """Why the robot would not start a stream whose first command is ``q_first``
+        (7,) rad at all, or None."""
         if self._mode is RobotMode.USER_STOP or self._user_stop_engaged:
             return user_stop_refusal()
         if self._mode is RobotMode.OFFLINE:
             return offline_refusal()
         if self._mode is not RobotMode.IDLE:
             return not_ready(self._mode, "execute a trajectory")
-        return start_mismatch(trajectory.q[0], self._q, self.config.start_tolerance_rad)
+        return start_mismatch(q_first, self._q, self.config.start_tolerance_rad)
 
     def _interrupted_fault(self) -> RobotFault | None:
         """The fault of a stream stopped by stop() (None) or by the user stop."""

@@ -24,7 +24,13 @@ import numpy as np
 
 from cvfd.errors import CommunicationError, ConfigError, DataError, GripperError, ReflexError, RobotFault, UserStopError
 from cvfd.hal.franka_config import FrankaConfig
-from cvfd.hal.franka_errors import active_errors, fault_from_exception, is_preemption, mode_from_libfranka
+from cvfd.hal.franka_errors import (
+    Disconnected,
+    active_errors,
+    fault_from_exception,
+    is_preemption,
+    mode_from_libfranka,
+)
 from cvfd.hal.franka_gripper import FrankaGripper
 from cvfd.hal.franka_motion import StreamPlayer, check_trajectory, command_stream, driver_commands
 from cvfd.hal.franka_teaching import WidthSampler, recording_from_log
@@ -150,6 +156,17 @@ class FrankaRobot:
         except RuntimeError as e:
             raise fault_from_exception(e, "while setting the collision thresholds, impedance and load") from e
         self._configured = True
+
+    def close(self) -> None:
+        """Disconnect from the arm (and its hand): libfranka closes its connection when the driver objects go.
+        Later calls fail as on a lost connection (:class:`~cvfd.errors.CommunicationError`)."""
+        if self._player is not None:
+            raise ReflexError("cannot close while a trajectory runs: stop() it first.", kind=FaultKind.NOT_READY.value)
+        if self._guiding:
+            self.stop_guiding()
+        self._panda = self._robot = Disconnected("the Panda")
+        if self._gripper is not None:
+            self._gripper.close()
 
     # ------------------------------------------------------------------ state
 

@@ -223,3 +223,18 @@ def is_preemption(exc: BaseException) -> bool:
     (``... command preempted!``, or a plain ``... command aborted!`` without a reason)."""
     lower = str(exc).lower().strip()
     return "preempted" in lower or lower.endswith("command aborted!")
+
+
+class Disconnected:
+    """Stands in for a driver object (panda-python's ``Panda``, libfranka's ``Robot`` or ``Gripper``) after the
+    backend's ``close()``: every call raises the ``RuntimeError`` a lost connection raises, so the backend's own
+    mapping reports it. Dropping the last reference to the driver object is what makes libfranka disconnect."""
+
+    def __init__(self, what: str):
+        self._what = what
+
+    def __getattr__(self, name: str):
+        def closed(*args, **kwargs):
+            raise RuntimeError(f"libfranka: {self._what}: connection closed by close(); connect again")
+
+        return closed

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 
 from cvfd.errors import GripperError
+from cvfd.hal.franka_errors import Disconnected
 from cvfd.hal.types import GraspResult
 
 #: Franka Hand: largest opening (m), speed (m/s) and grasp force (N: 70 continuous, 140 peak).
@@ -36,6 +37,11 @@ class FrankaGripper:
     def __init__(self, hand):
         self._hand = hand
         self._max_width_m = self._read_max_width()
+
+    def close(self) -> None:
+        """Disconnect from the hand (libfranka lets go of its connection with the last reference); later
+        calls raise :class:`~cvfd.errors.GripperError`."""
+        self._hand = Disconnected("the Franka Hand")
 
     def _state(self):
         try:

@@ -1,0 +1,161 @@
+"""The Franka Hand's service as libfranka 0.9.2's ``Gripper`` sees it, served from a :class:`~sim_backend.gripper.SimGripper`.
+
+TCP commands on ``(host, gripper_port)``: Connect (protocol version 3), Homing, Move, Grasp, Stop; each answered
+when its action is done (the simulated hand's actions take simulated time, not wall time, so at once). The hand's
+state (width, the widest opening, ``is_grasped``) goes over UDP to the port named in Connect at
+``EmulatorConfig.gripper_state_rate_hz``. A grasp is answered ``kSuccess`` when the fingers stop within the
+epsilons of the width asked for (libfranka returns True), ``kUnsuccessful`` otherwise (False); a command the
+simulated hand refuses (a width out of range, a move closing onto an object) is ``kFail``, which libfranka raises
+as "Command failed!".
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+
+import numpy as np
+
+from cvfd.errors import GripperError
+from sim_backend.franka_emulator import wire
+from sim_backend.franka_emulator.robot_service import EmulatorConfig
+from sim_backend.gripper import SimGripper
+
+_log = logging.getLogger(__name__)
+
+
+class GripperService:
+    """The emulated hand (module doc); ``lock`` serialises it with the robot service (they share a world)."""
+
+    def __init__(self, gripper: SimGripper, config: EmulatorConfig = EmulatorConfig(), lock=None):
+        self.gripper = gripper
+        self.config = config
+        self._lock = lock if lock is not None else threading.RLock()
+        self._closed = threading.Event()
+        self._tcp: socket.socket | None = None
+        self._udp: socket.socket | None = None
+        self._udp_target: tuple[str, int] | None = None
+        self._grasped = False
+        self._threads: list[threading.Thread] = []
+
+    def start(self) -> GripperService:
+        tcp = socket.create_server((self.config.host, self.config.gripper_port))
+        tcp.settimeout(0.1)
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.bind((self.config.host, 0))
+        self._tcp, self._udp = tcp, udp
+        for target, name in ((self._serve_tcp, "franka-hand-tcp"), (self._stream_states, "franka-hand-udp")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    def close(self) -> None:
+        self._closed.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        for s in (self._tcp, self._udp):
+            if s is not None:
+                s.close()
+
+    def _serve_tcp(self) -> None:
+        assert self._tcp is not None
+        while not self._closed.is_set():
+            try:
+                client, _ = self._tcp.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            client.settimeout(0.1)
+            try:
+                self._serve_client(client)
+            finally:
+                self._udp_target = None
+                client.close()
+
+    def _serve_client(self, client: socket.socket) -> None:
+        buffer = b""
+        header_size = wire.GRIPPER_HEADER.itemsize
+        while not self._closed.is_set():
+            try:
+                chunk = client.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if not chunk:
+                return
+            buffer += chunk
+            while len(buffer) >= header_size:
+                header = np.frombuffer(buffer[:header_size], dtype=wire.GRIPPER_HEADER)[0]
+                size = int(header["size"])
+                if len(buffer) < size:
+                    break
+                request, buffer = buffer[:size], buffer[size:]
+                command, command_id = int(header["command"]), int(header["command_id"])
+                status, body = self._handle(client, command, request[header_size:])
+                client.sendall(wire.gripper_response(command, command_id, status, body))
+
+    def _handle(self, client: socket.socket, command: int, body: bytes) -> tuple[int, bytes]:
+        """The status (and body) answering one request."""
+        ok, fail = wire.GripperStatus.SUCCESS, wire.GripperStatus.FAIL
+        if command == wire.GripperCommand.CONNECT:
+            version = int(np.frombuffer(body, dtype=wire.CONNECT)[0]["version"])
+            answer = wire.GRIPPER_VERSION.to_bytes(2, "little")
+            if version != wire.GRIPPER_VERSION:
+                return 1, answer
+            self._udp_target = (client.getpeername()[0], int(np.frombuffer(body, dtype=wire.CONNECT)[0]["udp_port"]))
+            return ok, answer
+        try:
+            with self._lock:
+                if command == wire.GripperCommand.HOMING:
+                    self.gripper.homing()
+                    self._grasped = False
+                elif command == wire.GripperCommand.MOVE:
+                    move = np.frombuffer(body, dtype=wire.GRIPPER_MOVE)[0]
+                    self._grasped = False
+                    self.gripper.move(float(move["width"]), float(move["speed"]))
+                elif command == wire.GripperCommand.GRASP:
+                    g = np.frombuffer(body, dtype=wire.GRIPPER_GRASP)[0]
+                    result = self.gripper.grasp(
+                        float(g["width"]),
+                        float(g["speed"]),
+                        float(g["force"]),
+                        float(g["epsilon_inner"]),
+                        float(g["epsilon_outer"]),
+                    )
+                    self._grasped = result.held
+                    return (ok if result.held else wire.GripperStatus.UNSUCCESSFUL), b""
+                elif command == wire.GripperCommand.STOP:
+                    pass  # the simulated hand's actions are over by the time a stop can come
+                else:
+                    _log.warning("franka emulator: unknown hand command %d", command)
+                    return fail, b""
+        except GripperError as e:
+            _log.info("franka emulator: the hand refused a command: %s", e)
+            return fail, b""
+        return ok, b""
+
+    def _stream_states(self) -> None:
+        assert self._udp is not None
+        period = 1.0 / self.config.gripper_state_rate_hz
+        message_id = 0
+        while not self._closed.is_set():
+            target = self._udp_target
+            if target is not None:
+                message_id += 1
+                s = np.zeros((), dtype=wire.GRIPPER_STATE)
+                with self._lock:
+                    s["width"] = self.gripper.width()
+                    s["max_width"] = self.gripper.max_width_m
+                    s["is_grasped"] = self._grasped and self.gripper.held_object() is not None
+                s["message_id"] = message_id
+                s["temperature"] = 30
+                try:
+                    self._udp.sendto(s.tobytes(), target)
+                except OSError:
+                    pass
+            time.sleep(period)

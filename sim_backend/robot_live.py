@@ -84,17 +84,19 @@ class LiveStream:
     def n_commands(self) -> int:
         return len(self._passed) - 1
 
-    def step(self, q_command: np.ndarray) -> RobotFault | None:
+    def step(self, q_command: np.ndarray, guided: bool = False) -> RobotFault | None:
         """Pass one command (7,) rad: the arm goes there and the clock advances 1 ms, unless the command breaks
         a limit, the way there touches something, an injected fault comes due, or stop() / the user stop
-        came; then the arm stays where it was and the fault (None for a stop) ends the stream. Returns the
-        fault that ended the stream, or None (also once ended: further commands are ignored)."""
+        came; then the arm stays where it was and the fault (None for a stop) ends the stream. ``guided``: a
+        person pushes the arm there (torque control): no motion generator, so neither its start nor its
+        limits are checked, only collisions, as :meth:`SimRobot.guide_along`. Returns the fault that ended
+        the stream, or None (also once ended: further commands are ignored)."""
         robot = self._robot
         if self.fault is not None or self._interrupted:
             return self.fault
         q = np.asarray(q_command, dtype=float).reshape(-1)
         k = self.n_commands + 1
-        if k == 1:
+        if k == 1 and not guided:
             mismatch = start_mismatch(q, self._passed[0], robot.config.start_tolerance_rad)
             if mismatch is not None:
                 return self._stop(mismatch, RobotMode.REFLEX)
@@ -111,7 +113,7 @@ class LiveStream:
             fault = injected_fault(injected, self.t0_s, k - 1)
             return self._stop(fault, RobotMode.OFFLINE if offline else RobotMode.REFLEX)
         history = np.vstack([self._history[1:], q[None]])
-        violation = newest_violation(history, robot.config.limits, 1.0 / CONTROL_PERIOD_S, k)
+        violation = None if guided else newest_violation(history, robot.config.limits, 1.0 / CONTROL_PERIOD_S, k)
         if violation is not None:
             return self._stop(limit_fault(violation, k + 1, 1.0 / CONTROL_PERIOD_S), RobotMode.REFLEX)
         contacts = self._check_on_the_way(q, robot.clock.now_s + CONTROL_PERIOD_S)

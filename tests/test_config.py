@@ -133,6 +133,12 @@ def test_hal_section_builds_simulated_devices(tmp_path):
         ("[hal]\nfranka = 3\n", r"\[hal\]\.franka: expected a table"),
         ("[hal.franka]\nrobot_adress = '172.16.0.2'\n", "unknown option.*robot_adress"),
         ("[hal.realsense]\nfps = 60\n", "fps"),
+        ("[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'sim-link'\n", "robot_ip"),
+        (
+            "[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'sim-link'\nsim_link_address = '127.0.0.1'\n"
+            "[hal.franka]\nrobot_ip = '127.0.0.1'\n",
+            "host:port",
+        ),
         (
             "[hal]\nrobot = 'franka'\ngripper = 'franka'\ncamera = 'realsense'\n[hal.franka]\nrobot_ip = '172.16.0.2'\n"
             "max_speed_factor = 0.3\n[hal.realsense]\nserial = '012345678901'\n[time_scaling]\nspeed_factor = 0.5\n",

@@ -192,6 +192,38 @@ def test_the_hand_homes_moves_and_grasps_and_a_grasp_on_nothing_fails(emulator, 
     assert not missed.held and missed.width_m < 0.03 - 0.005
 
 
+_TWO_READERS = """
+import sys, threading, time
+from cvfd.hal.franka import connect_franka
+from cvfd.hal.franka_config import FrankaConfig
+robot, _ = connect_franka(FrankaConfig(robot_ip=sys.argv[1]))
+reads = [0, 0]
+def read(i):
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        robot.state()
+        reads[i] += 1
+threads = [threading.Thread(target=read, args=(i,)) for i in range(2)]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join()
+print(min(reads))
+robot.close()
+"""
+
+
+def test_two_threads_read_the_state_at_once(emulator):
+    """The daemon's watchdog and its worker both read the state; panda-python's reader never returned when two
+    threads called it at once, holding the GIL (FrankaRobot serialises them). In a process of its own, so that
+    a hang fails the test instead of the suite."""
+    done = subprocess.run(
+        [sys.executable, "-c", _TWO_READERS, emulator.host], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert int(done.stdout.split()[-1]) > 50, "each thread read many states"
+
+
 def test_a_closed_backend_reports_a_lost_connection(emulator, panda):
     robot, hand = panda
     robot.close()

@@ -251,10 +251,12 @@ def cmd_sim(args) -> int:
     if args.workstations < 1:
         raise ConfigError(f"--workstations: expected 1 or more, got {args.workstations}")
     if args.workstations > 1:
+        if args.franka:
+            raise ConfigError("--franka rehearses one workstation: leave --workstations out")
         from cvfd.cli.sim_fleet import run_fleet
 
         return run_fleet(workstations=args.workstations, **common)
-    return run_sim(**common)
+    return run_sim(**common, franka_host=args.franka)
 
 
 def cmd_perceive(args) -> int:
@@ -390,6 +392,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="PORT",
         help="also serve the dashboard (read-only) on 127.0.0.1:PORT while the run lasts (0: any free port)",
+    )
+    s.add_argument(
+        "--franka",
+        nargs="?",
+        const="127.0.0.1",
+        default=None,
+        metavar="HOST",
+        help="the rehearsal before a real cell (docs/real-cell.md): the daemon in a process of its own drives "
+        "the arm and the hand through panda-python and libfranka against the emulated Franka controller on "
+        "loopback HOST (default 127.0.0.1; ports 1337-1339)",
     )
     s.set_defaults(func=cmd_sim)
 

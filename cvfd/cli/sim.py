@@ -118,13 +118,17 @@ def run_sim(
     router: str | None = None,
     web_port: int | None = None,
     say: Callable[..., None] | None = None,
+    franka_host: str | None = None,
 ) -> int:
     """``panel``: a panel spec file for the world and the daemon (None: the config's
     ``hal.sim_panel_spec``, else the default panel). ``prefix``: the workstation's keys;
     ``router``: the endpoint of a Zenoh router the daemon and the conveyor are clients of
     (None: the daemon listens on a free loopback port); ``web_port``: also serve the
     dashboard (``cvfd web``) there while the run lasts (0: any free port); ``say``: where
-    the run's lines go (``print``'s signature; default: stdout, flushed)."""
+    the run's lines go (``print``'s signature; default: stdout, flushed); ``franka_host``: the
+    rehearsal (:mod:`cvfd.wiring.rehearsal`): the emulated Franka controller on that loopback
+    address, the daemon in a process of its own driving it through libfranka (None: the daemon
+    in this process, on the simulated devices directly)."""
     say = _say if say is None else say
     from cvfd.bus.transport import BusConfig, free_loopback_port
     from cvfd.wiring.workstation import build_workstation
@@ -152,12 +156,28 @@ def run_sim(
         zenoh=bus,
     )
     t0 = time.perf_counter()
-    ws = build_workstation(config)
-    session = ws.devices.sim  # ground truth: the conveyor, the farmer and the judge only
-    judge = SimJudge(session)
-    ws.add_event_listener(judge)
+    emulator = None
+    if franka_host is None:
+        ws = build_workstation(config)
+        session = ws.devices.sim  # ground truth: the conveyor, the farmer and the judge only
+        judge = SimJudge(session)
+        ws.add_event_listener(judge)
+    else:
+        ws, session, emulator = _rehearsal(config, franka_host, seed)
+        judge = SimJudge(session, sim_time_of=emulator.robot.simulated_time_at)
+
+        def judged(event: dict) -> None:
+            with emulator.lock:  # the world as the task left it, not half a step of the next
+                judge(event)
+
+        ws.add_event_listener(judged)
     ws.add_event_listener(lambda e: _progress(e, judge, say))
-    ws.start()
+    try:
+        ws.start()
+    except BaseException:
+        if emulator is not None:
+            emulator.close()
+        raise
     conveyor = SimConveyor(session, config.zenoh, seed=seed)
     teach_slot = _teach_slot(session.workcell.spec)
     summary: dict = {"seed": seed, "panel": PANEL, "spec": spec_name, "jobs": {}, "prefix": prefix}
@@ -201,8 +221,22 @@ def run_sim(
             dashboard.stop()
         conveyor.close()
         ws.close()
+        if emulator is not None:
+            emulator.close()
     wall_s = time.perf_counter() - t0
     return _report(judge, summary, wall_s, session.clock.now_s, out_dir, say)
+
+
+def _rehearsal(config: CvfdConfig, host: str, seed: int):
+    """The simulated cell here behind the emulated Franka controller on ``host``, and the daemon of the
+    rehearsal's configuration in a child process (not started)."""
+    from cvfd.wiring.rehearsal import DaemonProcess, rehearsal_config
+    from cvfd.wiring.simulated import build_sim_devices
+    from sim_backend.franka_emulator import EmulatorConfig, FrankaEmulator
+
+    session = build_sim_devices(config.hal).sim
+    emulator = FrankaEmulator.of_session(session, EmulatorConfig(host=host), farmer_seed=seed).start()
+    return DaemonProcess(rehearsal_config(config, host, emulator.config.cell_port)), session, emulator
 
 
 def _dashboard(endpoint: str, prefix: str, port: int):

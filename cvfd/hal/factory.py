@@ -22,9 +22,14 @@ from cvfd.hal.sim_conditions import SimConditions
 from cvfd.screw.se3 import pose_from_xyz_quat
 
 #: The backends of each role.
-BACKENDS = {"robot": ("sim", "franka"), "gripper": ("sim", "franka"), "camera": ("sim", "realsense")}
-#: The two cells a configuration may name (robot, gripper, camera).
-CELLS = {"sim": ("sim", "sim", "sim"), "real": ("franka", "franka", "realsense")}
+BACKENDS = {"robot": ("sim", "franka"), "gripper": ("sim", "franka"), "camera": ("sim", "realsense", "sim-link")}
+#: The cells a configuration may name (robot, gripper, camera): the simulator, the real one, and the rehearsal
+#: (the real driver stack against the emulated controller, the simulated camera over its link; docs/real-cell.md).
+CELLS = {
+    "sim": ("sim", "sim", "sim"),
+    "real": ("franka", "franka", "realsense"),
+    "rehearsal": ("franka", "franka", "sim-link"),
+}
 
 
 @dataclass(frozen=True)
@@ -35,8 +40,9 @@ class HalConfig:
     ----------
     robot, gripper, camera : str
         Backend names: all ``"sim"`` (the simulated workstation), or ``"franka"``,
-        ``"franka"``, ``"realsense"`` (the real cell). The simulated camera renders the
-        simulated world, so the two cannot be mixed.
+        ``"franka"``, ``"realsense"`` (the real cell), or ``"franka"``, ``"franka"``,
+        ``"sim-link"`` (the rehearsal: libfranka against the emulated controller, the
+        simulated camera through ``sim_link_address``). Other mixes are refused.
     hand_eye_position_m : list of 3 floats
         Camera origin in the ``panda_hand`` frame (m).
     hand_eye_quaternion : list of 4 floats
@@ -55,6 +61,9 @@ class HalConfig:
         Real cell only: the arm's address and driver options (``[hal.franka]``).
     realsense : RealSenseConfig
         Real cell only: the camera's serial number and streams (``[hal.realsense]``).
+    sim_link_address : str
+        Rehearsal only: ``host:port`` of the emulated cell's camera and farmer
+        (:mod:`cvfd.hal.sim_link`).
     sim : SimConditions
         Simulator only: what goes wrong in the simulated cell (``[hal.sim]``): the
         conveyor's and the panels' errors, the camera's mount against the hand-eye
@@ -73,6 +82,7 @@ class HalConfig:
     sim_real_time_factor: float = 0.0
     franka: FrankaConfig = field(default_factory=FrankaConfig)
     realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
+    sim_link_address: str = "127.0.0.1:1339"
     sim: SimConditions = field(default_factory=SimConditions)
 
     def __post_init__(self) -> None:
@@ -83,10 +93,14 @@ class HalConfig:
         if self.cell is None:
             raise ConfigError(
                 f"hal: robot {self.robot!r}, gripper {self.gripper!r}, camera {self.camera!r} mix the simulator and "
-                f"the real cell; use {CELLS['sim']} or {CELLS['real']}"
+                f"the real cell; use {CELLS['sim']}, {CELLS['real']} or the rehearsal's {CELLS['rehearsal']}"
             )
-        if self.cell == "real" and not self.franka.robot_ip:
+        if self.cell in ("real", "rehearsal") and not self.franka.robot_ip:
             raise ConfigError("hal.franka.robot_ip: the real cell needs the arm's FCI address (e.g. 172.16.0.2)")
+        if self.cell == "rehearsal":
+            from cvfd.hal.sim_link import parse_address
+
+            parse_address(self.sim_link_address)
         r = self.sim_real_time_factor
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 1000.0:
             raise ConfigError(
@@ -101,7 +115,7 @@ class HalConfig:
 
     @property
     def cell(self) -> str | None:
-        """``"sim"``, ``"real"``, or None for a mix of the two."""
+        """``"sim"``, ``"real"``, ``"rehearsal"``, or None for another mix."""
         roles = (self.robot, self.gripper, self.camera)
         return next((name for name, backends in CELLS.items() if backends == roles), None)
 
@@ -112,12 +126,14 @@ class HalConfig:
 
 @dataclass
 class Devices:
-    """The backends, and for the simulator its session (ground truth: entry points only)."""
+    """The backends, and for the simulator its session (ground truth: entry points only); ``teacher``: who
+    guides the arm in teach mode where no person does (the rehearsal's simulated farmer)."""
 
     robot: Robot
     gripper: Gripper
     camera: Camera
     sim: Any = None
+    teacher: Any = None
 
 
 def connect_real_devices(config: HalConfig) -> Devices:
@@ -130,3 +146,15 @@ def connect_real_devices(config: HalConfig) -> Devices:
 
     robot, gripper = connect_franka(config.franka)
     return Devices(robot, gripper, open_realsense(config.realsense, config.T_hand_cam))
+
+
+def connect_rehearsal_devices(config: HalConfig) -> Devices:
+    """The rehearsal's devices (``config.cell == "rehearsal"``): the Panda and its hand through libfranka at
+    ``hal.franka.robot_ip`` (the emulated controller), the simulated camera over the link at
+    ``hal.sim_link_address``, and the simulated farmer there as the teacher."""
+    from cvfd.hal.franka import connect_franka
+    from cvfd.hal.sim_link import SimLink, SimLinkCamera, SimLinkTeacher
+
+    robot, gripper = connect_franka(config.franka)
+    link = SimLink(config.sim_link_address)
+    return Devices(robot, gripper, SimLinkCamera(link), teacher=SimLinkTeacher(link))

@@ -130,6 +130,7 @@ class FrankaRobot:
         self._gripper = gripper
         self._player: StreamPlayer | None = None
         self._stop_requested = threading.Event()
+        self._read_lock = threading.Lock()
         self._guiding = False
         self._sampler: WidthSampler | None = None
         self._configured = False
@@ -177,7 +178,11 @@ class FrankaRobot:
         if player is not None and player.state is not None:
             return player.state
         try:
-            return self._panda.get_state()
+            # One reader at a time: panda-python's get_state from two threads at once (the daemon's
+            # watchdog and its worker) never returns, and holds the GIL (found against the emulated
+            # controller; tests/test_franka_emulator.py).
+            with self._read_lock:
+                return self._panda.get_state()
         except RuntimeError as e:
             raise fault_from_exception(e, "while reading the robot state") from e
 

@@ -11,17 +11,19 @@ hands in teach mode, the judge) is in :mod:`cvfd.wiring.conveyor`.
 
 from __future__ import annotations
 
-from cvfd.hal.factory import Devices, HalConfig, connect_real_devices
+from cvfd.hal.factory import Devices, HalConfig, connect_real_devices, connect_rehearsal_devices
 
 __all__ = ["Devices", "build_devices", "connect_real_devices"]
 
 
 def build_devices(config: HalConfig = HalConfig()) -> Devices:
-    """The devices ``config`` names (``cell`` real or sim), connected and ready; a real
-    device that cannot be reached raises a :class:`~cvfd.errors.CvfdError` saying which
-    and why."""
+    """The devices ``config`` names (``cell`` real, rehearsal or sim), connected and ready;
+    a real device that cannot be reached raises a :class:`~cvfd.errors.CvfdError` saying
+    which and why."""
     if config.cell == "real":
         return connect_real_devices(config)
+    if config.cell == "rehearsal":
+        return connect_rehearsal_devices(config)
     from cvfd.wiring.simulated import build_sim_devices
 
     return build_sim_devices(config)

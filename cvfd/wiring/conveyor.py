@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,6 +73,10 @@ class SimJudge:
 
     session: SimSession
     judged: list[JudgedTask] = field(default_factory=list)
+    #: The simulated clock (s) at a time of the daemon's robot clock (its metrics' ``robot_t0_s``, ...): the
+    #: identity where the daemon drives the simulated arm directly; the emulated controller's mapping where it
+    #: drives it through libfranka (whose clock runs on while the simulated one stands still).
+    sim_time_of: Callable[[float], float] = float
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __call__(self, event: dict) -> None:
@@ -80,7 +85,8 @@ class SimJudge:
         s = self.session
         sid = tuple(event["slot"])
         m = event["metrics"]
-        t0, t1 = m.get("robot_t0_s", -math.inf), m.get("robot_t1_s", math.inf)
+        t0 = self.sim_time_of(m["robot_t0_s"]) if "robot_t0_s" in m else -math.inf
+        t1 = self.sim_time_of(m["robot_t1_s"]) if "robot_t1_s" in m else math.inf
         records = [r for r in s.robot.executions if t0 - 1e-9 <= r.t_start_s <= t1 + 1e-9]
         if event["kind"] == "transplant":
             pod = s.pod_name(int(m["pod_cell"])) if "pod_cell" in m else ""

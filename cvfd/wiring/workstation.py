@@ -15,6 +15,7 @@ def build_workstation(cfg: CvfdConfig, teacher: Teacher | None = None) -> Workst
     with the simulator, the simulated farmer guides the arm in teach mode unless
     ``teacher`` says otherwise. Not started: the caller calls ``start()``."""
     devices = build_devices(cfg.hal)
+    teacher = teacher if teacher is not None else devices.teacher
     if teacher is None and devices.sim is not None:
         from cvfd.wiring.conveyor import SimTeacher
 

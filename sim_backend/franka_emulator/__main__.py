@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     session = SimSession.build(seed=args.seed, faults=faults)
     config = EmulatorConfig(host=args.host, lock_step=not args.no_lock_step, idle_timeout_s=args.idle_timeout)
-    with FrankaEmulator(session.robot, session.gripper, config) as emulator:
+    with FrankaEmulator.of_session(session, config, farmer_seed=args.seed) as emulator:
         print(json.dumps({"ready": True, "host": args.host}), flush=True)
         quit_ = threading.Event()
         if args.control:

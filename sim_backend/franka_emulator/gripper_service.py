@@ -137,6 +137,9 @@ class GripperService:
         except GripperError as e:
             _log.info("franka emulator: the hand refused a command: %s", e)
             return fail, b""
+        except Exception:  # every request is answered: libfranka waits for its answer forever
+            _log.exception("franka emulator: hand command %d failed", command)
+            return fail, b""
         return ok, b""
 
     def _stream_states(self) -> None:

@@ -57,6 +57,8 @@ ERROR_OF_KIND = {
     FaultKind.START_MISMATCH.value: wire.Error.JOINT_MOTION_GENERATOR_VELOCITY_DISCONTINUITY,
     FaultKind.COMMUNICATION.value: wire.Error.COMMUNICATION_CONSTRAINTS_VIOLATION,
 }
+#: The emulated cell's camera and farmer (``cvfd.hal.sim_link``'s default address is on it).
+CELL_PORT = 1339
 #: Ticks over which ``control_command_success_rate`` is counted.
 SUCCESS_RATE_WINDOW = 100
 
@@ -66,7 +68,8 @@ class EmulatorConfig:
     """How the emulated controller serves (see the module doc).
 
     ``host``: the address it listens on (loopback only: the client loads the model library this controller
-    sends); ``robot_port``, ``gripper_port``: TCP ports (libfranka connects to 1337 and 1338);
+    sends); ``robot_port``, ``gripper_port``: TCP ports (libfranka connects to 1337 and 1338); ``cell_port``: the
+    camera's and farmer's (:mod:`~sim_backend.franka_emulator.cell_service`);
     ``lock_step``: during a motion each state waits for its command; ``command_wait_s``: how long (s) in lock
     step; ``missed_commands_to_violation``: missed commands in a row that stop a motion with the
     communication reflex; ``gripper_state_rate_hz``: the hand's state stream; ``idle_timeout_s``: the
@@ -75,6 +78,7 @@ class EmulatorConfig:
     host: str = "127.0.0.1"
     robot_port: int = wire.ROBOT_PORT
     gripper_port: int = wire.GRIPPER_PORT
+    cell_port: int = CELL_PORT
     lock_step: bool = True
     command_wait_s: float = 0.1
     missed_commands_to_violation: int = 20
@@ -140,7 +144,10 @@ class RobotService:
         #: Wall time (s) of each state sent and each command received, for the timing figures.
         self.state_times_s: deque[float] = deque(maxlen=200_000)
         self.round_trips_s: deque[float] = deque(maxlen=200_000)
-        self._sent_at: dict[int, float] = {}
+        # (message id, simulated time) wherever the simulated clock moved: libfranka's clock is the message id
+        # (ms), which runs on while the simulated arm stands still.
+        self._clock_ids: list[int] = []
+        self._clock_sim_s: list[float] = []
 
     # ------------------------------------------------------------------ life cycle
 
@@ -232,9 +239,11 @@ class RobotService:
                 chunk = client.recv(65536)
             except TimeoutError:
                 continue
-            except OSError:
+            except OSError as e:
+                _log.warning("franka emulator: the client's connection broke: %s", e)
                 return
             if not chunk:
+                _log.info("franka emulator: the client disconnected")
                 return  # the client closed the connection
             buffer += chunk
             while len(buffer) >= wire.ROBOT_HEADER.itemsize:
@@ -243,7 +252,12 @@ class RobotService:
                 if len(buffer) < size:
                     break
                 request, buffer = buffer[:size], buffer[size:]
-                self._handle(client, int(header["command"]), int(header["command_id"]), request)
+                command, command_id = int(header["command"]), int(header["command_id"])
+                try:
+                    self._handle(client, command, command_id, request)
+                except Exception:  # every request is answered: libfranka waits for its answer forever
+                    _log.exception("franka emulator: robot command %d failed", command)
+                    self._reply(client, command, command_id, wire.SetterStatus.COMMAND_NOT_POSSIBLE_REJECTED)
 
     def _reply(self, client: socket.socket, command: int, command_id: int, status: int, body: bytes = b"") -> None:
         with self._lock:
@@ -411,6 +425,7 @@ class RobotService:
                 target = self._udp_target
                 if target is not None:
                     self._message_id += 1
+                    self._book_clock()
                     payload = self._state()
             if target is None:
                 time.sleep(0.01)
@@ -430,11 +445,37 @@ class RobotService:
                 self.round_trips_s.append(time.perf_counter() - sent)
             with self._lock:
                 if self._motion is not None:
-                    self._tick(command)
+                    try:
+                        self._tick(command)
+                    except Exception:  # the motion ends as a reflex; the controller streams on
+                        _log.exception("franka emulator: a motion step failed")
+                        if self._motion is not None:
+                            self._end_motion(wire.Error.CARTESIAN_REFLEX, completed=False)
             next_tick = max(next_tick + period, time.perf_counter() - period)
             pause = next_tick - time.perf_counter()
             if pause > 0:
                 time.sleep(pause)
+
+    def _book_clock(self) -> None:
+        """Book (message id, simulated time) where the simulated clock moved since the last pair."""
+        now = self.robot.clock.now_s
+        if self._clock_sim_s and now == self._clock_sim_s[-1]:
+            return
+        if self._clock_ids and self._clock_ids[-1] != self._message_id - 1:
+            # The clock stood still since the last pair: book where it still stood, so that
+            # interpolating between the pairs keeps it still there.
+            self._clock_ids.append(self._message_id - 1)
+            self._clock_sim_s.append(self._clock_sim_s[-1])
+        self._clock_ids.append(self._message_id)
+        self._clock_sim_s.append(now)
+
+    def simulated_time_at(self, robot_time_s: float) -> float:
+        """The simulated clock (s) when libfranka's state clock (``RobotState.time``, s) read ``robot_time_s``."""
+        with self._lock:
+            ids, sim = np.array(self._clock_ids, dtype=float), np.array(self._clock_sim_s)
+        if not len(ids):
+            return float(self.robot.clock.now_s)
+        return float(np.interp(robot_time_s * 1000.0, ids, sim))
 
     def _receive_command(self, message_id: int, deadline: float):
         """The command answering state ``message_id``, or None by ``deadline`` (perf_counter s); older ones
@@ -485,7 +526,7 @@ class RobotService:
                 q_next = np.array(command["q_c"], dtype=float)
         fault = None
         if q_next is not None:
-            fault = motion.stream.step(q_next)
+            fault = motion.stream.step(q_next, guided=motion.torque_controlled)
             motion.q_desired = np.vstack([motion.q_desired[1:], q_next[None]])
         elif motion.torque_controlled:
             motion.q_desired = np.vstack([motion.q_desired[1:], motion.q_desired[-1:]])

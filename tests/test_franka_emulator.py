@@ -55,9 +55,10 @@ class Emulator:
                 self.process.kill()
 
 
-@pytest.fixture
-def emulator(request):
-    emu = Emulator(*getattr(request, "param", ()))
+@pytest.fixture(scope="module")
+def emulator():
+    """One emulator for the module's tests (each leaves the arm idle: the ``panda`` fixture recovers it)."""
+    emu = Emulator()
     yield emu
     emu.close()
 
@@ -71,6 +72,8 @@ def panda(emulator):
 
     robot, hand = connect_franka(FrankaConfig(robot_ip=emulator.host))
     yield robot, hand
+    if robot.mode is not RobotMode.OFFLINE:
+        robot.recover()  # the next test finds the arm idle
     robot.close()  # even where a failed test's traceback still holds them
     gc.collect()
 
@@ -88,7 +91,7 @@ def test_connect_reads_the_simulated_arm_through_libfranka(emulator, panda):
     robot, hand = panda
     state = robot.state()
     sim = emulator.ask(op="state")
-    assert state.mode is RobotMode.IDLE
+    assert state.mode is RobotMode.IDLE and sim["mode"] == "idle"
     np.testing.assert_allclose(state.q, sim["q"], atol=1e-12)
     assert hand.width() == pytest.approx(sim["width_m"])
 
@@ -166,16 +169,6 @@ def test_a_teach_session_records_what_the_person_guided(emulator, panda):
     assert recording.gripper_width_m is not None and np.allclose(recording.gripper_width_m, hand.width(), atol=1e-6)
 
 
-@pytest.mark.parametrize(
-    "emulator",
-    [
-        (
-            "--failed-grasps",
-            "1",
-        )
-    ],
-    indirect=True,
-)
 def test_the_hand_homes_moves_and_grasps_and_a_grasp_on_nothing_fails(emulator, panda):
     _, hand = panda
     hand.homing()
@@ -188,7 +181,7 @@ def test_the_hand_homes_moves_and_grasps_and_a_grasp_on_nothing_fails(emulator, 
     assert emulator.ask(op="state")["held"] is not None
     hand.move(0.06, 0.1)  # opening lets go
     assert emulator.ask(op="state")["held"] is None
-    missed = hand.grasp(0.03, 0.05, 20.0, 0.005, 0.005)  # grasp call 1 is made to find nothing
+    missed = hand.grasp(0.03, 0.05, 20.0, 0.005, 0.005)  # nothing between the fingers now
     assert not missed.held and missed.width_m < 0.03 - 0.005
 
 
@@ -239,3 +232,32 @@ def test_the_emulator_serves_loopback_only():
 
     with pytest.raises(ConfigError, match="loopback"):
         EmulatorConfig(host="0.0.0.0")
+
+
+@pytest.mark.slow
+def test_the_rehearsal_gives_the_direct_simulators_outcomes(tmp_path, capsys):
+    """``cvfd sim`` and ``cvfd sim --franka``, one slot a job, as fast as they go: the daemon in its own process
+    is taught by the farmer guiding the arm in panda-python's teaching mode, transplants and harvests through
+    libfranka, and the judge (who maps libfranka's clock onto the simulated one) finds what it found on the
+    simulated devices."""
+    from cvfd.cli.sim import run_sim
+
+    def verdicts(summary: dict) -> dict:
+        jobs = summary["jobs"]
+        return {job: [(t["slot"], t["verdict"], t["judge"]) for t in jobs[job]["tasks"]] for job in jobs}
+
+    assert run_sim(tmp_path / "direct", seed=0, max_slots=1) == 0
+    direct = json.loads((tmp_path / "direct" / "summary.json").read_text())
+    host = f"127.0.{os.getpid() % 250 + 1}.{next(_hosts) % 250 + 1}"
+    code = run_sim(tmp_path / "franka", seed=0, max_slots=1, franka_host=host)
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "farmer taught a transplant" in out and "farmer taught a harvest" in out
+    rehearsal = json.loads((tmp_path / "franka" / "summary.json").read_text())
+    assert verdicts(rehearsal) == verdicts(direct) and set(verdicts(direct)) == {"transplant", "harvest"}
+    for job in ("transplant", "harvest"):
+        task = rehearsal["jobs"][job]["tasks"][0]
+        assert task["judge"] == "success" and task["daemon_succeeded"], task
+        assert task["metrics"]["motion_s"] > 1.0, "the task's motion ran (on libfranka's clock)"
+    timing = rehearsal["emulated_controller"]
+    assert timing["commands"] > 1000 and timing["state_rate_hz"] > 500

@@ -163,7 +163,7 @@ def run_sim(
         judge = SimJudge(session)
         ws.add_event_listener(judge)
     else:
-        ws, session, emulator = _rehearsal(config, franka_host, seed)
+        ws, session, emulator = _rehearsal(config, franka_host, seed, real_time_factor)
         judge = SimJudge(session, sim_time_of=emulator.robot.simulated_time_at)
 
         def judged(event: dict) -> None:
@@ -223,20 +223,36 @@ def run_sim(
         ws.close()
         if emulator is not None:
             emulator.close()
+            summary["emulated_controller"] = timing = emulator.robot.timing()
+            say(_timing_text(timing))
     wall_s = time.perf_counter() - t0
     return _report(judge, summary, wall_s, session.clock.now_s, out_dir, say)
 
 
-def _rehearsal(config: CvfdConfig, host: str, seed: int):
-    """The simulated cell here behind the emulated Franka controller on ``host``, and the daemon of the
-    rehearsal's configuration in a child process (not started)."""
+def _rehearsal(config: CvfdConfig, host: str, seed: int, real_time_factor: float):
+    """The simulated cell here behind the emulated Franka controller on ``host`` (its motions at
+    ``real_time_factor``, 0: as fast as the daemon answers), and the daemon of the rehearsal's
+    configuration in a child process (not started)."""
     from cvfd.wiring.rehearsal import DaemonProcess, rehearsal_config
     from cvfd.wiring.simulated import build_sim_devices
     from sim_backend.franka_emulator import EmulatorConfig, FrankaEmulator
 
     session = build_sim_devices(config.hal).sim
-    emulator = FrankaEmulator.of_session(session, EmulatorConfig(host=host), farmer_seed=seed).start()
+    pace = EmulatorConfig(host=host, real_time_factor=real_time_factor or None)
+    emulator = FrankaEmulator.of_session(session, pace, farmer_seed=seed).start()
     return DaemonProcess(rehearsal_config(config, host, emulator.config.cell_port)), session, emulator
+
+
+def _timing_text(t: dict) -> str:
+    """The emulated controller's stream figures in a line (:meth:`RobotService.timing`)."""
+    if "round_trip_p99_s" not in t:
+        return f"  emulated controller: {t['states']} states sent, no command came"
+    return (
+        f"  emulated controller: {t['states']} states at {t['state_rate_hz']:.0f} Hz (gap p99 "
+        f"{t['state_gap_p99_s'] * 1e3:.2f} ms, max {t['state_gap_max_s'] * 1e3:.1f} ms); {t['commands']} commands, "
+        f"round trip p50 {t['round_trip_p50_s'] * 1e3:.2f} ms, p99 {t['round_trip_p99_s'] * 1e3:.2f} ms, "
+        f"max {t['round_trip_max_s'] * 1e3:.1f} ms"
+    )
 
 
 def _dashboard(endpoint: str, prefix: str, port: int):

@@ -58,20 +58,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _timing(emulator: FrankaEmulator) -> dict:
-    states = np.array(emulator.robot.state_times_s)
-    trips = np.array(emulator.robot.round_trips_s)
-    out: dict = {"ok": True, "states": len(states), "commands": len(trips)}
-    if len(states) > 1:
-        out["state_rate_hz"] = float((len(states) - 1) / (states[-1] - states[0]))
-        gaps = np.diff(states)
-        out["state_gap_p99_s"], out["state_gap_max_s"] = float(np.percentile(gaps, 99)), float(gaps.max())
-    if len(trips):
-        out["round_trip_p50_s"], out["round_trip_p99_s"] = (float(v) for v in np.percentile(trips, [50, 99]))
-        out["round_trip_max_s"] = float(trips.max())
-    return out
-
-
 def _answer(session: SimSession, emulator: FrankaEmulator, request: dict) -> dict:
     op = request.get("op")
     robot, lock = session.robot, emulator.robot._lock
@@ -121,7 +107,7 @@ def _answer(session: SimSession, emulator: FrankaEmulator, request: dict) -> dic
             faults.not_reached(InjectedFault(0.0, kind, "", "reflex"))  # armed afresh
         return {"ok": True, "at_s": at_s}
     if op == "timing":
-        return _timing(emulator)
+        return {"ok": True, **emulator.robot.timing()}
     return {"ok": False, "error": f"unknown op {op!r}"}
 
 

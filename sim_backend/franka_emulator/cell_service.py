@@ -27,6 +27,7 @@ import numpy as np
 from cvfd.errors import CameraError
 from cvfd.hal.types import CONTROL_PERIOD_S, ExecutionResult
 from cvfd.screw.se3 import pose_to_xyz_quat
+from sim_backend.franka_emulator.gripper_service import timed
 from sim_backend.franka_emulator.robot_service import RobotService
 from sim_backend.session import SimSession
 
@@ -155,21 +156,21 @@ class CellService:
                 strokes = farmer.transplant_strokes(s.pod_pose(int(request["pod_cell"])), s.workcell.slot_pose(slot))
             else:
                 strokes = farmer.harvest_strokes(s.workcell.slot_pose(slot), s.workcell.T_base_collection_tray)
-            farmer.move_arm(GuidedArm(self._robot), _LockedHand(s.gripper, self._lock), strokes)
+            hand = _LockedHand(s.gripper, self._lock, self._robot.config.real_time_factor)
+            farmer.move_arm(GuidedArm(self._robot), hand, strokes)
             return {"ok": True}, b""
         return {"ok": False, "error": f"unknown op {op!r}"}, b""
 
 
 class _LockedHand:
-    """The simulated hand, each call under the emulator's lock (the robot service steps the same world)."""
+    """The simulated hand as the farmer presses its buttons: each action under the emulator's lock (the robot
+    service steps the same world) and as long on the wall clock as the fingers take (:func:`timed`)."""
 
-    def __init__(self, gripper, lock):
-        self._gripper, self._lock = gripper, lock
+    def __init__(self, gripper, lock, real_time_factor: float | None):
+        self._gripper, self._lock, self._factor = gripper, lock, real_time_factor
 
     def grasp(self, *args, **kwargs):
-        with self._lock:
-            return self._gripper.grasp(*args, **kwargs)
+        return timed(self._gripper, self._lock, lambda: self._gripper.grasp(*args, **kwargs), self._factor)
 
     def move(self, *args, **kwargs):
-        with self._lock:
-            return self._gripper.move(*args, **kwargs)
+        return timed(self._gripper, self._lock, lambda: self._gripper.move(*args, **kwargs), self._factor)

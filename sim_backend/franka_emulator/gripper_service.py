@@ -1,7 +1,8 @@
 """The Franka Hand's service as libfranka 0.9.2's ``Gripper`` sees it, served from a :class:`~sim_backend.gripper.SimGripper`.
 
 TCP commands on ``(host, gripper_port)``: Connect (protocol version 3), Homing, Move, Grasp, Stop; each answered
-when its action is done (the simulated hand's actions take simulated time, not wall time, so at once). The hand's
+when its action is done: the simulated hand's fingers take their travel time on the simulated clock, and the
+answer waits as long on the wall clock (:func:`timed`). Stop does nothing (no action is left to stop by then). The hand's
 state (width, the widest opening, ``is_grasped``) goes over UDP to the port named in Connect at
 ``EmulatorConfig.gripper_state_rate_hz``. A grasp is answered ``kSuccess`` when the fingers stop within the
 epsilons of the width asked for (libfranka returns True), ``kUnsuccessful`` otherwise (False); a command the
@@ -24,6 +25,23 @@ from sim_backend.franka_emulator.robot_service import EmulatorConfig
 from sim_backend.gripper import SimGripper
 
 _log = logging.getLogger(__name__)
+
+#: The longest (s) a hand action is let to take on the wall clock (homing the fingers both ways: 1.6 s).
+MAX_ACTION_WALL_S = 3.0
+
+
+def timed(gripper: SimGripper, lock, action, real_time_factor: float | None = 1.0):
+    """``action()`` on the simulated hand under ``lock``, then as long on the wall clock as it took on the
+    simulated one (the fingers' travel at their speed), divided by ``real_time_factor`` (None: no wait): the
+    real hand answers when its fingers got there, and the arm's stream (teaching mode's log included) goes on
+    meanwhile. An action that raises returns at once."""
+    with lock:
+        t0 = gripper.robot.clock.now_s
+        result = action()
+        took_s = gripper.robot.clock.now_s - t0
+    if real_time_factor is not None:
+        time.sleep(min(max(took_s, 0.0) / real_time_factor, MAX_ACTION_WALL_S))
+    return result
 
 
 class GripperService:
@@ -109,31 +127,36 @@ class GripperService:
                 return 1, answer
             self._udp_target = (client.getpeername()[0], int(np.frombuffer(body, dtype=wire.CONNECT)[0]["udp_port"]))
             return ok, answer
+        g = self.gripper
         try:
-            with self._lock:
-                if command == wire.GripperCommand.HOMING:
-                    self.gripper.homing()
-                    self._grasped = False
-                elif command == wire.GripperCommand.MOVE:
-                    move = np.frombuffer(body, dtype=wire.GRIPPER_MOVE)[0]
-                    self._grasped = False
-                    self.gripper.move(float(move["width"]), float(move["speed"]))
-                elif command == wire.GripperCommand.GRASP:
-                    g = np.frombuffer(body, dtype=wire.GRIPPER_GRASP)[0]
-                    result = self.gripper.grasp(
-                        float(g["width"]),
-                        float(g["speed"]),
-                        float(g["force"]),
-                        float(g["epsilon_inner"]),
-                        float(g["epsilon_outer"]),
-                    )
-                    self._grasped = result.held
-                    return (ok if result.held else wire.GripperStatus.UNSUCCESSFUL), b""
-                elif command == wire.GripperCommand.STOP:
-                    pass  # the simulated hand's actions are over by the time a stop can come
-                else:
-                    _log.warning("franka emulator: unknown hand command %d", command)
-                    return fail, b""
+            if command == wire.GripperCommand.HOMING:
+                timed(g, self._lock, g.homing, self.config.real_time_factor)
+                self._grasped = False
+            elif command == wire.GripperCommand.MOVE:
+                move = np.frombuffer(body, dtype=wire.GRIPPER_MOVE)[0]
+                self._grasped = False
+                timed(
+                    g,
+                    self._lock,
+                    lambda: g.move(float(move["width"]), float(move["speed"])),
+                    self.config.real_time_factor,
+                )
+            elif command == wire.GripperCommand.GRASP:
+                r = np.frombuffer(body, dtype=wire.GRIPPER_GRASP)[0]
+                width, inner, outer = float(r["width"]), float(r["epsilon_inner"]), float(r["epsilon_outer"])
+                result = timed(
+                    g,
+                    self._lock,
+                    lambda: g.grasp(width, float(r["speed"]), float(r["force"]), inner, outer),
+                    self.config.real_time_factor,
+                )
+                self._grasped = result.held
+                return (ok if result.held else wire.GripperStatus.UNSUCCESSFUL), b""
+            elif command == wire.GripperCommand.STOP:
+                pass  # the simulated hand's actions are over by the time a stop can come
+            else:
+                _log.warning("franka emulator: unknown hand command %d", command)
+                return fail, b""
         except GripperError as e:
             _log.info("franka emulator: the hand refused a command: %s", e)
             return fail, b""

@@ -73,7 +73,9 @@ class EmulatorConfig:
     ``lock_step``: during a motion each state waits for its command; ``command_wait_s``: how long (s) in lock
     step; ``missed_commands_to_violation``: missed commands in a row that stop a motion with the
     communication reflex; ``gripper_state_rate_hz``: the hand's state stream; ``idle_timeout_s``: the
-    service stops by itself after this long (s) without a client (0: never)."""
+    service stops by itself after this long (s) without a client (0: never); ``real_time_factor``: a motion's
+    ticks run this many times faster than real time (1.0: as the Panda; None: each as soon as its command came,
+    as fast as the client goes, with lock step), idle ones at 1 kHz always."""
 
     host: str = "127.0.0.1"
     robot_port: int = wire.ROBOT_PORT
@@ -84,8 +86,14 @@ class EmulatorConfig:
     missed_commands_to_violation: int = 20
     gripper_state_rate_hz: float = 100.0
     idle_timeout_s: float = 0.0
+    real_time_factor: float | None = 1.0
 
     def __post_init__(self) -> None:
+        r = self.real_time_factor
+        if r is not None and not 0.0 < r <= 1000.0:
+            raise ConfigError(f"real_time_factor must be in (0, 1000] or None (as fast as the client), got {r}")
+        if r is None and not self.lock_step:
+            raise ConfigError("real_time_factor None (as fast as the client answers) needs lock_step")
         if not self.host.startswith("127."):
             raise ConfigError(
                 f"the emulated Franka controller serves loopback only (127.x.x.x), got host {self.host!r}: "
@@ -139,6 +147,8 @@ class RobotService:
         self._guide: deque[np.ndarray] = deque()
         self._load = (0.0, np.zeros(3), np.zeros(9))
         self._message_id = 0
+        r = config.real_time_factor
+        self._motion_tick_s = 0.0 if r is None else CONTROL_PERIOD_S / r
         self._threads: list[threading.Thread] = []
         self._last_client_s = time.monotonic()
         #: Wall time (s) of each state sent and each command received, for the timing figures.
@@ -185,6 +195,25 @@ class RobotService:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def timing(self) -> dict:
+        """The stream's figures so far: ``states`` sent and their rate (Hz), the gaps between them (p99, max,
+        s), ``commands`` received in time and their round trip from the state they answer (p50, p99, max, s)."""
+        states = np.array(self.state_times_s)
+        trips = np.array(self.round_trips_s)
+        out: dict = {"states": len(states), "commands": len(trips)}
+        if len(states) > 1:
+            out["state_rate_hz"] = float((len(states) - 1) / (states[-1] - states[0]))
+            gaps = np.diff(states)
+            out["state_gap_p99_s"], out["state_gap_max_s"] = float(np.percentile(gaps, 99)), float(gaps.max())
+        if len(trips):
+            p50, p99 = np.percentile(trips, [50, 99])
+            out["round_trip_p50_s"], out["round_trip_p99_s"], out["round_trip_max_s"] = (
+                float(p50),
+                float(p99),
+                float(trips.max()),
+            )
+        return out
 
     # ------------------------------------------------------------------ test and simulator hooks
 
@@ -451,7 +480,10 @@ class RobotService:
                         _log.exception("franka emulator: a motion step failed")
                         if self._motion is not None:
                             self._end_motion(wire.Error.CARTESIAN_REFLEX, completed=False)
-            next_tick = max(next_tick + period, time.perf_counter() - period)
+            # A tick of the motion takes 1 ms / real_time_factor of wall time (as soon as its command came,
+            # with none); idle, 1 ms.
+            tick_s = period if self._motion is None else self._motion_tick_s
+            next_tick = max(next_tick + tick_s, time.perf_counter() - tick_s)
             pause = next_tick - time.perf_counter()
             if pause > 0:
                 time.sleep(pause)

@@ -179,8 +179,10 @@ def test_the_hand_homes_moves_and_grasps_and_a_grasp_on_nothing_fails(emulator, 
     held = hand.grasp(0.03, 0.05, 20.0, 0.005, 0.005)
     assert held.held and held.width_m == pytest.approx(0.03, abs=1e-6)
     assert emulator.ask(op="state")["held"] is not None
+    driver = hand._hand  # libfranka's Gripper: what cvfd's HAL does not use of it
+    assert driver.read_once().is_grasped and driver.stop()
     hand.move(0.06, 0.1)  # opening lets go
-    assert emulator.ask(op="state")["held"] is None
+    assert emulator.ask(op="state")["held"] is None and not driver.read_once().is_grasped
     missed = hand.grasp(0.03, 0.05, 20.0, 0.005, 0.005)  # nothing between the fingers now
     assert not missed.held and missed.width_m < 0.03 - 0.005
 
@@ -261,3 +263,47 @@ def test_the_rehearsal_gives_the_direct_simulators_outcomes(tmp_path, capsys):
         assert task["metrics"]["motion_s"] > 1.0, "the task's motion ran (on libfranka's clock)"
     timing = rehearsal["emulated_controller"]
     assert timing["commands"] > 1000 and timing["state_rate_hz"] > 500
+
+
+def test_the_messages_have_libfrankas_sizes_and_offsets():
+    from sim_backend.franka_emulator import wire
+
+    assert (wire.ROBOT_STATE.itemsize, wire.ROBOT_COMMAND.itemsize, wire.GRIPPER_STATE.itemsize) == (2373, 370, 23)
+    # Offsets libfranka 0.9.2's binary reads (the motion generator's and controller's modes, the joints).
+    offsets = {name: wire.ROBOT_STATE.fields[name][1] for name in ("q", "motion_generator_mode", "robot_mode")}
+    assert offsets == {"q": 1184, "motion_generator_mode": 2280, "robot_mode": 2364}
+    assert wire.ROBOT_COMMAND.fields["tau_J_d"][1] == 314
+    assert wire.ROBOT_REQUEST_SIZE[wire.RobotCommand.MOVE] == wire.ROBOT_HEADER.itemsize + wire.MOVE.itemsize
+
+
+def test_a_client_of_another_protocol_version_is_refused(emulator):
+    import socket
+
+    from sim_backend.franka_emulator import wire
+
+    with socket.create_connection((emulator.host, wire.ROBOT_PORT), timeout=5.0) as s:
+        header = np.array((wire.RobotCommand.CONNECT, 0, 16), dtype=wire.ROBOT_HEADER).tobytes()
+        s.sendall(header + np.array((4, 40000), dtype=wire.CONNECT).tobytes())  # libfranka 0.8's version
+        answer = s.recv(64)
+    assert len(answer) == 15 and answer[12] == 1, "kIncompatibleLibraryVersion"
+    assert int.from_bytes(answer[13:15], "little") == wire.ROBOT_VERSION
+
+
+def test_libfrankas_clock_maps_onto_the_simulated_one():
+    """libfranka's clock is the state's message id (ms), which runs on while the simulated arm stands still;
+    the judge finds a task's executions through this mapping."""
+    from sim_backend.franka_emulator import RobotService
+    from sim_backend.robot import SimRobot
+
+    robot = SimRobot()
+    service = RobotService(robot)  # not started: its ticks are driven here
+    for tick in range(1, 2001):
+        service._message_id = tick
+        if 500 < tick <= 1500:
+            robot.clock.advance(0.001)  # a motion: 1 ms a tick
+        if tick == 1700:
+            robot.clock.advance(0.3)  # a hand action: its simulated time at once
+        service._book_clock()
+    at = [service.simulated_time_at(t) for t in (0.2, 0.6, 1.0, 1.5, 1.6, 1.75, 2.0)]
+    np.testing.assert_allclose(at, [0.0, 0.1, 0.5, 1.0, 1.0, 1.3, 1.3], atol=1e-9)
+    assert len(service._clock_ids) <= 6, "a motion's ticks are kept as the ends of their line"

@@ -114,7 +114,11 @@ class GripperService:
                     break
                 request, buffer = buffer[:size], buffer[size:]
                 command, command_id = int(header["command"]), int(header["command_id"])
-                status, body = self._handle(client, command, request[header_size:])
+                if size != wire.GRIPPER_REQUEST_SIZE.get(command, -1):  # (unknown ones too)
+                    _log.warning("franka emulator: hand command %d of %d bytes rejected", command, size)
+                    status, body = wire.GripperStatus.FAIL, b""
+                else:
+                    status, body = self._handle(client, command, request[header_size:])
                 client.sendall(wire.gripper_response(command, command_id, status, body))
 
     def _handle(self, client: socket.socket, command: int, body: bytes) -> tuple[int, bytes]:

@@ -59,6 +59,8 @@ ERROR_OF_KIND = {
 }
 #: The emulated cell's camera and farmer (``cvfd.hal.sim_link``'s default address is on it).
 CELL_PORT = 1339
+#: How far (in ticks) the state stream may fall behind its schedule before it gives the lost time up.
+CATCH_UP_TICKS = 5
 #: Ticks over which ``control_command_success_rate`` is counted.
 SUCCESS_RATE_WINDOW = 100
 
@@ -302,6 +304,15 @@ class RobotService:
         except ValueError:
             _log.warning("franka emulator: unknown robot command %d ignored", command)
             return
+        if len(request) != wire.ROBOT_REQUEST_SIZE[kind]:
+            _log.warning(
+                "franka emulator: %s of %d bytes (libfranka 0.9.2 sends %d): rejected",
+                kind.name,
+                len(request),
+                wire.ROBOT_REQUEST_SIZE[kind],
+            )
+            self._reply(client, command, command_id, wire.SetterStatus.COMMAND_NOT_POSSIBLE_REJECTED)
+            return
         if kind is wire.RobotCommand.CONNECT:
             self._connect(client, command_id, body)
         elif kind is wire.RobotCommand.LOAD_MODEL_LIBRARY:
@@ -483,8 +494,11 @@ class RobotService:
             # A tick of the motion takes 1 ms / real_time_factor of wall time (as soon as its command came,
             # with none); idle, 1 ms.
             tick_s = period if self._motion is None else self._motion_tick_s
-            next_tick = max(next_tick + tick_s, time.perf_counter() - tick_s)
-            pause = next_tick - time.perf_counter()
+            next_tick += tick_s  # a late tick shortens the next pause: the rate holds on average
+            now = time.perf_counter()
+            if now - next_tick > CATCH_UP_TICKS * period:
+                next_tick = now  # far behind (a stall): go on from now rather than rush
+            pause = next_tick - now
             if pause > 0:
                 time.sleep(pause)
 
@@ -493,13 +507,19 @@ class RobotService:
         now = self.robot.clock.now_s
         if self._clock_sim_s and now == self._clock_sim_s[-1]:
             return
-        if self._clock_ids and self._clock_ids[-1] != self._message_id - 1:
+        ids, sim = self._clock_ids, self._clock_sim_s
+        if ids and ids[-1] != self._message_id - 1:
             # The clock stood still since the last pair: book where it still stood, so that
             # interpolating between the pairs keeps it still there.
-            self._clock_ids.append(self._message_id - 1)
-            self._clock_sim_s.append(self._clock_sim_s[-1])
-        self._clock_ids.append(self._message_id)
-        self._clock_sim_s.append(now)
+            ids.append(self._message_id - 1)
+            sim.append(sim[-1])
+        elif len(ids) >= 2:
+            before = (sim[-1] - sim[-2]) / (ids[-1] - ids[-2])
+            if abs((now - sim[-1]) - before) < 1e-12:  # on the line of the pairs before (1 ms a tick)
+                ids.pop()  # keep the line's ends only: an hour of motion is a few pairs, not millions
+                sim.pop()
+        ids.append(self._message_id)
+        sim.append(now)
 
     def simulated_time_at(self, robot_time_s: float) -> float:
         """The simulated clock (s) when libfranka's state clock (``RobotState.time``, s) read ``robot_time_s``."""

@@ -114,7 +114,8 @@ class GripperService:
                     break
                 request, buffer = buffer[:size], buffer[size:]
                 command, command_id = int(header["command"]), int(header["command_id"])
-                if size != wire.GRIPPER_REQUEST_SIZE.get(command, -1):  # (unknown ones too)
+                status: int
+                if size != wire.GRIPPER_REQUEST_SIZE.get(command):  # unknown commands too
                     _log.warning("franka emulator: hand command %d of %d bytes rejected", command, size)
                     status, body = wire.GripperStatus.FAIL, b""
                 else:

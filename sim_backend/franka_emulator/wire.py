@@ -271,7 +271,7 @@ class GripperStatus(IntEnum):
     ABORTED = 3
 
 
-GRIPPER_REQUEST_SIZE = {
+GRIPPER_REQUEST_SIZE: dict[int, int] = {
     GripperCommand.CONNECT: 14,
     GripperCommand.HOMING: 10,
     GripperCommand.GRASP: 50,

@@ -20,7 +20,6 @@ import math
 import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -55,9 +54,6 @@ from sim_backend.robot_reflexes import (
 )
 from sim_backend.robot_stream import FollowOutcome, StreamFollower
 from sim_backend.world import World
-
-if TYPE_CHECKING:
-    from sim_backend.robot_live import LiveStream
 
 #: Franka Hand: largest opening (m), i.e. 4 cm per finger.
 MAX_FINGER_WIDTH_M = 0.08
@@ -273,17 +269,6 @@ class SimRobot:
         for listener in self.execution_listeners:
             listener(self.executions[-1], (K - 1) * CONTROL_PERIOD_S)
         return result
-
-    def live_stream(self) -> LiveStream:
-        """A joint stream fed one command at a time from the arm's position
-        (:class:`~sim_backend.robot_live.LiveStream`: the emulated controller's); raises
-        the fault of a robot that would not start one (not idle, user stop, offline)."""
-        from sim_backend.robot_live import LiveStream
-
-        refusal = self._refusal(self._q)
-        if refusal is not None:
-            raise refusal
-        return LiveStream(self)
 
     def stop(self) -> None:
         """Stop the motion within one control cycle (callable from any thread; the arm

@@ -2,7 +2,7 @@
 
 :meth:`SimRobot.execute` knows a trajectory whole before it starts; libfranka sends one position command per
 millisecond and decides the next from the state the arm reports. :class:`LiveStream` runs such a stream on the
-same :class:`~sim_backend.robot.SimRobot`, with the same checks as ``execute`` made command by command: the
+same :class:`~sim_backend.robot.SimRobot` (:func:`live_stream`), with the same checks as ``execute`` made command by command: the
 start against the arm's position, the Panda's limits on the newest command's position, velocity, acceleration
 and jerk (the differences of the last four commands, from rest at the start), collisions at the same cadence
 and motion bound as :class:`~sim_backend.robot_stream.StreamFollower`, the injected faults, :meth:`SimRobot.stop`
@@ -56,8 +56,17 @@ def newest_violation(history: np.ndarray, limits, rate_hz: float, index: int) ->
     return None
 
 
+def live_stream(robot: SimRobot) -> LiveStream:
+    """A joint stream fed one command at a time from the arm's position on ``robot`` (the emulated
+    controller's); raises the fault of a robot that would not start one (not idle, user stop, offline)."""
+    refusal = robot._refusal(robot._q)
+    if refusal is not None:
+        raise refusal
+    return LiveStream(robot)
+
+
 class LiveStream:
-    """One joint-position stream on ``robot``, fed by :meth:`step`; made by :meth:`SimRobot.live_stream`.
+    """One joint-position stream on ``robot``, fed by :meth:`step`; made by :func:`live_stream`.
 
     The arm starts at its position (``robot.state().q``), as the Panda holds it when a motion starts."""
 

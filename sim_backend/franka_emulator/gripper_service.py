@@ -20,8 +20,9 @@ import time
 import numpy as np
 
 from cvfd.errors import GripperError
-from sim_backend.franka_emulator import wire
+import sim_backend.franka_emulator.wire as wire
 from sim_backend.franka_emulator.robot_service import EmulatorConfig
+from sim_backend.franka_emulator.service import SocketService
 from sim_backend.gripper import SimGripper
 
 _log = logging.getLogger(__name__)
@@ -44,39 +45,20 @@ def timed(gripper: SimGripper, lock, action, real_time_factor: float | None = 1.
     return result
 
 
-class GripperService:
+class GripperService(SocketService):
     """The emulated hand (module doc); ``lock`` serialises it with the robot service (they share a world)."""
 
     def __init__(self, gripper: SimGripper, config: EmulatorConfig = EmulatorConfig(), lock=None):
+        super().__init__()
         self.gripper = gripper
         self.config = config
         self._lock = lock if lock is not None else threading.RLock()
-        self._closed = threading.Event()
-        self._tcp: socket.socket | None = None
-        self._udp: socket.socket | None = None
         self._udp_target: tuple[str, int] | None = None
         self._grasped = False
-        self._threads: list[threading.Thread] = []
 
     def start(self) -> GripperService:
-        tcp = socket.create_server((self.config.host, self.config.gripper_port))
-        tcp.settimeout(0.1)
-        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        udp.bind((self.config.host, 0))
-        self._tcp, self._udp = tcp, udp
-        for target, name in ((self._serve_tcp, "franka-hand-tcp"), (self._stream_states, "franka-hand-udp")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
-            thread.start()
-            self._threads.append(thread)
+        self._open(self.config.host, self.config.gripper_port, self._serve_tcp, self._stream_states, "franka-hand")
         return self
-
-    def close(self) -> None:
-        self._closed.set()
-        for thread in self._threads:
-            thread.join(timeout=2.0)
-        for s in (self._tcp, self._udp):
-            if s is not None:
-                s.close()
 
     def _serve_tcp(self) -> None:
         assert self._tcp is not None

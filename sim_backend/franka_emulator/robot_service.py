@@ -35,9 +35,11 @@ import pinocchio as pin
 
 from cvfd.errors import ConfigError, RobotFault
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, RobotMode as SimMode
-from sim_backend.franka_emulator import wire
+import sim_backend.franka_emulator.wire as wire
 from sim_backend.franka_emulator.model_library import model_library_bytes
+from sim_backend.franka_emulator.service import SocketService
 from sim_backend.robot import SimRobot
+from sim_backend.robot_live import live_stream
 
 _log = logging.getLogger(__name__)
 
@@ -128,18 +130,16 @@ class _Motion:
         return self.controller is wire.MoveControllerMode.EXTERNAL_CONTROLLER
 
 
-class RobotService:
+class RobotService(SocketService):
     """The emulated controller's robot side (module doc). ``start()`` binds and serves on threads of its own;
     ``close()`` (or the context manager) stops them. ``lock`` serialises it with the hand's service."""
 
     def __init__(self, robot: SimRobot, config: EmulatorConfig = EmulatorConfig(), lock=None):
+        super().__init__()
         self.robot = robot
         self.config = config
         self._lock = lock if lock is not None else threading.RLock()  # shared with the hand: one world
-        self._closed = threading.Event()
-        self._tcp: socket.socket | None = None
         self._client: socket.socket | None = None
-        self._udp: socket.socket | None = None
         self._udp_target: tuple[str, int] | None = None
         self._motion: _Motion | None = None
         self._errors = np.zeros(wire.N_ERRORS, dtype=bool)
@@ -151,7 +151,6 @@ class RobotService:
         self._message_id = 0
         r = config.real_time_factor
         self._motion_tick_s = 0.0 if r is None else CONTROL_PERIOD_S / r
-        self._threads: list[threading.Thread] = []
         self._last_client_s = time.monotonic()
         #: Wall time (s) of each state sent and each command received, for the timing figures.
         self.state_times_s: deque[float] = deque(maxlen=200_000)
@@ -164,28 +163,11 @@ class RobotService:
     # ------------------------------------------------------------------ life cycle
 
     def start(self) -> RobotService:
-        tcp = socket.create_server((self.config.host, self.config.robot_port), reuse_port=False)
-        tcp.settimeout(0.1)
-        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        udp.bind((self.config.host, 0))
-        self._tcp, self._udp = tcp, udp
-        for target, name in ((self._serve_tcp, "franka-emulator-tcp"), (self._stream_states, "franka-emulator-udp")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
-            thread.start()
-            self._threads.append(thread)
+        self._open(self.config.host, self.config.robot_port, self._serve_tcp, self._stream_states, "franka-robot")
         return self
 
-    def close(self) -> None:
-        self._closed.set()
-        for thread in self._threads:
-            thread.join(timeout=2.0)
-        for s in (self._client, self._tcp, self._udp):
-            if s is not None:
-                s.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed.is_set()
+    def _sockets(self) -> tuple[socket.socket | None, ...]:
+        return (self._client, *super()._sockets())
 
     @property
     def connected(self) -> bool:
@@ -375,7 +357,7 @@ class RobotService:
                 self._reply(client, wire.RobotCommand.MOVE, command_id, wire.MoveStatus.INVALID_ARGUMENT_REJECTED)
                 return
             try:
-                stream = self.robot.live_stream()
+                stream = live_stream(self.robot)
             except RobotFault:
                 self._reply(client, wire.RobotCommand.MOVE, command_id, rejected)
                 return

@@ -1,0 +1,45 @@
+"""What the robot's and the hand's services share: a TCP server and a UDP socket on one loopback address, each
+served by a thread of its own, and their closing."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Callable
+
+
+class SocketService:
+    """A TCP server on ``(host, port)`` (accepting every 0.1 s, so that a close is seen) and a UDP socket on
+    ``host``, any port; :meth:`close` stops the threads and closes both."""
+
+    def __init__(self) -> None:
+        self._closed = threading.Event()
+        self._tcp: socket.socket | None = None
+        self._udp: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+
+    def _open(self, host: str, port: int, serve_tcp: Callable[[], None], serve_udp: Callable[[], None], name: str):
+        tcp = socket.create_server((host, port))
+        tcp.settimeout(0.1)
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.bind((host, 0))
+        self._tcp, self._udp = tcp, udp
+        for target, what in ((serve_tcp, "tcp"), (serve_udp, "udp")):
+            thread = threading.Thread(target=target, name=f"{name}-{what}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def _sockets(self) -> tuple[socket.socket | None, ...]:
+        return self._tcp, self._udp
+
+    def close(self) -> None:
+        self._closed.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        for s in self._sockets():
+            if s is not None:
+                s.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed.is_set()

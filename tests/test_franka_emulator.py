@@ -115,8 +115,15 @@ def test_a_planned_trajectory_runs_on_the_simulated_arm_and_its_tracking_error_i
     last = sim["executions"][-1]
     # One record, as a direct execution: the arm's start, then every command (libfranka's last one repeated).
     assert last["completed"] and 0 <= last["commands"] - len(move.stream.q) <= 2
-    # libfranka's rate limiter and 100 Hz filter shape the commands: the arm ends within 1e-4 rad of the plan.
+    # libfranka's rate limiter and 100 Hz filter shape the commands: the arm ends within 1e-4 rad of the plan,
+    # and follows it within a few milliseconds' lag (the tracking error, sample by sample).
     assert np.abs(np.array(sim["q"]) - move.stream.q[-1]).max() < 1e-4
+    path = np.array(emulator.ask(op="last_execution")["q"])[1:]  # the arm's start, then each command
+    n = min(len(path), len(move.stream.q))
+    tracking = np.abs(path[:n] - move.stream.q[:n]).max(axis=1)
+    lag_rad = np.abs(move.stream.dq).max(axis=1)[:n] * 0.005  # 5 ms at each sample's speed
+    assert np.all(tracking <= lag_rad + 1e-4), f"tracking error max {tracking.max():.2e} rad"
+    print(f"tracking error: max {tracking.max():.2e} rad, p95 {np.percentile(tracking, 95):.2e} rad")
     np.testing.assert_allclose(robot.state().q, sim["q"], atol=1e-12)
     assert wall_s < 1.5 * move.stream.duration_s + 1.0, "the stream runs at about 1 kHz"
 

@@ -6,6 +6,7 @@ stdout (the tests' hooks; every answer has ``"ok"``):
 
 - ``{"op": "state"}``: the simulated arm's ``q`` (rad), ``mode``, its executions (``completed``, ``fault_kind``,
   ``commands``), the hand's ``width_m`` and ``held``;
+- ``{"op": "last_execution"}``: the path (n, 7) rad the simulated arm went through in its last motion;
 - ``{"op": "delay_commands", "n": N}``: the next N commands count as late;
 - ``{"op": "guide_to", "q": [7 rad], "duration_s": T}``: a person guides the arm there (smoothly, while it is
   torque controlled: panda-python's teaching mode);
@@ -81,6 +82,10 @@ def _answer(session: SimSession, emulator: FrankaEmulator, request: dict) -> dic
                 "width_m": session.gripper.width(),
                 "held": session.gripper.held_object(),
             }
+    if op == "last_execution":
+        with lock:
+            record = robot.executions[-1]
+            return {"ok": True, "q": np.asarray(record.q).tolist(), "t_start_s": record.t_start_s}
     if op == "delay_commands":
         emulator.robot.delay_commands(int(request["n"]))
         return {"ok": True}

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import sys
 import threading
 import time
 from collections import deque
@@ -61,8 +62,12 @@ ERROR_OF_KIND = {
 }
 #: The emulated cell's camera and farmer (``cvfd.hal.sim_link``'s default address is on it).
 CELL_PORT = 1339
-#: How far (in ticks) the state stream may fall behind its schedule before it gives the lost time up.
-CATCH_UP_TICKS = 5
+#: How far (in ticks) the state stream may fall behind its schedule before it gives the lost time up (the
+#: states of a shorter stall go out back to back; libfranka keeps the newest).
+CATCH_UP_TICKS = 50
+#: Python's thread switch interval (s) while an emulator runs: its 1 ms ticks cannot wait the default 5 ms for
+#: the interpreter behind the simulator's other threads.
+SWITCH_INTERVAL_S = 0.0005
 #: Ticks over which ``control_command_success_rate`` is counted.
 SUCCESS_RATE_WINDOW = 100
 
@@ -163,6 +168,7 @@ class RobotService(SocketService):
     # ------------------------------------------------------------------ life cycle
 
     def start(self) -> RobotService:
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         self._open(self.config.host, self.config.robot_port, self._serve_tcp, self._stream_states, "franka-robot")
         return self
 

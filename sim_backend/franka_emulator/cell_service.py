@@ -29,6 +29,7 @@ from cvfd.hal.types import CONTROL_PERIOD_S, ExecutionResult
 from cvfd.screw.se3 import pose_to_xyz_quat
 from sim_backend.franka_emulator.gripper_service import timed
 from sim_backend.franka_emulator.robot_service import RobotService
+from sim_backend.franka_emulator.service import clients
 from sim_backend.session import SimSession
 
 _log = logging.getLogger(__name__)
@@ -97,13 +98,7 @@ class CellService:
 
     def _serve(self) -> None:
         assert self._server is not None
-        while not self._closed.is_set():
-            try:
-                client, _ = self._server.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
+        for client in clients(self._server, self._closed):
             threading.Thread(target=self._serve_client, args=(client,), daemon=True).start()
 
     def _serve_client(self, client: socket.socket) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 from cvfd.errors import GripperError
 import sim_backend.franka_emulator.wire as wire
 from sim_backend.franka_emulator.robot_service import EmulatorConfig
-from sim_backend.franka_emulator.service import SocketService
+from sim_backend.franka_emulator.service import SocketService, clients
 from sim_backend.gripper import SimGripper
 
 _log = logging.getLogger(__name__)
@@ -62,13 +62,7 @@ class GripperService(SocketService):
 
     def _serve_tcp(self) -> None:
         assert self._tcp is not None
-        while not self._closed.is_set():
-            try:
-                client, _ = self._tcp.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return
+        for client in clients(self._tcp, self._closed):
             client.settimeout(0.1)
             try:
                 self._serve_client(client)

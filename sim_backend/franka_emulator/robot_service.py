@@ -38,7 +38,7 @@ from cvfd.errors import ConfigError, RobotFault
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, RobotMode as SimMode
 import sim_backend.franka_emulator.wire as wire
 from sim_backend.franka_emulator.model_library import model_library_bytes
-from sim_backend.franka_emulator.service import SocketService
+from sim_backend.franka_emulator.service import SocketService, clients
 from sim_backend.robot import SimRobot
 from sim_backend.robot_live import live_stream
 
@@ -225,18 +225,15 @@ class RobotService(SocketService):
 
     # ------------------------------------------------------------------ TCP
 
+    def _stop_when_idle(self) -> None:
+        """Stop by itself after ``idle_timeout_s`` without a client (EmulatorConfig)."""
+        if self.config.idle_timeout_s and time.monotonic() - self._last_client_s > self.config.idle_timeout_s:
+            _log.info("franka emulator: no client for %.0f s, stopping", self.config.idle_timeout_s)
+            self._closed.set()
+
     def _serve_tcp(self) -> None:
         assert self._tcp is not None
-        while not self._closed.is_set():
-            try:
-                client, _ = self._tcp.accept()
-            except TimeoutError:
-                if self.config.idle_timeout_s and time.monotonic() - self._last_client_s > self.config.idle_timeout_s:
-                    _log.info("franka emulator: no client for %.0f s, stopping", self.config.idle_timeout_s)
-                    self._closed.set()
-                continue
-            except OSError:
-                return
+        for client in clients(self._tcp, self._closed, self._stop_when_idle):
             client.settimeout(0.1)
             client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._client = client

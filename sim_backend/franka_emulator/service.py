@@ -1,11 +1,26 @@
-"""What the robot's and the hand's services share: a TCP server and a UDP socket on one loopback address, each
-served by a thread of its own, and their closing."""
+"""What the emulator's services share: a TCP server and a UDP socket on one loopback address, each served by a
+thread of its own, and their closing (the robot's and the hand's); the loop that accepts connections (theirs and
+the cell's)."""
 
 from __future__ import annotations
 
 import socket
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+
+
+def clients(server: socket.socket, closed: threading.Event, on_idle: Callable[[], None] = lambda: None) -> Iterator:
+    """The connections ``server`` (its accept timing out every 0.1 s) accepts, until ``closed`` is set or the
+    server is closed; ``on_idle()`` whenever 0.1 s passed without one."""
+    while not closed.is_set():
+        try:
+            client, _ = server.accept()
+        except TimeoutError:
+            on_idle()
+            continue
+        except OSError:
+            return
+        yield client
 
 
 class SocketService:

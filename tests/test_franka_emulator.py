@@ -270,6 +270,7 @@ def test_the_rehearsal_gives_the_direct_simulators_outcomes(tmp_path, capsys):
         assert task["metrics"]["motion_s"] > 1.0, "the task's motion ran (on libfranka's clock)"
     timing = rehearsal["emulated_controller"]
     assert timing["commands"] > 1000 and timing["state_rate_hz"] > 500
+    assert sys.getswitchinterval() == pytest.approx(0.005), "the emulator gave Python's switch interval back"
 
 
 def test_the_messages_have_libfrankas_sizes_and_offsets():

@@ -154,6 +154,7 @@ class RobotService(SocketService):
         self._guide: deque[np.ndarray] = deque()
         self._load = (0.0, np.zeros(3), np.zeros(9))
         self._message_id = 0
+        self._switch_interval_s: float | None = None
         r = config.real_time_factor
         self._motion_tick_s = 0.0 if r is None else CONTROL_PERIOD_S / r
         self._last_client_s = time.monotonic()
@@ -168,12 +169,19 @@ class RobotService(SocketService):
     # ------------------------------------------------------------------ life cycle
 
     def start(self) -> RobotService:
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        self._switch_interval_s = sys.getswitchinterval()  # given back at close: the process is not ours
+        sys.setswitchinterval(min(self._switch_interval_s, SWITCH_INTERVAL_S))
         self._open(self.config.host, self.config.robot_port, self._serve_tcp, self._stream_states, "franka-robot")
         return self
 
     def _sockets(self) -> tuple[socket.socket | None, ...]:
         return (self._client, *super()._sockets())
+
+    def close(self) -> None:
+        super().close()
+        if self._switch_interval_s is not None:
+            sys.setswitchinterval(self._switch_interval_s)
+            self._switch_interval_s = None
 
     @property
     def connected(self) -> bool:

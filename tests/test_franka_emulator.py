@@ -300,18 +300,16 @@ def test_a_client_of_another_protocol_version_is_refused(emulator):
 def test_libfrankas_clock_maps_onto_the_simulated_one():
     """libfranka's clock is the state's message id (ms), which runs on while the simulated arm stands still;
     the judge finds a task's executions through this mapping."""
-    from sim_backend.franka_emulator import RobotService
-    from sim_backend.robot import SimRobot
+    from sim_backend.franka_emulator.clock_map import ClockMap
 
-    robot = SimRobot()
-    service = RobotService(robot)  # not started: its ticks are driven here
+    clock, sim_s = ClockMap(), 0.0
     for tick in range(1, 2001):
-        service._message_id = tick
         if 500 < tick <= 1500:
-            robot.clock.advance(0.001)  # a motion: 1 ms a tick
+            sim_s += 0.001  # a motion: 1 ms a tick
         if tick == 1700:
-            robot.clock.advance(0.3)  # a hand action: its simulated time at once
-        service._book_clock()
-    at = [service.simulated_time_at(t) for t in (0.2, 0.6, 1.0, 1.5, 1.6, 1.75, 2.0)]
+            sim_s += 0.3  # a hand action: its simulated time at once
+        clock.book(tick, sim_s)
+    at = [clock.simulated_time_at(t, default_s=-1.0) for t in (0.2, 0.6, 1.0, 1.5, 1.6, 1.75, 2.0)]
     np.testing.assert_allclose(at, [0.0, 0.1, 0.5, 1.0, 1.0, 1.3, 1.3], atol=1e-9)
-    assert len(service._clock_ids) <= 6, "a motion's ticks are kept as the ends of their line"
+    assert len(clock) <= 6, "a motion's ticks are kept as the ends of their line"
+    assert ClockMap().simulated_time_at(1.0, default_s=7.0) == 7.0

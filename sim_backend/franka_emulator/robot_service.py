@@ -37,6 +37,7 @@ import pinocchio as pin
 from cvfd.errors import ConfigError, RobotFault
 from cvfd.hal.types import CONTROL_PERIOD_S, FaultKind, RobotMode as SimMode
 import sim_backend.franka_emulator.wire as wire
+from sim_backend.franka_emulator.clock_map import ClockMap
 from sim_backend.franka_emulator.model_library import model_library_bytes
 from sim_backend.franka_emulator.service import SocketService, clients
 from sim_backend.robot import SimRobot
@@ -161,10 +162,8 @@ class RobotService(SocketService):
         #: Wall time (s) of each state sent and each command received, for the timing figures.
         self.state_times_s: deque[float] = deque(maxlen=200_000)
         self.round_trips_s: deque[float] = deque(maxlen=200_000)
-        # (message id, simulated time) wherever the simulated clock moved: libfranka's clock is the message id
-        # (ms), which runs on while the simulated arm stands still.
-        self._clock_ids: list[int] = []
-        self._clock_sim_s: list[float] = []
+        #: libfranka's clock against the simulated one (the judge finds a task's executions with it).
+        self.clock_map = ClockMap()
 
     # ------------------------------------------------------------------ life cycle
 
@@ -458,7 +457,7 @@ class RobotService(SocketService):
                 target = self._udp_target
                 if target is not None:
                     self._message_id += 1
-                    self._book_clock()
+                    self.clock_map.book(self._message_id, self.robot.clock.now_s)
                     payload = self._state()
             if target is None:
                 time.sleep(0.01)
@@ -495,32 +494,9 @@ class RobotService(SocketService):
             if pause > 0:
                 time.sleep(pause)
 
-    def _book_clock(self) -> None:
-        """Book (message id, simulated time) where the simulated clock moved since the last pair."""
-        now = self.robot.clock.now_s
-        if self._clock_sim_s and now == self._clock_sim_s[-1]:
-            return
-        ids, sim = self._clock_ids, self._clock_sim_s
-        if ids and ids[-1] != self._message_id - 1:
-            # The clock stood still since the last pair: book where it still stood, so that
-            # interpolating between the pairs keeps it still there.
-            ids.append(self._message_id - 1)
-            sim.append(sim[-1])
-        elif len(ids) >= 2:
-            before = (sim[-1] - sim[-2]) / (ids[-1] - ids[-2])
-            if abs((now - sim[-1]) - before) < 1e-12:  # on the line of the pairs before (1 ms a tick)
-                ids.pop()  # keep the line's ends only: an hour of motion is a few pairs, not millions
-                sim.pop()
-        ids.append(self._message_id)
-        sim.append(now)
-
     def simulated_time_at(self, robot_time_s: float) -> float:
         """The simulated clock (s) when libfranka's state clock (``RobotState.time``, s) read ``robot_time_s``."""
-        with self._lock:
-            ids, sim = np.array(self._clock_ids, dtype=float), np.array(self._clock_sim_s)
-        if not len(ids):
-            return float(self.robot.clock.now_s)
-        return float(np.interp(robot_time_s * 1000.0, ids, sim))
+        return self.clock_map.simulated_time_at(robot_time_s, self.robot.clock.now_s)
 
     def _receive_command(self, message_id: int, deadline: float):
         """The command answering state ``message_id``, or None by ``deadline`` (perf_counter s); older ones

@@ -61,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _answer(session: SimSession, emulator: FrankaEmulator, request: dict) -> dict:
     op = request.get("op")
-    robot, lock = session.robot, emulator.robot._lock
+    robot, lock = session.robot, emulator.lock
     if op == "state":
         with lock:
             executions = [

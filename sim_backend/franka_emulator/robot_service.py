@@ -47,6 +47,8 @@ _log = logging.getLogger(__name__)
 
 #: The Franka Hand's flange-to-nominal-end-effector transform: 103.4 mm along z, turned -45 deg about z.
 F_T_NE = pin.SE3(pin.utils.rotate("z", -np.pi / 4), np.array([0.0, 0.0, 0.1034]))
+#: The nominal end effector in the panda_hand frame: the fingertips' centre, 103.4 mm along z (F_T_NE above it).
+HAND_T_EE = pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.1034]))
 #: The hand's mass (kg), centre of mass in the flange frame (m) and inertia (kg m^2), as Desk configures it.
 HAND_MASS_KG = 0.73
 HAND_COM_M = (-0.01, 0.0, 0.03)
@@ -156,6 +158,7 @@ class RobotService(SocketService):
         self._load = (0.0, np.zeros(3), np.zeros(9))
         self._message_id = 0
         self._switch_interval_s: float | None = None
+        self._ee_cache: tuple[bytes, np.ndarray] = (b"", np.zeros(16))
         r = config.real_time_factor
         self._motion_tick_s = 0.0 if r is None else CONTROL_PERIOD_S / r
         self._last_client_s = time.monotonic()
@@ -412,13 +415,21 @@ class RobotService(SocketService):
             return wire.RobotMode.GUIDING
         return wire.RobotMode.IDLE
 
+    def _O_T_EE(self, q: np.ndarray) -> np.ndarray:
+        """(16,) the end effector's pose, column-major: computed again only when the arm moved (the 1 kHz
+        stream repeats the same joints while it stands)."""
+        key = q.tobytes()
+        if key != self._ee_cache[0]:
+            T_base_ee = self.robot.T_base_hand() * HAND_T_EE
+            self._ee_cache = (key, wire.column_major(T_base_ee.homogeneous))
+        return self._ee_cache[1]
+
     def _state(self) -> bytes:
         s = np.zeros((), dtype=wire.ROBOT_STATE)
         q = self.robot.state().q
         motion = self._motion
         s["message_id"] = self._message_id
-        T_base_ee = self.robot.T_base_hand() * pin.SE3(np.eye(3), np.array([0.0, 0.0, 0.1034]))
-        O_T_EE = wire.column_major(T_base_ee.homogeneous)
+        O_T_EE = self._O_T_EE(q)
         for name in ("O_T_EE", "O_T_EE_d", "O_T_EE_c"):
             s[name] = O_T_EE
         s["F_T_NE"] = s["F_T_EE"] = wire.column_major(F_T_NE.homogeneous)

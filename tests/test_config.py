@@ -32,6 +32,8 @@ def test_shipped_default_config_loads():
         ("[gripper]\ngrasp_speed_m_s = 0.5\n", "grasp_speed_m_s"),
         ("[gripper]\nrelease_clearance_m = -0.01\n", "release_clearance_m"),
         ("[hal]\nsim_real_time_factor = -1.0\n", "sim_real_time_factor"),
+        ("[planning]\ngoal_self_motion_rad = -0.5\n", "goal_self_motion_rad"),
+        ("[daemon]\nlook_self_motion_rad = 4.0\n", "look_self_motion_rad"),
     ],
 )
 def test_bad_config_is_a_config_error_naming_the_key(tmp_path, text, message):

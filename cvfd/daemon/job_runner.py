@@ -145,6 +145,7 @@ class JobRunner(CaptureSteps, ObserveSteps, PlaceDuringPick):
             view,
             job.cell_ahead,
             work.seen_at(view),
+            self._look_planning(work.kind),
         )
         if work.kind == TaskKind.HARVEST:
             self._plan_next_harvest_ahead(job)

@@ -100,12 +100,14 @@ class PlanAhead:
         view: ViewConfig,
         cell: CellModel | None,
         q_goal: np.ndarray | None = None,
+        planning: RmrcConfig | None = None,
     ) -> None:
         """Start planning the camera's move from joint angles ``q_from`` (7,) rad to
         ``view`` of ``prior``'s slot, kept clear of ``cell`` (the job's ``cell_ahead``,
         built on :attr:`model`), straight there or backing out of the panel first
         (``daemon.view_retreat_m``), to ``q_goal`` (7,) rad where given (the joint angles
-        the same view was taken at); a move planned before and not taken is dropped."""
+        the same view was taken at), with ``planning`` (default the ScLERP-RMRC options
+        this was built with); a move planned before and not taken is dropped."""
         self.drop()
         if self.model is None or cell is None:
             return
@@ -116,7 +118,7 @@ class PlanAhead:
             prior,
             T_hand_cam,
             view,
-            self._planning,
+            planning if planning is not None else self._planning,
             self._time_scaling,
             cell,
             True,

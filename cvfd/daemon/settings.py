@@ -100,6 +100,12 @@ class DaemonConfig:
     view_retreat_m : float
         With ``direct_moves``: how far the hand backs out along its axis after a task
         before it heads for the next view pose (m).
+    look_self_motion_rad : float
+        The camera's move from the collection tray to the look at a harvested slot ends
+        where its joint line is fastest on the arm's self-motion at the view (the elbow
+        swung, the camera held), up to this far each way (rad; ``[planning]
+        goal_self_motion_rad`` for that move); the next harvest starts there. 0: where
+        the screw lands, as every other camera move.
     """
 
     store_path: str = "/var/lib/cvfd/cvfd.sqlite"
@@ -116,6 +122,7 @@ class DaemonConfig:
     task_logs: bool = False
     direct_moves: bool = True
     view_retreat_m: float = 0.10
+    look_self_motion_rad: float = 1.5
     plan_ahead: bool = True
     place_during_pick: bool = True
     reuse_views: bool = False
@@ -134,6 +141,8 @@ class DaemonConfig:
         v = self.camera_timeouts_to_fault
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
             raise ConfigError(f"daemon.camera_timeouts_to_fault: expected an integer 1..100, got {v!r}")
+        if not (isinstance(self.look_self_motion_rad, (int, float)) and 0.0 <= self.look_self_motion_rad <= np.pi):
+            raise ConfigError(f"daemon.look_self_motion_rad: expected 0..pi rad, got {self.look_self_motion_rad!r}")
         _positive(
             "daemon",
             watchdog_period_s=self.watchdog_period_s,

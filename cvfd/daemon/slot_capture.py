@@ -9,6 +9,7 @@ the job's remaining slots it shows near its centre, so their own view move is sa
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,6 +32,7 @@ from cvfd.perception.slot_fit import estimate_slot_pose
 from cvfd.perception.types import Segmenter, SlotObservation
 from cvfd.planning.moves import ReadyMoveConfig, back_out
 from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.skill.demonstration import TaskKind
 
 
@@ -112,13 +114,15 @@ class CaptureSteps:
         moved = job.T_moved_since_planting
         return record.pose if moved is None else moved * record.pose
 
-    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool, q_goal=None):
+    def _move_and_capture(self, prior, view: ViewConfig, first_view: bool, q_goal=None, planning=None):
         """The camera to ``view`` and an image. The first view of a slot comes after a
         task: with direct moves, straight there if the way is clear, else back out of
         the panel first, else through the ready pose; without, through the ready pose.
         ``q_goal``: joint angles (7,) rad the same view was taken at before (go straight
-        back to them where the way is clear)."""
-        ts, rmrc, d = self.settings.time_scaling, self.settings.planning, self.settings.daemon
+        back to them where the way is clear); ``planning``: the move's ScLERP-RMRC
+        options (default ``[planning]``; :meth:`_look_planning` for a look)."""
+        ts, d = self.settings.time_scaling, self.settings.daemon
+        rmrc = planning if planning is not None else self.settings.planning
         cell = self.job.cell if self.job is not None else None
 
         def capture(**kw):
@@ -147,6 +151,18 @@ class CaptureSteps:
         except PlanningError:
             self.host.to_ready()  # from ready, the usual way
             return capture()
+
+    def _look_planning(self, kind: str) -> RmrcConfig:
+        """The ScLERP-RMRC options of the camera's move to the look after a task of
+        ``kind`` (a :class:`TaskKind` value): after a harvest, the move from the collection tray may end anywhere on
+        the arm's self-motion (``[daemon] look_self_motion_rad``); the next harvest is
+        planned from there. Other camera moves end where the screw lands: a transplant's
+        view is where its task is planned from, and its look where the next view's move
+        starts."""
+        planning = self.settings.planning
+        if kind != TaskKind.HARVEST:  # a transplant's looks gained nothing (docs/benchmarks.md)
+            return planning
+        return replace(planning, goal_self_motion_rad=self.settings.daemon.look_self_motion_rad)
 
     def _segment(self) -> None:
         work, job = self.slot, self.job

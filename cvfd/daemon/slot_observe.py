@@ -32,6 +32,7 @@ from cvfd.planning.cell_model import CellModel
 from cvfd.planning.planner import MotionPlan
 from cvfd.planning.recovery import plan_recovery
 from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.sclerp_rmrc import RmrcConfig
 from cvfd.screw.se3 import pose_to_json
 from cvfd.skill.demonstration import TaskKind
 
@@ -55,7 +56,8 @@ class ObserveSteps:
 
         @property
         def _progress(self) -> JobProgress: ...
-        def _move_and_capture(self, prior, view: ViewConfig, first_view: bool, q_goal=None): ...
+        def _move_and_capture(self, prior, view: ViewConfig, first_view: bool, q_goal=None, planning=None): ...
+        def _look_planning(self, kind: str) -> RmrcConfig: ...
         def _panel_model(self, spec: PanelSpec, slot_id: SlotId, T_base_slot, kind: str) -> CellModel | None: ...
 
     def _finish(
@@ -176,7 +178,7 @@ class ObserveSteps:
                 for view in views:
                     try:
                         capture = self._move_and_capture(
-                            prior, view, first_view=not unreachable, q_goal=work.seen_at(view)
+                            prior, view, not unreachable, work.seen_at(view), self._look_planning(work.kind)
                         )
                         break
                     except PlanningError as e:

@@ -9,7 +9,9 @@ the joint state (forward kinematics) and the hand-eye calibration.
 
 from __future__ import annotations
 
+import itertools
 import time
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,7 +35,9 @@ from cvfd.planning.path import JointPath
 from cvfd.planning.planner import blended_time_scale, joint_line
 from cvfd.planning.robot_model import PandaModel
 from cvfd.planning.sclerp_rmrc import RmrcConfig, ScrewFollower
+from cvfd.planning.self_motion import fastest_first
 from cvfd.planning.timescale import TimeScalingConfig
+from cvfd.planning.trajectory import Trajectory
 
 HAND_FRAME = "panda_hand"
 #: The camera approaches its view pose along its own axis over this last stretch (m).
@@ -188,11 +192,15 @@ def plan_camera_move(
             paths = [follower.follow(q, model.fk(q), T_goal, label=label)]
         except PlanningError as alone:
             paths, refusal = [], refusal if require_clear else alone
-    direct = _direct_joint_move(model, q, T_goal, label, cell, [q_goal, *(p.q[-1] for p in paths[-1:])])
+    direct = _direct_joint_move(model, q, T_goal, label, cell, [q_goal])
     if direct is not None:
         _check_end_room(model, direct.q[-1], label)
         _, trajectory = blended_time_scale(model, [*lead, direct], time_scaling)
         return JointTrajectory.from_trajectory(trajectory)
+    if paths and cell is not None:
+        fastest = _fastest_direct_move(model, q, T_goal, label, cell, lead, paths[-1].q[-1], planning, time_scaling)
+        if fastest is not None:
+            return JointTrajectory.from_trajectory(fastest)
     if refusal is not None and (require_clear or not paths):
         raise refusal
     if cell is not None:
@@ -233,8 +241,21 @@ def _direct_joint_move(
     :data:`GOAL_TOLERANCE` too) where cvfd's model of the cell says that line keeps the
     collision margin: no stand-off needed. None without a cell model, or where no line
     is clear."""
+    return next(_clear_lines(model, q, T_goal, label, cell, ends), None)
+
+
+def _clear_lines(
+    model: PandaModel,
+    q: np.ndarray,
+    T_goal: pin.SE3,
+    label: str,
+    cell: CellModel | None,
+    ends: Iterable[np.ndarray | None],
+) -> Iterator[JointPath]:
+    """The lines of :func:`_direct_joint_move`, one for each of ``ends`` that qualifies,
+    in order, each computed when it is asked for."""
     if cell is None:
-        return None
+        return
     for q_end in ends:
         if q_end is None:
             continue
@@ -242,22 +263,65 @@ def _direct_joint_move(
         if np.linalg.norm(err[:3]) > GOAL_TOLERANCE[0] or np.linalg.norm(err[3:]) > GOAL_TOLERANCE[1]:
             continue
         if cell.joint_line_contact(q, q_end) is None:
-            return joint_line(q, np.asarray(q_end, dtype=float), model.fk(q), T_goal, f"{label} (joint move)")
-    return None
+            yield joint_line(q, np.asarray(q_end, dtype=float), model.fk(q), T_goal, f"{label} (joint move)")
+
+
+#: How many clear joint lines :func:`_fastest_direct_move` time-scales to keep the
+#: fastest (its ranking is a bound that leaves jerk out: the first is not always it).
+TIMED_ENDS = 3
+
+
+def _fastest_direct_move(
+    model: PandaModel,
+    q: np.ndarray,
+    T_goal: pin.SE3,
+    label: str,
+    cell: CellModel,
+    lead: list[JointPath],
+    q_end: np.ndarray,
+    planning: RmrcConfig,
+    time_scaling: TimeScalingConfig,
+) -> Trajectory | None:
+    """The fastest move (``lead``, then a straight joint-space line from ``q``) to the TCP
+    pose ``T_goal`` that the screw ending at ``q_end`` (7,) rad reached. The candidate
+    ends: ``q_end``, then the points of its self-motion (``planning.goal_self_motion``)
+    fastest first (:func:`~cvfd.planning.self_motion.fastest_first`), less those that
+    put the arm into itself; all that leave each wrist joint room to its stop. The first
+    :data:`TIMED_ENDS` whose lines are clear are time-scaled, the fastest is kept. None
+    where no line is clear."""
+    family = (
+        c
+        for c in fastest_first(model, q, q_end, planning.goal_self_motion)
+        if not np.array_equal(c, q_end) and not model.self_collision(c)
+    )
+    ends = (c for c in itertools.chain([q_end], family) if _wrist_room(model, c)[0] >= END_LIMIT_MARGIN_RAD)
+    best: Trajectory | None = None
+    for line in itertools.islice(_clear_lines(model, q, T_goal, label, cell, ends), TIMED_ENDS):
+        _, trajectory = blended_time_scale(model, [*lead, line], time_scaling)
+        if best is None or trajectory.duration < best.duration:
+            best = trajectory
+    return best
 
 
 def _check_end_room(model: PandaModel, q_end: np.ndarray, label: str) -> None:
     """Refuse a camera move that would end with a wrist joint near its stop."""
-    room = np.minimum(q_end - model.limits.q_min, model.limits.q_max - q_end)
-    wrist = list(WRIST_JOINTS)
-    if room[wrist].min() < END_LIMIT_MARGIN_RAD:
+    room, joint = _wrist_room(model, q_end)
+    if room < END_LIMIT_MARGIN_RAD:
         # From a wrist turned to its stop nothing else can be planned: not there. (The
         # elbow near its stop is how the arm reaches the lowest slots: allowed.)
-        joint = wrist[int(np.argmin(room[wrist]))]
         raise PlanningError(
-            f"{label}: the move would end {np.degrees(room[joint]):.1f} deg from joint "
+            f"{label}: the move would end {np.degrees(room):.1f} deg from joint "
             f"{joint + 1}'s limit (at least {np.degrees(END_LIMIT_MARGIN_RAD):.0f} deg wanted)"
         )
+
+
+def _wrist_room(model: PandaModel, q: np.ndarray) -> tuple[float, int]:
+    """The least room (rad) a wrist joint has to its nearer limit at ``q`` (7,) rad, and
+    that joint's index."""
+    room = np.minimum(q - model.limits.q_min, model.limits.q_max - q)
+    wrist = list(WRIST_JOINTS)
+    joint = wrist[int(np.argmin(room[wrist]))]
+    return float(room[joint]), joint
 
 
 def capture_view(

@@ -40,6 +40,7 @@ import pinocchio as pin
 from cvfd.errors import JointLimitError, PlanningError, UnreachablePoseError
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import PandaModel
+from cvfd.planning.self_motion import SelfMotionConfig
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,14 @@ class RmrcConfig:
         Fraction of a joint's range near each limit where the null space pushes back.
     null_space_gain : float
         Gain of that push (rad per correction at the limit).
+    goal_self_motion_rad : float, default 0
+        Where a camera move ends at a pose (not at given joint angles), how far its end
+        may swing the elbow along the arm's self-motion (joint-space arc length, rad),
+        to the joint angles whose joint line from the start is the fastest clear one
+        (:mod:`cvfd.planning.self_motion`). 0: the end the screw lands on. (The daemon
+        sets it for the looks after a harvest: ``[daemon] look_self_motion_rad``.)
+    goal_self_motion_step_rad : float, default 0.1
+        Between two of those candidate ends (rad).
     """
 
     max_step_m: float = 0.01
@@ -92,6 +101,8 @@ class RmrcConfig:
     limit_margin_rad: float = 0.01
     limit_zone: float = 0.1
     null_space_gain: float = 0.05
+    goal_self_motion_rad: float = 0.0
+    goal_self_motion_step_rad: float = 0.1
 
     def __post_init__(self) -> None:
         for name in (
@@ -109,6 +120,13 @@ class RmrcConfig:
             raise ValueError("RmrcConfig.max_corrections must be >= 1")
         if not 0 <= self.max_halvings <= 10:
             raise ValueError("RmrcConfig.max_halvings must be 0..10")
+        if not (self.goal_self_motion_rad >= 0.0 and self.goal_self_motion_step_rad > 0.0):
+            raise ValueError("RmrcConfig.goal_self_motion_rad must be >= 0 and goal_self_motion_step_rad > 0")
+
+    @property
+    def goal_self_motion(self) -> SelfMotionConfig:
+        """How far and how finely a camera move's end walks the self-motion."""
+        return SelfMotionConfig(self.goal_self_motion_rad, self.goal_self_motion_step_rad)
 
 
 class ScrewFollower:

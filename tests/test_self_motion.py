@@ -166,3 +166,29 @@ def test_the_look_after_a_harvest_leaves_the_collection_tray_sooner(model, T_han
     ]
     assert looks[0].times[-1] < looks[1].times[-1] - 0.05
     assert first_violation(looks[0].q, model.limits, 1000.0) is None
+
+
+def test_an_end_that_puts_the_arm_into_itself_is_taken_only_where_no_other_is_clear(model, T_hand_cam, monkeypatch):
+    """From the ready pose to slot (3, 4)'s view the screw's own end is the fastest; reported
+    in self-collision, another point of its self-motion is taken; every point reported
+    so: the screw's end, the way it always went."""
+    from cvfd.perception import look
+
+    cell = CFG.cell.cell_model(model, SPEC)
+    prior = slot_prior(SPEC, (3, 4))
+    view = ViewConfig(distance_m=CFG.perception.view_distance_m)
+    q0 = Q_READY
+    plain = plan_view_move(model, q0, prior, T_hand_cam, view, CFG.planning, FAST, cell, True).stream
+    q_end = plain.q[-1]
+    swing = replace(CFG.planning, goal_self_motion_rad=1.5)
+    model_here = PandaModel()
+
+    def end_of(self_colliding) -> np.ndarray:
+        monkeypatch.setattr(model_here, "self_collision", self_colliding)
+        moved = look._fastest_direct_move(model_here, q0, model.fk(q_end), "t", cell, [], q_end, swing, FAST)
+        assert moved is not None
+        return moved.sample(moved.duration)[0]
+
+    assert np.allclose(end_of(model.self_collision), q_end, atol=1e-6)
+    assert not np.allclose(end_of(lambda q: bool(np.array_equal(q, q_end))), q_end, atol=1e-6)
+    assert np.allclose(end_of(lambda q: True), q_end, atol=1e-6)

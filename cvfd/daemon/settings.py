@@ -103,7 +103,7 @@ class DaemonConfig:
     look_self_motion_rad : float
         The camera's move from the collection tray to the look at a harvested slot ends
         where its joint line is fastest on the arm's self-motion at the view (the elbow
-        swung, the camera held), up to this far each way (rad; ``[planning]
+        swung, the camera held), up to this far each way (rad, 0..pi; ``[planning]
         goal_self_motion_rad`` for that move); the next harvest starts there. 0: where
         the screw lands, as every other camera move.
     """
@@ -141,8 +141,9 @@ class DaemonConfig:
         v = self.camera_timeouts_to_fault
         if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 100:
             raise ConfigError(f"daemon.camera_timeouts_to_fault: expected an integer 1..100, got {v!r}")
-        if not (isinstance(self.look_self_motion_rad, (int, float)) and 0.0 <= self.look_self_motion_rad <= np.pi):
-            raise ConfigError(f"daemon.look_self_motion_rad: expected 0..pi rad, got {self.look_self_motion_rad!r}")
+        v = self.look_self_motion_rad
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= np.pi:
+            raise ConfigError(f"daemon.look_self_motion_rad: expected 0..pi rad, got {v!r}")
         _positive(
             "daemon",
             watchdog_period_s=self.watchdog_period_s,

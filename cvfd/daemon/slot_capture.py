@@ -154,11 +154,11 @@ class CaptureSteps:
 
     def _look_planning(self, kind: str) -> RmrcConfig:
         """The ScLERP-RMRC options of the camera's move to the look after a task of
-        ``kind`` (a :class:`TaskKind` value): after a harvest, the move from the collection tray may end anywhere on
-        the arm's self-motion (``[daemon] look_self_motion_rad``); the next harvest is
-        planned from there. Other camera moves end where the screw lands: a transplant's
-        view is where its task is planned from, and its look where the next view's move
-        starts."""
+        ``kind`` (a :class:`TaskKind` value). After a harvest, the move from the
+        collection tray may end anywhere on the arm's self-motion (``[daemon]
+        look_self_motion_rad``); the next harvest is planned from there. Other camera
+        moves end where the screw lands: a transplant's view is where its task is
+        planned from, and its look where the next view's move starts."""
         planning = self.settings.planning
         if kind != TaskKind.HARVEST:  # a transplant's looks gained nothing (docs/benchmarks.md)
             return planning

@@ -285,22 +285,23 @@ def _fastest_direct_move(
     """The fastest move (``lead``, then a straight joint-space line from ``q``) to the TCP
     pose ``T_goal`` that the screw ending at ``q_end`` (7,) rad reached. The candidate
     ends: ``q_end``, then the points of its self-motion (``planning.goal_self_motion``)
-    fastest first (:func:`~cvfd.planning.self_motion.fastest_first`), less those that
-    put the arm into itself; all that leave each wrist joint room to its stop. The first
-    :data:`TIMED_ENDS` whose lines are clear are time-scaled, the fastest is kept. None
-    where no line is clear."""
-    family = (
-        c
-        for c in fastest_first(model, q, q_end, planning.goal_self_motion)
-        if not np.array_equal(c, q_end) and not model.self_collision(c)
-    )
-    ends = (c for c in itertools.chain([q_end], family) if _wrist_room(model, c)[0] >= END_LIMIT_MARGIN_RAD)
-    best: Trajectory | None = None
-    for line in itertools.islice(_clear_lines(model, q, T_goal, label, cell, ends), TIMED_ENDS):
-        _, trajectory = blended_time_scale(model, [*lead, line], time_scaling)
-        if best is None or trajectory.duration < best.duration:
-            best = trajectory
-    return best
+    fastest first (:func:`~cvfd.planning.self_motion.fastest_first`); all that leave
+    each wrist joint room to its stop and do not put the arm into itself (``q_end`` if
+    it does, only where none of the others has a clear line: the way it always went).
+    The first :data:`TIMED_ENDS` whose lines are clear are time-scaled, the fastest is
+    kept. None where no line is clear."""
+    roomy = (c for c in fastest_first(model, q, q_end, planning.goal_self_motion) if _roomy(model, c))
+    ends = itertools.chain([q_end], (c for c in roomy if not np.array_equal(c, q_end)))
+    free = (c for c in ends if not model.self_collision(c))
+    lines = list(itertools.islice(_clear_lines(model, q, T_goal, label, cell, free), TIMED_ENDS))
+    if not lines and _roomy(model, q_end) and model.self_collision(q_end):
+        lines = list(_clear_lines(model, q, T_goal, label, cell, [q_end]))
+    timed = [blended_time_scale(model, [*lead, line], time_scaling)[1] for line in lines]
+    return min(timed, key=lambda t: t.duration, default=None)
+
+
+def _roomy(model: PandaModel, q: np.ndarray) -> bool:
+    return _wrist_room(model, q)[0] >= END_LIMIT_MARGIN_RAD
 
 
 def _check_end_room(model: PandaModel, q_end: np.ndarray, label: str) -> None:

@@ -53,6 +53,9 @@ class SelfMotionConfig:
 
 #: Gauss-Newton corrections back onto the pose after each step along the null space.
 CORRECTIONS = 6
+#: Below this smallest singular value of the TCP's Jacobian (m/rad and rad/rad alike)
+#: the null space is no longer one line: the walk stops there.
+SINGULAR_VALUE = 1e-3
 
 
 def self_motion(model: PandaModel, q: np.ndarray, config: SelfMotionConfig = SelfMotionConfig()) -> list[np.ndarray]:
@@ -106,7 +109,7 @@ def _null_direction(model: PandaModel, q: np.ndarray, previous: np.ndarray | Non
     a singularity, where the null space is not one line."""
     _, J = model.fk_jacobian(q)
     _, s, vt = np.linalg.svd(J)
-    if s[-1] < 1e-3:
+    if s[-1] < SINGULAR_VALUE:
         return None
     n = vt[-1]
     reference = previous if previous is not None else np.eye(len(n))[2]

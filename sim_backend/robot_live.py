@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cvfd.errors import RobotFault
-from cvfd.hal.command_stream import DIFFERENCES, LIMIT_SLACK, POSITION_SLACK_RAD, StreamViolation
+from cvfd.hal.command_stream import newest_violation
 from cvfd.hal.types import CONTROL_PERIOD_S, ExecutionResult, FaultKind, RobotMode
 from sim_backend.robot_collision import HeldContact, commands_within_bound, step_within_bound
 from sim_backend.robot_reflexes import collision_fault, injected_fault, limit_fault, start_mismatch
@@ -31,29 +31,6 @@ if TYPE_CHECKING:
 #: The longest stream whose injected faults are looked for at its start (s): a live stream's length is not
 #: known in advance.
 MAX_LIVE_STREAM_S = 3600.0
-
-
-def newest_violation(history: np.ndarray, limits, rate_hz: float, index: int) -> StreamViolation | None:
-    """Whether the newest of ``history`` (4, n) rad (the last four commands, oldest first) breaks ``limits``:
-    its position, or the velocity, acceleration or jerk of the last differences; ``index`` is its command
-    number in the stream."""
-    q = history[-1]
-    outside = np.maximum(limits.q_min - POSITION_SLACK_RAD - q, q - limits.q_max - POSITION_SLACK_RAD)
-    if (outside > 0.0).any():
-        j = int(np.argmax(outside))
-        bound = limits.q_min[j] if q[j] < limits.q_min[j] else limits.q_max[j]
-        return StreamViolation(index, FaultKind.JOINT_POSITION_LIMIT, "position", "rad", j, float(q[j]), float(bound))
-    d = history
-    for order, ((name, kind, unit), cap) in enumerate(
-        zip(DIFFERENCES, (limits.dq_max, limits.ddq_max, limits.dddq_max)), start=1
-    ):
-        d = np.diff(d, axis=0)
-        value = d[-1] * rate_hz**order
-        ratio = np.abs(value) / cap
-        if (ratio > 1.0 + LIMIT_SLACK).any():
-            j = int(np.argmax(ratio))
-            return StreamViolation(index, kind, name, unit, j, float(value[j]), float(cap[j]))
-    return None
 
 
 def live_stream(robot: SimRobot) -> LiveStream:
@@ -158,9 +135,13 @@ class LiveStream:
         self._robot._mode = mode
         return fault
 
-    def end(self, completed: bool) -> ExecutionResult:
-        """Log the stream (``completed``: it ran to the client's end) and report it as ``execute`` would."""
+    def end(self, completed: bool, reflex: RobotFault | None = None) -> ExecutionResult:
+        """Log the stream (``completed``: it ran to the client's end) and report it as ``execute`` would.
+        ``reflex``: a fault the controller raised itself (commands that came too late), the arm's reflex unless
+        a fault or a stop ended the stream before."""
         robot = self._robot
+        if reflex is not None and self.fault is None and robot._mode in (RobotMode.MOVING, RobotMode.IDLE):
+            self._stop(reflex, RobotMode.REFLEX)
         if self._injected is not None:
             robot.faults.not_reached(self._injected)  # a one-shot event stays armed
             self._injected = None

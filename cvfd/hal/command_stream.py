@@ -105,12 +105,7 @@ def first_violation(
     outside = np.maximum(limits.q_min - position_slack_rad - q, q - limits.q_max - position_slack_rad)
     bad = np.flatnonzero((outside > 0.0).any(axis=1))
     if len(bad):
-        k = int(bad[0])
-        j = int(np.argmax(outside[k]))
-        bound = limits.q_min[j] if q[k, j] < limits.q_min[j] else limits.q_max[j]
-        found.append(
-            StreamViolation(k, FaultKind.JOINT_POSITION_LIMIT, "position", "rad", j, float(q[k, j]), float(bound))
-        )
+        found.append(_position_violation(int(bad[0]), q[bad[0]], outside[bad[0]], limits))
     caps = (limits.dq_max, limits.ddq_max, limits.dddq_max)
     for order, (d, (name, kind, unit), cap) in enumerate(
         zip(padded_differences(q, rate_hz), DIFFERENCES, caps), start=1
@@ -124,3 +119,39 @@ def first_violation(
         # difference i has padded sample i + order as its newest: command i + order - P.
         found.append(StreamViolation(i + order - REST_PADDING, kind, name, unit, j, float(d[j, i]), float(cap[j])))
     return min(found, key=lambda v: v.command) if found else None
+
+
+def newest_violation(
+    history: np.ndarray,
+    limits: JointLimits,
+    rate_hz: float,
+    index: int,
+    slack: float = LIMIT_SLACK,
+    position_slack_rad: float = POSITION_SLACK_RAD,
+) -> StreamViolation | None:
+    """Whether the newest of ``history`` (4, n) rad (the last four commands at ``rate_hz``,
+    oldest first) breaks ``limits`` as :func:`first_violation` judges: its position, or
+    the velocity, acceleration or jerk of the newest differences. ``index``: its command
+    number in the stream. For a stream checked as it arrives, command by command."""
+    q = history[-1]
+    outside = np.maximum(limits.q_min - position_slack_rad - q, q - limits.q_max - position_slack_rad)
+    if (outside > 0.0).any():
+        return _position_violation(index, q, outside, limits)
+    d = history
+    caps = (limits.dq_max, limits.ddq_max, limits.dddq_max)
+    for order, ((name, kind, unit), cap) in enumerate(zip(DIFFERENCES, caps), start=1):
+        d = np.diff(d, axis=0)
+        value = d[-1] * rate_hz**order
+        ratio = np.abs(value) / cap
+        if (ratio > 1.0 + slack).any():
+            j = int(np.argmax(ratio))
+            return StreamViolation(index, kind, name, unit, j, float(value[j]), float(cap[j]))
+    return None
+
+
+def _position_violation(index: int, q: np.ndarray, outside: np.ndarray, limits: JointLimits) -> StreamViolation:
+    """Command ``index`` at ``q`` (n,) rad, ``outside`` (n,) rad past the position limits
+    (positive where past), as a violation of its joint furthest out."""
+    j = int(np.argmax(outside))
+    bound = limits.q_min[j] if q[j] < limits.q_min[j] else limits.q_max[j]
+    return StreamViolation(index, FaultKind.JOINT_POSITION_LIMIT, "position", "rad", j, float(q[j]), float(bound))

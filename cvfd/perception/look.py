@@ -256,6 +256,7 @@ def _clear_lines(
     in order, each computed when it is asked for."""
     if cell is None:
         return
+    T_start = model.fk(q)
     for q_end in ends:
         if q_end is None:
             continue
@@ -263,7 +264,7 @@ def _clear_lines(
         if np.linalg.norm(err[:3]) > GOAL_TOLERANCE[0] or np.linalg.norm(err[3:]) > GOAL_TOLERANCE[1]:
             continue
         if cell.joint_line_contact(q, q_end) is None:
-            yield joint_line(q, np.asarray(q_end, dtype=float), model.fk(q), T_goal, f"{label} (joint move)")
+            yield joint_line(q, np.asarray(q_end, dtype=float), T_start, T_goal, f"{label} (joint move)")
 
 
 #: How many clear joint lines :func:`_fastest_direct_move` time-scales to keep the
@@ -290,11 +291,12 @@ def _fastest_direct_move(
     it does, only where none of the others has a clear line: the way it always went).
     The first :data:`TIMED_ENDS` whose lines are clear are time-scaled, the fastest is
     kept. None where no line is clear."""
-    roomy = (c for c in fastest_first(model, q, q_end, planning.goal_self_motion) if _roomy(model, c))
-    ends = itertools.chain([q_end], (c for c in roomy if not np.array_equal(c, q_end)))
-    free = (c for c in ends if not model.self_collision(c))
-    lines = list(itertools.islice(_clear_lines(model, q, T_goal, label, cell, free), TIMED_ENDS))
-    if not lines and _roomy(model, q_end) and model.self_collision(q_end):
+    end_roomy, end_free = _roomy(model, q_end), not model.self_collision(q_end)
+    others = (c for c in fastest_first(model, q, q_end, planning.goal_self_motion) if not np.array_equal(c, q_end))
+    free = (c for c in others if _roomy(model, c) and not model.self_collision(c))
+    ends = itertools.chain([q_end] if end_roomy and end_free else [], free)
+    lines = list(itertools.islice(_clear_lines(model, q, T_goal, label, cell, ends), TIMED_ENDS))
+    if not lines and end_roomy and not end_free:
         lines = list(_clear_lines(model, q, T_goal, label, cell, [q_end]))
     timed = [blended_time_scale(model, [*lead, line], time_scaling)[1] for line in lines]
     return min(timed, key=lambda t: t.duration, default=None)

@@ -16,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from cvfd.hal.limits import JointLimits
+from cvfd.planning.path_rates import bang_coast_bang_duration
 from cvfd.planning.robot_model import PandaModel
 
 
@@ -88,9 +89,7 @@ def line_time_s(q_from: np.ndarray, q_to: np.ndarray, limits: JointLimits) -> fl
     (each (7,) rad) under ``limits``' velocities (rad/s) and accelerations (rad/s^2),
     jerk ignored: the slowest joint's bang-coast-bang time (s)."""
     d = np.abs(np.asarray(q_to, dtype=float) - np.asarray(q_from, dtype=float))
-    v, a = limits.dq_max, limits.ddq_max
-    t = np.where(d > v * v / a, d / v + v / a, 2.0 * np.sqrt(d / a))
-    return float(t.max())
+    return float(bang_coast_bang_duration(d, limits.dq_max, limits.ddq_max).max())
 
 
 def fastest_first(

@@ -575,12 +575,14 @@ class RobotService(SocketService):
         motion = self._motion
         assert motion is not None
         self._motion = None
-        result = motion.stream.end(completed)
+        reflex = None
+        if error is not None:  # the arm's own fault, if it raised one, stays the stream's
+            kind = FaultKind.COMMUNICATION if error is wire.Error.COMMUNICATION_CONSTRAINTS_VIOLATION else None
+            reflex = RobotFault(f"emulated controller: {error.name.lower()}", (kind or FaultKind.COLLISION).value)
+        result = motion.stream.end(completed, reflex)
         flags = np.zeros(wire.N_ERRORS, dtype=bool)
         if error is not None:
             flags[int(error)] = True
-            if self.robot.mode is SimMode.MOVING or self.robot.mode is SimMode.IDLE:
-                self.robot._mode = SimMode.REFLEX  # a reflex the arm's own checks did not raise (communication)
         self._errors = flags.copy()
         self._last_motion_errors = flags
         if status is None:

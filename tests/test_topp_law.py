@@ -4,6 +4,7 @@ as a candidate of the time scaling."""
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -13,7 +14,8 @@ import toppra.algorithm
 import cvfd.planning.timescale as timescale
 from cvfd.errors import PlanningError
 from cvfd.bench.optimal import motion_optimal_duration
-from cvfd.planning.check import check_trajectory
+from cvfd.planning.check import check_trajectory, peak_ratios
+from cvfd.planning.group_law import segment_commands
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS
 from cvfd.planning.path import JointPath
 from cvfd.planning.robot_model import Q_READY
@@ -168,3 +170,60 @@ def test_a_straight_joint_line_keeps_the_single_law_without_asking_toppra(monkey
     assert not calls and not isinstance(traj.segments[0].rates, TimeLaw)
     time_scale([curved()], PANDA_LIMITS, TimeScalingConfig(speed_factor=SPEED_FACTOR))
     assert calls  # a curve is worth it
+
+
+def _harvest_segment(name: str) -> JointPath:
+    """A segment of a harvest planned on the default panel (slot (2, 4)'s way to the tray,
+    slot (3, 3)'s last screw into the slot and first out of it), at the Franka's limits."""
+    data = np.load(Path(__file__).parent / "data" / "harvest_segments_default.npz")
+    T_unknown = pin.SE3.Identity()  # the TCP poses play no part in time scaling
+    return JointPath(s=data[f"{name}_s"], q=data[f"{name}_q"], T_base_start=T_unknown, T_base_end=T_unknown, label=name)
+
+
+@pytest.mark.parametrize("name", ["to_tray", "into_slot", "out_of_slot"])
+def test_a_law_over_the_limits_between_gridpoints_is_capped_there_not_slowed_all_along(
+    name: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On these segments TOPP-RA's law exceeds the acceleration or jerk limit at 1 kHz
+    between its gridpoints; planned again under path-speed caps there, it beats the
+    uniform compression of the whole law by more than 3 %."""
+    path = _harvest_segment(name)
+    config = TimeScalingConfig(speed_factor=1.0)
+    capped = time_scale([path], PANDA_LIMITS, config)
+    monkeypatch.setattr(timescale, "CAP_PASSES", 1)  # the first law only, compressed
+    compressed = time_scale([path], PANDA_LIMITS, config)
+    assert capped.duration < 0.97 * compressed.duration
+    assert check_trajectory(capped, PANDA_LIMITS, rate_hz=1.0 / CONTROL_PERIOD_S).ok
+    # the same curve: the path parameter runs from 0 to 1 and never back
+    _, s_t = capped.sample_s_many(capped.uniform_times())
+    assert s_t[-1] == pytest.approx(1.0) and np.all(np.diff(s_t) >= -1e-12)
+    optimum = motion_optimal_duration(capped, PANDA_LIMITS, 1.0)
+    assert capped.duration < 1.08 * optimum  # the 0.95 margin alone: 1.026-1.053
+
+
+def test_topp_laws_are_the_first_law_then_the_capped_ones() -> None:
+    path = _harvest_segment("to_tray")
+    config = TimeScalingConfig(speed_factor=1.0)
+    target = PANDA_LIMITS.scaled(config.safety_margin, config.safety_margin, config.safety_margin)
+    spline = joint_spline(path, "arc_length", target.dq_max)
+    laws = timescale.topp_laws(spline, target, config, config.topp_gridpoints, knots=False)
+    assert 2 <= len(laws) <= timescale.CAP_PASSES
+    first = topp_law(
+        spline, target.dq_max, target.ddq_max, target.dddq_max, config.topp_gridpoints, config.topp_jerk_share
+    )
+    assert laws[0].duration == pytest.approx(first.duration)
+    assert all(law.duration > laws[0].duration for law in laws[1:])  # capped: slower before compression
+
+
+def test_tightening_steps_past_the_rounding_to_whole_control_periods() -> None:
+    """A law a hair over its limits needs a compression smaller than one control period;
+    rounded to whole periods that step would give the same law again and again."""
+    path = _harvest_segment("to_tray")
+    config = TimeScalingConfig(speed_factor=1.0)
+    target = PANDA_LIMITS.scaled(config.safety_margin, config.safety_margin, config.safety_margin)
+    spline = joint_spline(path, "arc_length", target.dq_max)
+    planner = timescale._TimeLawPlanner(config.control_period_s)
+    for law in timescale.topp_laws(spline, target, config, config.topp_gridpoints, knots=False):
+        tightened = timescale._tightened(spline, law, target, planner, config)  # raises if never within
+        commands = segment_commands(spline, planner.plan(tightened), config.control_period_s)
+        assert np.all(peak_ratios(commands, target, 1.0 / config.control_period_s) <= 1.0)

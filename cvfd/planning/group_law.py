@@ -50,14 +50,15 @@ class GroupPlan:
     still: bool = False
 
 
-#: TOPP-RA runs of a group at most: the first, then again under the speed caps where
-#: its 1 kHz commands exceeded a limit (near rounded corners, between gridpoints).
-GROUP_CAP_PASSES = 3
+#: TOPP-RA runs of a law at most (a group's or a segment's): the first, then again under
+#: the speed caps where its 1 kHz commands exceeded a limit (near rounded corners,
+#: between gridpoints).
+CAP_PASSES = 5
 #: A cap is set this much below the speed that was measured too fast.
-_CAP_MARGIN = 0.97
+_CAP_MARGIN = 0.99
 #: A cap covers the path from this many commands before an excess to as many after it
 #: (the stencils of the 1 kHz differences reach 3 commands).
-_CAP_SPREAD = 4
+_CAP_SPREAD = 2
 #: Fine grid of the speed cap along the curve's parameter.
 _CAP_GRID = 2001
 

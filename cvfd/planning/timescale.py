@@ -29,7 +29,7 @@ from scipy.interpolate import CubicSpline
 
 from cvfd.errors import PlanningError, TrajectoryLimitError
 from cvfd.planning.blend import BlendConfig, composite_spline
-from cvfd.planning.group_law import GROUP_CAP_PASSES, GroupPlan, measured_cap, pieces, segment_commands
+from cvfd.planning.group_law import CAP_PASSES, GroupPlan, measured_cap, pieces, segment_commands
 from cvfd.planning.check import check_trajectory, peak_ratios
 from cvfd.planning.limits import CONTROL_PERIOD_S, PANDA_LIMITS, JointLimits
 from cvfd.planning.path import JointPath, arc_length
@@ -337,9 +337,12 @@ def _tightened(
     planner: _TimeLawPlanner,
     config: TimeScalingConfig,
 ) -> LawSpec:
-    """Compress ``rates`` until the segment's command stream meets ``target``."""
+    """Compress ``rates`` until the segment's command stream meets ``target``. Path
+    rates from the chain-rule bound meet it as they are; a given law (a TOPP-RA one)
+    that no pass brings within it raises PlanningError."""
     rate_hz = 1.0 / config.control_period_s
-    best = rates  # the chain-rule bound holds everywhere, so its stream meets the target too
+    # The chain-rule bound holds everywhere, so its stream meets the target too.
+    best: LawSpec | None = None if isinstance(rates, TimeLaw) else rates
     exponents = _TIME_SCALING_EXPONENTS.copy()
     previous: tuple[np.ndarray, float] | None = None  # (ratios, k applied after them)
     for _ in range(config.tighten_passes):
@@ -362,8 +365,15 @@ def _tightened(
             best = rates
             if k - 1.0 <= config.tighten_tolerance:
                 break
+        else:
+            # At least one control period longer: a smaller step rounds to the same law.
+            k = min(k, law.duration / (law.duration + config.control_period_s))
         rates = rates.compressed(k).capped()
         previous = (ratios, k)
+    if best is None:
+        raise PlanningError(
+            f"time scaling: a time law still over its limits after {config.tighten_passes} compressions"
+        )
     return best
 
 
@@ -405,19 +415,62 @@ def _optional_laws(
     laws: list[TimeLaw] = []
     if config.topp_law and single_s > TOPP_GAIN_FACTOR * _joint_travel_bound(path, target):
         try:
-            laws.append(
-                topp_law(
-                    spline,
-                    target.dq_max,
-                    target.ddq_max,
-                    target.dddq_max,
-                    config.topp_gridpoints,
-                    config.topp_jerk_share,
-                )
-            )
+            laws += topp_laws(spline, target, config, config.topp_gridpoints, knots=False)
         except PlanningError:
             pass  # toppra failed: the single law remains
     return laws
+
+
+def topp_laws(
+    spline: CubicSpline, target: JointLimits, config: TimeScalingConfig, gridpoints: int, knots: bool
+) -> list[TimeLaw]:
+    """The TOPP-RA law along ``spline`` (:func:`cvfd.planning.topp_law.topp_law`) and,
+    while its commands at the control rate exceed ``target`` (between gridpoints, or
+    through the chain rule's jerk terms), the law planned again under path-speed caps
+    there (:func:`cvfd.planning.group_law.measured_cap`), up to :data:`CAP_PASSES` laws
+    in all: a slow-down where the excess is instead of the uniform compression of the
+    whole law. All are candidates: the caps do not improve the law monotonically, and
+    can cost more than the compression they save. Raises PlanningError when toppra
+    fails on the first."""
+    planner = _TimeLawPlanner(config.control_period_s)
+    laws: list[TimeLaw] = []
+    cap: tuple[np.ndarray, np.ndarray] | None = None
+    for _ in range(CAP_PASSES):
+        try:
+            law = topp_law(
+                spline, target.dq_max, target.ddq_max, target.dddq_max, gridpoints, config.topp_jerk_share,
+                knots=knots, speed_cap=cap,
+            )  # fmt: skip
+        except PlanningError:
+            if not laws:
+                raise
+            break  # the caps made it infeasible: the laws so far remain
+        laws.append(law)
+        cap = measured_cap(spline, planner.plan(law), target, config.control_period_s, cap)
+        if cap is None:
+            break
+    return laws
+
+
+def _fastest_tightened(
+    spline: CubicSpline,
+    laws: Sequence[TimeLaw],
+    target: JointLimits,
+    planner: _TimeLawPlanner,
+    config: TimeScalingConfig,
+) -> TimeLaw:
+    """The fastest of ``laws`` once each is tightened to its 1 kHz commands (``config.tighten``)."""
+    options = []
+    for law in laws:
+        try:
+            rates = _tightened(spline, law, target, planner, config) if config.tighten else law
+        except PlanningError:
+            continue
+        assert isinstance(rates, TimeLaw), "a given law stays a law when tightened"
+        options.append((_law_duration(rates, planner), rates))
+    if not options:
+        raise PlanningError("time scaling: no TOPP-RA law meets the limits at the control rate")
+    return min(options, key=lambda option: option[0])[1]
 
 
 def _joint_travel_bound(path: JointPath, target: JointLimits) -> float:
@@ -441,23 +494,8 @@ def _plan_group(
     every waypoint: a corner rounded close bends within a few of them), measured and
     compressed like a segment's. Raises PlanningError when toppra fails."""
     spline, bounds = composite_spline(paths, target.dq_max)
-    cap: tuple[np.ndarray, np.ndarray] | None = None
-    for _ in range(GROUP_CAP_PASSES):
-        law = topp_law(
-            spline,
-            target.dq_max,
-            target.ddq_max,
-            target.dddq_max,
-            config.topp_gridpoints * len(paths),
-            config.topp_jerk_share,
-            knots=True,
-            speed_cap=cap,
-        )
-        cap = measured_cap(spline, planner.plan(law), target, config.control_period_s, cap)
-        if cap is None:
-            break
-    rates = _tightened(spline, law, target, planner, config) if config.tighten else law
-    assert isinstance(rates, TimeLaw), "a given law stays a law when tightened"
+    laws = topp_laws(spline, target, config, config.topp_gridpoints * len(paths), knots=True)
+    rates = _fastest_tightened(spline, laws, target, planner, config)
     return GroupPlan(tuple(paths), spline, bounds, rates)
 
 

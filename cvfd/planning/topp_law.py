@@ -19,8 +19,9 @@ path speed varies continuously instead:
    meets the joints' jerk limits (:func:`smoothing_window`). A moving average keeps
    ``s`` in [0, 1], ``s_d >= 0``, and ``|s_d|, |s_dd|`` within their range over the
    window; the joint limits, which also depend on where on the path the law is, may be
-   exceeded slightly, and the caller's 1 kHz measurement compresses the law to its
-   margin as for any other law.
+   exceeded slightly; the caller measures the law's 1 kHz commands, caps the path speed
+   where they exceed a limit and plans again (:func:`cvfd.planning.timescale.topp_laws`),
+   and compresses what it keeps to its margin as for any other law.
 
 The law is a candidate: the caller keeps the fastest of it and the path-rate laws.
 

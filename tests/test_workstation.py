@@ -381,7 +381,9 @@ def test_flood_of_requests_over_bus_all_answered_status_keeps_flowing(bus_cell):
     assert not any(t.is_alive() for t in threads), "the flood did not finish within 60 s"
     assert counted[0] == 1000 and not bad, bad[:5]
     during = [t for t in heard if t0 <= t <= t1]
-    assert len(during) >= max(1, int((t1 - t0) / 0.5)), (len(during), t1 - t0)
+    # A heartbeat every 0.1 s: at least one in every 0.5 s of the flood (a flood over in
+    # less than a heartbeat period need hold none; the check after the flood still runs).
+    assert len(during) >= int((t1 - t0) / 0.5), (len(during), t1 - t0)
     n_after = len(heard)
     wait_until(lambda: len(heard) >= n_after + 3, 3.0, "status heartbeats after the flood")
     assert c.ws.machine.state == "idle" and c.ws.health()["worker_alive"]

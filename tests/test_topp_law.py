@@ -104,7 +104,7 @@ def test_topp_law_candidate_is_near_the_optimum_and_within_the_limits() -> None:
     )
     assert report.ok, report.summary()
     optimum = motion_optimal_duration(with_topp, PANDA_LIMITS, SPEED_FACTOR)
-    # the 0.95 margin alone costs 1 / sqrt(0.95) = 1.026 where acceleration bounds the law
+    # the 0.98 margin alone costs 1 / sqrt(0.98) = 1.010 where acceleration bounds the law
     assert with_topp.duration < 1.08 * optimum
     assert with_topp.duration < 0.92 * without.duration
     # the same path: the joints pass its waypoints in order
@@ -198,7 +198,7 @@ def test_a_law_over_the_limits_between_gridpoints_is_capped_there_not_slowed_all
     _, s_t = capped.sample_s_many(capped.uniform_times())
     assert s_t[-1] == pytest.approx(1.0) and np.all(np.diff(s_t) >= -1e-12)
     optimum = motion_optimal_duration(capped, PANDA_LIMITS, 1.0)
-    assert capped.duration < 1.08 * optimum  # the 0.95 margin alone: 1.026-1.053
+    assert capped.duration < 1.06 * optimum  # the 0.98 margin alone: 1.010-1.020
 
 
 def test_topp_laws_are_the_first_law_then_the_capped_ones() -> None:

@@ -225,3 +225,35 @@ def test_a_blended_trajectory_slower_than_stopping_at_every_join_gives_way_to_it
     assert kept.duration == pytest.approx(rest.duration)  # not the passed one, a second slower now
     _, dq, _ = kept.sample(kept.segments[0].end_time)
     assert np.linalg.norm(dq) < 1e-9  # it stops at the join
+
+
+def test_a_passed_join_whose_curve_leaves_the_joint_range_stops_there_instead(model, monkeypatch):
+    """At seed 3 the place of slot (2, 0) failed at its grasp tilt: the curve through a
+    passed join put joint 7 0.3 mrad past its limit, though stopping there would have
+    planned. Such a plan is planned stopping at every join instead of refused."""
+    from cvfd.errors import TrajectoryLimitError
+    from cvfd.planning import planner
+
+    paths = _corner(np.radians(1.0))  # nearly straight on: the join is passed
+    ts = TimeScalingConfig(speed_factor=1.0)
+    rest = planner.time_scale(paths, model.limits, ts)
+    real = planner.time_scale
+
+    def out_of_range_when_passing(paths_, limits, config, passed=None):
+        if passed is not None and any(passed):
+            raise TrajectoryLimitError("time scaling: the path leaves the joint range: joint 7 position 2.8976 rad")
+        return real(paths_, limits, config, passed)
+
+    monkeypatch.setattr(planner, "time_scale", out_of_range_when_passing)
+    kept_paths, kept = planner.blended_time_scale(model, paths, ts)
+    assert kept.duration == pytest.approx(rest.duration)
+    assert [p.q.shape for p in kept_paths] == [p.q.shape for p in paths]  # no waypoints added for the join
+    _, dq, _ = kept.sample(kept.segments[0].end_time)
+    assert np.linalg.norm(dq) < 1e-9  # it stops at the join
+
+    def out_of_range_always(paths_, limits, config, passed=None):
+        raise TrajectoryLimitError("time scaling: the path leaves the joint range")
+
+    monkeypatch.setattr(planner, "time_scale", out_of_range_always)
+    with pytest.raises(TrajectoryLimitError):  # a plan that fails stopping too still fails
+        planner.blended_time_scale(model, paths, ts)

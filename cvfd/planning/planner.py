@@ -251,7 +251,15 @@ def blended_time_scale(
     splines = [joint_spline(p, "arc_length", dq_max) for p in paths]
     for _ in range(2):
         blended, passed = blend_joins(model, paths, may_pass, on_axis, splines, dq_max, time_scaling.blending)
-        trajectory = time_scale(blended, model.limits, time_scaling, passed)
+        try:
+            trajectory = time_scale(blended, model.limits, time_scaling, passed)
+        except TrajectoryLimitError:
+            if not any(passed):
+                raise
+            # The curve through a passed join (or the waypoints added near it) can leave
+            # the joint range the segments' own curves keep, by a fraction of a mrad: a
+            # join passed must never fail a plan that stops there.
+            return list(paths), time_scale(paths, model.limits, time_scaling)
         # A join the time scaler found faster to stop at (its group was slower) is planned
         # again without the waypoints added for it: they would only bend the segments.
         stopped = [j for j in range(n) if passed[j] and trajectory.segments[j].time_law.at_rest]

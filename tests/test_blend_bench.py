@@ -4,12 +4,21 @@ from __future__ import annotations
 
 import json
 
-from cvfd.bench.blending import run_blending_bench
+import pytest
+
+from cvfd.bench.blending import compare_with, read_motions, run_blending_bench
+from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
+from cvfd.errors import ConfigError
 
 
 def test_the_blending_bench_reports_both_ways_on_the_same_tasks(tmp_path, capsys):
     out = tmp_path / "blending.json"
-    summary = run_blending_bench(random_panel_count=0, max_slots=2, json_out=out)
+    first_two = [list(sid) for sid in load_panel_spec(DEFAULT_PANEL_PATH).slot_ids()[:2]]
+    earlier = tmp_path / "earlier.json"  # an earlier version's motions: one task, much slower
+    earlier.write_text(
+        json.dumps({"tasks": {"transplant": [{"panel": "default", "slot": first_two[0], "blended_s": 99.0}]}})
+    )
+    summary = run_blending_bench(random_panel_count=0, max_slots=2, json_out=out, against=earlier)
     text = capsys.readouterr().out
     assert "transplant" in text and "harvest" in text and "whole-path bound" in text
     for kind in ("transplant", "harvest"):
@@ -21,3 +30,29 @@ def test_the_blending_bench_reports_both_ways_on_the_same_tasks(tmp_path, capsys
         assert s["vs_bound"]["p50"] >= 0.99  # nothing beats the time-optimal bound
         assert s["vs_bound_planned_to"]["p50"] < s["vs_bound"]["p50"]
     assert len(json.loads(out.read_text())["tasks"]["harvest"]) == summary["harvest"]["tasks"]
+    against = summary["against"]
+    assert "against" in text and against["transplant"]["tasks"] == 1 and against["transplant"]["shorter"] == 1
+    assert against["transplant"]["missing"] == summary["transplant"]["tasks"] - 1
+    assert against["harvest"] == {"tasks": 0, "missing": summary["harvest"]["tasks"]}
+    # the run against its own JSON: every task in both, every one equal
+    rows = json.loads(out.read_text())["tasks"]
+    itself = compare_with(rows["harvest"], read_motions(out)["harvest"])
+    assert itself["tasks"] == summary["harvest"]["tasks"] and itself["equal"] == itself["tasks"]
+
+
+@pytest.mark.parametrize("text", ["not json", "[]", '{"tasks": {"harvest": [{"panel": "default"}]}}'])
+def test_an_earlier_run_that_is_not_this_benchs_json_is_refused(tmp_path, text):
+    bad = tmp_path / "earlier.json"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match="--json"):
+        read_motions(bad)
+    with pytest.raises(ConfigError, match="--json"):
+        read_motions(tmp_path / "missing.json")
+
+
+def test_compare_with_counts_shorter_equal_and_longer():
+    rows = [{"panel": "p", "slot": [0, i], "blended_s": 1.0} for i in range(4)]
+    earlier = {("p", (0, 0)): 1.1, ("p", (0, 1)): 1.0, ("p", (0, 2)): 0.9}
+    c = compare_with(rows, earlier)
+    assert (c["tasks"], c["missing"], c["shorter"], c["equal"], c["longer"]) == (3, 1, 1, 1, 1)
+    assert c["change"]["min"] == pytest.approx(1.0 / 1.1 - 1.0) and c["change"]["max"] == pytest.approx(1.0 / 0.9 - 1.0)

@@ -10,7 +10,11 @@ longer; the blended motion over the whole-path time-optimal bound
 (:func:`cvfd.bench.optimal.whole_path_optimal_duration`), under the Franka's limits and
 under the limits the planner plans to (its safety margin); planning times; and the
 blended plans' 1 kHz check (every limit, the TCP's distance from the screws, and what
-blending added to it over the rest-to-rest plan). Times in seconds, distances in m, rad.
+blending added to it over the rest-to-rest plan). With ``against``, also each task's
+motion against an earlier run's (:func:`compare_with`): the same bench's ``--json`` of
+another version, or ``docs/bench-data/blending-d3a035f.json``, the motions of the version
+issue 19 started from (rest to rest, planned by a script of that version over the same
+tasks). Times in seconds, distances in m, rad.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from cvfd.bench.panel_family import random_panels
 from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
 from cvfd.config import CvfdConfig
 from cvfd.daemon.task_planning import plan_slot_task
-from cvfd.errors import CvfdError
+from cvfd.errors import ConfigError, CvfdError
 from cvfd.planning.check import check_trajectory
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.skill.demonstration import TaskKind
@@ -49,9 +53,13 @@ def run_blending_bench(
     config: CvfdConfig = CvfdConfig(),
     json_out: Path | None = None,
     max_slots: int = 0,
+    against: Path | None = None,
 ) -> dict[str, Any]:
     """Plan every slot (the first ``max_slots`` of each panel, 0: all) both ways and print
-    and return the summary (also written to ``json_out``)."""
+    and return the summary (also written to ``json_out``); with ``against`` (a JSON file,
+    :func:`compare_with`), the summary's ``against`` holds each kind's comparison.
+    Raises :class:`~cvfd.errors.ConfigError` for an ``against`` file it cannot read."""
+    earlier = read_motions(against) if against is not None else None
     from sim_backend.session import SimSession
 
     session = SimSession.build(seed=0)
@@ -113,6 +121,9 @@ def run_blending_bench(
                 )
     summary = {kind: _summary(r, refused[kind]) for kind, r in rows.items()}
     print(_report(summary, random_panel_count, seed))
+    if earlier is not None:
+        summary["against"] = {kind: compare_with(r, earlier.get(kind, {})) for kind, r in rows.items()}
+        print(_against_report(summary["against"], Path(str(against))))
     if json_out is not None:
         Path(json_out).write_text(json.dumps({"summary": summary, "tasks": rows}, indent=1))
     return summary
@@ -166,4 +177,57 @@ def _report(summary: dict[str, Any], random_panel_count: int, seed: int) -> str:
             f"{1e3 * s['deviation_m_max']:.3f} mm / {np.degrees(s['deviation_rad_max']):.3f} deg, blending added "
             f"at most {1e3 * s['added_m']['max']:.3f} mm / {np.degrees(s['added_rad']['max']):.3f} deg",
         ]
+    return "\n".join(lines)
+
+
+def read_motions(path: Path) -> dict[str, dict[tuple[str, tuple[int, ...]], float]]:
+    """Each task's motion (s) in an earlier ``--json`` of this bench (``tasks``: per kind,
+    rows with ``panel``, ``slot``, ``blended_s``): kind -> (panel, slot) -> seconds.
+    Raises ConfigError for a file that is not such a JSON."""
+    try:
+        doc = json.loads(Path(path).read_text())
+        return {
+            kind: {(str(r["panel"]), tuple(int(i) for i in r["slot"])): float(r["blended_s"]) for r in rows}
+            for kind, rows in doc["tasks"].items()
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise ConfigError(
+            f"bench blending --against {path}: not a JSON of this bench's tasks ({type(e).__name__}: {e}); "
+            "pass the file another run wrote with --json"
+        ) from e
+
+
+def compare_with(rows: list[dict[str, Any]], earlier: dict[tuple[str, tuple[int, ...]], float]) -> dict[str, Any]:
+    """This run's motions (``rows``, as in the JSON) against ``earlier``'s on the tasks both
+    planned: how many are shorter, equal (within 1 ns), longer, the relative change, and
+    how many of this run's tasks ``earlier`` lacks."""
+    pairs = [(r["blended_s"], earlier[key]) for r in rows if (key := (r["panel"], tuple(r["slot"]))) in earlier]
+    if not pairs:
+        return {"tasks": 0, "missing": len(rows)}
+    new, old = np.array(pairs).T
+    change = new / old - 1.0
+    return {
+        "tasks": len(pairs),
+        "missing": len(rows) - len(pairs),
+        "shorter": int(np.sum(new < old - 1e-9)),
+        "equal": int(np.sum(np.abs(new - old) <= 1e-9)),
+        "longer": int(np.sum(new > old + 1e-9)),
+        "mean_s": float(new.mean()),
+        "mean_earlier_s": float(old.mean()),
+        "change": {"mean": float(change.mean()), "min": float(change.min()), "max": float(change.max())},
+    }
+
+
+def _against_report(against: dict[str, dict[str, Any]], path: Path) -> str:
+    lines = [f"  against {path}:"]
+    for kind, a in against.items():
+        if not a["tasks"]:
+            lines.append(f"    {kind}: no task in common ({a['missing']} not in the file)")
+            continue
+        c = a["change"]
+        lines.append(
+            f"    {kind}: {a['tasks']} tasks in both ({a['missing']} not in the file); motion {a['mean_earlier_s']:.3f} "
+            f"-> {a['mean_s']:.3f} s ({100 * c['mean']:+.1f} %, {100 * c['min']:+.1f} .. {100 * c['max']:+.1f} %); "
+            f"shorter {a['shorter']}, equal {a['equal']}, longer {a['longer']}"
+        )
     return "\n".join(lines)

@@ -193,7 +193,8 @@ def cmd_bench(args) -> int:
     if args.what == "blending":
         from cvfd.bench.blending import run_blending_bench
 
-        run_blending_bench(args.random_panels, args.seed, load_args_config(args), args.json)
+        against = Path(args.against) if args.against else None
+        run_blending_bench(args.random_panels, args.seed, load_args_config(args), args.json, against=against)
         return 0
     if args.what == "fleet":
         from cvfd.bench.fleet import FleetConfig, run_fleet_bench
@@ -249,6 +250,12 @@ def add_bench_command(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=8,
         help="blending: random panels planned besides the default one (default 8; drawn with --seed)",
+    )
+    b.add_argument(
+        "--against",
+        default=None,
+        help="blending: also each task's motion against an earlier run's --json (e.g. "
+        "docs/bench-data/blending-d3a035f.json, the version issue 19 started from)",
     )
     b.add_argument(
         "what",

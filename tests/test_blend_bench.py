@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
 from cvfd.bench.blending import compare_with, read_motions, run_blending_bench
+from cvfd.bench import blending
 from cvfd.cell.panel import DEFAULT_PANEL_PATH, load_panel_spec
 from cvfd.errors import ConfigError
 
@@ -36,8 +38,20 @@ def test_the_blending_bench_reports_both_ways_on_the_same_tasks(tmp_path, capsys
     assert against["harvest"] == {"tasks": 0, "missing": summary["harvest"]["tasks"]}
     # the run against its own JSON: every task in both, every one equal
     rows = json.loads(out.read_text())["tasks"]
-    itself = compare_with(rows["harvest"], read_motions(out)["harvest"])
+    motions, digests = read_motions(out)
+    itself = compare_with(rows["harvest"], motions["harvest"])
     assert itself["tasks"] == summary["harvest"]["tasks"] and itself["equal"] == itself["tasks"]
+    # the file the README names was planned from the demonstrations this bench teaches
+    _, shipped = read_motions(Path(__file__).parents[1] / "docs" / "bench-data" / "blending-d3a035f.json")
+    assert shipped == digests
+
+
+def test_an_earlier_run_from_other_demonstrations_is_refused_before_planning(tmp_path, monkeypatch):
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({"demonstrations": {"harvest": "0000000000000000"}, "tasks": {"harvest": []}}))
+    monkeypatch.setattr(blending, "plan_slot_task", lambda *a, **k: pytest.fail("planned despite the refusal"))
+    with pytest.raises(ConfigError, match="other demonstrations"):
+        run_blending_bench(random_panel_count=0, max_slots=1, against=earlier)
 
 
 @pytest.mark.parametrize("text", ["not json", "[]", '{"tasks": {"harvest": [{"panel": "default"}]}}'])

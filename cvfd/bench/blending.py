@@ -19,6 +19,7 @@ tasks). Times in seconds, distances in m, rad.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from dataclasses import replace
@@ -35,6 +36,8 @@ from cvfd.daemon.task_planning import plan_slot_task
 from cvfd.errors import ConfigError, CvfdError
 from cvfd.planning.check import check_trajectory
 from cvfd.planning.robot_model import Q_READY, PandaModel
+from cvfd.screw.batch import poses_to_arrays
+from cvfd.skill.demonstration import Demonstration
 from cvfd.skill.demonstration import TaskKind
 from cvfd.skill.skill import learn_skill
 
@@ -59,14 +62,18 @@ def run_blending_bench(
     and return the summary (also written to ``json_out``); with ``against`` (a JSON file,
     :func:`compare_with`), the summary's ``against`` holds each kind's comparison.
     Raises :class:`~cvfd.errors.ConfigError` for an ``against`` file it cannot read."""
-    earlier = read_motions(against) if against is not None else None
+    earlier, earlier_digests = read_motions(against) if against is not None else (None, {})
     from sim_backend.session import SimSession
 
     session = SimSession.build(seed=0)
-    skills = {
-        TaskKind.TRANSPLANT: learn_skill(session.teach_transplant(0, TEACH_SLOT), config.skill),
-        TaskKind.HARVEST: learn_skill(session.teach_harvest(TEACH_SLOT), config.skill),
+    demos = {
+        TaskKind.TRANSPLANT: session.teach_transplant(0, TEACH_SLOT),
+        TaskKind.HARVEST: session.teach_harvest(TEACH_SLOT),
     }
+    digests = {kind.value: demonstration_digest(demo) for kind, demo in demos.items()}
+    if earlier is not None:
+        _check_same_demonstrations(Path(str(against)), earlier_digests, digests)
+    skills = {kind: learn_skill(demo, config.skill) for kind, demo in demos.items()}
     fast = replace(config.time_scaling, speed_factor=1.0)
     ways = {blend: replace(config, time_scaling=replace(fast, blend_joins=blend)) for blend in (True, False)}
     model = PandaModel()
@@ -125,7 +132,7 @@ def run_blending_bench(
         summary["against"] = {kind: compare_with(r, earlier.get(kind, {})) for kind, r in rows.items()}
         print(_against_report(summary["against"], Path(str(against))))
     if json_out is not None:
-        Path(json_out).write_text(json.dumps({"summary": summary, "tasks": rows}, indent=1))
+        Path(json_out).write_text(json.dumps({"summary": summary, "demonstrations": digests, "tasks": rows}, indent=1))
     return summary
 
 
@@ -180,16 +187,21 @@ def _report(summary: dict[str, Any], random_panel_count: int, seed: int) -> str:
     return "\n".join(lines)
 
 
-def read_motions(path: Path) -> dict[str, dict[tuple[str, tuple[int, ...]], float]]:
+def read_motions(
+    path: Path,
+) -> tuple[dict[str, dict[tuple[str, tuple[int, ...]], float]], dict[str, str]]:
     """Each task's motion (s) in an earlier ``--json`` of this bench (``tasks``: per kind,
-    rows with ``panel``, ``slot``, ``blended_s``): kind -> (panel, slot) -> seconds.
-    Raises ConfigError for a file that is not such a JSON."""
+    rows with ``panel``, ``slot``, ``blended_s``): kind -> (panel, slot) -> seconds; and
+    the digests of the demonstrations they were planned from (``demonstrations``: kind
+    -> :func:`demonstration_digest`; empty where the file has none). Raises ConfigError
+    for a file that is not such a JSON."""
     try:
         doc = json.loads(Path(path).read_text())
-        return {
+        motions = {
             kind: {(str(r["panel"]), tuple(int(i) for i in r["slot"])): float(r["blended_s"]) for r in rows}
             for kind, rows in doc["tasks"].items()
         }
+        return motions, {str(k): str(v) for k, v in doc.get("demonstrations", {}).items()}
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise ConfigError(
             f"bench blending --against {path}: not a JSON of this bench's tasks ({type(e).__name__}: {e}); "
@@ -231,3 +243,27 @@ def _against_report(against: dict[str, dict[str, Any]], path: Path) -> str:
             f"shorter {a['shorter']}, equal {a['equal']}, longer {a['longer']}"
         )
     return "\n".join(lines)
+
+
+def demonstration_digest(demo: Demonstration) -> str:
+    """A short fingerprint (16 hex digits) of a demonstration's samples: times (s), TCP
+    positions (m) and quaternions, gripper widths (m), rounded to 1e-9 (a demonstration
+    written to a file and read back moves its quaternions by an ulp). Two runs of the
+    bench compare only when their demonstrations have the same digest."""
+    P, Q = poses_to_arrays(demo.T_base_tcp)
+    h = hashlib.sha256()
+    for a in (demo.t, P, Q, demo.gripper_width if demo.gripper_width is not None else np.zeros(0)):
+        h.update((np.round(np.asarray(a, dtype=np.float64), 9) + 0.0).tobytes() + b"|")  # + 0.0: no -0.0
+    return h.hexdigest()[:16]
+
+
+def _check_same_demonstrations(path: Path, earlier: dict[str, str], now: dict[str, str]) -> None:
+    """Refuse an earlier run planned from other demonstrations (the same slots, other
+    motions: no comparison of the same tasks)."""
+    other = {kind: (earlier[kind], d) for kind, d in now.items() if kind in earlier and earlier[kind] != d}
+    if other:
+        said = ", ".join(f"{kind} {old} here {new}" for kind, (old, new) in other.items())
+        raise ConfigError(
+            f"bench blending --against {path}: its tasks were planned from other demonstrations ({said}); "
+            "compare runs taught alike (run the other version's bench, or write the file again)"
+        )

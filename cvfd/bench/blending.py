@@ -37,8 +37,7 @@ from cvfd.errors import ConfigError, CvfdError
 from cvfd.planning.check import check_trajectory
 from cvfd.planning.robot_model import Q_READY, PandaModel
 from cvfd.screw.batch import poses_to_arrays
-from cvfd.skill.demonstration import Demonstration
-from cvfd.skill.demonstration import TaskKind
+from cvfd.skill.demonstration import Demonstration, TaskKind
 from cvfd.skill.skill import learn_skill
 
 #: The slot the farmer teaches on, as in ``cvfd sim``.
@@ -61,8 +60,9 @@ def run_blending_bench(
     """Plan every slot (the first ``max_slots`` of each panel, 0: all) both ways and print
     and return the summary (also written to ``json_out``); with ``against`` (a JSON file,
     :func:`compare_with`), the summary's ``against`` holds each kind's comparison.
-    Raises :class:`~cvfd.errors.ConfigError` for an ``against`` file it cannot read."""
-    earlier, earlier_digests = read_motions(against) if against is not None else (None, {})
+    Raises :class:`~cvfd.errors.ConfigError`, before planning anything, for an
+    ``against`` file it cannot read or one planned from other demonstrations."""
+    earlier, earlier_digests = read_motions(against) if against is not None else ({}, {})
     from sim_backend.session import SimSession
 
     session = SimSession.build(seed=0)
@@ -71,8 +71,8 @@ def run_blending_bench(
         TaskKind.HARVEST: session.teach_harvest(TEACH_SLOT),
     }
     digests = {kind.value: demonstration_digest(demo) for kind, demo in demos.items()}
-    if earlier is not None:
-        _check_same_demonstrations(Path(str(against)), earlier_digests, digests)
+    if against is not None:
+        _check_same_demonstrations(against, earlier_digests, digests)
     skills = {kind: learn_skill(demo, config.skill) for kind, demo in demos.items()}
     fast = replace(config.time_scaling, speed_factor=1.0)
     ways = {blend: replace(config, time_scaling=replace(fast, blend_joins=blend)) for blend in (True, False)}
@@ -128,9 +128,9 @@ def run_blending_bench(
                 )
     summary = {kind: _summary(r, refused[kind]) for kind, r in rows.items()}
     print(_report(summary, random_panel_count, seed))
-    if earlier is not None:
+    if against is not None:
         summary["against"] = {kind: compare_with(r, earlier.get(kind, {})) for kind, r in rows.items()}
-        print(_against_report(summary["against"], Path(str(against))))
+        print(_against_report(summary["against"], against))
     if json_out is not None:
         Path(json_out).write_text(json.dumps({"summary": summary, "demonstrations": digests, "tasks": rows}, indent=1))
     return summary

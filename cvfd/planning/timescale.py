@@ -234,12 +234,8 @@ def _plan_segment(
         single = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
         rates = _tightened(spline, single, target, planner, config) if config.tighten else single
         options = [(_law_duration(rates, planner), rates)]  # the single law always exists
-        for candidate in _optional_laws(path, spline, single, options[0][0], target, config):
-            try:
-                rates = _tightened(spline, candidate, target, planner, config) if config.tighten else candidate
-                options.append((_law_duration(rates, planner), rates))
-            except PlanningError:
-                continue  # an option: the single law remains
+        optional = _optional_laws(path, spline, single, options[0][0], target, config)
+        options += _tightened_options(spline, optional, target, planner, config)
         duration, rates = min(options, key=lambda option: option[0])
         if fastest is None or duration < fastest[0]:
             fastest = (duration, _SegmentPlan(path, spline, rates, still=False))
@@ -297,25 +293,23 @@ def topp_laws(
     return laws
 
 
-def _fastest_tightened(
+def _tightened_options(
     spline: CubicSpline,
-    laws: Sequence[TimeLaw],
+    candidates: Sequence[LawSpec],
     target: JointLimits,
     planner: _TimeLawPlanner,
     config: TimeScalingConfig,
-) -> TimeLaw:
-    """The fastest of ``laws`` once each is tightened to its 1 kHz commands (``config.tighten``)."""
-    options = []
-    for law in laws:
+) -> list[tuple[float, LawSpec]]:
+    """Each candidate tightened to its 1 kHz commands (``config.tighten``), with its
+    duration (s); a candidate the tightening cannot bring within ``target`` is left out."""
+    options: list[tuple[float, LawSpec]] = []
+    for candidate in candidates:
         try:
-            rates = _tightened(spline, law, target, planner, config) if config.tighten else law
+            rates = _tightened(spline, candidate, target, planner, config) if config.tighten else candidate
         except PlanningError:
             continue
-        assert isinstance(rates, TimeLaw), "a given law stays a law when tightened"
         options.append((_law_duration(rates, planner), rates))
-    if not options:
-        raise PlanningError("time scaling: no TOPP-RA law meets the limits at the control rate")
-    return min(options, key=lambda option: option[0])[1]
+    return options
 
 
 def _joint_travel_bound(path: JointPath, target: JointLimits) -> float:
@@ -337,10 +331,15 @@ def _plan_group(
 ) -> GroupPlan:
     """The TOPP-RA law over the curve through all of ``paths``' waypoints (its grid holds
     every waypoint: a corner rounded close bends within a few of them), measured and
-    compressed like a segment's. Raises PlanningError when toppra fails."""
+    compressed like a segment's. Raises PlanningError when toppra fails or no law of it
+    meets the limits at the control rate."""
     spline, bounds = composite_spline(paths, target.dq_max)
     laws = topp_laws(spline, target, config, config.topp_gridpoints * len(paths), knots=True)
-    rates = _fastest_tightened(spline, laws, target, planner, config)
+    options = _tightened_options(spline, laws, target, planner, config)
+    if not options:
+        raise PlanningError("time scaling: no TOPP-RA law of the group meets the limits at the control rate")
+    rates = min(options, key=lambda option: option[0])[1]
+    assert isinstance(rates, TimeLaw), "a given law stays a law when tightened"
     return GroupPlan(tuple(paths), spline, bounds, rates)
 
 

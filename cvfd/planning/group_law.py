@@ -57,9 +57,10 @@ CAP_PASSES = 5
 #: A cap is set this much below the speed that was measured too fast.
 _CAP_MARGIN = 0.99
 #: A cap covers the path from this many commands before an excess to as many after it
-#: (the stencils of the 1 kHz differences reach 3 commands). These three against 0.97,
-#: 4 commands and 3 passes, on 176 tasks at the safety margin 0.95: harvests 1.057x
-#: instead of 1.066x their whole-path bound at p95, the worst 1.077x instead of 1.215x.
+#: (the stencils of the 1 kHz differences reach 3 commands). These three were chosen
+#: against 0.97, 4 commands and 3 passes on 176 tasks (safety margin 0.95, only the
+#: first and the last capped law kept then): harvests 1.057x instead of 1.066x their
+#: whole-path bound at p95, the worst 1.077x instead of 1.215x.
 _CAP_SPREAD = 2
 #: Fine grid of the speed cap along the curve's parameter.
 _CAP_GRID = 2001

@@ -77,7 +77,7 @@ def self_motion(model: PandaModel, q: np.ndarray, config: SelfMotionConfig = Sel
             if n is None:
                 break
             nxt = _onto_pose(model, qc + sign * config.step_rad * n, T_goal, config)
-            if nxt is None or not _within(model.limits, nxt, config.limit_margin_rad):
+            if nxt is None or not model.limits.within_position(nxt, config.limit_margin_rad):
                 break
             out.append(nxt)
             qc, previous = nxt, n
@@ -118,16 +118,11 @@ def _null_direction(model: PandaModel, q: np.ndarray, previous: np.ndarray | Non
 def _onto_pose(model: PandaModel, q: np.ndarray, T_goal: pin.SE3, config: SelfMotionConfig) -> np.ndarray | None:
     """``q`` corrected back onto ``T_goal`` (Gauss-Newton on the body twist), or None if
     it does not get within the tolerances."""
-    for _ in range(CORRECTIONS):
+    for correction in range(CORRECTIONS + 1):  # the last pass only checks
         T, J = model.fk_jacobian(q)
         err = pin.log6(T.inverse() * T_goal).vector
         if np.linalg.norm(err[:3]) <= config.tolerance_m and np.linalg.norm(err[3:]) <= config.tolerance_rad:
             return q
-        q = q + np.linalg.pinv(J) @ err
-    err = pin.log6(model.fk(q).inverse() * T_goal).vector
-    ok = np.linalg.norm(err[:3]) <= config.tolerance_m and np.linalg.norm(err[3:]) <= config.tolerance_rad
-    return q if ok else None
-
-
-def _within(limits: JointLimits, q: np.ndarray, margin: float) -> bool:
-    return bool(np.all(q >= limits.q_min + margin) and np.all(q <= limits.q_max - margin))
+        if correction < CORRECTIONS:
+            q = q + np.linalg.pinv(J) @ err
+    return None

@@ -234,7 +234,7 @@ def _plan_segment(
         single = path_rate_limits(bounds, target.dq_max, target.ddq_max, target.dddq_max, config.bound_grid).capped()
         rates = _tightened(spline, single, target, planner, config) if config.tighten else single
         options = [(_law_duration(rates, planner), rates)]  # the single law always exists
-        optional = _optional_laws(path, spline, single, options[0][0], target, config)
+        optional = _optional_laws(path, spline, single, options[0][0], target, planner, config)
         options += _tightened_options(spline, optional, target, planner, config)
         duration, rates = min(options, key=lambda option: option[0])
         if fastest is None or duration < fastest[0]:
@@ -249,6 +249,7 @@ def _optional_laws(
     single: PathRateLimits,
     single_s: float,
     target: JointLimits,
+    planner: _TimeLawPlanner,
     config: TimeScalingConfig,
 ) -> list[TimeLaw]:
     """The laws the config asks for beside the single one (``single_s``: its duration),
@@ -256,14 +257,19 @@ def _optional_laws(
     laws: list[TimeLaw] = []
     if config.topp_law and single_s > TOPP_GAIN_FACTOR * _joint_travel_bound(path, target):
         try:
-            laws += topp_laws(spline, target, config, config.topp_gridpoints, knots=False)
+            laws += topp_laws(spline, target, config, config.topp_gridpoints, False, planner)
         except PlanningError:
             pass  # toppra failed: the single law remains
     return laws
 
 
 def topp_laws(
-    spline: CubicSpline, target: JointLimits, config: TimeScalingConfig, gridpoints: int, knots: bool
+    spline: CubicSpline,
+    target: JointLimits,
+    config: TimeScalingConfig,
+    gridpoints: int,
+    knots: bool,
+    planner: _TimeLawPlanner | None = None,
 ) -> list[TimeLaw]:
     """The TOPP-RA law along ``spline`` (:func:`cvfd.planning.topp_law.topp_law`) and,
     while its commands at the control rate exceed ``target`` (between gridpoints, or
@@ -271,9 +277,9 @@ def topp_laws(
     there (:func:`cvfd.planning.group_law.measured_cap`), up to :data:`CAP_PASSES` laws
     in all: a slow-down where the excess is instead of the uniform compression of the
     whole law. All are candidates: the caps do not improve the law monotonically, and
-    can cost more than the compression they save. Raises PlanningError when toppra
-    fails on the first."""
-    planner = _TimeLawPlanner(config.control_period_s)
+    can cost more than the compression they save. ``planner``: the caller's ruckig
+    (default a new one). Raises PlanningError when toppra fails on the first."""
+    planner = planner if planner is not None else _TimeLawPlanner(config.control_period_s)
     laws: list[TimeLaw] = []
     cap: tuple[np.ndarray, np.ndarray] | None = None
     for _ in range(CAP_PASSES):
@@ -334,7 +340,7 @@ def _plan_group(
     compressed like a segment's. Raises PlanningError when toppra fails or no law of it
     meets the limits at the control rate."""
     spline, bounds = composite_spline(paths, target.dq_max)
-    laws = topp_laws(spline, target, config, config.topp_gridpoints * len(paths), knots=True)
+    laws = topp_laws(spline, target, config, config.topp_gridpoints * len(paths), True, planner)
     options = _tightened_options(spline, laws, target, planner, config)
     if not options:
         raise PlanningError("time scaling: no TOPP-RA law of the group meets the limits at the control rate")

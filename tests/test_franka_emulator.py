@@ -30,8 +30,11 @@ class Emulator:
         # A loopback address of its own: libfranka's ports are fixed, and a closed one lingers.
         self.host = f"127.0.{os.getpid() % 250 + 1}.{next(_hosts) % 250 + 1}"
         command = [sys.executable, "-m", "sim_backend.franka_emulator", "--host", self.host, "--control"]
+        # The idle timeout outlasts the module's longest test without a client of this
+        # emulator (the rehearsal, about a minute, runs its own): at 60 s the module's
+        # emulator stopped under it on a loaded machine and the tests after it failed.
         self.process = subprocess.Popen(
-            [*command, "--idle-timeout", "60", "--max-seconds", "240", *args],
+            [*command, "--idle-timeout", "180", "--max-seconds", "600", *args],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
